@@ -1,0 +1,44 @@
+"""The ``ngif`` command line: one program, one verb per job (``ngif VERB --help``)."""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+VERBS = ("body",)
+"""Verb modules under ``app.verbs``, in the order --help lists them."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="ngif", description="Neural-GIF: animate a clothed person learned from scans, live from mocap.")
+    p.add_argument("--version", action="version", version=f"ngif {_version()}")
+    sub = p.add_subparsers(dest="verb", required=True, metavar="VERB")
+    for name in VERBS:
+        importlib.import_module(f"app.verbs.{name}").add_parser(sub)
+    return p
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+        return version("ngif")
+    except Exception:
+        return "0+local"
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from runtime.body.model import BodyModelError
+    from runtime.poses.frame import PoseSourceError
+    try:
+        return int(args.func(args) or 0)
+    except (BodyModelError, PoseSourceError, FileNotFoundError) as e:
+        print(f"ngif {args.verb}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""One module per ``ngif`` verb; each has ``add_parser(subparsers)`` and sets ``func`` on its parser."""

@@ -1,0 +1,48 @@
+"""Pose sources. Every one yields PoseFrames (SMPL pose 72, trans 3, Y up, metres).
+
+Files are opened by :func:`open_motion`, which picks the reader by extension from
+:data:`FILE_READERS`; live sources (socket, VMC) are in their own modules.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+from runtime.body.model import BodyModel, load_body_model
+from runtime.poses.frame import PoseFrame, PoseSequence, PoseSourceError
+
+
+def _read_bvh(path: Path, body: BodyModel | None, fps: float | None = None,
+              joint_map: str | Path | None = None, up: str = "y") -> PoseSequence:
+    from runtime.poses.bvh import load_bvh
+    from runtime.poses.retarget import retarget_bvh
+    from runtime.poses.retarget_maps import load_joint_map
+    motion = load_bvh(path)
+    jm = load_joint_map(joint_map, motion.names) if joint_map else None
+    seq = retarget_bvh(motion, body if body is not None else load_body_model(), joint_map=jm, up=up)
+    return seq.resample(fps) if fps else seq
+
+
+def _read_amass(path: Path, body: BodyModel | None, fps: float | None = None, **_: object) -> PoseSequence:
+    from runtime.poses.amass import load_amass
+    return load_amass(path, fps=fps, body=body)
+
+
+FILE_READERS: dict[str, Callable[..., PoseSequence]] = {".bvh": _read_bvh, ".npz": _read_amass}
+"""File extension -> reader(path, body, fps=None, **options)."""
+
+
+def open_motion(path: str | Path, body: BodyModel | None = None, fps: float | None = None,
+                **options: object) -> PoseSequence:
+    """Read any supported motion file into a PoseSequence on ``body`` (default body if None)."""
+    path = Path(path)
+    reader = FILE_READERS.get(path.suffix.lower())
+    if reader is None:
+        raise PoseSourceError(f"{path}: unknown motion format {path.suffix!r} "
+                              f"(supported: {', '.join(sorted(FILE_READERS))})")
+    if not path.exists():
+        raise PoseSourceError(f"{path}: no such file")
+    return reader(path, body, fps=fps, **options)
+
+
+__all__ = ["FILE_READERS", "PoseFrame", "PoseSequence", "PoseSourceError", "open_motion"]

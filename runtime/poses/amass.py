@@ -1,0 +1,100 @@
+"""AMASS-style ``.npz`` motion files: SMPL+H (N, 156), plain SMPL (N, 72) and SMPL-X (N, 165).
+
+Body joints 0-21 come from the file; SMPL's hand joints 22-23 are set to zero (never
+``poses[:, :72]``, which would take finger joints). AMASS is Z-up: we turn it to Y-up on the
+way in and back on the way out, so files we write are read by AMASS tools as AMASS files.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from runtime.body.lbs import shape_body
+from runtime.body.model import BodyModel, load_body_model
+from runtime.poses.frame import PoseSequence, PoseSourceError, check_pose_arrays, rotate_world
+from runtime.skeleton import NUM_BODY_JOINTS, POSE_DIM
+
+Z_UP_TO_Y_UP = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
+FPS_KEYS = ("mocap_framerate", "mocap_frame_rate", "fps")
+LAYOUTS = {72: "smpl", 156: "smplh", 165: "smplx"}
+"""Width of ``poses`` -> layout name."""
+
+
+def _scalar_str(v: np.ndarray | str | bytes) -> str:
+    v = v.item() if isinstance(v, np.ndarray) else v
+    return v.decode("utf-8", "replace") if isinstance(v, bytes) else str(v)
+
+
+def _pelvis(body: BodyModel | None, betas: np.ndarray | None) -> np.ndarray:
+    body = body if body is not None else load_body_model()
+    return shape_body(body, betas)[1][0, 0]
+
+
+def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | None = None) -> PoseSequence:
+    """Read an AMASS-layout ``.npz`` into a Y-up PoseSequence, resampled to ``fps`` if given.
+
+    ``body`` gives the rest pelvis the world turn pivots about (default body when None).
+    """
+    path = Path(path)
+    try:
+        z = np.load(path, allow_pickle=False)
+        data = {k: z[k] for k in z.files}
+    except Exception as e:
+        raise PoseSourceError(f"{path}: not a readable .npz ({type(e).__name__}: {e})") from None
+
+    if "poses" in data:
+        poses = np.asarray(data["poses"], dtype=np.float64)
+        if poses.ndim != 2 or poses.shape[1] not in LAYOUTS:
+            raise PoseSourceError(f"{path}: poses: expected (N, 72), (N, 156) or (N, 165), got {poses.shape}")
+        layout = LAYOUTS[poses.shape[1]]
+        # Plain SMPL files have SMPL's own hand joints 22-23; the wider layouts have fingers there.
+        body_pose = poses if layout == "smpl" else poses[:, :3 * NUM_BODY_JOINTS]
+    elif "root_orient" in data and "pose_body" in data:
+        root, pb = np.asarray(data["root_orient"], float), np.asarray(data["pose_body"], float)
+        if root.ndim != 2 or root.shape[1] != 3 or pb.shape != (root.shape[0], 63):
+            raise PoseSourceError(f"{path}: root_orient/pose_body: expected (N, 3) and (N, 63), "
+                                  f"got {root.shape} and {pb.shape}")
+        layout, body_pose = "smplx", np.concatenate([root, pb], axis=1)
+    else:
+        raise PoseSourceError(f"{path}: missing 'poses' (or 'root_orient' + 'pose_body'); keys: {sorted(data)}")
+    if "root_orient" in data and "pose_body" in data and "poses" in data:
+        # SMPL-X files carry both; the split arrays are the authoritative ones.
+        body_pose = np.concatenate([np.asarray(data["root_orient"], float), np.asarray(data["pose_body"], float)], 1)
+    N = body_pose.shape[0]
+    full = np.zeros((N, POSE_DIM))
+    full[:, :body_pose.shape[1]] = body_pose
+
+    if "trans" not in data:
+        raise PoseSourceError(f"{path}: missing 'trans'")
+    trans = np.asarray(data["trans"], dtype=np.float64)
+    check_pose_arrays(full, trans, f"{path}")
+
+    rate = next((float(np.asarray(data[k])) for k in FPS_KEYS if k in data), None)
+    if rate is None:
+        raise PoseSourceError(f"{path}: no frame rate (expected one of {', '.join(FPS_KEYS)})")
+    betas = np.asarray(data["betas"], dtype=np.float64).reshape(-1) if "betas" in data else None
+    gender = _scalar_str(data["gender"]) if "gender" in data else None
+    up = _scalar_str(data["up"]).lower() if "up" in data else "z"
+
+    if up == "z":
+        full, trans = rotate_world(full, trans, Z_UP_TO_Y_UP, _pelvis(body, betas))
+    elif up != "y":
+        raise PoseSourceError(f"{path}: up: expected 'y' or 'z', got {up!r}")
+    seq = PoseSequence(poses=full, trans=trans, fps=rate, betas=betas, source=str(path),
+                       meta=dict(layout=layout, gender=gender, source_fps=rate, up_in_file=up))
+    return seq.resample(fps) if fps else seq
+
+
+def save_amass(seq: PoseSequence, path: str | Path, body: BodyModel | None = None,
+               joints: np.ndarray | None = None) -> None:
+    """Write ``seq`` as an AMASS-style SMPL npz: ``poses`` (N, 72), ``trans`` (N, 3),
+    ``mocap_framerate``, Z-up like AMASS; ``joints`` (N, 24, 3), Y-up metres, if given."""
+    poses, trans = rotate_world(seq.poses, seq.trans, Z_UP_TO_Y_UP.T, _pelvis(body, seq.betas))
+    out = dict(poses=poses, trans=trans, mocap_framerate=np.float64(seq.fps), gender=np.str_("neutral"),
+               up=np.str_("z"))
+    if seq.betas is not None:
+        out["betas"] = np.asarray(seq.betas)
+    if joints is not None:
+        out["joints"] = np.asarray(joints, dtype=np.float32)
+    np.savez(path, **out)

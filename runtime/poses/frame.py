@@ -1,0 +1,130 @@
+"""What every pose source yields: PoseFrame (one pose) and PoseSequence (a whole motion file)."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Any, Iterator
+
+import numpy as np
+
+from runtime.body.rotations import (axis_angle_to_quaternion, quaternion_multiply,
+                                    quaternion_to_axis_angle)
+from runtime.skeleton import NUM_JOINTS, POSE_DIM
+
+
+class PoseSourceError(ValueError):
+    """A motion file or message is malformed; the message names the file/line/key."""
+
+
+@dataclass(frozen=True)
+class PoseFrame:
+    """One SMPL pose in our world (Y up, metres)."""
+
+    pose: np.ndarray
+    """(72,) axis-angle, SMPL joint order, local to the parent; global orientation first."""
+    trans: np.ndarray
+    """(3,) root translation, metres."""
+    t: float = 0.0
+    """Timestamp, seconds."""
+    betas: np.ndarray | None = None
+    """(n,) shape coefficients when the source has them."""
+
+
+def check_pose_arrays(poses: np.ndarray, trans: np.ndarray, where: str) -> tuple[np.ndarray, np.ndarray]:
+    """Validate (N, 72) poses and (N, 3) trans; errors name ``where``."""
+    poses = np.asarray(poses, dtype=np.float64)
+    trans = np.asarray(trans, dtype=np.float64)
+    if poses.ndim != 2 or poses.shape[1] != POSE_DIM:
+        raise PoseSourceError(f"{where}: poses: expected (N, {POSE_DIM}), got {poses.shape}")
+    if trans.shape != (poses.shape[0], 3):
+        raise PoseSourceError(f"{where}: trans: expected ({poses.shape[0]}, 3), got {trans.shape}")
+    for name, a in (("poses", poses), ("trans", trans)):
+        if not np.all(np.isfinite(a)):
+            bad = int(np.argwhere(~np.isfinite(a))[0, 0])
+            raise PoseSourceError(f"{where}: {name}: NaN/inf at frame {bad}")
+    return poses, trans
+
+
+@dataclass(frozen=True)
+class PoseSequence:
+    """A whole motion: N frames at a fixed rate."""
+
+    poses: np.ndarray
+    """(N, 72) axis-angle."""
+    trans: np.ndarray
+    """(N, 3) metres."""
+    fps: float
+    """Frames per second."""
+    betas: np.ndarray | None = None
+    """(n,) shape of the captured person, when known."""
+    source: str = "<memory>"
+    meta: dict[str, Any] = field(default_factory=dict)
+    """Source details: detected convention, joint map, missing joints, scale, gender."""
+
+    def __post_init__(self) -> None:
+        check_pose_arrays(self.poses, self.trans, self.source)
+        if not (np.isfinite(self.fps) and self.fps > 0):
+            raise PoseSourceError(f"{self.source}: frame rate must be positive, got {self.fps}")
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.poses.shape[0])
+
+    @property
+    def duration(self) -> float:
+        return self.num_frames / self.fps
+
+    def frame(self, i: int) -> PoseFrame:
+        return PoseFrame(pose=self.poses[i], trans=self.trans[i], t=i / self.fps, betas=self.betas)
+
+    def frames(self) -> Iterator[PoseFrame]:
+        for i in range(self.num_frames):
+            yield self.frame(i)
+
+    def slice(self, start: int = 0, stop: int | None = None, step: int = 1) -> "PoseSequence":
+        sl = slice(start, stop, step)
+        return replace(self, poses=self.poses[sl], trans=self.trans[sl], fps=self.fps / step)
+
+    def resample(self, fps: float) -> "PoseSequence":
+        """Resample to ``fps``: translations linearly, rotations by quaternion slerp per joint."""
+        if fps <= 0:
+            raise PoseSourceError(f"{self.source}: resample: fps must be positive, got {fps}")
+        if abs(fps - self.fps) < 1e-9 or self.num_frames < 2:
+            return replace(self, fps=fps) if self.num_frames < 2 else self
+        n_out = int(np.floor((self.num_frames - 1) * fps / self.fps + 1e-9)) + 1
+        src = np.arange(n_out) * self.fps / fps
+        i0 = np.clip(np.floor(src).astype(int), 0, self.num_frames - 1)
+        i1 = np.clip(i0 + 1, 0, self.num_frames - 1)
+        a = (src - i0)[:, None]
+        trans = (1 - a) * self.trans[i0] + a * self.trans[i1]
+        q = axis_angle_to_quaternion(self.poses.reshape(-1, NUM_JOINTS, 3))
+        poses = quaternion_to_axis_angle(slerp(q[i0], q[i1], a[:, :, None])).reshape(n_out, POSE_DIM)
+        return replace(self, poses=poses, trans=trans, fps=float(fps))
+
+
+def slerp(q0: np.ndarray, q1: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """Spherical interpolation of (..., 4) unit quaternions, shortest path; ``a`` broadcasts."""
+    dot = np.sum(q0 * q1, axis=-1, keepdims=True)
+    q1 = np.where(dot < 0, -q1, q1)
+    dot = np.abs(dot)
+    theta = np.arccos(np.clip(dot, -1.0, 1.0))
+    s = np.sin(theta)
+    near = s < 1e-6
+    w0 = np.where(near, 1 - a, np.sin((1 - a) * theta) / np.where(near, 1, s))
+    w1 = np.where(near, a, np.sin(a * theta) / np.where(near, 1, s))
+    q = w0 * q0 + w1 * q1
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def rotate_world(seq_poses: np.ndarray, seq_trans: np.ndarray, R: np.ndarray, pelvis_rest: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Change the world frame by rotation R (3, 3): the root orientation is premultiplied and the
+    translation moved so the pelvis lands where R puts it. ``pelvis_rest`` (3,) is the body's rest
+    pelvis joint (SMPL rotates about it). Returns new (N, 72) poses and (N, 3) trans."""
+    from runtime.body.rotations import matrix_to_quaternion
+    q_r = matrix_to_quaternion(R)
+    poses = seq_poses.copy()
+    q = axis_angle_to_quaternion(poses[:, :3])
+    poses[:, :3] = quaternion_to_axis_angle(quaternion_multiply(np.broadcast_to(q_r, q.shape), q))
+    # pelvis world = trans + J0  ->  R (trans + J0) = trans' + J0
+    trans = (seq_trans + pelvis_rest) @ R.T - pelvis_rest
+    return poses, trans

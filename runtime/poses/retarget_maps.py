@@ -1,0 +1,111 @@
+"""Joint maps from common BVH skeleton conventions onto SMPL's 24 joints, written once as data.
+
+Keys are BVH joint names (matched case-insensitively, after stripping a rig prefix such as
+``mixamorig:``); values are SMPL joint names from ``runtime.skeleton``. BVH joints not listed
+fold into their nearest mapped ancestor; SMPL joints no BVH joint maps to keep identity.
+"""
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+from runtime.poses.frame import PoseSourceError
+from runtime.skeleton import JOINT_INDEX
+
+
+def _sided(pairs: dict[str, str]) -> dict[str, str]:
+    """Expand ``{"{S}Arm": "{s}_shoulder"}`` to both sides (S = Left/Right, s = left/right, L/R as {C})."""
+    out: dict[str, str] = {}
+    for k, v in pairs.items():
+        for S, s, C in (("Left", "left", "L"), ("Right", "right", "R")):
+            out[k.format(S=S, C=C)] = v.format(s=s)
+    return out
+
+
+CONVENTIONS: dict[str, dict[str, str]] = {
+    # CMU in B. Hahne's MotionBuilder-friendly conversion (the bundled walk).
+    "cmu_mb": {
+        "Hips": "pelvis", "LowerBack": "spine1", "Spine": "spine2", "Spine1": "spine3",
+        "Neck": "neck", "Head": "head",
+        **_sided({"{S}UpLeg": "{s}_hip", "{S}Leg": "{s}_knee", "{S}Foot": "{s}_ankle",
+                  "{S}ToeBase": "{s}_foot", "{S}Shoulder": "{s}_collar", "{S}Arm": "{s}_shoulder",
+                  "{S}ForeArm": "{s}_elbow", "{S}Hand": "{s}_wrist", "{S}HandIndex1": "{s}_hand"}),
+    },
+    # CMU in the 3dsMax-friendly conversion.
+    "cmu_3dsmax": {
+        "Hips": "pelvis", "lowerback": "spine1", "Chest": "spine2", "Chest2": "spine3",
+        "lowerneck": "neck", "Head": "head",
+        **_sided({"{S}Hip": "{s}_hip", "{S}Knee": "{s}_knee", "{S}Ankle": "{s}_ankle",
+                  "{S}Toe": "{s}_foot", "{S}Collar": "{s}_collar", "{S}Shoulder": "{s}_shoulder",
+                  "{S}Elbow": "{s}_elbow", "{S}Wrist": "{s}_wrist", "{S}Finger": "{s}_hand"}),
+    },
+    # Mixamo rigs (after the "mixamorig:" prefix).
+    "mixamo": {
+        "Hips": "pelvis", "Spine": "spine1", "Spine1": "spine2", "Spine2": "spine3",
+        "Neck": "neck", "Head": "head",
+        **_sided({"{S}UpLeg": "{s}_hip", "{S}Leg": "{s}_knee", "{S}Foot": "{s}_ankle",
+                  "{S}ToeBase": "{s}_foot", "{S}Shoulder": "{s}_collar", "{S}Arm": "{s}_shoulder",
+                  "{S}ForeArm": "{s}_elbow", "{S}Hand": "{s}_wrist", "{S}HandMiddle1": "{s}_hand"}),
+    },
+    # Generic Hips/Chest/LeftShoulder/LeftElbow skeletons (many exporters and hand-made rigs).
+    "generic": {
+        "Hips": "pelvis", "Abdomen": "spine1", "Spine": "spine1", "Chest": "spine2",
+        "Chest2": "spine3", "UpperChest": "spine3", "Neck": "neck", "Head": "head",
+        **_sided({"{S}Hip": "{s}_hip", "{S}Thigh": "{s}_hip", "{S}Knee": "{s}_knee",
+                  "{S}Shin": "{s}_knee", "{S}Ankle": "{s}_ankle", "{S}Toe": "{s}_foot",
+                  "{S}Collar": "{s}_collar", "{S}Clavicle": "{s}_collar",
+                  "{S}Shoulder": "{s}_shoulder", "{S}UpArm": "{s}_shoulder",
+                  "{S}Elbow": "{s}_elbow", "{S}LowArm": "{s}_elbow", "{S}Wrist": "{s}_wrist"}),
+    },
+}
+"""Convention name -> {BVH joint name: SMPL joint name}."""
+
+_PREFIX = re.compile(r"^(mixamorig\d*[:_]|[A-Za-z0-9]+:)")
+
+
+def normalize_name(name: str) -> str:
+    """Strip a rig namespace (``mixamorig:``, ``Character1:``) and lower-case."""
+    return _PREFIX.sub("", name.strip()).lower()
+
+
+def detect_convention(names: list[str]) -> tuple[str, dict[str, str]]:
+    """Pick the convention matching most joint names; returns (name, {bvh name: smpl name})."""
+    norm = {normalize_name(n): n for n in names}
+    has_mixamo = any(n.lower().startswith("mixamorig") for n in names)
+    best, best_score, best_map = "generic", -1, {}
+    for conv, table in CONVENTIONS.items():
+        matched = {norm[k.lower()]: v for k, v in table.items() if k.lower() in norm}
+        if len(set(matched.values())) != len(matched):  # two BVH joints on one SMPL joint: keep the first
+            seen: set[str] = set()
+            matched = {k: v for k, v in matched.items() if not (v in seen or seen.add(v))}
+        score = len(matched) + (100 if conv == "mixamo" and has_mixamo else 0)
+        if score > best_score:
+            best, best_score, best_map = conv, score, matched
+    if "pelvis" not in best_map.values():
+        raise PoseSourceError(f"no joint of this skeleton maps to SMPL's pelvis (joints: {names[:8]}...); "
+                              "write a joint map file (--joint-map) naming the root")
+    return best, best_map
+
+
+def load_joint_map(path: str | Path, names: list[str]) -> dict[str, str]:
+    """A user's JSON joint map {BVH joint: SMPL joint}; every entry is checked against both skeletons."""
+    path = Path(path)
+    try:
+        raw = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise PoseSourceError(f"{path}: not a readable JSON joint map ({e})") from None
+    if not isinstance(raw, dict):
+        raise PoseSourceError(f"{path}: expected a JSON object {{BVH joint: SMPL joint}}")
+    out: dict[str, str] = {}
+    for k, v in raw.items():
+        if k not in names:
+            raise PoseSourceError(f"{path}: {k!r}: no such joint in the BVH (has {', '.join(names[:6])}, ...)")
+        if v not in JOINT_INDEX:
+            raise PoseSourceError(f"{path}: {k!r}: {v!r} is not an SMPL joint name")
+        if v in out.values():
+            raise PoseSourceError(f"{path}: {k!r}: SMPL joint {v!r} is already mapped")
+        out[k] = v
+    if "pelvis" not in out.values():
+        raise PoseSourceError(f"{path}: no entry maps to 'pelvis'")
+    return out

@@ -1,0 +1,72 @@
+"""Headless rendering (EGL): the renderer against a golden image, and the body preview."""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from runtime.body import pose_body
+
+GOLDEN = Path(__file__).parent / "golden"
+
+
+@pytest.fixture(scope="module")
+def renderer():
+    from app.render.renderer import Renderer
+    try:
+        r = Renderer()
+    except RuntimeError as e:  # pragma: no cover - a machine without EGL
+        pytest.fail(f"headless OpenGL unavailable: {e}")
+    yield r
+    r.release()
+
+
+def _body_scene(body, pose):
+    from app.render.renderer import MeshItem, Scene, SkeletonItem
+    pb = pose_body(body, pose)
+    return Scene(meshes=[MeshItem(pb.vertices[0], body.faces)],
+                 skeletons=[SkeletonItem(pb.joints[0], body.parents)])
+
+
+def test_rest_body_matches_golden(renderer, default_body):
+    from app.render.camera import frame_box
+    from tests.app.render_utils import compare_to_golden
+    scene = _body_scene(default_body, np.zeros(72))
+    lo, hi = scene.bounds()
+    img = renderer.render(scene, frame_box(lo, hi, "front", aspect=4 / 3), size=(320, 240))
+    compare_to_golden(img, GOLDEN / "rest_front_320x240.png")
+
+
+def test_body_fills_the_frame_and_skeleton_is_drawn(renderer, default_body, walk_seq):
+    from app.render.camera import frame_box
+    scene = _body_scene(default_body, walk_seq.poses[200])
+    lo, hi = scene.bounds()
+    img = renderer.render(scene, frame_box(lo, hi, "side", aspect=0.75), size=(240, 320))
+    bg = np.array(scene.background) * 255
+    fg = np.abs(img.astype(float) - bg).max(axis=2) > 20
+    rows = np.flatnonzero(fg.any(axis=1))
+    assert rows[-1] - rows[0] > 0.6 * img.shape[0]  # the body spans most of the height
+    red = (img[..., 0] > 180) & (img[..., 1] < 90) & (img[..., 2] < 90)
+    assert red.sum() > 200  # skeleton overlay visible
+
+
+def test_cli_inspect_json_and_preview(tmp_path, capsys):
+    from app.cli import main
+    png = tmp_path / "body.png"
+    assert main(["body", "inspect", "--json", "--preview", str(png)]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["joints"] == 24 and info["vertices"] > 10000 and not info["has_posedirs"]
+    assert info["has_shapedirs"] and 1.5 < info["height_m"] < 2.0
+    assert set(info["bone_lengths_m"]) == set(info["joint_names"][1:])
+    from PIL import Image
+    im = np.asarray(Image.open(png))
+    assert im.shape[1] == 4 * 360 and im.std() > 10  # four panels, not a blank image
+
+
+def test_cli_bad_model_file_is_a_clear_error(tmp_path, capsys):
+    from app.cli import main
+    bad = tmp_path / "broken.npz"
+    np.savez(bad, v_template=np.zeros((10, 3)))
+    assert main(["body", "inspect", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "broken.npz" in err and "missing" in err

@@ -1,0 +1,30 @@
+"""Shared fixtures: the default body (loaded once) and the bundled walk."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from runtime.body import load_body_model
+from runtime.poses.model_assets import DEFAULT_MOTION_PATH
+
+
+@pytest.fixture(scope="session")
+def default_body():
+    return load_body_model()
+
+
+@pytest.fixture(scope="session")
+def walk_motion():
+    from runtime.poses.bvh import load_bvh
+    return load_bvh(DEFAULT_MOTION_PATH)
+
+
+@pytest.fixture(scope="session")
+def walk_seq(default_body):
+    from runtime.poses import open_motion
+    return open_motion(DEFAULT_MOTION_PATH, body=default_body)
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(1234)

@@ -1,0 +1,126 @@
+"""Loading SMPL-format files: the restricted unpickler, the npz layout, and clear errors."""
+import os
+import pickle
+
+import numpy as np
+import pytest
+
+from runtime.body import BodyModelError, body_model_from_arrays, load_body_model, pose_body, save_body_model
+from runtime.body.smpl_pickle import UnsafePickleError, load_smpl_pickle
+from tests.runtime.body.smpl_fixtures import tiny_smpl_arrays, write_smpl_pickle
+
+
+def test_smpl_pickle_with_chumpy_and_sparse_loads(tmp_path, rng):
+    a = tiny_smpl_arrays(rng)
+    path = tmp_path / "basicModel_neutral_lbs_10_207_0_v1.0.0.pkl"
+    write_smpl_pickle(path, a)
+    raw = path.read_bytes()
+    assert b"chumpy.ch" in raw and b"csc_matrix" in raw  # the pickle really references them
+    data = load_smpl_pickle(path)
+    for k in ("v_template", "shapedirs", "posedirs", "weights", "J_regressor"):
+        np.testing.assert_array_equal(data[k], a[k])
+    m = load_body_model(path)
+    assert m.has_posedirs and m.num_betas == 4
+
+
+class _Evil:
+    def __reduce__(self):
+        return (os.system, ("echo pwned > /dev/null",))
+
+
+def test_pickle_calling_os_system_is_refused(tmp_path):
+    path = tmp_path / "evil.pkl"
+    path.write_bytes(pickle.dumps({"v_template": _Evil()}, protocol=2))
+    with pytest.raises(UnsafePickleError, match=r"refusing to load (posix|os|nt)\.system"):
+        load_body_model(path)
+
+
+def test_pickle_with_builtins_eval_is_refused(tmp_path):
+    path = tmp_path / "evil2.pkl"
+    path.write_bytes(pickle.dumps({"x": _EvalEvil()}, protocol=2))
+    with pytest.raises(UnsafePickleError, match="builtins.eval"):
+        load_smpl_pickle(path)
+
+
+class _EvalEvil:
+    def __reduce__(self):
+        return (eval, ("1+1",))
+
+
+def test_npz_and_pkl_pose_identically(tmp_path, rng, default_body):
+    """The default body and the same arrays as an SMPL pickle pose through one code path."""
+    arrays = dict(v_template=default_body.v_template, shapedirs=default_body.shapedirs,
+                  J_regressor=default_body.J_regressor, weights=default_body.weights,
+                  kintree_table=np.stack([default_body.parents, np.arange(24)]), f=default_body.faces)
+    pkl = tmp_path / "as_smpl.pkl"
+    write_smpl_pickle(pkl, arrays)
+    npz = tmp_path / "as_smplx.npz"
+    save_body_model(default_body, npz)
+    a, b, c = load_body_model(pkl), load_body_model(npz), default_body
+    pose = rng.normal(scale=0.4, size=(4, 72))
+    betas = rng.normal(size=(4, 10))
+    va = pose_body(a, pose, betas).vertices
+    np.testing.assert_allclose(va, pose_body(c, pose, betas).vertices, atol=1e-12)
+    np.testing.assert_allclose(pose_body(b, pose, betas).vertices, va, atol=1e-5)  # npz is float32
+
+
+def _arrays(rng):
+    return tiny_smpl_arrays(rng)
+
+
+@pytest.mark.parametrize("key", ["v_template", "shapedirs", "J_regressor", "weights", "kintree_table", "f"])
+def test_missing_key_is_named(rng, key):
+    a = _arrays(rng)
+    del a[key]
+    with pytest.raises(BodyModelError, match=f"{key}: missing"):
+        body_model_from_arrays(a, source="m.npz")
+
+
+@pytest.mark.parametrize("key,bad,msg", [
+    ("v_template", lambda a: a["v_template"][:, :2], "v_template: expected shape"),
+    ("shapedirs", lambda a: a["shapedirs"][:-1], "shapedirs: expected shape"),
+    ("weights", lambda a: a["weights"][:, :23], "weights: expected shape"),
+    ("f", lambda a: a["f"].astype(float), "f: expected integer"),
+    ("posedirs", lambda a: a["posedirs"][:, :, :200], "posedirs: expected shape"),
+])
+def test_wrong_shape_is_named(rng, key, bad, msg):
+    a = _arrays(rng)
+    a[key] = bad(a)
+    with pytest.raises(BodyModelError, match=msg):
+        body_model_from_arrays(a, source="m.npz")
+
+
+def test_nan_is_named(rng):
+    a = _arrays(rng)
+    a["shapedirs"][3, 1, 0] = np.nan
+    with pytest.raises(BodyModelError, match="shapedirs: contains 1 NaN"):
+        body_model_from_arrays(a, source="m.npz")
+
+
+def test_23_joints_is_named(rng):
+    a = _arrays(rng)
+    a["J_regressor"] = a["J_regressor"][:23]
+    with pytest.raises(BodyModelError, match="J_regressor: has 23 joints; an SMPL body has 24"):
+        body_model_from_arrays(a, source="m.npz")
+    a = _arrays(rng)
+    a["kintree_table"] = a["kintree_table"][:, :23]
+    with pytest.raises(BodyModelError, match="kintree_table"):
+        body_model_from_arrays(a, source="m.npz")
+
+
+def test_weights_not_summing_to_one(rng):
+    a = _arrays(rng)
+    a["weights"][5] *= 2
+    with pytest.raises(BodyModelError, match="weights: 1 rows do not sum to 1"):
+        body_model_from_arrays(a, source="m.npz")
+
+
+def test_unreadable_files(tmp_path):
+    (tmp_path / "x.npz").write_bytes(b"not a zip")
+    with pytest.raises(BodyModelError, match="x.npz: not a readable"):
+        load_body_model(tmp_path / "x.npz")
+    (tmp_path / "t.pkl").write_bytes(pickle.dumps({"a": 1})[:-3])
+    with pytest.raises(ValueError, match="t.pkl: not a readable SMPL pickle"):
+        load_body_model(tmp_path / "t.pkl")
+    with pytest.raises(BodyModelError, match="no such body model"):
+        load_body_model(tmp_path / "missing.npz")

@@ -1,0 +1,1 @@
+"""Body models made by the project itself (the license-free default body)."""
