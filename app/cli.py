@@ -5,7 +5,7 @@ import argparse
 import importlib
 import sys
 
-VERBS = ("body",)
+VERBS = ("body", "motion", "send")
 """Verb modules under ``app.verbs``, in the order --help lists them."""
 
 

@@ -1,0 +1,140 @@
+"""``ngif motion``: inspect a motion file, or convert it to an AMASS-style SMPL npz."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from app.verbs.common import add_json_flag, emit
+
+
+def _source_options(p) -> None:
+    p.add_argument("file", type=Path, help="motion file: .bvh (any skeleton) or AMASS-style .npz")
+    p.add_argument("--joint-map", type=Path, default=None,
+                   help="JSON {BVH joint: SMPL joint} for skeletons no built-in convention covers")
+    p.add_argument("--up", choices=("y", "z"), default="y", help="up axis of a BVH file (default: y)")
+    p.add_argument("--body", type=Path, default=None, help="SMPL-format body to retarget onto (default body)")
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("motion", help="inspect or convert motion files (BVH, AMASS)",
+                       description="Inspect or convert motion files; BVH skeletons are retargeted onto SMPL.")
+    msub = p.add_subparsers(dest="motion_cmd", required=True, metavar="{inspect,convert}")
+    ip = msub.add_parser("inspect", help="frames, fps, duration, detected convention, joint map",
+                         description="Frames, fps, duration, detected convention, joint map, missing joints.")
+    _source_options(ip)
+    add_json_flag(ip)
+    ip.set_defaults(func=run_inspect)
+    cp = msub.add_parser("convert", help="to an AMASS-style SMPL npz (poses (N,72), trans, mocap_framerate)",
+                         description="Convert to an AMASS-style SMPL npz: poses (N, 72), trans (N, 3), "
+                                     "mocap_framerate, Z-up like AMASS. Without --fps every source frame is kept.")
+    _source_options(cp)
+    cp.add_argument("--out", type=Path, required=True, help="output .npz")
+    cp.add_argument("--fps", type=float, default=None, help="resample to this frame rate")
+    cp.add_argument("--with-joints", action="store_true",
+                    help="also store joints (N, 24, 3): posed SMPL joints of the body, Y-up metres")
+    add_json_flag(cp)
+    cp.set_defaults(func=run_convert)
+    lp = msub.add_parser("listen", help="receive a live pose stream and report what arrives",
+                         description="Listen for live poses (native protocol over TCP/UDP, or VMC) and print "
+                                     "the rate, the newest pose and the dropped-message counters once a second.")
+    lp.add_argument("url", nargs="?", default="tcp://127.0.0.1:9750",
+                    help="tcp://HOST:PORT, udp://HOST:PORT or vmc://HOST:PORT (default: %(default)s)")
+    lp.add_argument("--seconds", type=float, default=None, help="stop after this long (default: until Ctrl-C)")
+    add_json_flag(lp)
+    lp.set_defaults(func=run_listen)
+
+
+def _open(args, fps=None):
+    from runtime.body import load_body_model
+    from runtime.poses import open_motion
+    body = load_body_model(args.body)
+    opts = {}
+    if args.file.suffix.lower() == ".bvh":
+        opts = dict(joint_map=args.joint_map, up=args.up)
+    return body, open_motion(args.file, body=body, fps=fps, **opts)
+
+
+def _summary(seq) -> dict:
+    m = seq.meta
+    info = {"file": seq.source, "frames": seq.num_frames, "fps": round(seq.fps, 6),
+            "duration_s": round(seq.duration, 4)}
+    for k in ("convention", "joint_map", "missing_smpl_joints", "folded_bvh_joints", "scale_m_per_unit",
+              "layout", "gender", "up_in_file"):
+        if k in m:
+            info[k] = m[k]
+    return info
+
+
+def run_inspect(args: argparse.Namespace) -> int:
+    body, seq = _open(args)
+    info = _summary(seq)
+    if args.file.suffix.lower() == ".bvh":
+        from runtime.poses.bvh import load_bvh
+        from runtime.poses.retarget import direction_errors
+        motion = load_bvh(args.file)
+        info["retarget_limb_direction_error_deg"] = round(float(direction_errors(seq, motion, body, origin="limb").mean()), 3)
+    lines = [f"{info['file']}: {info['frames']} frames at {info['fps']:g} fps ({info['duration_s']:.2f} s)"]
+    if "convention" in info:
+        lines.append(f"  convention: {info['convention']} (detected from joint names)"
+                     if args.joint_map is None else f"  joint map: {args.joint_map}")
+        lines.append("  joint map: " + ", ".join(f"{k}->{v}" for k, v in info["joint_map"].items()))
+        lines.append(f"  SMPL joints missing (identity): {', '.join(info['missing_smpl_joints']) or 'none'}")
+        lines.append(f"  BVH joints folded into their parent: {', '.join(info['folded_bvh_joints']) or 'none'}")
+        lines.append(f"  scale: {info['scale_m_per_unit']:.5f} m per file unit; limb direction error "
+                     f"{info['retarget_limb_direction_error_deg']:.2f} deg")
+    if "layout" in info:
+        lines.append(f"  layout: {info['layout']}  gender: {info.get('gender')}  up in file: {info['up_in_file']}")
+    emit(info, args.json, "\n".join(lines))
+    return 0
+
+
+def run_convert(args: argparse.Namespace) -> int:
+    from runtime.body.lbs import pose_body
+    from runtime.poses.amass import save_amass
+    body, seq = _open(args, fps=args.fps)
+    joints = pose_body(body, seq.poses, seq.betas, seq.trans, with_vertices=False).joints if args.with_joints else None
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    save_amass(seq, args.out, body=body, joints=joints)
+    info = {**_summary(seq), "out": str(args.out), "with_joints": bool(args.with_joints)}
+    emit(info, args.json, f"wrote {args.out}: {seq.num_frames} frames at {seq.fps:g} fps"
+                          + (" with joints" if args.with_joints else ""))
+    return 0
+
+
+def open_live(url: str):
+    """A started live source for ``url`` (tcp://, udp:// native protocol; vmc:// VMC over UDP)."""
+    from urllib.parse import urlparse
+    u = urlparse(url)
+    if u.scheme == "vmc":
+        from runtime.poses.vmc import DEFAULT_VMC_PORT, VmcConfig, VmcPoseSource
+        return VmcPoseSource(VmcConfig(host=u.hostname or "127.0.0.1", port=u.port or DEFAULT_VMC_PORT)).start()
+    from runtime.poses.socket_source import SocketConfig, SocketPoseSource
+    return SocketPoseSource(SocketConfig(url)).start()
+
+
+def run_listen(args: argparse.Namespace) -> int:
+    import sys
+    import time
+    src = open_live(args.url)
+    print(f"listening on {args.url} (Ctrl-C to stop)", file=sys.stderr)
+    t0 = last = time.monotonic()
+    count = 0
+    try:
+        while args.seconds is None or time.monotonic() - t0 < args.seconds:
+            time.sleep(0.1)
+            count += len(src.drain())
+            now = time.monotonic()
+            if now - last >= 1.0 and not args.json:
+                f, st = src.latest(), src.stats()
+                pose = "none yet" if f is None else f"t={f.t:.3f} trans=({f.trans[0]:.2f}, {f.trans[1]:.2f}, {f.trans[2]:.2f})"
+                print(f"{count / (now - last):6.1f} poses/s  newest {pose}  dropped {st['dropped']} "
+                      f"(malformed {st['malformed']}, NaN {st['non_finite']}, oversized {st['oversized']}, "
+                      f"stale {st['stale']})", flush=True)
+                count, last = 0, now
+    except KeyboardInterrupt:
+        pass
+    finally:
+        st = src.stats()
+        src.close()
+    emit(st, args.json, f"received {st['received']}, delivered {st['delivered']}, dropped {st['dropped']}")
+    return 0

@@ -1,0 +1,68 @@
+"""``ngif send``: stream a motion file to a live receiver in real time (no mocap hardware needed)."""
+from __future__ import annotations
+
+import argparse
+import socket
+import sys
+import time
+from pathlib import Path
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("send", help="stream a motion file over the native socket protocol, in real time",
+                       description="Stream a motion file (BVH or AMASS npz) as native-protocol poses, at its "
+                                   "own frame rate, to tcp://HOST:PORT or udp://HOST:PORT.")
+    p.add_argument("file", type=Path, help="motion file (.bvh or .npz)")
+    p.add_argument("--to", default="tcp://127.0.0.1:9750", help="receiver address (default: %(default)s)")
+    p.add_argument("--format", choices=("json", "msgpack"), default="json", help="message encoding")
+    p.add_argument("--fps", type=float, default=None, help="resample before sending")
+    p.add_argument("--speed", type=float, default=1.0, help="playback speed factor (0 = as fast as possible)")
+    p.add_argument("--loop", action="store_true", help="start over at the end, until interrupted")
+    p.add_argument("--frames", type=int, default=None, help="send at most this many frames")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from runtime.poses import open_motion
+    from runtime.poses.socket_source import encode_frame, parse_url
+    proto, host, port = parse_url(args.to)
+    seq = open_motion(args.file, fps=args.fps)
+    kind = socket.SOCK_STREAM if proto == "tcp" else socket.SOCK_DGRAM
+    sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, kind)
+    try:
+        sock.connect((host, port))
+    except OSError as e:
+        print(f"ngif send: error: cannot connect to {args.to} ({e.strerror})", file=sys.stderr)
+        return 2
+    sent, t0, loop_offset = 0, time.monotonic(), 0.0
+    try:
+        while True:
+            for frame in seq.frames():
+                if args.frames is not None and sent >= args.frames:
+                    return _done(sent, args)
+                t = loop_offset + frame.t
+                if args.speed > 0:
+                    delay = t / args.speed - (time.monotonic() - t0)
+                    if delay > 0:
+                        time.sleep(delay)
+                msg = encode_frame(type(frame)(pose=frame.pose, trans=frame.trans, t=t, betas=frame.betas),
+                                   args.format)
+                sock.sendall(msg) if proto == "tcp" else sock.send(msg)
+                sent += 1
+                if not args.quiet and sent % max(1, int(seq.fps)) == 0:
+                    print(f"\rsent {sent} frames ({t:.1f} s)", end="", file=sys.stderr, flush=True)
+            if not args.loop:
+                return _done(sent, args)
+            loop_offset += seq.duration
+    except (BrokenPipeError, ConnectionResetError):
+        print(f"\nngif send: receiver at {args.to} closed the connection after {sent} frames", file=sys.stderr)
+        return 1
+    finally:
+        sock.close()
+
+
+def _done(sent: int, args) -> int:
+    if not args.quiet:
+        print(f"\rsent {sent} frames to {args.to}", file=sys.stderr)
+    return 0

@@ -1,0 +1,151 @@
+"""What live sources share: message validation, a bounded queue, the newest-pose slot, counters.
+
+A live source runs its network I/O on a background thread and never blocks the frame loop:
+``latest()`` returns the newest complete pose, ``drain()`` the poses received since the last
+call (bounded; the oldest are dropped and counted when the consumer lags).
+"""
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from runtime.poses.frame import PoseFrame
+from runtime.skeleton import POSE_DIM
+
+MAX_BETAS = 300
+
+
+@dataclass
+class LiveStats:
+    """Counters a live source keeps; ``dropped`` totals every reason."""
+
+    received: int = 0
+    delivered: int = 0
+    malformed: int = 0
+    """Not JSON/msgpack, not an object, or missing/mistyped fields."""
+    non_finite: int = 0
+    """NaN or inf in a field."""
+    oversized: int = 0
+    """Messages (lines, datagrams) longer than the size limit."""
+    stale: int = 0
+    """Older than the newest pose already delivered (out of order)."""
+    overflow: int = 0
+    """Dropped because the consumer did not drain fast enough."""
+    refused_peers: int = 0
+    """Connections turned away (too many at once)."""
+    last_error: str = ""
+
+    @property
+    def dropped(self) -> int:
+        return self.malformed + self.non_finite + self.oversized + self.stale + self.overflow
+
+    def as_dict(self) -> dict[str, Any]:
+        d = {k: getattr(self, k) for k in self.__dataclass_fields__}
+        d["dropped"] = self.dropped
+        return d
+
+
+class MessageError(ValueError):
+    def __init__(self, kind: str, msg: str) -> None:
+        super().__init__(msg)
+        self.kind = kind
+
+
+def _numbers(value: Any, name: str, n: int | None, max_n: int | None = None) -> np.ndarray:
+    if not isinstance(value, (list, tuple)):
+        raise MessageError("malformed", f"{name}: expected a list of numbers")
+    if n is not None and len(value) != n:
+        raise MessageError("malformed", f"{name}: expected {n} numbers, got {len(value)}")
+    if max_n is not None and len(value) > max_n:
+        raise MessageError("malformed", f"{name}: more than {max_n} numbers")
+    if not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in value):
+        raise MessageError("malformed", f"{name}: non-numeric entry")
+    a = np.asarray(value, dtype=np.float64)
+    if not np.all(np.isfinite(a)):
+        raise MessageError("non_finite", f"{name}: NaN/inf")
+    return a
+
+
+def frame_from_message(msg: Any, now: float) -> PoseFrame:
+    """Validate one native-protocol message {"pose": [72], "trans": [3], "betas": [...], "t": s}."""
+    if not isinstance(msg, dict):
+        raise MessageError("malformed", f"expected an object, got {type(msg).__name__}")
+    if "pose" not in msg:
+        raise MessageError("malformed", "missing 'pose'")
+    pose = _numbers(msg["pose"], "pose", POSE_DIM)
+    trans = _numbers(msg.get("trans", [0.0, 0.0, 0.0]), "trans", 3)
+    betas = _numbers(msg["betas"], "betas", None, MAX_BETAS) if msg.get("betas") is not None else None
+    t = msg.get("t", now)
+    if not isinstance(t, (int, float)) or isinstance(t, bool):
+        raise MessageError("malformed", "t: expected a number (seconds)")
+    if not math.isfinite(t):
+        raise MessageError("non_finite", "t: NaN/inf")
+    return PoseFrame(pose=pose, trans=trans, t=float(t), betas=betas)
+
+
+@dataclass
+class PoseMailbox:
+    """Thread-safe hand-over from the I/O thread to the frame loop."""
+
+    capacity: int = 4096
+    restart_after: float = 1.0
+    """A timestamp this many seconds older than the newest is a restarted stream, not a stale pose."""
+    stats: LiveStats = field(default_factory=LiveStats)
+
+    def __post_init__(self) -> None:
+        self._lock = threading.Lock()
+        self._queue: deque[PoseFrame] = deque()
+        self._latest: PoseFrame | None = None
+        self._latest_t = -math.inf
+        self._event = threading.Event()
+
+    def reject(self, kind: str, why: str) -> None:
+        with self._lock:
+            self.stats.received += kind != "refused_peers"
+            setattr(self.stats, kind, getattr(self.stats, kind) + 1)
+            self.stats.last_error = why
+
+    def offer(self, frame: PoseFrame) -> bool:
+        with self._lock:
+            self.stats.received += 1
+            if frame.t < self._latest_t and frame.t >= self._latest_t - self.restart_after:
+                self.stats.stale += 1
+                return False
+            self._latest, self._latest_t = frame, frame.t
+            if len(self._queue) >= self.capacity:
+                self._queue.popleft()
+                self.stats.overflow += 1
+                self.stats.delivered -= 1
+            self._queue.append(frame)
+            self.stats.delivered += 1
+        self._event.set()
+        return True
+
+    def latest(self) -> PoseFrame | None:
+        with self._lock:
+            return self._latest
+
+    def drain(self) -> list[PoseFrame]:
+        with self._lock:
+            out = list(self._queue)
+            self._queue.clear()
+            self._event.clear()
+        return out
+
+    def wait(self, timeout: float) -> bool:
+        """Block up to ``timeout`` s for a new pose (for tools and tests, not the frame loop)."""
+        return self._event.wait(timeout)
+
+    def snapshot(self) -> dict[str, Any]:
+        with self._lock:
+            return self.stats.as_dict()
+
+
+def monotonic() -> float:
+    return time.monotonic()

@@ -1,0 +1,258 @@
+"""The native live protocol: one pose per message, newline-delimited JSON or msgpack, TCP or UDP.
+
+    {"pose": [72 floats], "trans": [3 floats], "betas": [...], "t": seconds}
+
+``pose`` is SMPL axis-angle (global orientation first), ``trans`` metres, Y up; ``trans``,
+``betas`` and ``t`` are optional. Over TCP a connection carries JSON lines or a msgpack stream
+(told apart by its first byte); over UDP each datagram is one message. Binds 127.0.0.1 by
+default. A peer that floods, sends garbage, NaN or a 100 MB line cannot block the frame loop
+or grow memory: lines and datagrams over ``max_message`` bytes are skipped, the queue is
+bounded, and every dropped message is counted by reason.
+"""
+from __future__ import annotations
+
+import json
+import selectors
+import socket
+import threading
+from dataclasses import dataclass
+from urllib.parse import urlparse
+
+from runtime.poses.frame import PoseFrame, PoseSourceError
+from runtime.poses.live import MessageError, PoseMailbox, frame_from_message, monotonic
+
+DEFAULT_PORT = 9750
+
+
+@dataclass(frozen=True)
+class SocketConfig:
+    """Settings of the socket pose source."""
+
+    url: str = f"tcp://127.0.0.1:{DEFAULT_PORT}"
+    """tcp://HOST:PORT or udp://HOST:PORT to listen on (port 0 picks a free one)."""
+    max_message: int = 64 * 1024
+    """Largest accepted message in bytes; longer lines/datagrams are dropped."""
+    max_peers: int = 8
+    """TCP connections served at once; more are refused."""
+    queue: int = 4096
+    """Poses kept for ``drain()`` before the oldest are dropped."""
+
+
+def parse_url(url: str) -> tuple[str, str, int]:
+    u = urlparse(url)
+    if u.scheme not in ("tcp", "udp") or u.port is None:
+        raise PoseSourceError(f"{url}: expected tcp://HOST:PORT or udp://HOST:PORT")
+    return u.scheme, u.hostname or "127.0.0.1", u.port
+
+
+def _decode_json(raw: bytes):
+    try:
+        return json.loads(raw)
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
+        raise MessageError("malformed", f"not JSON ({e.__class__.__name__})") from None
+
+
+def _decode_msgpack(raw: bytes):
+    import msgpack
+    try:
+        return msgpack.unpackb(raw, raw=False, strict_map_key=True)
+    except Exception as e:
+        raise MessageError("malformed", f"not msgpack ({e.__class__.__name__})") from None
+
+
+def _is_msgpack_start(b: int) -> bool:
+    return 0x80 <= b <= 0x8F or b in (0xDE, 0xDF)  # a msgpack map
+
+
+class _TcpPeer:
+    """Per-connection buffer: JSON lines, or a msgpack stream, decided by the first byte."""
+
+    def __init__(self, sock: socket.socket, cfg: SocketConfig, box: PoseMailbox) -> None:
+        self.sock, self.cfg, self.box = sock, cfg, box
+        self.buf = bytearray()
+        self.mode: str | None = None
+        self.skipping = False  # inside an oversized line: discard up to the next newline
+        self.unpacker = None
+
+    def feed(self, data: bytes) -> bool:
+        """Consume bytes; False when the connection should be closed."""
+        if self.mode is None:
+            stripped = data.lstrip()
+            if not stripped:
+                return True
+            self.mode = "msgpack" if _is_msgpack_start(stripped[0]) else "json"
+            if self.mode == "msgpack":
+                import msgpack
+                self.unpacker = msgpack.Unpacker(raw=False, max_buffer_size=self.cfg.max_message)
+        return self._feed_msgpack(data) if self.mode == "msgpack" else self._feed_json(data)
+
+    def _feed_json(self, data: bytes) -> bool:
+        while data:
+            nl = data.find(b"\n")
+            chunk, data = (data, b"") if nl < 0 else (data[:nl], data[nl + 1:])
+            if self.skipping:
+                if nl >= 0:
+                    self.skipping = False
+                continue
+            self.buf += chunk
+            if len(self.buf) > self.cfg.max_message:
+                self.box.reject("oversized", f"line over {self.cfg.max_message} bytes")
+                self.buf.clear()
+                self.skipping = nl < 0
+                continue
+            if nl >= 0:
+                line, self.buf = bytes(self.buf), bytearray()
+                if line.strip():
+                    self._deliver(lambda: _decode_json(line))
+        return True
+
+    def _feed_msgpack(self, data: bytes) -> bool:
+        import msgpack
+        try:
+            self.unpacker.feed(data)
+        except msgpack.BufferFull:
+            self.box.reject("oversized", f"msgpack message over {self.cfg.max_message} bytes; peer dropped")
+            return False
+        while True:
+            try:
+                obj = next(self.unpacker)
+            except StopIteration:
+                return True
+            except Exception as e:  # a corrupt stream cannot be resynchronised
+                self.box.reject("malformed", f"bad msgpack stream ({e.__class__.__name__}); peer dropped")
+                return False
+            self._deliver(lambda: obj)
+
+    def _deliver(self, decode) -> None:
+        try:
+            self.box.offer(frame_from_message(decode(), monotonic()))
+        except MessageError as e:
+            self.box.reject(e.kind, str(e))
+
+
+class SocketPoseSource:
+    """Listens for native-protocol poses on a background thread.
+
+    >>> src = SocketPoseSource(SocketConfig("tcp://127.0.0.1:0")).start()
+    >>> src.address          # ('127.0.0.1', port)
+    >>> src.latest()         # newest PoseFrame or None, never blocks
+    """
+
+    def __init__(self, cfg: SocketConfig = SocketConfig()) -> None:
+        self.cfg = cfg
+        self.proto, host, port = parse_url(cfg.url)
+        self.box = PoseMailbox(capacity=cfg.queue)
+        kind = socket.SOCK_STREAM if self.proto == "tcp" else socket.SOCK_DGRAM
+        self.sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, kind)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            self.sock.bind((host, port))
+        except OSError as e:
+            self.sock.close()
+            raise PoseSourceError(f"{cfg.url}: cannot listen ({e.strerror})") from None
+        if self.proto == "tcp":
+            self.sock.listen(cfg.max_peers)
+        self.sock.setblocking(False)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="ngif-socket-source", daemon=True)
+        self._peers: dict[socket.socket, _TcpPeer] = {}
+
+    @property
+    def address(self) -> tuple[str, int]:
+        return self.sock.getsockname()[:2]
+
+    def start(self) -> "SocketPoseSource":
+        self._thread.start()
+        return self
+
+    def latest(self) -> PoseFrame | None:
+        return self.box.latest()
+
+    def drain(self) -> list[PoseFrame]:
+        return self.box.drain()
+
+    def stats(self) -> dict:
+        return self.box.snapshot()
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=2)
+        for s in list(self._peers):
+            s.close()
+        self.sock.close()
+
+    def __enter__(self) -> "SocketPoseSource":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _run(self) -> None:
+        sel = selectors.DefaultSelector()
+        sel.register(self.sock, selectors.EVENT_READ)
+        read_size = max(65536, self.cfg.max_message + 1)
+        while not self._stop.is_set():
+            for key, _ in sel.select(timeout=0.05):
+                s = key.fileobj
+                if s is self.sock and self.proto == "udp":
+                    self._read_datagrams(read_size)
+                elif s is self.sock:
+                    self._accept(sel)
+                else:
+                    self._read_peer(sel, s)
+        sel.close()
+
+    def _accept(self, sel) -> None:
+        try:
+            conn, _ = self.sock.accept()
+        except BlockingIOError:
+            return
+        if len(self._peers) >= self.cfg.max_peers:
+            self.box.reject("refused_peers", "too many peers")
+            conn.close()
+            return
+        conn.setblocking(False)
+        self._peers[conn] = _TcpPeer(conn, self.cfg, self.box)
+        sel.register(conn, selectors.EVENT_READ)
+
+    def _read_peer(self, sel, conn) -> None:
+        try:
+            data = conn.recv(65536)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            data = b""
+        if not data or not self._peers[conn].feed(data):
+            sel.unregister(conn)
+            self._peers.pop(conn, None)
+            conn.close()
+
+    def _read_datagrams(self, size: int) -> None:
+        for _ in range(256):  # bounded work per wake-up so close() stays responsive under a flood
+            try:
+                data = self.sock.recv(size)
+            except (BlockingIOError, InterruptedError):
+                return
+            if len(data) > self.cfg.max_message:
+                self.box.reject("oversized", f"datagram over {self.cfg.max_message} bytes")
+                continue
+            stripped = data.lstrip()
+            decode = _decode_msgpack if stripped and _is_msgpack_start(stripped[0]) else _decode_json
+            try:
+                self.box.offer(frame_from_message(decode(data), monotonic()))
+            except MessageError as e:
+                self.box.reject(e.kind, str(e))
+
+
+def encode_frame(frame: PoseFrame, fmt: str = "json") -> bytes:
+    """One native-protocol message for ``frame`` (JSON line with trailing newline, or msgpack)."""
+    msg = {"pose": [float(x) for x in frame.pose], "trans": [float(x) for x in frame.trans], "t": float(frame.t)}
+    if frame.betas is not None:
+        msg["betas"] = [float(x) for x in frame.betas]
+    if fmt == "json":
+        return (json.dumps(msg, separators=(",", ":")) + "\n").encode()
+    if fmt == "msgpack":
+        import msgpack
+        return msgpack.packb(msg)
+    raise ValueError(f"unknown format {fmt!r} (json or msgpack)")

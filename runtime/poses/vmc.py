@@ -1,0 +1,162 @@
+"""The VMC protocol (OSC over UDP, default port 39539), as VTuber and mocap tools send it.
+
+``/VMC/Ext/Root/Pos name px py pz qx qy qz qw`` places the avatar root; ``/VMC/Ext/Bone/Pos
+name px py pz qx qy qz qw`` gives each Unity HumanBodyBones bone's local position and rotation;
+``/VMC/Ext/T time`` ends a frame. Rotations are Unity's (left-handed, Y up, avatar facing +Z)
+local rotations of a normalised humanoid (identity in its T-pose, as VRM models are); we mirror
+X to get our right-handed frame, in which the body also faces +Z.
+"""
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+from runtime.body.rotations import quaternion_multiply, quaternion_to_axis_angle, quaternion_to_matrix
+from runtime.poses.frame import PoseFrame, PoseSourceError
+from runtime.poses.live import PoseMailbox, monotonic
+from runtime.skeleton import JOINT_INDEX, NUM_JOINTS
+
+DEFAULT_VMC_PORT = 39539
+
+HUMAN_BODY_BONES_TO_SMPL: dict[str, str] = {
+    "Hips": "pelvis", "Spine": "spine1", "Chest": "spine2", "UpperChest": "spine3",
+    "Neck": "neck", "Head": "head",
+    **{f"{S}{b}": f"{s}_{j}" for S, s in (("Left", "left"), ("Right", "right"))
+       for b, j in (("UpperLeg", "hip"), ("LowerLeg", "knee"), ("Foot", "ankle"), ("Toes", "foot"),
+                    ("Shoulder", "collar"), ("UpperArm", "shoulder"), ("LowerArm", "elbow"),
+                    ("Hand", "wrist"), ("MiddleProximal", "hand"))},
+}
+"""Unity HumanBodyBones name -> SMPL joint. Bones not listed (fingers, eyes, jaw) are ignored."""
+
+
+def unity_to_ours_quat(q_xyzw: np.ndarray) -> np.ndarray:
+    """Unity (x, y, z, w), left-handed -> ours (w, x, y, z): mirror X, i.e. R' = M R M, M = diag(-1, 1, 1)."""
+    x, y, z, w = np.moveaxis(np.asarray(q_xyzw, dtype=np.float64), -1, 0)
+    return np.stack([w, x, -y, -z], axis=-1)
+
+
+def unity_to_ours_pos(p: np.ndarray) -> np.ndarray:
+    p = np.asarray(p, dtype=np.float64)
+    return p * np.array([-1.0, 1.0, 1.0])
+
+
+@dataclass(frozen=True)
+class VmcConfig:
+    """Settings of the VMC receiver."""
+
+    host: str = "127.0.0.1"
+    """Address to listen on; 0.0.0.0 to accept senders on other machines."""
+    port: int = DEFAULT_VMC_PORT
+    queue: int = 4096
+
+
+class VmcPoseSource:
+    """Receives VMC over UDP with python-osc on a background thread; ``latest()`` never blocks.
+
+    ``pelvis_rest`` (3,) is the body's rest pelvis joint, used to turn the hips' world position
+    into SMPL's root translation.
+    """
+
+    def __init__(self, cfg: VmcConfig = VmcConfig(), pelvis_rest: np.ndarray | None = None) -> None:
+        from pythonosc.dispatcher import Dispatcher
+        from pythonosc.osc_server import ThreadingOSCUDPServer
+        self.cfg = cfg
+        self.box = PoseMailbox(capacity=cfg.queue)
+        if pelvis_rest is None:
+            from runtime.body import load_body_model, shape_body
+            pelvis_rest = shape_body(load_body_model(), None)[1][0, 0]
+        self.pelvis_rest = np.asarray(pelvis_rest, dtype=np.float64)
+        self._lock = threading.Lock()
+        self._local = np.tile([1.0, 0, 0, 0], (NUM_JOINTS, 1))  # (24, 4) local quats, ours
+        self._root_q = np.array([1.0, 0, 0, 0])
+        self._root_p = np.zeros(3)
+        self._hips_p = np.zeros(3)
+        self._dirty = False
+        d = Dispatcher()
+        d.map("/VMC/Ext/Root/Pos", self._on_root)
+        d.map("/VMC/Ext/Bone/Pos", self._on_bone)
+        d.map("/VMC/Ext/T", self._on_time)
+        d.set_default_handler(lambda *a: None)
+        try:
+            self.server = ThreadingOSCUDPServer((cfg.host, cfg.port), d)
+        except OSError as e:
+            raise PoseSourceError(f"udp://{cfg.host}:{cfg.port}: cannot listen for VMC ({e.strerror})") from None
+        self._thread = threading.Thread(target=self.server.serve_forever, kwargs={"poll_interval": 0.05},
+                                        name="ngif-vmc", daemon=True)
+
+    @property
+    def address(self) -> tuple[str, int]:
+        return self.server.server_address[:2]
+
+    def start(self) -> "VmcPoseSource":
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self.server.shutdown()
+        self.server.server_close()
+
+    def __enter__(self) -> "VmcPoseSource":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def latest(self) -> PoseFrame | None:
+        return self.box.latest()
+
+    def drain(self) -> list[PoseFrame]:
+        return self.box.drain()
+
+    def stats(self) -> dict:
+        return self.box.snapshot()
+
+    @staticmethod
+    def _floats(args, n: int) -> np.ndarray | None:
+        if len(args) < n or not all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in args[:n]):
+            return None
+        a = np.asarray(args[:n], dtype=np.float64)
+        return a if np.all(np.isfinite(a)) else None
+
+    def _on_root(self, address: str, *args) -> None:
+        v = self._floats(args[1:], 7) if args and isinstance(args[0], str) else None
+        if v is None:
+            self.box.reject("malformed", f"{address}: expected name px py pz qx qy qz qw")
+            return
+        with self._lock:
+            self._root_p = unity_to_ours_pos(v[:3])
+            self._root_q = unity_to_ours_quat(v[3:7])
+            self._dirty = True
+
+    def _on_bone(self, address: str, *args) -> None:
+        v = self._floats(args[1:], 7) if args and isinstance(args[0], str) else None
+        if v is None:
+            self.box.reject("malformed", f"{address}: expected name px py pz qx qy qz qw (finite)")
+            return
+        name = HUMAN_BODY_BONES_TO_SMPL.get(args[0])
+        if name is None:
+            return  # a finger, eye or jaw bone: SMPL has no joint for it
+        q = unity_to_ours_quat(v[3:7])
+        if np.linalg.norm(q) < 1e-6:
+            self.box.reject("malformed", f"{address}: {args[0]}: zero quaternion")
+            return
+        with self._lock:
+            self._local[JOINT_INDEX[name]] = q / np.linalg.norm(q)
+            if name == "pelvis":
+                self._hips_p = unity_to_ours_pos(v[:3])
+            self._dirty = True
+
+    def _on_time(self, address: str, *args) -> None:
+        t = float(args[0]) if args and isinstance(args[0], (int, float)) and np.isfinite(args[0]) else monotonic()
+        with self._lock:
+            if not self._dirty:
+                return
+            self._dirty = False
+            local = self._local.copy()
+            root_q, root_p, hips_p = self._root_q, self._root_p, self._hips_p
+        local[0] = quaternion_multiply(root_q, local[0])
+        pelvis_world = root_p + quaternion_to_matrix(root_q) @ hips_p
+        pose = quaternion_to_axis_angle(local).reshape(-1)
+        self.box.offer(PoseFrame(pose=pose, trans=pelvis_world - self.pelvis_rest, t=t))

@@ -1,0 +1,116 @@
+"""AMASS files in each published layout, written here, read back exactly."""
+import numpy as np
+import pytest
+
+from runtime.body import pose_body, shape_body
+from runtime.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from runtime.poses import PoseSourceError, open_motion
+from runtime.poses.amass import Z_UP_TO_Y_UP, load_amass, save_amass
+
+
+def _expected_y_up(body_pose66, trans, body, betas):
+    """What the reader must give: Z-up world turned to Y-up about the pelvis, hands zero."""
+    J0 = shape_body(body, betas)[1][0, 0]
+    R = Z_UP_TO_Y_UP
+    root = matrix_to_axis_angle(R @ axis_angle_to_matrix(body_pose66[:, :3]))
+    pose = np.zeros((len(trans), 72))
+    pose[:, :66] = body_pose66
+    pose[:, :3] = root
+    return pose, (trans + J0) @ R.T - J0
+
+
+@pytest.fixture
+def motion(rng):
+    N = 25
+    return dict(N=N, body=rng.normal(scale=0.3, size=(N, 66)), fingers=rng.normal(size=(N, 90)),
+                trans=rng.normal(size=(N, 3)), betas=rng.normal(size=16))
+
+
+def test_smplh_layout(tmp_path, motion, default_body):
+    m = motion
+    poses = np.concatenate([m["body"], m["fingers"]], axis=1)  # (N, 156)
+    path = tmp_path / "smplh.npz"
+    np.savez(path, poses=poses, trans=m["trans"], betas=m["betas"], gender=np.bytes_(b"female"),
+             mocap_framerate=np.array(120.0), dmpls=np.zeros((m["N"], 8)))
+    seq = load_amass(path, body=default_body)
+    pose, trans = _expected_y_up(m["body"], m["trans"], default_body, m["betas"])
+    np.testing.assert_allclose(seq.poses, pose, atol=1e-10)
+    np.testing.assert_allclose(seq.trans, trans, atol=1e-10)
+    assert np.all(seq.poses[:, 66:] == 0)  # SMPL's hands zero, never finger joints
+    assert seq.meta["layout"] == "smplh" and seq.meta["gender"] == "female" and seq.fps == 120.0
+    np.testing.assert_array_equal(seq.betas, m["betas"])
+
+
+def test_smplx_layout_with_split_arrays(tmp_path, motion, default_body):
+    m = motion
+    N = m["N"]
+    poses = np.concatenate([m["body"], np.zeros((N, 9)), m["fingers"]], axis=1)  # (N, 165)
+    path = tmp_path / "smplx.npz"
+    np.savez(path, poses=poses, root_orient=m["body"][:, :3], pose_body=m["body"][:, 3:],
+             pose_hand=m["fingers"], pose_jaw=np.zeros((N, 3)), trans=m["trans"], betas=m["betas"],
+             gender=np.str_("male"), mocap_frame_rate=np.array(60.0), surface_model_type=np.str_("smplx"))
+    seq = load_amass(path, body=default_body)
+    pose, trans = _expected_y_up(m["body"], m["trans"], default_body, m["betas"])
+    np.testing.assert_allclose(seq.poses, pose, atol=1e-10)
+    np.testing.assert_allclose(seq.trans, trans, atol=1e-10)
+    assert seq.meta["layout"] == "smplx" and seq.meta["gender"] == "male" and seq.fps == 60.0
+
+
+def test_plain_smpl_layout_keeps_its_hands_and_fps_key(tmp_path, rng, default_body):
+    poses = rng.normal(scale=0.3, size=(10, 72))
+    trans = rng.normal(size=(10, 3))
+    path = tmp_path / "smpl.npz"
+    np.savez(path, poses=poses, trans=trans, fps=np.array(30))
+    seq = load_amass(path, body=default_body)
+    np.testing.assert_allclose(seq.poses[:, 3:], poses[:, 3:], atol=1e-12)
+    assert seq.meta["layout"] == "smpl" and seq.fps == 30
+
+
+def test_write_then_read_is_identity(tmp_path, walk_seq, default_body):
+    path = tmp_path / "rt.npz"
+    save_amass(walk_seq, path, body=default_body)
+    back = load_amass(path, body=default_body)
+    np.testing.assert_allclose(back.poses, walk_seq.poses, atol=1e-10)
+    np.testing.assert_allclose(back.trans, walk_seq.trans, atol=1e-10)
+    # the posed bodies agree as well (the world turn is about the same pelvis)
+    a = pose_body(default_body, walk_seq.poses[::100], trans=walk_seq.trans[::100], with_vertices=False)
+    b = pose_body(default_body, back.poses[::100], trans=back.trans[::100], with_vertices=False)
+    np.testing.assert_allclose(a.joints, b.joints, atol=1e-9)
+
+
+def test_z_up_becomes_y_up(tmp_path, default_body):
+    """A standing AMASS body (root turned +90 deg about X, as AMASS files have it) stands up in Y."""
+    N = 2
+    poses = np.zeros((N, 156))
+    poses[:, 0] = np.pi / 2
+    path = tmp_path / "stand.npz"
+    np.savez(path, poses=poses, trans=np.zeros((N, 3)), mocap_framerate=30.0)
+    seq = load_amass(path, body=default_body)
+    J = pose_body(default_body, seq.poses, trans=seq.trans, with_vertices=False).joints[0]
+    head, pelvis = J[15], J[0]
+    assert head[1] - pelvis[1] > 0.5 and abs(head[0] - pelvis[0]) < 1e-6
+
+
+def test_resample(walk_seq):
+    r = walk_seq.resample(walk_seq.fps / 4)
+    np.testing.assert_allclose(r.poses, walk_seq.poses[::4][:r.num_frames], atol=1e-9)
+    np.testing.assert_allclose(r.trans, walk_seq.trans[::4][:r.num_frames], atol=1e-9)
+    up = walk_seq.slice(0, 10).resample(walk_seq.fps * 2)
+    assert up.num_frames == 19
+    np.testing.assert_allclose(up.trans[1], (walk_seq.trans[0] + walk_seq.trans[1]) / 2, atol=1e-12)
+
+
+@pytest.mark.parametrize("arrays,msg", [
+    (dict(trans=np.zeros((3, 3)), mocap_framerate=30.0), "missing 'poses'"),
+    (dict(poses=np.zeros((3, 70)), trans=np.zeros((3, 3)), mocap_framerate=30.0), r"poses: expected \(N, 72\)"),
+    (dict(poses=np.zeros((3, 72)), mocap_framerate=30.0), "missing 'trans'"),
+    (dict(poses=np.zeros((3, 72)), trans=np.zeros((4, 3)), mocap_framerate=30.0), r"trans: expected \(3, 3\)"),
+    (dict(poses=np.zeros((3, 72)), trans=np.zeros((3, 3))), "no frame rate"),
+    (dict(poses=np.full((3, 72), np.nan), trans=np.zeros((3, 3)), fps=30.0), "poses: NaN/inf at frame 0"),
+])
+def test_malformed_npz_names_the_key(tmp_path, arrays, msg):
+    path = tmp_path / "bad.npz"
+    np.savez(path, **arrays)
+    with pytest.raises(PoseSourceError, match=msg) as e:
+        open_motion(path)
+    assert "bad.npz" in str(e.value)

@@ -1,0 +1,71 @@
+"""The BVH parser: forgiving about layout, exact about errors (file and line)."""
+import pytest
+
+from runtime.poses import PoseSourceError
+from runtime.poses.bvh import load_bvh, parse_bvh_text
+from runtime.poses.model_assets import DEFAULT_MOTION_PATH
+
+SMALL = """HIERARCHY
+ROOT Hips
+{
+\tOFFSET 0 0 0
+\tCHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
+\tJOINT Chest
+\t{
+\t\tOFFSET 0 10 0
+\t\tCHANNELS 3 Xrotation Zrotation Yrotation
+\t\tEnd Site
+\t\t{
+\t\t\tOFFSET 0 5 0
+\t\t}
+\t}
+}
+MOTION
+Frames: 2
+Frame Time: 0.033333
+0 90 0 0 0 0 10 0 0
+1 90 0 0 0 0 20 0 0
+"""
+
+
+def test_small_file_tabs_and_crlf():
+    for text in (SMALL, SMALL.replace("\n", "\r\n"), SMALL.replace("\t", "    ")):
+        m = parse_bvh_text(text, "small.bvh")
+        assert m.names == ["Hips", "Chest"] and m.num_frames == 2
+        assert m.joints[1].rotation_order == "XZY" and m.joints[1].end_site is not None
+        _, pos = m.global_transforms()
+        assert pos[0, 1].tolist() == pytest.approx([0, 100, 0])
+
+
+def test_the_bundled_walk():
+    m = load_bvh(DEFAULT_MOTION_PATH)
+    assert len(m.joints) == 31 and m.num_frames == 524 and m.frames.shape[1] == 96
+
+
+@pytest.mark.parametrize("mutate,msg", [
+    (lambda t: t[:t.index("MOTION")], "unexpected end of file"),
+    (lambda t: t.rsplit("\n", 2)[0] + "\n", "truncated: 'Frames: 2' but the file ends after 1 frames"),
+    (lambda t: t.replace("1 90 0 0 0 0 20 0 0", "1 90 0 0 0 0 20 0"), "small.bvh:20: frame 1: 8 values, the hierarchy has 9"),
+    (lambda t: t.replace("1 90 0 0 0 0 20 0 0", "1 90 0 0 zero 0 20 0 0"), "small.bvh:20: frame 1: not a number: 'zero'"),
+    (lambda t: t.replace("CHANNELS 3 Xrotation", "CHANNELS 4 Xrotation"), "small.bvh:9: CHANNELS of Chest: says 4, lists 3"),
+    (lambda t: t.replace("Zrotation Xrotation Yrotation", "Zrotation Xrotation Wrotation"), "unknown channel 'Wrotation'"),
+    (lambda t: t.replace("OFFSET 0 10 0", "OFFSET 0 ten 0"), "small.bvh:8: OFFSET of Chest: not a number"),
+    (lambda t: t.replace("Frame Time: 0.033333", "Frame Time: 0"), "Frame Time must be positive"),
+    (lambda t: t.replace("HIERARCHY", "HIERARCHIE"), "small.bvh:1: expected 'HIERARCHY'"),
+    (lambda t: t.replace("0 90 0 0 0 0 10 0 0", "0 90 0 nan 0 0 10 0 0"), "small.bvh:19: frame 0: NaN/inf"),
+])
+def test_malformed_files_name_file_and_line(mutate, msg):
+    with pytest.raises(PoseSourceError, match=msg.replace("(", r"\(").replace(")", r"\)")):
+        parse_bvh_text(mutate(SMALL), "small.bvh")
+
+
+def test_truncated_real_file(tmp_path):
+    text = DEFAULT_MOTION_PATH.read_text()
+    p = tmp_path / "cut.bvh"
+    cut = text.index("\n", len(text) // 2) + 1
+    p.write_text(text[:cut])  # whole lines: too few frames
+    with pytest.raises(PoseSourceError, match=r"cut.bvh: truncated: 'Frames: 524'"):
+        load_bvh(p)
+    p.write_text(text[:cut + 40])  # mid-line: the last frame is short
+    with pytest.raises(PoseSourceError, match=r"cut.bvh:\d+: frame \d+: \d+ values, the hierarchy has 96"):
+        load_bvh(p)

@@ -1,0 +1,108 @@
+"""Retargeting judged by geometry: SMPL forward kinematics against the BVH's own joints."""
+import numpy as np
+import pytest
+
+from runtime.poses import open_motion
+from runtime.poses.bvh import load_bvh
+from runtime.poses.retarget import direction_errors, retarget_bvh
+from runtime.poses.retarget_maps import load_joint_map
+from tests.runtime.poses.bvh_writer import build_skeleton, random_motion, write_bvh
+
+
+def test_cmu_walk_detected_and_limbs_follow(walk_motion, default_body):
+    seq = retarget_bvh(walk_motion, default_body)
+    assert seq.meta["convention"] == "cmu_mb"
+    assert seq.meta["missing_smpl_joints"] == []
+    assert {"LHipJoint", "Neck1", "LThumb"} <= set(seq.meta["folded_bvh_joints"])
+    assert seq.num_frames == 524 and abs(seq.fps - 120) < 0.01
+    limb = direction_errors(seq, walk_motion, default_body, origin="limb")
+    pelvis = direction_errors(seq, walk_motion, default_body, origin="pelvis")
+    print(f"\nCMU walk: mean angular error {limb.mean():.2f} deg from the limb root, "
+          f"{pelvis.mean():.2f} deg from the pelvis (torso proportions differ)")
+    assert limb.mean() < 2.0 and limb.max() < 8.0
+    # Legs hang from the pelvis in both skeletons; knees/ankles agree from the pelvis too.
+    assert pelvis[:, 4:].mean() < 8.0
+    # Metres: CMU units scaled by leg length (~0.06 m/unit); the walk covers a few metres.
+    assert 0.04 < seq.meta["scale_m_per_unit"] < 0.08
+    assert 2.0 < np.linalg.norm(seq.trans[-1] - seq.trans[0]) < 6.0
+
+
+CASES = [
+    # convention, name prefix, A-pose rest, extra unmapped joints, file style
+    ("mixamo", "mixamorig:", False, {"spine2": "mixamorig:SpineExtra"}, dict(crlf=True)),
+    ("cmu_3dsmax", "", False, {"head": "Neck"}, dict(tabs=True)),
+    ("cmu_3dsmax", "", True, {}, dict()),
+    ("mixamo", "mixamorig:", True, {}, dict(tabs=True, crlf=True)),
+    ("generic", "", True, {}, dict()),
+]
+
+
+@pytest.mark.parametrize("conv,prefix,a_pose,extra,style", CASES)
+def test_written_bvh_retargets_exactly(tmp_path, rng, default_body, conv, prefix, a_pose, extra, style):
+    joints, _ = build_skeleton(default_body, conv, prefix, a_pose=a_pose, extra=extra)
+    channels, frames = random_motion(joints, rng)
+    path = tmp_path / f"{conv}.bvh"
+    write_bvh(path, joints, channels, frames, **style)
+    motion = load_bvh(path)
+    seq = retarget_bvh(motion, default_body)
+    assert seq.meta["convention"] == conv
+    err = direction_errors(seq, motion, default_body, origin="pelvis")
+    print(f"\n{conv} a_pose={a_pose}: mean angular error {err.mean():.4f} deg (max {err.max():.4f})")
+    assert err.mean() < 0.5 and err.max() < 2.0
+    # cm -> m by leg length: the file is the body itself in centimetres.
+    assert seq.meta["scale_m_per_unit"] == pytest.approx(0.01, rel=1e-3)
+
+
+def test_a_pose_rest_comes_out_as_a_pose_on_smpl(tmp_path, rng, default_body):
+    """With all channels zero an A-pose skeleton must put SMPL's arms 45 degrees down."""
+    joints, _ = build_skeleton(default_body, "cmu_3dsmax", a_pose=True)
+    channels, frames = random_motion(joints, rng, frames=2)
+    frames[:] = 0
+    path = tmp_path / "apose.bvh"
+    write_bvh(path, joints, channels, frames)
+    motion = load_bvh(path)
+    seq = retarget_bvh(motion, default_body)
+    from runtime.body import pose_body
+    from runtime.skeleton import JOINT_INDEX as JI
+    J = pose_body(default_body, seq.poses[0], with_vertices=False).joints[0]
+    arm = J[JI["left_wrist"]] - J[JI["left_shoulder"]]
+    assert np.degrees(np.arctan2(-arm[1], arm[0])) == pytest.approx(45.0, abs=0.5)
+
+
+def test_user_joint_map(tmp_path, rng, default_body):
+    joints, _ = build_skeleton(default_body, "generic")
+    renamed = [(f"bone_{k}", p, o) for k, (n, p, o) in enumerate(joints)]
+    channels, frames = random_motion(renamed, rng)
+    path = tmp_path / "custom.bvh"
+    write_bvh(path, renamed, channels, frames)
+    from tests.runtime.poses.bvh_writer import names_for
+    from runtime.skeleton import JOINT_NAMES
+    generic = names_for("generic")
+    by_name = {n: f"bone_{k}" for k, (n, _, _) in enumerate(joints)}
+    jm_path = tmp_path / "map.json"
+    import json
+    jm_path.write_text(json.dumps({by_name[generic[s]]: s for s in JOINT_NAMES if s in generic}))
+    seq = open_motion(path, body=default_body, joint_map=jm_path)
+    assert seq.meta["convention"] == "joint-map file"
+    err = direction_errors(seq, load_bvh(path), default_body)
+    assert err.mean() < 0.5
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"bone_0": "pelvis", "bone_1": "left_hipp"}))
+    with pytest.raises(ValueError, match="'left_hipp' is not an SMPL joint"):
+        load_joint_map(bad, load_bvh(path).names)
+
+
+def test_bvh_to_npz_to_frames_equals_bvh_to_frames(tmp_path, walk_seq, default_body):
+    from app.cli import main
+    out = tmp_path / "walk.npz"
+    from runtime.poses.model_assets import DEFAULT_MOTION_PATH
+    assert main(["motion", "convert", str(DEFAULT_MOTION_PATH), "--out", str(out), "--with-joints"]) == 0
+    back = open_motion(out, body=default_body)
+    assert back.num_frames == walk_seq.num_frames
+    for a, b in zip(list(walk_seq.frames())[::50], list(back.frames())[::50]):
+        np.testing.assert_allclose(a.pose, b.pose, atol=1e-9)
+        np.testing.assert_allclose(a.trans, b.trans, atol=1e-9)
+        assert a.t == pytest.approx(b.t)
+    z = np.load(out)
+    assert z["poses"].shape == (524, 72) and z["joints"].shape == (524, 24, 3)
+    assert z["mocap_framerate"] == pytest.approx(walk_seq.fps)

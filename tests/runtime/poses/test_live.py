@@ -1,0 +1,181 @@
+"""Live sources against real peers on loopback: the native socket protocol and VMC."""
+import json
+import socket
+import time
+
+import numpy as np
+import pytest
+
+from runtime.poses.socket_source import SocketConfig, SocketPoseSource, encode_frame
+from runtime.poses.frame import PoseFrame
+
+
+def _pose(i):
+    p = np.zeros(72)
+    p[5] = i * 1e-3
+    return p
+
+
+def _wait_for(src, n_received, timeout=10.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if src.stats()["received"] >= n_received:
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def _stream_tcp(addr, chunks):
+    with socket.create_connection(addr) as c:
+        for ch in chunks:
+            c.sendall(ch)
+
+
+def test_tcp_json_good_bad_nan_oversized():
+    """1,000 messages with garbage, NaN and a 100 MB line: every good pose arrives, in order."""
+    with SocketPoseSource(SocketConfig("tcp://127.0.0.1:0", max_message=65536)) as src:
+        good, chunks, bad = [], [], {"malformed": 0, "non_finite": 0, "oversized": 0}
+        for i in range(1000):
+            if i % 10 == 3:
+                chunks.append(b'{"pose": [1, 2, oops\n' if i % 20 == 3 else b"\x00\xff garbage \x01\n")
+                bad["malformed"] += 1
+            elif i % 10 == 7:
+                chunks.append(b'{"pose": [NaN' + b", 0" * 71 + b'], "t": 1}\n')
+                bad["non_finite"] += 1
+            elif i == 500:
+                # 100 MB without a newline, sent in 1 MB pieces, then the end of the line
+                chunks.extend([b"[" + b"1," * (512 * 1024 - 1)] * 100 + [b"1]\n"])
+                bad["oversized"] += 1
+            else:
+                good.append(i)
+                chunks.append(encode_frame(PoseFrame(_pose(i), np.array([0, 0, i * 0.01]), t=i * 0.01)))
+        chunks.append(b'{"pose": [1, 2, 3]}\n')  # wrong length
+        bad["malformed"] += 1
+        _stream_tcp(src.address, chunks)
+        assert _wait_for(src, 1001)
+        got = src.drain()
+        st = src.stats()
+    assert [round(f.pose[5] * 1e3) for f in got] == good
+    assert all(a.t < b.t for a, b in zip(got, got[1:]))
+    for k, v in bad.items():
+        assert st[k] == v, (k, st)
+    assert st["dropped"] == sum(bad.values()) and st["delivered"] == len(good)
+
+
+def test_tcp_msgpack_and_latest():
+    import msgpack
+    with SocketPoseSource(SocketConfig("tcp://127.0.0.1:0")) as src:
+        msgs = [encode_frame(PoseFrame(_pose(i), np.zeros(3), t=float(i)), "msgpack") for i in range(50)]
+        msgs.insert(10, msgpack.packb({"pose": [0.0] * 71}))
+        _stream_tcp(src.address, msgs)
+        assert _wait_for(src, 51)
+        assert round(src.latest().pose[5] * 1e3) == 49
+        assert len(src.drain()) == 50 and src.stats()["malformed"] == 1
+
+
+def test_udp_datagrams_and_stale_order():
+    with SocketPoseSource(SocketConfig("udp://127.0.0.1:0", max_message=4096)) as src:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        ts = [0.0, 0.1, 0.2, 0.15, 0.3]  # 0.15 arrives late: stale
+        for i, t in enumerate(ts):
+            s.sendto(encode_frame(PoseFrame(_pose(i), np.zeros(3), t=t)), src.address)
+        s.sendto(b"x" * 5000, src.address)  # over the size limit
+        s.sendto(json.dumps({"pose": [0.0] * 72, "trans": [0, 0, float("inf")]}).encode(), src.address)
+        s.close()
+        assert _wait_for(src, 7)
+        got = [f.t for f in src.drain()]
+        st = src.stats()
+    assert got == [0.0, 0.1, 0.2, 0.3]
+    assert st["stale"] == 1 and st["oversized"] == 1 and st["non_finite"] == 1
+
+
+def test_flood_keeps_memory_bounded_and_newest_wins():
+    with SocketPoseSource(SocketConfig("tcp://127.0.0.1:0", queue=256)) as src:
+        n = 5000
+        _stream_tcp(src.address, [b"".join(encode_frame(PoseFrame(_pose(i), np.zeros(3), t=i * 1e-3))
+                                           for i in range(n))])
+        assert _wait_for(src, n)
+        assert round(src.latest().pose[5] * 1e3) == n - 1
+        got = src.drain()
+        st = src.stats()
+    assert len(got) == 256 and st["overflow"] == n - 256
+    assert round(got[-1].pose[5] * 1e3) == n - 1
+
+
+def test_too_many_peers_are_refused():
+    with SocketPoseSource(SocketConfig("tcp://127.0.0.1:0", max_peers=2)) as src:
+        conns = [socket.create_connection(src.address) for _ in range(4)]
+        time.sleep(0.3)
+        assert src.stats()["refused_peers"] == 2
+        for c in conns:
+            c.close()
+
+
+def test_vmc_bones_round_trip():
+    pytest.importorskip("pythonosc")
+    from pythonosc.udp_client import SimpleUDPClient
+    from runtime.body.rotations import matrix_to_axis_angle, quaternion_to_matrix
+    from runtime.poses.vmc import HUMAN_BODY_BONES_TO_SMPL, VmcConfig, VmcPoseSource
+    from runtime.skeleton import JOINT_INDEX
+
+    rng = np.random.default_rng(7)
+    pelvis_rest = np.array([0.0, -0.2, 0.03])
+    with VmcPoseSource(VmcConfig(port=0), pelvis_rest=pelvis_rest) as src:
+        client = SimpleUDPClient(*src.address)
+        sent = {}
+        for bone in ("Hips", "Spine", "Chest", "LeftUpperArm", "RightLowerLeg", "Head", "LeftHand"):
+            q = rng.normal(size=4)
+            q /= np.linalg.norm(q)  # Unity order x, y, z, w
+            sent[bone] = q
+            client.send_message("/VMC/Ext/Bone/Pos", [bone, 0.0, 0.9 if bone == "Hips" else 0.1, 0.0, *map(float, q)])
+        client.send_message("/VMC/Ext/Bone/Pos", ["LeftEye", 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])  # ignored
+        client.send_message("/VMC/Ext/Bone/Pos", ["Spine", "bad"])  # malformed
+        client.send_message("/VMC/Ext/Root/Pos", ["root", 1.0, 0.0, 2.0, 0.0, 0.0, 0.0, 1.0])
+        client.send_message("/VMC/Ext/T", [12.5])
+        end = time.monotonic() + 5
+        while src.latest() is None and time.monotonic() < end:
+            time.sleep(0.01)
+        f = src.latest()
+        st = src.stats()
+    assert f is not None and f.t == 12.5 and st["malformed"] == 1
+    M = np.diag([-1.0, 1.0, 1.0])  # Unity's left-handed X mirrored
+    for bone, q in sent.items():
+        x, y, z, w = q
+        R_unity = quaternion_to_matrix(np.array([w, x, y, z]))
+        expect = matrix_to_axis_angle(M @ R_unity @ M)
+        j = JOINT_INDEX[HUMAN_BODY_BONES_TO_SMPL[bone]]
+        got = f.pose[3 * j:3 * j + 3]
+        np.testing.assert_allclose(_aa_to_R(got), _aa_to_R(expect), atol=1e-6)  # OSC sends float32
+    # hips at (0, 0.9, 0) under a root at Unity (1, 0, 2) -> ours (-1, 0.9, 2); trans = that - pelvis
+    np.testing.assert_allclose(f.trans, np.array([-1.0, 0.9, 2.0]) - pelvis_rest, atol=1e-6)
+    untouched = JOINT_INDEX["right_elbow"]
+    assert np.allclose(f.pose[3 * untouched:3 * untouched + 3], 0)
+
+
+def _aa_to_R(aa):
+    from runtime.body.rotations import axis_angle_to_matrix
+    return axis_angle_to_matrix(aa)
+
+
+def test_ngif_send_streams_a_motion_file(walk_seq):
+    from app.cli import main
+    from runtime.poses.model_assets import DEFAULT_MOTION_PATH
+    with SocketPoseSource(SocketConfig("tcp://127.0.0.1:0")) as src:
+        url = "tcp://%s:%d" % src.address
+        assert main(["send", str(DEFAULT_MOTION_PATH), "--to", url, "--speed", "0", "--frames", "100", "--quiet"]) == 0
+        assert _wait_for(src, 100)
+        got = src.drain()
+    assert len(got) == 100
+    np.testing.assert_allclose(np.stack([f.pose for f in got]), walk_seq.poses[:100], atol=1e-12)
+    np.testing.assert_allclose([f.t for f in got], np.arange(100) / walk_seq.fps, atol=1e-9)
+
+
+def test_ngif_send_to_nobody_is_a_clear_error(capsys):
+    from app.cli import main
+    from runtime.poses.model_assets import DEFAULT_MOTION_PATH
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    assert main(["send", str(DEFAULT_MOTION_PATH), "--to", f"tcp://127.0.0.1:{port}", "--quiet"]) == 2
+    assert "cannot connect" in capsys.readouterr().err
