@@ -5,7 +5,7 @@ import argparse
 import importlib
 import sys
 
-VERBS = ("body", "motion", "send")
+VERBS = ("body", "motion", "send", "synth", "bench")
 """Verb modules under ``app.verbs``, in the order --help lists them."""
 
 
@@ -28,7 +28,9 @@ def _version() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
+    args.command_line = "ngif " + " ".join(argv)  # recorded in what the verbs write
     from runtime.body.model import BodyModelError
     from runtime.poses.frame import PoseSourceError
     try:

@@ -218,11 +218,8 @@ class PosedSubject:
 
     def body_sdf(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Signed distance to the posed body, closest face, closest point (exact, winding-number sign)."""
-        import igl
-        S, I, C, _ = igl.signed_distance(np.ascontiguousarray(points, dtype=np.float64),
-                                         self.vertices.astype(np.float64), self.faces.astype(np.int64),
-                                         sign_type=igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)
-        return S, I, C
+        from training.data.sampling import signed_distance
+        return signed_distance(points, self.vertices, self.faces)
 
     def sdf(self, points: np.ndarray) -> np.ndarray:
         S, I, C = self.body_sdf(points)

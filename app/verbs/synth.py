@@ -1,0 +1,74 @@
+"""``ngif synth``: synthetic clothed scans of a named subject, posed by motions."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from app.verbs.common import add_json_flag, emit
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("synth", help="make synthetic clothed scans (the default training data)",
+                       description="Pose a synthetic clothed subject through motions and write one scan per "
+                                   "pose (mesh + SMPL parameters), with its clean ground truth.")
+    p.add_argument("--list", action="store_true", help="list the subjects and exit")
+    p.add_argument("--subject", default="default", help="subject name (see --list; default: %(default)s)")
+    p.add_argument("--motion", type=Path, action="append", default=None,
+                   help="motion file (.bvh/.npz); repeat for several; default: the bundled CMU walk")
+    p.add_argument("--random", type=int, default=0, metavar="K",
+                   help="also K sequences of random poses within joint limits, interpolated")
+    p.add_argument("--out", type=Path, help="output folder")
+    p.add_argument("--frames", type=int, default=None, help="at most N scans per sequence")
+    p.add_argument("--every", type=int, default=1, metavar="K", help="take every K-th frame")
+    p.add_argument("--start", type=int, default=0, help="first frame")
+    p.add_argument("--resolution", type=float, default=6.0, help="surface grid spacing, mm (default: %(default)s)")
+    p.add_argument("--noise", type=float, default=1.0, help="scanner noise sigma, mm (0: off)")
+    p.add_argument("--no-holes", action="store_true", help="no scanner holes (armpits, soles)")
+    p.add_argument("--uneven", type=float, default=0.4, help="uneven triangulation strength 0-0.9 (0: off)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random poses and the scanner")
+    p.add_argument("--overwrite", action="store_true", help="redo scans that exist (default: resume)")
+    p.add_argument("--preview", type=Path, metavar="SHEET.png", help="render a contact sheet of the scans")
+    add_json_flag(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from training.data.synth.subjects import SUBJECTS, get_subject
+    if args.list:
+        info = {n: s.description for n, s in SUBJECTS.items()}
+        emit(info, args.json, "\n".join(f"{n:16s} {d}" for n, d in info.items()))
+        return 0
+    if args.out is None:
+        raise SystemExit("ngif synth: error: --out is required (or --list)")
+    try:
+        subject = get_subject(args.subject)
+    except KeyError as e:
+        raise SystemExit(f"ngif synth: error: {e.args[0]}")
+    from runtime.body import load_body_model
+    from runtime.poses import open_motion
+    from runtime.poses.model_assets import DEFAULT_MOTION_PATH
+    from training.data.poses import default_collection
+    from training.data.synth.run import contact_sheet, synthesize
+    from training.data.synth.scanner import ScannerConfig
+    body = load_body_model()
+    sequences = {}
+    motions = args.motion if args.motion else ([] if args.random else [DEFAULT_MOTION_PATH])
+    for m in motions:
+        seq = open_motion(m, body=body)
+        sequences[Path(m).stem] = seq
+    if args.random:
+        col = default_collection(None, random_sequences=args.random, seed=args.seed)
+        sequences.update(col.sequences)
+    scanner = ScannerConfig(resolution=args.resolution / 1000, noise=args.noise / 1000, holes=not args.no_holes,
+                            uneven=args.uneven, seed=args.seed)
+    summary = synthesize(subject, body, sequences, args.out, frames=args.frames, every=args.every,
+                         start=args.start, scanner=scanner, overwrite=args.overwrite,
+                         progress=not args.json,
+                         command=args.command_line)
+    if args.preview:
+        summary["preview"] = str(contact_sheet(args.out, args.preview))
+    emit(summary, args.json, f"{summary['written']} scans written, {summary['skipped_existing']} kept, to "
+                             f"{summary['out']} ({summary['seconds']} s)"
+                             + (f"; preview {summary['preview']}" if "preview" in summary else ""))
+    return 0

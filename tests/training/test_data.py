@@ -1,0 +1,118 @@
+"""Pose sets and splits, dataset layouts, scale checks and the sample cache."""
+import json
+
+import numpy as np
+import pytest
+
+from runtime.body import pose_body
+from training.data.poses import JOINT_LIMITS_DEG, default_collection, random_poses
+from training.data.scans import DatasetError, ScanScaleError, check_scan_alignment, open_dataset
+
+
+def test_split_shares_no_sequence(walk_seq):
+    col = default_collection(walk_seq, random_sequences=6, seed=3)
+    train, test = col.split(test_fraction=0.3, seed=1)
+    assert set(train).isdisjoint(test) and set(train) | set(test) == set(col.sequences)
+    assert len(test) >= 1
+    tr, te = col.split(test=["cmu_12_01_walk"])
+    assert te == ["cmu_12_01_walk"] and "cmu_12_01_walk" not in tr
+    with pytest.raises(KeyError, match="unknown test sequences"):
+        col.split(test=["nope"])
+
+
+def test_random_poses_respect_limits(rng):
+    from runtime.body.rotations import axis_angle_to_matrix
+    from runtime.skeleton import JOINT_INDEX
+    p = random_poses(200, rng, spread=1.0).reshape(200, 24, 3)
+    assert np.all(np.isfinite(p))
+    knee = axis_angle_to_matrix(p[:, JOINT_INDEX["left_knee"]])
+    flex = np.degrees(np.arctan2(knee[:, 2, 1], knee[:, 1, 1]))
+    lo, hi = JOINT_LIMITS_DEG["left_knee"][0]
+    assert flex.min() >= lo - 6 and flex.max() <= hi + 6
+
+
+def _write_body_scan(path, body, pose, trans, scale=1.0):
+    from training.data.meshio import save_mesh
+    v = pose_body(body, pose, trans=trans).vertices[0]
+    save_mesh(path, v * scale, body.faces)
+
+
+def test_folder_layout_with_json_params(tmp_path, default_body, rng):
+    pose = rng.normal(scale=0.2, size=72)
+    _write_body_scan(tmp_path / "a.obj", default_body, pose, [0, 0.1, 0])
+    (tmp_path / "a.json").write_text(json.dumps({"global_orient": pose[:3].tolist(), "body_pose": pose[3:].tolist(),
+                                                 "transl": [0, 0.1, 0], "betas": [0.0] * 10}))
+    recs = open_dataset(tmp_path)
+    assert len(recs) == 1 and recs[0].pose == pytest.approx(pose)
+    v, f = recs[0].load()
+    assert check_scan_alignment(recs[0], v, default_body) == pytest.approx(1.0, abs=1e-3)
+    (tmp_path / "b.obj").write_text((tmp_path / "a.obj").read_text())
+    with pytest.raises(DatasetError, match="b.obj: no SMPL parameters"):
+        open_dataset(tmp_path)
+
+
+def test_clothseq_layout(tmp_path, default_body, rng):
+    (tmp_path / "scans").mkdir()
+    thetas = rng.normal(scale=0.2, size=(3, 72))
+    trans = rng.normal(scale=0.1, size=(3, 3))
+    for k in range(3):
+        _write_body_scan(tmp_path / "scans" / f"frame_{k:04d}.obj", default_body, thetas[k], trans[k])
+    np.savez(tmp_path / "smpl_registrations.npz", betas=np.zeros(10), thetas=thetas, trans=trans)
+    recs = open_dataset(tmp_path)
+    assert [r.frame for r in recs] == [0, 1, 2]
+    np.testing.assert_allclose(recs[2].pose, thetas[2])
+    for r in recs:
+        check_scan_alignment(r, r.load()[0], default_body)
+    np.savez(tmp_path / "smpl_registrations.npz", betas=np.zeros(10), thetas=thetas[:2], trans=trans[:2])
+    with pytest.raises(DatasetError, match="do not match 3 scans"):
+        open_dataset(tmp_path)
+
+
+def test_cape_layout(tmp_path, default_body, rng):
+    pose = rng.normal(scale=0.2, size=72)
+    v = pose_body(default_body, pose, trans=[0.0, 0.0, 0.1]).vertices[0]
+    np.savez(tmp_path / "longshort_ATUsquat.000001.npz", v_posed=v, pose=pose, transl=np.array([0.0, 0.0, 0.1]))
+    recs = open_dataset(tmp_path, body=default_body)
+    vv, ff = recs[0].load(default_body)
+    assert ff is default_body.faces and check_scan_alignment(recs[0], vv, default_body) == pytest.approx(1, abs=1e-3)
+    np.savez(tmp_path / "longshort_ATUsquat.000001.npz", v_posed=v[:100], pose=pose, transl=np.zeros(3))
+    with pytest.raises(DatasetError, match="needs the SMPL body with 100 vertices"):
+        open_dataset(tmp_path, body=default_body)
+
+
+def test_millimetre_scan_is_caught(tmp_path, default_body):
+    _write_body_scan(tmp_path / "s.ply", default_body, np.zeros(72), np.zeros(3), scale=1000.0)
+    np.savez(tmp_path / "s.npz", pose=np.zeros(72), trans=np.zeros(3))
+    rec = open_dataset(tmp_path)[0]
+    with pytest.raises(ScanScaleError, match=r"s.ply: .*1e\+03x \(looks like millimetres: pass scale=0.001\)"):
+        check_scan_alignment(rec, rec.load()[0], default_body)
+    rec = open_dataset(tmp_path, scale=0.001)[0]
+    assert check_scan_alignment(rec, rec.load()[0], default_body) == pytest.approx(1, abs=1e-3)
+
+
+def test_cache_is_resumable_and_invalidated_by_inputs(tmp_path, default_body, rng):
+    from training.data.cache import build_cache
+    from training.data.sampling import SamplingConfig
+    for k in range(3):
+        pose = rng.normal(scale=0.15, size=72)
+        _write_body_scan(tmp_path / "scans" / f"{k:03d}.ply", default_body, pose, np.zeros(3))
+        np.savez(tmp_path / "scans" / f"{k:03d}.npz", pose=pose, trans=np.zeros(3), sequence=np.str_("s"), frame=k)
+    cfg = SamplingConfig(surface=500, per_sigma=500)
+    recs = open_dataset(tmp_path)
+    cache = tmp_path / "cache"
+    r = build_cache(recs, cache, cfg, workers=2, progress=False)
+    assert r["computed"] == 3
+    z = np.load(r["files"][0])
+    assert z["near0_points"].shape == (500, 3) and z["near1_sdf"].shape == (500,)
+    assert z["surface_body_index"].max() < default_body.num_vertices
+    # nothing changed: nothing recomputed; a killed run's leftovers are cleaned
+    (cache / "x.npz.tmp123.npz").write_bytes(b"partial")
+    assert build_cache(recs, cache, cfg, workers=2, progress=False)["computed"] == 0
+    assert not list(cache.glob("*.tmp*"))
+    # one scan changes, one cache file is lost, the settings change: exactly what is stale is redone
+    _write_body_scan(tmp_path / "scans" / "001.ply", default_body, np.zeros(72), np.zeros(3))
+    np.savez(tmp_path / "scans" / "001.npz", pose=np.zeros(72), trans=np.zeros(3), sequence=np.str_("s"), frame=1)
+    r["files"][2].unlink()
+    assert build_cache(open_dataset(tmp_path), cache, cfg, workers=1, progress=False)["computed"] == 2
+    assert build_cache(open_dataset(tmp_path), cache, SamplingConfig(surface=400, per_sigma=400),
+                       workers=1, progress=False)["computed"] == 3

@@ -1,0 +1,105 @@
+"""On-disk cache of per-scan training samples: parallel, resumable, invalidated by its inputs.
+
+``cache_dir/<sequence>__<frame>__<stem>.npz`` holds :func:`training.data.sampling.sample_scan`'s
+arrays plus ``key``, a hash of everything the samples depend on (the scan file's bytes, its SMPL
+parameters, the sampling settings, the body model file, the sampler version). A file whose key
+does not match is recomputed; files are written to a temporary name and renamed, so a killed run
+leaves only whole files and the next run picks up where it stopped.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import asdict
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from runtime.body import BodyModel, load_body_model
+from training.data.sampling import SamplingConfig, sample_scan
+from training.data.scans import ScanRecord, check_scan_alignment
+
+SAMPLER_VERSION = 1
+
+
+def _file_hash(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def record_key(rec: ScanRecord, cfg: SamplingConfig, body_hash: str) -> str:
+    h = hashlib.sha256()
+    h.update(_file_hash(rec.scan).encode())
+    for a in (rec.pose, rec.trans, rec.betas if rec.betas is not None else np.zeros(0)):
+        h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+    h.update(json.dumps({"cfg": asdict(cfg), "scale": rec.scale, "v": SAMPLER_VERSION, "body": body_hash},
+                        sort_keys=True).encode())
+    return h.hexdigest()
+
+
+def cache_path(root: Path, rec: ScanRecord) -> Path:
+    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in rec.sequence) or "scan"
+    return Path(root) / f"{safe}__{rec.frame:06d}__{rec.scan.stem}.npz"
+
+
+def stored_key(path: Path) -> str | None:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return str(z["key"]) if "key" in z.files else None
+    except Exception:  # unreadable (e.g. truncated by a crash outside our atomic write): recompute
+        return None
+
+
+def _work(args) -> tuple[str, str]:
+    rec, cfg, body_path, key, out, seed = args
+    body = load_body_model(body_path)
+    v, f = rec.load(body)
+    check_scan_alignment(rec, v, body)
+    arrays = sample_scan(v, f, rec.pose, rec.betas, rec.trans, body, cfg, seed=seed)
+    tmp = out.with_name(out.name + f".tmp{os.getpid()}.npz")
+    np.savez(tmp, key=np.str_(key), **arrays)
+    os.replace(tmp, out)
+    return str(out), "computed"
+
+
+def build_cache(records: list[ScanRecord], root: Path, cfg: SamplingConfig = SamplingConfig(),
+                body: BodyModel | None = None, workers: int = 2, progress: bool = True) -> dict:
+    """Make sure every record has current samples in ``root``; returns counts and the file list."""
+    from tqdm import tqdm
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    body_path = Path(body.source) if body is not None and Path(body.source).exists() else None
+    body_hash = _file_hash(body_path) if body_path else "default"
+    jobs, files, fresh = [], [], 0
+    for k, rec in enumerate(records):
+        out = cache_path(root, rec)
+        key = record_key(rec, cfg, body_hash)
+        files.append(out)
+        if out.exists() and stored_key(out) == key:
+            fresh += 1
+            continue
+        jobs.append((rec, cfg, body_path, key, out, k))
+    for stale in root.glob("*.tmp*.npz"):  # leftovers of a killed run
+        stale.unlink(missing_ok=True)
+    done = 0
+    bar = tqdm(total=len(jobs), desc="sampling", unit="scan", disable=not progress)
+    if workers > 1 and len(jobs) > 1:
+        with get_context("fork").Pool(min(workers, len(jobs))) as pool:
+            for _ in pool.imap_unordered(_work, jobs):
+                done += 1
+                bar.update()
+    else:
+        for j in jobs:
+            _work(j)
+            done += 1
+            bar.update()
+    bar.close()
+    manifest = {"sampler_version": SAMPLER_VERSION, "config": asdict(cfg), "body": str(body_path or "default"),
+                "files": [p.name for p in files]}
+    (root / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    return {"computed": done, "up_to_date": fresh, "files": files}

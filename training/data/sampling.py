@@ -1,0 +1,115 @@
+"""Training samples per scan: surface points, points near the surface with their signed distance
+and the normal of the closest surface point, and blend-weight targets from the SMPL body.
+
+Inside/outside comes from generalized winding numbers (libigl), so holes and non-manifold bits of
+real scans do not flip signs far from them. Cached per scan by :mod:`training.data.cache`.
+
+Stored arrays (float32 unless said), per scan:
+
+    surface_points (S, 3), surface_normals (S, 3), surface_body_index (S,) int32
+    near{k}_points (P, 3), near{k}_sdf (P,), near{k}_normals (P, 3), near{k}_body_index (P,) int32
+        for each k, the noise sigma sigmas[k] (metres)
+    sigmas (K,) float64
+    body_vertices (Vb, 3): the SMPL-format body posed like the scan (its weights are the body's)
+    pose (72,), betas (B,), trans (3,) float64
+`*_body_index` is the nearest posed body vertex: its skinning weights are the blend-weight target.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from runtime.body import BodyModel, pose_body
+
+
+@dataclass(frozen=True)
+class SamplingConfig:
+    """How many points, and how far from the surface."""
+
+    surface: int = 20000
+    """Points on the scan surface."""
+    sigmas: tuple[float, ...] = (0.01, 0.1)
+    """Standard deviations (metres) of the Gaussian displacement of near-surface points."""
+    per_sigma: int = 20000
+    """Points per sigma."""
+    seed: int = 0
+
+
+def sample_surface(v: np.ndarray, f: np.ndarray, n: int, rng: np.random.Generator
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Area-uniform points (n, 3), their faces (n,), barycentric coordinates (n, 3)."""
+    tri = v[f]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    if area.sum() <= 0:
+        raise ValueError("mesh has zero area")
+    face = rng.choice(len(f), size=n, p=area / area.sum())
+    r1, r2 = rng.uniform(size=(2, n))
+    s = np.sqrt(r1)
+    bary = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
+    return np.einsum("nk,nkc->nc", bary, tri[face]), face, bary
+
+
+def vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    n = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(n, f[:, k], fn)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def signed_distance(points: np.ndarray, v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Signed distance (N,) to the mesh (negative inside, by fast generalized winding number),
+    closest face (N,) and closest point (N, 3). Exact point-to-triangle distances."""
+    import igl
+    S, I, C, _ = igl.signed_distance(np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(v, dtype=np.float64),
+                                     np.ascontiguousarray(f, dtype=np.int64),
+                                     sign_type=igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)
+    # In this mode igl's magnitudes are approximate (0.1% off); the closest point is exact.
+    return np.where(S < 0, -1.0, 1.0) * np.linalg.norm(points - C, axis=1), I, C
+
+
+def _bary(p, tri):
+    from training.data.synth.clothed import _barycentric
+    return _barycentric(p, tri)
+
+
+def sample_scan(v: np.ndarray, f: np.ndarray, pose: np.ndarray, betas: np.ndarray | None, trans: np.ndarray,
+                body: BodyModel, cfg: SamplingConfig = SamplingConfig(), seed: int = 0) -> dict[str, np.ndarray]:
+    """All samples of one scan (see the module docstring for the arrays)."""
+    from scipy.spatial import cKDTree
+    rng = np.random.default_rng([cfg.seed, seed])
+    vn = vertex_normals(v, f)
+    pts, face, bary = sample_surface(v, f, cfg.surface, rng)
+    nrm = np.einsum("nk,nkc->nc", bary, vn[f[face]])
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+    pb = pose_body(body, pose, betas, trans)
+    bverts = pb.vertices[0]
+    tree = cKDTree(bverts)
+    out: dict[str, np.ndarray] = {
+        "surface_points": pts.astype(np.float32), "surface_normals": nrm.astype(np.float32),
+        "surface_body_index": tree.query(pts, workers=-1)[1].astype(np.int32),
+        "sigmas": np.asarray(cfg.sigmas, dtype=np.float64),
+        "body_vertices": bverts.astype(np.float32),
+        "pose": np.asarray(pose, np.float64), "trans": np.asarray(trans, np.float64),
+        "betas": np.zeros(0) if betas is None else np.asarray(betas, np.float64),
+    }
+    # One distance query for all sigmas: the AABB tree and winding-number data are built once.
+    near = []
+    for sigma in cfg.sigmas:
+        base, _, _ = sample_surface(v, f, cfg.per_sigma, rng)
+        near.append(base + rng.normal(scale=sigma, size=base.shape))
+    if near:
+        P = np.concatenate(near)
+        S, I, C = signed_distance(P, v, f)
+        b = _bary(C, v[f[I]])
+        n = np.einsum("nk,nkc->nc", b, vn[f[I]])
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        idx = tree.query(P, workers=-1)[1]
+        for k in range(len(cfg.sigmas)):
+            sl = slice(k * cfg.per_sigma, (k + 1) * cfg.per_sigma)
+            out[f"near{k}_points"] = P[sl].astype(np.float32)
+            out[f"near{k}_sdf"] = S[sl].astype(np.float32)
+            out[f"near{k}_normals"] = n[sl].astype(np.float32)
+            out[f"near{k}_body_index"] = idx[sl].astype(np.int32)
+    return out

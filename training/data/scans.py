@@ -1,0 +1,217 @@
+"""Scan datasets: one person in fixed clothing, many poses, each scan with its SMPL parameters.
+
+Layouts read (``open_dataset`` tells them apart):
+
+- ``folder``: ``*.obj``/``*.ply`` scans, each with a same-stem ``.npz``/``.json``/``.pkl`` holding
+  ``pose`` (72; or ``poses``/``thetas``, or ``global_orient`` + ``body_pose``), ``betas``,
+  ``trans`` (or ``transl``). ``ngif synth`` writes this layout (in ``scans/``, with ``gt/``).
+- ``clothseq``: ``scans/*.obj`` + ``smpl_registrations.npz`` (``betas``, ``thetas`` (N, 72),
+  ``trans`` (N, 3)), registrations in the sorted order of the scans.
+- ``cape``: per-frame ``*.npz`` with ``v_posed`` (the clothed mesh, SMPL topology), ``pose``,
+  ``transl``; the faces come from the SMPL body given, whose vertex count must match.
+
+Scale mistakes (a scan in millimetres, a "1000x" ShrugsPants-style file) are caught by
+:func:`check_scan_alignment` before anything is trained on them.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from runtime.body import BodyModel, pose_body
+from training.data.meshio import load_mesh
+
+MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl")
+
+
+class DatasetError(ValueError):
+    """A dataset is malformed; the message names the file and what was expected."""
+
+
+@dataclass(frozen=True)
+class ScanRecord:
+    scan: Path
+    """Mesh file, or for CAPE the frame's .npz."""
+    pose: np.ndarray
+    """(72,) SMPL axis-angle, Y up."""
+    trans: np.ndarray
+    """(3,) metres."""
+    betas: np.ndarray | None = None
+    sequence: str = ""
+    frame: int = 0
+    gt: Path | None = None
+    """Clean ground-truth mesh (synthetic data)."""
+    scale: float = 1.0
+    """Multiplies the scan's vertices on load (fix for scans not in metres)."""
+
+    def load(self, body: BodyModel | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(V, 3) vertices in metres and (F, 3) faces."""
+        if self.scan.suffix == ".npz":  # CAPE: vertices in SMPL topology
+            if body is None:
+                raise DatasetError(f"{self.scan}: a CAPE frame needs the SMPL body for its faces")
+            v = np.asarray(np.load(self.scan)["v_posed"], dtype=np.float64) * self.scale
+            return v, body.faces
+        return load_mesh(self.scan, self.scale)
+
+
+def _vec(d: dict, keys: tuple[str, ...], n: int | None, where: str) -> np.ndarray | None:
+    for k in keys:
+        if k in d and d[k] is not None:
+            a = np.asarray(d[k], dtype=np.float64).reshape(-1)
+            if n is not None and a.size != n:
+                raise DatasetError(f"{where}: {k}: expected {n} values, got {a.size}")
+            if not np.all(np.isfinite(a)):
+                raise DatasetError(f"{where}: {k}: NaN/inf")
+            return a
+    return None
+
+
+def _read_params(path: Path) -> dict:
+    if path.suffix == ".npz":
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    if path.suffix == ".json":
+        try:
+            return json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise DatasetError(f"{path}: not valid JSON ({e})") from None
+    if path.suffix == ".pkl":
+        from runtime.body.smpl_pickle import load_smpl_pickle
+        return load_smpl_pickle(path)
+    raise DatasetError(f"{path}: unknown parameter format")
+
+
+def _record_from_params(scan: Path, params: dict, where: str, k: int, scale: float) -> ScanRecord:
+    pose = _vec(params, ("pose", "poses", "thetas", "fullpose"), None, where)
+    if pose is None and "global_orient" in params and "body_pose" in params:
+        pose = np.concatenate([_vec(params, ("global_orient",), 3, where), _vec(params, ("body_pose",), None, where)])
+    if pose is None:
+        raise DatasetError(f"{where}: missing 'pose' (or 'poses'/'thetas', or 'global_orient' + 'body_pose')")
+    if pose.size == 69:  # body_pose without the hands
+        pose = np.concatenate([pose, np.zeros(3)])
+    if pose.size < 72:
+        raise DatasetError(f"{where}: pose: expected 72 values, got {pose.size}")
+    full = pose[:72].copy()
+    if pose.size > 72:  # SMPL+H / SMPL-X: take the 22 body joints, zero SMPL's hands
+        full[66:] = 0.0
+    trans = _vec(params, ("trans", "transl"), 3, where)
+    betas = _vec(params, ("betas",), None, where)
+    seq = str(np.asarray(params.get("sequence", scan.parent.name)))
+    frame = int(np.asarray(params.get("frame", k)))
+    return ScanRecord(scan=scan, pose=full, trans=np.zeros(3) if trans is None else trans, betas=betas,
+                      sequence=seq, frame=frame, scale=scale)
+
+
+def read_scan_folder(root: Path, scale: float = 1.0) -> list[ScanRecord]:
+    root = Path(root)
+    base = root / "scans" if (root / "scans").is_dir() else root
+    meshes = sorted(p for p in base.iterdir() if p.suffix.lower() in MESH_SUFFIXES)
+    if not meshes:
+        raise DatasetError(f"{base}: no scans ({', '.join(MESH_SUFFIXES)})")
+    out = []
+    for k, m in enumerate(meshes):
+        params = next((m.with_suffix(s) for s in (".npz", ".json", ".pkl") if m.with_suffix(s).exists()), None)
+        if params is None:
+            raise DatasetError(f"{m}: no SMPL parameters beside it (expected {m.stem}.npz, .json or .pkl)")
+        rec = _record_from_params(m, _read_params(params), str(params), k, scale)
+        gt = root / "gt" / m.name
+        out.append(rec if not gt.exists() else ScanRecord(**{**rec.__dict__, "gt": gt}))
+    return out
+
+
+def read_clothseq(root: Path, scale: float = 1.0) -> list[ScanRecord]:
+    root = Path(root)
+    reg = root / "smpl_registrations.npz"
+    scans = sorted((root / "scans").glob("*.obj"))
+    if not scans:
+        raise DatasetError(f"{root}/scans: no .obj scans")
+    with np.load(reg, allow_pickle=False) as z:
+        data = {k: z[k] for k in z.files}
+    for key in ("thetas", "trans"):
+        if key not in data:
+            raise DatasetError(f"{reg}: missing {key!r}")
+    thetas, trans = np.asarray(data["thetas"], float), np.asarray(data["trans"], float)
+    if thetas.ndim != 2 or thetas.shape[1] < 72 or len(thetas) != len(scans) or trans.shape != (len(scans), 3):
+        raise DatasetError(f"{reg}: thetas {thetas.shape} / trans {trans.shape} do not match {len(scans)} scans "
+                           "(expected (N, 72) and (N, 3))")
+    betas = np.asarray(data["betas"], float) if "betas" in data else None
+    out = []
+    for k, s in enumerate(scans):
+        b = None if betas is None else (betas[k] if betas.ndim == 2 else betas)
+        out.append(_record_from_params(s, {"pose": thetas[k], "trans": trans[k], "betas": b,
+                                           "sequence": root.name, "frame": k}, f"{reg}[{k}]", k, scale))
+    return out
+
+
+def read_cape(root: Path, body: BodyModel, scale: float = 1.0) -> list[ScanRecord]:
+    root = Path(root)
+    frames = sorted(root.glob("*.npz"))
+    out = []
+    for k, f in enumerate(frames):
+        with np.load(f, allow_pickle=False) as z:
+            d = {key: z[key] for key in z.files}
+        if "v_posed" not in d:
+            raise DatasetError(f"{f}: missing 'v_posed'")
+        if d["v_posed"].shape != (body.num_vertices, 3):
+            raise DatasetError(f"{f}: v_posed has shape {d['v_posed'].shape}; CAPE needs the SMPL body with "
+                               f"{d['v_posed'].shape[0]} vertices (the given one has {body.num_vertices})")
+        out.append(_record_from_params(f, {**d, "sequence": root.name, "frame": k}, str(f), k, scale))
+    if not out:
+        raise DatasetError(f"{root}: no CAPE frames (*.npz)")
+    return out
+
+
+def detect_layout(root: Path) -> str:
+    root = Path(root)
+    if (root / "smpl_registrations.npz").exists():
+        return "clothseq"
+    npz = sorted(root.glob("*.npz"))
+    if npz and not any(root.glob("*.ply")) and not any(root.glob("*.obj")):
+        with np.load(npz[0], allow_pickle=False) as z:
+            if "v_posed" in z.files:
+                return "cape"
+    return "folder"
+
+
+def open_dataset(root: Path, body: BodyModel | None = None, layout: str | None = None,
+                 scale: float = 1.0) -> list[ScanRecord]:
+    layout = layout or detect_layout(root)
+    if layout == "folder":
+        return read_scan_folder(root, scale)
+    if layout == "clothseq":
+        return read_clothseq(root, scale)
+    if layout == "cape":
+        if body is None:
+            raise DatasetError(f"{root}: CAPE needs an SMPL body model with 6890 vertices (--body)")
+        return read_cape(root, body, scale)
+    raise DatasetError(f"unknown layout {layout!r} (folder, clothseq, cape)")
+
+
+class ScanScaleError(DatasetError):
+    """A scan is not in metres, or does not sit where its SMPL parameters put the body."""
+
+
+def check_scan_alignment(record: ScanRecord, vertices: np.ndarray, body: BodyModel) -> float:
+    """Compare the scan with the SMPL body its parameters pose; raise on a unit or placement mistake.
+
+    Returns the ratio of the scan's height to the posed body's.
+    """
+    pb = pose_body(body, record.pose, record.betas, record.trans, with_vertices=True)
+    bv = pb.vertices[0]
+    ext_b = np.ptp(bv, axis=0).max()
+    ext_s = np.ptp(vertices, axis=0).max()
+    ratio = float(ext_s / max(ext_b, 1e-9))
+    if not 0.6 < ratio < 1.6:
+        unit = next((f" (looks like {name}: pass scale={1 / f:g})" for name, f in
+                     (("millimetres", 1000), ("centimetres", 100), ("decimetres", 10), ("inches", 39.37))
+                     if 0.6 < ratio / f < 1.6), "")
+        raise ScanScaleError(f"{record.scan}: the scan is {ext_s:.3g} units across but its SMPL body is "
+                             f"{ext_b:.2f} m, {ratio:.3g}x{unit}; not training on it")
+    off = float(np.linalg.norm(vertices.mean(0) - bv.mean(0)))
+    if off > 0.3 * ext_b:
+        raise ScanScaleError(f"{record.scan}: the scan's centre is {off:.2f} m from its SMPL body's; "
+                             "check trans (or a Z-up scan?)")
+    return ratio

@@ -1,0 +1,122 @@
+"""``ngif synth``: pose a subject through motions and write one scan per pose.
+
+Output folder (the same "folder of scans" layout the dataset reader takes):
+
+    subject.json              subject, body, scanner settings, motions, the command line
+    scans/NNNNNN.ply          the scan (noise, holes, uneven triangles), no correspondence to the body
+    scans/NNNNNN.npz          its SMPL parameters: pose (72), betas, trans (3), sequence, frame, t
+    gt/NNNNNN.ply             the clean surface, before scanner effects (ground truth for eval)
+    summary.json              counts, timings
+
+Existing scans are kept (a stopped run resumes) unless ``overwrite``.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from runtime.body import BodyModel
+from runtime.poses.frame import PoseSequence
+from training.data.meshio import save_mesh
+from training.data.synth.clothed import ClothedSubject
+from training.data.synth.scanner import ScannerConfig, scan
+from training.data.synth.subjects import Subject
+
+LAYOUT_VERSION = 1
+
+
+def plan_frames(sequences: dict[str, PoseSequence], frames: int | None, every: int, start: int = 0
+                ) -> list[tuple[str, int]]:
+    """(sequence, frame index) pairs: every ``every``-th frame from ``start``, at most ``frames`` per sequence."""
+    out = []
+    for name, seq in sequences.items():
+        idx = list(range(start, seq.num_frames, max(1, every)))
+        out += [(name, i) for i in (idx[:frames] if frames else idx)]
+    return out
+
+
+def synthesize(subject: Subject, body: BodyModel, sequences: dict[str, PoseSequence], out: Path,
+               frames: int | None = None, every: int = 1, start: int = 0,
+               scanner: ScannerConfig = ScannerConfig(), overwrite: bool = False,
+               progress: bool = True, command: str | None = None) -> dict:
+    """Write scans of ``subject`` for the planned frames; returns the summary."""
+    from tqdm import tqdm
+    out = Path(out)
+    (out / "scans").mkdir(parents=True, exist_ok=True)
+    (out / "gt").mkdir(parents=True, exist_ok=True)
+    clothed = ClothedSubject(subject, body)
+    plan = plan_frames(sequences, frames, every, start)
+    meta = {
+        "layout_version": LAYOUT_VERSION, "subject": subject.to_dict(), "betas": clothed.betas.tolist(),
+        "body": body.source, "scanner": asdict(scanner),
+        "sequences": {n: {"source": s.source, "fps": s.fps, "frames": s.num_frames} for n, s in sequences.items()},
+        "command": command or " ".join(sys.argv),
+    }
+    (out / "subject.json").write_text(json.dumps(meta, indent=1))
+    t0 = time.time()
+    written, skipped, queries, faces = 0, 0, 0, 0
+    for k, (name, i) in enumerate(tqdm(plan, desc=f"synth {subject.name}", unit="scan", disable=not progress)):
+        stem = f"{k:06d}"
+        scan_path, gt_path = out / "scans" / f"{stem}.ply", out / "gt" / f"{stem}.ply"
+        if not overwrite and scan_path.exists() and gt_path.exists() and (out / "scans" / f"{stem}.npz").exists():
+            skipped += 1
+            continue
+        seq = sequences[name]
+        history = None
+        if subject.dynamic:
+            from runtime.body import pose_body
+            prev = [max(i - 2, 0), max(i - 1, 0)]
+            history = list(pose_body(body, seq.poses[prev], clothed.betas, seq.trans[prev], with_vertices=False).joints[:, 0])
+        posed = clothed.pose(seq.poses[i], seq.trans[i], history=history, fps=seq.fps)
+        res = scan(posed, scanner, frame=k)
+        save_mesh(gt_path, res.clean.vertices, res.clean.faces)
+        np.savez(out / "scans" / f"{stem}.npz", pose=seq.poses[i], betas=clothed.betas, trans=seq.trans[i],
+                 sequence=np.str_(name), frame=np.int64(i), t=np.float64(i / seq.fps), subject=np.str_(subject.name))
+        save_mesh(scan_path, res.scan.vertices, res.scan.faces)  # last: its presence marks the scan done
+        written += 1
+        queries += res.queries
+        faces += len(res.scan.faces)
+    secs = time.time() - t0
+    summary = {"out": str(out), "subject": subject.name, "scans": len(plan), "written": written,
+               "skipped_existing": skipped, "seconds": round(secs, 2),
+               "scans_per_second": round(written / secs, 3) if written and secs > 0 else None,
+               "mean_faces": int(faces / written) if written else None,
+               "mean_sdf_queries": int(queries / written) if written else None,
+               "sequences": sorted(sequences)}
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def contact_sheet(out_dir: Path, png: Path, max_scans: int = 8) -> Path:
+    """Front and side view of up to ``max_scans`` scans of a synth folder, shaded, in one PNG."""
+    from app.render.camera import frame_box
+    from app.render.renderer import MeshItem, Renderer, Scene
+    from app.render.sheet import Panel, render_sheet, save_png
+    from training.data.meshio import load_mesh
+    from runtime.body.rotations import axis_angle_to_matrix
+    scans = sorted((Path(out_dir) / "scans").glob("*.ply"))
+    if not scans:
+        raise FileNotFoundError(f"{out_dir}/scans: no scans to show")
+    pick = [scans[int(i)] for i in np.linspace(0, len(scans) - 1, min(max_scans, len(scans)))]
+    panels = []
+    for p in pick:
+        v, f = load_mesh(p)
+        params = np.load(p.with_suffix(".npz"))
+        # Look at the body's front: turn the camera with the pelvis heading.
+        fwd = axis_angle_to_matrix(params["pose"][:3]) @ np.array([0.0, 0.0, 1.0])
+        yaw = float(np.degrees(np.arctan2(fwd[0], fwd[2])))
+        scene = Scene(meshes=[MeshItem(v, f, color=(0.62, 0.7, 0.82))])
+        lo, hi = scene.bounds()
+        label = f"{p.stem} {str(params['sequence'])}:{int(params['frame'])}"
+        panels.append(Panel(scene, frame_box(lo, hi, yaw, aspect=0.75), label + " front"))
+        panels.append(Panel(scene, frame_box(lo, hi, yaw + 90, aspect=0.75), label + " side"))
+    r = Renderer()
+    img = render_sheet(panels, tile=(240, 320), cols=min(4, len(panels)), renderer=r,
+                       title=f"{out_dir}: {len(scans)} scans")
+    r.release()
+    return save_png(img, png)
