@@ -19,6 +19,7 @@ def add_parser(sub) -> None:
     s.add_argument("--scans", type=int, default=4, help="scans to make")
     s.add_argument("--resolution", type=float, default=6.0, help="grid spacing, mm")
     s.add_argument("--subject", default="default")
+    s.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     add_json_flag(s)
     s.set_defaults(func=run_synth)
     m = bsub.add_parser("sampling", help="scans and points per second of training-sample generation",
@@ -36,7 +37,7 @@ def _machine() -> dict:
     return {"cpu_count": os.cpu_count(), "python": platform.python_version(), "machine": platform.machine()}
 
 
-def _make_scans(n: int, out: Path, resolution_mm: float, subject: str = "default") -> dict:
+def _make_scans(n: int, out: Path, resolution_mm: float, subject: str = "default", workers: int = 1) -> dict:
     from runtime.body import load_body_model
     from runtime.poses import open_motion
     from runtime.poses.model_assets import DEFAULT_MOTION_PATH
@@ -47,13 +48,15 @@ def _make_scans(n: int, out: Path, resolution_mm: float, subject: str = "default
     seq = open_motion(DEFAULT_MOTION_PATH, body=body)
     every = max(1, seq.num_frames // max(n, 1))
     return synthesize(get_subject(subject), body, {"walk": seq}, out, frames=n, every=every,
-                      scanner=ScannerConfig(resolution=resolution_mm / 1000), progress=False, command="ngif bench")
+                      scanner=ScannerConfig(resolution=resolution_mm / 1000), progress=False, command="ngif bench",
+                      workers=workers)
 
 
 def run_synth(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory() as d:
-        s = _make_scans(args.scans, Path(d), args.resolution, args.subject)
-    res = {"bench": "synth", "subject": args.subject, "resolution_mm": args.resolution, "scans": s["written"],
+        s = _make_scans(args.scans, Path(d), args.resolution, args.subject, args.workers)
+    res = {"bench": "synth", "subject": args.subject, "resolution_mm": args.resolution, "workers": args.workers,
+           "scans": s["written"],
            "seconds": s["seconds"], "scans_per_second": s["scans_per_second"], "mean_faces": s["mean_faces"],
            "mean_sdf_queries": s["mean_sdf_queries"], **_machine()}
     emit(res, args.json, f"synth: {res['scans']} scans at {args.resolution} mm in {res['seconds']} s = "
@@ -70,7 +73,7 @@ def run_sampling(args: argparse.Namespace) -> int:
         root = args.dataset
         if root is None:
             root = Path(d) / "scans"
-            _make_scans(args.scans, root, 6.0)
+            _make_scans(args.scans, root, 6.0, workers=args.workers)
         records = open_dataset(root)
         cfg = SamplingConfig(surface=args.points, per_sigma=args.points)
         t = time.perf_counter()

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import argparse
-import sys
+import os
 from pathlib import Path
 
 from app.verbs.common import add_json_flag, emit
@@ -28,6 +28,7 @@ def add_parser(sub) -> None:
     p.add_argument("--uneven", type=float, default=0.4, help="uneven triangulation strength 0-0.9 (0: off)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random poses and the scanner")
     p.add_argument("--overwrite", action="store_true", help="redo scans that exist (default: resume)")
+    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="processes (default: %(default)s)")
     p.add_argument("--preview", type=Path, metavar="SHEET.png", help="render a contact sheet of the scans")
     add_json_flag(p)
     p.set_defaults(func=run)
@@ -64,8 +65,7 @@ def run(args: argparse.Namespace) -> int:
                             uneven=args.uneven, seed=args.seed)
     summary = synthesize(subject, body, sequences, args.out, frames=args.frames, every=args.every,
                          start=args.start, scanner=scanner, overwrite=args.overwrite,
-                         progress=not args.json,
-                         command=args.command_line)
+                         progress=not args.json, command=args.command_line, workers=args.workers)
     if args.preview:
         summary["preview"] = str(contact_sheet(args.out, args.preview))
     emit(summary, args.json, f"{summary['written']} scans written, {summary['skipped_existing']} kept, to "

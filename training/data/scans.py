@@ -108,7 +108,7 @@ def _record_from_params(scan: Path, params: dict, where: str, k: int, scale: flo
 def read_scan_folder(root: Path, scale: float = 1.0) -> list[ScanRecord]:
     root = Path(root)
     base = root / "scans" if (root / "scans").is_dir() else root
-    meshes = sorted(p for p in base.iterdir() if p.suffix.lower() in MESH_SUFFIXES)
+    meshes = sorted(p for p in base.iterdir() if p.suffix.lower() in MESH_SUFFIXES and not p.name.startswith("."))
     if not meshes:
         raise DatasetError(f"{base}: no scans ({', '.join(MESH_SUFFIXES)})")
     out = []

@@ -16,6 +16,7 @@ import json
 import sys
 import time
 from dataclasses import asdict
+from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -40,11 +41,37 @@ def plan_frames(sequences: dict[str, PoseSequence], frames: int | None, every: i
     return out
 
 
+_JOB = None  # what forked workers inherit: (clothed subject, sequences, scanner, out)
+
+
+def _scan_one(job: tuple[int, str, int]) -> tuple[int, int]:
+    """Make and write scan ``k`` (sequence ``name``, frame ``i``); returns (SDF queries, faces)."""
+    k, name, i = job
+    clothed, sequences, scanner, out = _JOB
+    seq, body, subject = sequences[name], clothed.body, clothed.subject
+    history = None
+    if subject.dynamic:
+        from runtime.body import pose_body
+        prev = [max(i - 2, 0), max(i - 1, 0)]
+        history = list(pose_body(body, seq.poses[prev], clothed.betas, seq.trans[prev], with_vertices=False).joints[:, 0])
+    posed = clothed.pose(seq.poses[i], seq.trans[i], history=history, fps=seq.fps)
+    res = scan(posed, scanner, frame=k)
+    stem = f"{k:06d}"
+    save_mesh(out / "gt" / f"{stem}.ply", res.clean.vertices, res.clean.faces)
+    np.savez(out / "scans" / f"{stem}.npz", pose=seq.poses[i], betas=clothed.betas, trans=seq.trans[i],
+             sequence=np.str_(name), frame=np.int64(i), t=np.float64(i / seq.fps), subject=np.str_(subject.name))
+    # The scan goes last, through a temporary name: its presence marks the frame done.
+    tmp = out / "scans" / f".{stem}.tmp.ply"
+    save_mesh(tmp, res.scan.vertices, res.scan.faces)
+    tmp.replace(out / "scans" / f"{stem}.ply")
+    return res.queries, len(res.scan.faces)
+
+
 def synthesize(subject: Subject, body: BodyModel, sequences: dict[str, PoseSequence], out: Path,
                frames: int | None = None, every: int = 1, start: int = 0,
                scanner: ScannerConfig = ScannerConfig(), overwrite: bool = False,
-               progress: bool = True, command: str | None = None) -> dict:
-    """Write scans of ``subject`` for the planned frames; returns the summary."""
+               progress: bool = True, command: str | None = None, workers: int = 1) -> dict:
+    """Write scans of ``subject`` for the planned frames (``workers`` processes); returns the summary."""
     from tqdm import tqdm
     out = Path(out)
     (out / "scans").mkdir(parents=True, exist_ok=True)
@@ -59,28 +86,33 @@ def synthesize(subject: Subject, body: BodyModel, sequences: dict[str, PoseSeque
     }
     (out / "subject.json").write_text(json.dumps(meta, indent=1))
     t0 = time.time()
-    written, skipped, queries, faces = 0, 0, 0, 0
-    for k, (name, i) in enumerate(tqdm(plan, desc=f"synth {subject.name}", unit="scan", disable=not progress)):
-        stem = f"{k:06d}"
-        scan_path, gt_path = out / "scans" / f"{stem}.ply", out / "gt" / f"{stem}.ply"
-        if not overwrite and scan_path.exists() and gt_path.exists() and (out / "scans" / f"{stem}.npz").exists():
+    todo, skipped = [], 0
+    for k, (name, i) in enumerate(plan):
+        stem = out / "scans" / f"{k:06d}"
+        if not overwrite and all(p.exists() for p in (stem.with_suffix(".ply"), stem.with_suffix(".npz"),
+                                                      out / "gt" / f"{k:06d}.ply")):
             skipped += 1
-            continue
-        seq = sequences[name]
-        history = None
-        if subject.dynamic:
-            from runtime.body import pose_body
-            prev = [max(i - 2, 0), max(i - 1, 0)]
-            history = list(pose_body(body, seq.poses[prev], clothed.betas, seq.trans[prev], with_vertices=False).joints[:, 0])
-        posed = clothed.pose(seq.poses[i], seq.trans[i], history=history, fps=seq.fps)
-        res = scan(posed, scanner, frame=k)
-        save_mesh(gt_path, res.clean.vertices, res.clean.faces)
-        np.savez(out / "scans" / f"{stem}.npz", pose=seq.poses[i], betas=clothed.betas, trans=seq.trans[i],
-                 sequence=np.str_(name), frame=np.int64(i), t=np.float64(i / seq.fps), subject=np.str_(subject.name))
-        save_mesh(scan_path, res.scan.vertices, res.scan.faces)  # last: its presence marks the scan done
-        written += 1
-        queries += res.queries
-        faces += len(res.scan.faces)
+        else:
+            todo.append((k, name, i))
+    global _JOB
+    _JOB = (clothed, sequences, scanner, out)
+    written, queries, faces = 0, 0, 0
+    bar = tqdm(total=len(todo), desc=f"synth {subject.name}", unit="scan", disable=not progress)
+    try:
+        if workers > 1 and len(todo) > 1:
+            with get_context("fork").Pool(min(workers, len(todo))) as pool:
+                results = pool.imap_unordered(_scan_one, todo)
+                for q, nf in results:
+                    written, queries, faces = written + 1, queries + q, faces + nf
+                    bar.update()
+        else:
+            for job in todo:
+                q, nf = _scan_one(job)
+                written, queries, faces = written + 1, queries + q, faces + nf
+                bar.update()
+    finally:
+        bar.close()
+        _JOB = None
     secs = time.time() - t0
     summary = {"out": str(out), "subject": subject.name, "scans": len(plan), "written": written,
                "skipped_existing": skipped, "seconds": round(secs, 2),
@@ -99,7 +131,7 @@ def contact_sheet(out_dir: Path, png: Path, max_scans: int = 8) -> Path:
     from app.render.sheet import Panel, render_sheet, save_png
     from training.data.meshio import load_mesh
     from runtime.body.rotations import axis_angle_to_matrix
-    scans = sorted((Path(out_dir) / "scans").glob("*.ply"))
+    scans = sorted(p for p in (Path(out_dir) / "scans").glob("*.ply") if not p.name.startswith("."))
     if not scans:
         raise FileNotFoundError(f"{out_dir}/scans: no scans to show")
     pick = [scans[int(i)] for i in np.linspace(0, len(scans) - 1, min(max_scans, len(scans)))]
