@@ -18,6 +18,31 @@ class Mesh:
     """(V, 3) unit normals (from the SDF gradient unless replaced by predicted ones)."""
 
 
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V, 3) area-weighted unit vertex normals of a triangle mesh."""
+    v = np.asarray(vertices, dtype=np.float64)
+    fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
+    n = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(n, faces[:, k], fn)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def barycentric(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """(N, 3) barycentric coordinates of points ``p`` (N, 3) in triangles ``tri`` (N, 3, 3),
+    clamped into the triangle (for closest points, which lie on it)."""
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    v0, v1, v2 = b - a, c - a, p - a
+    d00, d01, d11 = (v0 * v0).sum(1), (v0 * v1).sum(1), (v1 * v1).sum(1)
+    d20, d21 = (v2 * v0).sum(1), (v2 * v1).sum(1)
+    den = d00 * d11 - d01 * d01
+    den = np.where(np.abs(den) < 1e-20, 1e-20, den)
+    v = (d11 * d20 - d01 * d21) / den
+    w = (d00 * d21 - d01 * d20) / den
+    out = np.clip(np.stack([1 - v - w, v, w], axis=1), 0, 1)
+    return out / np.maximum(out.sum(1, keepdims=True), 1e-12)
+
+
 def extract_surface(grid: SparseGrid, level: float = 0.0) -> Mesh:
     """The ``level`` isosurface of ``grid`` (outward normals, faces oriented outward)."""
     from skimage.measure import marching_cubes

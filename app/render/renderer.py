@@ -11,6 +11,7 @@ import numpy as np
 
 import shaders
 from app.render.camera import Camera
+from runtime.mesh import vertex_normals
 
 
 @dataclass
@@ -45,17 +46,6 @@ class Scene:
         pts = [m.vertices for m in self.meshes] + [s.joints for s in self.skeletons]
         allp = np.concatenate([p.reshape(-1, 3) for p in pts]) if pts else np.zeros((1, 3))
         return allp.min(0), allp.max(0)
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(V, 3) area-weighted unit vertex normals."""
-    v = np.asarray(vertices, dtype=np.float64)
-    tri = v[faces]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, faces[:, k], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
 def create_headless_context():

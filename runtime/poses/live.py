@@ -149,3 +149,36 @@ class PoseMailbox:
 
 def monotonic() -> float:
     return time.monotonic()
+
+
+class LiveSource:
+    """What the frame loop sees of any live source: ``latest()``, ``drain()``, ``stats()``.
+
+    Subclasses own their I/O thread and set ``self.box`` (a :class:`PoseMailbox`); they
+    implement ``start()`` (returning self) and ``close()``.
+    """
+
+    box: PoseMailbox
+
+    def start(self) -> "LiveSource":
+        raise NotImplementedError
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def latest(self) -> PoseFrame | None:
+        """The newest complete pose, or None before the first; never blocks."""
+        return self.box.latest()
+
+    def drain(self) -> list[PoseFrame]:
+        """Every pose received since the last call, oldest first (bounded)."""
+        return self.box.drain()
+
+    def stats(self) -> dict[str, Any]:
+        return self.box.snapshot()
+
+    def __enter__(self) -> "LiveSource":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from urllib.parse import urlparse
 
 from runtime.poses.frame import PoseFrame, PoseSourceError
-from runtime.poses.live import MessageError, PoseMailbox, frame_from_message, monotonic
+from runtime.poses.live import LiveSource, MessageError, PoseMailbox, frame_from_message, monotonic
 
 DEFAULT_PORT = 9750
 
@@ -130,7 +130,7 @@ class _TcpPeer:
             self.box.reject(e.kind, str(e))
 
 
-class SocketPoseSource:
+class SocketPoseSource(LiveSource):
     """Listens for native-protocol poses on a background thread.
 
     >>> src = SocketPoseSource(SocketConfig("tcp://127.0.0.1:0")).start()
@@ -165,15 +165,6 @@ class SocketPoseSource:
         self._thread.start()
         return self
 
-    def latest(self) -> PoseFrame | None:
-        return self.box.latest()
-
-    def drain(self) -> list[PoseFrame]:
-        return self.box.drain()
-
-    def stats(self) -> dict:
-        return self.box.snapshot()
-
     def close(self) -> None:
         self._stop.set()
         if self._thread.is_alive():
@@ -181,12 +172,6 @@ class SocketPoseSource:
         for s in list(self._peers):
             s.close()
         self.sock.close()
-
-    def __enter__(self) -> "SocketPoseSource":
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     def _run(self) -> None:
         sel = selectors.DefaultSelector()

@@ -15,7 +15,7 @@ import numpy as np
 
 from runtime.body.rotations import quaternion_multiply, quaternion_to_axis_angle, quaternion_to_matrix
 from runtime.poses.frame import PoseFrame, PoseSourceError
-from runtime.poses.live import PoseMailbox, monotonic
+from runtime.poses.live import LiveSource, PoseMailbox, monotonic
 from runtime.skeleton import JOINT_INDEX, NUM_JOINTS
 
 DEFAULT_VMC_PORT = 39539
@@ -52,7 +52,7 @@ class VmcConfig:
     queue: int = 4096
 
 
-class VmcPoseSource:
+class VmcPoseSource(LiveSource):
     """Receives VMC over UDP with python-osc on a background thread; ``latest()`` never blocks.
 
     ``pelvis_rest`` (3,) is the body's rest pelvis joint, used to turn the hips' world position
@@ -97,21 +97,6 @@ class VmcPoseSource:
     def close(self) -> None:
         self.server.shutdown()
         self.server.server_close()
-
-    def __enter__(self) -> "VmcPoseSource":
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def latest(self) -> PoseFrame | None:
-        return self.box.latest()
-
-    def drain(self) -> list[PoseFrame]:
-        return self.box.drain()
-
-    def stats(self) -> dict:
-        return self.box.snapshot()
 
     @staticmethod
     def _floats(args, n: int) -> np.ndarray | None:

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from runtime.body import BodyModel, pose_body
+from runtime.mesh import barycentric, vertex_normals
 
 
 @dataclass(frozen=True)
@@ -50,14 +51,6 @@ def sample_surface(v: np.ndarray, f: np.ndarray, n: int, rng: np.random.Generato
     return np.einsum("nk,nkc->nc", bary, tri[face]), face, bary
 
 
-def vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, f[:, k], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-
-
 def signed_distance(points: np.ndarray, v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Signed distance (N,) to the mesh (negative inside, by fast generalized winding number),
     closest face (N,) and closest point (N, 3). Exact point-to-triangle distances."""
@@ -67,11 +60,6 @@ def signed_distance(points: np.ndarray, v: np.ndarray, f: np.ndarray) -> tuple[n
                                      sign_type=igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)
     # In this mode igl's magnitudes are approximate (0.1% off); the closest point is exact.
     return np.where(S < 0, -1.0, 1.0) * np.linalg.norm(points - C, axis=1), I, C
-
-
-def _bary(p, tri):
-    from training.data.synth.clothed import _barycentric
-    return _barycentric(p, tri)
 
 
 def sample_scan(v: np.ndarray, f: np.ndarray, pose: np.ndarray, betas: np.ndarray | None, trans: np.ndarray,
@@ -102,7 +90,7 @@ def sample_scan(v: np.ndarray, f: np.ndarray, pose: np.ndarray, betas: np.ndarra
     if near:
         P = np.concatenate(near)
         S, I, C = signed_distance(P, v, f)
-        b = _bary(C, v[f[I]])
+        b = barycentric(C, v[f[I]])
         n = np.einsum("nk,nkc->nc", b, vn[f[I]])
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
         idx = tree.query(P, workers=-1)[1]

@@ -16,6 +16,7 @@ import numpy as np
 from runtime.body import BodyModel, pose_body
 from runtime.body.lbs import shape_body
 from runtime.body.rotations import axis_angle_to_matrix
+from runtime.mesh import barycentric, vertex_normals
 from runtime.skeleton import JOINT_INDEX as JI
 from training.data.synth.subjects import Subject
 
@@ -23,14 +24,6 @@ from training.data.synth.subjects import Subject
 def _smoothstep(e0: float, e1: float, x: np.ndarray) -> np.ndarray:
     t = np.clip((x - e0) / (e1 - e0), 0.0, 1.0)
     return t * t * (3 - 2 * t)
-
-
-def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, f[:, k], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
 @dataclass(frozen=True)
@@ -93,7 +86,7 @@ class ClothedSubject:
     # -- canonical fields, in the rest T-pose (arms along +-X, facing +Z) ------------------------
     def _canonical(self) -> None:
         s, v, J, W = self.subject, self.rest_vertices, self.rest_joints, self.body.weights
-        n = _vertex_normals(v, self.body.faces)
+        n = vertex_normals(v, self.body.faces)
         self.rest_normals = n
         x, y, z = v[:, 0], v[:, 1], v[:, 2]
         ax = np.abs(x)
@@ -224,7 +217,7 @@ class PosedSubject:
     def sdf(self, points: np.ndarray) -> np.ndarray:
         S, I, C = self.body_sdf(points)
         tri = self.vertices[self.faces[I]]
-        bary = _barycentric(C, tri)
+        bary = barycentric(C, tri)
         d = S - np.einsum("nk,nk->n", bary, self.thickness[self.faces[I]])
         if self.owner.subject.skirt is not None:
             d = np.minimum(d, self.skirt_sdf(points))
@@ -285,19 +278,6 @@ class PosedSubject:
         depth = np.clip(drop / max(self._waist_y - self._hem_y, 1e-3), 0, 1)
         d = d - k.fold_depth * depth * np.sin(k.folds * theta + self._fold_phase)
         return np.maximum(d, np.maximum(y - self._waist_y, self._hem_y - y))
-
-
-def _barycentric(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
-    """(N, 3) barycentric coordinates of points ``p`` (N, 3) in triangles ``tri`` (N, 3, 3)."""
-    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
-    v0, v1, v2 = b - a, c - a, p - a
-    d00, d01, d11 = (v0 * v0).sum(1), (v0 * v1).sum(1), (v1 * v1).sum(1)
-    d20, d21 = (v2 * v0).sum(1), (v2 * v1).sum(1)
-    den = np.where(np.abs(d00 * d11 - d01 * d01) < 1e-20, 1e-20, d00 * d11 - d01 * d01)
-    v = (d11 * d20 - d01 * d21) / den
-    w = (d00 * d21 - d01 * d20) / den
-    out = np.stack([1 - v - w, v, w], axis=1)
-    return np.clip(out, 0, 1) / np.maximum(np.clip(out, 0, 1).sum(1, keepdims=True), 1e-12)
 
 
 def _uneven_capsule(p: np.ndarray, a: np.ndarray, b: np.ndarray, ra: np.ndarray, rb: np.ndarray) -> np.ndarray:

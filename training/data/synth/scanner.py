@@ -7,8 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from runtime.grid import GridSpec, evaluate_sparse
-from runtime.mesh import Mesh, extract_surface
-from training.data.synth.clothed import PosedSubject, _vertex_normals
+from runtime.mesh import Mesh, extract_surface, vertex_normals
+from training.data.synth.clothed import PosedSubject
 
 
 @dataclass(frozen=True)
@@ -57,7 +57,7 @@ def scan(posed: PosedSubject, cfg: ScannerConfig = ScannerConfig(), frame: int =
     m = extract_surface(grid)
     verts = _warp(m.vertices.astype(np.float64), amp, phase) if amp > 0 else m.vertices.astype(np.float64)
     faces = m.faces.astype(np.int64)
-    clean = Mesh(verts.astype(np.float32), faces.astype(np.int32), _vertex_normals(verts, faces).astype(np.float32))
+    clean = Mesh(verts.astype(np.float32), faces.astype(np.int32), vertex_normals(verts, faces).astype(np.float32))
     v = verts.copy()
     if cfg.noise > 0:
         v += clean.normals * rng.normal(scale=cfg.noise, size=(len(v), 1))
@@ -71,5 +71,5 @@ def scan(posed: PosedSubject, cfg: ScannerConfig = ScannerConfig(), frame: int =
     remap = -np.ones(len(v), dtype=np.int64)
     remap[used] = np.arange(len(used))
     sv, sf = v[used], remap[f_keep]
-    scanned = Mesh(sv.astype(np.float32), sf.astype(np.int32), _vertex_normals(sv, sf).astype(np.float32))
+    scanned = Mesh(sv.astype(np.float32), sf.astype(np.int32), vertex_normals(sv, sf).astype(np.float32))
     return ScanResult(clean=clean, scan=scanned, queries=grid.queries)
