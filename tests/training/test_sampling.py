@@ -1,6 +1,5 @@
 """Sampled signed distances against analytic and brute-force references; holes don't flip signs."""
 import numpy as np
-import pytest
 
 from runtime.body import pose_body
 from training.data.sampling import SamplingConfig, sample_scan, signed_distance

@@ -6,7 +6,7 @@ import pytest
 
 from runtime.skeleton import JOINT_INDEX as JI
 from training.data.synth.clothed import ClothedSubject
-from training.data.synth.subjects import SUBJECTS, Skirt, Subject, get_subject
+from training.data.synth.subjects import SUBJECTS, get_subject
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,6 @@ runtime reads only the baked file.
 """
 from __future__ import annotations
 
-import json
 import platform
 import sys
 import time

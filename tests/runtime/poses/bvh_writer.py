@@ -64,7 +64,7 @@ def build_skeleton(body, convention: str, prefix: str = "", a_pose: bool = False
 def random_motion(joints, rng, frames: int = 40, amp_deg: float = 35.0, root_height: float = 95.0):
     """Channel values (N, C) and channel lists: a 6-channel root, varied rotation orders, and one
     more 6-channel joint (zero translation) in the middle of the tree."""
-    channels, cols = [], []
+    channels = []
     for k, (name, parent, _) in enumerate(joints):
         order = ROT_ORDERS[k % 3]
         if parent < 0:
