@@ -27,15 +27,28 @@ def _version() -> str:
         return "0+local"
 
 
+def _user_errors() -> tuple[type[BaseException], ...]:
+    """Errors about the user's input: reported in one line, no traceback."""
+    from runtime.body.model import BodyModelError
+    from runtime.body.smpl_pickle import UnsafePickleError
+    from runtime.poses.frame import PoseSourceError
+    errors: list[type[BaseException]] = [BodyModelError, UnsafePickleError, PoseSourceError, FileNotFoundError]
+    try:
+        from training.data.meshio import MeshFileError
+        from training.data.scans import DatasetError
+        errors += [MeshFileError, DatasetError]
+    except ImportError:  # a runtime-only install
+        pass
+    return tuple(errors)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     args.command_line = "ngif " + " ".join(argv)  # recorded in what the verbs write
-    from runtime.body.model import BodyModelError
-    from runtime.poses.frame import PoseSourceError
     try:
         return int(args.func(args) or 0)
-    except (BodyModelError, PoseSourceError, FileNotFoundError) as e:
+    except _user_errors() as e:
         print(f"ngif {args.verb}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -45,6 +45,7 @@ def run_inspect(args: argparse.Namespace) -> int:
              f"  vertices {info['vertices']}  faces {info['faces']}  joints {info['joints']}",
              f"  height {info['height_m']:.3f} m   shapedirs: {info['num_betas'] if info['has_shapedirs'] else 'no'}"
              f"   posedirs: {'yes' if info['has_posedirs'] else 'no'}",
+             "  joints: " + ", ".join(info["joint_names"]),
              "  bones (m): " + ", ".join(f"{k} {v:.3f}" for k, v in info["bone_lengths_m"].items())]
     if "preview" in info:
         lines.append(f"  preview: {info['preview']}")
