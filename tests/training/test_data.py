@@ -116,3 +116,37 @@ def test_cache_is_resumable_and_invalidated_by_inputs(tmp_path, default_body, rn
     assert build_cache(open_dataset(tmp_path), cache, cfg, workers=1, progress=False)["computed"] == 2
     assert build_cache(open_dataset(tmp_path), cache, SamplingConfig(surface=400, per_sigma=400),
                        workers=1, progress=False)["computed"] == 3
+
+
+def test_cache_survives_a_killed_run(tmp_path, default_body, rng):
+    """Kill a sampling run mid-way (SIGKILL); the next run computes only what is missing."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+    from training.data.cache import build_cache, stored_key
+    from training.data.sampling import SamplingConfig
+    n = 6
+    for k in range(n):
+        pose = rng.normal(scale=0.15, size=72)
+        _write_body_scan(tmp_path / "scans" / f"{k:03d}.ply", default_body, pose, np.zeros(3))
+        np.savez(tmp_path / "scans" / f"{k:03d}.npz", pose=pose, trans=np.zeros(3), sequence=np.str_("s"), frame=k)
+    cache = tmp_path / "cache"
+    code = ("from pathlib import Path; from training.data.cache import build_cache; "
+            "from training.data.sampling import SamplingConfig; from training.data.scans import open_dataset; "
+            f"build_cache(open_dataset(Path({str(tmp_path)!r})), Path({str(cache)!r}), "
+            "SamplingConfig(surface=30000, per_sigma=30000), workers=1, progress=False)")
+    repo = Path(__file__).resolve().parents[2]
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=repo)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and len(list(cache.glob("s__*.npz"))) < 2:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done_before = [p for p in cache.glob("s__*.npz") if stored_key(p)]
+    assert 2 <= len(done_before) < n, "the run finished before it could be killed"
+    r = build_cache(open_dataset(tmp_path), cache, SamplingConfig(surface=30000, per_sigma=30000),
+                    workers=1, progress=False)
+    assert r["computed"] == n - len(done_before) and r["up_to_date"] == len(done_before)
+    assert all(stored_key(p) for p in r["files"]) and not list(cache.glob("*.tmp*"))
