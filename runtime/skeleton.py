@@ -27,6 +27,9 @@ NUM_BODY_JOINTS = 22
 POSE_DIM = 3 * NUM_JOINTS
 """72 axis-angle values, global orientation first."""
 
+Z_UP_TO_Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+"""Turns a Z-up world (AMASS, anny, some BVH) into ours, Y up: (x, y, z) -> (x, z, -y)."""
+
 JOINT_INDEX: dict[str, int] = {name: i for i, name in enumerate(JOINT_NAMES)}
 
 PARENTS_ARRAY = np.asarray(PARENTS, dtype=np.int64)

@@ -74,7 +74,7 @@ def render_body_preview(model, out: Path, motion: Path | None = None, frame: int
     from runtime.poses.model_assets import DEFAULT_MOTION_PATH
 
     seq = open_motion(motion or DEFAULT_MOTION_PATH, body=model)
-    posed_all = pose_body(model, seq.poses, None, seq.trans * 0, with_vertices=False)
+    posed_all = pose_body(model, seq.poses, with_vertices=False)
     if frame is None:  # the frame with the widest stride shows the most
         la, ra = posed_all.joints[:, 7], posed_all.joints[:, 8]
         frame = int(np.argmax(np.linalg.norm(la - ra, axis=1)))

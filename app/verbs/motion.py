@@ -54,6 +54,21 @@ def _open(args, fps=None):
     return body, open_motion(args.file, body=body, fps=fps, **opts)
 
 
+def _open_bvh(args):
+    """The parsed BVH as well as its retarget, parsing the file once."""
+    from runtime.body import load_body_model
+    from runtime.poses.bvh import load_bvh
+    from runtime.poses.retarget import retarget_bvh
+    from runtime.poses.retarget_maps import load_joint_map
+    if not args.file.exists():
+        from runtime.poses.frame import PoseSourceError
+        raise PoseSourceError(f"{args.file}: no such file")
+    body = load_body_model(args.body)
+    motion = load_bvh(args.file)
+    jm = load_joint_map(args.joint_map, motion.names) if args.joint_map else None
+    return body, motion, retarget_bvh(motion, body, joint_map=jm, up=args.up)
+
+
 def _summary(seq) -> dict:
     m = seq.meta
     info = {"file": seq.source, "frames": seq.num_frames, "fps": round(seq.fps, 6),
@@ -66,12 +81,14 @@ def _summary(seq) -> dict:
 
 
 def run_inspect(args: argparse.Namespace) -> int:
-    body, seq = _open(args)
+    is_bvh = args.file.suffix.lower() == ".bvh"
+    if is_bvh:
+        body, motion, seq = _open_bvh(args)
+    else:
+        body, seq = _open(args)
     info = _summary(seq)
-    if args.file.suffix.lower() == ".bvh":
-        from runtime.poses.bvh import load_bvh
+    if is_bvh:
         from runtime.poses.retarget import direction_errors
-        motion = load_bvh(args.file)
         info["retarget_limb_direction_error_deg"] = round(float(direction_errors(seq, motion, body, origin="limb").mean()), 3)
     lines = [f"{info['file']}: {info['frames']} frames at {info['fps']:g} fps ({info['duration_s']:.2f} s)"]
     if "convention" in info:

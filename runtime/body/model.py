@@ -14,9 +14,9 @@ from typing import Any
 
 import numpy as np
 
+from runtime import ASSETS
 from runtime.skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
 
-ASSETS = Path(__file__).resolve().parent.parent / "assets"
 DEFAULT_BODY_PATH = ASSETS / "default_body.npz"
 """The baked, license-free default body (see ``runtime/assets/default_body.PROVENANCE.md``)."""
 

@@ -13,9 +13,7 @@ import numpy as np
 from runtime.body.lbs import shape_body
 from runtime.body.model import BodyModel, load_body_model
 from runtime.poses.frame import PoseSequence, PoseSourceError, check_pose_arrays, rotate_world
-from runtime.skeleton import NUM_BODY_JOINTS, POSE_DIM
-
-Z_UP_TO_Y_UP = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
+from runtime.skeleton import NUM_BODY_JOINTS, POSE_DIM, Z_UP_TO_Y_UP
 FPS_KEYS = ("mocap_framerate", "mocap_frame_rate", "fps")
 LAYOUTS = {72: "smpl", 156: "smplh", 165: "smplx"}
 """Width of ``poses`` -> layout name."""

@@ -88,8 +88,10 @@ class PoseSequence:
         """Resample to ``fps``: translations linearly, rotations by quaternion slerp per joint."""
         if fps <= 0:
             raise PoseSourceError(f"{self.source}: resample: fps must be positive, got {fps}")
-        if abs(fps - self.fps) < 1e-9 or self.num_frames < 2:
-            return replace(self, fps=fps) if self.num_frames < 2 else self
+        if self.num_frames < 2:
+            return replace(self, fps=float(fps))
+        if abs(fps - self.fps) < 1e-9:
+            return self
         n_out = int(np.floor((self.num_frames - 1) * fps / self.fps + 1e-9)) + 1
         src = np.arange(n_out) * self.fps / fps
         i0 = np.clip(np.floor(src).astype(int), 0, self.num_frames - 1)

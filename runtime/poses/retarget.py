@@ -17,10 +17,7 @@ from runtime.body.rotations import matrix_to_axis_angle, rotation_between
 from runtime.poses.bvh import BvhMotion
 from runtime.poses.frame import PoseSequence, PoseSourceError
 from runtime.poses.retarget_maps import detect_convention
-from runtime.skeleton import JOINT_INDEX, JOINT_NAMES, NUM_JOINTS, PARENTS, children_of
-
-Z_UP_TO_Y_UP = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
-"""(x, y, z) Z-up -> (x, z, -y) Y-up."""
+from runtime.skeleton import JOINT_INDEX, JOINT_NAMES, NUM_JOINTS, PARENTS, Z_UP_TO_Y_UP, children_of
 
 CHECK_JOINTS = ("left_elbow", "right_elbow", "left_wrist", "right_wrist",
                 "left_knee", "right_knee", "left_ankle", "right_ankle")

@@ -21,7 +21,7 @@ import numpy as np
 from runtime.body.lbs import skin_points
 from runtime.body.model import DEFAULT_BODY_PATH, BodyModel, body_model_from_arrays, save_body_model
 from runtime.body.rotations import axis_angle_to_matrix, rotation_between
-from runtime.skeleton import JOINT_INDEX, JOINT_NAMES, NUM_JOINTS, PARENTS
+from runtime.skeleton import JOINT_INDEX, JOINT_NAMES, NUM_JOINTS, PARENTS, Z_UP_TO_Y_UP
 
 ANNY_BONE_TO_SMPL: dict[str, str] = {
     "Hips": "pelvis", "LHipJoint": "pelvis", "RHipJoint": "pelvis",
@@ -52,8 +52,7 @@ SMPL_JOINT_AT_BONE_HEAD: dict[str, str] = {
 }
 """Where each SMPL joint sits: the head of this anny bone."""
 
-Z_UP_TO_Y_UP = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
-"""anny (Z up, facing -Y) -> ours (Y up, facing +Z): (x, y, z) -> (x, z, -y)."""
+# anny is Z up, facing -Y; Z_UP_TO_Y_UP turns it to ours, Y up, facing +Z.
 
 PELVIS_REST = np.array([0.0, -0.2233, 0.0282])
 """Where the mean body's pelvis joint is put: about where SMPL's neutral template has it, so
