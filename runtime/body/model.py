@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from runtime import ASSETS
+from runtime.fileio import save_npz
 from runtime.skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
 
 DEFAULT_BODY_PATH = ASSETS / "default_body.npz"
@@ -198,4 +199,4 @@ def save_body_model(model: BodyModel, path: str | Path, extra: dict[str, np.ndar
     if meta:
         out["meta_json"] = np.asarray(json.dumps(meta, indent=1, sort_keys=True))
     out.update(extra or {})
-    np.savez_compressed(path, **out)
+    save_npz(path, compressed=True, **out)

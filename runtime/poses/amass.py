@@ -12,6 +12,7 @@ import numpy as np
 
 from runtime.body.lbs import shape_body
 from runtime.body.model import BodyModel, load_body_model
+from runtime.fileio import save_npz
 from runtime.poses.frame import PoseSequence, PoseSourceError, check_pose_arrays, rotate_world
 from runtime.skeleton import NUM_BODY_JOINTS, POSE_DIM, Z_UP_TO_Y_UP
 FPS_KEYS = ("mocap_framerate", "mocap_frame_rate", "fps")
@@ -95,4 +96,4 @@ def save_amass(seq: PoseSequence, path: str | Path, body: BodyModel | None = Non
         out["betas"] = np.asarray(seq.betas)
     if joints is not None:
         out["joints"] = np.asarray(joints, dtype=np.float32)
-    np.savez(path, **out)
+    save_npz(path, **out)

@@ -106,9 +106,9 @@ def test_cache_is_resumable_and_invalidated_by_inputs(tmp_path, default_body, rn
     assert z["near0_points"].shape == (500, 3) and z["near1_sdf"].shape == (500,)
     assert z["surface_body_index"].max() < default_body.num_vertices
     # nothing changed: nothing recomputed; a killed run's leftovers are cleaned
-    (cache / "x.npz.tmp123.npz").write_bytes(b"partial")
+    (cache / ".s__000001__001.npz.x1y2.part").write_bytes(b"partial")
     assert build_cache(recs, cache, cfg, workers=2, progress=False)["computed"] == 0
-    assert not list(cache.glob("*.tmp*"))
+    assert not list(cache.glob("*.part"))
     # one scan changes, one cache file is lost, the settings change: exactly what is stale is redone
     _write_body_scan(tmp_path / "scans" / "001.ply", default_body, np.zeros(72), np.zeros(3))
     np.savez(tmp_path / "scans" / "001.npz", pose=np.zeros(72), trans=np.zeros(3), sequence=np.str_("s"), frame=1)
@@ -139,14 +139,19 @@ def test_cache_survives_a_killed_run(tmp_path, default_body, rng):
             "SamplingConfig(surface=30000, per_sigma=30000), workers=1, progress=False)")
     repo = Path(__file__).resolve().parents[2]
     proc = subprocess.Popen([sys.executable, "-c", code], cwd=repo)
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and len(list(cache.glob("s__*.npz"))) < 2:
+
+    def finished() -> list[Path]:  # whole, readable cache files: what the next run may trust
+        return [p for p in cache.glob("s__*.npz") if stored_key(p)]
+
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and len(finished()) < 2 and proc.poll() is None:
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    done_before = [p for p in cache.glob("s__*.npz") if stored_key(p)]
+    done_before = finished()
+    assert all(p.name.startswith("s__") for p in cache.glob("*.npz"))  # no temporary looks finished
     assert 2 <= len(done_before) < n, "the run finished before it could be killed"
     r = build_cache(open_dataset(tmp_path), cache, SamplingConfig(surface=30000, per_sigma=30000),
                     workers=1, progress=False)
     assert r["computed"] == n - len(done_before) and r["up_to_date"] == len(done_before)
-    assert all(stored_key(p) for p in r["files"]) and not list(cache.glob("*.tmp*"))
+    assert all(stored_key(p) for p in r["files"]) and not list(cache.glob(".*.part"))

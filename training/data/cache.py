@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from dataclasses import asdict
 from multiprocessing import get_context
 from pathlib import Path
@@ -18,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.body import BodyModel, load_body_model
+from runtime.fileio import remove_partials, save_json, save_npz
 from training.data.sampling import SamplingConfig, sample_scan
 from training.data.scans import ScanRecord, check_scan_alignment
 
@@ -61,9 +61,7 @@ def _work(args) -> tuple[str, str]:
     v, f = rec.load(body)
     check_scan_alignment(rec, v, body)
     arrays = sample_scan(v, f, rec.pose, rec.betas, rec.trans, body, cfg, seed=seed)
-    tmp = out.with_name(out.name + f".tmp{os.getpid()}.npz")
-    np.savez(tmp, key=np.str_(key), **arrays)
-    os.replace(tmp, out)
+    save_npz(out, key=np.str_(key), **arrays)
     return str(out), "computed"
 
 
@@ -84,8 +82,7 @@ def build_cache(records: list[ScanRecord], root: Path, cfg: SamplingConfig = Sam
             fresh += 1
             continue
         jobs.append((rec, cfg, body_path, key, out, k))
-    for stale in root.glob("*.tmp*.npz"):  # leftovers of a killed run
-        stale.unlink(missing_ok=True)
+    remove_partials(root)  # leftovers of a killed run
     done = 0
     bar = tqdm(total=len(jobs), desc="sampling", unit="scan", disable=not progress)
     if workers > 1 and len(jobs) > 1:
@@ -101,5 +98,5 @@ def build_cache(records: list[ScanRecord], root: Path, cfg: SamplingConfig = Sam
     bar.close()
     manifest = {"sampler_version": SAMPLER_VERSION, "config": asdict(cfg), "body": str(body_path or "default"),
                 "files": [p.name for p in files]}
-    (root / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    save_json(root / "manifest.json", manifest)
     return {"computed": done, "up_to_date": fresh, "files": files}

@@ -5,6 +5,8 @@ from pathlib import Path
 
 import numpy as np
 
+from runtime.fileio import atomic_write
+
 
 class MeshFileError(ValueError):
     """A mesh file cannot be read or holds no triangles; the message names the file."""
@@ -28,9 +30,11 @@ def load_mesh(path: str | Path, scale: float = 1.0) -> tuple[np.ndarray, np.ndar
 
 
 def save_mesh(path: str | Path, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | None = None) -> Path:
+    """Write a mesh in the format of ``path``'s suffix, atomically."""
     import trimesh
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     m = trimesh.Trimesh(vertices=vertices, faces=faces, vertex_normals=normals, process=False)
-    m.export(path)
+    with atomic_write(path) as f:
+        m.export(f, file_type=path.suffix.lstrip(".").lower())
     return path

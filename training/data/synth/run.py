@@ -8,11 +8,11 @@ Output folder (the same "folder of scans" layout the dataset reader takes):
     gt/NNNNNN.ply             the clean surface, before scanner effects (ground truth for eval)
     summary.json              counts, timings
 
-Existing scans are kept (a stopped run resumes) unless ``overwrite``.
+Every file is written atomically (``runtime.fileio``), the scan last: its presence marks the frame
+done, so existing scans are kept (a stopped run resumes) unless ``overwrite``.
 """
 from __future__ import annotations
 
-import json
 import sys
 import time
 from dataclasses import asdict
@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.body import BodyModel
+from runtime.fileio import save_json, save_npz
 from runtime.poses.frame import PoseSequence
 from training.data.meshio import save_mesh
 from training.data.synth.clothed import ClothedSubject
@@ -58,12 +59,9 @@ def _scan_one(job: tuple[int, str, int]) -> tuple[int, int]:
     res = scan(posed, scanner, frame=k)
     stem = f"{k:06d}"
     save_mesh(out / "gt" / f"{stem}.ply", res.clean.vertices, res.clean.faces)
-    np.savez(out / "scans" / f"{stem}.npz", pose=seq.poses[i], betas=clothed.betas, trans=seq.trans[i],
+    save_npz(out / "scans" / f"{stem}.npz", pose=seq.poses[i], betas=clothed.betas, trans=seq.trans[i],
              sequence=np.str_(name), frame=np.int64(i), t=np.float64(i / seq.fps), subject=np.str_(subject.name))
-    # The scan goes last, through a temporary name: its presence marks the frame done.
-    tmp = out / "scans" / f".{stem}.tmp.ply"
-    save_mesh(tmp, res.scan.vertices, res.scan.faces)
-    tmp.replace(out / "scans" / f"{stem}.ply")
+    save_mesh(out / "scans" / f"{stem}.ply", res.scan.vertices, res.scan.faces)  # last: marks the frame done
     return res.queries, len(res.scan.faces)
 
 
@@ -84,7 +82,7 @@ def synthesize(subject: Subject, body: BodyModel, sequences: dict[str, PoseSeque
         "sequences": {n: {"source": s.source, "fps": s.fps, "frames": s.num_frames} for n, s in sequences.items()},
         "command": command or " ".join(sys.argv),
     }
-    (out / "subject.json").write_text(json.dumps(meta, indent=1))
+    save_json(out / "subject.json", meta)
     t0 = time.time()
     todo, skipped = [], 0
     for k, (name, i) in enumerate(plan):
@@ -120,7 +118,7 @@ def synthesize(subject: Subject, body: BodyModel, sequences: dict[str, PoseSeque
                "mean_faces": int(faces / written) if written else None,
                "mean_sdf_queries": int(queries / written) if written else None,
                "sequences": sorted(sequences)}
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    save_json(out / "summary.json", summary)
     return summary
 
 
