@@ -16,13 +16,18 @@ def _pose(i):
     return p
 
 
-def _wait_for(src, n_received, timeout=10.0):
+def _wait_until(condition, timeout=10.0):
+    """Poll ``condition`` until it holds (True) or ``timeout`` seconds pass (False)."""
     end = time.monotonic() + timeout
     while time.monotonic() < end:
-        if src.stats()["received"] >= n_received:
+        if condition():
             return True
         time.sleep(0.01)
     return False
+
+
+def _wait_for(src, n_received, timeout=10.0):
+    return _wait_until(lambda: src.stats()["received"] >= n_received, timeout)
 
 
 def _stream_tcp(addr, chunks):
@@ -105,7 +110,7 @@ def test_flood_keeps_memory_bounded_and_newest_wins():
 def test_too_many_peers_are_refused():
     with SocketPoseSource(SocketConfig("tcp://127.0.0.1:0", max_peers=2)) as src:
         conns = [socket.create_connection(src.address) for _ in range(4)]
-        time.sleep(0.3)
+        assert _wait_until(lambda: src.stats()["refused_peers"] >= 2)
         assert src.stats()["refused_peers"] == 2
         for c in conns:
             c.close()
@@ -132,9 +137,7 @@ def test_vmc_bones_round_trip():
         client.send_message("/VMC/Ext/Bone/Pos", ["Spine", "bad"])  # malformed
         client.send_message("/VMC/Ext/Root/Pos", ["root", 1.0, 0.0, 2.0, 0.0, 0.0, 0.0, 1.0])
         client.send_message("/VMC/Ext/T", [12.5])
-        end = time.monotonic() + 5
-        while src.latest() is None and time.monotonic() < end:
-            time.sleep(0.01)
+        _wait_until(lambda: src.latest() is not None)
         f = src.latest()
         st = src.stats()
     assert f is not None and f.t == 12.5 and st["malformed"] == 1
@@ -173,9 +176,8 @@ def test_ngif_send_streams_a_motion_file(walk_seq):
 def test_ngif_send_to_nobody_is_a_clear_error(capsys):
     from app.cli import main
     from runtime.poses.model_assets import DEFAULT_MOTION_PATH
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    assert main(["send", str(DEFAULT_MOTION_PATH), "--to", f"tcp://127.0.0.1:{port}", "--quiet"]) == 2
+    with socket.socket() as s:  # bound but not listening: the port is ours and refuses connections
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        assert main(["send", str(DEFAULT_MOTION_PATH), "--to", f"tcp://127.0.0.1:{port}", "--quiet"]) == 2
     assert "cannot connect" in capsys.readouterr().err
