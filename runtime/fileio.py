@@ -178,5 +178,17 @@ def float_array(value: Any, where: str, error: type[Exception], ndim: int | None
     if ndim is not None and a.ndim != ndim:
         raise error(f"{where}: expected {ndim} dimensions, got shape {a.shape}")
     if finite and not np.all(np.isfinite(a)):
-        raise error(f"{where}: {np.count_nonzero(~np.isfinite(a))} NaN/inf values")
+        raise error(f"{where}: contains {np.count_nonzero(~np.isfinite(a))} NaN/inf values")
     return a
+
+
+def one_value(value: Any, where: str, error: type[Exception]) -> Any:
+    """The one element of a one-element array, list or scalar as a Python value (bytes decoded)."""
+    try:
+        a = np.asarray(value)
+    except (TypeError, ValueError, OverflowError, RecursionError) as e:
+        raise error(f"{where}: not a value ({why(e)})") from None
+    if a.size != 1:
+        raise error(f"{where}: expected one value, got shape {a.shape}")
+    x = a.reshape(-1)[0].item()
+    return x.decode("utf-8", "replace") if isinstance(x, bytes) else x

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from runtime import ASSETS
-from runtime.fileio import save_npz
+from runtime.fileio import float_array, read_npz, save_npz, why
 from runtime.skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
 
 DEFAULT_BODY_PATH = ASSETS / "default_body.npz"
@@ -76,11 +76,7 @@ def load_body_model(path: str | Path | None = None) -> BodyModel:
         from runtime.body.smpl_pickle import load_smpl_pickle
         arrays = load_smpl_pickle(path)
     elif suffix == ".npz":
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                arrays = {k: z[k] for k in z.files}
-        except Exception as e:
-            raise BodyModelError(f"{path}: not a readable .npz ({type(e).__name__}: {e})") from None
+        arrays = read_npz(path, BodyModelError)
     else:
         raise BodyModelError(f"{path}: unknown body model format {suffix!r} (expected .pkl or .npz)")
     return body_model_from_arrays(arrays, source=str(path))
@@ -96,22 +92,20 @@ def body_model_from_arrays(arrays: dict[str, Any], source: str = "<memory>") -> 
             raise fail(key, f"missing (an SMPL-format model needs {', '.join(REQUIRED_KEYS)})")
 
     def floats(key: str, ndim: int) -> np.ndarray:
+        return float_array(arrays[key], f"{source}: {key}", BodyModelError, ndim=ndim)
+
+    def array(key: str) -> np.ndarray:
         try:
-            a = np.asarray(arrays[key], dtype=np.float64)
-        except (TypeError, ValueError):
-            raise fail(key, f"not numeric (got {type(arrays[key]).__name__})") from None
-        if a.ndim != ndim:
-            raise fail(key, f"expected {ndim} dimensions, got shape {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise fail(key, f"contains {np.count_nonzero(~np.isfinite(a))} NaN/inf values")
-        return a
+            return np.asarray(arrays[key])
+        except (TypeError, ValueError, OverflowError, RecursionError) as e:  # ragged lists from a pickle
+            raise fail(key, f"not an array ({why(e)})") from None
 
     v = floats("v_template", 2)
     if v.shape[1] != 3:
         raise fail("v_template", f"expected shape (V, 3), got {v.shape}")
     V = v.shape[0]
 
-    sd = np.asarray(arrays["shapedirs"])
+    sd = array("shapedirs")
     if sd.ndim == 2 and sd.shape[0] == V * 3:  # some exports flatten (V*3, B)
         sd = sd.reshape(V, 3, -1)
     arrays = {**arrays, "shapedirs": sd}
@@ -132,15 +126,15 @@ def body_model_from_arrays(arrays: dict[str, Any], source: str = "<memory>") -> 
     if bad.any():
         raise fail("weights", f"{bad.sum()} rows do not sum to 1 (first: vertex {np.argmax(bad)})")
 
-    kt = np.asarray(arrays["kintree_table"])
-    if kt.ndim != 2 or kt.shape[0] != 2 or kt.shape[1] != NUM_JOINTS:
-        raise fail("kintree_table", f"expected shape (2, {NUM_JOINTS}), got {kt.shape}")
+    kt = floats("kintree_table", 2)
+    if kt.shape != (2, NUM_JOINTS) or np.any(kt != np.round(kt)):
+        raise fail("kintree_table", f"expected integers of shape (2, {NUM_JOINTS}), got {kt.shape}")
     parents = kt[0].astype(np.int64)
     parents[0] = -1  # SMPL writes 4294967295 for the root
     if tuple(parents.tolist()) != PARENTS:
         raise fail("kintree_table", f"parents {parents.tolist()} differ from SMPL's {list(PARENTS)}")
 
-    f = np.asarray(arrays["f"])
+    f = array("f")
     if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
         raise fail("f", f"expected integer shape (F, 3), got {f.dtype} {f.shape}")
     f = f.astype(np.int64)
@@ -149,7 +143,7 @@ def body_model_from_arrays(arrays: dict[str, Any], source: str = "<memory>") -> 
 
     posedirs = None
     if "posedirs" in arrays and arrays["posedirs"] is not None:
-        pd = np.asarray(arrays["posedirs"])
+        pd = array("posedirs")
         if pd.ndim == 2 and pd.shape == (NUM_POSEDIRS, V * 3):  # smplx's processed layout
             pd = pd.reshape(NUM_POSEDIRS, V, 3).transpose(1, 2, 0)
         arrays = {**arrays, "posedirs": pd}
@@ -163,16 +157,17 @@ def body_model_from_arrays(arrays: dict[str, Any], source: str = "<memory>") -> 
     for key, value in arrays.items():
         if key in REQUIRED_KEYS or key == "posedirs":
             continue
-        a = np.asarray(value) if not isinstance(value, (str, bytes)) else value
-        if isinstance(a, bytes):
-            a = a.decode("latin1")
+        a = value.decode("latin1") if isinstance(value, bytes) else value
         if isinstance(a, np.ndarray) and a.dtype.kind in "US" and a.ndim == 0:
             a = str(a)
-        if key == "meta_json" and isinstance(a, str):
+        if key == "meta_json":
             try:
-                meta.update(json.loads(a))
-            except json.JSONDecodeError:
-                raise fail("meta_json", "is not valid JSON") from None
+                extra = json.loads(a) if isinstance(a, str) else None
+            except (ValueError, RecursionError):
+                extra = None
+            if not isinstance(extra, dict):
+                raise fail("meta_json", "is not a JSON object")
+            meta.update(extra)
             continue
         meta[key] = a
 

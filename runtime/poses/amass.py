@@ -12,17 +12,12 @@ import numpy as np
 
 from runtime.body.lbs import shape_body
 from runtime.body.model import BodyModel, load_body_model
-from runtime.fileio import save_npz
+from runtime.fileio import float_array, one_value, read_npz, save_npz
 from runtime.poses.frame import PoseSequence, PoseSourceError, check_pose_arrays, rotate_world
 from runtime.skeleton import NUM_BODY_JOINTS, POSE_DIM, Z_UP_TO_Y_UP
 FPS_KEYS = ("mocap_framerate", "mocap_frame_rate", "fps")
 LAYOUTS = {72: "smpl", 156: "smplh", 165: "smplx"}
 """Width of ``poses`` -> layout name."""
-
-
-def _scalar_str(v: np.ndarray | str | bytes) -> str:
-    v = v.item() if isinstance(v, np.ndarray) else v
-    return v.decode("utf-8", "replace") if isinstance(v, bytes) else str(v)
 
 
 def _pelvis(body: BodyModel | None, betas: np.ndarray | None) -> np.ndarray:
@@ -36,45 +31,48 @@ def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | Non
     ``body`` gives the rest pelvis the world turn pivots about (default body when None).
     """
     path = Path(path)
-    try:
-        z = np.load(path, allow_pickle=False)
-        data = {k: z[k] for k in z.files}
-    except Exception as e:
-        raise PoseSourceError(f"{path}: not a readable .npz ({type(e).__name__}: {e})") from None
+    data = read_npz(path, PoseSourceError)
 
+    def floats(key: str) -> np.ndarray:  # NaN/inf are checked below, with the frame they are at
+        return float_array(data[key], f"{path}: {key}", PoseSourceError, finite=False)
+
+    layout = None
     if "poses" in data:
-        poses = np.asarray(data["poses"], dtype=np.float64)
+        poses = floats("poses")
         if poses.ndim != 2 or poses.shape[1] not in LAYOUTS:
             raise PoseSourceError(f"{path}: poses: expected (N, 72), (N, 156) or (N, 165), got {poses.shape}")
         layout = LAYOUTS[poses.shape[1]]
         # Plain SMPL files have SMPL's own hand joints 22-23; the wider layouts have fingers there.
         body_pose = poses if layout == "smpl" else poses[:, :3 * NUM_BODY_JOINTS]
-    elif "root_orient" in data and "pose_body" in data:
-        root, pb = np.asarray(data["root_orient"], float), np.asarray(data["pose_body"], float)
+    if "root_orient" in data and "pose_body" in data:
+        # SMPL-X files carry both; the split arrays are the authoritative ones.
+        root, pb = floats("root_orient"), floats("pose_body")
         if root.ndim != 2 or root.shape[1] != 3 or pb.shape != (root.shape[0], 63):
             raise PoseSourceError(f"{path}: root_orient/pose_body: expected (N, 3) and (N, 63), "
                                   f"got {root.shape} and {pb.shape}")
-        layout, body_pose = "smplx", np.concatenate([root, pb], axis=1)
-    else:
+        layout, body_pose = layout or "smplx", np.concatenate([root, pb], axis=1)
+    if layout is None:
         raise PoseSourceError(f"{path}: missing 'poses' (or 'root_orient' + 'pose_body'); keys: {sorted(data)}")
-    if "root_orient" in data and "pose_body" in data and "poses" in data:
-        # SMPL-X files carry both; the split arrays are the authoritative ones.
-        body_pose = np.concatenate([np.asarray(data["root_orient"], float), np.asarray(data["pose_body"], float)], 1)
     N = body_pose.shape[0]
     full = np.zeros((N, POSE_DIM))
     full[:, :body_pose.shape[1]] = body_pose
 
     if "trans" not in data:
         raise PoseSourceError(f"{path}: missing 'trans'")
-    trans = np.asarray(data["trans"], dtype=np.float64)
+    trans = floats("trans")
     check_pose_arrays(full, trans, f"{path}")
 
-    rate = next((float(np.asarray(data[k])) for k in FPS_KEYS if k in data), None)
-    if rate is None:
+    rate_key = next((k for k in FPS_KEYS if k in data), None)
+    if rate_key is None:
         raise PoseSourceError(f"{path}: no frame rate (expected one of {', '.join(FPS_KEYS)})")
-    betas = np.asarray(data["betas"], dtype=np.float64).reshape(-1) if "betas" in data else None
-    gender = _scalar_str(data["gender"]) if "gender" in data else None
-    up = _scalar_str(data["up"]).lower() if "up" in data else "z"
+    rate = floats(rate_key).reshape(-1)
+    if rate.size != 1:
+        raise PoseSourceError(f"{path}: {rate_key}: expected one number, got shape {data[rate_key].shape}")
+    rate = float(rate[0])
+    betas = (float_array(data["betas"], f"{path}: betas", PoseSourceError).reshape(-1)
+             if "betas" in data else None)
+    gender = str(one_value(data["gender"], f"{path}: gender", PoseSourceError)) if "gender" in data else None
+    up = str(one_value(data["up"], f"{path}: up", PoseSourceError)).lower() if "up" in data else "z"
 
     if up == "z":
         full, trans = rotate_world(full, trans, Z_UP_TO_Y_UP, _pelvis(body, betas))

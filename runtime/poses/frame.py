@@ -11,6 +11,10 @@ from runtime.body.rotations import (axis_angle_to_quaternion, quaternion_multipl
 from runtime.skeleton import NUM_JOINTS, POSE_DIM
 
 
+MAX_UPSAMPLE = 100
+"""Resampling may make at most this many times the frames there are (so ``--fps`` cannot exhaust memory)."""
+
+
 class PoseSourceError(ValueError):
     """A motion file or message is malformed; the message names the file/line/key."""
 
@@ -86,13 +90,16 @@ class PoseSequence:
 
     def resample(self, fps: float) -> "PoseSequence":
         """Resample to ``fps``: translations linearly, rotations by quaternion slerp per joint."""
-        if fps <= 0:
+        if not (np.isfinite(fps) and fps > 0):
             raise PoseSourceError(f"{self.source}: resample: fps must be positive, got {fps}")
         if self.num_frames < 2:
             return replace(self, fps=float(fps))
         if abs(fps - self.fps) < 1e-9:
             return self
         n_out = int(np.floor((self.num_frames - 1) * fps / self.fps + 1e-9)) + 1
+        if n_out > MAX_UPSAMPLE * self.num_frames:
+            raise PoseSourceError(f"{self.source}: resample: {fps:g} fps from {self.fps:g} would make {n_out} "
+                                  f"frames of {self.num_frames} (at most {MAX_UPSAMPLE}x)")
         src = np.arange(n_out) * self.fps / fps
         i0 = np.clip(np.floor(src).astype(int), 0, self.num_frames - 1)
         i1 = np.clip(i0 + 1, 0, self.num_frames - 1)

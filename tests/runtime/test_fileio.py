@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from runtime.fileio import PART_SUFFIX, atomic_write, remove_partials, save_npz
+from runtime.fileio import PART_SUFFIX, atomic_write, read_npz, remove_partials, save_npz
 
 
 def test_a_file_being_written_matches_no_glob_of_finished_files(tmp_path):
@@ -31,3 +31,59 @@ def test_save_npz_keeps_the_name_and_partials_are_cleaned(tmp_path):
     assert (tmp_path / "params").exists()
     (tmp_path / f".x.npz.abc{PART_SUFFIX}").write_bytes(b"")
     assert remove_partials(tmp_path) == 1 and [p.name for p in tmp_path.iterdir()] == ["params"]
+
+
+def _npz_with_member(path, name, header, payload):
+    """An npz whose member ``name`` has the npy header ``header`` over ``payload`` bytes."""
+    import io
+    import zipfile
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, header)
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr(name + ".npy", buf.getvalue() + payload)
+
+
+class _Err(ValueError):
+    pass
+
+
+def test_a_header_that_overstates_its_shape_is_refused_before_allocating(tmp_path):
+    path = tmp_path / "lie.npz"
+    _npz_with_member(path, "poses", {"descr": "<f8", "fortran_order": False, "shape": (10 ** 9, 72)}, b"\0" * 800)
+    with pytest.raises(_Err, match=r"lie.npz: poses: the header says shape \(1000000000, 72\).* holds 800 bytes"):
+        read_npz(path, _Err)
+
+
+def test_zip_bomb_object_arrays_and_damaged_archives_are_refused(tmp_path):
+    bomb = tmp_path / "bomb.npz"
+    np.savez_compressed(bomb, poses=np.zeros(10_000_000))  # 80 MB of zeros in ~80 kB
+    with pytest.raises(_Err, match="bomb.npz: its arrays would expand to 80000128 bytes"):
+        read_npz(bomb, _Err)
+    obj = tmp_path / "obj.npz"
+    np.savez(obj, x=np.array([{"a": 1}], dtype=object))
+    with pytest.raises(_Err, match="obj.npz: x: an object array"):
+        read_npz(obj, _Err)
+    good = tmp_path / "good.npz"
+    np.savez(good, x=np.arange(100.0))
+    raw = bytearray(good.read_bytes())
+    raw[raw.index(np.arange(100.0).tobytes()) + 50] ^= 0xFF  # one bit of data: the CRC no longer matches
+    (tmp_path / "crc.npz").write_bytes(bytes(raw))
+    with pytest.raises(_Err, match="crc.npz: x: unreadable array .*BadZipFile"):
+        read_npz(tmp_path / "crc.npz", _Err)
+    for n in (0, 30, len(raw) // 2, len(raw) - 1):
+        (tmp_path / "cut.npz").write_bytes(good.read_bytes()[:n])
+        with pytest.raises(_Err, match="cut.npz"):
+            read_npz(tmp_path / "cut.npz", _Err)
+    with pytest.raises(_Err, match="missing.npz: no such file"):
+        read_npz(tmp_path / "missing.npz", _Err)
+
+
+def test_read_npz_reads_what_np_savez_writes(tmp_path):
+    arrays = dict(a=np.arange(12.0).reshape(3, 4), b=np.asfortranarray(np.ones((2, 3), np.float32)),
+                  s=np.str_("female"), empty=np.zeros((0, 72)))
+    np.savez_compressed(tmp_path / "x.npz", **arrays)
+    back = read_npz(tmp_path / "x.npz", _Err)
+    assert set(back) == set(arrays)
+    for k, v in arrays.items():
+        np.testing.assert_array_equal(back[k], v)
+    assert set(read_npz(tmp_path / "x.npz", _Err, keys=["a", "zzz"])) == {"a"}

@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from runtime.body import BodyModel, load_body_model
-from runtime.fileio import remove_partials, save_json, save_npz
+from runtime.fileio import read_npz, remove_partials, save_json, save_npz
 from training.data.sampling import SamplingConfig, sample_scan
-from training.data.scans import ScanRecord, check_scan_alignment
+from training.data.scans import DatasetError, ScanRecord, check_scan_alignment
 
 SAMPLER_VERSION = 1
 
@@ -48,11 +48,12 @@ def cache_path(root: Path, rec: ScanRecord) -> Path:
 
 
 def stored_key(path: Path) -> str | None:
+    """The key a cache file was made with; None when it has none or cannot be read (recompute it)."""
     try:
-        with np.load(path, allow_pickle=False) as z:
-            return str(z["key"]) if "key" in z.files else None
-    except Exception:  # unreadable (e.g. truncated by a crash outside our atomic write): recompute
+        key = read_npz(path, DatasetError, keys=["key"]).get("key")
+    except DatasetError:  # e.g. truncated by a crash outside our atomic write
         return None
+    return None if key is None else str(key)
 
 
 def _work(args) -> tuple[str, str]:

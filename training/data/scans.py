@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.body import BodyModel, pose_body
+from runtime.fileio import float_array, one_value, read_npz, why
 from training.data.meshio import load_mesh
 
 MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl")
@@ -52,41 +53,57 @@ class ScanRecord:
         if self.scan.suffix == ".npz":  # CAPE: vertices in SMPL topology
             if body is None:
                 raise DatasetError(f"{self.scan}: a CAPE frame needs the SMPL body for its faces")
-            v = np.asarray(np.load(self.scan)["v_posed"], dtype=np.float64) * self.scale
-            return v, body.faces
+            where = f"{self.scan}: v_posed"
+            v = read_npz(self.scan, DatasetError, keys=["v_posed"]).get("v_posed")
+            if v is None:
+                raise DatasetError(f"{where}: missing")
+            v = float_array(v, where, DatasetError, ndim=2)
+            if v.shape != (body.num_vertices, 3):
+                raise DatasetError(f"{where}: expected ({body.num_vertices}, 3) for this body, got {v.shape}")
+            return v * self.scale, body.faces
         return load_mesh(self.scan, self.scale)
 
 
 def _vec(d: dict, keys: tuple[str, ...], n: int | None, where: str) -> np.ndarray | None:
     for k in keys:
         if k in d and d[k] is not None:
-            a = np.asarray(d[k], dtype=np.float64).reshape(-1)
+            a = float_array(d[k], f"{where}: {k}", DatasetError).reshape(-1)
             if n is not None and a.size != n:
                 raise DatasetError(f"{where}: {k}: expected {n} values, got {a.size}")
-            if not np.all(np.isfinite(a)):
-                raise DatasetError(f"{where}: {k}: NaN/inf")
             return a
     return None
 
 
 def _read_params(path: Path) -> dict:
     if path.suffix == ".npz":
-        with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
+        return read_npz(path, DatasetError)
     if path.suffix == ".json":
         try:
-            return json.loads(path.read_text())
-        except json.JSONDecodeError as e:
-            raise DatasetError(f"{path}: not valid JSON ({e})") from None
-    if path.suffix == ".pkl":
+            params = json.loads(path.read_bytes())
+        except (ValueError, RecursionError) as e:  # also bad UTF-8 and 5,000-digit integers
+            raise DatasetError(f"{path}: not valid JSON ({why(e)})") from None
+    elif path.suffix == ".pkl":
         from runtime.body.smpl_pickle import load_smpl_pickle
-        return load_smpl_pickle(path)
-    raise DatasetError(f"{path}: unknown parameter format")
+        params = load_smpl_pickle(path)
+    else:
+        raise DatasetError(f"{path}: unknown parameter format")
+    if not isinstance(params, dict):
+        raise DatasetError(f"{path}: expected an object of SMPL parameters, got {type(params).__name__}")
+    return params
+
+
+def _frame_number(params: dict, default: int, where: str) -> int:
+    if "frame" not in params:
+        return default
+    x = one_value(params["frame"], f"{where}: frame", DatasetError)
+    if isinstance(x, bool) or not isinstance(x, (int, float)) or not abs(x) < 2 ** 31 or x != int(x):
+        raise DatasetError(f"{where}: frame: expected an integer, got {str(x)[:40]!r}")
+    return int(x)
 
 
 def _record_from_params(scan: Path, params: dict, where: str, k: int, scale: float) -> ScanRecord:
     pose = _vec(params, ("pose", "poses", "thetas", "fullpose"), None, where)
-    if pose is None and "global_orient" in params and "body_pose" in params:
+    if pose is None and params.get("global_orient") is not None and params.get("body_pose") is not None:
         pose = np.concatenate([_vec(params, ("global_orient",), 3, where), _vec(params, ("body_pose",), None, where)])
     if pose is None:
         raise DatasetError(f"{where}: missing 'pose' (or 'poses'/'thetas', or 'global_orient' + 'body_pose')")
@@ -99,8 +116,9 @@ def _record_from_params(scan: Path, params: dict, where: str, k: int, scale: flo
         full[66:] = 0.0
     trans = _vec(params, ("trans", "transl"), 3, where)
     betas = _vec(params, ("betas",), None, where)
-    seq = str(np.asarray(params.get("sequence", scan.parent.name)))
-    frame = int(np.asarray(params.get("frame", k)))
+    seq = str(one_value(params["sequence"], f"{where}: sequence", DatasetError)) if "sequence" in params \
+        else scan.parent.name
+    frame = _frame_number(params, k, where)
     return ScanRecord(scan=scan, pose=full, trans=np.zeros(3) if trans is None else trans, betas=betas,
                       sequence=seq, frame=frame, scale=scale)
 
@@ -128,16 +146,17 @@ def read_clothseq(root: Path, scale: float = 1.0) -> list[ScanRecord]:
     scans = sorted((root / "scans").glob("*.obj"))
     if not scans:
         raise DatasetError(f"{root}/scans: no .obj scans")
-    with np.load(reg, allow_pickle=False) as z:
-        data = {k: z[k] for k in z.files}
+    data = read_npz(reg, DatasetError)
     for key in ("thetas", "trans"):
         if key not in data:
             raise DatasetError(f"{reg}: missing {key!r}")
-    thetas, trans = np.asarray(data["thetas"], float), np.asarray(data["trans"], float)
+    thetas, trans = (float_array(data[k], f"{reg}: {k}", DatasetError, finite=False) for k in ("thetas", "trans"))
     if thetas.ndim != 2 or thetas.shape[1] < 72 or len(thetas) != len(scans) or trans.shape != (len(scans), 3):
         raise DatasetError(f"{reg}: thetas {thetas.shape} / trans {trans.shape} do not match {len(scans)} scans "
                            "(expected (N, 72) and (N, 3))")
-    betas = np.asarray(data["betas"], float) if "betas" in data else None
+    betas = float_array(data["betas"], f"{reg}: betas", DatasetError) if "betas" in data else None
+    if betas is not None and betas.ndim == 2 and len(betas) != len(scans):
+        raise DatasetError(f"{reg}: betas {betas.shape}: expected one row per scan ({len(scans)}) or one vector")
     out = []
     for k, s in enumerate(scans):
         b = None if betas is None else (betas[k] if betas.ndim == 2 else betas)
@@ -151,8 +170,7 @@ def read_cape(root: Path, body: BodyModel, scale: float = 1.0) -> list[ScanRecor
     frames = sorted(root.glob("*.npz"))
     out = []
     for k, f in enumerate(frames):
-        with np.load(f, allow_pickle=False) as z:
-            d = {key: z[key] for key in z.files}
+        d = read_npz(f, DatasetError)
         if "v_posed" not in d:
             raise DatasetError(f"{f}: missing 'v_posed'")
         if d["v_posed"].shape != (body.num_vertices, 3):
@@ -170,9 +188,8 @@ def detect_layout(root: Path) -> str:
         return "clothseq"
     npz = sorted(root.glob("*.npz"))
     if npz and not any(root.glob("*.ply")) and not any(root.glob("*.obj")):
-        with np.load(npz[0], allow_pickle=False) as z:
-            if "v_posed" in z.files:
-                return "cape"
+        if "v_posed" in read_npz(npz[0], DatasetError, keys=["v_posed"]):
+            return "cape"
     return "folder"
 
 

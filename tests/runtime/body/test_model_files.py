@@ -108,6 +108,20 @@ def test_23_joints_is_named(rng):
         body_model_from_arrays(a, source="m.npz")
 
 
+@pytest.mark.parametrize("key,bad,msg", [
+    ("kintree_table", lambda a: np.full((2, 24), "root"), "kintree_table: not numeric"),
+    ("kintree_table", lambda a: a["kintree_table"] + 0.5, "kintree_table: expected integers"),
+    ("f", lambda a: [[0, 1], [2]], "f: not an array"),
+    ("meta_json", lambda a: "[1, 2]", "meta_json: is not a JSON object"),
+    ("meta_json", lambda a: "[" * 100000, "meta_json: is not a JSON object"),
+])
+def test_mistyped_arrays_are_named(rng, key, bad, msg):
+    a = _arrays(rng)
+    a[key] = bad(a)
+    with pytest.raises(BodyModelError, match=msg):
+        body_model_from_arrays(a, source="m.npz")
+
+
 def test_weights_not_summing_to_one(rng):
     a = _arrays(rng)
     a["weights"][5] *= 2

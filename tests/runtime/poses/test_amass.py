@@ -107,6 +107,13 @@ def test_resample(walk_seq):
     (dict(poses=np.zeros((3, 72)), trans=np.zeros((4, 3)), mocap_framerate=30.0), r"trans: expected \(3, 3\)"),
     (dict(poses=np.zeros((3, 72)), trans=np.zeros((3, 3))), "no frame rate"),
     (dict(poses=np.full((3, 72), np.nan), trans=np.zeros((3, 3)), fps=30.0), "poses: NaN/inf at frame 0"),
+    (dict(poses=np.full((3, 72), "x"), trans=np.zeros((3, 3)), fps=30.0), "poses: not numeric"),
+    (dict(poses=np.zeros((3, 72)), trans=np.zeros((3, 3)), fps=np.array([30.0, 60.0])), "fps: expected one number"),
+    (dict(poses=np.zeros((3, 72)), trans=np.zeros((3, 3)), fps=30.0, gender=np.array(["a", "b"])),
+     "gender: expected one value"),
+    (dict(poses=np.zeros((3, 165)), root_orient=np.zeros((3, 3)), pose_body=np.zeros((2, 63)), trans=np.zeros((3, 3)),
+          fps=30.0), "root_orient/pose_body: expected"),
+    (dict(poses=np.zeros((3, 72)), trans=np.zeros((3, 3)), fps=30.0, betas=np.array([np.inf])), "betas: contains 1 NaN"),
 ])
 def test_malformed_npz_names_the_key(tmp_path, arrays, msg):
     path = tmp_path / "bad.npz"
