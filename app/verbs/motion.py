@@ -89,7 +89,8 @@ def run_inspect(args: argparse.Namespace) -> int:
     info = _summary(seq)
     if is_bvh:
         from runtime.poses.retarget import direction_errors
-        info["retarget_limb_direction_error_deg"] = round(float(direction_errors(seq, motion, body, origin="limb").mean()), 3)
+        errs = direction_errors(seq, motion, body, origin="limb")
+        info["retarget_limb_direction_error_deg"] = round(float(errs.mean()), 3) if errs.size else None
     lines = [f"{info['file']}: {info['frames']} frames at {info['fps']:g} fps ({info['duration_s']:.2f} s)"]
     if "convention" in info:
         lines.append(f"  convention: {info['convention']} (detected from joint names)"
@@ -97,8 +98,9 @@ def run_inspect(args: argparse.Namespace) -> int:
         lines.append("  joint map: " + ", ".join(f"{k}->{v}" for k, v in info["joint_map"].items()))
         lines.append(f"  SMPL joints missing (identity): {', '.join(info['missing_smpl_joints']) or 'none'}")
         lines.append(f"  BVH joints folded into their parent: {', '.join(info['folded_bvh_joints']) or 'none'}")
+        err = info["retarget_limb_direction_error_deg"]
         lines.append(f"  scale: {info['scale_m_per_unit']:.5f} m per file unit; limb direction error "
-                     f"{info['retarget_limb_direction_error_deg']:.2f} deg")
+                     + ("n/a (no limbs mapped)" if err is None else f"{err:.2f} deg"))
     if "layout" in info:
         lines.append(f"  layout: {info['layout']}  gender: {info.get('gender')}  up in file: {info['up_in_file']}")
     emit(info, args.json, "\n".join(lines))
@@ -106,10 +108,14 @@ def run_inspect(args: argparse.Namespace) -> int:
 
 
 def run_convert(args: argparse.Namespace) -> int:
+    import numpy as np
     from runtime.body.lbs import pose_body
     from runtime.poses.amass import save_amass
     body, seq = _open(args, fps=args.fps)
-    joints = pose_body(body, seq.poses, seq.betas, seq.trans, with_vertices=False).joints if args.with_joints else None
+    joints = None
+    if args.with_joints:  # a few thousand frames at a time: the memory is that of the joints
+        joints = np.concatenate([pose_body(body, seq.poses[s:s + 4096], seq.betas, seq.trans[s:s + 4096],
+                                           with_vertices=False).joints for s in range(0, seq.num_frames, 4096)])
     args.out.parent.mkdir(parents=True, exist_ok=True)
     save_amass(seq, args.out, body=body, joints=joints)
     info = {**_summary(seq), "out": str(args.out), "with_joints": bool(args.with_joints)}

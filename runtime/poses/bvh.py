@@ -1,11 +1,14 @@
 """BVH motion files: a forgiving parser with exact error locations, and skeleton kinematics.
 
 Any rotation-channel order per joint, position channels on any joint, tabs or spaces, CRLF,
-``End Site`` blocks. Errors name the file and line. Retargeting onto SMPL lives in
-``runtime.poses.retarget``.
+``End Site`` blocks. Errors name the file and line. Nothing is allocated from a count the file
+states: frames are read as they come, so ``Frames: 99999999`` over five lines costs five lines,
+and a file whose frames fall short of its ``Frames:`` line is refused as truncated. Retargeting
+onto SMPL lives in ``runtime.poses.retarget``.
 """
 from __future__ import annotations
 
+from array import array
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -15,6 +18,16 @@ from runtime.body.rotations import euler_to_matrix
 from runtime.poses.frame import PoseSourceError
 
 _VALID_CHANNELS = {"Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation", "Zrotation"}
+MAX_JOINTS = 1024
+"""Joints a hierarchy may have (motion-capture rigs with fingers and faces have a few hundred)."""
+MAX_DEPTH = 256
+"""Nesting depth of a hierarchy."""
+MAX_VALUE = 1e6
+"""Largest magnitude of an offset or channel value (file units or degrees); beyond is not mocap."""
+MIN_FRAME_TIME = 1e-6
+"""Shortest Frame Time, seconds (a million frames per second)."""
+_TRANSFORM_BUDGET = 1 << 20
+"""Joint-frames whose transforms are held at once by :meth:`BvhMotion.global_transforms`."""
 
 
 @dataclass(frozen=True)
@@ -69,45 +82,79 @@ class BvhMotion:
             pos[i] = j.offset if j.parent < 0 else pos[j.parent] + j.offset
         return pos
 
-    def global_transforms(self, frames: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """World rotations (N, J, 3, 3) and positions (N, J, 3) of every joint, file units."""
+    def global_transforms(self, frames: np.ndarray | None = None, joints: list[int] | None = None
+                          ) -> tuple[np.ndarray, np.ndarray]:
+        """World rotations (N, K, 3, 3) and positions (N, K, 3) of ``joints`` (K of them; all when
+        None), file units. Only those joints and their ancestors are computed, a few thousand
+        frames at a time, so the memory is that of the result."""
         data = self.frames if frames is None else frames
-        N, J = data.shape[0], len(self.joints)
-        rot = np.empty((N, J, 3, 3))
-        pos = np.empty((N, J, 3))
-        for i, j in enumerate(self.joints):
+        wanted = list(range(len(self.joints))) if joints is None else list(joints)
+        needed: set[int] = set()
+        for j in wanted:
+            while j >= 0 and j not in needed:
+                needed.add(j)
+                j = self.joints[j].parent
+        order = sorted(needed)  # parents come before their children in a BVH
+        slot = {j: k for k, j in enumerate(order)}
+        N = data.shape[0]
+        out_rot = np.empty((N, len(wanted), 3, 3))
+        out_pos = np.empty((N, len(wanted), 3))
+        step = max(1, _TRANSFORM_BUDGET // max(len(order), 1))
+        for s in range(0, N, step):
+            rot, pos = self._chain(data[s:s + step], order, slot)
+            out_rot[s:s + step] = rot[:, [slot[j] for j in wanted]]
+            out_pos[s:s + step] = pos[:, [slot[j] for j in wanted]]
+        return out_rot, out_pos
+
+    def _chain(self, data: np.ndarray, order: list[int], slot: dict[int, int]) -> tuple[np.ndarray, np.ndarray]:
+        n = data.shape[0]
+        rot = np.empty((n, len(order), 3, 3))
+        pos = np.empty((n, len(order), 3))
+        for i in order:
+            j = self.joints[i]
             ch = data[:, j.channel_start:j.channel_start + len(j.channels)]
             rcols = [k for k, c in enumerate(j.channels) if c.endswith("rotation")]
-            local = euler_to_matrix(ch[:, rcols], j.rotation_order) if rcols else np.broadcast_to(np.eye(3), (N, 3, 3))
-            t = np.broadcast_to(j.offset, (N, 3)).copy()
+            local = euler_to_matrix(ch[:, rcols], j.rotation_order) if rcols else np.broadcast_to(np.eye(3), (n, 3, 3))
+            t = np.broadcast_to(j.offset, (n, 3)).copy()
             for k, c in enumerate(j.channels):
                 if c.endswith("position"):
                     t[:, "XYZ".index(c[0])] += ch[:, k]
             if j.parent < 0:
-                rot[:, i] = local
-                pos[:, i] = t
+                rot[:, slot[i]] = local
+                pos[:, slot[i]] = t
             else:
-                rot[:, i] = rot[:, j.parent] @ local
-                pos[:, i] = pos[:, j.parent] + np.einsum("nij,nj->ni", rot[:, j.parent], t)
+                p = slot[j.parent]
+                rot[:, slot[i]] = rot[:, p] @ local
+                pos[:, slot[i]] = pos[:, p] + np.einsum("nij,nj->ni", rot[:, p], t)
         return rot, pos
 
 
 class _Lines:
-    """Tokens with their line numbers, so errors can point at the line."""
+    """The text line by line (kept as one string, not a list of lines), with line numbers for errors."""
 
     def __init__(self, text: str, source: str) -> None:
         self.source = source
-        self.lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
+        self.text = text.replace("\r\n", "\n").replace("\r", "\n") if "\r" in text else text
+        self.pos = 0
         self.i = 0
+        """Lines consumed so far (the number of the last one read)."""
 
     def error(self, msg: str, line: int | None = None) -> PoseSourceError:
-        n = (self.i if line is None else line) + 1
+        n = self.i if line is None else line
         return PoseSourceError(f"{self.source}:{n}: {msg}")
 
+    def next_line(self) -> str | None:
+        if self.pos > len(self.text) or (self.pos == len(self.text) and self.i > 0 and self.text.endswith("\n")):
+            return None
+        end = self.text.find("\n", self.pos)
+        end = len(self.text) if end < 0 else end
+        line, self.pos = self.text[self.pos:end], end + 1
+        self.i += 1
+        return line
+
     def next_tokens(self) -> list[str]:
-        while self.i < len(self.lines):
-            toks = self.lines[self.i].split()
-            self.i += 1
+        while (line := self.next_line()) is not None:
+            toks = line.split()
             if toks:
                 return toks
         raise PoseSourceError(f"{self.source}: unexpected end of file (truncated hierarchy?)")
@@ -115,17 +162,20 @@ class _Lines:
     def expect(self, word: str) -> list[str]:
         toks = self.next_tokens()
         if toks[0].upper() != word.upper():
-            raise self.error(f"expected {word!r}, found {toks[0]!r}", self.i - 1)
+            raise self.error(f"expected {word!r}, found {toks[0]!r}")
         return toks
 
 
 def _floats(toks: list[str], lines: _Lines, what: str, n: int) -> np.ndarray:
     if len(toks) != n:
-        raise lines.error(f"{what}: expected {n} numbers, found {len(toks)}", lines.i - 1)
+        raise lines.error(f"{what}: expected {n} numbers, found {len(toks)}")
     try:
-        return np.array([float(t) for t in toks])
+        a = np.array([float(t) for t in toks])
     except ValueError:
-        raise lines.error(f"{what}: not a number in {' '.join(toks)!r}", lines.i - 1) from None
+        raise lines.error(f"{what}: not a number in {' '.join(toks)[:80]!r}") from None
+    if not np.all(np.abs(a) <= MAX_VALUE):  # also NaN
+        raise lines.error(f"{what}: NaN/inf or beyond +-{MAX_VALUE:g}")
+    return a
 
 
 def parse_bvh_text(text: str, source: str = "<memory>") -> BvhMotion:
@@ -133,15 +183,19 @@ def parse_bvh_text(text: str, source: str = "<memory>") -> BvhMotion:
     L = _Lines(text, source)
     L.expect("HIERARCHY")
     joints: list[BvhJoint] = []
+    seen: set[str] = set()
     n_channels = 0
 
-    def parse_joint(toks: list[str], parent: int) -> None:
+    def parse_joint(toks: list[str], parent: int, depth: int) -> None:
         nonlocal n_channels
         if len(toks) < 2:
-            raise L.error(f"{toks[0]} without a name", L.i - 1)
+            raise L.error(f"{toks[0]} without a name")
         name = " ".join(toks[1:])
-        if any(j.name == name for j in joints):
-            raise L.error(f"joint {name!r} defined twice", L.i - 1)
+        if name in seen:
+            raise L.error(f"joint {name!r} defined twice")
+        if len(joints) >= MAX_JOINTS or depth > MAX_DEPTH:
+            raise L.error(f"joint {name[:40]!r}: over {MAX_JOINTS} joints or {MAX_DEPTH} levels deep")
+        seen.add(name)
         L.expect("{")
         t = L.expect("OFFSET")
         offset = _floats(t[1:], L, f"OFFSET of {name}", 3)
@@ -151,13 +205,13 @@ def parse_bvh_text(text: str, source: str = "<memory>") -> BvhMotion:
             try:
                 count = int(t[1])
             except (IndexError, ValueError):
-                raise L.error(f"CHANNELS of {name}: missing count", L.i - 1) from None
+                raise L.error(f"CHANNELS of {name}: missing count") from None
             channels = tuple(t[2:])
             if len(channels) != count:
-                raise L.error(f"CHANNELS of {name}: says {count}, lists {len(channels)}", L.i - 1)
+                raise L.error(f"CHANNELS of {name}: says {count}, lists {len(channels)}")
             bad = [c for c in channels if c not in _VALID_CHANNELS]
             if bad:
-                raise L.error(f"CHANNELS of {name}: unknown channel {bad[0]!r}", L.i - 1)
+                raise L.error(f"CHANNELS of {name}: unknown channel {bad[0]!r}")
             t = L.next_tokens()
         index = len(joints)
         joints.append(BvhJoint(name, parent, offset, channels, n_channels))
@@ -167,60 +221,68 @@ def parse_bvh_text(text: str, source: str = "<memory>") -> BvhMotion:
             if key == "}":
                 return
             if key == "JOINT":
-                parse_joint(t, index)
+                parse_joint(t, index, depth + 1)
             elif key == "END":
                 L.expect("{")
                 e = _floats(L.expect("OFFSET")[1:], L, f"End Site of {name}", 3)
                 L.expect("}")
                 joints[index] = BvhJoint(name, parent, offset, channels, joints[index].channel_start, e)
             else:
-                raise L.error(f"unexpected {t[0]!r} in joint {name!r}", L.i - 1)
+                raise L.error(f"unexpected {t[0][:40]!r} in joint {name!r}")
             t = L.next_tokens()
 
     t = L.next_tokens()
     if t[0].upper() != "ROOT":
-        raise L.error(f"expected ROOT, found {t[0]!r}", L.i - 1)
-    parse_joint(t, -1)
+        raise L.error(f"expected ROOT, found {t[0][:40]!r}")
+    parse_joint(t, -1, 0)
     t = L.next_tokens()
     if t[0].upper() == "ROOT":
-        raise L.error("several ROOT skeletons in one file are not supported", L.i - 1)
+        raise L.error("several ROOT skeletons in one file are not supported")
     if t[0].upper() != "MOTION":
-        raise L.error(f"expected MOTION, found {t[0]!r}", L.i - 1)
+        raise L.error(f"expected MOTION, found {t[0][:40]!r}")
+    if n_channels == 0:
+        raise L.error("the hierarchy has no CHANNELS: there is no motion to read")
     t = L.next_tokens()
     try:
         assert t[0].lower().rstrip(":") == "frames"
         n_frames = int(t[-1])
     except (AssertionError, ValueError, IndexError):
-        raise L.error(f"expected 'Frames: N', found {' '.join(t)!r}", L.i - 1) from None
+        raise L.error(f"expected 'Frames: N', found {' '.join(t)[:80]!r}") from None
+    if n_frames < 1:
+        raise L.error(f"'Frames: {n_frames}': no frames")
     t = L.next_tokens()
     try:
         assert " ".join(t[:2]).lower().rstrip(":") == "frame time"
         frame_time = float(t[-1])
     except (AssertionError, ValueError, IndexError):
-        raise L.error(f"expected 'Frame Time: seconds', found {' '.join(t)!r}", L.i - 1) from None
+        raise L.error(f"expected 'Frame Time: seconds', found {' '.join(t)[:80]!r}") from None
     if not (np.isfinite(frame_time) and frame_time > 0):
-        raise L.error(f"Frame Time must be positive, got {frame_time}", L.i - 1)
+        raise L.error(f"Frame Time must be positive, got {frame_time}")
+    if frame_time < MIN_FRAME_TIME:
+        raise L.error(f"Frame Time {frame_time:g} s is under {MIN_FRAME_TIME:g} s")
 
-    frames = np.empty((n_frames, n_channels))
+    # Read the frames that are there, never ``n_frames`` rows up front: the count is a claim.
+    values = array("d")
     f = 0
     while f < n_frames:
-        if L.i >= len(L.lines):
+        line = L.next_line()
+        if line is None:
             raise PoseSourceError(f"{source}: truncated: 'Frames: {n_frames}' but the file ends after {f} frames")
-        line_no = L.i
-        toks = L.lines[L.i].split()
-        L.i += 1
+        toks = line.split()
         if not toks:
             continue
         if len(toks) != n_channels:
-            raise L.error(f"frame {f}: {len(toks)} values, the hierarchy has {n_channels} channels", line_no)
+            raise L.error(f"frame {f}: {len(toks)} values, the hierarchy has {n_channels} channels")
         try:
-            frames[f] = [float(x) for x in toks]
+            row = [float(x) for x in toks]
         except ValueError:
             bad = next(x for x in toks if not _is_float(x))
-            raise L.error(f"frame {f}: not a number: {bad!r}", line_no) from None
-        if not np.all(np.isfinite(frames[f])):
-            raise L.error(f"frame {f}: NaN/inf value", line_no)
+            raise L.error(f"frame {f}: not a number: {bad[:40]!r}") from None
+        if not all(abs(x) <= MAX_VALUE for x in row):  # also NaN
+            raise L.error(f"frame {f}: NaN/inf or a value beyond +-{MAX_VALUE:g}")
+        values.extend(row)
         f += 1
+    frames = np.frombuffer(values, dtype=np.float64).reshape(f, n_channels)  # shares the buffer: no copy
     return BvhMotion(tuple(joints), frames, frame_time, source)
 
 

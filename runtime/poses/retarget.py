@@ -19,6 +19,9 @@ from runtime.poses.frame import PoseSequence, PoseSourceError
 from runtime.poses.retarget_maps import detect_convention
 from runtime.skeleton import JOINT_INDEX, JOINT_NAMES, NUM_JOINTS, PARENTS, Z_UP_TO_Y_UP, children_of
 
+RETARGET_CHUNK = 4096
+"""Frames retargeted at a time."""
+
 CHECK_JOINTS = ("left_elbow", "right_elbow", "left_wrist", "right_wrist",
                 "left_knee", "right_knee", "left_ankle", "right_ankle")
 """Joints whose direction from the pelvis is compared to judge a retarget."""
@@ -52,20 +55,17 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
     else:
         convention = convention or "joint-map file"
     bvh_of = {JOINT_INDEX[s]: names.index(b) for b, s in joint_map.items()}
-    rot, pos = motion.global_transforms()
-    rest = motion.rest_positions()
-    if up.lower() == "z":
-        C = Z_UP_TO_Y_UP
-        rot = C @ rot @ C.T
-        pos = pos @ C.T
-        rest = rest @ C.T
-    elif up.lower() != "y":
+    if 0 not in bvh_of:
+        raise PoseSourceError(f"{motion.source}: no BVH joint maps to SMPL's pelvis")
+    if up.lower() not in ("y", "z"):
         raise PoseSourceError(f"{motion.source}: up axis must be 'y' or 'z', got {up!r}")
+    C = Z_UP_TO_Y_UP if up.lower() == "z" else np.eye(3)
+    rest = motion.rest_positions() @ C.T
     _, J = shape_body(body, betas)
     J = J[0]
     N = motion.num_frames
 
-    leg = _leg_length(J, rest, bvh_of)
+    leg = _leg_length(J, rest, bvh_of, motion.source)
     scale = leg[0] / leg[1]
     eps = 1e-4 * leg[1]
 
@@ -82,12 +82,15 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
                 stack.extend(children_of(c))
         return out
 
-    G = np.empty((N, NUM_JOINTS, 3, 3))
-    R0 = np.empty((NUM_JOINTS, 3, 3))  # per joint: BVH rest directions -> SMPL rest directions
+    # Per SMPL joint, once: how its world rotation follows from the BVH ("fit" several child
+    # directions, "aim" at one child plus the joint's own twist, "follow" a leaf's orientation,
+    # "inherit" the parent's for an unmapped joint) and R0, BVH rest directions -> SMPL rest.
+    plan: list[tuple] = []
+    R0 = np.empty((NUM_JOINTS, 3, 3))
     for j in range(NUM_JOINTS):
         p = PARENTS[j]
         if j not in bvh_of:
-            G[:, j] = G[:, p]
+            plan.append(("inherit",))
             R0[j] = R0[p]
             continue
         b = bvh_of[j]
@@ -95,26 +98,46 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
         u = _unit(np.stack([J[c] - J[j] for c in kids])) if kids else None
         if kids and len(kids) >= 2 and np.linalg.matrix_rank(u, tol=1e-3) >= 2:
             w = np.ones(len(kids)) / len(kids)
-            v = _unit(np.stack([pos[:, bvh_of[c]] - pos[:, b] for c in kids], axis=1))
             v_rest = _unit(np.stack([rest[bvh_of[c]] - rest[b] for c in kids]))
-            G[:, j] = kabsch(u, v, w)
             R0[j] = kabsch(v_rest, u[None], w)[0]
+            plan.append(("fit", b, [bvh_of[c] for c in kids], u, w))
         elif kids:
-            c = kids[0]
-            v = _unit(pos[:, bvh_of[c]] - pos[:, b])
-            R0[j] = rotation_between(rest[bvh_of[c]] - rest[b], u[0])
-            H = rot[:, b] @ R0[j].T
-            G[:, j] = rotation_between(np.einsum("nij,j->ni", H, u[0]), v) @ H
+            c = bvh_of[kids[0]]
+            R0[j] = rotation_between(rest[c] - rest[b], u[0])
+            plan.append(("aim", b, c, u[0]))
         else:
             R0[j] = R0[p] if p >= 0 else np.eye(3)
-            G[:, j] = rot[:, b] @ R0[j].T
+            plan.append(("follow", b))
 
-    local = np.empty_like(G)
-    local[:, 0] = G[:, 0]
+    used = sorted(set(bvh_of.values()))  # the BVH joints whose world transforms are read
+    col = {b: k for k, b in enumerate(used)}
+    poses = np.empty((N, NUM_JOINTS * 3))
+    trans = np.empty((N, 3))
     par = np.asarray(PARENTS[1:])
-    local[:, 1:] = np.swapaxes(G[:, par], -1, -2) @ G[:, 1:]
-    poses = matrix_to_axis_angle(local).reshape(N, NUM_JOINTS * 3)
-    trans = scale * pos[:, bvh_of[0]] - J[0]
+    for s in range(0, N, RETARGET_CHUNK):  # bounded temporaries, however long the file
+        rot, pos = motion.global_transforms(motion.frames[s:s + RETARGET_CHUNK], joints=used)
+        rot, pos = C @ rot @ C.T, pos @ C.T
+        n = rot.shape[0]
+        G = np.empty((n, NUM_JOINTS, 3, 3))
+        for j, step in enumerate(plan):
+            if step[0] == "inherit":
+                G[:, j] = G[:, PARENTS[j]]
+            elif step[0] == "fit":
+                _, b, kids, u, w = step
+                v = _unit(np.stack([pos[:, col[c]] - pos[:, col[b]] for c in kids], axis=1))
+                G[:, j] = kabsch(u, v, w)
+            elif step[0] == "aim":
+                _, b, c, u0 = step
+                v = _unit(pos[:, col[c]] - pos[:, col[b]])
+                H = rot[:, col[b]] @ R0[j].T
+                G[:, j] = rotation_between(np.einsum("nij,j->ni", H, u0), v) @ H
+            else:
+                G[:, j] = rot[:, col[step[1]]] @ R0[j].T
+        local = np.empty_like(G)
+        local[:, 0] = G[:, 0]
+        local[:, 1:] = np.swapaxes(G[:, par], -1, -2) @ G[:, 1:]
+        poses[s:s + n] = matrix_to_axis_angle(local).reshape(n, NUM_JOINTS * 3)
+        trans[s:s + n] = scale * pos[:, col[bvh_of[0]]] - J[0]
     missing = [n for i, n in enumerate(JOINT_NAMES) if i not in bvh_of]
     folded = [n for n in names if n not in joint_map]
     meta = dict(convention=convention, joint_map=dict(joint_map), missing_smpl_joints=missing,
@@ -124,7 +147,7 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
                         source=motion.source, meta=meta)
 
 
-def _leg_length(J: np.ndarray, rest: np.ndarray, bvh_of: dict[int, int]) -> tuple[float, float]:
+def _leg_length(J: np.ndarray, rest: np.ndarray, bvh_of: dict[int, int], source: str) -> tuple[float, float]:
     """(body, skeleton) leg length hip->knee->ankle, averaged over the sides both have."""
     body_len, bvh_len = [], []
     for side in ("left", "right"):
@@ -135,10 +158,11 @@ def _leg_length(J: np.ndarray, rest: np.ndarray, bvh_of: dict[int, int]) -> tupl
     if not body_len:  # no legs: compare pelvis-to-head heights instead
         h = JOINT_INDEX["head"]
         if h not in bvh_of:
-            raise PoseSourceError("cannot scale the motion: the skeleton maps neither legs nor head")
-        return float(np.linalg.norm(J[h] - J[0])), float(np.linalg.norm(rest[bvh_of[h]] - rest[bvh_of[0]]))
+            raise PoseSourceError(f"{source}: cannot scale the motion: the skeleton maps neither legs nor head")
+        body_len, bvh_len = [np.linalg.norm(J[h] - J[0])], [np.linalg.norm(rest[bvh_of[h]] - rest[bvh_of[0]])]
     if min(bvh_len) <= 0:
-        raise PoseSourceError("cannot scale the motion: zero-length legs in the BVH rest pose")
+        raise PoseSourceError(f"{source}: cannot scale the motion: zero-length legs (or pelvis-head) "
+                              "in the BVH rest pose")
     return float(np.mean(body_len)), float(np.mean(bvh_len))
 
 
@@ -160,16 +184,19 @@ def direction_errors(seq: PoseSequence, motion: BvhMotion, body: BodyModel,
     """
     jm = seq.meta["joint_map"]
     inv = {s: motion.names.index(b) for b, s in jm.items()}
-    _, pos = motion.global_transforms()
-    if seq.meta.get("up") == "z":
-        pos = pos @ Z_UP_TO_Y_UP.T
-    posed = pose_body(body, seq.poses, seq.betas, seq.trans, with_vertices=False).joints
-    errs = []
-    for name in joints:
-        base = "pelvis" if origin == "pelvis" else LIMB_ROOT[name]
-        if name not in inv or base not in inv:
-            continue
-        a = _unit(posed[:, JOINT_INDEX[name]] - posed[:, JOINT_INDEX[base]])
-        b = _unit(pos[:, inv[name]] - pos[:, inv[base]])
-        errs.append(np.degrees(np.arccos(np.clip(np.sum(a * b, -1), -1, 1))))
-    return np.stack(errs, axis=1)
+    pairs = [(name, "pelvis" if origin == "pelvis" else LIMB_ROOT[name]) for name in joints]
+    pairs = [(n, b) for n, b in pairs if n in inv and b in inv]
+    used = sorted({inv[x] for pair in pairs for x in pair})
+    col = {j: k for k, j in enumerate(used)}
+    errs = np.empty((seq.num_frames, len(pairs)))
+    for s in range(0, seq.num_frames, RETARGET_CHUNK):
+        e = s + RETARGET_CHUNK
+        _, pos = motion.global_transforms(motion.frames[s:e], joints=used)
+        if seq.meta.get("up") == "z":
+            pos = pos @ Z_UP_TO_Y_UP.T
+        posed = pose_body(body, seq.poses[s:e], seq.betas, seq.trans[s:e], with_vertices=False).joints
+        for k, (name, base) in enumerate(pairs):
+            a = _unit(posed[:, JOINT_INDEX[name]] - posed[:, JOINT_INDEX[base]])
+            b = _unit(pos[:, col[inv[name]]] - pos[:, col[inv[base]]])
+            errs[s:e, k] = np.degrees(np.arccos(np.clip(np.sum(a * b, -1), -1, 1)))
+    return errs

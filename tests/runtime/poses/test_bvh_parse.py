@@ -53,6 +53,16 @@ def test_the_bundled_walk():
     (lambda t: t.replace("Frame Time: 0.033333", "Frame Time: 0"), "Frame Time must be positive"),
     (lambda t: t.replace("HIERARCHY", "HIERARCHIE"), "small.bvh:1: expected 'HIERARCHY'"),
     (lambda t: t.replace("0 90 0 0 0 0 10 0 0", "0 90 0 nan 0 0 10 0 0"), "small.bvh:19: frame 0: NaN/inf"),
+    (lambda t: t.replace("0 90 0 0 0 0 10 0 0", "0 90 0 1e300 0 0 10 0 0"), "small.bvh:19: frame 0: NaN/inf or a value"),
+    (lambda t: t.replace("OFFSET 0 10 0", "OFFSET 0 inf 0"), "small.bvh:8: OFFSET of Chest: NaN/inf"),
+    (lambda t: t.replace("Frames: 2", "Frames: -3"), "small.bvh:17: 'Frames: -3': no frames"),
+    (lambda t: t.replace("Frames: 2", "Frames: 0"), "small.bvh:17: 'Frames: 0': no frames"),
+    (lambda t: t.replace("Frame Time: 0.033333", "Frame Time: 1e-300"), "small.bvh:18: Frame Time 1e-300 s is under"),
+    (lambda t: t.replace("CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation", "")
+     .replace("CHANNELS 3 Xrotation Zrotation Yrotation", ""), "small.bvh:16: the hierarchy has no CHANNELS"),
+    (lambda t: t.replace("\tJOINT Chest\n\t{", "JOINT A\n{\nOFFSET 0 0 0\n" + "".join(
+        f"JOINT J{i}\n{{\nOFFSET 0 1 0\n" for i in range(300)) + "\tJOINT Chest\n\t{"),
+     "over 1024 joints or 256 levels deep"),
 ])
 def test_malformed_files_name_file_and_line(mutate, msg):
     with pytest.raises(PoseSourceError, match=msg.replace("(", r"\(").replace(")", r"\)")):
@@ -69,3 +79,27 @@ def test_truncated_real_file(tmp_path):
     p.write_text(text[:cut + 40])  # mid-line: the last frame is short
     with pytest.raises(PoseSourceError, match=r"cut.bvh:\d+: frame \d+: \d+ values, the hierarchy has 96"):
         load_bvh(p)
+
+
+def test_overstated_frame_count_reads_what_is_there_and_refuses():
+    """``Frames: 99999999`` over two lines: refused as truncated, without allocating 99999999 rows."""
+    import tracemalloc
+    text = SMALL.replace("Frames: 2", "Frames: 99999999")
+    tracemalloc.start()
+    try:
+        with pytest.raises(PoseSourceError, match="small.bvh: truncated: 'Frames: 99999999' but the file ends "
+                                                  "after 2 frames"):
+            parse_bvh_text(text, "small.bvh")
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 1 << 20, peak
+
+
+def test_a_thousand_joints_parse_in_linear_time():
+    body = "".join(f"JOINT J{i}\n{{\nOFFSET 0 1 0\nEnd Site\n{{\nOFFSET 0 1 0\n}}\n}}\n" for i in range(1000))
+    text = SMALL.replace("\tJOINT Chest", body + "\tJOINT Chest")
+    m = parse_bvh_text(text, "wide.bvh")
+    assert len(m.joints) == 1002
+    rot, pos = m.global_transforms(joints=[1001])  # Chest only: the other joints are not computed
+    assert rot.shape == (2, 1, 3, 3) and pos[0, 0].tolist() == pytest.approx([0, 100, 0])
