@@ -30,9 +30,9 @@ def _version() -> str:
 def _user_errors() -> tuple[type[BaseException], ...]:
     """Errors about the user's input: reported in one line, no traceback."""
     from runtime.body.model import BodyModelError
-    from runtime.body.smpl_pickle import UnsafePickleError
+    from runtime.body.smpl_pickle import SmplPickleError
     from runtime.poses.frame import PoseSourceError
-    errors: list[type[BaseException]] = [BodyModelError, UnsafePickleError, PoseSourceError, FileNotFoundError]
+    errors: list[type[BaseException]] = [BodyModelError, SmplPickleError, PoseSourceError, FileNotFoundError]
     try:
         from training.data.meshio import MeshFileError
         from training.data.scans import DatasetError

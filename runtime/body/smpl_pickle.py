@@ -9,14 +9,27 @@ refused with an error that names it.
 from __future__ import annotations
 
 import io
+import math
 import pickle
+import pickletools
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from runtime.fileio import why
 
-class UnsafePickleError(pickle.UnpicklingError):
+MAX_NESTING = 100
+"""Containers and chumpy objects may nest this deep (SMPL files nest three or four levels)."""
+DENSE_FLOOR = 64 << 20
+"""A sparse matrix may always densify to this many bytes; beyond it, to at most 4x the file's size."""
+
+
+class SmplPickleError(ValueError):
+    """A ``.pkl`` is not a readable SMPL model file; the message names the file and the key."""
+
+
+class UnsafePickleError(SmplPickleError, pickle.UnpicklingError):
     """The file asked for a class or function outside the allow-list."""
 
 
@@ -38,16 +51,22 @@ class ChumpyStandIn:
             state = {**(state[0] or {}), **state[1]}
         self.state = dict(state) if isinstance(state, dict) else {"_state": state}
 
-    def to_array(self, key: str) -> np.ndarray:
+    def to_array(self, key: str, max_bytes: int = DENSE_FLOOR) -> np.ndarray:
         # A terminal Ch keeps its value in ``x``; derived ops (rarely pickled) have no value.
-        for name in ("x", "a"):
-            v = self.state.get(name)
-            if isinstance(v, np.ndarray):
-                return v
-            if isinstance(v, ChumpyStandIn):
-                return v.to_array(key)
-        raise ValueError(f"{key}: chumpy object {self.qualname} holds no array value "
-                         f"(state keys {sorted(self.state)})")
+        ch, seen = self, set()
+        while id(ch) not in seen:  # a chain of Ch objects, which a crafted file may loop
+            seen.add(id(ch))
+            for name in ("x", "a"):
+                v = ch.state.get(name) if isinstance(ch.state, dict) else None
+                if isinstance(v, np.ndarray):
+                    return v
+                if isinstance(v, ChumpyStandIn):
+                    ch = v
+                    break
+            else:
+                break
+        raise SmplPickleError(f"{key}: chumpy object {self.qualname} holds no array value "
+                              f"(state keys {sorted(map(str, self.state))[:8]})")
 
 
 class SparseStandIn:
@@ -62,21 +81,39 @@ class SparseStandIn:
     def __setstate__(self, state: Any) -> None:
         self.state = dict(state) if isinstance(state, dict) else {}
 
-    def to_array(self, key: str) -> np.ndarray:
+    def to_array(self, key: str, max_bytes: int = DENSE_FLOOR) -> np.ndarray:
+        """The dense (rows, cols) float64 matrix, every index checked first."""
         s = self.state
+
+        def fail(msg: str) -> SmplPickleError:
+            return SmplPickleError(f"{key}: sparse matrix: {msg}")
+
         try:
-            data, indices, indptr = (np.asarray(s[k]) for k in ("data", "indices", "indptr"))
+            data = np.asarray(s["data"], dtype=np.float64).reshape(-1)
+            indices, indptr = (np.asarray(s[k]).reshape(-1) for k in ("indices", "indptr"))
+            shape = s.get("_shape", s.get("shape"))
+            rows, cols = (int(n) for n in shape)
         except KeyError as e:
-            raise ValueError(f"{key}: sparse matrix without {e.args[0]!r}") from None
-        shape = s.get("_shape", s.get("shape"))
-        if shape is None or len(shape) != 2:
-            raise ValueError(f"{key}: sparse matrix without a 2-D shape")
-        rows, cols = int(shape[0]), int(shape[1])
-        major = cols if self.fmt == "csc" else rows
+            raise fail(f"no {e.args[0]!r}") from None
+        except (TypeError, ValueError, OverflowError) as e:
+            raise fail(f"unreadable data, indices or shape ({why(e)})") from None
+        for name, a in (("indices", indices), ("indptr", indptr)):
+            if a.size and not np.issubdtype(a.dtype, np.integer):
+                raise fail(f"{name} are {a.dtype}, not integers")
+        major, minor = (cols, rows) if self.fmt == "csc" else (rows, cols)
+        if rows < 0 or cols < 0 or rows * cols * 8 > max_bytes:
+            raise fail(f"shape ({rows}, {cols}) is negative or densifies to over {max_bytes} bytes")
         if len(indptr) != major + 1 or len(indices) != len(data):
-            raise ValueError(f"{key}: inconsistent sparse matrix (indptr {len(indptr)}, shape {shape})")
-        out = np.zeros((rows, cols), dtype=np.float64)
+            raise fail(f"inconsistent (indptr {len(indptr)}, indices {len(indices)}, data {len(data)}, "
+                       f"shape ({rows}, {cols}))")
         counts = np.diff(indptr)
+        if indptr[0] != 0 or indptr[-1] != len(data) or np.any(counts < 0):
+            raise fail("indptr does not run from 0 to len(data) without decreasing")
+        if indices.size and (indices.min() < 0 or indices.max() >= minor):
+            raise fail(f"indices outside [0, {minor})")
+        if not np.all(np.isfinite(data)):
+            raise fail("NaN/inf values")
+        out = np.zeros((rows, cols), dtype=np.float64)
         major_idx = np.repeat(np.arange(major), counts)
         if self.fmt == "csc":
             out[indices, major_idx] = data
@@ -108,7 +145,15 @@ def _numpy_reconstruct():
     return _reconstruct, scalar
 
 
-_reconstruct, _scalar = _numpy_reconstruct()
+_np_reconstruct, _scalar = _numpy_reconstruct()
+
+
+def _reconstruct(subtype: Any, shape: Any, dtype: Any) -> np.ndarray:
+    # numpy pickles an array as an empty (0,) shell filled by __setstate__; a shell of any other
+    # shape would be allocated here, before the data says anything.
+    if subtype is not np.ndarray or not isinstance(shape, tuple) or math.prod(shape) > 1:
+        raise UnsafePickleError(f"refusing numpy _reconstruct of {subtype!r} with shape {str(shape)[:40]}")
+    return _np_reconstruct(subtype, shape, dtype)
 
 
 def _latin1_encode(text: str, encoding: str = "latin1") -> bytes:
@@ -150,22 +195,61 @@ class SMPLUnpickler(pickle.Unpickler):
             "scipy sparse matrices and chumpy objects")
 
 
-def to_plain(value: Any, key: str) -> Any:
+def to_plain(value: Any, key: str, max_bytes: int = DENSE_FLOOR) -> Any:
     """Turn a stand-in into a numpy array; leave arrays, strings and numbers as they are."""
     if isinstance(value, _STANDINS):
-        return value.to_array(key)
+        return value.to_array(key, max_bytes)
     return value
 
 
+def _check_contents(data: Any) -> None:
+    """Refuse what would blow up later: arrays of zero-size elements, nesting deeper than MAX_NESTING."""
+    stack, seen = [(data, 0)], set()
+    while stack:
+        x, depth = stack.pop()
+        if id(x) in seen:
+            continue
+        seen.add(id(x))
+        if depth > MAX_NESTING:
+            raise SmplPickleError(f"containers nested over {MAX_NESTING} levels deep")
+        if isinstance(x, np.ndarray):
+            if x.dtype.itemsize == 0 and x.size:
+                raise SmplPickleError(f"an array of {x.size} zero-size elements ({x.dtype})")
+            if x.dtype.hasobject:
+                stack.extend((v, depth + 1) for v in x.flat)
+        elif isinstance(x, dict):
+            stack.extend((v, depth + 1) for v in (*x.keys(), *x.values()))
+        elif isinstance(x, (list, tuple, set, frozenset)):
+            stack.extend((v, depth + 1) for v in x)
+        elif isinstance(x, _STANDINS):
+            stack.append((x.state, depth + 1))
+
+
 def load_smpl_pickle(path: str | Path) -> dict[str, Any]:
-    """Read an SMPL ``.pkl`` into a dict of plain numpy arrays (and strings), safely."""
-    raw = Path(path).read_bytes()
+    """Read an SMPL ``.pkl`` into a dict of plain numpy arrays (and strings), safely.
+
+    Before unpickling, every opcode is read once (``pickletools``), so a length the file states
+    but does not hold is refused instead of allocated; afterwards, what came out is checked.
+    Errors are :class:`SmplPickleError` (:class:`UnsafePickleError` for a refused class) naming
+    the file, and the key where there is one.
+    """
     try:
+        raw = Path(path).read_bytes()
+    except OSError as e:
+        raise SmplPickleError(f"{path}: cannot read ({e.strerror})") from None
+    try:
+        for _ in pickletools.genops(raw):
+            pass
         data = SMPLUnpickler(io.BytesIO(raw), encoding="latin1").load()
+        _check_contents(data)
     except UnsafePickleError as e:
         raise UnsafePickleError(f"{path}: {e}") from None
-    except Exception as e:  # truncated or not a pickle at all
-        raise ValueError(f"{path}: not a readable SMPL pickle ({type(e).__name__}: {e})") from None
+    except Exception as e:  # truncated, not a pickle at all, bad state for a stand-in
+        raise SmplPickleError(f"{path}: not a readable SMPL pickle ({why(e)})") from None
     if not isinstance(data, dict):
-        raise ValueError(f"{path}: expected a dict of model arrays, got {type(data).__name__}")
-    return {str(k): to_plain(v, str(k)) for k, v in data.items()}
+        raise SmplPickleError(f"{path}: expected a dict of model arrays, got {type(data).__name__}")
+    max_bytes = max(DENSE_FLOOR, 4 * len(raw))
+    try:
+        return {str(k): to_plain(v, str(k), max_bytes) for k, v in data.items()}
+    except SmplPickleError as e:
+        raise SmplPickleError(f"{path}: {e}") from None

@@ -138,3 +138,46 @@ def test_unreadable_files(tmp_path):
         load_body_model(tmp_path / "t.pkl")
     with pytest.raises(BodyModelError, match="no such body model"):
         load_body_model(tmp_path / "missing.npz")
+
+
+def test_pickled_lengths_the_file_does_not_hold_are_refused_before_allocating(tmp_path):
+    import struct
+    from runtime.body.smpl_pickle import SmplPickleError
+    huge_bytes = b"\x80\x03B" + struct.pack("<I", 2 ** 31) + b"abc."  # BINBYTES of 2 GiB, 3 bytes there
+    (tmp_path / "huge.pkl").write_bytes(huge_bytes)
+    with pytest.raises(SmplPickleError, match="huge.pkl: not a readable SMPL pickle"):
+        load_body_model(tmp_path / "huge.pkl")
+    # numpy's _reconstruct asked for a 2**30-element shell instead of the (0,) numpy pickles use
+    shell = (b"\x80\x02cnumpy.core.multiarray\n_reconstruct\ncnumpy\nndarray\nJ" + struct.pack("<i", 2 ** 30)
+             + b"\x85U\x01b\x87R.")
+    (tmp_path / "shell.pkl").write_bytes(shell)
+    with pytest.raises(UnsafePickleError, match=r"shell.pkl: refusing numpy _reconstruct .* shape \(1073741824,\)"):
+        load_smpl_pickle(tmp_path / "shell.pkl")
+
+
+@pytest.mark.parametrize("damage,msg", [
+    (lambda m: m.indices.__setitem__(0, 10 ** 6), "J_regressor: sparse matrix: indices outside"),
+    (lambda m: setattr(m, "_shape", (10 ** 6, 10 ** 6)), "J_regressor: sparse matrix: shape .* densifies to over"),
+    (lambda m: m.indptr.__setitem__(1, -5), "J_regressor: sparse matrix: indptr does not run"),
+])
+def test_a_damaged_sparse_regressor_is_named(tmp_path, rng, damage, msg):
+    import scipy.sparse
+    from runtime.body.smpl_pickle import SmplPickleError
+    from tests.runtime.body.smpl_fixtures import install_fake_chumpy, uninstall_fake_chumpy
+    a = _arrays(rng)
+    m = scipy.sparse.csc_matrix(a["J_regressor"])
+    damage(m)
+    Ch = install_fake_chumpy()
+    try:
+        looped = Ch(None)
+        looped.x = looped  # a chumpy chain that loops
+        with open(tmp_path / "m.pkl", "wb") as f:
+            pickle.dump({**a, "J_regressor": m}, f, protocol=2)
+        with open(tmp_path / "loop.pkl", "wb") as f:
+            pickle.dump({**a, "v_template": looped}, f, protocol=2)
+    finally:
+        uninstall_fake_chumpy()
+    with pytest.raises(SmplPickleError, match=f"m.pkl: {msg}"):
+        load_body_model(tmp_path / "m.pkl")
+    with pytest.raises(SmplPickleError, match="loop.pkl: v_template: chumpy object .* holds no array value"):
+        load_body_model(tmp_path / "loop.pkl")
