@@ -126,12 +126,11 @@ def run_convert(args: argparse.Namespace) -> int:
 
 def open_live(url: str):
     """A started live source for ``url`` (tcp://, udp:// native protocol; vmc:// VMC over UDP)."""
-    from urllib.parse import urlparse
-    u = urlparse(url)
-    if u.scheme == "vmc":
+    from runtime.poses.socket_source import SocketConfig, SocketPoseSource, parse_url
+    if url.startswith("vmc:"):
         from runtime.poses.vmc import DEFAULT_VMC_PORT, VmcConfig, VmcPoseSource
-        return VmcPoseSource(VmcConfig(host=u.hostname or "127.0.0.1", port=u.port or DEFAULT_VMC_PORT)).start()
-    from runtime.poses.socket_source import SocketConfig, SocketPoseSource
+        _, host, port = parse_url(url, ("vmc",), default_port=DEFAULT_VMC_PORT)
+        return VmcPoseSource(VmcConfig(host=host, port=port)).start()
     return SocketPoseSource(SocketConfig(url)).start()
 
 

@@ -7,8 +7,10 @@ call (bounded; the oldest are dropped and counted when the consumer lags).
 from __future__ import annotations
 
 import math
+import sys
 import threading
 import time
+import traceback
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
@@ -39,11 +41,14 @@ class LiveStats:
     """Dropped because the consumer did not drain fast enough."""
     refused_peers: int = 0
     """Connections turned away (too many at once)."""
+    internal_errors: int = 0
+    """Messages whose handling hit a bug of ours (the first traceback is printed); the source goes on."""
     last_error: str = ""
+    """The latest reason a message was dropped, with the peer that sent it."""
 
     @property
     def dropped(self) -> int:
-        return self.malformed + self.non_finite + self.oversized + self.stale + self.overflow
+        return self.malformed + self.non_finite + self.oversized + self.stale + self.overflow + self.internal_errors
 
     def as_dict(self) -> dict[str, Any]:
         d = {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -57,6 +62,10 @@ class MessageError(ValueError):
         self.kind = kind
 
 
+def _is_number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
 def _numbers(value: Any, name: str, n: int | None, max_n: int | None = None) -> np.ndarray:
     if not isinstance(value, (list, tuple)):
         raise MessageError("malformed", f"{name}: expected a list of numbers")
@@ -64,16 +73,22 @@ def _numbers(value: Any, name: str, n: int | None, max_n: int | None = None) -> 
         raise MessageError("malformed", f"{name}: expected {n} numbers, got {len(value)}")
     if max_n is not None and len(value) > max_n:
         raise MessageError("malformed", f"{name}: more than {max_n} numbers")
-    if not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in value):
+    if not all(_is_number(x) for x in value):
         raise MessageError("malformed", f"{name}: non-numeric entry")
-    a = np.asarray(value, dtype=np.float64)
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except OverflowError:  # a JSON integer of hundreds of digits
+        raise MessageError("non_finite", f"{name}: a number beyond float range") from None
     if not np.all(np.isfinite(a)):
         raise MessageError("non_finite", f"{name}: NaN/inf")
     return a
 
 
 def frame_from_message(msg: Any, now: float) -> PoseFrame:
-    """Validate one native-protocol message {"pose": [72], "trans": [3], "betas": [...], "t": s}."""
+    """Validate one native-protocol message {"pose": [72], "trans": [3], "betas": [...], "t": s}.
+
+    Whatever ``msg`` is (any JSON or msgpack value), the result is a PoseFrame or a MessageError.
+    """
     if not isinstance(msg, dict):
         raise MessageError("malformed", f"expected an object, got {type(msg).__name__}")
     if "pose" not in msg:
@@ -82,11 +97,15 @@ def frame_from_message(msg: Any, now: float) -> PoseFrame:
     trans = _numbers(msg.get("trans", [0.0, 0.0, 0.0]), "trans", 3)
     betas = _numbers(msg["betas"], "betas", None, MAX_BETAS) if msg.get("betas") is not None else None
     t = msg.get("t", now)
-    if not isinstance(t, (int, float)) or isinstance(t, bool):
+    if not _is_number(t):
         raise MessageError("malformed", "t: expected a number (seconds)")
+    try:
+        t = float(t)
+    except OverflowError:
+        t = math.inf
     if not math.isfinite(t):
         raise MessageError("non_finite", "t: NaN/inf")
-    return PoseFrame(pose=pose, trans=trans, t=float(t), betas=betas)
+    return PoseFrame(pose=pose, trans=trans, t=t, betas=betas)
 
 
 @dataclass
@@ -110,6 +129,16 @@ class PoseMailbox:
             self.stats.received += kind != "refused_peers"
             setattr(self.stats, kind, getattr(self.stats, kind) + 1)
             self.stats.last_error = why
+
+    def internal_error(self, where: str) -> None:
+        """A bug of ours while handling a message: print its traceback the first time, count it, go on."""
+        with self._lock:
+            self.stats.internal_errors += 1
+            first = self.stats.internal_errors == 1
+        if first:
+            traceback.print_exc()
+            print(f"ngif: {where}: internal error (counted in internal_errors; the source keeps running)",
+                  file=sys.stderr)
 
     def offer(self, frame: PoseFrame) -> bool:
         with self._lock:

@@ -38,17 +38,24 @@ class SocketConfig:
     """Poses kept for ``drain()`` before the oldest are dropped."""
 
 
-def parse_url(url: str) -> tuple[str, str, int]:
+def parse_url(url: str, schemes: tuple[str, ...] = ("tcp", "udp"), default_port: int | None = None
+              ) -> tuple[str, str, int]:
+    """(scheme, host, port) of ``SCHEME://HOST:PORT``; errors name the URL."""
+    expected = " or ".join(f"{s}://HOST:PORT" for s in schemes)
     u = urlparse(url)
-    if u.scheme not in ("tcp", "udp") or u.port is None:
-        raise PoseSourceError(f"{url}: expected tcp://HOST:PORT or udp://HOST:PORT")
-    return u.scheme, u.hostname or "127.0.0.1", u.port
+    try:
+        port = u.port if u.port is not None else default_port
+    except ValueError:  # a port out of range or not a number
+        port = None
+    if u.scheme not in schemes or port is None:
+        raise PoseSourceError(f"{url}: expected {expected}")
+    return u.scheme, u.hostname or "127.0.0.1", port
 
 
 def _decode_json(raw: bytes):
     try:
         return json.loads(raw)
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
+    except (ValueError, RecursionError) as e:  # bad UTF-8, bad JSON, integers of 5,000 digits, [[[[...
         raise MessageError("malformed", f"not JSON ({e.__class__.__name__})") from None
 
 
@@ -56,7 +63,7 @@ def _decode_msgpack(raw: bytes):
     import msgpack
     try:
         return msgpack.unpackb(raw, raw=False, strict_map_key=True)
-    except Exception as e:
+    except Exception as e:  # msgpack raises many kinds (ExtraData, FormatError, StackError, ValueError...)
         raise MessageError("malformed", f"not msgpack ({e.__class__.__name__})") from None
 
 
@@ -64,11 +71,29 @@ def _is_msgpack_start(b: int) -> bool:
     return 0x80 <= b <= 0x8F or b in (0xDE, 0xDF)  # a msgpack map
 
 
-class _TcpPeer:
-    """Per-connection buffer: JSON lines, or a msgpack stream, decided by the first byte."""
+def _deliver(box: PoseMailbox, peer: str, decode) -> None:
+    """Decode one message and offer its pose, or count why it was dropped (naming the peer)."""
+    try:
+        box.offer(frame_from_message(decode(), monotonic()))
+    except MessageError as e:
+        box.reject(e.kind, f"{peer}: {e}")
 
-    def __init__(self, sock: socket.socket, cfg: SocketConfig, box: PoseMailbox) -> None:
-        self.sock, self.cfg, self.box = sock, cfg, box
+
+def handle_datagram(data: bytes, peer: str, cfg: SocketConfig, box: PoseMailbox) -> None:
+    """One UDP datagram: one JSON or msgpack message (told apart by its first byte)."""
+    if len(data) > cfg.max_message:
+        box.reject("oversized", f"{peer}: datagram over {cfg.max_message} bytes")
+        return
+    stripped = data.lstrip()
+    decode = _decode_msgpack if stripped and _is_msgpack_start(stripped[0]) else _decode_json
+    _deliver(box, peer, lambda: decode(data))
+
+
+class TcpStream:
+    """One TCP peer's byte stream: JSON lines, or a msgpack stream, decided by the first byte."""
+
+    def __init__(self, cfg: SocketConfig, box: PoseMailbox, peer: str) -> None:
+        self.cfg, self.box, self.peer = cfg, box, peer
         self.buf = bytearray()
         self.mode: str | None = None
         self.skipping = False  # inside an oversized line: discard up to the next newline
@@ -96,14 +121,14 @@ class _TcpPeer:
                 continue
             self.buf += chunk
             if len(self.buf) > self.cfg.max_message:
-                self.box.reject("oversized", f"line over {self.cfg.max_message} bytes")
+                self.box.reject("oversized", f"{self.peer}: line over {self.cfg.max_message} bytes")
                 self.buf.clear()
                 self.skipping = nl < 0
                 continue
             if nl >= 0:
                 line, self.buf = bytes(self.buf), bytearray()
                 if line.strip():
-                    self._deliver(lambda: _decode_json(line))
+                    _deliver(self.box, self.peer, lambda: _decode_json(line))
         return True
 
     def _feed_msgpack(self, data: bytes) -> bool:
@@ -111,7 +136,8 @@ class _TcpPeer:
         try:
             self.unpacker.feed(data)
         except msgpack.BufferFull:
-            self.box.reject("oversized", f"msgpack message over {self.cfg.max_message} bytes; peer dropped")
+            self.box.reject("oversized", f"{self.peer}: msgpack message over {self.cfg.max_message} bytes; "
+                                         "peer dropped")
             return False
         while True:
             try:
@@ -119,15 +145,10 @@ class _TcpPeer:
             except StopIteration:
                 return True
             except Exception as e:  # a corrupt stream cannot be resynchronised
-                self.box.reject("malformed", f"bad msgpack stream ({e.__class__.__name__}); peer dropped")
+                self.box.reject("malformed", f"{self.peer}: bad msgpack stream ({e.__class__.__name__}); "
+                                             "peer dropped")
                 return False
-            self._deliver(lambda: obj)
-
-    def _deliver(self, decode) -> None:
-        try:
-            self.box.offer(frame_from_message(decode(), monotonic()))
-        except MessageError as e:
-            self.box.reject(e.kind, str(e))
+            _deliver(self.box, self.peer, lambda: obj)
 
 
 class SocketPoseSource(LiveSource):
@@ -155,7 +176,7 @@ class SocketPoseSource(LiveSource):
         self.sock.setblocking(False)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="ngif-socket-source", daemon=True)
-        self._peers: dict[socket.socket, _TcpPeer] = {}
+        self._peers: dict[socket.socket, TcpStream] = {}
 
     @property
     def address(self) -> tuple[str, int]:
@@ -180,25 +201,28 @@ class SocketPoseSource(LiveSource):
         while not self._stop.is_set():
             for key, _ in sel.select(timeout=0.05):
                 s = key.fileobj
-                if s is self.sock and self.proto == "udp":
-                    self._read_datagrams(read_size)
-                elif s is self.sock:
-                    self._accept(sel)
-                else:
-                    self._read_peer(sel, s)
+                try:
+                    if s is self.sock and self.proto == "udp":
+                        self._read_datagrams(read_size)
+                    elif s is self.sock:
+                        self._accept(sel)
+                    else:
+                        self._read_peer(sel, s)
+                except Exception:  # a bug of ours, never the peer's input: shown once, and we go on
+                    self.box.internal_error(self.cfg.url)
         sel.close()
 
     def _accept(self, sel) -> None:
         try:
-            conn, _ = self.sock.accept()
+            conn, addr = self.sock.accept()
         except BlockingIOError:
             return
         if len(self._peers) >= self.cfg.max_peers:
-            self.box.reject("refused_peers", "too many peers")
+            self.box.reject("refused_peers", f"{_peer_name(addr)}: too many peers")
             conn.close()
             return
         conn.setblocking(False)
-        self._peers[conn] = _TcpPeer(conn, self.cfg, self.box)
+        self._peers[conn] = TcpStream(self.cfg, self.box, _peer_name(addr))
         sel.register(conn, selectors.EVENT_READ)
 
     def _read_peer(self, sel, conn) -> None:
@@ -216,18 +240,14 @@ class SocketPoseSource(LiveSource):
     def _read_datagrams(self, size: int) -> None:
         for _ in range(256):  # bounded work per wake-up so close() stays responsive under a flood
             try:
-                data = self.sock.recv(size)
+                data, addr = self.sock.recvfrom(size)
             except (BlockingIOError, InterruptedError):
                 return
-            if len(data) > self.cfg.max_message:
-                self.box.reject("oversized", f"datagram over {self.cfg.max_message} bytes")
-                continue
-            stripped = data.lstrip()
-            decode = _decode_msgpack if stripped and _is_msgpack_start(stripped[0]) else _decode_json
-            try:
-                self.box.offer(frame_from_message(decode(data), monotonic()))
-            except MessageError as e:
-                self.box.reject(e.kind, str(e))
+            handle_datagram(data, _peer_name(addr), self.cfg, self.box)
+
+
+def _peer_name(addr) -> str:
+    return f"{addr[0]}:{addr[1]}" if isinstance(addr, tuple) and len(addr) >= 2 else str(addr)
 
 
 def encode_frame(frame: PoseFrame, fmt: str = "json") -> bytes:

@@ -5,15 +5,21 @@ name px py pz qx qy qz qw`` gives each Unity HumanBodyBones bone's local positio
 ``/VMC/Ext/T time`` ends a frame. Rotations are Unity's (left-handed, Y up, avatar facing +Z)
 local rotations of a normalised humanoid (identity in its T-pose, as VRM models are); we mirror
 X to get our right-handed frame, in which the body also faces +Z.
+
+:class:`VmcReceiver` turns datagrams into poses (python-osc parses them); :class:`VmcPoseSource`
+serves one UDP socket on one thread, datagram after datagram, so a flooding sender costs no
+threads and no memory beyond the bounded queue.
 """
 from __future__ import annotations
 
+import socketserver
 import threading
 from dataclasses import dataclass
 
 import numpy as np
 
 from runtime.body.rotations import quaternion_multiply, quaternion_to_axis_angle, quaternion_to_matrix
+from runtime.fileio import why
 from runtime.poses.frame import PoseFrame, PoseSourceError
 from runtime.poses.live import LiveSource, PoseMailbox, monotonic
 from runtime.skeleton import JOINT_INDEX, NUM_JOINTS
@@ -49,24 +55,20 @@ class VmcConfig:
     host: str = "127.0.0.1"
     """Address to listen on; 0.0.0.0 to accept senders on other machines."""
     port: int = DEFAULT_VMC_PORT
+    """UDP port (39539 is VMC's; 0 picks a free one)."""
     queue: int = 4096
+    """Poses kept for ``drain()`` before the oldest are dropped."""
 
 
-class VmcPoseSource(LiveSource):
-    """Receives VMC over UDP with python-osc on a background thread; ``latest()`` never blocks.
+class VmcReceiver:
+    """VMC datagrams in, poses out (into ``box``): the protocol without the socket.
 
     ``pelvis_rest`` (3,) is the body's rest pelvis joint, used to turn the hips' world position
     into SMPL's root translation.
     """
 
-    def __init__(self, cfg: VmcConfig = VmcConfig(), pelvis_rest: np.ndarray | None = None) -> None:
-        from pythonosc.dispatcher import Dispatcher
-        from pythonosc.osc_server import ThreadingOSCUDPServer
-        self.cfg = cfg
-        self.box = PoseMailbox(capacity=cfg.queue)
-        if pelvis_rest is None:
-            from runtime.body import load_body_model, shape_body
-            pelvis_rest = shape_body(load_body_model(), None)[1][0, 0]
+    def __init__(self, pelvis_rest: np.ndarray, queue: int = 4096) -> None:
+        self.box = PoseMailbox(capacity=queue)
         self.pelvis_rest = np.asarray(pelvis_rest, dtype=np.float64)
         self._lock = threading.Lock()
         self._local = np.tile([1.0, 0, 0, 0], (NUM_JOINTS, 1))  # (24, 4) local quats, ours
@@ -74,15 +76,102 @@ class VmcPoseSource(LiveSource):
         self._root_p = np.zeros(3)
         self._hips_p = np.zeros(3)
         self._dirty = False
-        d = Dispatcher()
-        d.map("/VMC/Ext/Root/Pos", self._on_root)
-        d.map("/VMC/Ext/Bone/Pos", self._on_bone)
-        d.map("/VMC/Ext/T", self._on_time)
-        d.set_default_handler(lambda *a: None)
+        self._handlers = {"/VMC/Ext/Root/Pos": self._on_root, "/VMC/Ext/Bone/Pos": self._on_bone,
+                          "/VMC/Ext/T": self._on_time}
+        """OSC address -> handler(peer, address, args); other addresses (blend shapes, ...) are ignored."""
+
+    def handle_datagram(self, data: bytes, peer: str) -> None:
+        """One UDP datagram: an OSC message or bundle. Anything else is counted as malformed."""
+        from pythonosc.osc_packet import OscPacket
         try:
-            self.server = ThreadingOSCUDPServer((cfg.host, cfg.port), d)
+            packet = OscPacket(data)
+        except Exception as e:  # python-osc's parser meets damaged bytes (ParseError and others)
+            self.box.reject("malformed", f"{peer}: not an OSC packet ({why(e)})")
+            return
+        for timed in packet.messages:
+            handler = self._handlers.get(timed.message.address)
+            if handler is not None:
+                handler(peer, timed.message.address, list(timed.message.params))
+
+    @staticmethod
+    def _floats(args, n: int) -> np.ndarray | None:
+        if len(args) < n or not all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in args[:n]):
+            return None
+        a = np.asarray(args[:n], dtype=np.float64)
+        return a if np.all(np.isfinite(a)) else None
+
+    def _on_root(self, peer: str, address: str, args: list) -> None:
+        v = self._floats(args[1:], 7) if args and isinstance(args[0], str) else None
+        if v is None:
+            self.box.reject("malformed", f"{peer}: {address}: expected name px py pz qx qy qz qw (finite)")
+            return
+        with self._lock:
+            self._root_p = unity_to_ours_pos(v[:3])
+            self._root_q = unity_to_ours_quat(v[3:7])
+            self._dirty = True
+
+    def _on_bone(self, peer: str, address: str, args: list) -> None:
+        v = self._floats(args[1:], 7) if args and isinstance(args[0], str) else None
+        if v is None:
+            self.box.reject("malformed", f"{peer}: {address}: expected name px py pz qx qy qz qw (finite)")
+            return
+        name = HUMAN_BODY_BONES_TO_SMPL.get(args[0])
+        if name is None:
+            return  # a finger, eye or jaw bone: SMPL has no joint for it
+        q = unity_to_ours_quat(v[3:7])
+        if np.linalg.norm(q) < 1e-6:
+            self.box.reject("malformed", f"{peer}: {address}: {args[0]}: zero quaternion")
+            return
+        with self._lock:
+            self._local[JOINT_INDEX[name]] = q / np.linalg.norm(q)
+            if name == "pelvis":
+                self._hips_p = unity_to_ours_pos(v[:3])
+            self._dirty = True
+
+    def _on_time(self, peer: str, address: str, args: list) -> None:
+        t = self._floats(args, 1)
+        t = float(t[0]) if t is not None else monotonic()
+        with self._lock:
+            if not self._dirty:
+                return
+            self._dirty = False
+            local = self._local.copy()
+            root_q, root_p, hips_p = self._root_q, self._root_p, self._hips_p
+        local[0] = quaternion_multiply(root_q, local[0])
+        pelvis_world = root_p + quaternion_to_matrix(root_q) @ hips_p
+        pose = quaternion_to_axis_angle(local).reshape(-1)
+        self.box.offer(PoseFrame(pose=pose, trans=pelvis_world - self.pelvis_rest, t=t))
+
+
+class _UdpServer(socketserver.UDPServer):
+    max_packet_size = 65535  # a VMC bundle of every bone is a few kB; UDPServer's default is 8 kB
+
+
+class _Datagram(socketserver.BaseRequestHandler):
+    def handle(self) -> None:
+        peer = f"{self.client_address[0]}:{self.client_address[1]}"
+        self.server.receiver.handle_datagram(self.request[0], peer)
+
+
+class VmcPoseSource(LiveSource):
+    """Receives VMC over UDP on one background thread; ``latest()`` never blocks.
+
+    ``pelvis_rest`` (3,) is the body's rest pelvis joint (default body when None). An exception
+    in handling a datagram would be a bug of ours: socketserver prints its traceback and serves on.
+    """
+
+    def __init__(self, cfg: VmcConfig = VmcConfig(), pelvis_rest: np.ndarray | None = None) -> None:
+        self.cfg = cfg
+        if pelvis_rest is None:
+            from runtime.body import load_body_model, shape_body
+            pelvis_rest = shape_body(load_body_model(), None)[1][0, 0]
+        self.receiver = VmcReceiver(pelvis_rest, cfg.queue)
+        self.box = self.receiver.box
+        try:
+            self.server = _UdpServer((cfg.host, cfg.port), _Datagram)
         except OSError as e:
             raise PoseSourceError(f"udp://{cfg.host}:{cfg.port}: cannot listen for VMC ({e.strerror})") from None
+        self.server.receiver = self.receiver
         self._thread = threading.Thread(target=self.server.serve_forever, kwargs={"poll_interval": 0.05},
                                         name="ngif-vmc", daemon=True)
 
@@ -95,53 +184,6 @@ class VmcPoseSource(LiveSource):
         return self
 
     def close(self) -> None:
-        self.server.shutdown()
+        if self._thread.is_alive():
+            self.server.shutdown()
         self.server.server_close()
-
-    @staticmethod
-    def _floats(args, n: int) -> np.ndarray | None:
-        if len(args) < n or not all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in args[:n]):
-            return None
-        a = np.asarray(args[:n], dtype=np.float64)
-        return a if np.all(np.isfinite(a)) else None
-
-    def _on_root(self, address: str, *args) -> None:
-        v = self._floats(args[1:], 7) if args and isinstance(args[0], str) else None
-        if v is None:
-            self.box.reject("malformed", f"{address}: expected name px py pz qx qy qz qw")
-            return
-        with self._lock:
-            self._root_p = unity_to_ours_pos(v[:3])
-            self._root_q = unity_to_ours_quat(v[3:7])
-            self._dirty = True
-
-    def _on_bone(self, address: str, *args) -> None:
-        v = self._floats(args[1:], 7) if args and isinstance(args[0], str) else None
-        if v is None:
-            self.box.reject("malformed", f"{address}: expected name px py pz qx qy qz qw (finite)")
-            return
-        name = HUMAN_BODY_BONES_TO_SMPL.get(args[0])
-        if name is None:
-            return  # a finger, eye or jaw bone: SMPL has no joint for it
-        q = unity_to_ours_quat(v[3:7])
-        if np.linalg.norm(q) < 1e-6:
-            self.box.reject("malformed", f"{address}: {args[0]}: zero quaternion")
-            return
-        with self._lock:
-            self._local[JOINT_INDEX[name]] = q / np.linalg.norm(q)
-            if name == "pelvis":
-                self._hips_p = unity_to_ours_pos(v[:3])
-            self._dirty = True
-
-    def _on_time(self, address: str, *args) -> None:
-        t = float(args[0]) if args and isinstance(args[0], (int, float)) and np.isfinite(args[0]) else monotonic()
-        with self._lock:
-            if not self._dirty:
-                return
-            self._dirty = False
-            local = self._local.copy()
-            root_q, root_p, hips_p = self._root_q, self._root_p, self._hips_p
-        local[0] = quaternion_multiply(root_q, local[0])
-        pelvis_world = root_p + quaternion_to_matrix(root_q) @ hips_p
-        pose = quaternion_to_axis_angle(local).reshape(-1)
-        self.box.offer(PoseFrame(pose=pose, trans=pelvis_world - self.pelvis_rest, t=t))

@@ -181,3 +181,41 @@ def test_ngif_send_to_nobody_is_a_clear_error(capsys):
         port = s.getsockname()[1]
         assert main(["send", str(DEFAULT_MOTION_PATH), "--to", f"tcp://127.0.0.1:{port}", "--quiet"]) == 2
     assert "cannot connect" in capsys.readouterr().err
+
+
+def test_input_that_used_to_kill_the_io_thread_is_counted_and_good_poses_follow():
+    """A 400-digit integer (float() overflows), a 400-digit t, 50k nested brackets, bad UTF-8."""
+    bad = [b'{"pose": [' + b"1" * 400 + b', 0' * 71 + b']}\n', b'{"pose": [0' + b', 0' * 71 + b'], "t": ' + b"9" * 400 + b'}\n',
+           b"[" * 50_000 + b"\n", b'{"pose": "\xff\xfe"}\n', b"1" * 5000 + b"\n"]
+    with SocketPoseSource(SocketConfig("tcp://127.0.0.1:0")) as src:
+        _stream_tcp(src.address, bad + [encode_frame(PoseFrame(_pose(7), np.zeros(3), t=1.0))])
+        assert _wait_for(src, len(bad) + 1)
+        st = src.stats()
+        assert round(src.latest().pose[5] * 1e3) == 7
+    assert st["non_finite"] == 2 and st["malformed"] == 3 and st["internal_errors"] == 0
+    assert st["last_error"].startswith("127.0.0.1:")  # the peer is named
+
+
+def test_vmc_flood_uses_one_thread_and_keeps_serving():
+    """20,000 datagrams as fast as they go: python-osc's threading server spawned a thread per datagram."""
+    import threading
+    from pythonosc.udp_client import SimpleUDPClient
+    from runtime.poses.vmc import VmcConfig, VmcPoseSource
+    with VmcPoseSource(VmcConfig(port=0), pelvis_rest=np.zeros(3)) as src:
+        client = SimpleUDPClient(*src.address)
+        threads = threading.active_count()
+        most = threads
+        for i in range(20_000):
+            client.send_message("/VMC/Ext/Bone/Pos", ["Hips", 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+            client.send_message("/VMC/Ext/T", [float(i)])
+            if i % 500 == 0:
+                most = max(most, threading.active_count())
+
+        def newest_arrives() -> bool:  # UDP: the kernel drops what a full buffer cannot take, so resend
+            client.send_message("/VMC/Ext/Bone/Pos", ["Hips", 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+            client.send_message("/VMC/Ext/T", [1e6])
+            return _wait_until(lambda: (f := src.latest()) is not None and f.t == 1e6, timeout=0.2)
+
+        assert _wait_until(newest_arrives, timeout=20)
+        assert src.stats()["delivered"] > 1000
+    assert most == threads
