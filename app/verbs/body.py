@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from app.verbs.common import add_json_flag, emit
+from runtime import bundled
 from runtime.body.model import DEFAULT_BODY_PATH
 
 
@@ -17,8 +18,9 @@ def add_parser(sub) -> None:
     ip = bsub.add_parser("inspect", help="counts, joints, bone lengths, height; --preview renders it",
                          description="Print a body model's vertex/joint counts, joint names, bone lengths, "
                                      "height and whether it has posedirs/shapedirs.")
-    ip.add_argument("file", nargs="?", type=Path, default=None,
-                    help=f"SMPL-format .pkl or .npz (default: the bundled default body, {DEFAULT_BODY_PATH.name})")
+    ip.add_argument("file", nargs="?", default=None, metavar="FILE|NAME",
+                    help="SMPL-format .pkl or .npz, or a bundled body by name: "
+                         f"{bundled.names(bundled.BODIES)} (default: default, {DEFAULT_BODY_PATH.name})")
     ip.add_argument("--preview", type=Path, metavar="PNG",
                     help="render front and side views, rest pose and a pose from the bundled walk, with the skeleton")
     ip.add_argument("--motion", type=Path, default=None,

@@ -7,12 +7,20 @@ from pathlib import Path
 from app.verbs.common import add_json_flag, emit
 
 
+def _motion_file(arg: str) -> Path:
+    from runtime import bundled
+    return bundled.resolve(bundled.MOTIONS, arg)
+
+
 def _source_options(p) -> None:
-    p.add_argument("file", type=Path, help="motion file: .bvh (any skeleton) or AMASS-style .npz")
+    p.add_argument("file", type=_motion_file, metavar="FILE|NAME",
+                   help="motion file: .bvh (any skeleton) or AMASS-style .npz, or a bundled motion by name "
+                        "(default: the CMU walk)")
     p.add_argument("--joint-map", type=Path, default=None,
                    help="JSON {BVH joint: SMPL joint} for skeletons no built-in convention covers")
     p.add_argument("--up", choices=("y", "z"), default="y", help="up axis of a BVH file (default: y)")
-    p.add_argument("--body", type=Path, default=None, help="SMPL-format body to retarget onto (default body)")
+    p.add_argument("--body", default=None, metavar="FILE|NAME",
+                   help="SMPL-format body to retarget onto, or a bundled body by name (default: default)")
 
 
 def add_parser(sub) -> None:

@@ -12,7 +12,7 @@ def add_parser(sub) -> None:
     p = sub.add_parser("send", help="stream a motion file over the native socket protocol, in real time",
                        description="Stream a motion file (BVH or AMASS npz) as native-protocol poses, at its "
                                    "own frame rate, to tcp://HOST:PORT or udp://HOST:PORT.")
-    p.add_argument("file", type=Path, help="motion file (.bvh or .npz)")
+    p.add_argument("file", type=Path, metavar="FILE|NAME", help="motion file (.bvh or .npz), or a bundled motion by name")
     p.add_argument("--to", default="tcp://127.0.0.1:9750", help="receiver address (default: %(default)s)")
     p.add_argument("--format", choices=("json", "msgpack"), default="json", help="message encoding")
     p.add_argument("--fps", type=float, default=None, help="resample before sending")

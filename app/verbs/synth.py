@@ -15,7 +15,7 @@ def add_parser(sub) -> None:
     p.add_argument("--list", action="store_true", help="list the subjects and exit")
     p.add_argument("--subject", default="default", help="subject name (see --list; default: %(default)s)")
     p.add_argument("--motion", type=Path, action="append", default=None,
-                   help="motion file (.bvh/.npz); repeat for several; default: the bundled CMU walk")
+                   help="motion file (.bvh/.npz) or bundled motion name; repeat for several; default: the bundled CMU walk")
     p.add_argument("--random", type=int, default=0, metavar="K",
                    help="also K sequences of random poses within joint limits, interpolated")
     p.add_argument("--out", type=Path, help="output folder")
@@ -57,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     motions = args.motion if args.motion else ([] if args.random else [DEFAULT_MOTION_PATH])
     for m in motions:
         seq = open_motion(m, body=body)
-        sequences[Path(m).stem] = seq
+        sequences[Path(seq.source).stem] = seq  # a bundled name ("default") goes by its file's name
     if args.random:
         col = default_collection(None, random_sequences=args.random, seed=args.seed)
         sequences.update(col.sequences)

@@ -14,11 +14,11 @@ from typing import Any
 
 import numpy as np
 
-from runtime import ASSETS
+from runtime import bundled
 from runtime.fileio import float_array, read_npz, save_npz, why
 from runtime.skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
 
-DEFAULT_BODY_PATH = ASSETS / "default_body.npz"
+DEFAULT_BODY_PATH = bundled.BODIES["default"]
 """The baked, license-free default body (see ``runtime/assets/default_body.PROVENANCE.md``)."""
 
 REQUIRED_KEYS = ("v_template", "shapedirs", "J_regressor", "weights", "kintree_table", "f")
@@ -67,10 +67,11 @@ class BodyModel:
 
 
 def load_body_model(path: str | Path | None = None) -> BodyModel:
-    """Load an SMPL-format model (``.pkl`` or ``.npz``); ``None`` loads the default body."""
-    path = Path(path) if path is not None else DEFAULT_BODY_PATH
+    """Load an SMPL-format model (``.pkl`` or ``.npz``) or a bundled body by name (``"default"``);
+    ``None`` loads the default body."""
+    path = bundled.resolve(bundled.BODIES, path)
     if not path.exists():
-        raise BodyModelError(f"{path}: no such body model file")
+        raise BodyModelError(f"{path}: no such body model file (nor a bundled body: {bundled.names(bundled.BODIES)})")
     suffix = path.suffix.lower()
     if suffix == ".pkl":
         from runtime.body.smpl_pickle import load_smpl_pickle

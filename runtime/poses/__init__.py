@@ -8,6 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable
 
+from runtime import bundled
 from runtime.body.model import BodyModel, load_body_model
 from runtime.poses.frame import PoseFrame, PoseSequence, PoseSourceError
 
@@ -34,8 +35,9 @@ FILE_READERS: dict[str, Callable[..., PoseSequence]] = {".bvh": _read_bvh, ".npz
 
 def open_motion(path: str | Path, body: BodyModel | None = None, fps: float | None = None,
                 **options: object) -> PoseSequence:
-    """Read any supported motion file into a PoseSequence on ``body`` (default body if None)."""
-    path = Path(path)
+    """Read any supported motion file (or a bundled motion by name, ``"default"``) into a
+    PoseSequence on ``body`` (default body if None)."""
+    path = bundled.resolve(bundled.MOTIONS, path)
     reader = FILE_READERS.get(path.suffix.lower())
     if reader is None:
         raise PoseSourceError(f"{path}: unknown motion format {path.suffix!r} "

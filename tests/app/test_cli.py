@@ -26,3 +26,17 @@ def test_bad_motion_file_is_one_line(tmp_path, capsys):
 def test_missing_motion_file(tmp_path, capsys):
     assert main(["motion", "convert", str(tmp_path / "nope.npz"), "--out", str(tmp_path / "o.npz")]) == 2
     assert "no such file" in capsys.readouterr().err
+
+
+def test_bundled_assets_by_name(capsys):
+    """``default`` names the bundled body (as --subject default names the default subject); no argument too."""
+    import json
+    from runtime.body.model import DEFAULT_BODY_PATH
+    assert main(["body", "inspect", "default", "--json"]) == 0
+    named = json.loads(capsys.readouterr().out)
+    assert main(["body", "inspect", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out) == named and named["source"] == str(DEFAULT_BODY_PATH)
+    assert main(["motion", "inspect", "default", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["convention"] == "cmu_mb"
+    assert main(["body", "inspect", "nobody"]) == 2
+    assert "nobody: no such body model file (nor a bundled body: default)" in capsys.readouterr().err

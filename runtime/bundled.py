@@ -1,0 +1,28 @@
+"""The bundled assets by name, in one place: ``default`` names the bundled body (and motion)
+wherever a file is asked for, as ``--subject default`` names the default subject."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from runtime import ASSETS
+
+BODIES: dict[str, Path] = {"default": ASSETS / "default_body.npz"}
+"""Bundled SMPL-format bodies by name (see ``runtime/assets/default_body.PROVENANCE.md``)."""
+MOTIONS: dict[str, Path] = {"default": ASSETS / "cmu_12_01_walk.bvh", "cmu_12_01_walk": ASSETS / "cmu_12_01_walk.bvh"}
+"""Bundled motions by name (see ``runtime/assets/cmu_12_01_walk.SOURCE.txt``)."""
+
+
+def resolve(registry: dict[str, Path], name_or_path: str | Path | None) -> Path:
+    """The file ``name_or_path`` means: None and bundled names map to the bundled file; a name
+    that is also an existing file stays that file."""
+    if name_or_path is None:
+        return registry["default"]
+    path = Path(name_or_path)
+    if str(name_or_path) in registry and not path.exists():
+        return registry[str(name_or_path)]
+    return path
+
+
+def names(registry: dict[str, Path]) -> str:
+    """The registry's names for messages: ``default, cmu_12_01_walk``."""
+    return ", ".join(registry)
