@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from app.render.camera import Camera
-from app.render.renderer import Renderer, Scene
+from app.render.renderer import MeshItem, Renderer, Scene
 
 
 @dataclass
@@ -47,3 +47,32 @@ def save_png(image: np.ndarray, path: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     Image.fromarray(image).save(path)
     return path
+
+
+def scan_contact_sheet(scans: list[Path], png: str | Path, title: str = "", max_scans: int = 8) -> Path:
+    """Front and side view of up to ``max_scans`` of ``scans`` (meshes with their same-stem SMPL
+    parameter ``.npz``, as ``ngif synth`` writes them), shaded, in one PNG."""
+    from app.render.camera import frame_box
+    from runtime.body.rotations import axis_angle_to_matrix
+    from runtime.fileio import read_npz
+    from training.data.meshio import load_mesh
+    from training.data.scans import DatasetError
+    if not scans:
+        raise FileNotFoundError("no scans to show")
+    pick = [Path(scans[int(i)]) for i in np.linspace(0, len(scans) - 1, min(max_scans, len(scans)))]
+    panels = []
+    for p in pick:
+        v, f = load_mesh(p)
+        params = read_npz(p.with_suffix(".npz"), DatasetError)
+        # Look at the body's front: turn the camera with the pelvis heading.
+        fwd = axis_angle_to_matrix(params["pose"][:3]) @ np.array([0.0, 0.0, 1.0])
+        yaw = float(np.degrees(np.arctan2(fwd[0], fwd[2])))
+        scene = Scene(meshes=[MeshItem(v, f, color=(0.62, 0.7, 0.82))])
+        lo, hi = scene.bounds()
+        label = f"{p.stem} {str(params['sequence'])}:{int(params['frame'])}"
+        panels.append(Panel(scene, frame_box(lo, hi, yaw, aspect=0.75), label + " front"))
+        panels.append(Panel(scene, frame_box(lo, hi, yaw + 90, aspect=0.75), label + " side"))
+    r = Renderer()
+    img = render_sheet(panels, tile=(240, 320), cols=min(4, len(panels)), renderer=r, title=title)
+    r.release()
+    return save_png(img, png)

@@ -50,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
     from runtime.poses import open_motion
     from runtime.poses.model_assets import DEFAULT_MOTION_PATH
     from training.data.poses import default_collection
-    from training.data.synth.run import contact_sheet, synthesize
+    from training.data.synth.run import synthesize
     from training.data.synth.scanner import ScannerConfig
     body = load_body_model()
     sequences = {}
@@ -67,7 +67,9 @@ def run(args: argparse.Namespace) -> int:
                          start=args.start, scanner=scanner, overwrite=args.overwrite,
                          progress=not args.json, command=args.command_line, workers=args.workers)
     if args.preview:
-        summary["preview"] = str(contact_sheet(args.out, args.preview))
+        from app.render.sheet import scan_contact_sheet
+        summary["preview"] = str(scan_contact_sheet([args.out / f for f in summary["files"]], args.preview,
+                                                    title=f"{args.out}: {len(summary['files'])} scans"))
     emit(summary, args.json, f"{summary['written']} scans written, {summary['skipped_existing']} kept, to "
                              f"{summary['out']} ({summary['seconds']} s)"
                              + (f"; preview {summary['preview']}" if "preview" in summary else ""))

@@ -6,7 +6,7 @@ Output folder (the same "folder of scans" layout the dataset reader takes):
     scans/NNNNNN.ply          the scan (noise, holes, uneven triangles), no correspondence to the body
     scans/NNNNNN.npz          its SMPL parameters: pose (72), betas, trans (3), sequence, frame, t
     gt/NNNNNN.ply             the clean surface, before scanner effects (ground truth for eval)
-    summary.json              counts, timings
+    summary.json              counts, timings, the scan files in plan order
 
 Every file is written atomically (``runtime.fileio``), the scan last: its presence marks the frame
 done, so existing scans are kept (a stopped run resumes) unless ``overwrite``.
@@ -117,36 +117,7 @@ def synthesize(subject: Subject, body: BodyModel, sequences: dict[str, PoseSeque
                "scans_per_second": round(written / secs, 3) if written and secs > 0 else None,
                "mean_faces": int(faces / written) if written else None,
                "mean_sdf_queries": int(queries / written) if written else None,
-               "sequences": sorted(sequences)}
+               "sequences": sorted(sequences),
+               "files": [f"scans/{k:06d}.ply" for k in range(len(plan))]}
     save_json(out / "summary.json", summary)
     return summary
-
-
-def contact_sheet(out_dir: Path, png: Path, max_scans: int = 8) -> Path:
-    """Front and side view of up to ``max_scans`` scans of a synth folder, shaded, in one PNG."""
-    from app.render.camera import frame_box
-    from app.render.renderer import MeshItem, Renderer, Scene
-    from app.render.sheet import Panel, render_sheet, save_png
-    from training.data.meshio import load_mesh
-    from runtime.body.rotations import axis_angle_to_matrix
-    scans = sorted(p for p in (Path(out_dir) / "scans").glob("*.ply") if not p.name.startswith("."))
-    if not scans:
-        raise FileNotFoundError(f"{out_dir}/scans: no scans to show")
-    pick = [scans[int(i)] for i in np.linspace(0, len(scans) - 1, min(max_scans, len(scans)))]
-    panels = []
-    for p in pick:
-        v, f = load_mesh(p)
-        params = np.load(p.with_suffix(".npz"))
-        # Look at the body's front: turn the camera with the pelvis heading.
-        fwd = axis_angle_to_matrix(params["pose"][:3]) @ np.array([0.0, 0.0, 1.0])
-        yaw = float(np.degrees(np.arctan2(fwd[0], fwd[2])))
-        scene = Scene(meshes=[MeshItem(v, f, color=(0.62, 0.7, 0.82))])
-        lo, hi = scene.bounds()
-        label = f"{p.stem} {str(params['sequence'])}:{int(params['frame'])}"
-        panels.append(Panel(scene, frame_box(lo, hi, yaw, aspect=0.75), label + " front"))
-        panels.append(Panel(scene, frame_box(lo, hi, yaw + 90, aspect=0.75), label + " side"))
-    r = Renderer()
-    img = render_sheet(panels, tile=(240, 320), cols=min(4, len(panels)), renderer=r,
-                       title=f"{out_dir}: {len(scans)} scans")
-    r.release()
-    return save_png(img, png)
