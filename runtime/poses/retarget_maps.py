@@ -92,17 +92,19 @@ def load_joint_map(path: str | Path, names: list[str]) -> dict[str, str]:
     """A user's JSON joint map {BVH joint: SMPL joint}; every entry is checked against both skeletons."""
     path = Path(path)
     try:
-        raw = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise PoseSourceError(f"{path}: not a readable JSON joint map ({e})") from None
+        raw = json.loads(path.read_bytes())
+    except OSError as e:
+        raise PoseSourceError(f"{path}: cannot read ({e.strerror})") from None
+    except (ValueError, RecursionError) as e:  # bad JSON, bad UTF-8, nesting
+        raise PoseSourceError(f"{path}: not a readable JSON joint map ({type(e).__name__}: {str(e)[:120]})") from None
     if not isinstance(raw, dict):
         raise PoseSourceError(f"{path}: expected a JSON object {{BVH joint: SMPL joint}}")
     out: dict[str, str] = {}
     for k, v in raw.items():
         if k not in names:
-            raise PoseSourceError(f"{path}: {k!r}: no such joint in the BVH (has {', '.join(names[:6])}, ...)")
-        if v not in JOINT_INDEX:
-            raise PoseSourceError(f"{path}: {k!r}: {v!r} is not an SMPL joint name")
+            raise PoseSourceError(f"{path}: {k[:40]!r}: no such joint in the BVH (has {', '.join(names[:6])}, ...)")
+        if not isinstance(v, str) or v not in JOINT_INDEX:
+            raise PoseSourceError(f"{path}: {k!r}: {str(v)[:40]!r} is not an SMPL joint name")
         if v in out.values():
             raise PoseSourceError(f"{path}: {k!r}: SMPL joint {v!r} is already mapped")
         out[k] = v

@@ -40,3 +40,67 @@ def test_bundled_assets_by_name(capsys):
     assert json.loads(capsys.readouterr().out)["convention"] == "cmu_mb"
     assert main(["body", "inspect", "nobody"]) == 2
     assert "nobody: no such body model file (nor a bundled body: default)" in capsys.readouterr().err
+
+
+def _overstated_bvh(path):
+    """The bundled walk's hierarchy, ``Frames: 99999999`` and five lines of data."""
+    from runtime.poses.model_assets import DEFAULT_MOTION_PATH
+    lines = DEFAULT_MOTION_PATH.read_text().splitlines()
+    m = lines.index("MOTION")
+    path.write_text("\n".join(lines[:m + 1] + ["Frames: 99999999", lines[m + 2]] + lines[m + 3:m + 8]) + "\n")
+    return path
+
+
+def _broken_inputs(tmp_path):
+    """(argv, text the one-line error must contain) for a broken input to every verb that reads one."""
+    import numpy as np
+    over = _overstated_bvh(tmp_path / "over.bvh")
+    (tmp_path / "bad.npz").write_bytes(b"PK\x03\x04 not really a zip")
+    (tmp_path / "cut.pkl").write_bytes(b"\x80\x02}q\x00(X\x01\x00")
+    (tmp_path / "map.json").write_bytes(b'{"Hips": "\xff"}')
+    scans = tmp_path / "ds" / "scans"
+    scans.mkdir(parents=True)
+    (scans / "000.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 99999999\n"
+                                    b"property float x\nproperty float y\nproperty float z\nend_header\n")
+    np.savez(scans / "000.npz", pose=np.zeros(72), trans=np.zeros(3))
+    out = str(tmp_path / "o.npz")
+    return [
+        (["motion", "inspect", str(over)], "over.bvh: truncated: 'Frames: 99999999' but the file ends after 5 frames"),
+        (["motion", "convert", str(over), "--out", out], "over.bvh: truncated"),
+        (["motion", "inspect", str(tmp_path / "bad.npz")], "bad.npz: not a readable .npz"),
+        (["motion", "convert", "default", "--out", "/dev/null/o.npz"], "/dev/null"),
+        (["motion", "inspect", "default", "--joint-map", str(tmp_path / "map.json")], "map.json: not a readable JSON"),
+        (["motion", "inspect", "default", "--body", str(tmp_path / "cut.pkl")], "cut.pkl: not a readable SMPL pickle"),
+        (["body", "inspect", str(tmp_path / "cut.pkl")], "cut.pkl: not a readable SMPL pickle"),
+        (["body", "inspect", str(tmp_path / "bad.npz")], "bad.npz: not a readable .npz"),
+        (["send", str(over), "--to", "tcp://127.0.0.1:9"], "over.bvh: truncated"),
+        (["send", "default", "--to", "udp://127.0.0.1:99999"], "udp://127.0.0.1:99999: expected"),
+        (["motion", "listen", "vmc://127.0.0.1:70000", "--seconds", "0"], "vmc://127.0.0.1:70000: expected"),
+        (["synth", "--motion", str(over), "--out", str(tmp_path / "syn")], "over.bvh: truncated"),
+        (["bench", "sampling", str(tmp_path / "ds"), "--workers", "1"], "000.ply: the header promises 99999999 vertex"),
+    ]
+
+
+def test_every_verb_reports_a_broken_input_in_one_line(tmp_path, capsys):
+    for argv, expected in _broken_inputs(tmp_path):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert err.startswith(f"ngif {argv[0]}: error:") and expected in err and "\n" not in err, (argv, err)
+
+
+def test_overstated_bvh_costs_its_five_lines_not_its_header(tmp_path):
+    """The issue's file through the real command, in an interpreter limited to 1.5 GiB of address
+    space: before, ``Frames: 99999999`` asked numpy for 44.7 GiB and died with a MemoryError traceback."""
+    import resource
+    import subprocess
+    import sys
+    over = _overstated_bvh(tmp_path / "over.bvh")
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_AS, (3 << 29, 3 << 29))
+
+    code = "import sys; from app.cli import main; sys.exit(main(sys.argv[1:]))"
+    r = subprocess.run([sys.executable, "-c", code, "motion", "convert", str(over), "--out", str(tmp_path / "o.npz")],
+                       capture_output=True, text=True, preexec_fn=limit, env={"OMP_NUM_THREADS": "1"})
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, r.stderr
+    assert "over.bvh: truncated: 'Frames: 99999999' but the file ends after 5 frames" in r.stderr
