@@ -167,8 +167,9 @@ def read_npz(path: str | Path, error: type[Exception], keys: Iterable[str] | Non
 
 
 def float_array(value: Any, where: str, error: type[Exception], ndim: int | None = None,
-                finite: bool = True) -> np.ndarray:
-    """``value`` as a float64 array, or ``error`` naming ``where`` (not numeric, complex, NaN, ndim)."""
+                finite: bool = True, max_abs: float | None = None) -> np.ndarray:
+    """``value`` as a float64 array, or ``error`` naming ``where`` (not numeric, complex, NaN,
+    ndim, a magnitude over ``max_abs``)."""
     try:
         if np.iscomplexobj(value):
             raise TypeError("complex values")
@@ -179,6 +180,8 @@ def float_array(value: Any, where: str, error: type[Exception], ndim: int | None
         raise error(f"{where}: expected {ndim} dimensions, got shape {a.shape}")
     if finite and not np.all(np.isfinite(a)):
         raise error(f"{where}: contains {np.count_nonzero(~np.isfinite(a))} NaN/inf values")
+    if max_abs is not None and np.any(np.abs(a) > max_abs):
+        raise error(f"{where}: values beyond +-{max_abs:g}")
     return a
 
 
@@ -190,5 +193,6 @@ def one_value(value: Any, where: str, error: type[Exception]) -> Any:
         raise error(f"{where}: not a value ({why(e)})") from None
     if a.size != 1:
         raise error(f"{where}: expected one value, got shape {a.shape}")
-    x = a.reshape(-1)[0].item()
+    x = a.reshape(-1)[0]
+    x = x.item() if isinstance(x, np.generic) else x  # an object array (from JSON or a pickle) holds it as is
     return x.decode("utf-8", "replace") if isinstance(x, bytes) else x

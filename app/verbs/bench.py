@@ -12,9 +12,9 @@ from app.verbs.common import add_json_flag, emit
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("bench", help="benchmarks: synthetic scans, point sampling",
+    p = sub.add_parser("bench", help="benchmarks: synthetic scans, point sampling, fuzzing the readers",
                        description="Benchmarks that report speed on this machine.")
-    bsub = p.add_subparsers(dest="bench_cmd", required=True, metavar="{synth,sampling}")
+    bsub = p.add_subparsers(dest="bench_cmd", required=True, metavar="{synth,sampling,fuzz}")
     s = bsub.add_parser("synth", help="synthetic scans per second", description="Time ngif synth on the bundled walk.")
     s.add_argument("--scans", type=int, default=4, help="scans to make")
     s.add_argument("--resolution", type=float, default=6.0, help="grid spacing, mm")
@@ -31,6 +31,7 @@ def add_parser(sub) -> None:
     m.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     add_json_flag(m)
     m.set_defaults(func=run_sampling)
+    _add_fuzz_parser(bsub)
 
 
 def _machine() -> dict:
@@ -86,3 +87,60 @@ def run_sampling(args: argparse.Namespace) -> int:
     emit(res, args.json, f"sampling: {res['scans']} scans, {res['points_per_scan']} points each, {args.workers} workers: "
                          f"{res['scans_per_second']} scans/s, {res['points_per_second']:,} points/s")
     return 0
+
+
+# ------------------------------------------------------------------------------------ bench fuzz
+
+def _add_fuzz_parser(bsub) -> None:
+    f = bsub.add_parser("fuzz", help="fuzz every reader: cases, clear errors, crashes, hangs, peak memory",
+                        description="Mutate a small valid input of every reader (BVH, AMASS, SMPL pkl/npz, scan "
+                                    "folders, ClothSeq, CAPE, the native socket protocol, VMC) and run each case in "
+                                    "a watched, memory-limited child process. Exit code 1 on any crash or hang.")
+    f.add_argument("--cases", type=int, default=1000, help="cases per reader (default: %(default)s)")
+    f.add_argument("--targets", default="all", metavar="A,B",
+                   help="readers to fuzz: bvh, amass_smplh, amass_smpl, amass_smplx, smpl_pkl, smpl_npz, scan_folder, "
+                        "clothseq, cape, native_json, native_msgpack, vmc_osc (default: all)")
+    f.add_argument("--seed", type=int, default=0, help="seed of the mutations (default: %(default)s)")
+    f.add_argument("--timeout", type=float, default=5.0, help="seconds before a case counts as a hang")
+    f.add_argument("--memory-mb", type=int, default=2048, help="address space a child may add (default: %(default)s)")
+    f.add_argument("--save", type=Path, default=Path("fuzz-failures"),
+                   help="where crashing and hanging cases are kept (default: %(default)s)")
+    f.add_argument("--replay", type=Path, metavar="CASE_DIR", help="run one saved case again, here, and say what happens")
+    add_json_flag(f)
+    f.set_defaults(func=run_fuzz)
+
+
+def run_fuzz(args: argparse.Namespace) -> int:
+    import importlib.util
+    import sys
+    from app.fuzz.targets import TARGETS
+    if importlib.util.find_spec("hypothesis") is None:
+        raise SystemExit("ngif bench fuzz: error: needs hypothesis (a dev dependency): pip install -e '.[dev]'")
+    from app.fuzz.harness import replay, run_fuzz as fuzz
+    if args.replay:
+        outcome, detail = replay(args.replay)
+        print(f"{args.replay}: {outcome}" + (f"\n{detail}" if detail else ""))
+        return 0 if outcome in ("accepted", "clear") else 1
+    names = list(TARGETS) if args.targets == "all" else [n for n in args.targets.split(",") if n]
+    unknown = [n for n in names if n not in TARGETS]
+    if unknown:
+        raise SystemExit(f"ngif bench fuzz: error: unknown target {unknown[0]!r} (targets: {', '.join(TARGETS)})")
+    head = f"{'target':15s} {'cases':>6s} {'accepted':>8s} {'clear':>6s} {'crashes':>7s} {'hangs':>5s} " \
+           f"{'peak MB':>7s} {'+MB':>5s} {'s':>6s}"
+
+    def line(r) -> str:
+        return (f"{r.target:15s} {r.cases:6d} {r.accepted:8d} {r.clear:6d} {r.crashes:7d} {r.hangs:5d} "
+                f"{r.peak_rss_mb:7.0f} {r.rss_growth_mb:5.0f} {r.seconds:6.1f}")
+
+    if not args.json:
+        print(head, flush=True)
+    res = fuzz(names, args.cases, seed=args.seed, timeout=args.timeout, memory_mb=args.memory_mb, save=args.save,
+               progress=None if args.json else lambda r: print(line(r), flush=True))
+    res.update(_machine())
+    t = res["total"]
+    emit(res, args.json, f"{'total':15s} {t['cases']:6d} {t['accepted']:8d} {t['clear']:6d} {t['crashes']:7d} "
+                         f"{t['hangs']:5d} {'':7s} {'':5s} {t['seconds']:6.1f}"
+                         + ("" if res["ok"] else f"\nfailing cases saved under {args.save}/"))
+    if not res["ok"] and args.json:
+        print(f"ngif bench fuzz: failing cases saved under {args.save}/", file=sys.stderr)
+    return 0 if res["ok"] else 1

@@ -23,6 +23,8 @@ DEFAULT_BODY_PATH = bundled.BODIES["default"]
 
 REQUIRED_KEYS = ("v_template", "shapedirs", "J_regressor", "weights", "kintree_table", "f")
 NUM_POSEDIRS = 9 * (NUM_JOINTS - 1)  # 207: one 3x3 (R - I) per non-root joint
+MAX_VALUE = 1e6
+"""Largest magnitude of a model array's entry (metres, weights): beyond it the file holds garbage."""
 
 
 class BodyModelError(ValueError):
@@ -92,8 +94,8 @@ def body_model_from_arrays(arrays: dict[str, Any], source: str = "<memory>") -> 
         if key not in arrays:
             raise fail(key, f"missing (an SMPL-format model needs {', '.join(REQUIRED_KEYS)})")
 
-    def floats(key: str, ndim: int) -> np.ndarray:
-        return float_array(arrays[key], f"{source}: {key}", BodyModelError, ndim=ndim)
+    def floats(key: str, ndim: int, max_abs: float | None = MAX_VALUE) -> np.ndarray:
+        return float_array(arrays[key], f"{source}: {key}", BodyModelError, ndim=ndim, max_abs=max_abs)
 
     def array(key: str) -> np.ndarray:
         try:
@@ -127,7 +129,7 @@ def body_model_from_arrays(arrays: dict[str, Any], source: str = "<memory>") -> 
     if bad.any():
         raise fail("weights", f"{bad.sum()} rows do not sum to 1 (first: vertex {np.argmax(bad)})")
 
-    kt = floats("kintree_table", 2)
+    kt = floats("kintree_table", 2, max_abs=None)
     if kt.shape != (2, NUM_JOINTS) or np.any(kt != np.round(kt)):
         raise fail("kintree_table", f"expected integers of shape (2, {NUM_JOINTS}), got {kt.shape}")
     parents = kt[0].astype(np.int64)

@@ -13,7 +13,7 @@ import numpy as np
 from runtime.body.lbs import shape_body
 from runtime.body.model import BodyModel, load_body_model
 from runtime.fileio import float_array, one_value, read_npz, save_npz
-from runtime.poses.frame import PoseSequence, PoseSourceError, check_pose_arrays, rotate_world
+from runtime.poses.frame import MAX_BETA, PoseSequence, PoseSourceError, check_pose_arrays, rotate_world
 from runtime.skeleton import NUM_BODY_JOINTS, POSE_DIM, Z_UP_TO_Y_UP
 FPS_KEYS = ("mocap_framerate", "mocap_frame_rate", "fps")
 LAYOUTS = {72: "smpl", 156: "smplh", 165: "smplx"}
@@ -69,7 +69,7 @@ def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | Non
     if rate.size != 1:
         raise PoseSourceError(f"{path}: {rate_key}: expected one number, got shape {data[rate_key].shape}")
     rate = float(rate[0])
-    betas = (float_array(data["betas"], f"{path}: betas", PoseSourceError).reshape(-1)
+    betas = (float_array(data["betas"], f"{path}: betas", PoseSourceError, max_abs=MAX_BETA).reshape(-1)
              if "betas" in data else None)
     gender = str(one_value(data["gender"], f"{path}: gender", PoseSourceError)) if "gender" in data else None
     up = str(one_value(data["up"], f"{path}: up", PoseSourceError)).lower() if "up" in data else "z"

@@ -11,6 +11,12 @@ from runtime.body.rotations import (axis_angle_to_quaternion, quaternion_multipl
 from runtime.skeleton import NUM_JOINTS, POSE_DIM
 
 
+MAX_ANGLE = 1e3
+"""Largest axis-angle component read (radians); beyond it a file holds garbage, not a pose."""
+MAX_DISTANCE = 1e5
+"""Largest translation component read (metres)."""
+MAX_BETA = 1e3
+"""Largest shape coefficient read (real ones stay within a few units)."""
 MAX_UPSAMPLE = 100
 """Resampling may make at most this many times the frames there are (so ``--fps`` cannot exhaust memory)."""
 
@@ -41,10 +47,13 @@ def check_pose_arrays(poses: np.ndarray, trans: np.ndarray, where: str) -> tuple
         raise PoseSourceError(f"{where}: poses: expected (N, {POSE_DIM}), got {poses.shape}")
     if trans.shape != (poses.shape[0], 3):
         raise PoseSourceError(f"{where}: trans: expected ({poses.shape[0]}, 3), got {trans.shape}")
-    for name, a in (("poses", poses), ("trans", trans)):
+    for name, a, limit in (("poses", poses, MAX_ANGLE), ("trans", trans, MAX_DISTANCE)):
         if not np.all(np.isfinite(a)):
             bad = int(np.argwhere(~np.isfinite(a))[0, 0])
             raise PoseSourceError(f"{where}: {name}: NaN/inf at frame {bad}")
+        if np.any(np.abs(a) > limit):
+            bad = int(np.argwhere(np.abs(a) > limit)[0, 0])
+            raise PoseSourceError(f"{where}: {name}: a value beyond +-{limit:g} at frame {bad}")
     return poses, trans
 
 

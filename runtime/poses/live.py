@@ -140,11 +140,14 @@ class PoseMailbox:
             print(f"ngif: {where}: internal error (counted in internal_errors; the source keeps running)",
                   file=sys.stderr)
 
-    def offer(self, frame: PoseFrame) -> bool:
+    def offer(self, frame: PoseFrame, peer: str = "") -> bool:
+        """Hand a pose over; False (counted as stale) when it is older than the newest, by less than
+        ``restart_after`` seconds. ``peer`` names the sender in ``last_error``."""
         with self._lock:
             self.stats.received += 1
             if frame.t < self._latest_t and frame.t >= self._latest_t - self.restart_after:
                 self.stats.stale += 1
+                self.stats.last_error = f"{peer}: t={frame.t:g} is older than the newest pose ({self._latest_t:g})"
                 return False
             self._latest, self._latest_t = frame, frame.t
             if len(self._queue) >= self.capacity:

@@ -51,7 +51,7 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
     """
     names = motion.names
     if joint_map is None:
-        convention, joint_map = detect_convention(names)
+        convention, joint_map = detect_convention(names, motion.source)
     else:
         convention = convention or "joint-map file"
     bvh_of = {JOINT_INDEX[s]: names.index(b) for b, s in joint_map.items()}

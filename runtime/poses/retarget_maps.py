@@ -69,8 +69,9 @@ def normalize_name(name: str) -> str:
     return _PREFIX.sub("", name.strip()).lower()
 
 
-def detect_convention(names: list[str]) -> tuple[str, dict[str, str]]:
-    """Pick the convention matching most joint names; returns (name, {bvh name: smpl name})."""
+def detect_convention(names: list[str], source: str = "<memory>") -> tuple[str, dict[str, str]]:
+    """Pick the convention matching most joint names; returns (name, {bvh name: smpl name}).
+    Errors name ``source``."""
     norm = {normalize_name(n): n for n in names}
     has_mixamo = any(n.lower().startswith("mixamorig") for n in names)
     best, best_score, best_map = "generic", -1, {}
@@ -83,7 +84,7 @@ def detect_convention(names: list[str]) -> tuple[str, dict[str, str]]:
         if score > best_score:
             best, best_score, best_map = conv, score, matched
     if "pelvis" not in best_map.values():
-        raise PoseSourceError(f"no joint of this skeleton maps to SMPL's pelvis (joints: {names[:8]}...); "
+        raise PoseSourceError(f"{source}: no joint of this skeleton maps to SMPL's pelvis (joints: {names[:8]}...); "
                               "write a joint map file (--joint-map) naming the root")
     return best, best_map
 

@@ -74,7 +74,7 @@ def _is_msgpack_start(b: int) -> bool:
 def _deliver(box: PoseMailbox, peer: str, decode) -> None:
     """Decode one message and offer its pose, or count why it was dropped (naming the peer)."""
     try:
-        box.offer(frame_from_message(decode(), monotonic()))
+        box.offer(frame_from_message(decode(), monotonic()), peer)
     except MessageError as e:
         box.reject(e.kind, f"{peer}: {e}")
 

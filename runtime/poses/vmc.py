@@ -13,6 +13,7 @@ threads and no memory beyond the bounded queue.
 from __future__ import annotations
 
 import socketserver
+import struct
 import threading
 from dataclasses import dataclass
 
@@ -60,6 +61,33 @@ class VmcConfig:
     """Poses kept for ``drain()`` before the oldest are dropped."""
 
 
+MAX_BUNDLE_DEPTH = 16
+"""Bundles nested deeper are refused (VMC senders do not nest them at all)."""
+
+
+def osc_shape_problem(data: bytes) -> str:
+    """What is wrong with the framing of an OSC datagram ("" when nothing): every bundle element
+    must be a message or a bundle that fits its size. Checked before python-osc parses, which
+    would log each stray element (with its bytes) as a warning and recurse into any depth."""
+    stack = [(data, 0)]
+    while stack:
+        d, depth = stack.pop()
+        if d.startswith(b"/"):
+            continue
+        if not d.startswith(b"#bundle\x00") or len(d) < 16:
+            return "an element is neither a message nor a bundle"
+        if depth >= MAX_BUNDLE_DEPTH:
+            return f"bundles nested over {MAX_BUNDLE_DEPTH} deep"
+        pos = 16
+        while pos < len(d):
+            size = struct.unpack(">i", d[pos:pos + 4])[0] if pos + 4 <= len(d) else -1
+            if size <= 0 or pos + 4 + size > len(d):
+                return "a bundle element's size does not fit the datagram"
+            stack.append((d[pos + 4:pos + 4 + size], depth + 1))
+            pos += 4 + size
+    return ""
+
+
 class VmcReceiver:
     """VMC datagrams in, poses out (into ``box``): the protocol without the socket.
 
@@ -83,6 +111,10 @@ class VmcReceiver:
     def handle_datagram(self, data: bytes, peer: str) -> None:
         """One UDP datagram: an OSC message or bundle. Anything else is counted as malformed."""
         from pythonosc.osc_packet import OscPacket
+        problem = osc_shape_problem(data)
+        if problem:
+            self.box.reject("malformed", f"{peer}: not an OSC packet ({problem})")
+            return
         try:
             packet = OscPacket(data)
         except Exception as e:  # python-osc's parser meets damaged bytes (ParseError and others)
@@ -140,7 +172,7 @@ class VmcReceiver:
         local[0] = quaternion_multiply(root_q, local[0])
         pelvis_world = root_p + quaternion_to_matrix(root_q) @ hips_p
         pose = quaternion_to_axis_angle(local).reshape(-1)
-        self.box.offer(PoseFrame(pose=pose, trans=pelvis_world - self.pelvis_rest, t=t))
+        self.box.offer(PoseFrame(pose=pose, trans=pelvis_world - self.pelvis_rest, t=t), peer)
 
 
 class _UdpServer(socketserver.UDPServer):

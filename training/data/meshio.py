@@ -15,6 +15,8 @@ import numpy as np
 
 from runtime.fileio import atomic_write, why
 
+MAX_COORDINATE = 1e12
+"""Largest vertex coordinate read (file units: a scan in micrometres is still far below it)."""
 MAX_PLY_HEADER = 64 * 1024
 """Bytes searched for a PLY's ``end_header``."""
 _PLY_TYPE_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2,
@@ -101,8 +103,8 @@ def load_mesh(path: str | Path, scale: float = 1.0) -> tuple[np.ndarray, np.ndar
     f = np.asarray(m.faces, dtype=np.int64)
     if f.ndim != 2 or len(f) == 0 or f.shape[1] != 3:
         raise MeshFileError(f"{path}: no triangles")
-    if v.ndim != 2 or v.shape[1] != 3 or not np.all(np.isfinite(v)):
-        raise MeshFileError(f"{path}: NaN/inf vertex coordinates")
+    if v.ndim != 2 or v.shape[1] != 3 or not np.all(np.abs(v) <= MAX_COORDINATE):  # also NaN
+        raise MeshFileError(f"{path}: NaN/inf vertex coordinates, or beyond +-{MAX_COORDINATE:g}")
     if f.min() < 0 or f.max() >= len(v):
         raise MeshFileError(f"{path}: face indices outside the {len(v)} vertices")
     return v, f

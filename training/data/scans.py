@@ -23,6 +23,7 @@ import numpy as np
 
 from runtime.body import BodyModel, pose_body
 from runtime.fileio import float_array, one_value, read_npz, why
+from runtime.poses.frame import MAX_ANGLE, MAX_BETA, MAX_DISTANCE
 from training.data.meshio import load_mesh
 
 MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl")
@@ -57,17 +58,17 @@ class ScanRecord:
             v = read_npz(self.scan, DatasetError, keys=["v_posed"]).get("v_posed")
             if v is None:
                 raise DatasetError(f"{where}: missing")
-            v = float_array(v, where, DatasetError, ndim=2)
+            v = float_array(v, where, DatasetError, ndim=2, max_abs=MAX_DISTANCE)
             if v.shape != (body.num_vertices, 3):
                 raise DatasetError(f"{where}: expected ({body.num_vertices}, 3) for this body, got {v.shape}")
             return v * self.scale, body.faces
         return load_mesh(self.scan, self.scale)
 
 
-def _vec(d: dict, keys: tuple[str, ...], n: int | None, where: str) -> np.ndarray | None:
+def _vec(d: dict, keys: tuple[str, ...], n: int | None, where: str, max_abs: float) -> np.ndarray | None:
     for k in keys:
         if k in d and d[k] is not None:
-            a = float_array(d[k], f"{where}: {k}", DatasetError).reshape(-1)
+            a = float_array(d[k], f"{where}: {k}", DatasetError, max_abs=max_abs).reshape(-1)
             if n is not None and a.size != n:
                 raise DatasetError(f"{where}: {k}: expected {n} values, got {a.size}")
             return a
@@ -102,9 +103,10 @@ def _frame_number(params: dict, default: int, where: str) -> int:
 
 
 def _record_from_params(scan: Path, params: dict, where: str, k: int, scale: float) -> ScanRecord:
-    pose = _vec(params, ("pose", "poses", "thetas", "fullpose"), None, where)
+    pose = _vec(params, ("pose", "poses", "thetas", "fullpose"), None, where, MAX_ANGLE)
     if pose is None and params.get("global_orient") is not None and params.get("body_pose") is not None:
-        pose = np.concatenate([_vec(params, ("global_orient",), 3, where), _vec(params, ("body_pose",), None, where)])
+        pose = np.concatenate([_vec(params, ("global_orient",), 3, where, MAX_ANGLE),
+                               _vec(params, ("body_pose",), None, where, MAX_ANGLE)])
     if pose is None:
         raise DatasetError(f"{where}: missing 'pose' (or 'poses'/'thetas', or 'global_orient' + 'body_pose')")
     if pose.size == 69:  # body_pose without the hands
@@ -114,8 +116,8 @@ def _record_from_params(scan: Path, params: dict, where: str, k: int, scale: flo
     full = pose[:72].copy()
     if pose.size > 72:  # SMPL+H / SMPL-X: take the 22 body joints, zero SMPL's hands
         full[66:] = 0.0
-    trans = _vec(params, ("trans", "transl"), 3, where)
-    betas = _vec(params, ("betas",), None, where)
+    trans = _vec(params, ("trans", "transl"), 3, where, MAX_DISTANCE)
+    betas = _vec(params, ("betas",), None, where, MAX_BETA)
     seq = str(one_value(params["sequence"], f"{where}: sequence", DatasetError)) if "sequence" in params \
         else scan.parent.name
     frame = _frame_number(params, k, where)
@@ -154,7 +156,7 @@ def read_clothseq(root: Path, scale: float = 1.0) -> list[ScanRecord]:
     if thetas.ndim != 2 or thetas.shape[1] < 72 or len(thetas) != len(scans) or trans.shape != (len(scans), 3):
         raise DatasetError(f"{reg}: thetas {thetas.shape} / trans {trans.shape} do not match {len(scans)} scans "
                            "(expected (N, 72) and (N, 3))")
-    betas = float_array(data["betas"], f"{reg}: betas", DatasetError) if "betas" in data else None
+    betas = float_array(data["betas"], f"{reg}: betas", DatasetError, max_abs=MAX_BETA) if "betas" in data else None
     if betas is not None and betas.ndim == 2 and len(betas) != len(scans):
         raise DatasetError(f"{reg}: betas {betas.shape}: expected one row per scan ({len(scans)}) or one vector")
     out = []
@@ -173,9 +175,12 @@ def read_cape(root: Path, body: BodyModel, scale: float = 1.0) -> list[ScanRecor
         d = read_npz(f, DatasetError)
         if "v_posed" not in d:
             raise DatasetError(f"{f}: missing 'v_posed'")
-        if d["v_posed"].shape != (body.num_vertices, 3):
-            raise DatasetError(f"{f}: v_posed has shape {d['v_posed'].shape}; CAPE needs the SMPL body with "
-                               f"{d['v_posed'].shape[0]} vertices (the given one has {body.num_vertices})")
+        shape = d["v_posed"].shape
+        if len(shape) != 2 or shape[1] != 3:
+            raise DatasetError(f"{f}: v_posed: expected (V, 3) vertices, got shape {shape}")
+        if shape[0] != body.num_vertices:
+            raise DatasetError(f"{f}: v_posed has shape {shape}; CAPE needs the SMPL body with "
+                               f"{shape[0]} vertices (the given one has {body.num_vertices})")
         out.append(_record_from_params(f, {**d, "sequence": root.name, "frame": k}, str(f), k, scale))
     if not out:
         raise DatasetError(f"{root}: no CAPE frames (*.npz)")

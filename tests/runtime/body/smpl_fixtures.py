@@ -7,22 +7,12 @@ import types
 
 import numpy as np
 
-from runtime.skeleton import NUM_JOINTS, PARENTS
+from app.fuzz.seeds import tiny_body_arrays
 
 
 def tiny_smpl_arrays(rng, V: int = 120, betas: int = 4, posedirs: bool = True) -> dict:
     """A random but valid SMPL-layout model: V vertices, 24 joints, SMPL's tree."""
-    v = rng.normal(scale=0.3, size=(V, 3))
-    w = rng.uniform(size=(V, NUM_JOINTS)) ** 4
-    w /= w.sum(1, keepdims=True)
-    J = rng.uniform(size=(NUM_JOINTS, V))
-    J /= J.sum(1, keepdims=True)
-    out = dict(v_template=v, shapedirs=rng.normal(scale=0.01, size=(V, 3, betas)), J_regressor=J, weights=w,
-               kintree_table=np.stack([np.array(PARENTS) % 4294967296, np.arange(NUM_JOINTS)]),
-               f=rng.integers(0, V, size=(2 * V, 3)))
-    if posedirs:
-        out["posedirs"] = rng.normal(scale=0.01, size=(V, 3, 207))
-    return out
+    return tiny_body_arrays(rng, V=V, betas=betas, posedirs=posedirs)
 
 
 def install_fake_chumpy():

@@ -219,3 +219,86 @@ def test_vmc_flood_uses_one_thread_and_keeps_serving():
         assert _wait_until(newest_arrives, timeout=20)
         assert src.stats()["delivered"] > 1000
     assert most == threads
+
+
+def _fuzz_corpus(target, n, seed):
+    """``n`` messages of the fuzz harness's corpus for ``target`` (mutated from a valid one)."""
+    import random
+    from app.fuzz.targets import TARGETS, native_message_case, vmc_datagram_case
+    ctx = TARGETS[target].setup()
+    make = vmc_datagram_case if target == "vmc_osc" else native_message_case
+    rnd = random.Random(seed)
+    return [make(rnd, ctx) for _ in range(n)]
+
+
+class _Collector:
+    """Drains a source and keeps the good poses (t from T0, pose[5] the marker), in arrival order."""
+    T0 = 1e6
+
+    def __init__(self, src):
+        self.src, self.good = src, []
+
+    def poll(self):
+        self.good += [round(f.t - self.T0) for f in self.src.drain()
+                      if self.T0 <= f.t < self.T0 + 1e5 and f.t == round(f.t)]
+        return self.good
+
+
+def test_tcp_peers_sending_the_fuzz_corpus_never_cost_a_good_pose():
+    """A good peer streams 300 poses while two others send 300 fuzzed JSON lines and 300 fuzzed
+    msgpack messages on their own connections (reconnecting when dropped, as a sender would)."""
+    n = 300
+    corpus = {"json": _fuzz_corpus("native_json", n, 1), "msgpack": _fuzz_corpus("native_msgpack", n, 2)}
+    with SocketPoseSource(SocketConfig("tcp://127.0.0.1:0")) as src:
+        got = _Collector(src)
+        good = socket.create_connection(src.address)
+        fuzzers = {"json": None, "msgpack": None}
+        for i in range(n):
+            good.sendall(encode_frame(PoseFrame(_pose(i), np.zeros(3), t=_Collector.T0 + i)))
+            for fmt, conn in fuzzers.items():
+                try:
+                    if conn is None:
+                        conn = fuzzers[fmt] = socket.create_connection(src.address)
+                    conn.sendall(corpus[fmt][i] + (b"\n" if fmt == "json" else b""))
+                except OSError:  # the source dropped this peer (a corrupt msgpack stream): reconnect
+                    conn.close()
+                    fuzzers[fmt] = None
+            got.poll()
+        assert _wait_until(lambda: len(got.poll()) >= n)
+        st = src.stats()
+        good.close()
+        for conn in fuzzers.values():
+            if conn is not None:
+                conn.close()
+    assert got.good == list(range(n))
+    assert st["dropped"] >= 20 and st["internal_errors"] == 0, st
+
+
+def test_udp_and_vmc_peers_sending_the_fuzz_corpus_never_cost_a_good_pose():
+    """Good datagrams interleaved with fuzzed ones (native JSON and msgpack, then VMC) from another
+    peer: each good pose arrives, in order."""
+    from runtime.poses.vmc import VmcConfig, VmcPoseSource
+    from app.fuzz.seeds import vmc_bundle
+    n = 200
+    fuzz = [m for pair in zip(_fuzz_corpus("native_json", n, 3), _fuzz_corpus("native_msgpack", n, 4)) for m in pair]
+    sources = [(SocketPoseSource(SocketConfig("udp://127.0.0.1:0")),
+                lambda i: encode_frame(PoseFrame(_pose(i), np.zeros(3), t=_Collector.T0 + i)), fuzz),
+               (VmcPoseSource(VmcConfig(port=0), pelvis_rest=np.zeros(3)),
+                lambda i: vmc_bundle(t=_Collector.T0 + i), _fuzz_corpus("vmc_osc", 2 * n, 5))]
+    for src, good_datagram, corpus in sources:
+        with src:
+            got = _Collector(src)
+            good, bad = socket.socket(socket.AF_INET, socket.SOCK_DGRAM), socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            for i in range(n):
+                for m in corpus[2 * i:2 * i + 2]:
+                    try:
+                        bad.sendto(m, src.address)
+                    except OSError:  # over the largest UDP datagram: cannot be sent at all
+                        pass
+                good.sendto(good_datagram(i), src.address)
+                assert _wait_until(lambda: i in got.poll()), (type(src).__name__, i)  # paced: UDP drops when full
+            st = src.stats()
+            good.close()
+            bad.close()
+        assert got.good == list(range(n)), type(src).__name__
+        assert st["malformed"] > 50 and st["internal_errors"] == 0, st
