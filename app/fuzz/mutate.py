@@ -299,6 +299,7 @@ PICKLE_FORGERIES = [
     b"\x80\x02" + b"(" * 5000 + b"t" * 5000 + b".",  # tuples 5,000 deep
     b"\x80\x05\x97.",  # NEXT_BUFFER without buffers
     b"\x80\x02}q\x00U\x01xh\x00s.",  # a dict that contains itself
+    b"\x80\x02}r\xff\xff\xff\x7f.",  # LONG_BINPUT 2**31 - 1: the C unpickler's memo array would take 16 GiB
 ]
 """Pickles that claim lengths they lack, call what they must not, nest deep or loop."""
 

@@ -225,11 +225,20 @@ def _check_contents(data: Any) -> None:
             stack.append((x.state, depth + 1))
 
 
+def _prescan(raw: bytes) -> None:
+    """Read every opcode once (``pickletools`` reads no more than the file holds, where the C
+    unpickler would allocate a stated length first) and refuse memo slots past the file's size:
+    the unpickler's memo is an array, so ``LONG_BINPUT 2**31`` alone would allocate 16 GiB."""
+    for op, arg, _ in pickletools.genops(raw):
+        if op.name in ("PUT", "LONG_BINPUT") and isinstance(arg, int) and not 0 <= arg <= len(raw):
+            raise SmplPickleError(f"memo slot {arg} in a {len(raw)}-byte pickle")
+
+
 def load_smpl_pickle(path: str | Path) -> dict[str, Any]:
     """Read an SMPL ``.pkl`` into a dict of plain numpy arrays (and strings), safely.
 
-    Before unpickling, every opcode is read once (``pickletools``), so a length the file states
-    but does not hold is refused instead of allocated; afterwards, what came out is checked.
+    Before unpickling, every opcode is read once (:func:`_prescan`), so a length or memo slot the
+    file states but cannot fill is refused instead of allocated; afterwards, what came out is checked.
     Errors are :class:`SmplPickleError` (:class:`UnsafePickleError` for a refused class) naming
     the file, and the key where there is one.
     """
@@ -238,12 +247,13 @@ def load_smpl_pickle(path: str | Path) -> dict[str, Any]:
     except OSError as e:
         raise SmplPickleError(f"{path}: cannot read ({e.strerror})") from None
     try:
-        for _ in pickletools.genops(raw):
-            pass
+        _prescan(raw)
         data = SMPLUnpickler(io.BytesIO(raw), encoding="latin1").load()
         _check_contents(data)
     except UnsafePickleError as e:
         raise UnsafePickleError(f"{path}: {e}") from None
+    except SmplPickleError as e:
+        raise SmplPickleError(f"{path}: not a readable SMPL pickle ({e})") from None
     except Exception as e:  # truncated, not a pickle at all, bad state for a stand-in
         raise SmplPickleError(f"{path}: not a readable SMPL pickle ({why(e)})") from None
     if not isinstance(data, dict):

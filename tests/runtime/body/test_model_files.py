@@ -181,3 +181,17 @@ def test_a_damaged_sparse_regressor_is_named(tmp_path, rng, damage, msg):
         load_body_model(tmp_path / "m.pkl")
     with pytest.raises(SmplPickleError, match="loop.pkl: v_template: chumpy object .* holds no array value"):
         load_body_model(tmp_path / "loop.pkl")
+
+
+def test_a_far_memo_slot_is_refused_before_the_unpickler_sizes_its_memo(tmp_path):
+    """Found by the fuzz harness: LONG_BINPUT 2**31 - 1 made the C unpickler allocate its memo array."""
+    import resource
+    import subprocess
+    import sys
+    (tmp_path / "memo.pkl").write_bytes(b"\x80\x02}r\xff\xff\xff\x7f.")
+    code = ("import sys; from runtime.body.smpl_pickle import load_smpl_pickle\n"
+            "try:\n    load_smpl_pickle(sys.argv[1])\nexcept ValueError as e:\n    print(e)")
+    r = subprocess.run([sys.executable, "-c", code, str(tmp_path / "memo.pkl")], capture_output=True, text=True,
+                       preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_AS, (3 << 30, 3 << 30)))
+    assert "memo.pkl: not a readable SMPL pickle (memo slot 2147483647 in a 9-byte pickle)" in r.stdout, \
+        r.stdout + r.stderr
