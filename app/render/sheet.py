@@ -42,10 +42,13 @@ def render_sheet(panels: list[Panel], tile: tuple[int, int] = (360, 480), cols: 
 
 
 def save_png(image: np.ndarray, path: str | Path) -> Path:
+    """Write (H, W, 3) uint8 ``image`` as a PNG, atomically."""
     from PIL import Image
+    from runtime.fileio import atomic_write
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(image).save(path)
+    with atomic_write(path) as f:
+        Image.fromarray(image).save(f, format="PNG")
     return path
 
 
