@@ -58,9 +58,10 @@ class TargetReport:
     seed_bytes: int = 0
     """Size of the seed (all its files)."""
     peak_rss_mb: float = 0.0
-    """Largest resident set of a child running this target."""
-    rss_growth_mb: float = 0.0
-    """How far that resident set grew over the child's own start."""
+    """Largest resident set of a child running this target (the forked interpreter with numpy,
+    trimesh and hypothesis is most of it)."""
+    case_peak_mb: float = 0.0
+    """The most memory one case took beyond what was resident before it (the reader's peak)."""
     seconds: float = 0.0
     """Wall time of the target."""
     failures: list[str] = field(default_factory=list)
@@ -104,6 +105,16 @@ def _rss_kb(pid: int | str = "self", key: str = "VmRSS") -> int:
     return 0
 
 
+def _reset_peak() -> int:
+    """Reset this process's peak resident set (VmHWM) to its current one, which is returned (kB)."""
+    rss = _rss_kb()
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+    except OSError:  # not Linux, or not allowed: the peak then only grows
+        pass
+    return rss
+
+
 def _limit_memory(memory_mb: int) -> None:
     vm = _rss_kb("self", "VmSize") * 1024
     limit = vm + memory_mb * (1 << 20)
@@ -119,7 +130,7 @@ def _child(name: str, start: int, cases: int, seed: int, memory_mb: int, conn) -
     target, errors = TARGETS[name], _user_errors()
     ctx = target.setup()
     sweep = truncated_cases(ctx["seed"], int(cases * SWEEP_SHARE))
-    conn.send(("ready", len(sweep), sum(len(v) for v in ctx["seed"].values()), _rss_kb()))
+    conn.send(("ready", len(sweep), sum(len(v) for v in ctx["seed"].values())))
     _limit_memory(memory_mb)
     work = Path(tempfile.mkdtemp(prefix=f"ngif-fuzz-{name}-", dir="/dev/shm" if os.path.isdir("/dev/shm") else None))
     index = start
@@ -129,9 +140,11 @@ def _child(name: str, start: int, cases: int, seed: int, memory_mb: int, conn) -
         folder = work / f"c{index}"
         conn.send(("case", index, case))
         write_case(case, folder)
+        before = _reset_peak()
         outcome, detail = classify(target, case, folder, ctx, errors)
+        grew = _rss_kb("self", "VmHWM") - before
         shutil.rmtree(folder, ignore_errors=True)
-        conn.send(("done", index, outcome, detail))
+        conn.send(("done", index, outcome, detail, grew))
         index += 1
 
     try:
@@ -190,7 +203,7 @@ def fuzz_target(name: str, cases: int, seed: int = 0, timeout: float = 5.0, memo
         proc = ctx.Process(target=_child, args=(name, done, cases, seed + restarts, memory_mb, send_end), daemon=True)
         proc.start()
         send_end.close()
-        current, start_kb, wait = None, 0, SETUP_TIMEOUT
+        current, wait = None, SETUP_TIMEOUT
         while True:
             if not recv_end.poll(wait):
                 if current is not None:  # a case ran past the timeout: a hang
@@ -219,27 +232,27 @@ def fuzz_target(name: str, cases: int, seed: int = 0, timeout: float = 5.0, memo
                     done = cases  # it cannot even set up: nothing more to learn
                 break
             if msg[0] == "ready":
-                rep.truncations, rep.seed_bytes, start_kb = min(msg[1], cases), msg[2], msg[3]
+                rep.truncations, rep.seed_bytes = min(msg[1], cases), msg[2]
                 wait = timeout
             elif msg[0] == "case":
                 current = msg
             elif msg[0] == "done":
-                _, index, outcome, detail = msg
-                setattr(rep, {"crash": "crashes"}.get(outcome, outcome), getattr(rep, {"crash": "crashes"}.get(
-                    outcome, outcome)) + 1)
+                _, index, outcome, detail, grew_kb = msg
+                counter = {"crash": "crashes"}.get(outcome, outcome)
+                setattr(rep, counter, getattr(rep, counter) + 1)
+                rep.case_peak_mb = max(rep.case_peak_mb, grew_kb / 1024)
                 if outcome == "crash":
                     rep.failures.append(_save(save, name, index, outcome, current[2], detail))
                 current, done = None, index + 1
             elif msg[0] == "end":
                 rep.peak_rss_mb = max(rep.peak_rss_mb, msg[1] / 1024)
-                rep.rss_growth_mb = max(rep.rss_growth_mb, (msg[1] - start_kb) / 1024)
                 break
         proc.join(5)
         recv_end.close()
         restarts += 1
     rep.cases = rep.accepted + rep.clear + rep.crashes + rep.hangs
     rep.seconds = round(time.perf_counter() - t0, 2)
-    rep.peak_rss_mb, rep.rss_growth_mb = round(rep.peak_rss_mb, 1), round(rep.rss_growth_mb, 1)
+    rep.peak_rss_mb, rep.case_peak_mb = round(rep.peak_rss_mb, 1), round(rep.case_peak_mb, 1)
     rep.failures = [f for f in rep.failures if f]
     return rep
 

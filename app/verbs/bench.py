@@ -126,11 +126,11 @@ def run_fuzz(args: argparse.Namespace) -> int:
     if unknown:
         raise SystemExit(f"ngif bench fuzz: error: unknown target {unknown[0]!r} (targets: {', '.join(TARGETS)})")
     head = f"{'target':15s} {'cases':>6s} {'accepted':>8s} {'clear':>6s} {'crashes':>7s} {'hangs':>5s} " \
-           f"{'peak MB':>7s} {'+MB':>5s} {'s':>6s}"
+           f"{'peak MB':>7s} {'case MB':>7s} {'s':>6s}"
 
     def line(r) -> str:
         return (f"{r.target:15s} {r.cases:6d} {r.accepted:8d} {r.clear:6d} {r.crashes:7d} {r.hangs:5d} "
-                f"{r.peak_rss_mb:7.0f} {r.rss_growth_mb:5.0f} {r.seconds:6.1f}")
+                f"{r.peak_rss_mb:7.0f} {r.case_peak_mb:7.1f} {r.seconds:6.1f}")
 
     if not args.json:
         print(head, flush=True)
@@ -139,7 +139,7 @@ def run_fuzz(args: argparse.Namespace) -> int:
     res.update(_machine())
     t = res["total"]
     emit(res, args.json, f"{'total':15s} {t['cases']:6d} {t['accepted']:8d} {t['clear']:6d} {t['crashes']:7d} "
-                         f"{t['hangs']:5d} {'':7s} {'':5s} {t['seconds']:6.1f}"
+                         f"{t['hangs']:5d} {'':7s} {'':7s} {t['seconds']:6.1f}"
                          + ("" if res["ok"] else f"\nfailing cases saved under {args.save}/"))
     if not res["ok"] and args.json:
         print(f"ngif bench fuzz: failing cases saved under {args.save}/", file=sys.stderr)
