@@ -52,7 +52,7 @@ def shape_body(model: BodyModel, betas: np.ndarray | None, batch: int = 1) -> tu
     missing ones are zero.
     """
     if betas is None:
-        v = np.broadcast_to(model.v_template, (batch,) + model.v_template.shape)
+        v = model.v_template[None]
     else:
         betas = np.asarray(betas, dtype=np.float64)
         if betas.ndim == 1:
@@ -63,9 +63,9 @@ def shape_body(model: BodyModel, betas: np.ndarray | None, batch: int = 1) -> tu
             raise ValueError("betas: contains NaN/inf")
         n = min(betas.shape[1], model.num_betas)
         v = model.v_template[None] + np.einsum("vcb,nb->nvc", model.shapedirs[:, :, :n], betas[:, :n])
-        if v.shape[0] == 1 and batch > 1:
-            v = np.broadcast_to(v, (batch,) + v.shape[1:])
     J = np.einsum("jv,bvc->bjc", model.J_regressor, v)
+    if v.shape[0] == 1 and batch > 1:  # one shape for the whole batch: regress its joints once
+        v, J = np.broadcast_to(v, (batch,) + v.shape[1:]), np.broadcast_to(J, (batch,) + J.shape[1:])
     return v, J
 
 
