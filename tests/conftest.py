@@ -28,3 +28,11 @@ def walk_seq(default_body):
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    """Name the random test order in the summary, which -q keeps (pytest-randomly's own line is in
+    the header, which -q drops), so any run can be repeated exactly."""
+    seed = getattr(config.option, "randomly_seed", None)
+    if isinstance(seed, int):
+        terminalreporter.write_line(f"test order: --randomly-seed={seed} (repeat it with that option)")
