@@ -7,6 +7,7 @@ what the archive holds before allocating anything, so no file can make a reader 
 """
 from __future__ import annotations
 
+import io
 import json
 import lzma
 import math
@@ -124,19 +125,23 @@ def _check_member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, where: str, error:
                     f"but the archive holds {held} bytes")
 
 
-def read_npz(path: str | Path, error: type[Exception], keys: Iterable[str] | None = None) -> dict[str, np.ndarray]:
+def read_npz(path: str | Path | bytes, error: type[Exception], keys: Iterable[str] | None = None,
+             name: str | None = None) -> dict[str, np.ndarray]:
     """The arrays of an ``.npz`` (all, or those of ``keys`` that it has) as ``{key: array}``.
+
+    ``path`` may also be the archive's bytes (an ``.npz`` inside another file), named ``name`` in messages.
 
     Before anything is allocated: the archive may expand to at most max(64 MiB, 100x its size),
     no array may exceed 2 GiB, and each npy header's shape x itemsize must equal the bytes the
     member holds. Object arrays are refused (nothing is unpickled). Every failure (a damaged
     zip, a bad header, a CRC error) raises ``error`` with a message naming the file and key.
     """
-    path = Path(path)
+    raw = path if isinstance(path, (bytes, bytearray)) else None
+    path = Path(name or "<bytes>") if raw is not None else Path(path)
     wanted = None if keys is None else set(keys)
     try:
-        size = path.stat().st_size
-        zf = zipfile.ZipFile(path)
+        size = len(raw) if raw is not None else path.stat().st_size
+        zf = zipfile.ZipFile(io.BytesIO(raw) if raw is not None else path)
     except FileNotFoundError:
         raise error(f"{path}: no such file") from None
     except ZIP_ERRORS as e:

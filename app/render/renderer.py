@@ -23,6 +23,8 @@ class MeshItem:
     normals: np.ndarray | None = None
     """(V, 3) unit normals; computed from the faces when None."""
     color: tuple[float, float, float] = (0.75, 0.72, 0.68)
+    colors: np.ndarray | None = None
+    """(V, 3) per-vertex colours in [0, 1] (an error map, say); ``color`` everywhere when None."""
 
 
 @dataclass
@@ -106,10 +108,10 @@ class Renderer:
         self.mesh_prog["u_eye"].value = tuple(float(x) for x in camera.eye)
         for m in scene.meshes:
             n = m.normals if m.normals is not None else vertex_normals(m.vertices, m.faces)
-            vbo = ctx.buffer(np.hstack([m.vertices, n]).astype("f4").tobytes())
+            c = m.colors if m.colors is not None else np.broadcast_to(np.asarray(m.color, float), m.vertices.shape)
+            vbo = ctx.buffer(np.hstack([m.vertices, n, c]).astype("f4").tobytes())
             ibo = ctx.buffer(np.asarray(m.faces, dtype="i4").tobytes())
-            vao = ctx.vertex_array(self.mesh_prog, [(vbo, "3f 3f", "in_position", "in_normal")], ibo)
-            self.mesh_prog["u_color"].value = tuple(m.color)
+            vao = ctx.vertex_array(self.mesh_prog, [(vbo, "3f 3f 3f", "in_position", "in_normal", "in_color")], ibo)
             vao.render(self._mgl.TRIANGLES)
             vao.release(); vbo.release(); ibo.release()
         # Skeletons sit inside the mesh: draw them over it, without depth test.

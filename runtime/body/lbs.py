@@ -12,7 +12,7 @@ import numpy as np
 
 from runtime.body.model import BodyModel
 from runtime.body.rotations import axis_angle_to_matrix
-from runtime.skeleton import NUM_JOINTS, POSE_DIM
+from runtime.skeleton import NUM_JOINTS, PARENTS_ARRAY, POSE_DIM
 
 
 @dataclass(frozen=True)
@@ -122,13 +122,7 @@ def pose_body(model: BodyModel, pose: np.ndarray, betas: np.ndarray | None = Non
     v_shaped, J = shape_body(model, betas, batch=B)
     if v_shaped.shape[0] != B:
         raise ValueError(f"betas: batch {v_shaped.shape[0]} does not match pose batch {B}")
-    _, A = forward_kinematics(rot, J, model.parents)
-    t = np.zeros((B, 3)) if trans is None else np.broadcast_to(np.asarray(trans, dtype=np.float64), (B, 3))
-    if not np.all(np.isfinite(t)):
-        raise ValueError("trans: contains NaN/inf")
-    A = A.copy()
-    A[:, :, :3, 3] += t[:, None]
-    joints = np.einsum("bjik,bjk->bji", A[:, :, :3, :3], J) + A[:, :, :3, 3]
+    joints, A = _pose_rest_joints(rot, J, model.parents, trans)
     verts = None
     if with_vertices:
         offs = pose_correctives(model, rot)
@@ -136,6 +130,34 @@ def pose_body(model: BodyModel, pose: np.ndarray, betas: np.ndarray | None = Non
         verts = skin_points(v_in, model.weights, A)
     return PosedBody(joints=joints, transforms=A, rest_joints=J,
                      shaped_vertices=np.asarray(v_shaped), vertices=verts)
+
+
+def _pose_rest_joints(rot: np.ndarray, rest_joints: np.ndarray, parents: np.ndarray,
+                      trans: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    B = rot.shape[0]
+    _, A = forward_kinematics(rot, rest_joints, parents)
+    t = np.zeros((B, 3)) if trans is None else np.broadcast_to(np.asarray(trans, dtype=np.float64), (B, 3))
+    if not np.all(np.isfinite(t)):
+        raise ValueError("trans: contains NaN/inf")
+    A[:, :, :3, 3] += t[:, None]
+    joints = np.einsum("bjik,bjk->bji", A[:, :, :3, :3], rest_joints) + A[:, :, :3, 3]
+    return joints, A
+
+
+def pose_joints(rest_joints: np.ndarray, pose: np.ndarray, trans: np.ndarray | None = None,
+                parents: np.ndarray = PARENTS_ARRAY) -> tuple[np.ndarray, np.ndarray]:
+    """Posed joints (B, 24, 3) and bone transforms B_i (B, 24, 4, 4) from rest joints alone.
+
+    ``rest_joints`` (24, 3) or (B, 24, 3); ``pose`` (B, 72) or (72,); ``trans`` (B, 3) or (3,).
+    What :func:`pose_body` computes for the joints, without the mesh: a subject profile carries
+    only its rest joints, and the runtime poses them with this.
+    """
+    aa = _batch_pose(pose)
+    rj = np.asarray(rest_joints, dtype=np.float64)
+    rj = np.broadcast_to(rj, (aa.shape[0],) + rj.shape[-2:]) if rj.ndim == 2 else rj
+    if rj.shape != (aa.shape[0], NUM_JOINTS, 3):
+        raise ValueError(f"rest_joints: expected (24, 3) or ({aa.shape[0]}, 24, 3), got {rj.shape}")
+    return _pose_rest_joints(axis_angle_to_matrix(aa), rj, np.asarray(parents), trans)
 
 
 def body_height(vertices: np.ndarray) -> np.ndarray:

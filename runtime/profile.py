@@ -1,0 +1,266 @@
+"""Subject profiles: the training -> runtime contract, one versioned ``.ngif`` file (a zip).
+
+    profile.json   format, version, the graphs' inputs and outputs, the body reference and betas,
+                   bounds and garment margin, the training configuration, evaluation figures,
+                   the identities of the training poses, and the command that produced it
+    sdf.onnx       posed points + per-frame constants -> signed distance (the SDF path)
+    normal.onnx    posed points + per-frame constants -> unit normal (the normal path, f_norm)
+    body.npz       rest_joints (24, 3) of the subject's shape, parents (24,), betas (B,),
+                   joint_template (24, 3) and joint_shapedirs (24, 3, B) (rest joints for other betas)
+
+:func:`load_profile` checks the version, every graph input and output (name and shape, in the
+manifest and in the ONNX files themselves) and the body arrays, and names what is wrong.
+"""
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from runtime import ASSETS
+from runtime.fileio import atomic_write, read_npz
+from runtime.skeleton import NUM_JOINTS, PARENTS, POSE_DIM
+
+PROFILE_FORMAT = "ngif-profile"
+PROFILE_VERSION = 1
+PROFILE_SUFFIX = ".ngif"
+NAMED_PROFILES: dict[str, Path] = {"default": ASSETS / "default_profile.ngif"}
+"""Profiles that ship with ngif, by the name ``--profile NAME`` takes."""
+
+FRAME_INPUTS: dict[str, tuple[Any, ...]] = {
+    "points": ("N", 3),  # the only input every graph must take
+    "transforms": (NUM_JOINTS, 4, 4),
+    "joints": (NUM_JOINTS, 3),
+    "rest_joints": (NUM_JOINTS, 3),
+    "pose": (POSE_DIM,),
+}
+"""What a graph may take: the query points and the per-frame constants (bone transforms B_i,
+posed joints, rest joints, the 72 axis-angle pose values). A graph declares the ones it uses."""
+OPTIONAL_INPUTS: dict[str, tuple[Any, ...]] = {"betas": ("B",), "point_weights": ("N", NUM_JOINTS)}
+"""``betas`` for multi-subject models; ``point_weights`` for models without f_w (nearest-body ablation)."""
+GRAPH_OUTPUTS: dict[str, dict[str, tuple[Any, ...]]] = {"sdf": {"sdf": ("N",)}, "normal": {"normals": ("N", 3)}}
+
+
+class ProfileError(ValueError):
+    """A profile is missing, truncated or malformed; the message names the file and the field."""
+
+
+@dataclass(frozen=True)
+class Profile:
+    """A loaded, validated subject profile."""
+
+    path: Path
+    meta: dict[str, Any]
+    """profile.json."""
+    graphs: dict[str, bytes]
+    """``sdf`` and ``normal``: serialised ONNX models."""
+    rest_joints: np.ndarray
+    """(24, 3) rest joints of the subject's shape, metres, Y up."""
+    parents: np.ndarray
+    """(24,)"""
+    betas: np.ndarray
+    """(B,) the subject's shape coefficients."""
+    joint_template: np.ndarray
+    """(24, 3) rest joints of the mean shape."""
+    joint_shapedirs: np.ndarray
+    """(24, 3, B) rest-joint offsets per beta: rest joints = template + shapedirs @ betas."""
+    inputs: dict[str, dict[str, tuple[Any, ...]]] = field(default_factory=dict)
+    """Graph name -> its input names and shapes."""
+
+    @property
+    def name(self) -> str:
+        return str(self.meta.get("name", self.path.stem))
+
+    @property
+    def margin(self) -> float:
+        """Metres the subject's surface reaches beyond the box of its posed joints (garments, head, hands)."""
+        return float(self.meta["bounds"]["margin"])
+
+    @property
+    def needs_point_weights(self) -> bool:
+        return "point_weights" in self.inputs["sdf"]
+
+    @property
+    def takes_betas(self) -> bool:
+        return "betas" in self.inputs["sdf"]
+
+    def rest_joints_for(self, betas: np.ndarray | None) -> np.ndarray:
+        """(24, 3) rest joints for ``betas`` (the profile's own when None)."""
+        if betas is None:
+            return self.rest_joints
+        b = np.zeros(self.joint_shapedirs.shape[2])
+        given = np.asarray(betas, dtype=np.float64).reshape(-1)[: len(b)]
+        b[: len(given)] = given
+        return self.joint_template + self.joint_shapedirs @ b
+
+
+def resolve_profile_path(name_or_path: str | Path) -> Path:
+    """``default`` (or another bundled name) -> its file; a path stays a path."""
+    key = str(name_or_path)
+    if key in NAMED_PROFILES:
+        return NAMED_PROFILES[key]
+    return Path(name_or_path)
+
+
+def _fail(path: Path, what: str) -> ProfileError:
+    return ProfileError(f"{path}: {what}")
+
+
+def _shape_ok(spec: tuple[Any, ...], declared: list[Any]) -> bool:
+    if len(spec) != len(declared):
+        return False
+    return all(isinstance(s, str) or s == d for s, d in zip(spec, declared))
+
+
+def load_profile(name_or_path: str | Path) -> Profile:
+    """Read and validate a profile (a path or a bundled name such as ``default``)."""
+    path = resolve_profile_path(name_or_path)
+    if not path.exists():
+        known = ", ".join(NAMED_PROFILES)
+        raise ProfileError(f"{path}: no such profile (bundled profiles: {known})")
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = set(z.namelist())
+            for need in ("profile.json", "body.npz"):
+                if need not in names:
+                    raise _fail(path, f"{need}: missing (a profile holds profile.json, body.npz and its ONNX graphs)")
+            meta = json.loads(z.read("profile.json").decode("utf-8"))
+            if not isinstance(meta, dict):
+                raise _fail(path, "profile.json: expected a JSON object")
+            _check_header(path, meta)
+            graphs, inputs = {}, {}
+            for g, outs in GRAPH_OUTPUTS.items():
+                spec = meta["graphs"].get(g) if isinstance(meta.get("graphs"), dict) else None
+                if not isinstance(spec, dict) or "file" not in spec:
+                    raise _fail(path, f"graphs.{g}: missing (expected file, inputs, outputs)")
+                if spec["file"] not in names:
+                    raise _fail(path, f"graphs.{g}.file: {spec['file']!r} is not in the profile")
+                graphs[g] = z.read(spec["file"])
+                inputs[g] = _check_graph_spec(path, g, spec, outs)
+            body = _read_body(path, z.read("body.npz"))
+    except zipfile.BadZipFile as e:
+        raise _fail(path, f"not a profile (a .ngif file is a zip archive; {e})") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise _fail(path, f"profile.json: not valid JSON ({e})") from None
+    except (EOFError, OSError, zipfile.LargeZipFile) as e:
+        raise _fail(path, f"truncated or unreadable ({type(e).__name__}: {e})") from None
+    prof = Profile(path=path, meta=meta, graphs=graphs, inputs=inputs, **body)
+    _check_onnx(prof)
+    return prof
+
+
+def _check_header(path: Path, meta: dict) -> None:
+    if meta.get("format") != PROFILE_FORMAT:
+        raise _fail(path, f"format: expected {PROFILE_FORMAT!r}, got {meta.get('format')!r}")
+    v = meta.get("version")
+    if not isinstance(v, int):
+        raise _fail(path, f"version: expected an integer, got {v!r}")
+    if v > PROFILE_VERSION:
+        raise _fail(path, f"version: {v} is newer than this ngif reads ({PROFILE_VERSION}); update ngif")
+    if v < 1:
+        raise _fail(path, f"version: {v} is not a profile version")
+    b = meta.get("bounds")
+    if not isinstance(b, dict) or not isinstance(b.get("margin"), (int, float)) or not (0 < b["margin"] < 2):
+        raise _fail(path, f"bounds.margin: expected metres in (0, 2), got {None if not isinstance(b, dict) else b.get('margin')!r}")
+
+
+def _check_graph_spec(path: Path, g: str, spec: dict, outs: dict) -> dict[str, tuple[Any, ...]]:
+    declared = spec.get("inputs")
+    if not isinstance(declared, dict):
+        raise _fail(path, f"graphs.{g}.inputs: expected an object of name -> shape")
+    if "points" not in declared:
+        raise _fail(path, f"graphs.{g}.inputs.points: missing (expected shape {list(FRAME_INPUTS['points'])})")
+    known = {**FRAME_INPUTS, **OPTIONAL_INPUTS}
+    inputs: dict[str, tuple[Any, ...]] = {}
+    for name, value in declared.items():
+        if name not in known:
+            raise _fail(path, f"graphs.{g}.inputs.{name}: unknown input (known: {', '.join(known)})")
+        if not isinstance(value, list) or not _shape_ok(known[name], value):
+            raise _fail(path, f"graphs.{g}.inputs.{name}: shape {value!r}, expected {list(known[name])}")
+        inputs[name] = tuple(value)
+    declared_out = spec.get("outputs")
+    if not isinstance(declared_out, dict) or set(declared_out) != set(outs):
+        raise _fail(path, f"graphs.{g}.outputs: expected {sorted(outs)}, got {declared_out!r}")
+    for name, shape in outs.items():
+        if not isinstance(declared_out[name], list) or not _shape_ok(shape, declared_out[name]):
+            raise _fail(path, f"graphs.{g}.outputs.{name}: shape {declared_out[name]!r}, expected {list(shape)}")
+    return inputs
+
+
+def _read_body(path: Path, raw: bytes) -> dict[str, np.ndarray]:
+    arrays = read_npz(raw, ProfileError, name=f"{path}: body.npz")
+    need = {"rest_joints": (NUM_JOINTS, 3), "parents": (NUM_JOINTS,), "betas": None,
+            "joint_template": (NUM_JOINTS, 3), "joint_shapedirs": None}
+    out = {}
+    for k, shape in need.items():
+        if k not in arrays:
+            raise _fail(path, f"body.npz: {k}: missing")
+        a = arrays[k]
+        if shape is not None and a.shape != shape:
+            raise _fail(path, f"body.npz: {k}: shape {a.shape}, expected {shape}")
+        if a.dtype.kind not in "fiu":
+            raise _fail(path, f"body.npz: {k}: not numeric ({a.dtype})")
+        if not np.all(np.isfinite(a)):
+            raise _fail(path, f"body.npz: {k}: NaN/inf")
+        out[k] = a.astype(np.int64 if k == "parents" else np.float64)
+    if out["betas"].ndim != 1:
+        raise _fail(path, f"body.npz: betas: expected (B,), got {out['betas'].shape}")
+    nb = out["betas"].shape[0]
+    if out["joint_shapedirs"].shape != (NUM_JOINTS, 3, nb):
+        raise _fail(path, f"body.npz: joint_shapedirs: shape {out['joint_shapedirs'].shape}, expected {(NUM_JOINTS, 3, nb)}")
+    out["parents"][0] = -1
+    if tuple(out["parents"].tolist()) != PARENTS:
+        raise _fail(path, f"body.npz: parents: {out['parents'].tolist()} differ from SMPL's {list(PARENTS)}")
+    return out
+
+
+def _check_onnx(prof: Profile) -> None:
+    """The ONNX files themselves must take and give what the manifest says."""
+    import onnxruntime as ort
+    for g, blob in prof.graphs.items():
+        try:
+            sess = ort.InferenceSession(blob, providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime raises its own exception types for a broken model
+            raise _fail(prof.path, f"graphs.{g}: not a loadable ONNX model ({type(e).__name__}: {str(e)[:200]})") from None
+        got = {i.name: i.shape for i in sess.get_inputs()}
+        want = prof.inputs[g]
+        if set(got) != set(want):
+            raise _fail(prof.path, f"graphs.{g}: the ONNX graph takes {sorted(got)}, the manifest says {sorted(want)}")
+        for name, shape in want.items():
+            if not _shape_ok(shape, [d if isinstance(d, int) else str(d) for d in got[name]]):
+                raise _fail(prof.path, f"graphs.{g}.inputs.{name}: the ONNX graph has shape {got[name]}, "
+                                       f"the manifest {list(shape)}")
+        outs = {o.name for o in sess.get_outputs()}
+        if outs != set(GRAPH_OUTPUTS[g]):
+            raise _fail(prof.path, f"graphs.{g}: the ONNX graph gives {sorted(outs)}, expected {sorted(GRAPH_OUTPUTS[g])}")
+
+
+def write_profile(path: str | Path, meta: dict[str, Any], graphs: dict[str, bytes], body: dict[str, np.ndarray]) -> Path:
+    """Write a profile atomically (a temporary name, then a rename). ``meta`` gets format and version."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = {"format": PROFILE_FORMAT, "version": PROFILE_VERSION, **meta}
+    meta["graphs"] = {g: {**meta["graphs"][g], "file": f"{g}.onnx"} for g in graphs}
+    buf = io.BytesIO()
+    np.savez(buf, **body)
+    with atomic_write(path) as f, zipfile.ZipFile(f, "w", compression=zipfile.ZIP_DEFLATED) as z:
+        z.writestr("profile.json", json.dumps(meta, indent=1, sort_keys=True))
+        for g, blob in graphs.items():
+            z.writestr(f"{g}.onnx", blob)
+        z.writestr("body.npz", buf.getvalue())
+    return path
+
+
+def update_profile_meta(path: str | Path, changes: dict[str, Any]) -> Path:
+    """Merge ``changes`` into a profile's profile.json (evaluation figures, say), atomically."""
+    path = resolve_profile_path(path)
+    prof = load_profile(path)
+    meta = {**prof.meta, **changes}
+    with zipfile.ZipFile(path) as z:
+        body = read_npz(z.read("body.npz"), ProfileError, name=f"{path}: body.npz")
+    return write_profile(path, meta, prof.graphs, body)
