@@ -5,7 +5,7 @@ import argparse
 import importlib
 import sys
 
-VERBS = ("body", "motion", "send", "synth", "bench")
+VERBS = ("body", "motion", "send", "synth", "train", "eval", "bench")
 """Verb modules under ``app.verbs``, in the order --help lists them."""
 
 
@@ -32,11 +32,16 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from runtime.body.model import BodyModelError
     from runtime.body.smpl_pickle import SmplPickleError
     from runtime.poses.frame import PoseSourceError
-    errors: list[type[BaseException]] = [BodyModelError, SmplPickleError, PoseSourceError, FileNotFoundError]
+    from runtime.profile import ProfileError
+    errors: list[type[BaseException]] = [BodyModelError, SmplPickleError, PoseSourceError, ProfileError,
+                                         FileNotFoundError]
     try:
+        from training.config import ConfigError
         from training.data.meshio import MeshFileError
         from training.data.scans import DatasetError
-        errors += [MeshFileError, DatasetError]
+        from training.train.data import SampleError
+        from training.train.loop import TrainError
+        errors += [MeshFileError, DatasetError, ConfigError, SampleError, TrainError]
     except ImportError:  # a runtime-only install
         pass
     return tuple(errors)

@@ -12,9 +12,9 @@ from app.verbs.common import add_json_flag, emit
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("bench", help="benchmarks: synthetic scans, point sampling, fuzzing the readers",
+    p = sub.add_parser("bench", help="benchmarks: synthetic scans, point sampling, training, fuzzing the readers",
                        description="Benchmarks that report speed on this machine.")
-    bsub = p.add_subparsers(dest="bench_cmd", required=True, metavar="{synth,sampling,fuzz}")
+    bsub = p.add_subparsers(dest="bench_cmd", required=True, metavar="{synth,sampling,train,fuzz}")
     s = bsub.add_parser("synth", help="synthetic scans per second", description="Time ngif synth on the bundled walk.")
     s.add_argument("--scans", type=int, default=4, help="scans to make")
     s.add_argument("--resolution", type=float, default=6.0, help="grid spacing, mm")
@@ -31,6 +31,17 @@ def add_parser(sub) -> None:
     m.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     add_json_flag(m)
     m.set_defaults(func=run_sampling)
+    t = bsub.add_parser("train", help="training points per second, f32 and bf16, per stage",
+                        description="Time optimisation steps (forward, backward, Adam) of every training stage on "
+                                    "stand-in samples, in float32 and bf16 autocast, with the default networks or "
+                                    "those of --config/--set.")
+    t.add_argument("--config", default=None, help="JSON training settings or a preset (as ngif train --config)")
+    t.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE",
+                   help="one setting, as ngif train --set")
+    t.add_argument("--steps", type=int, default=30, help="timed steps per stage and precision")
+    t.add_argument("--threads", type=int, default=0, help="torch threads (0: all cores)")
+    add_json_flag(t)
+    t.set_defaults(func=run_train)
     _add_fuzz_parser(bsub)
 
 
@@ -89,6 +100,21 @@ def run_sampling(args: argparse.Namespace) -> int:
     return 0
 
 
+def run_train(args: argparse.Namespace) -> int:
+    from training.config import load_config
+    from training.train.bench import bench_training
+    from training.train.config import PRESETS, TrainConfig
+    from training.train.loop import cpu_has_amx
+    cfg = load_config(TrainConfig, args.config, args.overrides, presets=PRESETS)
+    r = bench_training(cfg, steps=args.steps, threads=args.threads)
+    res = {"bench": "train", **r, "amx": cpu_has_amx(), **_machine()}
+    lines = [f"training throughput, batch of {r['batch_points']} points, {r['threads']} threads "
+             f"(AMX: {'yes' if res['amx'] else 'no'}):"]
+    for stage, v in r["stages"].items():
+        lines.append(f"  {stage:10s} " + "  ".join(f"{p} {x['points_per_s']:>9,} points/s ({x['steps_per_s']:.1f} steps/s)"
+                                              for p, x in v.items()))
+    emit(res, args.json, "\n".join(lines))
+    return 0
 # ------------------------------------------------------------------------------------ bench fuzz
 
 def _add_fuzz_parser(bsub) -> None:

@@ -10,6 +10,8 @@ Stored arrays (float32 unless said), per scan:
     near{k}_points (P, 3), near{k}_sdf (P,), near{k}_normals (P, 3), near{k}_body_index (P,) int32
         for each k, the noise sigma sigmas[k] (metres)
     sigmas (K,) float64
+    uniform_points (U, 3), uniform_sdf (U,), uniform_normals (U, 3), uniform_body_index (U,) int32
+        points uniform in the scan's box grown by ``box_padding`` (keeps the field positive far away)
     body_vertices (Vb, 3): the SMPL-format body posed like the scan (its weights are the body's)
     pose (72,), betas (B,), trans (3,) float64
 `*_body_index` is the nearest posed body vertex: its skinning weights are the blend-weight target.
@@ -34,6 +36,11 @@ class SamplingConfig:
     """Standard deviations (metres) of the Gaussian displacement of near-surface points."""
     per_sigma: int = 20000
     """Points per sigma."""
+    uniform: int = 10000
+    """Points uniform in the scan's bounding box grown by ``box_padding``: without them nothing tells the
+    field what lies farther than a few sigma from the surface, and it may place surface there."""
+    box_padding: float = 0.15
+    """Metres added on every side of the scan's bounding box for the uniform points."""
     seed: int = 0
 
 
@@ -87,6 +94,9 @@ def sample_scan(v: np.ndarray, f: np.ndarray, pose: np.ndarray, betas: np.ndarra
     for sigma in cfg.sigmas:
         base, _, _ = sample_surface(v, f, cfg.per_sigma, rng)
         near.append(base + rng.normal(scale=sigma, size=base.shape))
+    if cfg.uniform:
+        lo, hi = v.min(0) - cfg.box_padding, v.max(0) + cfg.box_padding
+        near.append(rng.uniform(lo, hi, size=(cfg.uniform, 3)))
     if near:
         P = np.concatenate(near)
         S, I, C = signed_distance(P, v, f)
@@ -94,10 +104,11 @@ def sample_scan(v: np.ndarray, f: np.ndarray, pose: np.ndarray, betas: np.ndarra
         n = np.einsum("nk,nkc->nc", b, vn[f[I]])
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
         idx = tree.query(P, workers=-1)[1]
-        for k in range(len(cfg.sigmas)):
-            sl = slice(k * cfg.per_sigma, (k + 1) * cfg.per_sigma)
-            out[f"near{k}_points"] = P[sl].astype(np.float32)
-            out[f"near{k}_sdf"] = S[sl].astype(np.float32)
-            out[f"near{k}_normals"] = n[sl].astype(np.float32)
-            out[f"near{k}_body_index"] = idx[sl].astype(np.int32)
+        names = [f"near{k}" for k in range(len(cfg.sigmas))] + (["uniform"] if cfg.uniform else [])
+        starts = np.cumsum([0] + [len(a) for a in near])
+        for name, a, b in zip(names, starts[:-1], starts[1:]):
+            out[f"{name}_points"] = P[a:b].astype(np.float32)
+            out[f"{name}_sdf"] = S[a:b].astype(np.float32)
+            out[f"{name}_normals"] = n[a:b].astype(np.float32)
+            out[f"{name}_body_index"] = idx[a:b].astype(np.int32)
     return out

@@ -1,0 +1,58 @@
+"""``ngif train``: scans + SMPL parameters -> a subject profile (staged Neural-GIF training)."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from app.verbs.common import add_json_flag, emit
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "train", help="train a subject profile from scans (synthetic or real)",
+        description="Train Neural-GIF on a folder of scans with their SMPL parameters (ngif synth output, a scan "
+                    "folder, ClothSeq or CAPE): build the sample cache, hold out whole sequences for validation, run "
+                    "the staged schedule of the paper's Sec. 3.5 and write a profile (.ngif) with its loss curve "
+                    "beside it. Settings: defaults in code, --config FILE (JSON) over them, --set over the file; "
+                    "--list-options prints them all.")
+    p.add_argument("--data", type=Path, action="append", metavar="DIR", help="dataset folder; repeat for several")
+    p.add_argument("--out", type=Path, metavar="PROFILE.ngif", help="the profile to write")
+    p.add_argument("--config", default=None, metavar="FILE|PRESET",
+                   help="JSON settings over the defaults, or a preset: ablation-nearest-weights, "
+                        "ablation-no-displacement (the paper's Table 2 ablations, same step budget)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE",
+                   help="one setting over the file, e.g. --set model.sdf_net.width=256 --set stages.2.steps=8000")
+    p.add_argument("--resume", action="store_true", help="continue from the last checkpoint in the work folder")
+    p.add_argument("--work", type=Path, default=None,
+                   help="checkpoints and logs (default: PROFILE.train/ beside the profile)")
+    p.add_argument("--cache", type=Path, default=None,
+                   help="where training samples are cached (default: DIR/.ngif-cache in each dataset)")
+    p.add_argument("--body", type=Path, default=None, help="SMPL-format body of the scans (default: the default body)")
+    p.add_argument("--layout", choices=("folder", "clothseq", "cape"), default=None,
+                   help="dataset layout (default: detected)")
+    p.add_argument("--scale", type=float, default=1.0, help="multiply scan vertices by this (e.g. 0.001 for mm)")
+    p.add_argument("--list-options", action="store_true", help="print every setting with its default and meaning")
+    add_json_flag(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from training.config import describe, load_config
+    from training.train.config import PRESETS, TrainConfig
+    cfg = load_config(TrainConfig, args.config, args.overrides, presets=PRESETS)
+    if args.list_options:
+        print("\n".join(describe(cfg)))
+        return 0
+    if not args.data or args.out is None:
+        raise SystemExit("ngif train: error: --data and --out are required (or --list-options)")
+    from training.train.run import train_profile
+    s = train_profile(args.data, args.out, cfg, work=args.work, resume=args.resume, cache=args.cache,
+                      body_path=args.body, layout=args.layout, scale=args.scale, progress=not args.json,
+                      command=args.command_line)
+    val = ", ".join(f"{k[4:]} {v:.2f}" for k, v in s.items() if k.startswith("val_"))
+    emit(s, args.json, f"wrote {s['profile']} ({s['profile_bytes'] / 1e6:.1f} MB) from {s['train_scans']} scans in "
+                       f"{s['total_seconds'] / 60:.1f} min ({s['steps']} steps, {s['precision']}, "
+                       f"{s['points_per_second']:,} points/s)"
+                       + (f"; validation on {', '.join(s['validation_sequences'])}: {val}" if val else "")
+                       + (f"; loss curve {s['loss_png']}" if s.get("loss_png") else ""))
+    return 0

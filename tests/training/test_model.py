@@ -1,0 +1,130 @@
+"""The Neural-GIF networks: un-posing, which networks each stage trains, resume, ONNX export."""
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from runtime.body import pose_body
+from training.model.config import MLPConfig, ModelConfig
+from training.model.networks import NeuralGIF, inverse_3x3
+from training.train.bench import standin_bank
+from training.train.config import BatchConfig, TrainConfig, ValidationConfig
+from training.train.data import frames_from_params
+from training.train.loop import Trainer, read_log
+
+SMALL = ModelConfig(weights_net=MLPConfig(width=32, depth=2), deform_net=MLPConfig(width=32, depth=2),
+                    sdf_net=MLPConfig(width=32, depth=3, skips=(1,)), normal_net=MLPConfig(width=32, depth=2))
+SMALL_BATCH = BatchConfig(frames=4, surface=16, near=(32, 16), body=32)
+
+
+def small_config(steps=(3, 3, 3, 3), **kw) -> TrainConfig:
+    base = TrainConfig(model=SMALL, batch=SMALL_BATCH, validation=ValidationConfig(every=0), checkpoint_every=4,
+                       precision="fp32")
+    stages = tuple(replace(s, steps=n) for s, n in zip(base.stages, steps))
+    return replace(base, stages=stages, **kw)
+
+
+@pytest.fixture(scope="module")
+def bank(default_body):
+    return standin_bank(default_body, scans=6, points=256)
+
+
+def test_inverse_3x3_matches_numpy(rng):
+    m = rng.normal(size=(50, 3, 3))
+    np.testing.assert_allclose(inverse_3x3(torch.as_tensor(m)).numpy(), np.linalg.inv(m), rtol=1e-6, atol=1e-8)
+
+
+def test_unposing_inverts_posing_with_the_bodys_own_weights(default_body, rng):
+    """p_bar = (sum_i w_i B_i)^-1 p gives back the rest-pose vertex when w are the body's weights."""
+    poses = rng.normal(scale=0.4, size=(3, 72))
+    trans = rng.normal(scale=0.5, size=(3, 3))
+    betas = np.zeros((3, default_body.num_betas))
+    betas[:, :3] = rng.normal(size=(3, 3))
+    pb = pose_body(default_body, poses, betas, trans)
+    frames = frames_from_params(default_body, poses, betas, trans)
+    model = NeuralGIF(SMALL)
+    w = torch.as_tensor(default_body.weights, dtype=torch.float32)[None].expand(3, -1, -1).contiguous()
+    p_bar, _ = model.unpose(torch.as_tensor(pb.vertices, dtype=torch.float32), w, frames)
+    err = np.abs(p_bar.numpy() - pb.shaped_vertices).max()
+    assert err < 2e-5, f"un-posing is off by {err * 1000:.4f} mm"
+
+
+@pytest.mark.parametrize("stage", range(4))
+def test_each_stage_trains_exactly_its_networks(bank, stage, tmp_path):
+    cfg = small_config()
+    tr = Trainer(cfg, bank, None, tmp_path)
+    st = cfg.stages[stage]
+    tr._begin_stage(stage, st)
+    nets = tr.model.networks()
+    owned = {id(p) for g in tr.optimizer.param_groups for p in g["params"]}
+    before = {n: [p.detach().clone() for p in net.parameters()] for n, net in nets.items()}
+    terms = tr.losses(st, tr.train_bank.sample(cfg.batch, tr.gen))
+    tr.total(st, terms).backward()
+    for name, net in nets.items():
+        grads = [p.grad for p in net.parameters()]
+        if name in st.train:
+            assert all(id(p) in owned for p in net.parameters()), f"{st.name}: the optimiser does not own {name}"
+            assert any(g is not None and g.abs().sum() > 0 for g in grads), f"{st.name}: no gradient reaches {name}"
+        else:
+            assert not any(id(p) in owned for p in net.parameters()), f"{st.name}: the optimiser owns frozen {name}"
+            assert all(g is None for g in grads), f"{st.name}: a gradient reaches frozen {name}"
+    tr.optimizer.step()
+    for name, net in nets.items():
+        changed = any(not torch.equal(a, p) for a, p in zip(before[name], net.parameters()))
+        assert changed == (name in st.train), f"{st.name}: {name} {'did not change' if not changed else 'changed'}"
+
+
+def test_a_resumed_run_continues_the_same_loss_curve(bank, tmp_path):
+    cfg = small_config(steps=(4, 4, 4, 4))
+    straight = Trainer(cfg, bank, None, tmp_path / "a")
+    straight.run(progress=False)
+    killed = Trainer(cfg, bank, None, tmp_path / "b")
+    killed.run(progress=False, stop_after=10)  # dies after step 10; the last checkpoint is at step 8
+    assert killed.step == 10
+    resumed = Trainer(cfg, bank, None, tmp_path / "b")
+    resumed.run(progress=False, resume=True)
+    a, b = read_log(tmp_path / "a" / "log.jsonl"), read_log(tmp_path / "b" / "log.jsonl")
+    assert [r["step"] for r in b] == list(range(1, 17)), "the resumed log is not one curve"
+    np.testing.assert_allclose([r["loss"] for r in b], [r["loss"] for r in a], rtol=1e-6)
+    for x, y in zip(straight.model.state_dict().values(), resumed.model.state_dict().values()):
+        torch.testing.assert_close(x, y)
+
+
+def test_same_seed_same_run(bank, tmp_path):
+    cfg = small_config(steps=(2, 2, 2, 2))
+    runs = []
+    for d in ("x", "y"):
+        Trainer(cfg, bank, None, tmp_path / d).run(progress=False)
+        runs.append([r["loss"] for r in read_log(tmp_path / d / "log.jsonl")])
+    assert runs[0] == runs[1]
+
+
+def test_nearest_body_ablation_has_no_f_w_and_trains(bank, tmp_path):
+    from training.train.config import LossWeights, StageConfig
+    cfg = replace(small_config(), model=replace(SMALL, skinning="nearest_body", displacement=False),
+                  stages=(StageConfig("sdf", 3, ("sdf",), loss=LossWeights(sdf=1.0)),))
+    tr = Trainer(cfg, bank, None, tmp_path)
+    assert "weights" not in tr.model.networks() and "deform" not in tr.model.networks()
+    tr.run(progress=False)
+    bad = replace(cfg, stages=(StageConfig("skinning", 3, ("weights",), loss=LossWeights(weights_body=1.0)),))
+    from training.train.loop import TrainError
+    with pytest.raises(TrainError, match=r"stages.0 \(skinning\).train: this model has no 'weights' network"):
+        Trainer(bad, bank, None, tmp_path / "bad")
+
+
+def test_onnx_export_matches_torch(default_body):
+    from training.export.profile import body_arrays, export_graph
+    torch.manual_seed(0)
+    model = NeuralGIF(SMALL).eval()
+    rest = body_arrays(default_body, None)["rest_joints"]
+    for graph in ("sdf", "normal"):
+        _, spec, worst = export_graph(model, graph, rest, check_points=2048)
+        assert worst < 1e-4 and list(spec) == ["points", "transforms", "joints", "rest_joints", "pose"]
+
+
+def test_training_leaves_subnormal_numbers_alone(bank, tmp_path):
+    """Flushing denormals is global processor state: on while training, off again after."""
+    assert 5e-324 * 1.0 != 0.0
+    Trainer(small_config(steps=(1, 1, 1, 1)), bank, None, tmp_path).run(progress=False)
+    assert 5e-324 * 1.0 != 0.0

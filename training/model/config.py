@@ -1,0 +1,73 @@
+"""The model's configuration: the four networks' sizes and encodings, and the ablation switches.
+
+Frozen dataclasses with a docstring per field; ``training.config`` turns them into command-line
+flags and reads them from JSON, so defaults live here, a file overrides them, and the command
+line overrides the file.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class MLPConfig:
+    """One multilayer perceptron."""
+
+    width: int = 128
+    """Units per hidden layer."""
+    depth: int = 4
+    """Hidden layers."""
+    skips: tuple[int, ...] = ()
+    """Hidden layers (0-based) whose input gets the network input concatenated again (DeepSDF skips)."""
+    activation: str = "leaky_relu"
+    """leaky_relu, relu or softplus (softplus is 3-6x slower in onnxruntime here: avoid it in what is exported)."""
+    negative_slope: float = 0.1
+    """Slope of leaky_relu below zero (the official code's 0.1)."""
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Neural-GIF: f_w (canonical mapping), f_def (displacement), f_CSDF (canonical SDF), f_norm."""
+
+    skinning: str = "learned"
+    """How posed points find their blend weights: ``learned`` (f_w, Sec. 3.1) or ``nearest_body``
+    (copied from the nearest posed body vertex: the first ablation of the paper's Table 2)."""
+    displacement: bool = True
+    """Use f_def (Sec. 3.2); off is the second ablation of Table 2."""
+    weights_net: MLPConfig = field(default_factory=lambda: MLPConfig(width=96, depth=3))
+    """f_w: posed point (in the pelvis frame) and joint distances -> 24 blend weights (softmax)."""
+    weights_freqs: int = 4
+    """Positional-encoding frequencies of the point for f_w (0: the raw point only)."""
+    deform_net: MLPConfig = field(default_factory=lambda: MLPConfig(width=96, depth=3))
+    """f_def: canonical point, weighted pose, canonical joint distances -> 3D offset."""
+    deform_freqs: int = 4
+    """Positional-encoding frequencies of the canonical point for f_def."""
+    deform_scale: float = 0.05
+    """f_def's output is multiplied by this (metres), so it starts small and stays well scaled."""
+    sdf_net: MLPConfig = field(default_factory=lambda: MLPConfig(width=128, depth=4, skips=(2,)))
+    """f_CSDF: canonical point + offset, weighted pose, joint distances -> signed distance."""
+    sdf_freqs: int = 6
+    """Positional-encoding frequencies of the canonical point for f_CSDF: the finest detail it can hold is
+    about coordinate_scale / 2**sdf_freqs."""
+    normal_net: MLPConfig = field(default_factory=lambda: MLPConfig(width=64, depth=3))
+    """f_norm: the same inputs as f_CSDF -> a canonical normal, turned to posed space (Eq. 5)."""
+    normal_freqs: int = 6
+    """Positional-encoding frequencies of the canonical point for f_norm."""
+    coordinate_scale: float = 1.0
+    """Points are divided by this (metres) before positional encoding: about the body's half-extent."""
+    pose_root: bool = False
+    """Feed the global orientation in the weighted pose w o theta. Off by default: the garments
+    here do not depend on heading, and keeping it forces the networks to learn that invariance."""
+    bone_coordinates: bool = False
+    """Also give f_w the point in each bone's rest frame (B_i^-1 p, 72 values): for a point that moves
+    with bone i that is the same in every pose, which makes the weights easier to learn."""
+    distances: str = "metres"
+    """The pose encoding P_theta, distances to the 24 joints: ``metres`` as they are, or ``l1``
+    (divided by their sum, as the official code does; that leaves features of about 0.04 that vary by
+    a few thousandths, which the networks here learn from much more slowly)."""
+    canonical_distances: bool = True
+    """f_def/f_CSDF/f_norm get the joint distances of the canonical point to the rest joints (the
+    paper's P-bar); off: the posed-space distances f_w gets (what the official code does)."""
+    num_betas: int = 0
+    """Shape coefficients fed to the networks (0: a single-subject model). Room for the
+    multi-subject model of Sec. 3.4; a later issue adds f_def-beta."""

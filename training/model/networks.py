@@ -1,0 +1,228 @@
+"""The Neural-GIF model in torch: f_w -> un-posing -> f_def -> f_CSDF, and f_norm (Sec. 3.1-3.3).
+
+Every tensor carries a leading frame axis F (one pose per frame) and a point axis P, so a
+training batch of several scans and a single runtime frame run through the same code. The
+per-frame constants are what ``runtime.body`` computes when it poses the body (bone transforms
+B_i, posed and rest joints, the pose), so training and runtime pose a body with one piece of code.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from runtime.skeleton import NUM_JOINTS
+from training.model.config import MLPConfig, ModelConfig
+
+
+@dataclass
+class Frames:
+    """Per-frame constants of F poses (float32 tensors)."""
+
+    transforms: Tensor
+    """(F, 24, 4, 4) B_i: rest (shaped T-pose) -> posed, translation included."""
+    joints: Tensor
+    """(F, 24, 3) posed joints."""
+    rest_joints: Tensor
+    """(F, 24, 3) joints of the shaped rest pose."""
+    pose: Tensor
+    """(F, 24, 3) local axis-angle, SMPL order."""
+    betas: Tensor | None = None
+    """(F, B) shape coefficients, for multi-subject models."""
+
+    def index(self, idx: Tensor) -> "Frames":
+        """The frames at ``idx`` (K,) -> K frames."""
+        return Frames(self.transforms[idx], self.joints[idx], self.rest_joints[idx], self.pose[idx],
+                      None if self.betas is None else self.betas[idx])
+
+    def to(self, device) -> "Frames":
+        return Frames(*(None if t is None else t.to(device) for t in
+                        (self.transforms, self.joints, self.rest_joints, self.pose, self.betas)))
+
+
+def encoding_dim(freqs: int) -> int:
+    """Width of :func:`positional_encoding` of a 3D point."""
+    return 3 + 6 * freqs
+
+
+def positional_encoding(x: Tensor, freqs: int) -> Tensor:
+    """(..., 3) -> (..., 3 + 6 * freqs): the point and sin/cos of 2^k pi x, k < freqs."""
+    if freqs == 0:
+        return x
+    scales = torch.pi * 2.0 ** torch.arange(freqs, dtype=x.dtype, device=x.device)
+    xs = (x[..., None, :] * scales[:, None]).flatten(-2)  # (..., freqs * 3)
+    return torch.cat([x, torch.sin(xs), torch.cos(xs)], dim=-1)
+
+
+def joint_distances(points: Tensor, joints: Tensor, mode: str = "l1") -> Tensor:
+    """(F, P, 3) points, (F, 24, 3) joints -> (F, P, 24) distances: ``l1`` L1-normalised (as the
+    official code), ``metres`` as they are."""
+    d = torch.sqrt(((points[:, :, None, :] - joints[:, None, :, :]) ** 2).sum(-1) + 1e-12)
+    return d / d.sum(-1, keepdim=True) if mode == "l1" else d
+
+
+def inverse_3x3(m: Tensor) -> Tensor:
+    """(..., 3, 3) -> inverse by the adjugate (exports to plain ONNX ops; no Inverse op needed)."""
+    a, b, c = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
+    d, e, f = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
+    g, h, i = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
+    co = torch.stack([e * i - f * h, c * h - b * i, b * f - c * e,
+                      f * g - d * i, a * i - c * g, c * d - a * f,
+                      d * h - e * g, b * g - a * h, a * e - b * d], dim=-1)
+    det = a * co[..., 0] + b * co[..., 3] + c * co[..., 6]
+    # A blend of very different rotations can be near singular; keep the sign, bound the size.
+    sign = torch.where(det < 0, -1.0, 1.0)
+    det = torch.where(det.abs() < 1e-6, sign * 1e-6, det)
+    return (co / det[..., None]).unflatten(-1, (3, 3))
+
+
+class MLP(nn.Module):
+    """Linear layers with an activation between them and optional input skips; linear output."""
+
+    def __init__(self, n_in: int, n_out: int, cfg: MLPConfig, out_scale: float = 1.0) -> None:
+        super().__init__()
+        self.skips = set(cfg.skips)
+        layers, width = [], n_in
+        for k in range(cfg.depth):
+            layers.append(nn.Linear(width + (n_in if k in self.skips and k > 0 else 0), cfg.width))
+            width = cfg.width
+        self.hidden = nn.ModuleList(layers)
+        self.out = nn.Linear(width, n_out)
+        if out_scale != 1.0:
+            with torch.no_grad():
+                self.out.weight.mul_(out_scale)
+                self.out.bias.zero_()
+        if cfg.activation == "leaky_relu":
+            self.act = nn.LeakyReLU(cfg.negative_slope)
+        elif cfg.activation == "relu":
+            self.act = nn.ReLU()
+        elif cfg.activation == "softplus":
+            self.act = nn.Softplus(beta=100)
+        else:
+            raise ValueError(f"activation: expected leaky_relu, relu or softplus, got {cfg.activation!r}")
+
+    def forward(self, x: Tensor) -> Tensor:
+        h = x
+        for k, layer in enumerate(self.hidden):
+            if k in self.skips and k > 0:
+                h = torch.cat([h, x], dim=-1)
+            h = self.act(layer(h))
+        return self.out(h)
+
+
+NETWORKS = ("weights", "deform", "sdf", "normal")
+"""The sub-network names stages refer to: f_w, f_def, f_CSDF, f_norm."""
+
+
+class NeuralGIF(nn.Module):
+    """The four networks and the un-posing between them; see the module docstring."""
+
+    def __init__(self, cfg: ModelConfig = ModelConfig()) -> None:
+        super().__init__()
+        if cfg.skinning not in ("learned", "nearest_body"):
+            raise ValueError(f"model.skinning: expected 'learned' or 'nearest_body', got {cfg.skinning!r}")
+        if cfg.distances not in ("l1", "metres"):
+            raise ValueError(f"model.distances: expected 'l1' or 'metres', got {cfg.distances!r}")
+        self.cfg = cfg
+        J = NUM_JOINTS
+        feat = 3 * J + J + cfg.num_betas  # w o theta, joint distances, betas
+        w_in = encoding_dim(cfg.weights_freqs) + J + (3 * J if cfg.bone_coordinates else 0)
+        self.f_w = MLP(w_in, J, cfg.weights_net) if cfg.skinning == "learned" else None
+        self.f_def = MLP(encoding_dim(cfg.deform_freqs) + feat, 3, cfg.deform_net, out_scale=0.1) \
+            if cfg.displacement else None
+        self.f_csdf = MLP(encoding_dim(cfg.sdf_freqs) + feat, 1, cfg.sdf_net)
+        self.f_norm = MLP(encoding_dim(cfg.normal_freqs) + feat, 3, cfg.normal_net)
+
+    def networks(self) -> dict[str, nn.Module]:
+        """Name -> sub-network, for the ones this configuration has."""
+        nets = {"weights": self.f_w, "deform": self.f_def, "sdf": self.f_csdf, "normal": self.f_norm}
+        return {k: v for k, v in nets.items() if v is not None}
+
+    # -- Sec. 3.1: canonical mapping -----------------------------------------------------------
+    def blend_weights(self, points: Tensor, frames: Frames) -> Tensor:
+        """(F, P, 3) posed points -> (F, P, 24) blend weights from f_w (Eq. 1)."""
+        if self.f_w is None:
+            raise RuntimeError("this model copies its weights from the nearest body vertex; pass point_weights")
+        B0 = frames.transforms[:, 0]
+        # The point in the pelvis' rest frame: global position and heading do not change the answer.
+        local = torch.einsum("fji,fpj->fpi", B0[:, :3, :3], points - B0[:, None, :3, 3]) - frames.rest_joints[:, None, 0]
+        parts = [positional_encoding(local / self.cfg.coordinate_scale, self.cfg.weights_freqs),
+                 joint_distances(points, frames.joints, self.cfg.distances)]
+        if self.cfg.bone_coordinates:
+            R, t = frames.transforms[:, :, :3, :3], frames.transforms[:, :, :3, 3]
+            # B_i^-1 p, relative to rest joint i: what stays put while the point moves with bone i.
+            x = torch.einsum("fjki,fpjk->fpji", R, points[:, :, None, :] - t[:, None]) - frames.rest_joints[:, None]
+            parts.append(x.flatten(-2))
+        return torch.softmax(self._run(self.f_w, torch.cat(parts, dim=-1)), dim=-1)
+
+    @staticmethod
+    def blended_transforms(weights: Tensor, frames: Frames) -> Tensor:
+        """(F, P, 24) weights -> (F, P, 3, 4) sum_i w_i B_i (top three rows)."""
+        B = frames.transforms[:, :, :3, :].flatten(-2)  # (F, 24, 12)
+        return torch.bmm(weights, B).unflatten(-1, (3, 4))
+
+    def unpose(self, points: Tensor, weights: Tensor, frames: Frames) -> tuple[Tensor, Tensor]:
+        """p_bar = (sum_i w_i B_i)^-1 p (Eq. 2). Returns p_bar (F, P, 3) and the blend (F, P, 3, 4)."""
+        T = self.blended_transforms(weights, frames)
+        inv = inverse_3x3(T[..., :3])
+        return torch.einsum("fpij,fpj->fpi", inv, points - T[..., 3]), T
+
+    # -- Sec. 3.2-3.3: displacement, canonical SDF, normals ------------------------------------
+    def pose_features(self, canonical: Tensor, weights: Tensor, frames: Frames, posed: Tensor) -> Tensor:
+        """[w o theta (72), joint distances (24), betas]: what f_def, f_CSDF and f_norm are conditioned on."""
+        theta = frames.pose
+        if not self.cfg.pose_root:
+            theta = torch.cat([torch.zeros_like(theta[:, :1]), theta[:, 1:]], dim=1)
+        wt = (weights[..., None] * theta[:, None]).flatten(-2)  # (F, P, 72)
+        dist = joint_distances(canonical, frames.rest_joints, self.cfg.distances) if self.cfg.canonical_distances \
+            else joint_distances(posed, frames.joints, self.cfg.distances)
+        parts = [wt, dist]
+        if self.cfg.num_betas:
+            if frames.betas is None:
+                raise ValueError("betas: this model takes body shape; the frames carry none")
+            parts.append(frames.betas[:, None, :self.cfg.num_betas].expand(-1, wt.shape[1], -1))
+        return torch.cat(parts, dim=-1)
+
+    def _encode(self, p: Tensor, frames: Frames, freqs: int) -> Tensor:
+        return positional_encoding((p - frames.rest_joints[:, None, 0]) / self.cfg.coordinate_scale, freqs)
+
+    def _run(self, net: nn.Module, x: Tensor) -> Tensor:
+        """A sub-network, in reduced precision when ``autocast_dtype`` is set; the geometry
+        around the networks (un-posing, encodings) always stays in float32."""
+        if self.autocast_dtype is None:
+            return net(x)
+        with torch.autocast(device_type=x.device.type, dtype=self.autocast_dtype):
+            return net(x).float()
+
+    autocast_dtype: torch.dtype | None = None
+    """Set by the trainer (bf16 on CPUs with AMX); None runs everything in float32."""
+
+    def forward(self, points: Tensor, frames: Frames, point_weights: Tensor | None = None,
+                with_normals: bool = False, with_sdf: bool = True, displacement: bool = True) -> dict[str, Tensor]:
+        """Posed points (F, P, 3) -> ``sdf`` (F, P), ``weights`` (F, P, 24), ``canonical`` p_bar,
+        ``offset`` dp (F, P, 3) and, with ``with_normals``, posed unit ``normals`` (F, P, 3).
+
+        ``point_weights`` (F, P, 24) replaces f_w (the nearest-body ablation); ``displacement``
+        False skips f_def (stage ii, before it trains)."""
+        w = self.blend_weights(points, frames) if point_weights is None else point_weights
+        p_bar, T = self.unpose(points, w, frames)
+        feat = self.pose_features(p_bar, w, frames, points)
+        if self.f_def is not None and displacement:
+            x = torch.cat([self._encode(p_bar, frames, self.cfg.deform_freqs), feat], -1)
+            dp = self.cfg.deform_scale * self._run(self.f_def, x)
+        else:
+            dp = torch.zeros_like(p_bar)
+        p_c = p_bar + dp
+        out = {"weights": w, "canonical": p_bar, "offset": dp}
+        if with_sdf:
+            out["sdf"] = self._run(self.f_csdf, torch.cat([self._encode(p_c, frames, self.cfg.sdf_freqs), feat], -1))[..., 0]
+        if with_normals:
+            out["normals"] = self.posed_normals(p_c, feat, T, frames)
+        return out
+
+    def posed_normals(self, p_c: Tensor, feat: Tensor, T: Tensor, frames: Frames) -> Tensor:
+        """n* = normalise(R_blend f_norm(...)) (Eq. 5), R_blend the rotation part of sum_i w_i B_i."""
+        n_c = self._run(self.f_norm, torch.cat([self._encode(p_c, frames, self.cfg.normal_freqs), feat], -1))
+        n = torch.einsum("fpij,fpj->fpi", T[..., :3], n_c)
+        return n / torch.sqrt((n * n).sum(-1, keepdim=True) + 1e-12)

@@ -1,0 +1,154 @@
+"""Training configuration: the staged schedule of Sec. 3.5, losses (Eq. 7-8), batches, validation.
+
+Three ready-made variants sit beside the default as JSON files in ``training/configs/``: the
+paper's Table 2 ablations (nearest-body weights; no displacement) trained with the same budget.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from training.data.sampling import SamplingConfig
+from training.model.config import ModelConfig
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    """Weights of the loss terms; 0 turns a term off."""
+
+    sdf: float = 0.0
+    """L_SDF = |d* - d| on surface and near-surface points (Eq. 7), metres."""
+    weights_body: float = 0.0
+    """L1 between f_w at posed body vertices and the body's own skinning weights (official code)."""
+    weights_points: float = 0.0
+    """L1 between f_w at query points and the weights of their nearest body vertex (official code)."""
+    offset: float = 0.0
+    """L_dp = ||dp||^2 (Eq. 8), m^2: keeps the displacement small so f_w explains articulation."""
+    normal: float = 0.0
+    """L_norm = 1 - n . n* (Eq. 7) on points with |d| < normal_band."""
+
+
+@dataclass(frozen=True)
+class StageConfig:
+    """One stage: which networks train, with what losses, for how long."""
+
+    name: str = "stage"
+    steps: int = 1000
+    train: tuple[str, ...] = ("sdf",)
+    """Networks whose weights this stage updates: weights (f_w), deform (f_def), sdf (f_CSDF), normal (f_norm).
+    The others are frozen."""
+    displacement: bool = True
+    """Apply f_def in this stage's forward pass (off in stage ii, before f_def trains)."""
+    lr: float = 1e-3
+    """Adam learning rate at the start of the stage."""
+    lr_end: float = 1e-4
+    """Learning rate at the end of the stage (cosine decay)."""
+    loss: LossWeights = field(default_factory=LossWeights)
+    normal_band: float = 0.01
+    """delta of the normal loss: only points with |d| < delta (metres) supervise f_norm."""
+
+
+def default_stages() -> tuple[StageConfig, ...]:
+    """Sec. 3.5: (i) f_w on body points; (ii) f_w + f_CSDF; (iii) f_w frozen, f_CSDF + f_def; then f_norm."""
+    return (
+        StageConfig("skinning", 800, ("weights",), displacement=False, lr=2e-3, lr_end=2e-4,
+                    loss=LossWeights(weights_body=1.0, weights_points=1.0)),
+        StageConfig("sdf", 3000, ("weights", "sdf"), displacement=False, lr=1e-3, lr_end=3e-4,
+                    loss=LossWeights(sdf=1.0, weights_body=0.02, weights_points=0.005)),
+        StageConfig("deform", 6000, ("deform", "sdf"), displacement=True, lr=5e-4, lr_end=2e-5,
+                    loss=LossWeights(sdf=1.0, offset=1.0)),
+        StageConfig("normals", 1200, ("normal",), displacement=True, lr=1e-3, lr_end=5e-5,
+                    loss=LossWeights(normal=1.0)),
+    )
+
+
+@dataclass(frozen=True)
+class BatchConfig:
+    """What one optimisation step sees."""
+
+    frames: int = 16
+    """Scans per batch."""
+    surface: int = 128
+    """Surface points per scan (target distance 0)."""
+    near: tuple[int, ...] = (256, 128)
+    """Near-surface points per scan for each noise sigma of the sample cache."""
+    uniform: int = 64
+    """Points per scan uniform in the scan's padded box (far from the surface)."""
+    body: int = 256
+    """Posed body vertices per scan (skinning-weight supervision)."""
+
+
+@dataclass(frozen=True)
+class ValidationConfig:
+    """Held-out whole sequences, and how often their loss is measured."""
+
+    sequences: tuple[str, ...] = ()
+    """Sequence names held out (``folder/sequence`` when several datasets are given); empty: a seeded draw."""
+    fraction: float = 0.1
+    """Fraction of the sequences drawn when ``sequences`` is empty (at least one, if there are two or more)."""
+    every: int = 250
+    """Steps between validation passes."""
+    points: int = 4096
+    """Near-surface points per validation scan."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything ``ngif train`` does, with its defaults."""
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    stages: tuple[StageConfig, ...] = field(default_factory=default_stages)
+    batch: BatchConfig = field(default_factory=BatchConfig)
+    sampling: SamplingConfig = field(default_factory=SamplingConfig)
+    """Training samples per scan (the sample cache)."""
+    validation: ValidationConfig = field(default_factory=ValidationConfig)
+    weights_loss: str = "kl"
+    """How f_w's weights are compared with target weights: ``kl`` (KL divergence of the softmax from the
+    target) or ``l1`` (the official code's). L1 through a softmax stops learning once the softmax
+    saturates on a wrong joint; KL keeps a gradient there."""
+    seed: int = 0
+    """Seeds the network initialisation and the batch draws: one machine, same seed, same run."""
+    precision: str = "auto"
+    """fp32, bf16 (autocast of the matrix products) or auto (bf16 on CPUs with AMX, fp32 elsewhere on CPU,
+    bf16 on CUDA GPUs that support it)."""
+    device: str = "auto"
+    """cpu, cuda or auto (a CUDA GPU when present)."""
+    threads: int = 0
+    """CPU threads for torch (0: all cores)."""
+    checkpoint_every: int = 250
+    """Steps between checkpoints (and at every stage end)."""
+    cache_workers: int = 2
+    """Processes that build the sample cache."""
+
+    @property
+    def total_steps(self) -> int:
+        return sum(s.steps for s in self.stages)
+
+
+def ablation_nearest_weights(base: TrainConfig | None = None) -> TrainConfig:
+    """Table 2, first row: a canonical SDF with blend weights copied from the nearest posed body vertex
+    (no f_w, no f_def), given the same number of steps as ``base``."""
+    from dataclasses import replace
+    base = base or TrainConfig()
+    model = replace(base.model, skinning="nearest_body", displacement=False)
+    sdf_steps = sum(s.steps for s in base.stages if "normal" not in s.train)
+    sdf_stage = next(s for s in base.stages if "sdf" in s.train)
+    lr_end = min(s.lr_end for s in base.stages if "sdf" in s.train)
+    stages = (replace(sdf_stage, name="sdf", steps=sdf_steps, train=("sdf",), displacement=False, lr_end=lr_end,
+                      loss=LossWeights(sdf=1.0)),) + tuple(s for s in base.stages if "normal" in s.train)
+    return replace(base, model=model, stages=stages)
+
+
+def ablation_no_displacement(base: TrainConfig | None = None) -> TrainConfig:
+    """Table 2, second row: the learned canonical mapping f_w, no displacement f_def; the f_def stage
+    keeps training f_CSDF alone (f_w frozen), so the step budget equals ``base``'s."""
+    from dataclasses import replace
+    base = base or TrainConfig()
+    stages = tuple(replace(s, train=tuple(n for n in s.train if n != "deform"), displacement=False,
+                           loss=replace(s.loss, offset=0.0)) for s in base.stages)
+    return replace(base, model=replace(base.model, displacement=False), stages=stages)
+
+
+PRESETS = {"default": TrainConfig, "ablation-nearest-weights": ablation_nearest_weights,
+           "ablation-no-displacement": ablation_no_displacement}
+"""Named configurations ``--config NAME`` takes: the default, and the paper's Table 2 ablations
+derived from it (so their step budgets follow the default's)."""

@@ -1,0 +1,211 @@
+"""Training samples in memory: every cached scan's points as tensors, per-scan pose constants, batches.
+
+``SampleBank.load`` reads the sample cache (``training.data.cache``) of a list of scans; the
+split into training and validation scans is by whole sequence (``split_sequences``). Batches
+are drawn with a seeded ``torch.Generator``, so a run (and a resumed run) is repeatable.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from runtime.body import BodyModel, pose_body
+from runtime.fileio import read_npz
+from training.model.networks import Frames
+from training.train.config import BatchConfig
+
+
+class SampleError(ValueError):
+    """The cached samples do not fit the batch settings; the message says which."""
+
+
+def frames_from_params(body: BodyModel, poses: np.ndarray, betas: np.ndarray | None,
+                       trans: np.ndarray) -> Frames:
+    """Per-frame constants of (S, 72) poses posed by ``runtime.body`` (the runtime's own kinematics)."""
+    pb = pose_body(body, poses, betas, trans, with_vertices=False)
+    f = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32)  # noqa: E731
+    bt = None if betas is None else f(betas)
+    return Frames(transforms=f(pb.transforms), joints=f(pb.joints), rest_joints=f(pb.rest_joints),
+                  pose=f(np.asarray(poses).reshape(-1, 24, 3)), betas=bt)
+
+
+@dataclass
+class Batch:
+    """One optimisation step's points, F scans at a time."""
+
+    frames: Frames
+    points: Tensor
+    """(F, P, 3) posed query points: surface points first, then each sigma's near points."""
+    sdf: Tensor
+    """(F, P) target signed distance (0 on the surface)."""
+    normals: Tensor
+    """(F, P, 3) normal of the closest scan surface point."""
+    nearest_weights: Tensor
+    """(F, P, 24) skinning weights of the nearest posed body vertex."""
+    body_points: Tensor
+    """(F, Pb, 3) posed body vertices."""
+    body_weights: Tensor
+    """(F, Pb, 24) their skinning weights."""
+
+    @property
+    def num_points(self) -> int:
+        return int(self.points.shape[0] * (self.points.shape[1] + self.body_points.shape[1]))
+
+
+@dataclass
+class PointSet:
+    """One kind of sample of S scans (surface, near{k}, uniform), as tensors."""
+
+    points: Tensor
+    """(S, P, 3) posed points."""
+    sdf: Tensor
+    """(S, P) signed distance to the scan (0 for surface points)."""
+    normals: Tensor
+    """(S, P, 3) normal of the closest scan surface point."""
+    body_index: Tensor
+    """(S, P) int64 nearest posed body vertex."""
+
+    def index(self, i: Tensor) -> "PointSet":
+        return PointSet(self.points[i], self.sdf[i], self.normals[i], self.body_index[i])
+
+
+@dataclass
+class SampleBank:
+    """Cached samples of S scans as tensors; see ``training.data.sampling`` for what each array is."""
+
+    ids: list[str]
+    """Scan identities, ``sequence:frame``."""
+    sequences: list[str]
+    """Sequence of each scan."""
+    sets: dict[str, PointSet]
+    """``surface``, ``near0``.. (one per sigma), ``uniform`` when the cache has it; in this order."""
+    body_vertices: Tensor
+    """(S, Vb, 3) the posed body of each scan."""
+    body_weights: Tensor
+    """(Vb, 24) the body's skinning weights."""
+    frames: Frames
+    sigmas: tuple[float, ...]
+    poses: np.ndarray
+    """(S, 72) float64, as in the scans' parameters (for identities and evaluation)."""
+
+    @property
+    def num_scans(self) -> int:
+        return len(self.ids)
+
+    @property
+    def surface_points(self) -> Tensor:
+        return self.sets["surface"].points
+
+    @staticmethod
+    def load(files: list[Path], sequences: list[str], body: BodyModel) -> "SampleBank":
+        """Read cache files (one per scan) into one bank; ``sequences`` names each scan's sequence."""
+        if not files:
+            raise SampleError("no scans to train on")
+        arrays: dict[str, list[np.ndarray]] = {}
+        sigmas, names = None, None
+        for path in files:
+            z = read_npz(path, SampleError)
+            if "sigmas" not in z:
+                raise SampleError(f"{path}: not a sample-cache file (no sigmas)")
+            s = tuple(float(x) for x in z["sigmas"])
+            here = ["surface"] + [f"near{k}" for k in range(len(s))] + (["uniform"] if "uniform_points" in z else [])
+            if sigmas is None:
+                sigmas, names = s, here
+            elif s != sigmas or here != names:
+                raise SampleError(f"{path}: sample sets {here} (sigmas {s}) differ from the other scans' "
+                                  f"{names} ({sigmas}); rebuild the cache with one setting")
+            keys = ["body_vertices", "pose", "betas", "trans", "surface_points", "surface_normals",
+                    "surface_body_index"] + [f"{n}_{a}" for n in here[1:] for a in ("points", "sdf", "normals", "body_index")]
+            for k in keys:
+                if k not in z:
+                    raise SampleError(f"{path}: {k}: missing (rebuild the sample cache)")
+                arrays.setdefault(k, []).append(z[k])
+        n_betas = max(len(b) for b in arrays["betas"])
+        betas = np.stack([np.pad(b, (0, n_betas - len(b))) for b in arrays["betas"]]) if n_betas else None
+        poses = np.stack(arrays["pose"])
+        frames = frames_from_params(body, poses, betas, np.stack(arrays["trans"]))
+        t = lambda k, dt=torch.float32: torch.as_tensor(np.stack(arrays[k]), dtype=dt)  # noqa: E731
+        sets = {}
+        for n in names:
+            pts = t(f"{n}_points")
+            sdf = torch.zeros(pts.shape[:2]) if n == "surface" else t(f"{n}_sdf")
+            sets[n] = PointSet(pts, sdf, t(f"{n}_normals"), t(f"{n}_body_index", torch.int64))
+        return SampleBank(ids=[f"{q}:{i}" for i, q in enumerate(sequences)], sequences=list(sequences), sets=sets,
+                          body_vertices=t("body_vertices"), body_weights=torch.as_tensor(body.weights, dtype=torch.float32),
+                          frames=frames, sigmas=sigmas, poses=poses)
+
+    def subset(self, idx: list[int]) -> "SampleBank":
+        i = torch.as_tensor(idx, dtype=torch.int64)
+        return SampleBank(ids=[self.ids[k] for k in idx], sequences=[self.sequences[k] for k in idx],
+                          sets={n: ps.index(i) for n, ps in self.sets.items()}, body_vertices=self.body_vertices[i],
+                          body_weights=self.body_weights, frames=self.frames.index(i), sigmas=self.sigmas,
+                          poses=self.poses[idx])
+
+    def counts(self, cfg: BatchConfig) -> dict[str, int]:
+        """Points per scan of each set that ``cfg`` asks for; errors if the cache lacks a set."""
+        want = {"surface": cfg.surface, **{f"near{k}": n for k, n in enumerate(cfg.near)}, "uniform": cfg.uniform}
+        if len(cfg.near) != len(self.sigmas):
+            raise SampleError(f"batch.near: {len(cfg.near)} counts, but the cache has {len(self.sigmas)} sigmas "
+                              f"{self.sigmas}")
+        if cfg.uniform and "uniform" not in self.sets:
+            raise SampleError("batch.uniform: the sample cache has no uniform points (sampling.uniform = 0)")
+        return {n: c for n, c in want.items() if c}
+
+    def _gather(self, scans: Tensor, counts: dict[str, int], gen: torch.Generator | None, first: bool = False):
+        pts, sdf, nrm, idx = [], [], [], []
+        for name, n in counts.items():
+            ps = self.sets[name]
+            avail = ps.points.shape[1]
+            if first:
+                k = torch.arange(min(n, avail)).expand(len(scans), -1)
+            else:
+                k = torch.randint(avail, (len(scans), n), generator=gen)
+            s = scans[:, None]
+            pts.append(ps.points[s, k])
+            sdf.append(ps.sdf[s, k])
+            nrm.append(ps.normals[s, k])
+            idx.append(ps.body_index[s, k])
+        return torch.cat(pts, 1), torch.cat(sdf, 1), torch.cat(nrm, 1), torch.cat(idx, 1)
+
+    def sample(self, cfg: BatchConfig, gen: torch.Generator) -> Batch:
+        """A random batch: ``cfg.frames`` scans (without repeats while there are enough), their points."""
+        S = self.num_scans
+        scans = torch.randperm(S, generator=gen)[:cfg.frames] if cfg.frames <= S else \
+            torch.randint(S, (cfg.frames,), generator=gen)
+        pts, sdf, nrm, idx = self._gather(scans, self.counts(cfg), gen)
+        vb = torch.randint(self.body_vertices.shape[1], (len(scans), cfg.body), generator=gen)
+        return Batch(frames=self.frames.index(scans), points=pts, sdf=sdf, normals=nrm,
+                     nearest_weights=self.body_weights[idx], body_points=self.body_vertices[scans[:, None], vb],
+                     body_weights=self.body_weights[vb])
+
+    def fixed(self, scans: list[int], counts: dict[str, int]) -> Batch:
+        """A deterministic batch (the first points of each set): for validation."""
+        s = torch.as_tensor(scans, dtype=torch.int64)
+        pts, sdf, nrm, idx = self._gather(s, counts, None, first=True)
+        empty = torch.zeros(len(scans), 0, 3)
+        return Batch(frames=self.frames.index(s), points=pts, sdf=sdf, normals=nrm, nearest_weights=self.body_weights[idx],
+                     body_points=empty, body_weights=torch.zeros(len(scans), 0, 24))
+
+
+def split_sequences(sequences: list[str], held_out: tuple[str, ...], fraction: float, seed: int
+                    ) -> tuple[list[str], list[str]]:
+    """(training, validation) sequence names: whole sequences, ``held_out`` if given, else a seeded draw."""
+    names = sorted(set(sequences))
+    if held_out:
+        unknown = sorted(set(held_out) - set(names))
+        if unknown:
+            raise SampleError(f"validation.sequences: unknown {unknown}; the data has {names}")
+        val = sorted(held_out)
+    elif len(names) >= 2 and fraction > 0:
+        k = min(len(names) - 1, max(1, int(round(fraction * len(names)))))
+        val = sorted(np.random.default_rng(seed).choice(names, size=k, replace=False).tolist())
+    else:
+        val = []
+    train = [n for n in names if n not in val]
+    if not train:
+        raise SampleError("every sequence is held out for validation; nothing is left to train on")
+    return train, val

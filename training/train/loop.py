@@ -1,0 +1,378 @@
+"""The staged trainer (Sec. 3.5): one Adam per stage over exactly the networks it trains, cosine
+learning rate, a JSONL log of every loss, validation on held-out sequences, atomic safetensors
+checkpoints and resume.
+
+A run killed at any moment resumes from its last checkpoint: the model, the optimiser, the step
+and the batch generator's state are restored, and the log is cut back to that step, so the
+resumed run draws the same batches and continues the same loss curve.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from runtime.fileio import atomic_write
+from training.config import to_dict
+from training.model.networks import NETWORKS, NeuralGIF
+from training.train.config import StageConfig, TrainConfig
+from training.train.data import Batch, SampleBank
+
+CHECKPOINT = "checkpoint.safetensors"
+LOG = "log.jsonl"
+CHECKPOINT_FORMAT = 1
+
+
+class TrainError(ValueError):
+    """A configuration or checkpoint that cannot be trained with; the message names the field/file."""
+
+
+def pick_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise TrainError("device: cuda asked for, but torch sees no CUDA GPU")
+    if name not in ("cpu", "cuda"):
+        raise TrainError(f"device: expected cpu, cuda or auto, got {name!r}")
+    return torch.device(name)
+
+
+def cpu_has_amx() -> bool:
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "amx_bf16" in flags
+
+
+def pick_precision(name: str, device: torch.device) -> torch.dtype | None:
+    """None (float32) or torch.bfloat16 for the networks' matrix products."""
+    if name == "fp32":
+        return None
+    if name == "bf16":
+        return torch.bfloat16
+    if name != "auto":
+        raise TrainError(f"precision: expected fp32, bf16 or auto, got {name!r}")
+    if device.type == "cuda":
+        return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
+    return torch.bfloat16 if cpu_has_amx() else None
+
+
+def check_stages(cfg: TrainConfig, model: NeuralGIF) -> None:
+    have = model.networks()
+    for k, st in enumerate(cfg.stages):
+        where = f"stages.{k} ({st.name})"
+        if st.steps < 0:
+            raise TrainError(f"{where}.steps: must be >= 0")
+        for name in st.train:
+            if name not in NETWORKS:
+                raise TrainError(f"{where}.train: unknown network {name!r} (known: {', '.join(NETWORKS)})")
+            if name not in have:
+                raise TrainError(f"{where}.train: this model has no {name!r} network "
+                                 f"(skinning={model.cfg.skinning}, displacement={model.cfg.displacement})")
+        if not st.train:
+            raise TrainError(f"{where}.train: a stage must train at least one network")
+        L = st.loss
+        if (L.weights_body or L.weights_points) and model.f_w is None:
+            raise TrainError(f"{where}.loss: weight losses need f_w (skinning=learned)")
+        if not any((L.sdf, L.weights_body, L.weights_points, L.offset, L.normal)):
+            raise TrainError(f"{where}.loss: every loss weight is 0")
+
+
+@contextmanager
+def flush_denormals():
+    """Denormals flushed to zero while training (they make LeakyReLU/softplus layers crawl on CPU),
+    and the processor's state put back after: it is global, and other code (hypothesis, numerics
+    in the same process) may need subnormal numbers."""
+    already = 5e-324 * 1.0 == 0.0  # the smallest subnormal reads as zero when flushing is on
+    torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        if not already:
+            torch.set_flush_denormal(False)
+
+
+@dataclass
+class StepResult:
+    loss: float
+    terms: dict[str, float]
+
+
+class Trainer:
+    """Runs ``cfg.stages`` on ``train`` samples; ``work`` holds the checkpoint and the log."""
+
+    def __init__(self, cfg: TrainConfig, train: SampleBank, val: SampleBank | None, work: Path,
+                 device: torch.device | None = None) -> None:
+        self.cfg, self.train_bank, self.val_bank = cfg, train, val
+        self.work = Path(work)
+        self.work.mkdir(parents=True, exist_ok=True)
+        self.device = device or pick_device(cfg.device)
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        torch.manual_seed(cfg.seed)
+        self.model = NeuralGIF(cfg.model).to(self.device)
+        self.model.autocast_dtype = pick_precision(cfg.precision, self.device)
+        check_stages(cfg, self.model)
+        if cfg.weights_loss not in ("kl", "l1"):
+            raise TrainError(f"weights_loss: expected kl or l1, got {cfg.weights_loss!r}")
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.step = 0
+        self.optimizer: torch.optim.Optimizer | None = None
+        self._opt_stage = -1
+        self.train_frames = train.frames.to(self.device)
+        self._val_batch = None
+        if val is not None and val.num_scans:
+            # A quarter of the points on the surface, the rest spread over the near-surface sets.
+            n = cfg.validation.points
+            k = len(val.sigmas)
+            counts = {"surface": n // 4, **{f"near{i}": (3 * n // 4) // k for i in range(k)}}
+            self._val_batch = self._to_device(val.fixed(list(range(val.num_scans)), counts))
+
+    # -- schedule -----------------------------------------------------------------------------
+    def stage_at(self, step: int) -> tuple[int, StageConfig, int]:
+        """(stage index, stage, step within it) of global ``step``."""
+        start = 0
+        for k, st in enumerate(self.cfg.stages):
+            if step < start + st.steps:
+                return k, st, step - start
+            start += st.steps
+        last = len(self.cfg.stages) - 1
+        return last, self.cfg.stages[last], self.cfg.stages[last].steps
+
+    @staticmethod
+    def lr_at(st: StageConfig, k: int) -> float:
+        t = k / max(st.steps - 1, 1)
+        return st.lr_end + 0.5 * (st.lr - st.lr_end) * (1 + math.cos(math.pi * t))
+
+    def _begin_stage(self, index: int, st: StageConfig) -> None:
+        nets = self.model.networks()
+        for name, net in nets.items():
+            net.requires_grad_(name in st.train)
+        params = [p for name in st.train for p in nets[name].parameters()]
+        self.optimizer = torch.optim.Adam(params, lr=st.lr)
+        self._opt_stage = index
+
+    # -- losses ---------------------------------------------------------------------------------
+    def _to_device(self, b: Batch) -> Batch:
+        d = self.device
+        return Batch(frames=b.frames.to(d), points=b.points.to(d), sdf=b.sdf.to(d), normals=b.normals.to(d),
+                     nearest_weights=b.nearest_weights.to(d), body_points=b.body_points.to(d),
+                     body_weights=b.body_weights.to(d))
+
+    def losses(self, st: StageConfig, b: Batch) -> dict[str, Tensor]:
+        L, m = st.loss, self.model
+        out: dict[str, Tensor] = {}
+        learned = m.f_w is not None
+        pw = None if learned else b.nearest_weights
+        needs_field = bool(L.sdf or L.offset or L.normal or L.weights_points)
+        if L.weights_body:
+            wb = m.blend_weights(b.body_points, b.frames)
+            out["weights_body"] = self.weights_distance(wb, b.body_weights)
+        if needs_field:
+            if L.sdf or L.offset or L.normal:
+                r = m(b.points, b.frames, point_weights=pw, with_sdf=bool(L.sdf), with_normals=bool(L.normal),
+                      displacement=st.displacement)
+                w = r["weights"]
+            else:
+                r, w = {}, m.blend_weights(b.points, b.frames)
+            if L.weights_points:
+                out["weights_points"] = self.weights_distance(w, b.nearest_weights)
+            if L.sdf:
+                out["sdf"] = (r["sdf"] - b.sdf).abs().mean()
+            if L.offset:
+                out["offset"] = (r["offset"] ** 2).sum(-1).mean()
+            if L.normal:
+                band = (b.sdf.abs() < st.normal_band).float()
+                cos = (r["normals"] * b.normals).sum(-1)
+                out["normal"] = ((1 - cos) * band).sum() / band.sum().clamp_min(1.0)
+        return out
+
+    def weights_distance(self, w: Tensor, target: Tensor) -> Tensor:
+        """Mean over points of KL(target || w) or of sum_i |w_i - target_i| (``weights_loss``)."""
+        if self.cfg.weights_loss == "kl":
+            return (target * (torch.log(target.clamp_min(1e-8)) - torch.log(w.clamp_min(1e-8)))).sum(-1).mean()
+        return (w - target).abs().sum(-1).mean()
+
+    def total(self, st: StageConfig, terms: dict[str, Tensor]) -> Tensor:
+        w = st.loss
+        return sum(getattr(w, k) * v for k, v in terms.items())
+
+    # -- one step, validation -------------------------------------------------------------------
+    def train_step(self) -> StepResult:
+        with flush_denormals():
+            return self._train_step()
+
+    def _train_step(self) -> StepResult:
+        index, st, k = self.stage_at(self.step)
+        if self._opt_stage != index:
+            self._begin_stage(index, st)
+        for g in self.optimizer.param_groups:
+            g["lr"] = self.lr_at(st, k)
+        batch = self._to_device(self.train_bank.sample(self.cfg.batch, self.gen))
+        self.model.train()
+        terms = self.losses(st, batch)
+        loss = self.total(st, terms)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        self.step += 1
+        return StepResult(float(loss.detach()), {k: float(v.detach()) for k, v in terms.items()})
+
+    def validate(self) -> dict[str, float]:
+        with flush_denormals(), torch.no_grad():
+            return self._validate()
+
+    def _validate(self) -> dict[str, float]:
+        """Mean |SDF error| (mm) on the held-out scans: at surface points and at near-surface points."""
+        if self._val_batch is None:
+            return {}
+        b = self._val_batch
+        m = self.model
+        m.eval()
+        res: dict[str, float] = {}
+        err_sum = {"surface": 0.0, "near": 0.0}
+        n_sum = {"surface": 0, "near": 0}
+        pw_all = None if m.f_w is not None else b.nearest_weights
+        for f in range(b.points.shape[0]):  # one scan at a time keeps memory flat
+            fr = b.frames.index(torch.tensor([f], device=self.device))
+            pw = None if pw_all is None else pw_all[f:f + 1]
+            r = m(b.points[f:f + 1], fr, point_weights=pw)
+            err = (r["sdf"] - b.sdf[f:f + 1]).abs()[0]
+            surf = b.sdf[f] == 0
+            for key, mask in (("surface", surf), ("near", ~surf)):
+                err_sum[key] += float(err[mask].sum())
+                n_sum[key] += int(mask.sum())
+        for key in err_sum:
+            if n_sum[key]:
+                res[f"val_{key}_mm"] = 1000 * err_sum[key] / n_sum[key]
+        return res
+
+    # -- checkpoints ----------------------------------------------------------------------------
+    def save_checkpoint(self) -> Path:
+        from safetensors.torch import save
+        tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in self.model.state_dict().items()}
+        if self.optimizer is not None:
+            for i, state in self.optimizer.state_dict()["state"].items():
+                for key, v in state.items():
+                    if torch.is_tensor(v):
+                        tensors[f"optim.{i}.{key}"] = v.detach().cpu().contiguous()
+        tensors["rng.batch"] = self.gen.get_state()
+        meta = {"format": str(CHECKPOINT_FORMAT), "step": str(self.step), "opt_stage": str(self._opt_stage),
+                "config": json.dumps(to_dict(self.cfg), sort_keys=True)}
+        path = self.work / CHECKPOINT
+        with atomic_write(path) as f:
+            f.write(save(tensors, metadata=meta))
+        return path
+
+    def load_checkpoint(self, path: Path | None = None) -> int:
+        """Restore model, optimiser, batch generator and step; returns the step."""
+        from safetensors import SafetensorError
+        from safetensors.torch import load_file, safe_open
+        path = Path(path or self.work / CHECKPOINT)
+        try:
+            with safe_open(str(path), framework="pt") as f:
+                meta = f.metadata() or {}
+            tensors = load_file(str(path))
+        except (OSError, SafetensorError) as e:
+            raise TrainError(f"{path}: not a readable checkpoint ({e})") from None
+        if meta.get("format") != str(CHECKPOINT_FORMAT):
+            raise TrainError(f"{path}: checkpoint format {meta.get('format')!r}, expected {CHECKPOINT_FORMAT}")
+        saved_cfg = json.loads(meta.get("config", "{}"))
+        if saved_cfg.get("model") != to_dict(self.cfg.model):
+            raise TrainError(f"{path}: the checkpoint's model configuration differs from this run's; "
+                             "resume with the configuration it was trained with")
+        state = {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}
+        self.model.load_state_dict(state)
+        self.step = int(meta["step"])
+        opt_stage = int(meta.get("opt_stage", -1))
+        index, st, _ = self.stage_at(self.step)
+        if opt_stage == index and opt_stage >= 0:
+            self._begin_stage(index, st)
+            sd = self.optimizer.state_dict()
+            for i in range(len(sd["param_groups"][0]["params"])):
+                keys = [k for k in tensors if k.startswith(f"optim.{i}.")]
+                if keys:
+                    sd["state"][i] = {k.split(".", 2)[2]: tensors[k].to(self.device) for k in keys}
+            self.optimizer.load_state_dict(sd)
+        else:
+            self.optimizer, self._opt_stage = None, -1
+        self.gen.set_state(tensors["rng.batch"])
+        return self.step
+
+    # -- the run --------------------------------------------------------------------------------
+    def run(self, progress: bool = True, resume: bool = False, stop_after: int | None = None) -> dict:
+        """Train to the end of the last stage (or ``stop_after`` steps, for tests); returns a summary."""
+        from tqdm import tqdm
+        log_path = self.work / LOG
+        if resume and (self.work / CHECKPOINT).exists():
+            self.load_checkpoint()
+            _truncate_log(log_path, self.step)
+        elif log_path.exists():
+            log_path.unlink()
+        total = self.cfg.total_steps
+        end = total if stop_after is None else min(total, stop_after)
+        bar = tqdm(total=total, initial=self.step, disable=not progress, unit="step", dynamic_ncols=True)
+        t_start = time.perf_counter()
+        rate, steps_done = None, 0
+        with open(log_path, "a") as log:
+            while self.step < end:
+                index, st, _ = self.stage_at(self.step)
+                t0 = time.perf_counter()
+                r = self.train_step()
+                dt = time.perf_counter() - t0
+                b = self.cfg.batch
+                npts = b.frames * (b.surface + sum(b.near) + b.uniform + b.body)
+                rate = npts / dt if rate is None else 0.95 * rate + 0.05 * npts / dt
+                steps_done += 1
+                row = {"step": self.step, "stage": st.name, "loss": r.loss, **r.terms,
+                       "lr": self.optimizer.param_groups[0]["lr"], "points_per_s": round(rate)}
+                stage_end = self.stage_at(self.step)[0] != index or self.step == total
+                if self.cfg.validation.every and (self.step % self.cfg.validation.every == 0 or stage_end):
+                    row.update(self.validate())
+                log.write(json.dumps(row) + "\n")
+                if self.step % self.cfg.checkpoint_every == 0 or stage_end:
+                    log.flush()
+                    self.save_checkpoint()
+                bar.set_description(f"{st.name} {index + 1}/{len(self.cfg.stages)}")
+                post = {"loss": f"{r.loss:.4g}", "pts/s": f"{rate / 1000:.0f}k"}
+                if "val_near_mm" in row:
+                    post["val"] = f"{row['val_near_mm']:.2f}mm"
+                bar.set_postfix(post, refresh=False)
+                bar.update()
+        bar.close()
+        secs = time.perf_counter() - t_start
+        return {"steps": self.step, "seconds": round(secs, 1), "points_per_second": round(rate or 0),
+                "steps_this_run": steps_done, "precision": "bf16" if self.model.autocast_dtype else "fp32",
+                "device": str(self.device), **self.validate()}
+
+
+def _truncate_log(path: Path, step: int) -> None:
+    """Keep the log rows up to ``step`` (what the checkpoint holds); later rows will be redone."""
+    if not path.exists():
+        return
+    keep = []
+    for line in path.read_text().splitlines():
+        try:
+            if json.loads(line)["step"] <= step:
+                keep.append(line)
+        except (json.JSONDecodeError, KeyError, TypeError):
+            break  # a row cut by the kill: everything after it is redone
+    with atomic_write(path, "w") as f:
+        f.write("".join(line + "\n" for line in keep))
+
+
+def read_log(path: Path) -> list[dict]:
+    rows = []
+    for line in Path(path).read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            break
+    return rows

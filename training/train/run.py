@@ -1,0 +1,157 @@
+"""``ngif train`` end to end: datasets -> split by sequence -> sample cache -> staged training ->
+profile, with the loss curve beside it.
+
+    PROFILE.ngif          the subject profile (runtime.profile)
+    PROFILE.loss.png      every loss term and the validation error against the step
+    PROFILE.train/        config.json, log.jsonl (every loss), checkpoint.safetensors, summary.json
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from runtime.body import BodyModel, load_body_model
+from training.config import to_dict
+from training.data.cache import build_cache
+from training.data.scans import DatasetError, ScanRecord, open_dataset
+from training.export.profile import export_profile, pose_identity
+from training.train.config import TrainConfig
+from training.train.data import SampleBank, split_sequences
+from training.train.loop import Trainer
+
+CACHE_DIRNAME = ".ngif-cache"
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """One dataset folder's scans, with sequence names qualified when several folders are used."""
+
+    root: Path
+    records: list[ScanRecord]
+    sequences: list[str]
+
+
+def open_datasets(roots: list[Path], body: BodyModel, layout: str | None = None, scale: float = 1.0) -> list[Dataset]:
+    """Every folder's records; sequences become ``folder/sequence`` when there are several folders."""
+    out = []
+    names = [Path(r).resolve().name for r in roots]
+    for root, name in zip(roots, names):
+        root = Path(root)
+        if not root.is_dir():
+            raise DatasetError(f"{root}: no such dataset folder")
+        recs = open_dataset(root, body, layout, scale)
+        seqs = [f"{name}/{r.sequence}" if len(roots) > 1 else r.sequence for r in recs]
+        out.append(Dataset(root, recs, seqs))
+    return out
+
+
+def cache_root(data: Path, override: Path | None) -> Path:
+    """Where a dataset's samples are cached: ``override/<folder>``, else ``<folder>/.ngif-cache``."""
+    if override is not None:
+        return Path(override) / Path(data).resolve().name
+    return Path(data) / CACHE_DIRNAME
+
+
+def garment_margin(bank: SampleBank, safety: float = 0.03) -> float:
+    """How far (metres) any scan's surface reaches beyond the box of its posed joints, plus ``safety``."""
+    j = bank.frames.joints.numpy()
+    p = bank.sets["surface"].points.numpy()
+    lo, hi = j.min(1, keepdims=True), j.max(1, keepdims=True)
+    beyond = np.maximum(lo - p, p - hi).max()
+    return float(max(beyond, 0.0) + safety)
+
+
+def subject_info(roots: list[Path]) -> dict:
+    """What a synth folder says of its subject (name, description, betas), if it says anything."""
+    for r in roots:
+        f = Path(r) / "subject.json"
+        if f.exists():
+            try:
+                s = json.loads(f.read_text())
+                return {"name": s["subject"]["name"], "description": s["subject"].get("description", ""),
+                        "betas": s.get("betas")}
+            except (json.JSONDecodeError, KeyError, TypeError):
+                pass
+    return {}
+
+
+def common_betas(records: list[ScanRecord]) -> np.ndarray | None:
+    """The subject's betas; a single-subject model needs every scan to share them."""
+    first = records[0].betas
+    for r in records[1:]:
+        a = np.zeros(0) if r.betas is None else r.betas
+        b = np.zeros(0) if first is None else first
+        if a.shape != b.shape or not np.allclose(a, b, atol=1e-6):
+            raise DatasetError(f"{r.scan}: betas differ from {records[0].scan}'s; a single-subject model needs "
+                               "one body shape (the multi-subject model is a later feature)")
+    return first
+
+
+def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | None = None, resume: bool = False,
+                  cache: Path | None = None, body_path: Path | None = None, layout: str | None = None,
+                  scale: float = 1.0, progress: bool = True, command: str = "") -> dict:
+    """Train on ``data`` and write the profile ``out``; returns the summary (also in work/summary.json)."""
+    t0 = time.perf_counter()
+    out = Path(out)
+    work = Path(work) if work is not None else out.with_name(out.stem + ".train")
+    work.mkdir(parents=True, exist_ok=True)
+    (work / "config.json").write_text(json.dumps(to_dict(cfg), indent=1))
+    body = load_body_model(body_path)
+    sets = open_datasets(data, body, layout, scale)
+    records = [r for s in sets for r in s.records]
+    betas = common_betas(records)
+    seqs = [q for s in sets for q in s.sequences]
+    train_seqs, val_seqs = split_sequences(seqs, cfg.validation.sequences, cfg.validation.fraction, cfg.seed)
+
+    files: list[Path] = []
+    t_cache = time.perf_counter()
+    computed = 0
+    for s in sets:
+        r = build_cache(s.records, cache_root(s.root, cache), cfg.sampling, body=body,
+                        workers=cfg.cache_workers, progress=progress)
+        files += r["files"]
+        computed += r["computed"]
+    cache_secs = time.perf_counter() - t_cache
+
+    bank = SampleBank.load(files, seqs, body)
+    tr = [i for i, q in enumerate(seqs) if q in train_seqs]
+    va = [i for i, q in enumerate(seqs) if q in val_seqs]
+    train_bank, val_bank = bank.subset(tr), (bank.subset(va) if va else None)
+    trainer = Trainer(cfg, train_bank, val_bank, work)
+    result = trainer.run(progress=progress, resume=resume)
+
+    meta = {
+        "name": out.stem,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "command": command,
+        "subject": subject_info(data),
+        "model": to_dict(cfg.model),
+        "train": to_dict(cfg),
+        "skinning": cfg.model.skinning,
+        "bounds": {"margin": round(garment_margin(train_bank), 4)},
+        "data": {"folders": [str(d) for d in data], "train_sequences": train_seqs, "validation_sequences": val_seqs,
+                 "train_scans": train_bank.num_scans, "validation_scans": len(va)},
+        "training_poses": sorted({pose_identity(p) for p in train_bank.poses}),
+        "validation": {k: round(v, 4) for k, v in result.items() if k.startswith("val_")},
+        "training": {k: result[k] for k in ("steps", "seconds", "points_per_second", "precision", "device")},
+    }
+    exported = export_profile(trainer.model, out, body, betas, meta)
+    png = None
+    try:
+        from training.train.plot import plot_losses
+        png = plot_losses(work / "log.jsonl", out.with_name(out.stem + ".loss.png"), cfg,
+                          title=f"{out.name}: {train_bank.num_scans} scans, {result['steps']} steps")
+    except ImportError:  # matplotlib is optional; the JSONL log holds every figure
+        pass
+    summary = {"profile": str(out), "loss_png": None if png is None else str(png), "work": str(work),
+               "scans": len(records), "train_scans": train_bank.num_scans, "validation_scans": len(va),
+               "validation_sequences": val_seqs, "cache_computed": computed, "cache_seconds": round(cache_secs, 1),
+               **{k: v for k, v in result.items()}, "profile_bytes": exported["bytes"],
+               "export_max_abs_diff": exported["export_max_abs_diff"],
+               "total_seconds": round(time.perf_counter() - t0, 1)}
+    (work / "summary.json").write_text(json.dumps(summary, indent=1))
+    return summary
