@@ -1,0 +1,147 @@
+"""``ngif eval`` on a profile with a known answer, and profile validation."""
+import json
+import zipfile
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from app.cli import main
+from runtime.profile import ProfileError, load_profile, write_profile
+
+R_TRUTH, R_PRED = 0.30, 0.295
+
+
+class Sphere(nn.Module):
+    """A stand-in "model" with a known field: a sphere of radius ``r`` about the pelvis joint."""
+
+    def __init__(self, r: float) -> None:
+        super().__init__()
+        self.r = r
+
+    def forward(self, points, frames, point_weights=None, with_sdf=True, with_normals=False):
+        d = points - frames.joints[:, None, 0]
+        n = torch.sqrt((d * d).sum(-1) + 1e-12)
+        return {"sdf": n - self.r, "normals": d / n[..., None]}
+
+
+def sphere_profile(path, default_body, margin=0.45, training_poses=()):
+    from training.export.profile import body_arrays, export_graph
+    arrays = body_arrays(default_body, None)
+    graphs, specs = {}, {}
+    for g, out in (("sdf", {"sdf": ["N"]}), ("normal", {"normals": ["N", 3]})):
+        blob, spec, worst = export_graph(Sphere(R_PRED), g, arrays["rest_joints"], check_points=512)
+        graphs[g], specs[g] = blob, {"inputs": spec, "outputs": out}
+    return write_profile(path, {"name": "sphere", "bounds": {"margin": margin}, "graphs": specs,
+                                "training_poses": list(training_poses)}, graphs, arrays)
+
+
+def sphere_dataset(root, default_body, poses):
+    import trimesh
+    from runtime.body import pose_body
+    from training.data.meshio import save_mesh
+    (root / "scans").mkdir(parents=True)
+    (root / "gt").mkdir()
+    for k, pose in enumerate(poses):
+        trans = np.array([0.1 * k, 0.0, 0.0])
+        c = pose_body(default_body, pose, trans=trans, with_vertices=False).joints[0, 0]
+        s = trimesh.creation.icosphere(subdivisions=5, radius=R_TRUTH)
+        # The scan (with a body-sized extent, so the scale check passes) is not what is compared.
+        body = pose_body(default_body, pose, trans=trans).vertices[0]
+        save_mesh(root / "scans" / f"{k:06d}.ply", body, default_body.faces)
+        save_mesh(root / "gt" / f"{k:06d}.ply", s.vertices + c, s.faces)
+        np.savez(root / "scans" / f"{k:06d}.npz", pose=pose, trans=trans, betas=np.zeros(10), sequence=np.str_("s"),
+                 frame=np.int64(k))
+
+
+def test_eval_of_a_sphere_gives_the_known_figures(tmp_path, default_body, rng, capsys):
+    prof = sphere_profile(tmp_path / "sphere.ngif", default_body)
+    poses = rng.normal(scale=0.2, size=(2, 72))
+    sphere_dataset(tmp_path / "data", default_body, poses)
+    out = tmp_path / "report.json"
+    assert main(["eval", "--profile", str(prof), "--data", str(tmp_path / "data"), "--resolution", "160",
+                 "--samples", "40000", "--json", "--out", str(out), "--preview", str(tmp_path / "p.png"),
+                 "--mesh-dir", str(tmp_path / "meshes")]) == 0
+    res = json.loads(out.read_text())
+    m = res["mean"]
+    gap_mm = 1000 * (R_TRUTH - R_PRED)
+    assert m["p2s_mm"] == pytest.approx(gap_mm, abs=0.4) and m["s2p_mm"] == pytest.approx(gap_mm, abs=0.4)
+    assert m["chamfer_mm"] == pytest.approx(gap_mm, abs=0.4)
+    assert m["fscore"] == pytest.approx(1.0)  # every point within 1 cm
+    vol_ratio = (R_PRED / R_TRUTH) ** 3
+    assert m["iou"] == pytest.approx(vol_ratio, abs=0.01)
+    assert m["normal_error_deg"] < 1.0
+    assert res["frames"] == 2 and len(list((tmp_path / "meshes").glob("*.ply"))) == 2
+    assert (tmp_path / "p.png").stat().st_size > 1000
+
+
+def test_eval_refuses_frames_the_profile_trained_on(tmp_path, default_body, rng, capsys):
+    from training.export.profile import pose_identity
+    poses = rng.normal(scale=0.2, size=(1, 72))
+    prof = sphere_profile(tmp_path / "s.ngif", default_body, training_poses=[pose_identity(poses[0])])
+    sphere_dataset(tmp_path / "data", default_body, poses)
+    assert main(["eval", "--profile", str(prof), "--data", str(tmp_path / "data"), "--resolution", "64"]) == 2
+    err = capsys.readouterr().err
+    assert "no frames to evaluate (1 skipped: the profile trained on their poses)" in err
+
+
+def _rewrite(src, dst, edit_json=None, drop=None, body=None):
+    with zipfile.ZipFile(src) as z:
+        items = {n: z.read(n) for n in z.namelist()}
+    if edit_json:
+        meta = json.loads(items["profile.json"])
+        edit_json(meta)
+        items["profile.json"] = json.dumps(meta).encode()
+    if drop:
+        items.pop(drop)
+    if body is not None:
+        import io
+        buf = io.BytesIO()
+        np.savez(buf, **body)
+        items["body.npz"] = buf.getvalue()
+    with zipfile.ZipFile(dst, "w") as z:
+        for n, b in items.items():
+            z.writestr(n, b)
+    return dst
+
+
+@pytest.fixture(scope="module")
+def good_profile(tmp_path_factory, default_body):
+    return sphere_profile(tmp_path_factory.mktemp("prof") / "good.ngif", default_body)
+
+
+def test_a_good_profile_loads(good_profile):
+    p = load_profile(good_profile)
+    assert p.margin == 0.45 and p.rest_joints.shape == (24, 3) and set(p.graphs) == {"sdf", "normal"}
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda m: m.update(version=99), "version: 99 is newer"),
+    (lambda m: m.update(format="zip"), "format: expected 'ngif-profile'"),
+    (lambda m: m["graphs"]["sdf"]["inputs"].pop("points"), "graphs.sdf.inputs.points: missing"),
+    (lambda m: m["graphs"]["sdf"]["inputs"].update(angles=[3]), "graphs.sdf.inputs.angles: unknown input"),
+    (lambda m: m["graphs"]["normal"]["inputs"].update(joints=[23, 3]), "graphs.normal.inputs.joints: shape [23, 3]"),
+    (lambda m: m["graphs"]["sdf"].update(outputs={"distance": ["N"]}), "graphs.sdf.outputs"),
+    (lambda m: m["bounds"].update(margin=-1), "bounds.margin"),
+    (lambda m: m["graphs"]["sdf"]["inputs"].update(betas=["B"]), "graphs.sdf: the ONNX graph takes"),
+])
+def test_a_bad_profile_is_refused_naming_the_field(good_profile, tmp_path, edit, message):
+    bad = _rewrite(good_profile, tmp_path / "bad.ngif", edit_json=edit)
+    with pytest.raises(ProfileError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        load_profile(bad)
+
+
+def test_damaged_profiles_are_refused(good_profile, tmp_path):
+    raw = good_profile.read_bytes()
+    (tmp_path / "cut.ngif").write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(ProfileError, match="cut.ngif: not a profile"):
+        load_profile(tmp_path / "cut.ngif")
+    with pytest.raises(ProfileError, match="body.npz: missing"):
+        load_profile(_rewrite(good_profile, tmp_path / "nobody.ngif", drop="body.npz"))
+    with pytest.raises(ProfileError, match=r"body.npz: rest_joints: shape \(23, 3\)"):
+        load_profile(_rewrite(good_profile, tmp_path / "b.ngif", body={
+            "rest_joints": np.zeros((23, 3)), "parents": np.zeros(24), "betas": np.zeros(10),
+            "joint_template": np.zeros((24, 3)), "joint_shapedirs": np.zeros((24, 3, 10))}))
+    with pytest.raises(ProfileError, match="no such profile"):
+        load_profile(tmp_path / "absent.ngif")

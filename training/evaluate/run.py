@@ -1,0 +1,154 @@
+"""``ngif eval``: a profile, through onnxruntime (the graphs the runtime runs), against datasets
+with ground truth, frame by frame, by the protocol of shared/DESIGN.md.
+
+Frames whose pose the profile was trained on are refused (skipped and counted), so a figure can
+never come from a training frame by mistake. The truth is the clean mesh ``ngif synth`` keeps in
+``gt/``; for real scans without one, the scan itself.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from runtime.body import BodyModel, load_body_model, pose_body
+from runtime.field import FieldConfig, SubjectField
+from runtime.mesh import Mesh
+from runtime.profile import Profile, load_profile
+from runtime.surface import SurfaceConfig, frame_surface
+from training.data.meshio import load_mesh, save_mesh
+from training.data.scans import DatasetError, ScanRecord, open_dataset
+from training.evaluate.metrics import MetricsConfig, frame_metrics, point_to_mesh
+from training.export.profile import pose_identity
+
+HEADLINE = ("p2s_mm", "chamfer_mm", "iou", "iou_near", "fscore", "normal_error_deg")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    surface: SurfaceConfig = field(default_factory=SurfaceConfig)
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
+    max_frames: int = 0
+    """At most this many frames per dataset, evenly spaced (0: all)."""
+    include_trained: bool = False
+    """Also evaluate frames whose pose the profile trained on (never for reported figures)."""
+    preview_frames: int = 4
+    """Frames whose meshes are kept for the preview picture."""
+
+
+@dataclass
+class FrameResult:
+    id: str
+    sequence: str
+    metrics: dict[str, float]
+    seconds: float
+    vertices: int
+    queries: int
+    mesh: Mesh | None = None
+    """Kept for previews only."""
+    vertex_error_mm: np.ndarray | None = None
+    truth: tuple[np.ndarray, np.ndarray] | None = None
+
+
+def nearest_body_weights(body: BodyModel, rec: ScanRecord):
+    """For profiles without f_w: blend weights of the nearest vertex of the body posed like ``rec``."""
+    from scipy.spatial import cKDTree
+    v = pose_body(body, rec.pose, rec.betas, rec.trans).vertices[0]
+    tree = cKDTree(v)
+    return lambda pts: body.weights[tree.query(pts, workers=-1)[1]]
+
+
+def _pick(records: list[ScanRecord], n: int) -> list[ScanRecord]:
+    if not n or n >= len(records):
+        return records
+    return [records[int(i)] for i in np.linspace(0, len(records) - 1, n).round()]
+
+
+def evaluate(profile: Profile | str | Path, data: list[Path], cfg: EvalConfig = EvalConfig(),
+             mesh_dir: Path | None = None, body_path: Path | None = None, progress: bool = True) -> dict:
+    """Evaluate ``profile`` on every dataset in ``data``; returns per-frame and mean figures."""
+    from tqdm import tqdm
+    prof = profile if isinstance(profile, Profile) else load_profile(profile)
+    body = load_body_model(body_path)
+    trained = set(prof.meta.get("training_poses", []))
+    todo: list[tuple[str, ScanRecord]] = []
+    skipped_trained = 0
+    for root in data:
+        root = Path(root)
+        if not root.is_dir():
+            raise DatasetError(f"{root}: no such dataset folder")
+        keep = []
+        for r in open_dataset(root, body):
+            if not cfg.include_trained and pose_identity(r.pose) in trained:
+                skipped_trained += 1
+                continue
+            keep.append(r)
+        todo += [(root.name if len(data) > 1 else "", r) for r in _pick(keep, cfg.max_frames)]
+    if not todo:
+        raise DatasetError(f"{', '.join(map(str, data))}: no frames to evaluate "
+                           f"({skipped_trained} skipped: the profile trained on their poses)")
+    keep_mesh = set(np.linspace(0, len(todo) - 1, min(cfg.preview_frames, len(todo))).round().astype(int).tolist()) \
+        if cfg.preview_frames else set()
+    fld = None
+    frames: list[FrameResult] = []
+    spacings = []
+    bar = tqdm(todo, desc="eval", unit="frame", disable=not progress)
+    for k, (prefix, rec) in enumerate(bar):
+        t0 = time.perf_counter()
+        wfn = nearest_body_weights(body, rec) if prof.needs_point_weights else None
+        if fld is None or wfn is not None:
+            fld = SubjectField(prof, FieldConfig(), weights_fn=wfn)
+        fld.set_frame(rec.pose, rec.trans)
+        q0 = fld.queries
+        mesh, grid = frame_surface(fld, cfg.surface)
+        spacings.append(grid.spec.spacing)
+        queries = fld.queries - q0
+        if rec.gt is not None:
+            truth = load_mesh(rec.gt)
+        else:  # real scans have no clean surface: the scan itself is the truth
+            truth = rec.load(body)
+        m = frame_metrics(truth[0], truth[1], mesh.vertices, mesh.faces, fld.sdf, cfg.metrics,
+                          normals=fld.normals, frame=k)
+        m["truth_is_scan"] = float(rec.gt is None)
+        seq = f"{prefix}/{rec.sequence}" if prefix else rec.sequence
+        fr = FrameResult(id=f"{seq}:{rec.frame}", sequence=seq, metrics=m, seconds=time.perf_counter() - t0,
+                         vertices=len(mesh.vertices), queries=queries)
+        if k in keep_mesh:
+            fr.mesh, fr.truth = mesh, truth
+            fr.vertex_error_mm = vertex_errors(mesh, truth) if len(mesh.vertices) else np.zeros(0)
+        if mesh_dir is not None and len(mesh.faces):
+            save_mesh(Path(mesh_dir) / f"{seq.replace('/', '_')}_{rec.frame:06d}.ply", mesh.vertices, mesh.faces,
+                      normals=mesh.normals)
+        frames.append(fr)
+        bar.set_postfix({"p2s": f"{m['p2s_mm']:.2f}mm", "iou": f"{m['iou']:.3f}"}, refresh=False)
+    bar.close()
+    summary = summarise(prof, frames, data, cfg, skipped_trained, float(np.mean(spacings)))
+    summary["preview"] = [f for f in frames if f.mesh is not None]
+    return summary
+
+
+def summarise(prof: Profile, frames: list[FrameResult], data: list[Path], cfg: EvalConfig, skipped: int,
+              spacing: float) -> dict:
+    def mean(rows: list[FrameResult]) -> dict[str, float]:
+        keys = [k for k in rows[0].metrics]
+        return {k: float(np.mean([r.metrics[k] for r in rows])) for k in keys}
+    by_seq: dict[str, list[FrameResult]] = {}
+    for f in frames:
+        by_seq.setdefault(f.sequence, []).append(f)
+    return {
+        "profile": str(prof.path), "data": [str(d) for d in data], "frames": len(frames),
+        "skipped_trained_frames": skipped,
+        "resolution": cfg.surface.resolution, "mean_grid_spacing_mm": round(1000 * spacing, 2),
+        "mean": mean(frames),
+        "sequences": {s: {"frames": len(r), **mean(r)} for s, r in sorted(by_seq.items())},
+        "per_frame": [{"id": f.id, **f.metrics, "seconds": round(f.seconds, 2), "vertices": f.vertices,
+                       "queries": f.queries} for f in frames],
+        "seconds_per_frame": float(np.mean([f.seconds for f in frames])),
+    }
+
+
+def vertex_errors(mesh: Mesh, truth: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """(V,) distance (mm) of each predicted vertex to the truth."""
+    return 1000 * point_to_mesh(mesh.vertices, *truth)
