@@ -104,7 +104,14 @@ class SubjectField:
             f = {**feeds, "points": chunk}
             if "point_weights" in takes:
                 f["point_weights"] = np.ascontiguousarray(self.weights_fn(chunk), dtype=np.float32)
-            out[i:i + len(chunk)] = sess.run([name], f)[0].reshape(len(chunk), width)
+            try:
+                res = sess.run([name], f)[0]
+            except RuntimeError as e:  # onnxruntime's errors: a graph that loads but cannot run
+                raise ProfileError(f"{self.profile.path}: graphs.{graph}: fails to run ({str(e)[:200]})") from None
+            if res.size != len(chunk) * width:
+                raise ProfileError(f"{self.profile.path}: graphs.{graph}: gave shape {res.shape} for "
+                                   f"{len(chunk)} points (expected {len(chunk)} x {width})")
+            out[i:i + len(chunk)] = res.reshape(len(chunk), width)
         self.queries += len(pts)
         return out
 

@@ -22,15 +22,13 @@ from typing import Any
 
 import numpy as np
 
-from runtime import ASSETS
-from runtime.fileio import atomic_write, read_npz
+from runtime import bundled
+from runtime.fileio import EXPANSION_FLOOR, MAX_EXPANSION, ZIP_ERRORS, atomic_write, read_npz, why
 from runtime.skeleton import NUM_JOINTS, PARENTS, POSE_DIM
 
 PROFILE_FORMAT = "ngif-profile"
 PROFILE_VERSION = 1
 PROFILE_SUFFIX = ".ngif"
-NAMED_PROFILES: dict[str, Path] = {"default": ASSETS / "default_profile.ngif"}
-"""Profiles that ship with ngif, by the name ``--profile NAME`` takes."""
 
 FRAME_INPUTS: dict[str, tuple[Any, ...]] = {
     "points": ("N", 3),  # the only input every graph must take
@@ -99,12 +97,9 @@ class Profile:
         return self.joint_template + self.joint_shapedirs @ b
 
 
-def resolve_profile_path(name_or_path: str | Path) -> Path:
-    """``default`` (or another bundled name) -> its file; a path stays a path."""
-    key = str(name_or_path)
-    if key in NAMED_PROFILES:
-        return NAMED_PROFILES[key]
-    return Path(name_or_path)
+def resolve_profile_path(name_or_path: str | Path | None) -> Path:
+    """``default`` (or another bundled name, or None) -> its file; a path stays a path."""
+    return bundled.resolve(bundled.PROFILES, name_or_path)
 
 
 def _fail(path: Path, what: str) -> ProfileError:
@@ -114,41 +109,59 @@ def _fail(path: Path, what: str) -> ProfileError:
 def _shape_ok(spec: tuple[Any, ...], declared: list[Any]) -> bool:
     if len(spec) != len(declared):
         return False
-    return all(isinstance(s, str) or s == d for s, d in zip(spec, declared))
+    return all((isinstance(d, (str, int)) and not isinstance(d, bool)) if isinstance(s, str) else
+               (type(d) is int and s == d) for s, d in zip(spec, declared))
 
 
-def load_profile(name_or_path: str | Path) -> Profile:
+def _read_members(path: Path) -> dict[str, bytes]:
+    """Every member of the profile's zip, with the archive's expansion bounded (no zip bombs)."""
+    try:
+        size = path.stat().st_size
+        with zipfile.ZipFile(path) as z:
+            infos = z.infolist()
+            total = sum(i.file_size for i in infos)
+            budget = max(EXPANSION_FLOOR, MAX_EXPANSION * size)
+            if total > budget:
+                raise _fail(path, f"its members would expand to {total} bytes from a {size}-byte file; not a profile")
+            out = {}
+            for i in infos:
+                try:
+                    out[i.filename] = z.read(i)
+                except (*ZIP_ERRORS, RuntimeError) as e:
+                    raise _fail(path, f"{i.filename}: unreadable ({why(e)})") from None
+            return out
+    except ProfileError:
+        raise
+    except ZIP_ERRORS as e:
+        raise _fail(path, f"not a profile (a .ngif file is a zip archive; {why(e)})") from None
+
+
+def load_profile(name_or_path: str | Path | None = None) -> Profile:
     """Read and validate a profile (a path or a bundled name such as ``default``)."""
     path = resolve_profile_path(name_or_path)
     if not path.exists():
-        known = ", ".join(NAMED_PROFILES)
-        raise ProfileError(f"{path}: no such profile (bundled profiles: {known})")
+        raise ProfileError(f"{path}: no such profile (bundled profiles: {bundled.names(bundled.PROFILES)})")
+    members = _read_members(path)
+    for need in ("profile.json", "body.npz"):
+        if need not in members:
+            raise _fail(path, f"{need}: missing (a profile holds profile.json, body.npz and its ONNX graphs)")
     try:
-        with zipfile.ZipFile(path) as z:
-            names = set(z.namelist())
-            for need in ("profile.json", "body.npz"):
-                if need not in names:
-                    raise _fail(path, f"{need}: missing (a profile holds profile.json, body.npz and its ONNX graphs)")
-            meta = json.loads(z.read("profile.json").decode("utf-8"))
-            if not isinstance(meta, dict):
-                raise _fail(path, "profile.json: expected a JSON object")
-            _check_header(path, meta)
-            graphs, inputs = {}, {}
-            for g, outs in GRAPH_OUTPUTS.items():
-                spec = meta["graphs"].get(g) if isinstance(meta.get("graphs"), dict) else None
-                if not isinstance(spec, dict) or "file" not in spec:
-                    raise _fail(path, f"graphs.{g}: missing (expected file, inputs, outputs)")
-                if spec["file"] not in names:
-                    raise _fail(path, f"graphs.{g}.file: {spec['file']!r} is not in the profile")
-                graphs[g] = z.read(spec["file"])
-                inputs[g] = _check_graph_spec(path, g, spec, outs)
-            body = _read_body(path, z.read("body.npz"))
-    except zipfile.BadZipFile as e:
-        raise _fail(path, f"not a profile (a .ngif file is a zip archive; {e})") from None
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise _fail(path, f"profile.json: not valid JSON ({e})") from None
-    except (EOFError, OSError, zipfile.LargeZipFile) as e:
-        raise _fail(path, f"truncated or unreadable ({type(e).__name__}: {e})") from None
+        meta = json.loads(members["profile.json"].decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
+        raise _fail(path, f"profile.json: not valid JSON ({why(e)})") from None
+    if not isinstance(meta, dict):
+        raise _fail(path, "profile.json: expected a JSON object")
+    _check_header(path, meta)
+    graphs, inputs = {}, {}
+    for g, outs in GRAPH_OUTPUTS.items():
+        spec = meta["graphs"].get(g) if isinstance(meta.get("graphs"), dict) else None
+        if not isinstance(spec, dict) or not isinstance(spec.get("file"), str):
+            raise _fail(path, f"graphs.{g}: missing (expected file, inputs, outputs)")
+        if spec["file"] not in members:
+            raise _fail(path, f"graphs.{g}.file: {spec['file']!r} is not in the profile")
+        graphs[g] = members[spec["file"]]
+        inputs[g] = _check_graph_spec(path, g, spec, outs)
+    body = _read_body(path, members["body.npz"])
     prof = Profile(path=path, meta=meta, graphs=graphs, inputs=inputs, **body)
     _check_onnx(prof)
     return prof
@@ -164,6 +177,9 @@ def _check_header(path: Path, meta: dict) -> None:
         raise _fail(path, f"version: {v} is newer than this ngif reads ({PROFILE_VERSION}); update ngif")
     if v < 1:
         raise _fail(path, f"version: {v} is not a profile version")
+    tp = meta.get("training_poses", [])
+    if not isinstance(tp, list) or not all(isinstance(x, str) for x in tp):
+        raise _fail(path, "training_poses: expected a list of pose identities (strings)")
     b = meta.get("bounds")
     if not isinstance(b, dict) or not isinstance(b.get("margin"), (int, float)) or not (0 < b["margin"] < 2):
         raise _fail(path, f"bounds.margin: expected metres in (0, 2), got {None if not isinstance(b, dict) else b.get('margin')!r}")

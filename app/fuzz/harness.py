@@ -184,6 +184,7 @@ def _save(save: Path | None, name: str, index: int, outcome: str, case: dict[str
     from app.fuzz.targets import write_case
     folder = save / name / f"{outcome}-{index:06d}"
     shutil.rmtree(folder, ignore_errors=True)
+    folder.mkdir(parents=True)
     write_case(case, folder / "case")
     (folder / "error.txt").write_text(detail)
     (folder / "target.txt").write_text(name)

@@ -292,6 +292,51 @@ def _vmc_run(case: Case, folder: Path, ctx: dict[str, Any]) -> str:
     return _live_outcome(rx.box)
 
 
+def _profile_setup() -> dict[str, Any]:
+    return {"seed": {"subject.ngif": seeds.profile_bytes()}}
+
+
+def _mutate_profile(rnd: random.Random, ctx: dict[str, Any]) -> Case:
+    """Mutate one member of the profile's zip (its JSON manifest, its body arrays, rarely an ONNX
+    graph's bytes) and zip it again, or mutate the archive's own bytes."""
+    import io
+    import json
+    import zipfile
+    raw = ctx["seed"]["subject.ngif"]
+    if rnd.random() < 0.25:
+        return {"subject.ngif": mu.mutate_bytes(rnd, raw)}
+    with zipfile.ZipFile(io.BytesIO(raw)) as z:
+        members = {n: z.read(n) for n in z.namelist()}
+    name = rnd.choice(sorted(members))
+    data = members[name]
+    if name.endswith(".json"):
+        members[name] = mu.encode_json(mu.mutate_tree(rnd, json.loads(data))) if rnd.random() < 0.8 \
+            else mu.mutate_text(rnd, data)
+    elif name.endswith(".npz"):
+        members[name] = mu.mutate_npz(rnd, _load_npz_seed(data))
+    elif rnd.random() < 0.5:
+        members.pop(name)  # a profile with a graph missing
+    else:
+        members[name] = mu.mutate_bytes(rnd, data)
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as z:
+        for n, b in members.items():
+            z.writestr(n, b)
+    return {"subject.ngif": buf.getvalue()}
+
+
+def _profile_run(case: Case, folder: Path, ctx: dict[str, Any]) -> str:
+    """What ``ngif eval --profile`` (and the runtime) do first: load, validate, evaluate one frame."""
+    from runtime.field import SubjectField
+    from runtime.profile import load_profile
+    fld = SubjectField(load_profile(folder / "subject.ngif"))
+    fld.set_frame(np.zeros(72))
+    pts = np.array([[0.0, 0.9, 0.0], [0.3, 1.2, 0.1]])
+    fld.sdf(pts)
+    fld.normals(pts)
+    return "accepted"
+
+
 TARGETS: dict[str, Target] = {t.name: t for t in (
     _file_target("bvh", "BVH: parse, retarget onto the default body, limb-direction check", _bvh_setup, _bvh_run),
     _file_target("amass_smplh", "AMASS npz, SMPL+H (N, 156)", _amass_setup("smplh"), _amass_run),
@@ -305,6 +350,8 @@ TARGETS: dict[str, Target] = {t.name: t for t in (
                  _scans_setup(seeds.clothseq_files, default_body), _scans_run),
     _file_target("cape", "CAPE per-frame npz (v_posed, pose, transl) on a 12-vertex body",
                  _scans_setup(seeds.cape_files, tiny_body, cape=True), _scans_run),
+    Target("profile", "subject profile (.ngif): manifest, body arrays, ONNX graphs, then one frame",
+           _profile_setup, _mutate_profile, _profile_run),
     Target("native_json", "native protocol, JSON lines over TCP and JSON datagrams", _native_setup("json"),
            _native_mutate, _native_run, live=True),
     Target("native_msgpack", "native protocol, msgpack stream over TCP and msgpack datagrams",

@@ -14,7 +14,7 @@ from app.verbs.common import add_json_flag, emit
 def add_parser(sub) -> None:
     p = sub.add_parser("bench", help="benchmarks: synthetic scans, point sampling, training, fuzzing the readers",
                        description="Benchmarks that report speed on this machine.")
-    bsub = p.add_subparsers(dest="bench_cmd", required=True, metavar="{synth,sampling,train,fuzz}")
+    bsub = p.add_subparsers(dest="bench_cmd", required=True, metavar="{synth,sampling,train,field,fuzz}")
     s = bsub.add_parser("synth", help="synthetic scans per second", description="Time ngif synth on the bundled walk.")
     s.add_argument("--scans", type=int, default=4, help="scans to make")
     s.add_argument("--resolution", type=float, default=6.0, help="grid spacing, mm")
@@ -42,6 +42,16 @@ def add_parser(sub) -> None:
     t.add_argument("--threads", type=int, default=0, help="torch threads (0: all cores)")
     add_json_flag(t)
     t.set_defaults(func=run_train)
+    fl = bsub.add_parser("field", help="points per second of a profile's SDF and normal graphs (onnxruntime)",
+                         description="Time a profile's ONNX graphs on points around the posed body of the bundled "
+                                     "walk: the SDF path (what the grid queries) and the normal path (mesh vertices).")
+    fl.add_argument("--profile", default="default", help="profile file or bundled name (default: %(default)s)")
+    fl.add_argument("--points", type=int, default=100_000, help="points per timed call (default: %(default)s)")
+    fl.add_argument("--chunk", type=int, default=8192, help="points per graph call (default: %(default)s)")
+    fl.add_argument("--threads", type=int, default=0, help="onnxruntime threads (0: its default)")
+    fl.add_argument("--repeat", type=int, default=3, help="timed calls; the best is reported")
+    add_json_flag(fl)
+    fl.set_defaults(func=run_field)
     _add_fuzz_parser(bsub)
 
 
@@ -115,6 +125,40 @@ def run_train(args: argparse.Namespace) -> int:
                                               for p, x in v.items()))
     emit(res, args.json, "\n".join(lines))
     return 0
+def run_field(args: argparse.Namespace) -> int:
+    import numpy as np
+    from runtime.field import FieldConfig, SubjectField
+    from runtime.poses import open_motion
+    from runtime.poses.model_assets import DEFAULT_MOTION_PATH
+    from runtime.profile import load_profile
+    prof = load_profile(args.profile)
+    if prof.needs_point_weights:
+        raise SystemExit(f"ngif bench field: error: {prof.path} copies weights from the body (an ablation); "
+                         "it has no standalone graph to time")
+    fld = SubjectField(prof, FieldConfig(chunk=args.chunk, threads=args.threads))
+    seq = open_motion(DEFAULT_MOTION_PATH)
+    fr = fld.set_frame(seq.poses[seq.num_frames // 2], seq.trans[seq.num_frames // 2])
+    rng = np.random.default_rng(0)
+    pts = fr.joints[rng.integers(0, 24, args.points)] + rng.normal(scale=0.1, size=(args.points, 3))
+    res = {"bench": "field", "profile": str(prof.path), "points": args.points, "chunk": args.chunk,
+           "threads": args.threads, **_machine()}
+    for graph, fn in (("sdf", fld.sdf), ("normal", fld.normals)):
+        fn(pts[: args.chunk])  # warm-up
+        best = min(_timed(fn, pts) for _ in range(max(1, args.repeat)))
+        res[f"{graph}_points_per_s"] = int(args.points / best)
+        res[f"{graph}_ms_per_100k"] = round(1e5 * 1000 * best / args.points, 1)
+    emit(res, args.json, f"{prof.path.name}: SDF path {res['sdf_points_per_s']:,} points/s "
+                         f"({res['sdf_ms_per_100k']} ms per 100k), normal path {res['normal_points_per_s']:,} points/s "
+                         f"({res['normal_ms_per_100k']} ms per 100k); chunks of {args.chunk}")
+    return 0
+
+
+def _timed(fn, pts) -> float:
+    t = time.perf_counter()
+    fn(pts)
+    return time.perf_counter() - t
+
+
 # ------------------------------------------------------------------------------------ bench fuzz
 
 def _add_fuzz_parser(bsub) -> None:
@@ -125,7 +169,7 @@ def _add_fuzz_parser(bsub) -> None:
     f.add_argument("--cases", type=int, default=1000, help="cases per reader (default: %(default)s)")
     f.add_argument("--targets", default="all", metavar="A,B",
                    help="readers to fuzz: bvh, amass_smplh, amass_smpl, amass_smplx, smpl_pkl, smpl_npz, scan_folder, "
-                        "clothseq, cape, native_json, native_msgpack, vmc_osc (default: all)")
+                        "clothseq, cape, profile, native_json, native_msgpack, vmc_osc (default: all)")
     f.add_argument("--seed", type=int, default=0, help="seed of the mutations (default: %(default)s)")
     f.add_argument("--timeout", type=float, default=5.0, help="seconds before a case counts as a hang")
     f.add_argument("--memory-mb", type=int, default=2048, help="address space a child may add (default: %(default)s)")
