@@ -128,3 +128,39 @@ def test_training_leaves_subnormal_numbers_alone(bank, tmp_path):
     assert 5e-324 * 1.0 != 0.0
     Trainer(small_config(steps=(1, 1, 1, 1)), bank, None, tmp_path).run(progress=False)
     assert 5e-324 * 1.0 != 0.0
+
+
+def test_ablation_presets_keep_the_step_budget(bank, tmp_path):
+    from training.train.config import PRESETS
+    full = PRESETS["default"]()
+    for name in ("ablation-nearest-weights", "ablation-no-displacement"):
+        cfg = PRESETS[name]()
+        assert cfg.total_steps == full.total_steps, name
+        small = replace(cfg, model=replace(cfg.model, **{k: getattr(SMALL, k) for k in
+                                                        ("weights_net", "deform_net", "sdf_net", "normal_net")}),
+                        batch=SMALL_BATCH, stages=tuple(replace(s, steps=2) for s in cfg.stages),
+                        validation=ValidationConfig(every=0), precision="fp32")
+        tr = Trainer(small, bank, None, tmp_path / name)
+        tr.run(progress=False)
+        nets = set(tr.model.networks())
+        assert "deform" not in nets and (("weights" in nets) == (name == "ablation-no-displacement"))
+
+
+def test_bone_bound_holds_the_surface_and_clips_far_points(default_body, rng):
+    """The fitted radii keep every training surface point inside the bound (bound <= 0 there), and a
+    point far from every bone gets a positive lower bound, which the exported SDF cannot go under."""
+    from training.model.networks import fit_bone_radii, joint_region_distances
+    poses = rng.normal(scale=0.3, size=(3, 72))
+    pb = pose_body(default_body, poses)
+    frames = frames_from_params(default_body, poses, None, np.zeros((3, 3)))
+    pts = torch.as_tensor(pb.vertices, dtype=torch.float32)
+    model = NeuralGIF(SMALL)
+    owner = torch.as_tensor(default_body.weights.argmax(1))[None].expand(3, -1)
+    model.bone_radii.copy_(fit_bone_radii(pts, frames.joints, owner, safety=0.01))
+    assert float(model.bone_radii.max()) < 0.25  # each joint's own skin, not the whole body
+    assert float(model.bone_bound(pts, frames).max()) <= -0.01 + 1e-6
+    far = frames.joints[:, :1] + torch.tensor([0.0, 0.0, 1.5])  # 1.5 m in front of the pelvis
+    d_far = float(joint_region_distances(far, frames.joints).min())
+    assert float(model.bone_bound(far, frames).min()) > d_far - float(model.bone_radii.max()) - 1e-6 > 0
+    bounded = model(far, frames, bounded=True)["sdf"]
+    assert torch.all(bounded >= model.bone_bound(far, frames))

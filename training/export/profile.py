@@ -47,8 +47,9 @@ class FieldGraph(nn.Module):
         frames = Frames(transforms[None], joints[None], rest_joints[None], pose.reshape(1, NUM_JOINTS, 3),
                         None if betas is None else betas[None])
         pw = named.get("point_weights")
+        extra = {"bounded": True} if isinstance(self.model, NeuralGIF) and self.output == "sdf" else {}
         r = self.model(points[None], frames, point_weights=None if pw is None else pw[None],
-                       with_sdf=self.output == "sdf", with_normals=self.output == "normal")
+                       with_sdf=self.output == "sdf", with_normals=self.output == "normal", **extra)
         return r["sdf"][0] if self.output == "sdf" else r["normals"][0]
 
 

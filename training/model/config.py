@@ -34,19 +34,19 @@ class ModelConfig:
     (copied from the nearest posed body vertex: the first ablation of the paper's Table 2)."""
     displacement: bool = True
     """Use f_def (Sec. 3.2); off is the second ablation of Table 2."""
-    weights_net: MLPConfig = field(default_factory=lambda: MLPConfig(width=96, depth=3))
+    weights_net: MLPConfig = field(default_factory=lambda: MLPConfig(width=128, depth=3))
     """f_w: posed point (in the pelvis frame) and joint distances -> 24 blend weights (softmax)."""
     weights_freqs: int = 4
     """Positional-encoding frequencies of the point for f_w (0: the raw point only)."""
-    deform_net: MLPConfig = field(default_factory=lambda: MLPConfig(width=96, depth=3))
+    deform_net: MLPConfig = field(default_factory=lambda: MLPConfig(width=128, depth=3))
     """f_def: canonical point, weighted pose, canonical joint distances -> 3D offset."""
-    deform_freqs: int = 4
+    deform_freqs: int = 6
     """Positional-encoding frequencies of the canonical point for f_def."""
     deform_scale: float = 0.05
     """f_def's output is multiplied by this (metres), so it starts small and stays well scaled."""
     sdf_net: MLPConfig = field(default_factory=lambda: MLPConfig(width=128, depth=4, skips=(2,)))
     """f_CSDF: canonical point + offset, weighted pose, joint distances -> signed distance."""
-    sdf_freqs: int = 6
+    sdf_freqs: int = 8
     """Positional-encoding frequencies of the canonical point for f_CSDF: the finest detail it can hold is
     about coordinate_scale / 2**sdf_freqs."""
     normal_net: MLPConfig = field(default_factory=lambda: MLPConfig(width=64, depth=3))
@@ -58,16 +58,18 @@ class ModelConfig:
     pose_root: bool = False
     """Feed the global orientation in the weighted pose w o theta. Off by default: the garments
     here do not depend on heading, and keeping it forces the networks to learn that invariance."""
-    bone_coordinates: bool = False
+    bone_coordinates: bool = True
     """Also give f_w the point in each bone's rest frame (B_i^-1 p, 72 values): for a point that moves
     with bone i that is the same in every pose, which makes the weights easier to learn."""
     distances: str = "metres"
     """The pose encoding P_theta, distances to the 24 joints: ``metres`` as they are, or ``l1``
     (divided by their sum, as the official code does; that leaves features of about 0.04 that vary by
     a few thousandths, which the networks here learn from much more slowly)."""
-    canonical_distances: bool = True
+    canonical_distances: bool = False
     """f_def/f_CSDF/f_norm get the joint distances of the canonical point to the rest joints (the
-    paper's P-bar); off: the posed-space distances f_w gets (what the official code does)."""
+    paper's P-bar); off (the default, as the official code): the posed-space distances f_w gets. The
+    posed ones carry the pose to points whose blend weights do not: a skirt point weighted to the
+    pelvis learns nothing of the legs from w o theta, but its distances to the knees tell it."""
     num_betas: int = 0
     """Shape coefficients fed to the networks (0: a single-subject model). Room for the
     multi-subject model of Sec. 3.4; a later issue adds f_def-beta."""

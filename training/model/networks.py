@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from runtime.skeleton import NUM_JOINTS
+from runtime.skeleton import NUM_JOINTS, PARENTS_ARRAY
 from training.model.config import MLPConfig, ModelConfig
 
 
@@ -60,6 +60,40 @@ def joint_distances(points: Tensor, joints: Tensor, mode: str = "l1") -> Tensor:
     official code), ``metres`` as they are."""
     d = torch.sqrt(((points[:, :, None, :] - joints[:, None, :, :]) ** 2).sum(-1) + 1e-12)
     return d / d.sum(-1, keepdim=True) if mode == "l1" else d
+
+
+_PARENT_INDEX = torch.tensor([max(p, 0) for p in PARENTS_ARRAY.tolist()])
+"""Each joint's parent, the pelvis its own."""
+
+
+def bone_distances(points: Tensor, joints: Tensor) -> Tensor:
+    """(F, P, 3) points, (F, 24, 3) joints -> (F, P, 24) distance to each bone: the segment from
+    joint i's parent to joint i (for the pelvis, the joint itself)."""
+    a, b = joints[:, _PARENT_INDEX.to(joints.device)], joints  # (F, 24, 3): the pelvis' segment has a == b
+    ab = b - a
+    t = ((points[:, :, None] - a[:, None]) * ab[:, None]).sum(-1) / ((ab * ab).sum(-1)[:, None] + 1e-12)
+    closest = a[:, None] + t.clamp(0.0, 1.0)[..., None] * ab[:, None]
+    return torch.sqrt(((points[:, :, None] - closest) ** 2).sum(-1) + 1e-12)
+
+
+def _joint_bones() -> Tensor:
+    """(24, 24) bool: bone b (from joint b's parent to b) touches joint j: b == j or b is a child of j."""
+    m = torch.eye(NUM_JOINTS, dtype=torch.bool)
+    for b, p in enumerate(PARENTS_ARRAY):
+        if p >= 0:
+            m[p, b] = True
+    return m
+
+
+JOINT_BONES = _joint_bones()
+
+
+def joint_region_distances(points: Tensor, joints: Tensor) -> Tensor:
+    """(F, P, 24) distance from each point to the bones that touch joint j (the one into j and
+    those out of it): the part of the skeleton that joint j's skinning weights cover."""
+    d = bone_distances(points, joints)  # (F, P, 24 bones)
+    far = (~JOINT_BONES.to(d.device)).float() * 1e3  # (24 joints, 24 bones)
+    return (d[..., None, :] + far).min(-1).values
 
 
 def inverse_3x3(m: Tensor) -> Tensor:
@@ -133,6 +167,9 @@ class NeuralGIF(nn.Module):
             if cfg.displacement else None
         self.f_csdf = MLP(encoding_dim(cfg.sdf_freqs) + feat, 1, cfg.sdf_net)
         self.f_norm = MLP(encoding_dim(cfg.normal_freqs) + feat, 3, cfg.normal_net)
+        # Radius around each bone that holds the whole clothed surface (fitted to the training scans
+        # after training, see fit_bone_radii); 100 m until then, which bounds nothing.
+        self.register_buffer("bone_radii", torch.full((J,), 100.0))
 
     def networks(self) -> dict[str, nn.Module]:
         """Name -> sub-network, for the ones this configuration has."""
@@ -198,13 +235,22 @@ class NeuralGIF(nn.Module):
     autocast_dtype: torch.dtype | None = None
     """Set by the trainer (bf16 on CPUs with AMX); None runs everything in float32."""
 
+    def bone_bound(self, points: Tensor, frames: Frames) -> Tensor:
+        """(F, P) a lower bound of the signed distance: every surface point lies within
+        ``bone_radii[j]`` of joint j's bones for the joint j that its skin belongs to, so a point
+        farther than that from every joint's bones is outside, by at least the excess."""
+        return (joint_region_distances(points, frames.joints) - self.bone_radii).min(-1).values
+
     def forward(self, points: Tensor, frames: Frames, point_weights: Tensor | None = None,
-                with_normals: bool = False, with_sdf: bool = True, displacement: bool = True) -> dict[str, Tensor]:
+                with_normals: bool = False, with_sdf: bool = True, displacement: bool = True,
+                bounded: bool = False) -> dict[str, Tensor]:
         """Posed points (F, P, 3) -> ``sdf`` (F, P), ``weights`` (F, P, 24), ``canonical`` p_bar,
         ``offset`` dp (F, P, 3) and, with ``with_normals``, posed unit ``normals`` (F, P, 3).
 
         ``point_weights`` (F, P, 24) replaces f_w (the nearest-body ablation); ``displacement``
-        False skips f_def (stage ii, before it trains)."""
+        False skips f_def (stage ii, before it trains); ``bounded`` raises the SDF to the bones'
+        lower bound (:meth:`bone_bound`), which removes stray surface far from the body (the
+        exported graph has it on; training supervises the networks' own output)."""
         w = self.blend_weights(points, frames) if point_weights is None else point_weights
         p_bar, T = self.unpose(points, w, frames)
         feat = self.pose_features(p_bar, w, frames, points)
@@ -216,7 +262,8 @@ class NeuralGIF(nn.Module):
         p_c = p_bar + dp
         out = {"weights": w, "canonical": p_bar, "offset": dp}
         if with_sdf:
-            out["sdf"] = self._run(self.f_csdf, torch.cat([self._encode(p_c, frames, self.cfg.sdf_freqs), feat], -1))[..., 0]
+            sdf = self._run(self.f_csdf, torch.cat([self._encode(p_c, frames, self.cfg.sdf_freqs), feat], -1))[..., 0]
+            out["sdf"] = torch.maximum(sdf, self.bone_bound(points, frames)) if bounded else sdf
         if with_normals:
             out["normals"] = self.posed_normals(p_c, feat, T, frames)
         return out
@@ -226,3 +273,16 @@ class NeuralGIF(nn.Module):
         n_c = self._run(self.f_norm, torch.cat([self._encode(p_c, frames, self.cfg.normal_freqs), feat], -1))
         n = torch.einsum("fpij,fpj->fpi", T[..., :3], n_c)
         return n / torch.sqrt((n * n).sum(-1, keepdim=True) + 1e-12)
+
+
+def fit_bone_radii(points: Tensor, joints: Tensor, owner: Tensor, safety: float = 0.02, floor: float = 0.04) -> Tensor:
+    """(24,) for each joint j, the radius around j's bones that holds every surface point whose skin
+    belongs to j (``owner``, e.g. the dominant joint of its nearest body vertex), over all scans, plus
+    ``safety`` (metres) and at least ``floor``. ``points`` (F, P, 3), ``joints`` (F, 24, 3), ``owner`` (F, P)."""
+    radii = torch.full((NUM_JOINTS,), floor)
+    for f in range(points.shape[0]):
+        d = joint_region_distances(points[f:f + 1], joints[f:f + 1])[0]  # (P, 24)
+        own = owner[f]
+        mine = d.gather(1, own[:, None])[:, 0]
+        radii = torch.maximum(radii, torch.zeros(NUM_JOINTS).scatter_reduce(0, own, mine + safety, "amax"))
+    return radii

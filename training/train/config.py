@@ -50,13 +50,13 @@ class StageConfig:
 def default_stages() -> tuple[StageConfig, ...]:
     """Sec. 3.5: (i) f_w on body points; (ii) f_w + f_CSDF; (iii) f_w frozen, f_CSDF + f_def; then f_norm."""
     return (
-        StageConfig("skinning", 800, ("weights",), displacement=False, lr=2e-3, lr_end=2e-4,
+        StageConfig("skinning", 1000, ("weights",), displacement=False, lr=2e-3, lr_end=2e-4,
                     loss=LossWeights(weights_body=1.0, weights_points=1.0)),
-        StageConfig("sdf", 3000, ("weights", "sdf"), displacement=False, lr=1e-3, lr_end=3e-4,
+        StageConfig("sdf", 4000, ("weights", "sdf"), displacement=False, lr=1e-3, lr_end=3e-4,
                     loss=LossWeights(sdf=1.0, weights_body=0.02, weights_points=0.005)),
-        StageConfig("deform", 6000, ("deform", "sdf"), displacement=True, lr=5e-4, lr_end=2e-5,
+        StageConfig("deform", 12000, ("deform", "sdf"), displacement=True, lr=5e-4, lr_end=2e-5,
                     loss=LossWeights(sdf=1.0, offset=1.0)),
-        StageConfig("normals", 1200, ("normal",), displacement=True, lr=1e-3, lr_end=5e-5,
+        StageConfig("normals", 1500, ("normal",), displacement=True, lr=1e-3, lr_end=5e-5,
                     loss=LossWeights(normal=1.0)),
     )
 
@@ -73,6 +73,12 @@ class BatchConfig:
     """Near-surface points per scan for each noise sigma of the sample cache."""
     uniform: int = 64
     """Points per scan uniform in the scan's padded box (far from the surface)."""
+    surface_weight: float = 1.0
+    """Weight of the surface points in the SDF loss (the loss is a weighted mean)."""
+    near_weights: tuple[float, ...] = (1.0, 0.5)
+    """Weight of each near-surface set in the SDF loss."""
+    uniform_weight: float = 0.5
+    """Weight of the uniform points in the SDF loss: they only need the right sign and a rough size."""
     body: int = 256
     """Posed body vertices per scan (skinning-weight supervision)."""
 

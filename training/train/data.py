@@ -50,6 +50,8 @@ class Batch:
     """(F, Pb, 3) posed body vertices."""
     body_weights: Tensor
     """(F, Pb, 24) their skinning weights."""
+    sdf_weight: Tensor | None = None
+    """(F, P) weight of each point in the SDF loss (by the set it was drawn from); None: all 1."""
 
     @property
     def num_points(self) -> int:
@@ -151,6 +153,8 @@ class SampleBank:
         if len(cfg.near) != len(self.sigmas):
             raise SampleError(f"batch.near: {len(cfg.near)} counts, but the cache has {len(self.sigmas)} sigmas "
                               f"{self.sigmas}")
+        if len(cfg.near_weights) != len(cfg.near):
+            raise SampleError(f"batch.near_weights: {len(cfg.near_weights)} weights for {len(cfg.near)} near sets")
         if cfg.uniform and "uniform" not in self.sets:
             raise SampleError("batch.uniform: the sample cache has no uniform points (sampling.uniform = 0)")
         return {n: c for n, c in want.items() if c}
@@ -176,11 +180,18 @@ class SampleBank:
         S = self.num_scans
         scans = torch.randperm(S, generator=gen)[:cfg.frames] if cfg.frames <= S else \
             torch.randint(S, (cfg.frames,), generator=gen)
-        pts, sdf, nrm, idx = self._gather(scans, self.counts(cfg), gen)
+        counts = self.counts(cfg)
+        pts, sdf, nrm, idx = self._gather(scans, counts, gen)
         vb = torch.randint(self.body_vertices.shape[1], (len(scans), cfg.body), generator=gen)
+        per_set = {"surface": cfg.surface_weight, "uniform": cfg.uniform_weight,
+                   **{f"near{k}": w for k, w in enumerate(cfg.near_weights)}}
+        weight = None
+        if any(per_set.get(n, 1.0) != 1.0 for n in counts):
+            weight = torch.cat([torch.full((n,), float(per_set.get(name, 1.0))) for name, n in counts.items()])
+            weight = weight.expand(len(scans), -1)
         return Batch(frames=self.frames.index(scans), points=pts, sdf=sdf, normals=nrm,
                      nearest_weights=self.body_weights[idx], body_points=self.body_vertices[scans[:, None], vb],
-                     body_weights=self.body_weights[vb])
+                     body_weights=self.body_weights[vb], sdf_weight=weight)
 
     def fixed(self, scans: list[int], counts: dict[str, int]) -> Batch:
         """A deterministic batch (the first points of each set): for validation."""

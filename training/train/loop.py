@@ -164,7 +164,7 @@ class Trainer:
         d = self.device
         return Batch(frames=b.frames.to(d), points=b.points.to(d), sdf=b.sdf.to(d), normals=b.normals.to(d),
                      nearest_weights=b.nearest_weights.to(d), body_points=b.body_points.to(d),
-                     body_weights=b.body_weights.to(d))
+                     body_weights=b.body_weights.to(d), sdf_weight=None if b.sdf_weight is None else b.sdf_weight.to(d))
 
     def losses(self, st: StageConfig, b: Batch) -> dict[str, Tensor]:
         L, m = st.loss, self.model
@@ -185,7 +185,8 @@ class Trainer:
             if L.weights_points:
                 out["weights_points"] = self.weights_distance(w, b.nearest_weights)
             if L.sdf:
-                out["sdf"] = (r["sdf"] - b.sdf).abs().mean()
+                err = (r["sdf"] - b.sdf).abs()
+                out["sdf"] = err.mean() if b.sdf_weight is None else (err * b.sdf_weight).sum() / b.sdf_weight.sum()
             if L.offset:
                 out["offset"] = (r["offset"] ** 2).sum(-1).mean()
             if L.normal:
@@ -289,7 +290,7 @@ class Trainer:
             raise TrainError(f"{path}: the checkpoint's model configuration differs from this run's; "
                              "resume with the configuration it was trained with")
         state = {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}
-        self.model.load_state_dict(state)
+        self.model.load_state_dict(state, strict=False) if "bone_radii" not in state else self.model.load_state_dict(state)
         self.step = int(meta["step"])
         opt_stage = int(meta.get("opt_stage", -1))
         index, st, _ = self.stage_at(self.step)

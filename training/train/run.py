@@ -21,6 +21,7 @@ from training.data.scans import DatasetError, ScanRecord, open_dataset
 from training.export.profile import export_profile, pose_identity
 from training.train.config import TrainConfig
 from training.train.data import SampleBank, split_sequences
+from training.model.networks import fit_bone_radii
 from training.train.loop import Trainer
 
 CACHE_DIRNAME = ".ngif-cache"
@@ -63,6 +64,14 @@ def garment_margin(bank: SampleBank, safety: float = 0.03) -> float:
     lo, hi = j.min(1, keepdims=True), j.max(1, keepdims=True)
     beyond = np.maximum(lo - p, p - hi).max()
     return float(max(beyond, 0.0) + safety)
+
+
+def fit_bone_radii_to(bank: SampleBank):
+    """The bone bound's radii from the bank's surface points, each owned by the dominant joint of its
+    nearest body vertex."""
+    surf = bank.sets["surface"]
+    owner = bank.body_weights.argmax(-1)[surf.body_index]
+    return fit_bone_radii(surf.points, bank.frames.joints, owner)
 
 
 def subject_info(roots: list[Path]) -> dict:
@@ -124,6 +133,7 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
     trainer = Trainer(cfg, train_bank, val_bank, work)
     result = trainer.run(progress=progress, resume=resume)
 
+    trainer.model.bone_radii.copy_(fit_bone_radii_to(train_bank))
     meta = {
         "name": out.stem,
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
@@ -132,7 +142,8 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
         "model": to_dict(cfg.model),
         "train": to_dict(cfg),
         "skinning": cfg.model.skinning,
-        "bounds": {"margin": round(garment_margin(train_bank), 4)},
+        "bounds": {"margin": round(garment_margin(train_bank), 4),
+                   "bone_radii": [round(float(r), 4) for r in trainer.model.bone_radii]},
         "data": {"folders": [str(d) for d in data], "train_sequences": train_seqs, "validation_sequences": val_seqs,
                  "train_scans": train_bank.num_scans, "validation_scans": len(va)},
         "training_poses": sorted({pose_identity(p) for p in train_bank.poses}),
