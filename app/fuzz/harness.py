@@ -126,8 +126,8 @@ def _child(name: str, start: int, cases: int, seed: int, memory_mb: int, conn) -
     warnings.simplefilter("ignore")  # numeric warnings on garbage input are not crashes
     import logging
     logging.disable(logging.CRITICAL)
-    from app.fuzz.targets import TARGETS, truncated_cases, write_case
-    target, errors = TARGETS[name], _user_errors()
+    from app.fuzz.targets import resolve, truncated_cases, write_case
+    target, errors = resolve(name), _user_errors()
     ctx = target.setup()
     sweep = truncated_cases(ctx["seed"], int(cases * SWEEP_SHARE))
     conn.send(("ready", len(sweep), sum(len(v) for v in ctx["seed"].values())))
@@ -182,7 +182,7 @@ def _save(save: Path | None, name: str, index: int, outcome: str, case: dict[str
     if save is None:
         return ""
     from app.fuzz.targets import write_case
-    folder = save / name / f"{outcome}-{index:06d}"
+    folder = save / name.rpartition(":")[2] / f"{outcome}-{index:06d}"
     shutil.rmtree(folder, ignore_errors=True)
     folder.mkdir(parents=True)
     write_case(case, folder / "case")
@@ -191,12 +191,22 @@ def _save(save: Path | None, name: str, index: int, outcome: str, case: dict[str
     return str(folder)
 
 
+def _mp_context():
+    """Children come from a fork server started from a clean interpreter, not from this process:
+    a fork of a process whose OpenMP pool already ran (torch, in a test session or after
+    training) can deadlock in the child's first parallel call, which would read as a hang of
+    every case. The server preloads the readers once, so a child still starts in milliseconds."""
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(["numpy", "hypothesis", "app.fuzz.targets", "app.fuzz.harness"])
+    return ctx
+
+
 def fuzz_target(name: str, cases: int, seed: int = 0, timeout: float = 5.0, memory_mb: int = 2048,
                 save: Path | None = None) -> TargetReport:
     """Fuzz one target with ``cases`` cases; see the module docstring."""
     rep = TargetReport(target=name)
     t0 = time.perf_counter()
-    ctx = mp.get_context("fork")
+    ctx = _mp_context()
     done = 0
     restarts = 0
     while done < cases:
@@ -276,9 +286,9 @@ def run_fuzz(targets: list[str], cases: int, seed: int = 0, timeout: float = 5.0
 
 def replay(folder: Path) -> tuple[str, str]:
     """Run a saved case (``ngif bench fuzz --replay``) in this process: (outcome, detail)."""
-    from app.fuzz.targets import TARGETS
+    from app.fuzz.targets import resolve
     folder = Path(folder)
     name = (folder / "target.txt").read_text().strip()
     case = {str(p.relative_to(folder / "case")): p.read_bytes() for p in (folder / "case").rglob("*") if p.is_file()}
-    target = TARGETS[name]
+    target = resolve(name)
     return classify(target, case, folder / "case", target.setup(), _user_errors())

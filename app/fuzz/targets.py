@@ -360,3 +360,14 @@ TARGETS: dict[str, Target] = {t.name: t for t in (
            lambda rnd, ctx: {"udp/000": vmc_datagram_case(rnd, ctx)}, _vmc_run, live=True),
 )}
 """Every reader under fuzz, by name."""
+
+
+def resolve(name: str) -> Target:
+    """The target called ``name``: one of :data:`TARGETS`, or ``package.module:ATTR`` for a target
+    defined elsewhere (the harness's own tests); children look targets up by name, since the fork
+    server that starts them never saw this process's objects."""
+    if ":" in name:
+        import importlib
+        module, _, attr = name.partition(":")
+        return getattr(importlib.import_module(module), attr)
+    return TARGETS[name]

@@ -66,15 +66,22 @@ class Renderer:
 
     def __init__(self, ctx=None) -> None:
         import moderngl
+        self._owns_ctx = ctx is None
         self.ctx = ctx if ctx is not None else create_headless_context()
         self._mgl = moderngl
+        # Every GL call runs with this context current: another context made meanwhile (a second
+        # Renderer, a preview from the CLI) must not receive our draws under clashing GL names.
+        with self.ctx:
+            self._make_programs()
+        self._fbo = None
+        self._fbo_size = (0, 0)
+
+    def _make_programs(self) -> None:
         self.mesh_prog = self.ctx.program(vertex_shader=shaders.load("mesh.vert"),
                                           fragment_shader=shaders.load("mesh.frag"))
         self.line_prog = self.ctx.program(vertex_shader=shaders.load("lines.vert"),
                                           geometry_shader=shaders.load("lines.geom"),
                                           fragment_shader=shaders.load("lines.frag"))
-        self._fbo = None
-        self._fbo_size = (0, 0)
 
     @property
     def gl_info(self) -> dict:
@@ -91,10 +98,11 @@ class Renderer:
 
     def render(self, scene: Scene, camera: Camera, size: tuple[int, int] = (640, 480)) -> np.ndarray:
         """Draw offscreen; returns (H, W, 3) uint8, top row first."""
-        fbo = self._framebuffer(size)
-        fbo.use()
-        self.draw(scene, camera, size)
-        data = fbo.read(components=3, alignment=1)
+        with self.ctx:
+            fbo = self._framebuffer(size)
+            fbo.use()
+            self.draw(scene, camera, size)
+            data = fbo.read(components=3, alignment=1)
         return np.frombuffer(data, dtype=np.uint8).reshape(size[1], size[0], 3)[::-1].copy()
 
     def draw(self, scene: Scene, camera: Camera, size: tuple[int, int]) -> None:
@@ -131,7 +139,11 @@ class Renderer:
             vao.release(); vbo.release()
 
     def release(self) -> None:
-        if self._fbo is not None:
-            self._fbo.release()
-        self.mesh_prog.release()
-        self.line_prog.release()
+        with self.ctx:
+            if self._fbo is not None:
+                self._fbo.release()
+                self._fbo = None
+            self.mesh_prog.release()
+            self.line_prog.release()
+        if self._owns_ctx:
+            self.ctx.release()

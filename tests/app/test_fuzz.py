@@ -26,38 +26,10 @@ def test_every_reader_survives_a_small_fuzz_budget(tmp_path):
         assert r["truncations"] >= min(r["seed_bytes"], CI_CASES // 2) - 1, name
 
 
-def _fake(run):
-    return fuzz_targets.Target(name="fake", reads="test", setup=lambda: {"seed": {"x.bin": b"0123456789"}},
-                               mutate=lambda rnd, ctx: {"x.bin": bytes([rnd.randrange(256)])}, run=run)
-
-
-def test_the_watchdog_counts_hangs_deaths_and_uncaught_errors(tmp_path, monkeypatch):
-    import os
-    import time
-
-    def run(case, folder, ctx):
-        data = case["x.bin"]
-        if data == b"012":
-            time.sleep(60)  # a hang
-        if data == b"0123":
-            os._exit(3)  # the child dies
-        if data == b"01234":
-            raise IndexError("a bug of ours")
-        if data == b"012345":
-            try:
-                raise MemoryError
-            except MemoryError:
-                raise ValueError(f"{folder}/x.bin: too big") from None  # clear-looking, but a MemoryError
-        if data == b"0123456":
-            from runtime.poses.frame import PoseSourceError
-            raise PoseSourceError("an error naming no file")
-        if data[:1] == b"0" and len(data) > 7:
-            from runtime.poses.frame import PoseSourceError
-            raise PoseSourceError(f"{folder}/x.bin: refused")
-        return "accepted"
-
-    monkeypatch.setitem(fuzz_targets.TARGETS, "fake", _fake(run))
-    rep = fuzz_target("fake", 30, timeout=1.0, save=tmp_path)
+def test_the_watchdog_counts_hangs_deaths_and_uncaught_errors(tmp_path):
+    # The fake target lives in a module of its own: children come from a fork server and look
+    # their target up by name.
+    rep = fuzz_target("tests.app.fuzz_fake:fake", 30, timeout=1.0, save=tmp_path)
     assert rep.cases == 30 and rep.hangs == 1 and rep.crashes == 4 and rep.clear == 2 and rep.truncations == 10
     kinds = sorted(p.name.split("-")[0] for p in (tmp_path / "fake").iterdir())
     assert kinds == ["crash"] * 4 + ["hang"]
@@ -76,3 +48,13 @@ def test_bench_fuzz_command(tmp_path, capsys):
     assert res["ok"] and set(res["targets"]) == {"native_json", "bvh"} and res["total"]["cases"] == 40
     with pytest.raises(SystemExit, match="unknown target 'nope'"):
         main(["bench", "fuzz", "--targets", "nope"])
+
+
+def test_children_do_not_inherit_this_process_openmp_pool():
+    """After torch ran a parallel op here (as in a test session, or after training), a forked
+    child's first parallel call in onnxruntime/torch deadlocks; children must not come from us."""
+    torch = pytest.importorskip("torch")
+    a = torch.randn(256, 256)
+    (a @ a).sum().item()
+    rep = fuzz_target("profile", 6, seed=3, timeout=5.0)
+    assert rep.cases == 6 and rep.hangs == 0 and rep.crashes == 0, rep.failures

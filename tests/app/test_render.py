@@ -70,3 +70,20 @@ def test_cli_bad_model_file_is_a_clear_error(tmp_path, capsys):
     assert main(["body", "inspect", str(bad)]) == 2
     err = capsys.readouterr().err
     assert "broken.npz" in err and "missing" in err
+
+
+def test_a_second_context_made_and_released_meanwhile_does_not_steal_draws(renderer, default_body):
+    """A preview (its own Renderer, own EGL context) between two frames leaves ours intact."""
+    from app.render.camera import frame_box
+    from app.render.renderer import Renderer
+    scene = _body_scene(default_body, np.zeros(72))
+    lo, hi = scene.bounds()
+    cam = frame_box(lo, hi, "front", aspect=4 / 3)
+    before = renderer.render(scene, cam, size=(160, 120))
+    other = Renderer()
+    other.render(scene, cam, size=(64, 48))
+    other.release()
+    after = renderer.render(scene, cam, size=(160, 120))
+    assert np.abs(before.astype(int) - after.astype(int)).max() <= 1
+    bg = np.array(scene.background) * 255
+    assert (np.abs(after.astype(float) - bg).max(axis=2) > 20).mean() > 0.05  # the mesh is there
