@@ -48,6 +48,16 @@ def why(e: BaseException) -> str:
 
 # ---------------------------------------------------------------------------------------- writing
 
+def _read_umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _read_umask()  # read once, at import: os.umask can only be read by setting it
+_FILE_MODE = 0o666 & ~_UMASK
+
+
 @contextmanager
 def atomic_write(path: str | Path, mode: str = "wb") -> Iterator[IO[Any]]:
     """Open ``path`` for writing through a temporary that replaces it only when the block succeeds.
@@ -60,6 +70,7 @@ def atomic_write(path: str | Path, mode: str = "wb") -> Iterator[IO[Any]]:
     try:
         with os.fdopen(fd, mode) as f:
             yield f
+        os.chmod(tmp, _FILE_MODE)  # mkstemp makes it 0600; a finished file gets open()'s mode
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -46,6 +46,11 @@ def add_parser(sub) -> None:
                          description="Time a profile's ONNX graphs on points around the posed body of the bundled "
                                      "walk: the SDF path (what the grid queries) and the normal path (mesh vertices).")
     fl.add_argument("--profile", default="default", help="profile file or bundled name (default: %(default)s)")
+    fl.add_argument("--config", default=None, metavar="FILE|PRESET",
+                    help="time an untrained model of these settings instead of a profile (as ngif train --config)")
+    fl.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE",
+                    help="one setting, as ngif train --set (implies an untrained model): the cost of a network "
+                         "size before training it, e.g. --set model.sdf_net.width=256")
     fl.add_argument("--points", type=int, default=100_000, help="points per timed call (default: %(default)s)")
     fl.add_argument("--chunk", type=int, default=8192, help="points per graph call (default: %(default)s)")
     fl.add_argument("--threads", type=int, default=0, help="onnxruntime threads (0: its default)")
@@ -125,13 +130,56 @@ def run_train(args: argparse.Namespace) -> int:
                                               for p, x in v.items()))
     emit(res, args.json, "\n".join(lines))
     return 0
+
+
 def run_field(args: argparse.Namespace) -> int:
+    from runtime.profile import load_profile
+    if args.config or args.overrides:
+        prof, tmp = _untrained_profile(args)
+    else:
+        prof, tmp = load_profile(args.profile), None
+    try:
+        return _time_field(args, prof)
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+
+
+def _settings(args: argparse.Namespace) -> list[str]:
+    return ([f"--config {args.config}"] if args.config else []) + [f"--set {o}" for o in args.overrides]
+
+
+def _untrained_profile(args: argparse.Namespace):
+    """A profile of a randomly initialised model of ``--config``/``--set`` (timing does not depend
+    on the weights), exported by the same code as a trained one, in a temporary folder."""
+    import tempfile
+    from pathlib import Path
+
+    import torch
+
+    from runtime.body import load_body_model
+    from runtime.profile import load_profile
+    from training.config import load_config
+    from training.export.profile import export_profile
+    from training.model.networks import NeuralGIF
+    from training.train.config import PRESETS, TrainConfig
+    cfg = load_config(TrainConfig, args.config, args.overrides, presets=PRESETS)
+    torch.manual_seed(0)
+    model = NeuralGIF(cfg.model).eval()
+    tmp = tempfile.TemporaryDirectory(prefix="ngif-bench-field-")
+    out = Path(tmp.name) / "untrained.ngif"
+    settings = " ".join(_settings(args))
+    export_profile(model, out, load_body_model(), None,
+                   {"name": "untrained", "bounds": {"margin": 0.2}, "model": {}, "training_poses": [],
+                    "command": f"ngif bench field {settings}".strip()})
+    return load_profile(out), tmp
+
+
+def _time_field(args: argparse.Namespace, prof) -> int:
     import numpy as np
     from runtime.field import FieldConfig, SubjectField
     from runtime.poses import open_motion
     from runtime.poses.model_assets import DEFAULT_MOTION_PATH
-    from runtime.profile import load_profile
-    prof = load_profile(args.profile)
     if prof.needs_point_weights:
         raise SystemExit(f"ngif bench field: error: {prof.path} copies weights from the body (an ablation); "
                          "it has no standalone graph to time")
@@ -140,14 +188,17 @@ def run_field(args: argparse.Namespace) -> int:
     fr = fld.set_frame(seq.poses[seq.num_frames // 2], seq.trans[seq.num_frames // 2])
     rng = np.random.default_rng(0)
     pts = fr.joints[rng.integers(0, 24, args.points)] + rng.normal(scale=0.1, size=(args.points, 3))
-    res = {"bench": "field", "profile": str(prof.path), "points": args.points, "chunk": args.chunk,
+    res = {"bench": "field", "profile": str(prof.path) if not (args.config or args.overrides) else "untrained",
+           "settings": _settings(args),
+           "points": args.points, "chunk": args.chunk,
            "threads": args.threads, **_machine()}
     for graph, fn in (("sdf", fld.sdf), ("normal", fld.normals)):
         fn(pts[: args.chunk])  # warm-up
         best = min(_timed(fn, pts) for _ in range(max(1, args.repeat)))
         res[f"{graph}_points_per_s"] = int(args.points / best)
         res[f"{graph}_ms_per_100k"] = round(1e5 * 1000 * best / args.points, 1)
-    emit(res, args.json, f"{prof.path.name}: SDF path {res['sdf_points_per_s']:,} points/s "
+    name = prof.path.name if res["profile"] != "untrained" else "untrained " + " ".join(res["settings"])
+    emit(res, args.json, f"{name}: SDF path {res['sdf_points_per_s']:,} points/s "
                          f"({res['sdf_ms_per_100k']} ms per 100k), normal path {res['normal_points_per_s']:,} points/s "
                          f"({res['normal_ms_per_100k']} ms per 100k); chunks of {args.chunk}")
     return 0

@@ -87,3 +87,15 @@ def test_read_npz_reads_what_np_savez_writes(tmp_path):
     for k, v in arrays.items():
         np.testing.assert_array_equal(back[k], v)
     assert set(read_npz(tmp_path / "x.npz", _Err, keys=["a", "zzz"])) == {"a"}
+
+
+def test_a_finished_file_has_the_mode_open_would_give(tmp_path):
+    import os
+    import stat
+    from runtime.fileio import atomic_write
+    with atomic_write(tmp_path / "a.bin") as f:
+        f.write(b"x")
+    with open(tmp_path / "b.bin", "wb") as f:
+        f.write(b"x")
+    mode = lambda p: stat.S_IMODE(os.stat(p).st_mode)  # noqa: E731
+    assert mode(tmp_path / "a.bin") == mode(tmp_path / "b.bin")

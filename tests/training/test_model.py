@@ -113,14 +113,20 @@ def test_nearest_body_ablation_has_no_f_w_and_trains(bank, tmp_path):
         Trainer(bad, bank, None, tmp_path / "bad")
 
 
-def test_onnx_export_matches_torch(default_body):
+@pytest.mark.parametrize("skinning,displacement", [("learned", True), ("learned", False),
+                                                    ("nearest_body", True), ("nearest_body", False)])
+def test_onnx_export_matches_torch(default_body, skinning, displacement):
+    """Every configuration exports (the ablations too), checked at another point count than the
+    one the graph was traced with."""
     from training.export.profile import body_arrays, export_graph
     torch.manual_seed(0)
-    model = NeuralGIF(SMALL).eval()
+    model = NeuralGIF(replace(SMALL, skinning=skinning, displacement=displacement)).eval()
     rest = body_arrays(default_body, None)["rest_joints"]
+    inputs = ["points", "transforms", "joints", "rest_joints", "pose"] + \
+        (["point_weights"] if skinning == "nearest_body" else [])
     for graph in ("sdf", "normal"):
         _, spec, worst = export_graph(model, graph, rest, check_points=2048)
-        assert worst < 1e-4 and list(spec) == ["points", "transforms", "joints", "rest_joints", "pose"]
+        assert worst < 1e-4 and list(spec) == inputs
 
 
 def test_training_leaves_subnormal_numbers_alone(bank, tmp_path):

@@ -69,3 +69,14 @@ def test_config_errors_name_the_field(tiny_data, tmp_path, capsys):
     assert main(["train", "--data", str(tiny_data), "--out", out, "--set",
                  "validation.sequences=[\"nope\"]", "--config", str(tmp_path / "missing.json")]) == 2
     assert "missing.json: cannot read" in capsys.readouterr().err
+
+
+def test_a_profile_records_the_commands_that_made_its_data(tmp_path):
+    from training.train.run import dataset_commands
+    (tmp_path / "synth").mkdir()
+    (tmp_path / "synth" / "subject.json").write_text(json.dumps({"command": "ngif synth --subject default"}))
+    (tmp_path / "broken").mkdir()
+    (tmp_path / "broken" / "subject.json").write_text("{not json")
+    (tmp_path / "scans").mkdir()
+    got = dataset_commands([tmp_path / "synth", tmp_path / "broken", tmp_path / "scans"])
+    assert got == {str(tmp_path / "synth"): "ngif synth --subject default"}

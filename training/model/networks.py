@@ -257,9 +257,11 @@ class NeuralGIF(nn.Module):
         if self.f_def is not None and displacement:
             x = torch.cat([self._encode(p_bar, frames, self.cfg.deform_freqs), feat], -1)
             dp = self.cfg.deform_scale * self._run(self.f_def, x)
+            p_c = p_bar + dp
         else:
-            dp = torch.zeros_like(p_bar)
-        p_c = p_bar + dp
+            # No offset: p_c is p_bar itself. (Adding zeros_like(p_bar) would trace to a constant
+            # of the example's shape and break the exported graph for any other point count.)
+            dp, p_c = torch.zeros_like(p_bar), p_bar
         out = {"weights": w, "canonical": p_bar, "offset": dp}
         if with_sdf:
             sdf = self._run(self.f_csdf, torch.cat([self._encode(p_c, frames, self.cfg.sdf_freqs), feat], -1))[..., 0]

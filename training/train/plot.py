@@ -36,10 +36,12 @@ def plot_losses(log: Path, png: Path, cfg: TrainConfig, title: str = "") -> Path
     ax.set_xlabel("step")
     ax.set_ylabel("training loss terms (smoothed)")
     ax.grid(alpha=0.3, which="both")
-    start = 0
-    for st in cfg.stages:
+    start, total = 0, max(sum(st.steps for st in cfg.stages), 1)
+    for i, st in enumerate(cfg.stages):  # each stage named above the plot, centred on its span
         ax.axvline(start, color="0.6", lw=0.8, ls="--")
-        ax.text(start, 1.0, f" {st.name}", transform=ax.get_xaxis_transform(), va="top", fontsize=8, color="0.35")
+        high = i % 2 == 1 and st.steps < 0.15 * total  # short neighbours: stagger the names
+        ax.text(start + st.steps / 2, 1.045 if high else 1.005, st.name, transform=ax.get_xaxis_transform(),
+                ha="center", va="bottom", fontsize=8, color="0.35", clip_on=False)
         start += st.steps
     val = [(r["step"], r["val_near_mm"], r.get("val_surface_mm")) for r in rows if "val_near_mm" in r]
     if val:
@@ -53,7 +55,7 @@ def plot_losses(log: Path, png: Path, cfg: TrainConfig, title: str = "") -> Path
         ax2.legend(loc="upper center", fontsize=8)
     ax.legend(loc="upper right", fontsize=8)
     if title:
-        ax.set_title(title, fontsize=10)
+        ax.set_title(title, fontsize=10, pad=22)
     fig.tight_layout()
     png = Path(png)
     png.parent.mkdir(parents=True, exist_ok=True)

@@ -88,6 +88,20 @@ def subject_info(roots: list[Path]) -> dict:
     return {}
 
 
+def dataset_commands(roots: list[Path]) -> dict[str, str]:
+    """The command that wrote each dataset folder (``ngif synth`` records it in subject.json), so a
+    profile's metadata says how to remake its data as well as itself."""
+    out = {}
+    for r in roots:
+        try:
+            cmd = json.loads((Path(r) / "subject.json").read_text()).get("command")
+        except (OSError, ValueError, AttributeError):
+            continue
+        if isinstance(cmd, str) and cmd:
+            out[str(r)] = cmd
+    return out
+
+
 def common_betas(records: list[ScanRecord]) -> np.ndarray | None:
     """The subject's betas; a single-subject model needs every scan to share them."""
     first = records[0].betas
@@ -144,7 +158,7 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
         "skinning": cfg.model.skinning,
         "bounds": {"margin": round(garment_margin(train_bank), 4),
                    "bone_radii": [round(float(r), 4) for r in trainer.model.bone_radii]},
-        "data": {"folders": [str(d) for d in data], "train_sequences": train_seqs, "validation_sequences": val_seqs,
+        "data": {"folders": [str(d) for d in data], "made_by": dataset_commands(data), "train_sequences": train_seqs, "validation_sequences": val_seqs,
                  "train_scans": train_bank.num_scans, "validation_scans": len(va)},
         "training_poses": sorted({pose_identity(p) for p in train_bank.poses}),
         "validation": {k: round(v, 4) for k, v in result.items() if k.startswith("val_")},
