@@ -52,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
     val = ", ".join(f"{k[4:]} {v:.2f}" for k, v in s.items() if k.startswith("val_"))
     emit(s, args.json, f"wrote {s['profile']} ({s['profile_bytes'] / 1e6:.1f} MB) from {s['train_scans']} scans in "
                        f"{s['total_seconds'] / 60:.1f} min ({s['steps']} steps, {s['precision']}, "
-                       f"{s['points_per_second']:,} points/s)"
+                       + (f"{s['points_per_second']:,} points/s)" if s.get("steps_this_run")
+                          else "all of them trained before: resumed to export only)")
                        + (f"; validation on {', '.join(s['validation_sequences'])}: {val}" if val else "")
                        + (f"; loss curve {s['loss_png']}" if s.get("loss_png") else ""))
     return 0
