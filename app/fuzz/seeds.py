@@ -207,18 +207,12 @@ def profile_bytes() -> bytes:
     import tempfile
     from pathlib import Path
 
-    import torch
-
-    from runtime.body import load_body_model
-    from training.export.profile import export_profile
+    from training.export.profile import export_untrained
     from training.model.config import MLPConfig, ModelConfig
-    from training.model.networks import NeuralGIF
     tiny = MLPConfig(width=8, depth=1)
-    torch.manual_seed(0)
-    model = NeuralGIF(ModelConfig(weights_net=tiny, deform_net=tiny, sdf_net=tiny, normal_net=tiny, weights_freqs=1,
-                                  deform_freqs=1, sdf_freqs=1, normal_freqs=1)).eval()
+    cfg = ModelConfig(weights_net=tiny, deform_net=tiny, sdf_net=tiny, normal_net=tiny, weights_freqs=1,
+                      deform_freqs=1, sdf_freqs=1, normal_freqs=1)
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "subject.ngif"
-        export_profile(model, path, load_body_model(), None, {"name": "fuzz", "bounds": {"margin": 0.3},
-                                                                "training_poses": ["0123456789abcdef"]})
+        export_untrained(cfg, path, {"name": "fuzz", "bounds": {"margin": 0.3}, "training_poses": ["0123456789abcdef"]})
         return path.read_bytes()

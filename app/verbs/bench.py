@@ -134,48 +134,32 @@ def run_train(args: argparse.Namespace) -> int:
 
 def run_field(args: argparse.Namespace) -> int:
     from runtime.profile import load_profile
-    if args.config or args.overrides:
-        prof, tmp = _untrained_profile(args)
-    else:
-        prof, tmp = load_profile(args.profile), None
-    try:
-        return _time_field(args, prof)
-    finally:
-        if tmp is not None:
-            tmp.cleanup()
+    if not (args.config or args.overrides):
+        prof = load_profile(args.profile)
+        return _time_field(args, prof, str(prof.path), prof.path.name)
+    with tempfile.TemporaryDirectory(prefix="ngif-bench-field-") as d:
+        prof = _untrained_profile(args, Path(d) / "untrained.ngif")
+        return _time_field(args, prof, "untrained", "untrained " + " ".join(_settings(args)))
 
 
 def _settings(args: argparse.Namespace) -> list[str]:
     return ([f"--config {args.config}"] if args.config else []) + [f"--set {o}" for o in args.overrides]
 
 
-def _untrained_profile(args: argparse.Namespace):
-    """A profile of a randomly initialised model of ``--config``/``--set`` (timing does not depend
-    on the weights), exported by the same code as a trained one, in a temporary folder."""
-    import tempfile
-    from pathlib import Path
-
-    import torch
-
-    from runtime.body import load_body_model
+def _untrained_profile(args: argparse.Namespace, out: Path):
+    """The profile of a randomly initialised model of ``--config``/``--set`` written to ``out``
+    (timing does not depend on the weights)."""
     from runtime.profile import load_profile
     from training.config import load_config
-    from training.export.profile import export_profile
-    from training.model.networks import NeuralGIF
+    from training.export.profile import export_untrained
     from training.train.config import PRESETS, TrainConfig
     cfg = load_config(TrainConfig, args.config, args.overrides, presets=PRESETS)
-    torch.manual_seed(0)
-    model = NeuralGIF(cfg.model).eval()
-    tmp = tempfile.TemporaryDirectory(prefix="ngif-bench-field-")
-    out = Path(tmp.name) / "untrained.ngif"
-    settings = " ".join(_settings(args))
-    export_profile(model, out, load_body_model(), None,
-                   {"name": "untrained", "bounds": {"margin": 0.2}, "model": {}, "training_poses": [],
-                    "command": f"ngif bench field {settings}".strip()})
-    return load_profile(out), tmp
+    export_untrained(cfg.model, out, {"name": "untrained", "bounds": {"margin": 0.2}, "model": {}, "training_poses": [],
+                                      "command": " ".join(["ngif bench field", *_settings(args)])})
+    return load_profile(out)
 
 
-def _time_field(args: argparse.Namespace, prof) -> int:
+def _time_field(args: argparse.Namespace, prof, label: str, name: str) -> int:
     import numpy as np
     from runtime.field import FieldConfig, SubjectField
     from runtime.poses import open_motion
@@ -188,8 +172,7 @@ def _time_field(args: argparse.Namespace, prof) -> int:
     fr = fld.set_frame(seq.poses[seq.num_frames // 2], seq.trans[seq.num_frames // 2])
     rng = np.random.default_rng(0)
     pts = fr.joints[rng.integers(0, 24, args.points)] + rng.normal(scale=0.1, size=(args.points, 3))
-    res = {"bench": "field", "profile": str(prof.path) if not (args.config or args.overrides) else "untrained",
-           "settings": _settings(args),
+    res = {"bench": "field", "profile": label, "settings": _settings(args),
            "points": args.points, "chunk": args.chunk,
            "threads": args.threads, **_machine()}
     for graph, fn in (("sdf", fld.sdf), ("normal", fld.normals)):
@@ -197,7 +180,6 @@ def _time_field(args: argparse.Namespace, prof) -> int:
         best = min(_timed(fn, pts) for _ in range(max(1, args.repeat)))
         res[f"{graph}_points_per_s"] = int(args.points / best)
         res[f"{graph}_ms_per_100k"] = round(1e5 * 1000 * best / args.points, 1)
-    name = prof.path.name if res["profile"] != "untrained" else "untrained " + " ".join(res["settings"])
     emit(res, args.json, f"{name}: SDF path {res['sdf_points_per_s']:,} points/s "
                          f"({res['sdf_ms_per_100k']} ms per 100k), normal path {res['normal_points_per_s']:,} points/s "
                          f"({res['normal_ms_per_100k']} ms per 100k); chunks of {args.chunk}")

@@ -20,7 +20,7 @@ class Sphere(nn.Module):
         super().__init__()
         self.r = r
 
-    def forward(self, points, frames, point_weights=None, with_sdf=True, with_normals=False):
+    def forward(self, points, frames, point_weights=None, with_sdf=True, with_normals=False, bounded=False):
         d = points - frames.joints[:, None, 0]
         n = torch.sqrt((d * d).sum(-1) + 1e-12)
         return {"sdf": n - self.r, "normals": d / n[..., None]}

@@ -20,6 +20,7 @@ from torch import nn
 from runtime.body import BodyModel, shape_body
 from runtime.profile import FRAME_INPUTS, GRAPH_OUTPUTS, OPTIONAL_INPUTS, write_profile
 from runtime.skeleton import NUM_JOINTS
+from training.model.config import ModelConfig
 from training.model.networks import Frames, NeuralGIF
 
 OPSET = 17
@@ -47,9 +48,9 @@ class FieldGraph(nn.Module):
         frames = Frames(transforms[None], joints[None], rest_joints[None], pose.reshape(1, NUM_JOINTS, 3),
                         None if betas is None else betas[None])
         pw = named.get("point_weights")
-        extra = {"bounded": True} if isinstance(self.model, NeuralGIF) and self.output == "sdf" else {}
         r = self.model(points[None], frames, point_weights=None if pw is None else pw[None],
-                       with_sdf=self.output == "sdf", with_normals=self.output == "normal", **extra)
+                       with_sdf=self.output == "sdf", with_normals=self.output == "normal",
+                       bounded=self.output == "sdf")
         return r["sdf"][0] if self.output == "sdf" else r["normals"][0]
 
 
@@ -150,6 +151,14 @@ def export_profile(model: NeuralGIF, out: str | Path, body: BodyModel, betas: np
     path = write_profile(out, full, graphs, arrays)
     return {"profile": str(path), "bytes": path.stat().st_size, "graph_bytes": {g: len(b) for g, b in graphs.items()},
             "export_max_abs_diff": errors, "seconds": round(time.perf_counter() - t, 2)}
+
+
+def export_untrained(cfg: ModelConfig, out: str | Path, meta: dict[str, Any], seed: int = 0) -> dict[str, Any]:
+    """A randomly initialised model of ``cfg`` (seeded) exported as a profile on the default body,
+    by the same code as a trained one: a network size to time before training it, a fuzz seed."""
+    from runtime.body import load_body_model
+    torch.manual_seed(seed)
+    return export_profile(NeuralGIF(cfg).eval(), out, load_body_model(), None, meta)
 
 
 def pose_identity(pose: np.ndarray) -> str:

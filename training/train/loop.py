@@ -290,7 +290,8 @@ class Trainer:
             raise TrainError(f"{path}: the checkpoint's model configuration differs from this run's; "
                              "resume with the configuration it was trained with")
         state = {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}
-        self.model.load_state_dict(state, strict=False) if "bone_radii" not in state else self.model.load_state_dict(state)
+        state.setdefault("bone_radii", self.model.bone_radii)  # checkpoints older than the bone bound
+        self.model.load_state_dict(state)
         self.step = int(meta["step"])
         opt_stage = int(meta.get("opt_stage", -1))
         index, st, _ = self.stage_at(self.step)

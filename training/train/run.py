@@ -19,9 +19,9 @@ from training.config import to_dict
 from training.data.cache import build_cache
 from training.data.scans import DatasetError, ScanRecord, open_dataset
 from training.export.profile import export_profile, pose_identity
+from training.model.networks import fit_bone_radii
 from training.train.config import TrainConfig
 from training.train.data import SampleBank, split_sequences
-from training.model.networks import fit_bone_radii
 from training.train.loop import Trainer
 
 CACHE_DIRNAME = ".ngif-cache"
@@ -74,32 +74,32 @@ def fit_bone_radii_to(bank: SampleBank):
     return fit_bone_radii(surf.points, bank.frames.joints, owner)
 
 
+def _synth_meta(root: Path) -> dict:
+    """A folder's subject.json (what ``ngif synth`` records of a dataset), or {} if it has none."""
+    try:
+        meta = json.loads((Path(root) / "subject.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return meta if isinstance(meta, dict) else {}
+
+
 def subject_info(roots: list[Path]) -> dict:
     """What a synth folder says of its subject (name, description, betas), if it says anything."""
     for r in roots:
-        f = Path(r) / "subject.json"
-        if f.exists():
-            try:
-                s = json.loads(f.read_text())
-                return {"name": s["subject"]["name"], "description": s["subject"].get("description", ""),
-                        "betas": s.get("betas")}
-            except (json.JSONDecodeError, KeyError, TypeError):
-                pass
+        s = _synth_meta(r)
+        try:
+            return {"name": s["subject"]["name"], "description": s["subject"].get("description", ""),
+                    "betas": s.get("betas")}
+        except (KeyError, TypeError, AttributeError):
+            pass
     return {}
 
 
 def dataset_commands(roots: list[Path]) -> dict[str, str]:
     """The command that wrote each dataset folder (``ngif synth`` records it in subject.json), so a
     profile's metadata says how to remake its data as well as itself."""
-    out = {}
-    for r in roots:
-        try:
-            cmd = json.loads((Path(r) / "subject.json").read_text()).get("command")
-        except (OSError, ValueError, AttributeError):
-            continue
-        if isinstance(cmd, str) and cmd:
-            out[str(r)] = cmd
-    return out
+    cmds = {str(r): _synth_meta(r).get("command") for r in roots}
+    return {r: c for r, c in cmds.items() if isinstance(c, str) and c}
 
 
 def common_betas(records: list[ScanRecord]) -> np.ndarray | None:
