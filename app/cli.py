@@ -5,7 +5,7 @@ import argparse
 import importlib
 import sys
 
-VERBS = ("body", "motion", "send", "synth", "train", "eval", "bench")
+VERBS = ("body", "motion", "send", "synth", "train", "export", "eval", "bench")
 """Verb modules under ``app.verbs``, in the order --help lists them."""
 
 

@@ -28,7 +28,15 @@ class FieldConfig:
     threads: int = 0
     """onnxruntime intra-op threads (0: its default, all cores)."""
     providers: tuple[str, ...] = ()
-    """Execution providers in order of preference; empty: CUDA when available, then CPU."""
+    """Execution providers in order of preference; empty: CUDA when available (``onnxruntime-gpu``
+    and a GPU), then CPU."""
+    precision: str = "fp32"
+    """``fp32`` (the profile's graphs as exported) or ``int8`` (dynamic int8 quantisation of the
+    constant-weight layers at load, through onnxruntime.quantization, which needs the ``onnx``
+    package). ``ngif bench runtime --precision int8`` measures what it costs in accuracy."""
+    spin: bool = True
+    """Let onnxruntime's worker threads spin between calls (faster for the many small calls of a
+    frame; off saves CPU when idle)."""
 
 
 @dataclass(frozen=True)
@@ -67,6 +75,30 @@ def frame_constants(profile: Profile, pose: np.ndarray, trans: np.ndarray | None
     return FrameConstants(transforms=f32(A[0]), joints=f32(joints[0]), rest_joints=f32(rest), pose=f32(pose), betas=b)
 
 
+def quantize_int8(blob: bytes) -> bytes:
+    """Dynamic int8 quantisation of an ONNX graph's constant-weight MatMul/Gemm layers (the folded
+    first layers take per-frame weights and stay float32)."""
+    import os
+    import tempfile
+    try:
+        from onnxruntime.quantization import QuantType, quantize_dynamic
+    except ImportError as e:  # onnxruntime.quantization imports the onnx package
+        raise ValueError(f"precision int8 needs the onnx package ({e})") from None
+    import logging
+    with tempfile.TemporaryDirectory(prefix="ngif-int8-") as d:
+        src, dst = os.path.join(d, "f32.onnx"), os.path.join(d, "int8.onnx")
+        with open(src, "wb") as f:
+            f.write(blob)
+        level = logging.getLogger().level
+        logging.getLogger().setLevel(logging.ERROR)  # its advice to pre-process is for image models
+        try:
+            quantize_dynamic(src, dst, weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "Gemm"])
+        finally:
+            logging.getLogger().setLevel(level)
+        with open(dst, "rb") as f:
+            return f.read()
+
+
 class SubjectField:
     """The profile's SDF and normal graphs, evaluated for one frame at a time."""
 
@@ -76,13 +108,21 @@ class SubjectField:
         if profile.needs_point_weights and weights_fn is None:
             raise ProfileError(f"{profile.path}: this profile copies blend weights from the nearest body vertex "
                                "(no f_w); it needs a weights_fn to evaluate")
+        if cfg.precision not in ("fp32", "int8"):
+            raise ValueError(f"precision: expected 'fp32' or 'int8', got {cfg.precision!r}")
         opts = ort.SessionOptions()
         if cfg.threads:
             opts.intra_op_num_threads = cfg.threads
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if cfg.spin else "0")
         available = ort.get_available_providers()
         providers = [p for p in (cfg.providers or ("CUDAExecutionProvider", "CPUExecutionProvider")) if p in available]
-        self.sessions = {g: ort.InferenceSession(blob, opts, providers=providers) for g, blob in profile.graphs.items()}
+        if not providers:
+            raise ValueError(f"providers: none of {list(cfg.providers)} is available (onnxruntime has {available})")
+        graphs = {g: (quantize_int8(blob) if cfg.precision == "int8" else blob) for g, blob in profile.graphs.items()}
+        self.sessions = {g: ort.InferenceSession(blob, opts, providers=providers) for g, blob in graphs.items()}
+        self.providers = self.sessions["sdf"].get_providers()
         self.frame: FrameConstants | None = None
         self.queries = 0
 

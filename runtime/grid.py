@@ -100,6 +100,33 @@ def _dilate_cells_to_nodes(active: np.ndarray) -> np.ndarray:
     return nodes
 
 
+class _Runner:
+    """Calls ``f`` on lattice indices in chunks and counts the points."""
+
+    def __init__(self, f: SdfFn, spec: GridSpec, chunk: int) -> None:
+        self.f, self.spec, self.chunk, self.queries = f, spec, chunk, 0
+
+    def __call__(self, idx: np.ndarray) -> np.ndarray:
+        pts = self.spec.lo + idx * self.spec.spacing
+        out = np.empty(len(pts), dtype=np.float32)
+        for i in range(0, len(pts), self.chunk):
+            out[i:i + self.chunk] = self.f(pts[i:i + self.chunk])
+        self.queries += len(pts)
+        return out
+
+
+def _coarsest(f: SdfFn, spec: GridSpec, chunk: int) -> tuple[_Runner, np.ndarray]:
+    """Check that ``spec`` holds whole coarse cells and evaluate its coarsest lattice."""
+    n = np.array(spec.shape)
+    s = 2 ** spec.levels
+    if np.any((n - 1) % s):
+        raise ValueError(f"grid shape {tuple(n)} does not fit whole coarse cells of {s}; use GridSpec.around")
+    run = _Runner(f, spec, chunk)
+    shape = (n - 1) // s + 1
+    idx = np.stack(np.meshgrid(*[np.arange(k) * s for k in shape], indexing="ij"), -1).reshape(-1, 3)
+    return run, run(idx).reshape(tuple(shape))
+
+
 def evaluate_sparse(f: SdfFn, spec: GridSpec, margin: float = 0.6, chunk: int = 65536) -> SparseGrid:
     """Evaluate ``f`` coarse to fine on ``spec``; see the module docstring.
 
@@ -107,25 +134,8 @@ def evaluate_sparse(f: SdfFn, spec: GridSpec, margin: float = 0.6, chunk: int = 
     has a corner within half a diagonal of it, so 0.5 is the bound for an exact SDF; the default
     0.6 adds a safety factor; use more for functions that only bound the distance loosely.
     """
-    n = np.array(spec.shape)
-    L = spec.levels
-    s = 2 ** L
-    if np.any((n - 1) % s):
-        raise ValueError(f"grid shape {tuple(n)} does not fit whole coarse cells of {s}; use GridSpec.around")
-    queries = 0
-
-    def run(idx: np.ndarray) -> np.ndarray:
-        nonlocal queries
-        pts = spec.lo + idx * spec.spacing
-        out = np.empty(len(pts), dtype=np.float32)
-        for i in range(0, len(pts), chunk):
-            out[i:i + chunk] = f(pts[i:i + chunk])
-        queries += len(pts)
-        return out
-
-    coarse_shape = (n - 1) // s + 1
-    idx = np.stack(np.meshgrid(*[np.arange(k) * s for k in coarse_shape], indexing="ij"), -1).reshape(-1, 3)
-    vals = run(idx).reshape(coarse_shape)
+    run, vals = _coarsest(f, spec, chunk)
+    L, coarse_shape = spec.levels, np.array(vals.shape)
     active_nodes = np.ones(coarse_shape, dtype=bool)
     for level in range(L, 0, -1):
         h = spec.spacing * 2 ** level
@@ -143,7 +153,7 @@ def evaluate_sparse(f: SdfFn, spec: GridSpec, margin: float = 0.6, chunk: int = 
         active_nodes = new_nodes | exact
         final_cells = cells
     mask = _dilate_cells_to_nodes(final_cells) if L > 0 else np.ones(vals.shape, dtype=bool)
-    return SparseGrid(values=vals.astype(np.float32), mask=mask, spec=spec, queries=queries)
+    return SparseGrid(values=vals.astype(np.float32), mask=mask, spec=spec, queries=run.queries)
 
 
 def evaluate_dense(f: SdfFn, spec: GridSpec, chunk: int = 65536) -> np.ndarray:
@@ -155,3 +165,379 @@ def evaluate_dense(f: SdfFn, spec: GridSpec, chunk: int = 65536) -> np.ndarray:
     for i in range(0, len(pts), chunk):
         out[i:i + chunk] = f(pts[i:i + chunk])
     return out.reshape(n)
+
+
+# -- The runtime's evaluator: bounds instead of values where the sign is certain, surface tracking
+# at the finest level, temporal reuse ------------------------------------------------------------
+
+_OFFS = np.stack(np.meshgrid(*[np.arange(3)] * 3, indexing="ij"), -1).reshape(-1, 3)
+"""(27, 3) node offsets of a cell's children lattice (a cell of 2 child spacings)."""
+_CORNER_OFFS = np.stack(np.meshgrid(*[np.arange(2)] * 3, indexing="ij"), -1).reshape(-1, 3)
+"""(8, 3) corner offsets of a cell."""
+_IS_CORNER = np.all(_OFFS % 2 == 0, axis=1)
+_NEW_OFFS = _OFFS[~_IS_CORNER]
+"""(19, 3) the child nodes a cell adds."""
+_NEW_DIST = np.linalg.norm(_NEW_OFFS[:, None, :] - 2 * _CORNER_OFFS[None, :, :], axis=-1)
+"""(19, 8) distance (child spacings) from each new node to each corner of its cell."""
+_CHILD_CELLS = _CORNER_OFFS
+"""(8, 3) a cell's 8 child cells, as offsets of their base node (child lattice, from 2 x base)."""
+_FACES = [(ax, side) for ax in range(3) for side in (0, 1)]
+
+
+def _near_corners() -> list[tuple[np.ndarray, np.ndarray, float]]:
+    """The new nodes grouped by kind (edge midpoints, face centres, the centre): their offsets
+    (n, 3), the indices of their nearest corners (n, m), and that distance in child spacings."""
+    out = []
+    odd = (_NEW_OFFS % 2 == 1).sum(1)
+    for k in (1, 2, 3):
+        offs = _NEW_OFFS[odd == k]
+        dist = np.linalg.norm(offs[:, None, :] - 2 * _CORNER_OFFS[None], axis=-1)
+        near = np.stack([np.flatnonzero(np.isclose(row, np.sqrt(k))) for row in dist])
+        out.append((offs, near, float(np.sqrt(k))))
+    return out
+
+
+_NEAR = _near_corners()
+
+
+@dataclass(frozen=True)
+class BandConfig:
+    """How :func:`evaluate_band` decides where the surface can be."""
+
+    coarse_lipschitz: float = 3.0
+    """The same bound for the levels above the last two, where a miss loses a whole blob and queries
+    are cheap (few nodes)."""
+    lipschitz: float = 2.0
+    """Assumed bound of |grad f| at the two finest levels. A cell is refined when a corner value is within lipschitz x half its
+    diagonal of zero, or its corners differ in sign; a node's sign is taken from a corner (without
+    evaluating it) when that corner's |value| exceeds lipschitz x their distance. 1 is exact for a
+    true distance; a learned SDF is steeper in places, hence the default."""
+    chunk: int = 1 << 20
+    """Points per call of the function (the field splits them further for its graphs)."""
+
+    def lip(self, level: int) -> float:
+        """The bound used for cells of ``level`` (0 finest)."""
+        return self.lipschitz if level <= 1 else max(self.lipschitz, self.coarse_lipschitz)
+
+
+@dataclass
+class BandGrid:
+    """The result of :func:`evaluate_band`: a fine grid, exact at the corners of every cell the
+    surface crosses."""
+
+    values: np.ndarray
+    """(nx, ny, nz) float32: exact where ``exact``, else a signed lower bound or +1 (never looked at)."""
+    exact: np.ndarray
+    """(nx, ny, nz) bool: nodes the function was evaluated at."""
+    crossed: np.ndarray
+    """(K, 3) int: base nodes of the fine cells whose corners differ in sign (what marching cubes meshes)."""
+    spec: GridSpec
+    queries: int
+    """Function evaluations, all levels."""
+    level_queries: list[int]
+    """Evaluations per level, coarsest first (a reused frame starts at :func:`reuse_level`)."""
+    reused: bool = False
+    """Started from the previous frame's band instead of the coarsest level."""
+
+    @property
+    def mask(self) -> np.ndarray:
+        """(nx, ny, nz) bool for scikit-image's ``marching_cubes(mask=)``, which meshes the cell whose
+        upper corner is a True node: the crossed cells only."""
+        m = np.zeros(self.values.shape, dtype=bool)
+        if len(self.crossed):
+            c = self.crossed + 1
+            m[c[:, 0], c[:, 1], c[:, 2]] = True
+        return m
+
+
+class _Evaluator:
+    """One call of :func:`evaluate_band`."""
+
+    def __init__(self, f: SdfFn, spec: GridSpec, cfg: BandConfig) -> None:
+        self.f, self.spec, self.cfg = f, spec, cfg
+        self.level_queries: list[int] = []
+
+    def run(self, idx: np.ndarray, level: int) -> np.ndarray:
+        pts = self.spec.lo + idx * (self.spec.spacing * 2 ** level)
+        out = np.empty(len(pts), dtype=np.float32)
+        for i in range(0, len(pts), self.cfg.chunk):
+            out[i:i + self.cfg.chunk] = self.f(pts[i:i + self.cfg.chunk])
+        self.level_queries[-1] += len(pts)
+        return out
+
+    @staticmethod
+    def level_shape(n: np.ndarray, level: int) -> tuple[int, ...]:
+        return tuple(int(k) for k in (n - 1) // 2 ** level + 1)
+
+
+def _flat(idx: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    return np.ravel_multi_index((idx[:, 0], idx[:, 1], idx[:, 2]), shape)
+
+
+def _refine_rule(corner_vals: np.ndarray, threshold: float) -> np.ndarray:
+    """(K, 8) corner values (exact or signed bounds) -> (K,) bool: the surface may cross the cell."""
+    mixed = (corner_vals.min(1) <= 0) & (corner_vals.max(1) > 0)  # scikit-image: v <= level is inside
+    return mixed | (np.abs(corner_vals).min(1) < threshold)
+
+
+def evaluate_band(f: SdfFn, spec: GridSpec, cfg: BandConfig = BandConfig(),
+                  start: np.ndarray | None = None) -> BandGrid:
+    """Evaluate ``f`` coarse to fine on ``spec`` where the surface can be, and exactly at the corners
+    of every fine cell the surface crosses (so marching cubes on those cells gives the same mesh as
+    on the dense grid, as long as |grad f| stays under ``cfg.lipschitz``).
+
+    Coarse levels refine a cell when its corners differ in sign or one is within lipschitz x half a
+    diagonal of zero (where a surface inside the cell could be). A refined cell's new nodes are
+    evaluated only where their corners do not already bound them: a node farther than |v_c| / L from
+    corner c has c's sign and |value| >= |v_c| - L |p - c|, which is all the next level needs when
+    that bound clears its threshold. At the finest level the crossed cells are found from signs,
+    their corners evaluated, and the surface followed across every face with a sign change until it
+    closes, so a component found anywhere is found whole.
+
+    ``start`` (K, 3) int: cells of level :func:`reuse_level` (this spec's indices) to start from
+    instead of the coarsest level (temporal reuse, see ``runtime.surface.SurfaceExtractor``); the
+    band grows wherever the surface may reach its edge.
+    """
+    n = np.array(spec.shape)
+    L = spec.levels
+    if L < 1:
+        raise ValueError("evaluate_band needs at least one coarse level")
+    if np.any((n - 1) % 2 ** L):
+        raise ValueError(f"grid shape {tuple(n)} does not fit whole coarse cells of {2 ** L}; use GridSpec.around")
+    ev = _Evaluator(f, spec, cfg)
+    h = spec.spacing
+    thr = lambda level: cfg.lip(level) * (h * 2 ** level) * np.sqrt(3.0) / 2  # noqa: E731  refine a cell of this level
+
+    if start is None:
+        ev.level_queries.append(0)
+        shp = ev.level_shape(n, L)
+        idx = np.stack(np.meshgrid(*[np.arange(k) for k in shp], indexing="ij"), -1).reshape(-1, 3)
+        vals = ev.run(idx, L).reshape(shp)
+        cells = np.argwhere(np.ones(tuple(k - 1 for k in shp), dtype=bool))
+        level = L
+        reused = False
+    else:
+        level = reuse_level(spec)
+        vals, cells = _start_from(ev, n, start, level, thr(level))
+        reused = True
+    # cells: (K, 3) candidate cells at ``level``, every corner set in ``vals``.
+    while level > 0:
+        st = _strides(vals.shape)
+        cv = vals.reshape(-1)[(cells @ st)[:, None] + _CORNER_OFFS @ st]  # (K, 8)
+        keep = _refine_rule(cv, thr(level))
+        cells, cv = cells[keep], cv[keep]
+        ev.level_queries.append(0)
+        vals = _children(ev, vals, cells, cv, level, thr(level - 1) if level > 1 else 0.0)
+        cells = (2 * cells[:, None, :] + _CHILD_CELLS[None]).reshape(-1, 3)
+        level -= 1
+    values, exact, crossed = _track(ev, vals, cells)
+    return BandGrid(values=values, exact=exact, crossed=crossed, spec=spec, queries=sum(ev.level_queries),
+                    level_queries=ev.level_queries, reused=reused)
+
+
+# Per-level node state while refining: values (float32 array) hold exact values at evaluated nodes,
+# signed lower bounds at bounded ones; ``_EXACT`` marks the former (kept on the evaluator).
+
+def _unique(flat: np.ndarray, size: int) -> np.ndarray:
+    """Sorted unique values of ``flat`` (indices below ``size``): by a marker array when that is
+    cheaper than hashing (many indices on a small lattice)."""
+    if len(flat) * 8 < size:
+        return np.unique(flat)
+    m = np.zeros(size, dtype=bool)
+    m[flat] = True
+    return np.flatnonzero(m)
+
+
+def _strides(shp: tuple[int, ...]) -> np.ndarray:
+    return np.array([shp[1] * shp[2], shp[2], 1], dtype=np.int64)
+
+
+def _children(ev: _Evaluator, vals: np.ndarray, cells: np.ndarray, cv: np.ndarray, level: int,
+              need: float) -> np.ndarray:
+    """Values on the next finer lattice for the children of ``cells`` (K, 3) at ``level``: corners
+    copied, new nodes bounded from the corners where the bound clears ``need`` (> 0 at the finest
+    level: a known sign), evaluated elsewhere."""
+    n = np.array(vals.shape)
+    shp = tuple(int(k) for k in 2 * (n - 1) + 1)
+    st = _strides(shp)
+    out = np.ones(shp, dtype=np.float32)
+    exact = np.zeros(shp, dtype=bool)
+    of, ef = out.reshape(-1), exact.reshape(-1)
+    base = (2 * cells) @ st  # (K,) flat base node of each cell on the finer lattice
+    corner_flat = (base[:, None] + (2 * _CORNER_OFFS) @ st).reshape(-1)
+    of[corner_flat] = cv.reshape(-1)
+    prev_exact = getattr(ev, "exact", None)
+    if prev_exact is None:
+        ef[corner_flat] = True
+    else:
+        pst = _strides(vals.shape)
+        ef[corner_flat] = prev_exact.reshape(-1)[((cells @ pst)[:, None] + _CORNER_OFFS @ pst).reshape(-1)]
+    # new nodes: the bound their nearest corners give (2 for an edge's midpoint, 4 for a face's
+    # centre, 8 for the cell's centre; farther corners hardly ever bound better)
+    hc = ev.spec.spacing * 2 ** (level - 1)
+    lip = ev.cfg.lip(level) * hc
+    av = np.abs(cv)
+    lbs, negs, flats = [], [], []
+    for offs, near, d in _NEAR:
+        a = av[:, near]  # (K, n, m)
+        best = a.argmax(-1)
+        lbs.append((np.take_along_axis(a, best[..., None], -1)[..., 0] - np.float32(lip * d)).reshape(-1))
+        negs.append((np.take_along_axis(cv[:, near], best[..., None], -1)[..., 0] < 0).reshape(-1))
+        flats.append((base[:, None] + offs @ st).reshape(-1))
+    lb, neg, flat = np.concatenate(lbs), np.concatenate(negs), np.concatenate(flats)
+    # A node shared by cells may be bounded by any of them (every bound is valid); one bounded with
+    # both signs (|grad f| above the assumed bound), or by none, is evaluated.
+    ok = np.flatnonzero(lb > need)
+    bound = np.zeros(out.size, dtype=np.float32)
+    has = np.zeros(out.size, dtype=np.uint8)
+    fo, no = flat[ok], neg[ok]
+    bound[fo] = np.where(no, -lb[ok], lb[ok])
+    has[fo[~no]] |= 1
+    has[fo[no]] |= 2
+    todo = _unique(flat, out.size)
+    h = has[todo]
+    known = (h == 1) | (h == 2)
+    of[todo[known]] = bound[todo[known]]
+    ev_flat = todo[~known]
+    if len(ev_flat):
+        of[ev_flat] = ev.run(np.stack(np.unravel_index(ev_flat, shp), -1), level - 1)
+        ef[ev_flat] = True
+    ev.exact = exact
+    return out
+
+
+def _track(ev: _Evaluator, vals: np.ndarray, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Finest level: the cells among ``cells`` whose corner signs differ, their corners evaluated,
+    then the surface followed through faces with a sign change until no new cell turns up."""
+    shp = vals.shape
+    st = _strides(shp)
+    exact = ev.exact
+    vf, ef = vals.reshape(-1), exact.reshape(-1)
+    ncell = np.array(shp) - 1
+    coff = _CORNER_OFFS @ st  # (8,)
+    seen = np.zeros(vals.size, dtype=bool)  # by base node
+    face_masks = [(ax, side, _CORNER_OFFS[:, ax] == side) for ax, side in _FACES]
+
+    def evaluate(flat_nodes: np.ndarray) -> None:
+        need = _unique(flat_nodes[~ef[flat_nodes]], vf.size)
+        if len(need):
+            vf[need] = ev.run(np.stack(np.unravel_index(need, shp), -1), 0)
+            ef[need] = True
+
+    crossed_all = []
+    cand = _unique(cells @ st, vals.size)
+    first = True
+    while len(cand):
+        corners = cand[:, None] + coff[None]  # (K, 8)
+        cs = vf[corners]
+        if first:  # signs known from bounds: evaluate the corners of the cells that may cross
+            mixed = (cs.min(1) <= 0) & (cs.max(1) > 0)
+            cand, corners = cand[mixed], corners[mixed]
+            evaluate(corners.reshape(-1))
+            cs = vf[corners]
+            first = False
+        really = (cs.min(1) <= 0) & (cs.max(1) > 0)
+        cand, cs = cand[really], cs[really]
+        seen[cand] = True
+        crossed_all.append(cand)
+        # follow the surface: a face whose four (exact) corners differ in sign is shared with a crossed cell
+        nxt = []
+        for ax, side, on_face in face_masks:
+            fv = cs[:, on_face]
+            m = (fv.min(1) <= 0) & (fv.max(1) > 0)
+            c = cand[m]
+            coord = (c // st[ax]) % shp[ax]
+            if side:
+                nxt.append(c[coord + 1 < ncell[ax]] + st[ax])
+            else:
+                nxt.append(c[coord > 0] - st[ax])
+        nb = _unique(np.concatenate(nxt), vals.size)
+        cand = nb[~seen[nb]]
+        evaluate((cand[:, None] + coff[None]).reshape(-1))
+    crossed_flat = np.concatenate(crossed_all) if crossed_all else np.zeros(0, np.int64)
+    crossed = np.stack(np.unravel_index(np.sort(crossed_flat), shp), -1)
+    return vals, exact, crossed
+
+
+def _cell_corner_flat(cells: np.ndarray, shp: tuple[int, ...]) -> np.ndarray:
+    """(K, 3) cell bases -> (K, 8) flat node indices of their corners."""
+    st = _strides(shp)
+    return (cells @ st)[:, None] + _CORNER_OFFS @ st
+
+
+def reuse_level(spec: GridSpec) -> int:
+    """The level a reused frame starts at: 2 (cells of 4 fine cells) when there is one, so the finer
+    levels still bound most of their nodes instead of evaluating them."""
+    return min(2, spec.levels)
+
+
+def _start_from(ev: _Evaluator, n: np.ndarray, start: np.ndarray, level: int,
+                threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """Values at ``level`` for temporal reuse: the corners of the ``start`` cells evaluated, and the
+    region grown (26 neighbours at a time) until every cell the surface may cross is surrounded by
+    evaluated cells it does not cross."""
+    shp = _Evaluator.level_shape(n, level)
+    st = _strides(shp)
+    ncell = np.array(shp) - 1
+    vals = np.ones(shp, dtype=np.float32)
+    exact = np.zeros(shp, dtype=bool)
+    vf, ef = vals.reshape(-1), exact.reshape(-1)
+    ev.level_queries += [0] * (ev.spec.levels - level) + [0]
+    have = np.zeros(vals.size, dtype=bool)  # cells, by base node
+    start = start[np.all((start >= 0) & (start < ncell), axis=1)]
+    cand = _unique(start @ st, vals.size)
+    coff = _CORNER_OFFS @ st
+    nboff = (_OFFS - 1) @ st  # (27,)
+    all_cells = []
+    while len(cand):
+        have[cand] = True
+        corners = cand[:, None] + coff[None]
+        need = _unique(corners[~ef[corners]], vals.size)
+        if len(need):
+            vf[need] = ev.run(np.stack(np.unravel_index(need, shp), -1), level)
+            ef[need] = True
+        all_cells.append(cand)
+        active = cand[_refine_rule(vf[corners], threshold)]
+        coords = np.stack(np.unravel_index(active, shp), -1)
+        inner = np.all((coords > 0) & (coords < ncell - 1), axis=1)  # all 26 neighbours inside
+        nb = [(active[inner][:, None] + nboff[None]).reshape(-1)]
+        edge = coords[~inner]
+        if len(edge):
+            e = (edge[:, None, :] + (_OFFS - 1)[None]).reshape(-1, 3)
+            e = e[np.all((e >= 0) & (e < ncell), axis=1)]
+            nb.append(e @ st)
+        nb = _unique(np.concatenate(nb), vals.size)
+        cand = nb[~have[nb]]
+    ev.exact = exact
+    flat = np.concatenate(all_cells) if all_cells else np.zeros(0, np.int64)
+    return vals, np.stack(np.unravel_index(flat, shp), -1)
+
+
+def evaluate_mise(f: SdfFn, spec: GridSpec, chunk: int = 1 << 20) -> SparseGrid:
+    """Multiresolution iso-surface extraction (MISE, Occupancy Networks; also NASA, LEAP, SNARF), a
+    baseline: evaluate the coarsest lattice of ``spec``, then at every level refine only the cells
+    whose corners differ in sign (no distance bound: thin parts between coarse nodes are lost) and
+    evaluate their new nodes; nodes never refined keep trilinear values. ``mask`` marks the nodes of
+    the finest refined cells for marching cubes."""
+    run, vals = _coarsest(f, spec, chunk)
+    L, coarse_shape = spec.levels, np.array(vals.shape)
+    evaluated = np.ones(coarse_shape, dtype=bool)
+    cells = np.zeros(tuple(coarse_shape - 1), dtype=bool)
+    for level in range(L, 0, -1):
+        neg = vals <= 0
+        lo_ = np.minimum.reduce([neg[a:a + neg.shape[0] - 1, b:b + neg.shape[1] - 1, c:c + neg.shape[2] - 1]
+                                 for a in (0, 1) for b in (0, 1) for c in (0, 1)])
+        hi_ = np.maximum.reduce([neg[a:a + neg.shape[0] - 1, b:b + neg.shape[1] - 1, c:c + neg.shape[2] - 1]
+                                 for a in (0, 1) for b in (0, 1) for c in (0, 1)])
+        cells = lo_ != hi_
+        new_nodes = _dilate_cells_to_nodes(cells)
+        vals = _upsample(vals)
+        ev = np.zeros(vals.shape, dtype=bool)
+        ev[::2, ::2, ::2] = evaluated
+        todo = new_nodes & ~ev
+        ii = np.argwhere(todo)
+        if len(ii):
+            vals[todo] = run(ii * 2 ** (level - 1))
+        evaluated = ev | todo
+    mask = _dilate_cells_to_nodes(cells) if L > 0 else np.ones(vals.shape, dtype=bool)
+    return SparseGrid(values=vals.astype(np.float32), mask=mask, spec=spec, queries=run.queries)

@@ -5,7 +5,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.grid import SparseGrid
+from runtime.grid import BandGrid, SparseGrid
 
 
 @dataclass(frozen=True)
@@ -43,14 +43,18 @@ def barycentric(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
     return out / np.maximum(out.sum(1, keepdims=True), 1e-12)
 
 
-def extract_surface(grid: SparseGrid, level: float = 0.0) -> Mesh:
+def extract_surface(grid: SparseGrid | BandGrid, level: float = 0.0) -> Mesh:
     """The ``level`` isosurface of ``grid`` (outward normals, faces oriented outward)."""
     from skimage.measure import marching_cubes
     v = grid.values
-    if not (v.min() < level < v.max()):
+    mask = grid.mask
+    if not (v.min() < level < v.max()) or not mask.any():
         return Mesh(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.float32))
-    verts, faces, normals, _ = marching_cubes(v, level=level, spacing=(grid.spec.spacing,) * 3,
-                                              mask=grid.mask, gradient_direction="descent")
+    try:
+        verts, faces, normals, _ = marching_cubes(v, level=level, spacing=(grid.spec.spacing,) * 3,
+                                                  mask=mask, gradient_direction="descent")
+    except RuntimeError:  # scikit-image: "No surface found" within the mask
+        return Mesh(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.float32))
     verts = verts + grid.spec.lo
     # With "descent" skimage winds faces outward for a field that grows outward (an SDF), and
     # its normals point down the field: negate them to point outward.

@@ -1,13 +1,15 @@
 """One frame's surface from a subject field: a grid over the posed bounds, coarse-to-fine SDF
-evaluation, marching cubes on the refined band, and f_norm's normals at the vertices."""
+evaluation (``runtime.grid.evaluate_band``), marching cubes on the crossed cells, and f_norm's
+normals at the vertices. :class:`SurfaceExtractor` keeps what the next frame can reuse."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from runtime.field import SubjectField
-from runtime.grid import GridSpec, SparseGrid, evaluate_sparse
+from runtime.grid import BandConfig, BandGrid, GridSpec, evaluate_band, reuse_level
 from runtime.mesh import Mesh, extract_surface
 
 
@@ -16,26 +18,156 @@ class SurfaceConfig:
     """How finely and how carefully the surface is extracted."""
 
     resolution: int = 256
-    """Cells along the longest axis of the posed bounds (the grid's finest level)."""
+    """Cells along the subject's height (the longest side of its rest-pose box plus the garment
+    margin): the grid's finest spacing, the same in every frame and every pose."""
     levels: int = 4
     """Coarse levels above the finest (the coarsest cell is 2**levels fine cells)."""
-    margin: float = 1.0
-    """Refinement threshold in cell diagonals: a learned SDF is not an exact distance, so more than
-    the exact bound of 0.5."""
+    band: BandConfig = field(default_factory=BandConfig)
+    """Where the surface can be: the refinement bounds (see ``runtime.grid.BandConfig``)."""
     predicted_normals: bool = True
     """Normals from f_norm at the vertices (else the SDF gradient that marching cubes gives)."""
+    reuse: bool = True
+    """Start a frame from the previous frame's band, grown by how far the body moved, instead of
+    from the coarsest level (:class:`SurfaceExtractor` only)."""
+    full_every: int = 30
+    """With ``reuse``: a full coarse-to-fine pass every this many frames, so nothing is lost for good."""
+    max_reuse_motion: float = 0.3
+    """With ``reuse``: metres a joint may move between two frames and still reuse the band; a
+    larger jump (a cut, a new clip) takes a full pass."""
+
+
+def subject_spacing(field: SubjectField, resolution: int) -> float:
+    """Finest grid spacing for ``resolution`` cells along the subject's height."""
+    rest = field.profile.rest_joints
+    m = field.profile.margin
+    return float((rest.max(0) - rest.min(0) + 2 * m).max()) / resolution
 
 
 def grid_for_frame(field: SubjectField, cfg: SurfaceConfig) -> GridSpec:
+    """The posed bounds (per axis) on a lattice fixed in the world, so consecutive frames share nodes."""
     lo, hi = field.posed_bounds()
-    spacing = float((hi - lo).max()) / cfg.resolution
-    return GridSpec.around(lo, hi, spacing, levels=cfg.levels, pad=0.0)
+    h = subject_spacing(field, cfg.resolution)
+    stride = h * 2 ** cfg.levels
+    lo = np.floor(np.asarray(lo) / stride) * stride
+    return GridSpec.around(lo, hi, h, levels=cfg.levels, pad=0.0)
 
 
-def frame_surface(field: SubjectField, cfg: SurfaceConfig = SurfaceConfig()) -> tuple[Mesh, SparseGrid]:
-    """The mesh of the frame ``field`` is set to, and the sparse grid it came from."""
-    grid = evaluate_sparse(field.sdf, grid_for_frame(field, cfg), margin=cfg.margin)
-    mesh = extract_surface(grid)
-    if cfg.predicted_normals and len(mesh.vertices):
-        mesh = Mesh(mesh.vertices, mesh.faces, field.normals(mesh.vertices))
-    return mesh, grid
+@dataclass(frozen=True)
+class FrameSurface:
+    """A frame's mesh and how it was made."""
+
+    mesh: Mesh
+    grid: BandGrid
+    timings: dict[str, float]
+    """Milliseconds: ``field`` (SDF graph calls), ``grid`` (the rest of the band evaluation),
+    ``mesh`` (marching cubes), ``normals`` (f_norm at the vertices)."""
+    counters: dict[str, float]
+    """``queries`` (SDF points), ``normal_queries``, ``vertices``, ``faces``, ``reused`` (0/1),
+    ``dense_nodes`` (the grid's node count)."""
+
+
+def frame_surface(field: SubjectField, cfg: SurfaceConfig = SurfaceConfig()) -> tuple[Mesh, BandGrid]:
+    """The mesh of the frame ``field`` is set to, and the grid it came from (a full pass)."""
+    s = SurfaceExtractor(field, cfg, reuse=False).extract()
+    return s.mesh, s.grid
+
+
+class SurfaceExtractor:
+    """Meshes frame after frame from one field, reusing the previous frame's band when it can."""
+
+    def __init__(self, field: SubjectField, cfg: SurfaceConfig = SurfaceConfig(), reuse: bool | None = None) -> None:
+        self.field, self.cfg = field, cfg
+        self.reuse = cfg.reuse if reuse is None else reuse
+        self._prev: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # world cells, joints, rotations
+        self._since_full = 0
+        r = field.profile.meta.get("bounds", {}).get("bone_radii")
+        self._reach = float(np.max(r)) if r else 0.3
+
+    def reset(self) -> None:
+        """Forget the previous frame (the next one takes a full pass)."""
+        self._prev = None
+
+    def _moved_cells(self, spec: GridSpec) -> np.ndarray | None:
+        """The previous frame's crossed cells carried to this frame by the bone each is nearest to
+        (B'_j B_j^-1 x), as this spec's cells of the reuse level grown by one; None when a joint moved
+        by more than ``max_reuse_motion`` (a cut, a new clip: take a full pass)."""
+        cells_w, j0, r0 = self._prev
+        fr = self.field.frame
+        j1, r1 = fr.joints.astype(np.float64), fr.transforms[:, :3, :3].astype(np.float64)
+        lv = reuse_level(spec)
+        s = 2 ** lv
+        # carry cells of the reuse level (s fine cells wide: far fewer than the crossed fine cells)
+        cw = np.unique(np.floor_divide(cells_w, s), axis=0)
+        x = (s * cw + s / 2) * spec.spacing  # their centres, world
+        bone = _nearest_bone(x, j0, self.field.profile.parents)
+        rel = np.einsum("jab,jcb->jac", r1, r0)  # R1 R0^T per joint
+        y = np.einsum("kab,kb->ka", rel[bone], x - j0[bone]) + j1[bone]
+        # The carried band is only a start: evaluate_band grows it wherever the surface reaches its
+        # edge. A joint that jumped beyond max_reuse_motion is a cut: start afresh.
+        if np.max(np.linalg.norm(j1 - j0, axis=1)) > self.cfg.max_reuse_motion:
+            return None
+        origin = spec.lo / spec.spacing
+        c = np.floor((y / spec.spacing - origin) / s).astype(np.int64)
+        return _dilate(c, spec, lv, 1)
+
+    def extract(self) -> FrameSurface:
+        """The surface of the frame the field is set to."""
+        fld, cfg = self.field, self.cfg
+        spec = grid_for_frame(fld, cfg)
+        field_ms = [0.0]
+
+        def sdf(p: np.ndarray) -> np.ndarray:
+            t = time.perf_counter()
+            out = fld.sdf(p)
+            field_ms[0] += (time.perf_counter() - t) * 1e3
+            return out
+
+        start = None
+        if self.reuse and self._prev is not None and self._since_full < cfg.full_every:
+            start = self._moved_cells(spec)
+        t0 = time.perf_counter()
+        grid = evaluate_band(sdf, spec, cfg.band, start=start)
+        band_ms = (time.perf_counter() - t0) * 1e3
+        self._since_full = self._since_full + 1 if grid.reused else 0
+        t1 = time.perf_counter()
+        mesh = extract_surface(grid)
+        mesh_ms = (time.perf_counter() - t1) * 1e3
+        t2 = time.perf_counter()
+        if cfg.predicted_normals and len(mesh.vertices):
+            mesh = Mesh(mesh.vertices, mesh.faces, fld.normals(mesh.vertices))
+        normals_ms = (time.perf_counter() - t2) * 1e3
+        if self.reuse:
+            origin = np.round(spec.lo / spec.spacing).astype(np.int64)
+            fr = fld.frame
+            self._prev = (grid.crossed + origin, fr.joints.astype(np.float64).copy(),
+                          fr.transforms[:, :3, :3].astype(np.float64).copy())
+        n = spec.shape
+        return FrameSurface(
+            mesh=mesh, grid=grid,
+            timings={"field": field_ms[0], "grid": band_ms - field_ms[0], "mesh": mesh_ms, "normals": normals_ms},
+            counters={"queries": grid.queries, "normal_queries": len(mesh.vertices) if cfg.predicted_normals else 0,
+                      "vertices": len(mesh.vertices), "faces": len(mesh.faces), "reused": float(grid.reused),
+                      "dense_nodes": n[0] * n[1] * n[2]})
+
+
+def _nearest_bone(x: np.ndarray, joints: np.ndarray, parents: np.ndarray) -> np.ndarray:
+    """(K, 3) points -> (K,) index of the joint whose bone (the segment from its parent) is nearest."""
+    par = np.maximum(np.asarray(parents), 0)
+    a, e = joints[par], joints - joints[par]
+    ee = np.maximum((e * e).sum(1), 1e-12)
+    t = np.clip(((x[:, None, :] - a[None]) * e[None]).sum(-1) / ee, 0, 1)
+    d = np.linalg.norm(x[:, None, :] - (a[None] + t[..., None] * e[None]), axis=-1)
+    return d.argmin(1)
+
+
+def _dilate(c1: np.ndarray, spec: GridSpec, level: int, k: int) -> np.ndarray:
+    """Cells (K, 3) of ``level`` (any, even outside the spec) -> those inside, grown by ``k`` cells."""
+    from scipy import ndimage
+    shp1 = np.array([(s - 1) // 2 ** level for s in spec.shape])  # cells per axis at that level
+    c1 = c1[np.all((c1 >= -k) & (c1 < shp1 + k), axis=1)]
+    c1 = np.clip(c1, 0, shp1 - 1)
+    m = np.zeros(tuple(shp1), dtype=bool)
+    if len(c1):
+        m[c1[:, 0], c1[:, 1], c1[:, 2]] = True
+    m = ndimage.maximum_filter(m, size=2 * k + 1, mode="constant")
+    return np.argwhere(m)

@@ -12,9 +12,18 @@ from app.verbs.common import add_json_flag, emit
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("bench", help="benchmarks: synthetic scans, point sampling, training, fuzzing the readers",
-                       description="Benchmarks that report speed on this machine.")
-    bsub = p.add_subparsers(dest="bench_cmd", required=True, metavar="{synth,sampling,train,field,fuzz}")
+    p = sub.add_parser("bench", help="benchmarks: the streaming runtime, synthetic scans, point sampling, training, "
+                                     "the field, fuzzing the readers",
+                       description="Benchmarks that report speed on this machine. Without a subcommand: the "
+                                   "streaming runtime (as `ngif bench runtime`).")
+    # Plain `ngif bench --profile P --motion FILE` is the runtime benchmark (issue 9's command line);
+    # its options get their own dests so a subcommand's defaults cannot overwrite them.
+    from app.verbs import bench_runtime
+    bench_runtime.add_arguments(p, dest_prefix="rt_")
+    add_json_flag(p)
+    p.set_defaults(func=lambda a: bench_runtime.run(a, prefix="rt_"))
+    bsub = p.add_subparsers(dest="bench_cmd", required=False, metavar="{runtime,synth,sampling,train,field,fuzz}")
+    bench_runtime.add_parser(bsub)
     s = bsub.add_parser("synth", help="synthetic scans per second", description="Time ngif synth on the bundled walk.")
     s.add_argument("--scans", type=int, default=4, help="scans to make")
     s.add_argument("--resolution", type=float, default=6.0, help="grid spacing, mm")

@@ -108,6 +108,18 @@ def frame_from_message(msg: Any, now: float) -> PoseFrame:
     return PoseFrame(pose=pose, trans=trans, t=t, betas=betas)
 
 
+@dataclass(frozen=True)
+class Arrival:
+    """A pose as a mailbox accepted it, stamped so a consumer can tell poses apart and time them."""
+
+    frame: PoseFrame
+    seq: int
+    """1 for the first pose this mailbox accepted, then 2, 3...: tells a new pose from the one already
+    seen (``t`` cannot: a looping file or a restarted stream goes back in time)."""
+    at: float
+    """:func:`monotonic` when it was offered, seconds (the start of pose-to-mesh latency)."""
+
+
 @dataclass
 class PoseMailbox:
     """Thread-safe hand-over from the I/O thread to the frame loop."""
@@ -122,6 +134,8 @@ class PoseMailbox:
         self._queue: deque[PoseFrame] = deque()
         self._latest: PoseFrame | None = None
         self._latest_t = -math.inf
+        self._arrival: Arrival | None = None
+        self._accepted = 0
         self._event = threading.Event()
 
     def reject(self, kind: str, why: str) -> None:
@@ -150,6 +164,8 @@ class PoseMailbox:
                 self.stats.last_error = f"{peer}: t={frame.t:g} is older than the newest pose ({self._latest_t:g})"
                 return False
             self._latest, self._latest_t = frame, frame.t
+            self._accepted += 1
+            self._arrival = Arrival(frame, self._accepted, monotonic())
             if len(self._queue) >= self.capacity:
                 self._queue.popleft()
                 self.stats.overflow += 1
@@ -162,6 +178,11 @@ class PoseMailbox:
     def latest(self) -> PoseFrame | None:
         with self._lock:
             return self._latest
+
+    def latest_arrival(self) -> Arrival | None:
+        """The newest pose with its arrival number and time (taken together, under the lock)."""
+        with self._lock:
+            return self._arrival
 
     def drain(self) -> list[PoseFrame]:
         with self._lock:
@@ -184,7 +205,7 @@ def monotonic() -> float:
 
 
 class LiveSource:
-    """What the frame loop sees of any live source: ``latest()``, ``drain()``, ``stats()``.
+    """What the frame loop sees of any live source: ``latest()``, ``latest_arrival()``, ``drain()``, ``stats()``.
 
     Subclasses own their I/O thread and set ``self.box`` (a :class:`PoseMailbox`); they
     implement ``start()`` (returning self) and ``close()``.
@@ -201,6 +222,10 @@ class LiveSource:
     def latest(self) -> PoseFrame | None:
         """The newest complete pose, or None before the first; never blocks."""
         return self.box.latest()
+
+    def latest_arrival(self) -> Arrival | None:
+        """The newest pose stamped with its arrival number and time (see :class:`Arrival`), or None."""
+        return self.box.latest_arrival()
 
     def drain(self) -> list[PoseFrame]:
         """Every pose received since the last call, oldest first (bounded)."""

@@ -170,3 +170,27 @@ def test_bone_bound_holds_the_surface_and_clips_far_points(default_body, rng):
     assert float(model.bone_bound(far, frames).min()) > d_far - float(model.bone_radii.max()) - 1e-6 > 0
     bounded = model(far, frames, bounded=True)["sdf"]
     assert torch.all(bounded >= model.bone_bound(far, frames))
+
+
+@pytest.mark.parametrize("change", [
+    {}, {"distances": "l1"}, {"canonical_distances": True}, {"pose_root": True}, {"bone_coordinates": False},
+    {"weights_freqs": 0, "sdf_freqs": 0}, {"num_betas": 3},
+    {"sdf_net": MLPConfig(width=24, depth=4, skips=(1, 3), activation="relu")},
+], ids=lambda c: ",".join(c) or "default")
+def test_runtime_graph_is_the_models_function(default_body, rng, change):
+    """The exported form (features folded into the first layers) against the model's own forward,
+    for the settings that change what is folded."""
+    from training.export.profile import FieldGraph, _example_inputs, body_arrays
+    from training.export.runtime_graph import RuntimeGraph
+    torch.manual_seed(1)
+    model = NeuralGIF(replace(SMALL, **change)).eval()
+    model.bone_radii.copy_(torch.rand(24) * 0.2 + 0.05)  # a bound that matters somewhere
+    rest = body_arrays(default_body, None)["rest_joints"]
+    for output in ("sdf", "normal"):
+        ref, fast = FieldGraph(model, output), RuntimeGraph(model, output)
+        args = list(_example_inputs(ref, 3000, rest, seed=3))
+        if model.cfg.num_betas:
+            args[5] = torch.randn(model.cfg.num_betas)
+        with torch.no_grad():
+            a, b = ref(*args), fast(*args)
+        assert torch.allclose(a, b, atol=2e-5), (output, float((a - b).abs().max()))

@@ -21,6 +21,7 @@ from runtime.body import BodyModel, shape_body
 from runtime.profile import FRAME_INPUTS, GRAPH_OUTPUTS, OPTIONAL_INPUTS, write_profile
 from runtime.skeleton import NUM_JOINTS
 from training.model.config import ModelConfig
+from training.export.runtime_graph import RuntimeGraph
 from training.model.networks import Frames, NeuralGIF
 
 OPSET = 17
@@ -78,7 +79,10 @@ def export_graph(model: nn.Module, output: str, rest_joints: np.ndarray, check_p
     """ONNX bytes of ``model``'s ``output`` path ("sdf" or "normal"), its input spec, and the largest
     difference from torch over random points and poses (must stay under ``tolerance``)."""
     import onnxruntime as ort
-    graph = FieldGraph(model, output).eval()
+    graph = FieldGraph(model, output).eval()  # the reference: the model's own forward
+    # What is exported: for Neural-GIF the same function with its features folded into the first
+    # layers (runtime_graph.py); the check below compares it with the reference.
+    exported = RuntimeGraph(model, output).eval() if isinstance(model, NeuralGIF) else graph
     dtype = getattr(model, "autocast_dtype", None)
     if hasattr(model, "autocast_dtype"):
         model.autocast_dtype = None  # the exported graphs run in float32
@@ -90,7 +94,7 @@ def export_graph(model: nn.Module, output: str, rest_joints: np.ndarray, check_p
         if "point_weights" in graph.input_names:
             dyn["point_weights"] = {0: "N"}
         with torch.no_grad():
-            torch.onnx.export(graph, args, buf, input_names=graph.input_names, output_names=[out_name],
+            torch.onnx.export(exported, args, buf, input_names=graph.input_names, output_names=[out_name],
                               dynamic_axes=dyn, opset_version=OPSET, dynamo=False)
         blob = buf.getvalue()
         sess = ort.InferenceSession(blob, providers=["CPUExecutionProvider"])
@@ -165,3 +169,46 @@ def pose_identity(pose: np.ndarray) -> str:
     """A short hash of a pose (rounded to 1e-5 rad), so evaluation can refuse frames a profile trained on."""
     q = np.round(np.asarray(pose, dtype=np.float64).reshape(-1)[:72] * 1e5).astype(np.int64)
     return hashlib.sha256(q.tobytes()).hexdigest()[:16]
+
+
+def load_run_model(run: str | Path, bone_radii: Any = None) -> NeuralGIF:
+    """The model of a training run's work folder (its config.json and last checkpoint), in eval mode.
+    ``bone_radii`` (24,) replaces the checkpoint's (they are fitted after training, kept in the profile)."""
+    import json
+
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    from training.config import load_config
+    from training.train.config import TrainConfig
+    from training.train.loop import TrainError
+    run = Path(run)
+    for need in ("config.json", "checkpoint.safetensors"):
+        if not (run / need).is_file():
+            raise TrainError(f"{run}: not a training work folder (no {need})")
+    try:
+        cfg = load_config(TrainConfig, run / "config.json")
+        tensors = load_file(str(run / "checkpoint.safetensors"))
+    except (OSError, SafetensorError, json.JSONDecodeError) as e:
+        raise TrainError(f"{run}: unreadable run ({e})") from None
+    model = NeuralGIF(cfg.model)
+    state = {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}
+    state.setdefault("bone_radii", model.bone_radii)
+    model.load_state_dict(state)
+    if bone_radii is not None:
+        model.bone_radii.copy_(torch.as_tensor(np.asarray(bone_radii, dtype=np.float32)))
+    return model.eval()
+
+
+def reexport_profile(run: str | Path, like: str | Path, out: str | Path, command: str = "") -> dict[str, Any]:
+    """Export the run ``run`` again, keeping every piece of metadata of its profile ``like`` (bounds,
+    figures, commands, training poses): new graphs for the same trained networks."""
+    from runtime.body import load_body_model
+    from runtime.profile import load_profile
+    prof = load_profile(like)
+    model = load_run_model(run, prof.meta.get("bounds", {}).get("bone_radii"))
+    meta = {k: v for k, v in prof.meta.items() if k not in ("format", "version", "graphs", "body",
+                                                            "export_check_max_abs_diff")}
+    meta["exports"] = [*prof.meta.get("exports", []), {"command": command, "from": str(run),
+                                                      "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}]
+    return export_profile(model, out, load_body_model(), prof.betas, meta)

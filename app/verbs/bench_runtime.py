@@ -1,0 +1,399 @@
+"""``ngif bench runtime`` (also plain ``ngif bench --profile P --motion FILE``): the streaming
+runtime frame by frame at 128 and 256, beside dense evaluation and MISE on the same networks.
+
+Per frame: the body posed, the SDF evaluated on the sparse band, marching cubes on the crossed
+cells, f_norm at the vertices. Baselines, on the same frames and graphs: the whole grid evaluated in
+chunks of 1M points then marching cubes (what the official code does), and MISE from a 32-cell
+grid. The sparse mesh is compared with the dense one cell by cell (area missing and extra). The
+field's matrix work is set against this machine's matmul peak on the networks' own layer shapes.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from app.verbs.common import add_json_flag, emit
+
+
+def add_arguments(p: argparse.ArgumentParser, dest_prefix: str = "") -> None:
+    """The runtime benchmark's options (``dest_prefix`` keeps them apart from a subcommand's own)."""
+    d = dest_prefix
+    p.add_argument("--profile", dest=d + "profile", metavar="PROFILE", default="default",
+                   help="profile file or bundled name (default: %(default)s)")
+    p.add_argument("--motion", dest=d + "motion", metavar="FILE", type=Path, default=None,
+                   help="BVH or AMASS motion (default: the bundled CMU walk)")
+    p.add_argument("--frames", dest=d + "frames", metavar="N", type=int, default=12,
+                   help="frames timed per resolution: consecutive frames of the motion played at --rate "
+                        "(default: %(default)s)")
+    p.add_argument("--rate", dest=d + "rate", metavar="FPS", type=float, default=30.0,
+                   help="playback rate the timed frames are taken at: every (motion fps / rate)-th frame, so "
+                        "consecutive frames are as far apart as in a live stream (default: %(default)s)")
+    p.add_argument("--start", dest=d + "start", metavar="FRAME", type=int, default=0,
+                   help="first motion frame timed (default: %(default)s)")
+    p.add_argument("--resolutions", dest=d + "resolutions", metavar="LIST", default="128,256",
+                   help="grid resolutions, cells along the subject's height (default: %(default)s)")
+    p.add_argument("--dense-frames", dest=d + "dense_frames", metavar="N", type=int, default=2,
+                   help="frames of the dense and MISE baselines at each resolution (default: %(default)s)")
+    p.add_argument("--precision", dest=d + "precision", choices=("fp32", "int8"), default="fp32",
+                   help="graph precision of the timed runtime (default: %(default)s)")
+    p.add_argument("--compare-precision", dest=d + "compare", choices=("int8",), default=None,
+                   help="also run this precision on the same frames and report its fps and Point2Surface "
+                        "against the fp32 meshes")
+    p.add_argument("--no-reuse", dest=d + "no_reuse", action="store_true",
+                   help="a full coarse-to-fine pass every frame (no temporal reuse)")
+    p.add_argument("--threads", dest=d + "threads", metavar="N", type=int, default=0, help="onnxruntime threads (0: its default)")
+    p.add_argument("--cuda", dest=d + "cuda", action="store_true",
+                   help="insist on onnxruntime's CUDA execution provider (an error when it is not there)")
+    p.add_argument("--live-seconds", dest=d + "live_seconds", metavar="S", type=float, default=4.0,
+                   help="also stream the motion at its own rate through the frame loop for this long at the "
+                        "first resolution: latency and skipped poses (0: skip; default: %(default)s)")
+    p.add_argument("--plot", dest=d + "plot", metavar="PNG", type=Path, default=None,
+                   help="write a PNG of per-frame time by stage")
+
+
+def add_parser(bsub) -> None:
+    r = bsub.add_parser("runtime", help="frames per second of the streaming runtime, against dense and MISE",
+                        description=__doc__.split("\n\n")[0].replace("``", ""))
+    add_arguments(r)
+    add_json_flag(r)
+    r.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace, prefix: str = "") -> int:
+    a = {k[len(prefix):]: v for k, v in vars(args).items() if k.startswith(prefix)} if prefix else vars(args)
+    res = bench_runtime(**{k: a[k] for k in ("profile", "motion", "frames", "rate", "start", "resolutions", "dense_frames",
+                                               "precision", "compare", "no_reuse", "threads", "cuda",
+                                               "live_seconds", "plot")})
+    res["command"] = getattr(args, "command_line", "")
+    emit(res, args.json, _summary(res))
+    return 0
+
+
+# -- the measurement ----------------------------------------------------------------------------
+
+def _field(prof, precision: str, threads: int, cuda: bool):
+    from runtime.field import FieldConfig, SubjectField
+    providers = ("CUDAExecutionProvider",) if cuda else ()
+    return SubjectField(prof, FieldConfig(precision=precision, threads=threads, providers=providers))
+
+
+def _frames(n_frames: int, n: int) -> list[int]:
+    """``n`` indices spread evenly over ``n_frames``."""
+    n = max(1, min(n, n_frames))
+    return [int(i) for i in np.linspace(0, n_frames - 1, n).round()]
+
+
+def _playback_frames(n_frames: int, n: int, every: int, start: int) -> list[int]:
+    """``n`` consecutive frames of a playback that takes every ``every``-th frame from ``start``
+    (wrapping at the end, as a looping source does)."""
+    return [int((start + k * every) % n_frames) for k in range(max(1, n))]
+
+
+def _cell_area(mesh, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """Triangle areas and the grid cell each came from (its centroid's cell on the world lattice of
+    ``spacing``, which every grid here is aligned to), as one int64 key per triangle."""
+    if len(mesh.faces) == 0:
+        return np.zeros(0), np.zeros(0, np.int64)
+    t = mesh.vertices[mesh.faces].astype(np.float64)
+    area = 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
+    c = np.floor(t.mean(1) / spacing).astype(np.int64) + (1 << 20)
+    return area, (c[:, 0] << 42) | (c[:, 1] << 21) | c[:, 2]
+
+
+def compare_meshes(sparse, dense, spacing: float) -> dict[str, float]:
+    """Area of the dense mesh in cells the sparse one has no triangles in (missing), and the reverse
+    (extra), as fractions of the dense mesh's area."""
+    a_s, c_s = _cell_area(sparse, spacing)
+    a_d, c_d = _cell_area(dense, spacing)
+    total = float(a_d.sum()) or 1.0
+    missing = float(a_d[~np.isin(c_d, c_s)].sum()) / total
+    extra = float(a_s[~np.isin(c_s, c_d)].sum()) / total
+    return {"missing": missing, "extra": extra, "both": missing + extra,
+            "area_ratio": float(a_s.sum()) / total}
+
+
+def _flops_per_point(meta: dict) -> dict[str, int]:
+    """Multiply-adds x 2 per point of the exported graphs' matrix products (runtime_graph.py's shapes:
+    features folded into the first layers)."""
+    m = meta.get("model") or {}
+    J = 24
+
+    def mlp(cfg: dict, n_in: int, n_out: int) -> int:
+        w, depth, skips = int(cfg["width"]), int(cfg["depth"]), set(cfg.get("skips", []))
+        f, k_in = 0, n_in
+        for k in range(depth):
+            f += (k_in + (n_in if k in skips and k > 0 else 0)) * w
+            k_in = w
+        return 2 * (f + w * n_out)
+
+    pe = lambda freqs: 3 + 6 * int(freqs)  # noqa: E731
+    try:
+        feat = J + J  # w (for w o theta, folded) and the joint distances
+        w_net = mlp(m["weights_net"], pe(m["weights_freqs"]) + J, J) if m.get("skinning", "learned") == "learned" else 0
+        d_net = mlp(m["deform_net"], pe(m["deform_freqs"]) + feat, 3) if m.get("displacement", True) else 0
+        s_net = mlp(m["sdf_net"], pe(m["sdf_freqs"]) + feat, 1)
+        n_net = mlp(m["normal_net"], pe(m["normal_freqs"]) + feat, 3)
+    except (KeyError, TypeError, ValueError):
+        return {"sdf": 0, "normal": 0}
+    blend = 2 * J * 12 + 2 * 3 * J * 2  # the blended transform, the distance products
+    return {"sdf": w_net + d_net + s_net + blend + 2 * 3 * J * 2, "normal": w_net + d_net + n_net + blend}
+
+
+def matmul_peak(width: int, chunk: int = 8192, threads: int = 0, seconds: float = 1.0) -> float:
+    """FLOP/s of onnxruntime on this machine for a stack of Gemm + LeakyReLU layers of the networks'
+    hidden shape (chunk x width) @ (width x width): the ceiling the field can approach."""
+    import onnxruntime as ort
+    from onnx import TensorProto, helper, numpy_helper
+    rng = np.random.default_rng(0)
+    nodes, inits, x = [], [], "x"
+    for k in range(4):
+        inits += [numpy_helper.from_array((rng.normal(size=(width, width)) * 0.05).astype(np.float32), f"W{k}"),
+                  numpy_helper.from_array(np.zeros(width, np.float32), f"b{k}")]
+        nodes += [helper.make_node("Gemm", [x, f"W{k}", f"b{k}"], [f"g{k}"], transB=1),
+                  helper.make_node("LeakyRelu", [f"g{k}"], [f"a{k}"], alpha=0.1)]
+        x = f"a{k}"
+    g = helper.make_graph(nodes, "peak", [helper.make_tensor_value_info("x", TensorProto.FLOAT, ["N", width])],
+                          [helper.make_tensor_value_info(x, TensorProto.FLOAT, ["N", width])], inits)
+    model = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    opts = ort.SessionOptions()
+    if threads:
+        opts.intra_op_num_threads = threads
+    s = ort.InferenceSession(model.SerializeToString(), opts, providers=["CPUExecutionProvider"])
+    xin = rng.normal(size=(chunk, width)).astype(np.float32)
+    s.run(None, {"x": xin})
+    best, t_end = np.inf, time.perf_counter() + seconds
+    while time.perf_counter() < t_end:
+        t = time.perf_counter()
+        s.run(None, {"x": xin})
+        best = min(best, time.perf_counter() - t)
+    return 4 * 2 * chunk * width * width / best
+
+
+def _timed_frames(fld, seq, idx: list[int], res: int, reuse: bool, keep: set[int]):
+    from runtime.stream import run_sequence, surface_producer
+    from runtime.surface import SurfaceConfig, SurfaceExtractor, grid_for_frame
+    ex = SurfaceExtractor(fld, SurfaceConfig(resolution=res), reuse=reuse)
+    produce = surface_producer(ex)
+    list(run_sequence(seq, produce, [idx[0]]))  # warm-up (sessions, caches)
+    ex.reset()
+    rows, meshes = [], {}
+    for r in run_sequence(seq, produce, idx):
+        row = {"frame": r.arrival, "total_ms": r.compute_ms, **{f"{k}_ms": v for k, v in r.timings.items()},
+               **r.counters}
+        rows.append(row)
+        if r.arrival in keep:
+            meshes[r.arrival] = (r.mesh, grid_for_frame(fld, ex.cfg))
+    return rows, meshes
+
+
+def _baselines(fld, seq, frames: list[int], res: int, meshes: dict) -> dict[str, Any]:
+    """Dense and MISE on ``frames``, each compared with the sparse mesh of the same frame."""
+    from runtime.grid import GridSpec, evaluate_dense, evaluate_mise
+    from runtime.mesh import extract_surface
+    from runtime.grid import SparseGrid
+    from runtime.surface import subject_spacing
+    out = {"frames": frames, "dense_ms": [], "dense_queries": [], "mise_ms": [], "mise_queries": [],
+           "sparse_vs_dense": [], "mise_vs_dense": []}
+    for i in frames:
+        fld.set_frame(seq.poses[i], seq.trans[i])
+        sparse, spec = meshes[i]
+        t = time.perf_counter()
+        vals = evaluate_dense(fld.sdf, spec, chunk=1 << 20)  # the official code's 1M-point chunks
+        dense = extract_surface(SparseGrid(values=vals, mask=np.ones(vals.shape, bool), spec=spec, queries=vals.size))
+        out["dense_ms"].append((time.perf_counter() - t) * 1e3)
+        out["dense_queries"].append(int(vals.size))
+        # MISE from a 32-cell grid (along the subject's height) up to this resolution
+        levels = max(1, int(round(np.log2(res / 32))))
+        h = subject_spacing(fld, res)
+        stride = h * 2 ** levels
+        lo, hi = fld.posed_bounds()
+        mspec = GridSpec.around(np.floor(np.asarray(lo) / stride) * stride, hi, h, levels=levels, pad=0.0)
+        t = time.perf_counter()
+        mg = evaluate_mise(fld.sdf, mspec)
+        mise = extract_surface(mg)
+        out["mise_ms"].append((time.perf_counter() - t) * 1e3)
+        out["mise_queries"].append(int(mg.queries))
+        out["sparse_vs_dense"].append(compare_meshes(sparse, dense, spec.spacing))
+        out["mise_vs_dense"].append(compare_meshes(mise, dense, spec.spacing))
+        out.setdefault("dense_meshes", {})[i] = dense
+    return out
+
+
+def _p2s_mm(a, b, samples: int = 30000) -> float:
+    """Mean distance (mm) from points on mesh ``a`` to mesh ``b``."""
+    try:
+        from training.data.sampling import sample_surface
+        from training.evaluate.metrics import point_to_mesh
+    except ImportError:
+        return float("nan")
+    if len(a.faces) == 0 or len(b.faces) == 0:
+        return float("nan")
+    p, _, _ = sample_surface(a.vertices.astype(np.float64), a.faces, samples, np.random.default_rng(0))
+    return float(point_to_mesh(p, b.vertices, b.faces).mean() * 1000)
+
+
+def _live(fld, seq, res: int, reuse: bool, seconds: float) -> dict[str, Any]:
+    """The motion played at its own rate into the frame loop for ``seconds``."""
+    from runtime.stream import FrameLoop, SequencePlayer, surface_producer
+    from runtime.surface import SurfaceConfig, SurfaceExtractor
+    ex = SurfaceExtractor(fld, SurfaceConfig(resolution=res), reuse=reuse)
+    with SequencePlayer(seq, loop=True) as player, FrameLoop(player, surface_producer(ex)) as loop:
+        time.sleep(seconds)
+        st = loop.stats()
+    keep = ("frames", "skipped", "fps", "source_fps")
+    out = {k: st.get(k) for k in keep}
+    for k in ("latency_ms",):
+        if isinstance(st.get(k), dict):
+            out[k] = st[k]
+    return out
+
+
+def bench_runtime(profile: str = "default", motion: Path | None = None, frames: int = 12, rate: float = 30.0,
+                  start: int = 0, resolutions: str = "128,256", dense_frames: int = 2, precision: str = "fp32",
+                  compare: str | None = None, no_reuse: bool = False, threads: int = 0, cuda: bool = False,
+                  live_seconds: float = 4.0, plot: Path | None = None) -> dict[str, Any]:
+    import os
+    import platform
+    from runtime.poses import open_motion
+    from runtime.poses.model_assets import DEFAULT_MOTION_PATH
+    from runtime.profile import load_profile
+    prof = load_profile(profile)
+    if prof.needs_point_weights:
+        raise SystemExit(f"ngif bench runtime: error: {prof.path} copies weights from the body (an ablation); "
+                         "the runtime streams profiles with f_w")
+    seq = open_motion(motion or DEFAULT_MOTION_PATH)
+    fld = _field(prof, precision, threads, cuda)
+    try:
+        res_list = [int(r) for r in str(resolutions).split(",") if r.strip()]
+    except ValueError:
+        raise SystemExit(f"ngif bench runtime: error: --resolutions: expected numbers like 128,256, got {resolutions!r}")
+    if not res_list or min(res_list) < 16:
+        raise SystemExit("ngif bench runtime: error: --resolutions: at least one resolution of 16 or more")
+    if not (rate > 0):
+        raise SystemExit(f"ngif bench runtime: error: --rate: expected a positive rate, got {rate}")
+    every = max(1, int(round(seq.fps / rate)))
+    idx = _playback_frames(seq.num_frames, frames, every, max(0, start))
+    dense_idx = _frames(len(idx), dense_frames)
+    dense_frames_ = [idx[k] for k in dense_idx] if dense_frames > 0 else []
+    flops = _flops_per_point(prof.meta)
+    widths = [int((prof.meta.get("model") or {}).get("sdf_net", {}).get("width", 128))]
+    peak = matmul_peak(widths[0], threads=threads)
+    out: dict[str, Any] = {
+        "bench": "runtime", "profile": str(prof.path), "motion": str(seq.source), "motion_frames": seq.num_frames,
+        "frames": idx, "every": every, "playback_fps": round(seq.fps / every, 2), "precision": precision, "reuse": not no_reuse, "providers": list(fld.providers),
+        "cpu_count": os.cpu_count(), "machine": platform.machine(),
+        "matmul_peak_gflops": round(peak / 1e9, 1), "matmul_peak_shape": f"8192x{widths[0]} @ {widths[0]}x{widths[0]}",
+        "flops_per_point": flops, "resolutions": {}}
+    per_frame_rows = {}
+    worst = 0.0
+    for res in res_list:
+        rows, meshes = _timed_frames(fld, seq, idx, res, not no_reuse, set(dense_frames_))
+        per_frame_rows[res] = rows
+        total = sum(r["total_ms"] for r in rows)
+        q = np.array([r["queries"] for r in rows], float)
+        dn = np.array([r["dense_nodes"] for r in rows], float)
+        field_ms = sum(r["field_ms"] for r in rows)
+        stages = {s: round(float(np.mean([r.get(f"{s}_ms", 0.0) for r in rows])), 2)
+                  for s in ("pose", "field", "grid", "mesh", "normals")}
+        r_out: dict[str, Any] = {
+            "fps": round(1000 * len(rows) / total, 2), "ms_per_frame": round(total / len(rows), 1),
+            "stage_ms": stages, "queries_per_frame": int(q.mean()), "queries_max": int(q.max()),
+            "normal_queries_per_frame": int(np.mean([r["normal_queries"] for r in rows])),
+            "query_fraction": round(float((q / dn).mean()), 5), "query_fraction_max": round(float((q / dn).max()), 5),
+            "query_fraction_of_cube": round(float(q.mean() / (res + 1) ** 3), 5),
+            "dense_nodes": int(dn.mean()), "reused_frames": int(sum(r["reused"] for r in rows)),
+            "latency_ms_mean": round(total / len(rows), 1), "latency_ms_max": round(max(r["total_ms"] for r in rows), 1),
+            "vertices": int(np.mean([r["vertices"] for r in rows])),
+            "field_points_per_s": int(q.sum() / (field_ms / 1000)) if field_ms else 0}
+        r_out["field_gflops"] = round(r_out["field_points_per_s"] * flops["sdf"] / 1e9, 1)
+        r_out["peak_fraction"] = round(r_out["field_points_per_s"] * flops["sdf"] / peak, 3)
+        if dense_frames_:
+            b = _baselines(fld, seq, dense_frames_, res, meshes)
+            sparse_ms = [next(r["total_ms"] for r in rows if r["frame"] == i) for i in dense_frames_]
+            r_out["dense"] = {"frames": dense_frames_, "ms": [round(x) for x in b["dense_ms"]],
+                              "queries": b["dense_queries"]}
+            r_out["mise"] = {"frames": dense_frames_, "ms": [round(x) for x in b["mise_ms"]],
+                             "queries": b["mise_queries"],
+                             "vs_dense": [{k: round(v, 6) for k, v in c.items()} for c in b["mise_vs_dense"]]}
+            r_out["sparse_ms_same_frames"] = [round(x) for x in sparse_ms]
+            r_out["speedup_vs_dense"] = round(float(np.mean(b["dense_ms"]) / np.mean(sparse_ms)), 2)
+            r_out["speedup_vs_mise"] = round(float(np.mean(b["mise_ms"]) / np.mean(sparse_ms)), 2)
+            r_out["vs_dense"] = [{k: round(v, 6) for k, v in c.items()} for c in b["sparse_vs_dense"]]
+            r_out["missing_area_fraction"] = round(max(c["missing"] for c in b["sparse_vs_dense"]), 6)
+            r_out["extra_area_fraction"] = round(max(c["extra"] for c in b["sparse_vs_dense"]), 6)
+            worst = max(worst, max(c["both"] for c in b["sparse_vs_dense"]))
+            if compare:
+                fq = _field(prof, compare, threads, cuda)
+                rows_q, meshes_q = _timed_frames(fq, seq, idx, res, not no_reuse, set(dense_frames_))
+                r_out[compare] = {
+                    "fps": round(1000 * len(rows_q) / sum(r["total_ms"] for r in rows_q), 2),
+                    "p2s_mm_vs_fp32": [round(_p2s_mm(meshes_q[i][0], meshes[i][0]), 3) for i in dense_frames_],
+                    "p2s_mm_vs_dense_fp32": [round(_p2s_mm(meshes_q[i][0], b["dense_meshes"][i]), 3)
+                                             for i in dense_frames_]}
+        out["resolutions"][str(res)] = r_out
+        out[f"fps_{res}"] = r_out["fps"]
+        out[f"query_fraction_{res}"] = r_out["query_fraction"]
+        if "speedup_vs_dense" in r_out:
+            out[f"speedup_vs_dense_{res}"] = r_out["speedup_vs_dense"]
+            out[f"speedup_vs_mise_{res}"] = r_out["speedup_vs_mise"]
+    # the worst frame over every resolution: (missing + extra) area against the dense mesh
+    out["missing_area_fraction"] = round(worst, 6) if dense_frames_ else None
+    out["peak_fraction"] = max(r["peak_fraction"] for r in out["resolutions"].values())
+    if live_seconds > 0:
+        out["live"] = {"resolution": res_list[0], **_live(fld, seq, res_list[0], not no_reuse, live_seconds)}
+    if plot is not None:
+        out["plot"] = _plot(per_frame_rows, plot)
+    return out
+
+
+def _plot(rows_by_res: dict[int, list[dict]], path: Path) -> str | None:
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    stages = ("pose", "field", "grid", "mesh", "normals")
+    fig, axes = plt.subplots(1, len(rows_by_res), figsize=(6 * len(rows_by_res), 4), squeeze=False)
+    for ax, (res, rows) in zip(axes[0], rows_by_res.items()):
+        x = np.arange(len(rows))
+        bottom = np.zeros(len(rows))
+        for s in stages:
+            v = np.array([r.get(f"{s}_ms", 0.0) for r in rows])
+            ax.bar(x, v, bottom=bottom, label=s)
+            bottom += v
+        ax.set_title(f"{res} cells: ms per frame by stage")
+        ax.set_xlabel("benchmark frame")
+        ax.set_ylabel("ms")
+        ax.set_xticks(x, [str(r["frame"]) for r in rows], rotation=90, fontsize=7)
+    axes[0][0].legend()
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return str(path)
+
+
+def _summary(r: dict) -> str:
+    lines = [f"runtime on {r['profile']} ({r['precision']}, {', '.join(r['providers'])}), motion {r['motion']}, "
+             f"{len(r['frames'])} frames; matmul peak {r['matmul_peak_gflops']} GFLOP/s"]
+    for res, x in r["resolutions"].items():
+        s = ", ".join(f"{k} {v:.0f}" for k, v in x["stage_ms"].items())
+        line = (f"  {res}: {x['fps']} fps ({x['ms_per_frame']} ms: {s}), {x['queries_per_frame']:,} queries "
+                f"({100 * x['query_fraction']:.2f}% of the grid), field {x['field_points_per_s']:,} points/s = "
+                f"{100 * x['peak_fraction']:.0f}% of peak")
+        if "speedup_vs_dense" in x:
+            line += (f"; {x['speedup_vs_dense']}x dense, {x['speedup_vs_mise']}x MISE; area vs dense: "
+                     f"{100 * x['missing_area_fraction']:.3f}% missing, {100 * x['extra_area_fraction']:.3f}% extra")
+        lines.append(line)
+    if "live" in r:
+        lv = r["live"]
+        lines.append(f"  live at {lv['resolution']}: {lv.get('fps')} fps while the motion played at "
+                     f"{lv.get('source_fps')} poses/s, {lv.get('skipped')} skipped")
+    return "\n".join(lines)

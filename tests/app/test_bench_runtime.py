@@ -1,0 +1,68 @@
+"""``ngif bench`` (the runtime benchmark): its JSON, the mesh comparison it reports, int8 graphs."""
+import json
+
+import numpy as np
+import pytest
+
+from app.cli import main
+from app.verbs.bench_runtime import compare_meshes
+from runtime.mesh import Mesh
+
+
+def test_bench_runtime_json(capsys, tmp_path):
+    png = tmp_path / "stages.png"
+    assert main(["bench", "--frames", "3", "--resolutions", "32,48", "--dense-frames", "1", "--live-seconds", "0.5",
+                 "--plot", str(png), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    for k in ("fps_32", "fps_48", "query_fraction_48", "speedup_vs_dense_48", "speedup_vs_mise_48",
+              "missing_area_fraction", "peak_fraction"):
+        assert k in res, k
+    r = res["resolutions"]["48"]
+    assert r["fps"] > 0 and 0 < r["query_fraction"] < 1 and r["queries_per_frame"] > 0
+    assert set(r["stage_ms"]) == {"pose", "field", "grid", "mesh", "normals"}
+    assert r["speedup_vs_dense"] > 1  # even at 48 cells the band queries less than the whole grid
+    assert res["missing_area_fraction"] <= 1e-3  # the sparse mesh is the dense one
+    assert 0 < res["peak_fraction"] < 1.5 and res["matmul_peak_gflops"] > 0
+    assert res["live"]["frames"] >= 1 and res["frames"] == [0, 4, 8]  # 120 fps walk played at 30
+    assert png.stat().st_size > 1000
+    # the same benchmark as a subcommand
+    assert main(["bench", "runtime", "--frames", "1", "--resolutions", "32", "--dense-frames", "0",
+                 "--live-seconds", "0", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["fps_32"] > 0
+
+
+def test_bench_runtime_rejects_bad_options():
+    with pytest.raises(SystemExit, match="--resolutions: expected numbers"):
+        main(["bench", "--resolutions", "abc"])
+    with pytest.raises(SystemExit, match="--rate"):
+        main(["bench", "--rate", "0"])
+
+
+def test_compare_meshes_measures_missing_and_extra_area():
+    g = np.stack(np.meshgrid(np.arange(6), np.arange(6), indexing="ij"), -1).reshape(-1, 2) * 0.01 + 0.003
+    v = np.concatenate([g, np.full((len(g), 1), 0.0043)], 1).astype(np.float32)
+    quads = [(i * 6 + j, i * 6 + j + 1, (i + 1) * 6 + j) for i in range(5) for j in range(5)]
+    f = np.array(quads, np.int32)
+    full = Mesh(v, f)
+    assert compare_meshes(full, full, 0.01) == {"missing": 0.0, "extra": 0.0, "both": 0.0, "area_ratio": 1.0}
+    part = Mesh(v, f[5:])  # one row of five cells gone
+    c = compare_meshes(part, full, 0.01)
+    assert c["missing"] == pytest.approx(0.2) and c["extra"] == 0.0
+    assert compare_meshes(full, part, 0.01)["extra"] == pytest.approx(0.25)
+
+
+def test_int8_graphs_run_close_to_fp32():
+    pytest.importorskip("onnx")
+    from runtime.field import FieldConfig, SubjectField
+    from runtime.profile import load_profile
+    prof = load_profile("default")
+    a, b = SubjectField(prof), SubjectField(prof, FieldConfig(precision="int8"))
+    pose = np.zeros(72)
+    for f in (a, b):
+        f.set_frame(pose)
+    lo, hi = a.posed_bounds()
+    p = lo + (hi - lo) * np.random.default_rng(0).random((4000, 3))
+    d = np.abs(a.sdf(p) - b.sdf(p))
+    assert d.mean() < 0.005 and d.max() < 0.05  # metres: quantisation, not a different field
+    with pytest.raises(ValueError, match="precision"):
+        SubjectField(prof, FieldConfig(precision="fp8"))

@@ -1,0 +1,190 @@
+"""The runtime's sparse evaluator (``runtime.grid.evaluate_band``) against dense evaluation on
+analytic SDFs, temporal reuse over a moving shape, and the MISE baseline's known weakness."""
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from runtime.grid import BandConfig, GridSpec, evaluate_band, evaluate_dense, evaluate_mise
+from runtime.mesh import extract_surface
+from runtime.skeleton import NUM_JOINTS, PARENTS_ARRAY
+
+
+def sphere(p, c=(0.1, 0.0, -0.05), r=0.3):
+    return np.linalg.norm(p - np.asarray(c), axis=1) - r
+
+
+def torus(p):
+    q = np.stack([np.linalg.norm(p[:, [0, 2]], axis=1) - 0.3, p[:, 1]], 1)
+    return np.linalg.norm(q, axis=1) - 0.06
+
+
+def plates(p):
+    """Two plates 1.2 cm thick with a 3 cm gap: thinner than a coarse cell, closer than one."""
+    a = np.abs(p[:, 1] - 0.021) - 0.006
+    b = np.abs(p[:, 1] + 0.021) - 0.006
+    q = np.maximum(np.abs(p[:, 0]) - 0.3, np.abs(p[:, 2]) - 0.3)
+    return np.minimum(np.maximum(a, q), np.maximum(b, q))
+
+
+def tiny(p):
+    """A big sphere and, far from it, one smaller than a coarse cell (16 fine cells = 16 cm)."""
+    return np.minimum(sphere(p), np.linalg.norm(p - [-0.37, 0.31, 0.33], axis=1) - 0.025)
+
+
+def crossed_cells(values: np.ndarray) -> set[tuple[int, int, int]]:
+    """Every cell of a dense grid whose corners differ in sign (what marching cubes meshes)."""
+    s = values <= 0  # inside for scikit-image
+    n = np.array(values.shape) - 1
+    corners = [s[a:a + n[0], b:b + n[1], c:c + n[2]] for a in (0, 1) for b in (0, 1) for c in (0, 1)]
+    mixed = np.logical_or.reduce(corners) & ~np.logical_and.reduce(corners)
+    return set(map(tuple, np.argwhere(mixed)))
+
+
+def area(mesh) -> float:
+    t = mesh.vertices[mesh.faces].astype(np.float64)
+    return float(0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1).sum())
+
+
+def spec_for(spacing=0.01, levels=4):
+    return GridSpec.around([-0.5] * 3, [0.5] * 3, spacing, levels=levels)
+
+
+@pytest.mark.parametrize("f", [sphere, torus, plates, tiny], ids=["sphere", "torus", "plates", "tiny"])
+def test_band_finds_every_crossed_cell_and_the_dense_mesh(f):
+    spec = spec_for()
+    dense = evaluate_dense(f, spec)
+    g = evaluate_band(f, spec, BandConfig(lipschitz=1.0, coarse_lipschitz=1.0))  # exact SDFs
+    want = crossed_cells(dense)
+    assert set(map(tuple, g.crossed)) == want
+    # the corners of every crossed cell are exact, so the mesh is the dense one
+    c = g.crossed
+    for o in np.stack(np.meshgrid(*[[0, 1]] * 3, indexing="ij"), -1).reshape(-1, 3):
+        k = c + o
+        assert g.exact[k[:, 0], k[:, 1], k[:, 2]].all()
+        np.testing.assert_allclose(g.values[k[:, 0], k[:, 1], k[:, 2]], dense[k[:, 0], k[:, 1], k[:, 2]], atol=1e-6)
+    from runtime.grid import SparseGrid
+    m_dense = extract_surface(SparseGrid(dense, np.ones(dense.shape, bool), spec, dense.size))
+    m_band = extract_surface(g)
+    assert len(m_band.faces) == len(m_dense.faces)
+    assert area(m_band) == pytest.approx(area(m_dense), rel=1e-6)
+    assert g.queries < 0.1 * dense.size
+
+
+def test_band_components_and_levels():
+    g = evaluate_band(tiny, spec_for(), BandConfig(lipschitz=1.0, coarse_lipschitz=1.0))
+    from scipy import ndimage
+    m = np.zeros(tuple(np.array(g.spec.shape) - 1), bool)
+    m[tuple(g.crossed.T)] = True
+    _, n = ndimage.label(m, structure=np.ones((3, 3, 3)))
+    assert n == 2  # the small sphere is found, not just the big one
+    assert len(g.level_queries) == g.spec.levels + 1 and sum(g.level_queries) == g.queries
+
+
+def test_band_mesh_is_outward_and_on_the_surface():
+    g = evaluate_band(sphere, spec_for())
+    m = extract_surface(g)
+    c = np.array([0.1, 0.0, -0.05])
+    assert np.abs(np.linalg.norm(m.vertices - c, axis=1) - 0.3).max() < 2e-3
+    assert np.mean(np.sum(m.normals * (m.vertices - c), axis=1) > 0) > 0.999
+    tri = m.vertices[m.faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    big = np.linalg.norm(fn, axis=1) > 1e-8
+    assert np.mean((np.sum(fn * (tri.mean(1) - c), axis=1) > 0)[big]) > 0.999  # counter-clockwise from outside
+
+
+def test_a_steeper_function_than_assumed_still_closes_each_surface_found():
+    """|grad f| = 3 with lipschitz 1: signs inferred from bounds can be wrong, but every cell the
+    tracking reaches is exact and each surface it touches is followed until it closes."""
+    f = lambda p: 3.0 * sphere(p)  # noqa: E731
+    spec = spec_for()
+    g = evaluate_band(f, spec, BandConfig(lipschitz=1.0, coarse_lipschitz=3.0))
+    assert set(map(tuple, g.crossed)) == crossed_cells(evaluate_dense(f, spec))
+
+
+def test_empty_field_and_bad_grid():
+    spec = spec_for(0.05, levels=2)
+    g = evaluate_band(lambda p: np.ones(len(p)), spec)
+    assert len(g.crossed) == 0 and len(extract_surface(g).faces) == 0
+    with pytest.raises(ValueError, match="whole coarse cells"):
+        evaluate_band(sphere, GridSpec(np.zeros(3), np.ones(3) * 0.33, 0.01, levels=3))
+
+
+def test_mise_misses_what_is_thinner_than_its_coarse_grid():
+    """The baseline's known weakness (sign changes only): plates thinner than a coarse cell are lost,
+    while evaluate_band keeps them."""
+    spec = spec_for(0.01, levels=3)
+    dense_cells = crossed_cells(evaluate_dense(plates, spec))
+    mise = evaluate_mise(plates, spec)
+    assert len(extract_surface(mise).faces) < 0.5 * len(dense_cells)
+    assert set(map(tuple, evaluate_band(plates, spec).crossed)) == dense_cells
+
+
+# -- temporal reuse ----------------------------------------------------------------------------
+
+class MovingSphereField:
+    """A stand-in for ``SubjectField``: a sphere riding on the pelvis of a skeleton that walks along
+    x (and turns), with the profile fields ``SurfaceExtractor`` reads."""
+
+    def __init__(self, radius=0.25):
+        rest = np.zeros((NUM_JOINTS, 3))
+        rest[1:] = np.random.default_rng(0).normal(scale=0.3, size=(NUM_JOINTS - 1, 3))
+        self.profile = SimpleNamespace(rest_joints=rest, margin=0.3, parents=PARENTS_ARRAY,
+                                       meta={"bounds": {"bone_radii": [0.3] * NUM_JOINTS}}, takes_betas=False)
+        self.radius = radius
+        self.queries = 0
+        self.set(0.0, 0.0)
+
+    def set(self, x: float, angle: float) -> None:
+        c, s = np.cos(angle), np.sin(angle)
+        R = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+        T = np.tile(np.eye(4), (NUM_JOINTS, 1, 1))
+        T[:, :3, :3] = R
+        T[:, :3, 3] = [x, 0, 0]
+        joints = self.profile.rest_joints @ R.T + [x, 0, 0]
+        self.centre = np.array([x, 0.0, 0.0]) + R @ np.array([0.15, 0.0, 0.0])  # off the rotation axis
+        self.frame = SimpleNamespace(joints=joints, transforms=T)
+
+    def sdf(self, p):
+        self.queries += len(p)
+        return (np.linalg.norm(p - self.centre, axis=1) - self.radius).astype(np.float32)
+
+    def normals(self, p):
+        d = p - self.centre
+        return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
+
+    def posed_bounds(self):
+        j = self.frame.joints
+        return j.min(0) - self.profile.margin, j.max(0) + self.profile.margin
+
+
+def test_temporal_reuse_loses_nothing_over_100_frames():
+    from runtime.surface import SurfaceConfig, SurfaceExtractor, grid_for_frame
+    fld = MovingSphereField()
+    cfg = SurfaceConfig(resolution=64, levels=3, band=BandConfig(lipschitz=1.0, coarse_lipschitz=1.0),
+                        predicted_normals=False, full_every=1000)
+    ex = SurfaceExtractor(fld, cfg)
+    reused = 0
+    queries = {True: [], False: []}
+    for k in range(100):
+        # 1.5 cm and 2 degrees a frame, and one jump (a cut) at frame 60
+        fld.set(0.015 * k + (0.8 if k >= 60 else 0.0), np.deg2rad(2.0 * k))
+        s = ex.extract()
+        reused += s.grid.reused
+        queries[s.grid.reused].append(s.grid.queries)
+        dense = evaluate_dense(fld.sdf, grid_for_frame(fld, cfg))
+        assert set(map(tuple, s.grid.crossed)) == crossed_cells(dense), f"frame {k}"
+        assert s.grid.reused == (k not in (0, 60)), f"frame {k}: reuse expected except after a cut"
+    assert reused == 98
+    assert np.mean(queries[True]) < np.mean(queries[False])  # reuse is cheaper than a full pass
+
+
+def test_reuse_takes_periodic_full_passes():
+    from runtime.surface import SurfaceConfig, SurfaceExtractor
+    fld = MovingSphereField()
+    ex = SurfaceExtractor(fld, SurfaceConfig(resolution=32, levels=2, predicted_normals=False, full_every=5))
+    flags = []
+    for k in range(12):
+        fld.set(0.01 * k, 0.0)
+        flags.append(ex.extract().grid.reused)
+    assert flags == [False, True, True, True, True, True, False, True, True, True, True, True]

@@ -1,0 +1,212 @@
+"""The exported form of a Neural-GIF model: the same function as ``NeuralGIF.forward`` for one
+frame, rewritten so onnxruntime spends its time in matrix products instead of per-joint geometry.
+
+The reference graph (``FieldGraph``) evaluates every point's coordinates in all 24 bone frames
+(P x 24 x 3), the weighted pose (P x 72) and the bone bound over joint regions (P x 24 x 24),
+then feeds them to the first layers. Everything in those features that is linear in the point or
+in the blend weights is folded, once per call, into the first layer's weight matrix:
+
+- ``B_i^-1 p - r_i`` (72 values) and the pelvis-frame point are affine in p: their share of the
+  first layer of f_w is ``p @ A + a`` with A (3 x width), computed from the bone transforms;
+- ``w o theta`` (72 values) is linear in w: its share is ``w @ M_theta`` with M_theta (24 x width);
+- joint distances come from one (P, 3) x (3, 24) product (``|q|^2 - 2 q.j + |j|^2``, points
+  centred on the pelvis so float32 keeps its precision);
+- the bone bound ``min_j min_{b touches j} (d_b - r_j)`` equals ``min_b (d_b - max(r_b, r_parent(b)))``,
+  which needs the 24 segment distances only (P x 24 instead of P x 24 x 24);
+- points are (P, 3) matrices, so every layer exports as one Gemm (with its activation fused by
+  onnxruntime) instead of a batched MatMul plus Add.
+
+The result matches the reference to float32 rounding (the export checks it against torch).
+"""
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from runtime.skeleton import NUM_JOINTS, PARENTS_ARRAY
+from training.model.networks import MLP, NeuralGIF, inverse_3x3
+
+_PARENT = [max(int(p), 0) for p in PARENTS_ARRAY.tolist()]
+
+
+def _sincos_matrix(freqs: int, scale: float) -> Tensor:
+    """(3, 3 * freqs): u @ S = [2^k pi u_c / scale] in the order of ``positional_encoding`` (k major)."""
+    s = torch.zeros(3, 3 * freqs)
+    for k in range(freqs):
+        for c in range(3):
+            s[c, 3 * k + c] = torch.pi * 2.0 ** k / scale
+    return s
+
+
+def _distances(q: Tensor, centres: Tensor, mode: str) -> Tensor:
+    """(P, 3) points, (24, 3) joints (same origin) -> (P, 24) distances (``metres`` or ``l1``)."""
+    d2 = (q * q).sum(-1, keepdim=True) - 2.0 * q @ centres.T + (centres * centres).sum(-1)
+    d = torch.sqrt(torch.clamp(d2, min=0.0) + 1e-12)
+    return d / d.sum(-1, keepdim=True) if mode == "l1" else d
+
+
+class _Layers(nn.Module):
+    """An MLP's hidden layers after the first, and its output, as 2D Gemms."""
+
+    def __init__(self, mlp: MLP) -> None:
+        super().__init__()
+        self.mlp = mlp
+
+    def act(self, x: Tensor) -> Tensor:
+        return self.mlp.act(x)
+
+    def rest(self, h: Tensor, x_folded: dict[int, Tensor]) -> Tensor:
+        """``h`` after layer 0's activation -> the output; ``x_folded[k]`` is skip layer k's input share."""
+        for k in range(1, len(self.mlp.hidden)):
+            layer = self.mlp.hidden[k]
+            if k in self.mlp.skips:
+                w_h = layer.weight[:, :self.mlp.hidden[k - 1].out_features]
+                h = F.linear(h, w_h, layer.bias) + x_folded[k]
+            else:
+                h = layer(h)
+            h = self.act(h)
+        return self.mlp.out(h)
+
+
+class RuntimeGraph(nn.Module):
+    """One frame of a :class:`NeuralGIF` as (points, per-frame constants) -> sdf or normals,
+    with the same inputs as ``FieldGraph`` and the same values (see the module docstring)."""
+
+    def __init__(self, model: NeuralGIF, output: str) -> None:
+        super().__init__()
+        if output not in ("sdf", "normal"):
+            raise ValueError(f"output: expected 'sdf' or 'normal', got {output!r}")
+        self.model, self.output, self.cfg = model, output, model.cfg
+        cfg = model.cfg
+        self.input_names = ["points", "transforms", "joints", "rest_joints", "pose"]
+        if cfg.num_betas:
+            self.input_names.append("betas")
+        if model.f_w is None:
+            self.input_names.append("point_weights")
+        s = cfg.coordinate_scale
+        self.register_buffer("S_w", _sincos_matrix(cfg.weights_freqs, s), persistent=False)
+        self.register_buffer("S_def", _sincos_matrix(cfg.deform_freqs, s), persistent=False)
+        self.register_buffer("S_sdf", _sincos_matrix(cfg.sdf_freqs, s), persistent=False)
+        self.register_buffer("S_norm", _sincos_matrix(cfg.normal_freqs, s), persistent=False)
+        self.parent = _PARENT
+        r = model.bone_radii
+        self.register_buffer("bone_radius", torch.maximum(r, r[_PARENT]), persistent=False)
+
+    # -- the pieces ------------------------------------------------------------------------------
+    @staticmethod
+    def _pe(u: Tensor, S: Tensor, freqs: int) -> list[Tensor]:
+        """The sin/cos part of the positional encoding of ``u`` (P, 3) (its linear part is folded)."""
+        if freqs == 0:
+            return []
+        xs = u @ S
+        return [torch.sin(xs), torch.cos(xs)]
+
+    def _weights(self, q: Tensor, c: Tensor, R: Tensor, t: Tensor, rest: Tensor, dist: Tensor) -> Tensor:
+        """f_w's blend weights (P, 24) for points ``q`` = p - c."""
+        cfg, mlp = self.cfg, self.model.f_w
+        W, b = mlp.hidden[0].weight, mlp.hidden[0].bias  # (width, in)
+        n_pe = 3 + 6 * cfg.weights_freqs
+        s = cfg.coordinate_scale
+        # local = R0^T (p - t0) - r0 = q @ R0 + ((c - t0) @ R0 - r0)
+        k0 = (c - t[0]) @ R[0] - rest[0]
+        local = (q @ R[0] + k0) / s
+        W_lin = W[:, :3] / s  # (width, 3)
+        A = R[0] @ W_lin.T  # (3, width)
+        bias = b + (k0 @ W_lin.T)
+        cols = [q]
+        mats = [A]
+        sc = self._pe(local, self.S_w, cfg.weights_freqs)
+        cols += sc
+        mats += [W[:, 3:n_pe].T] if sc else []
+        cols.append(dist)
+        mats.append(W[:, n_pe:n_pe + NUM_JOINTS].T)
+        if cfg.bone_coordinates:
+            # bc_j = R_j^T (p - t_j) - r_j = q @ R_j + k_j
+            Wbc = W[:, n_pe + NUM_JOINTS:].reshape(W.shape[0], NUM_JOINTS, 3)  # (width, 24, 3)
+            kj = torch.einsum("ja,jab->jb", c[None] - t, R) - rest  # (24, 3)
+            A = A + torch.einsum("jab,ojb->ao", R, Wbc)
+            mats[0] = A
+            bias = bias + torch.einsum("jb,ojb->o", kj, Wbc)
+        x = torch.cat(cols, dim=-1)
+        h = mlp.act(x @ torch.cat(mats, dim=0) + bias)
+        return torch.softmax(_Layers(mlp).rest(h, {}), dim=-1)
+
+    def _first(self, mlp: MLP, freqs: int, S: Tensor, p: Tensor, w: Tensor, dist: Tensor, rest: Tensor,
+               theta: Tensor, betas: Tensor | None) -> Tensor:
+        """An f_def/f_CSDF/f_norm network on canonical points ``p`` (P, 3) with the pose features."""
+        cfg = self.cfg
+        u = (p - rest[0]) / cfg.coordinate_scale
+        sc = self._pe(u, S, freqs)
+        x = torch.cat([u, *sc, w, dist], dim=-1)
+        n_pe = 3 + 6 * freqs
+
+        def fold(Wx: Tensor, bias: Tensor | None) -> tuple[Tensor, Tensor]:
+            """Wx: (width, n_in) input weights -> (cols of x, width) matrix and the folded bias."""
+            Wwt = Wx[:, n_pe:n_pe + 3 * NUM_JOINTS].reshape(Wx.shape[0], NUM_JOINTS, 3)
+            M_theta = torch.einsum("jk,ojk->jo", theta, Wwt)  # (24, width)
+            off = n_pe + 3 * NUM_JOINTS
+            mat = torch.cat([Wx[:, :n_pe].T, M_theta, Wx[:, off:off + NUM_JOINTS].T], dim=0)
+            b = torch.zeros(Wx.shape[0], dtype=Wx.dtype) if bias is None else bias
+            if betas is not None:
+                b = b + betas[:cfg.num_betas] @ Wx[:, off + NUM_JOINTS:].T
+            return mat, b
+
+        mat0, b0 = fold(mlp.hidden[0].weight, mlp.hidden[0].bias)
+        h = mlp.act(x @ mat0 + b0)
+        skips = {}
+        for k in mlp.skips:
+            if 0 < k < len(mlp.hidden):
+                Wk = mlp.hidden[k].weight
+                mk, bk = fold(Wk[:, mlp.hidden[k - 1].weight.shape[0]:], None)
+                skips[k] = x @ mk + bk
+        return _Layers(mlp).rest(h, skips)
+
+    def _bone_bound(self, q: Tensor, Jc: Tensor) -> Tensor:
+        """(P,) the model's bone bound: min over bones of (distance to the bone - its radius)."""
+        a = Jc[self.parent]  # (24, 3) start of each bone (the pelvis' bone is its joint)
+        e = Jc - a  # (24, 3)
+        ee = (e * e).sum(-1)
+        qa = (q * q).sum(-1, keepdim=True) - 2.0 * q @ a.T + (a * a).sum(-1)  # |q - a|^2
+        u = q @ e.T - (a * e).sum(-1)  # (q - a) . e
+        tt = torch.clamp(u / (ee + 1e-12), 0.0, 1.0)
+        d2 = qa - 2.0 * tt * u + tt * tt * ee
+        d = torch.sqrt(torch.clamp(d2, min=0.0) + 1e-12)
+        return (d - self.bone_radius).min(-1).values
+
+    def forward(self, points, transforms, joints, rest_joints, pose, *extra):
+        cfg, model = self.cfg, self.model
+        named = dict(zip(self.input_names[5:], extra))
+        betas = named.get("betas")
+        R, t = transforms[:, :3, :3], transforms[:, :3, 3]
+        c = joints[0]
+        q = points - c
+        Jc = joints - c
+        dist_posed = _distances(q, Jc, cfg.distances)
+        if model.f_w is None:
+            w = named["point_weights"]
+        else:
+            w = self._weights(q, c, R, t, rest_joints, dist_posed)
+        # p_bar = (sum_i w_i B_i)^-1 p (Eq. 2), as NeuralGIF.unpose
+        T = (w @ transforms[:, :3, :].reshape(NUM_JOINTS, 12)).reshape(-1, 3, 4)
+        inv = inverse_3x3(T[:, :, :3])
+        p_bar = (inv @ (points - T[:, :, 3])[:, :, None])[:, :, 0]
+        theta = pose.reshape(NUM_JOINTS, 3)
+        if not cfg.pose_root:
+            theta = torch.cat([torch.zeros_like(theta[:1]), theta[1:]], dim=0)
+        if cfg.canonical_distances:
+            r0 = rest_joints[0]
+            dist = _distances(p_bar - r0, rest_joints - r0, cfg.distances)
+        else:
+            dist = dist_posed
+        p_c = p_bar
+        if model.f_def is not None:
+            dp = cfg.deform_scale * self._first(model.f_def, cfg.deform_freqs, self.S_def, p_bar, w, dist,
+                                                rest_joints, theta, betas)
+            p_c = p_bar + dp
+        if self.output == "sdf":
+            sdf = self._first(model.f_csdf, cfg.sdf_freqs, self.S_sdf, p_c, w, dist, rest_joints, theta, betas)[:, 0]
+            return torch.maximum(sdf, self._bone_bound(q, Jc))
+        n_c = self._first(model.f_norm, cfg.normal_freqs, self.S_norm, p_c, w, dist, rest_joints, theta, betas)
+        n = (T[:, :, :3] @ n_c[:, :, None])[:, :, 0]
+        return n / torch.sqrt((n * n).sum(-1, keepdim=True) + 1e-12)
