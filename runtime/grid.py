@@ -207,7 +207,7 @@ class BandConfig:
     coarse_lipschitz: float = 3.0
     """The same bound for the levels above the last two, where a miss loses a whole blob and queries
     are cheap (few nodes)."""
-    lipschitz: float = 2.0
+    lipschitz: float = 1.5
     """Assumed bound of |grad f| at the two finest levels. A cell is refined when a corner value is within lipschitz x half its
     diagonal of zero, or its corners differ in sign; a node's sign is taken from a corner (without
     evaluating it) when that corner's |value| exceeds lipschitz x their distance. 1 is exact for a
@@ -339,9 +339,9 @@ def evaluate_band(f: SdfFn, spec: GridSpec, cfg: BandConfig = BandConfig(),
 # signed lower bounds at bounded ones; ``_EXACT`` marks the former (kept on the evaluator).
 
 def _unique(flat: np.ndarray, size: int) -> np.ndarray:
-    """Sorted unique values of ``flat`` (indices below ``size``): by a marker array when that is
-    cheaper than hashing (many indices on a small lattice)."""
-    if len(flat) * 8 < size:
+    """Sorted unique values of ``flat`` (indices below ``size``): by a marker array, which beats
+    np.unique from a few thousand indices on (600k indices: 8 ms against 300 ms here)."""
+    if len(flat) < 4096:
         return np.unique(flat)
     m = np.zeros(size, dtype=bool)
     m[flat] = True

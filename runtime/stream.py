@@ -182,8 +182,10 @@ class SequencePlayer(LiveSource):
 
     @property
     def playing(self) -> bool:
+        """Playing now: false once the clock has passed the end without ``loop``, even before the
+        player's thread has ticked there (so ``playing`` and ``ended`` never disagree)."""
         with self._lock:
-            return self._playing
+            return self._playing and (self._loop or self._position(self._clock()) < self.seq.duration)
 
     @property
     def ended(self) -> bool:

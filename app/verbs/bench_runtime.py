@@ -38,14 +38,23 @@ def add_arguments(p: argparse.ArgumentParser, dest_prefix: str = "") -> None:
                    help="grid resolutions, cells along the subject's height (default: %(default)s)")
     p.add_argument("--dense-frames", dest=d + "dense_frames", metavar="N", type=int, default=2,
                    help="frames of the dense and MISE baselines at each resolution (default: %(default)s)")
+    p.add_argument("--cube-frames", dest=d + "cube_frames", metavar="N", type=int, default=1,
+                   help="frames of the official code's dense baseline, a full (resolution+1)^3 cube around the "
+                        "posed subject, at each resolution (default: %(default)s; slow: about 45 s at 256 here)")
     p.add_argument("--precision", dest=d + "precision", choices=("fp32", "int8"), default="fp32",
                    help="graph precision of the timed runtime (default: %(default)s)")
     p.add_argument("--compare-precision", dest=d + "compare", choices=("int8",), default=None,
                    help="also run this precision on the same frames and report its fps and Point2Surface "
                         "against the fp32 meshes")
+    p.add_argument("--lipschitz", dest=d + "lipschitz", metavar="L", type=float, default=None,
+                   help="assumed bound of |grad SDF| at the finest two levels (default: BandConfig's)")
+    p.add_argument("--coarse-lipschitz", dest=d + "coarse_lipschitz", metavar="L", type=float, default=None,
+                   help="the same for the coarser levels (default: BandConfig's)")
     p.add_argument("--no-reuse", dest=d + "no_reuse", action="store_true",
                    help="a full coarse-to-fine pass every frame (no temporal reuse)")
     p.add_argument("--threads", dest=d + "threads", metavar="N", type=int, default=0, help="onnxruntime threads (0: its default)")
+    p.add_argument("--chunk", dest=d + "chunk", metavar="N", type=int, default=None,
+                   help="points per graph call (default: FieldConfig's)")
     p.add_argument("--cuda", dest=d + "cuda", action="store_true",
                    help="insist on onnxruntime's CUDA execution provider (an error when it is not there)")
     p.add_argument("--live-seconds", dest=d + "live_seconds", metavar="S", type=float, default=4.0,
@@ -65,8 +74,8 @@ def add_parser(bsub) -> None:
 
 def run(args: argparse.Namespace, prefix: str = "") -> int:
     a = {k[len(prefix):]: v for k, v in vars(args).items() if k.startswith(prefix)} if prefix else vars(args)
-    res = bench_runtime(**{k: a[k] for k in ("profile", "motion", "frames", "rate", "start", "resolutions", "dense_frames",
-                                               "precision", "compare", "no_reuse", "threads", "cuda",
+    res = bench_runtime(**{k: a[k] for k in ("profile", "motion", "frames", "rate", "start", "resolutions", "dense_frames", "cube_frames",
+                                               "precision", "compare", "no_reuse", "lipschitz", "coarse_lipschitz", "threads", "chunk", "cuda",
                                                "live_seconds", "plot")})
     res["command"] = getattr(args, "command_line", "")
     emit(res, args.json, _summary(res))
@@ -75,10 +84,11 @@ def run(args: argparse.Namespace, prefix: str = "") -> int:
 
 # -- the measurement ----------------------------------------------------------------------------
 
-def _field(prof, precision: str, threads: int, cuda: bool):
+def _field(prof, precision: str, threads: int, cuda: bool, chunk: int | None = None):
     from runtime.field import FieldConfig, SubjectField
     providers = ("CUDAExecutionProvider",) if cuda else ()
-    return SubjectField(prof, FieldConfig(precision=precision, threads=threads, providers=providers))
+    extra = {"chunk": int(chunk)} if chunk else {}
+    return SubjectField(prof, FieldConfig(precision=precision, threads=threads, providers=providers, **extra))
 
 
 def _frames(n_frames: int, n: int) -> list[int]:
@@ -174,10 +184,15 @@ def matmul_peak(width: int, chunk: int = 8192, threads: int = 0, seconds: float 
     return 4 * 2 * chunk * width * width / best
 
 
-def _timed_frames(fld, seq, idx: list[int], res: int, reuse: bool, keep: set[int]):
+def _surface_cfg(res: int, band):
+    from runtime.surface import SurfaceConfig
+    return SurfaceConfig(resolution=res, band=band)
+
+
+def _timed_frames(fld, seq, idx: list[int], res: int, reuse: bool, keep: set[int], band):
     from runtime.stream import run_sequence, surface_producer
-    from runtime.surface import SurfaceConfig, SurfaceExtractor, grid_for_frame
-    ex = SurfaceExtractor(fld, SurfaceConfig(resolution=res), reuse=reuse)
+    from runtime.surface import SurfaceExtractor, grid_for_frame
+    ex = SurfaceExtractor(fld, _surface_cfg(res, band), reuse=reuse)
     produce = surface_producer(ex)
     list(run_sequence(seq, produce, [idx[0]]))  # warm-up (sessions, caches)
     ex.reset()
@@ -224,6 +239,25 @@ def _baselines(fld, seq, frames: list[int], res: int, meshes: dict) -> dict[str,
     return out
 
 
+def _cube_baseline(fld, seq, frames: list[int], res: int) -> list[float]:
+    """Milliseconds of the official code's extraction: every node of a (res+1)^3 cube around the
+    posed subject (its box's longest side) in chunks of 1M points, then marching cubes."""
+    from runtime.grid import GridSpec, SparseGrid, evaluate_dense
+    from runtime.mesh import extract_surface
+    out = []
+    for i in frames:
+        fld.set_frame(seq.poses[i], seq.trans[i])
+        lo, hi = (np.asarray(b, float) for b in fld.posed_bounds())
+        side = float((hi - lo).max())
+        centre = (lo + hi) / 2
+        spec = GridSpec(lo=centre - side / 2, hi=centre + side / 2, spacing=side / res, levels=0)
+        t = time.perf_counter()
+        vals = evaluate_dense(fld.sdf, spec, chunk=1 << 20)
+        extract_surface(SparseGrid(values=vals, mask=np.ones(vals.shape, bool), spec=spec, queries=vals.size))
+        out.append((time.perf_counter() - t) * 1e3)
+    return out
+
+
 def _p2s_mm(a, b, samples: int = 30000) -> float:
     """Mean distance (mm) from points on mesh ``a`` to mesh ``b``."""
     try:
@@ -237,11 +271,11 @@ def _p2s_mm(a, b, samples: int = 30000) -> float:
     return float(point_to_mesh(p, b.vertices, b.faces).mean() * 1000)
 
 
-def _live(fld, seq, res: int, reuse: bool, seconds: float) -> dict[str, Any]:
+def _live(fld, seq, res: int, reuse: bool, seconds: float, band) -> dict[str, Any]:
     """The motion played at its own rate into the frame loop for ``seconds``."""
     from runtime.stream import FrameLoop, SequencePlayer, surface_producer
-    from runtime.surface import SurfaceConfig, SurfaceExtractor
-    ex = SurfaceExtractor(fld, SurfaceConfig(resolution=res), reuse=reuse)
+    from runtime.surface import SurfaceExtractor
+    ex = SurfaceExtractor(fld, _surface_cfg(res, band), reuse=reuse)
     with SequencePlayer(seq, loop=True) as player, FrameLoop(player, surface_producer(ex)) as loop:
         time.sleep(seconds)
         st = loop.stats()
@@ -254,8 +288,10 @@ def _live(fld, seq, res: int, reuse: bool, seconds: float) -> dict[str, Any]:
 
 
 def bench_runtime(profile: str = "default", motion: Path | None = None, frames: int = 12, rate: float = 30.0,
-                  start: int = 0, resolutions: str = "128,256", dense_frames: int = 2, precision: str = "fp32",
-                  compare: str | None = None, no_reuse: bool = False, threads: int = 0, cuda: bool = False,
+                  start: int = 0, resolutions: str = "128,256", dense_frames: int = 2, cube_frames: int = 1, precision: str = "fp32",
+                  compare: str | None = None, no_reuse: bool = False, lipschitz: float | None = None,
+                  coarse_lipschitz: float | None = None, threads: int = 0, chunk: int | None = None,
+                  cuda: bool = False,
                   live_seconds: float = 4.0, plot: Path | None = None) -> dict[str, Any]:
     import os
     import platform
@@ -267,7 +303,7 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
         raise SystemExit(f"ngif bench runtime: error: {prof.path} copies weights from the body (an ablation); "
                          "the runtime streams profiles with f_w")
     seq = open_motion(motion or DEFAULT_MOTION_PATH)
-    fld = _field(prof, precision, threads, cuda)
+    fld = _field(prof, precision, threads, cuda, chunk)
     try:
         res_list = [int(r) for r in str(resolutions).split(",") if r.strip()]
     except ValueError:
@@ -280,11 +316,20 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
     idx = _playback_frames(seq.num_frames, frames, every, max(0, start))
     dense_idx = _frames(len(idx), dense_frames)
     dense_frames_ = [idx[k] for k in dense_idx] if dense_frames > 0 else []
+    from dataclasses import replace as _replace
+
+    from runtime.grid import BandConfig
+    band = BandConfig()
+    if lipschitz is not None:
+        band = _replace(band, lipschitz=float(lipschitz))
+    if coarse_lipschitz is not None:
+        band = _replace(band, coarse_lipschitz=float(coarse_lipschitz))
     flops = _flops_per_point(prof.meta)
     widths = [int((prof.meta.get("model") or {}).get("sdf_net", {}).get("width", 128))]
     peak = matmul_peak(widths[0], threads=threads)
     out: dict[str, Any] = {
         "bench": "runtime", "profile": str(prof.path), "motion": str(seq.source), "motion_frames": seq.num_frames,
+        "band": {"lipschitz": band.lipschitz, "coarse_lipschitz": band.coarse_lipschitz},
         "frames": idx, "every": every, "playback_fps": round(seq.fps / every, 2), "precision": precision, "reuse": not no_reuse, "providers": list(fld.providers),
         "cpu_count": os.cpu_count(), "machine": platform.machine(),
         "matmul_peak_gflops": round(peak / 1e9, 1), "matmul_peak_shape": f"8192x{widths[0]} @ {widths[0]}x{widths[0]}",
@@ -292,7 +337,7 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
     per_frame_rows = {}
     worst = 0.0
     for res in res_list:
-        rows, meshes = _timed_frames(fld, seq, idx, res, not no_reuse, set(dense_frames_))
+        rows, meshes = _timed_frames(fld, seq, idx, res, not no_reuse, set(dense_frames_), band)
         per_frame_rows[res] = rows
         total = sum(r["total_ms"] for r in rows)
         q = np.array([r["queries"] for r in rows], float)
@@ -327,9 +372,16 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
             r_out["missing_area_fraction"] = round(max(c["missing"] for c in b["sparse_vs_dense"]), 6)
             r_out["extra_area_fraction"] = round(max(c["extra"] for c in b["sparse_vs_dense"]), 6)
             worst = max(worst, max(c["both"] for c in b["sparse_vs_dense"]))
+        if cube_frames > 0:
+            cf = dense_frames_[:cube_frames] if dense_frames_ else idx[:cube_frames]
+            cube_ms = _cube_baseline(fld, seq, cf, res)
+            sparse_ms = [next(r["total_ms"] for r in rows if r["frame"] == i) for i in cf]
+            r_out["dense_cube"] = {"frames": cf, "ms": [round(x) for x in cube_ms], "nodes": (res + 1) ** 3}
+            r_out["speedup_vs_dense_cube"] = round(float(np.mean(cube_ms) / np.mean(sparse_ms)), 2)
+            out[f"speedup_vs_dense_cube_{res}"] = r_out["speedup_vs_dense_cube"]
             if compare:
-                fq = _field(prof, compare, threads, cuda)
-                rows_q, meshes_q = _timed_frames(fq, seq, idx, res, not no_reuse, set(dense_frames_))
+                fq = _field(prof, compare, threads, cuda, chunk)
+                rows_q, meshes_q = _timed_frames(fq, seq, idx, res, not no_reuse, set(dense_frames_), band)
                 r_out[compare] = {
                     "fps": round(1000 * len(rows_q) / sum(r["total_ms"] for r in rows_q), 2),
                     "p2s_mm_vs_fp32": [round(_p2s_mm(meshes_q[i][0], meshes[i][0]), 3) for i in dense_frames_],
@@ -345,7 +397,7 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
     out["missing_area_fraction"] = round(worst, 6) if dense_frames_ else None
     out["peak_fraction"] = max(r["peak_fraction"] for r in out["resolutions"].values())
     if live_seconds > 0:
-        out["live"] = {"resolution": res_list[0], **_live(fld, seq, res_list[0], not no_reuse, live_seconds)}
+        out["live"] = {"resolution": res_list[0], **_live(fld, seq, res_list[0], not no_reuse, live_seconds, band)}
     if plot is not None:
         out["plot"] = _plot(per_frame_rows, plot)
     return out
@@ -389,7 +441,9 @@ def _summary(r: dict) -> str:
                 f"({100 * x['query_fraction']:.2f}% of the grid), field {x['field_points_per_s']:,} points/s = "
                 f"{100 * x['peak_fraction']:.0f}% of peak")
         if "speedup_vs_dense" in x:
-            line += (f"; {x['speedup_vs_dense']}x dense, {x['speedup_vs_mise']}x MISE; area vs dense: "
+            line += (f"; {x['speedup_vs_dense']}x dense (same box)"
+                     + (f", {x['speedup_vs_dense_cube']}x the official dense cube" if "speedup_vs_dense_cube" in x else "")
+                     + f", {x['speedup_vs_mise']}x MISE; area vs dense: "
                      f"{100 * x['missing_area_fraction']:.3f}% missing, {100 * x['extra_area_fraction']:.3f}% extra")
         lines.append(line)
     if "live" in r:
