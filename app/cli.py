@@ -5,7 +5,7 @@ import argparse
 import importlib
 import sys
 
-VERBS = ("body", "motion", "send", "synth", "train", "export", "eval", "bench")
+VERBS = ("demo", "preview", "body", "motion", "send", "synth", "train", "export", "eval", "record", "bench")
 """Verb modules under ``app.verbs``, in the order --help lists them."""
 
 

@@ -87,3 +87,40 @@ def test_a_second_context_made_and_released_meanwhile_does_not_steal_draws(rende
     assert np.abs(before.astype(int) - after.astype(int)).max() <= 1
     bg = np.array(scene.background) * 255
     assert (np.abs(after.astype(float) - bg).max(axis=2) > 20).mean() > 0.05  # the mesh is there
+
+
+def _stage_scene(default_body):
+    from app.render.renderer import STAGE, MeshItem, Scene
+    pb = pose_body(default_body, np.zeros(72))
+    return Scene(meshes=[MeshItem(pb.vertices[0], default_body.faces)], **STAGE)
+
+
+def test_stage_look_matches_golden(renderer, default_body):
+    """The app's look: three-point light, the ground and its contact shadow."""
+    from app.render.camera import frame_box
+    from tests.app.render_utils import compare_to_golden
+    scene = _stage_scene(default_body)
+    lo, hi = scene.bounds()
+    img = renderer.render(scene, frame_box(lo, hi, 30.0, aspect=4 / 3, elevation_deg=15), size=(320, 240))
+    compare_to_golden(img, GOLDEN / "stage_rest_320x240.png")
+
+
+def test_stage_ground_has_a_contact_shadow_and_overlays_draw(renderer, default_body):
+    from dataclasses import replace
+
+    from app.render.camera import frame_box
+    from app.render.renderer import OverlayItem
+    scene = _stage_scene(default_body)
+    lo, hi = scene.bounds()
+    cam = frame_box(lo, hi, 0.0, aspect=1.0, elevation_deg=60)  # from above: the ground around the feet shows
+    lit = renderer.render(scene, cam, size=(200, 200)).astype(int)
+    flat = renderer.render(replace(scene, contact_shadow=0.0), cam, size=(200, 200)).astype(int)
+    d = flat.mean(axis=2) - lit.mean(axis=2)
+    assert (d > 5).sum() > 100 and d.min() > -1  # the shadow only darkens, and somewhere clearly
+    rows = np.flatnonzero((d > 5).any(axis=1))
+    assert rows.mean() > 100  # around the feet (the lower half from this camera), not under the arms
+    panel = np.zeros((20, 30, 4), np.uint8)
+    panel[..., 0], panel[..., 3] = 255, 255  # opaque red
+    scene.overlays.append(OverlayItem(panel, x=5, y=7))
+    out = renderer.render(scene, cam, size=(200, 200))
+    assert (out[7:27, 5:35] == [255, 0, 0]).all() and not (out[30:40, 5:35] == [255, 0, 0]).all()

@@ -1,0 +1,725 @@
+"""Offscreen recording: a subject animated from a motion file (or held in one pose), optionally on a
+turntable, rendered headless (EGL) and encoded to H.264 yuv420p; PNG and PLY sequences besides.
+
+:class:`VideoWriter` is the video half on its own (the preview window records the screen with it):
+frames go to ffmpeg (the imageio-ffmpeg binary) under a hidden temporary name beside the output,
+which is renamed to the output when the writer closes. An interrupted or failed recording closes
+ffmpeg normally, so the file it leaves holds the frames written so far and plays; with no frame
+written nothing is left.
+
+:func:`record` is ``ngif record``'s loop, callable from Python (``ngif demo``): it returns the
+summary the verb prints (:func:`summary_text`).
+"""
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from fractions import Fraction
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+VIDEO_SUFFIXES = (".mp4", ".mov", ".m4v", ".mkv")
+"""Containers ffmpeg picks from the output's name, all holding H.264."""
+
+SURFACE_STAGES = ("pose", "field", "grid", "mesh", "normals")
+"""The producer's stages (``runtime.stream.STAGES``), timed once per mesh made."""
+
+FRAME_STAGES = ("render", "encode", "write", "frame")
+"""Timed once per video frame: the render, the hand-over to ffmpeg, the PNG/PLY files, and the whole
+frame (its mesh included when one was made for it)."""
+
+
+class RecordError(ValueError):
+    """A recording the options do not allow (a bad size, an output that exists without ``force``...)."""
+
+
+# ----------------------------------------------------------------------------------------------
+# The video writer
+
+
+def partial_path(path: str | Path) -> Path:
+    """Where a video is written until it is finished: ``dir/.NAME.part.SUFFIX`` (hidden, and with the
+    real suffix, since ffmpeg picks the container from it)."""
+    path = Path(path)
+    return path.with_name(f".{path.stem}.part{path.suffix}")
+
+
+class VideoWriter:
+    """H.264 (libx264), yuv420p, through the ffmpeg of imageio-ffmpeg, written atomically.
+
+    >>> with VideoWriter("out.mp4", fps=30) as w:     # refuses an existing file unless force=True
+    ...     for rgb in images:                          # (H, W, 3) uint8, all the same even size
+    ...         w.append(rgb)
+    >>> w.path, w.frames, w.partial                     # (None, 0, False) when no frame came
+
+    The frames go to :func:`partial_path` while recording; :meth:`close` lets ffmpeg finish the file
+    and renames it to ``path``. Leaving the ``with`` block by an exception (Ctrl-C included) closes it
+    the same way but marks it ``partial``: what was written is kept, playable. :meth:`discard` closes
+    and deletes it instead. ffmpeg runs in its own process group, so a Ctrl-C reaches Python only and
+    ffmpeg still writes the file's index.
+    """
+
+    def __init__(self, path: str | Path, fps: float, *, force: bool = False, crf: int = 18,
+                 preset: str = "medium", codec: str = "libx264", pixelformat: str = "yuv420p") -> None:
+        self.final_path = Path(path)
+        if self.final_path.suffix.lower() not in VIDEO_SUFFIXES:
+            raise RecordError(f"{self.final_path}: the video needs one of the suffixes {', '.join(VIDEO_SUFFIXES)}")
+        if not (math.isfinite(fps) and fps > 0):
+            raise RecordError(f"fps must be positive, got {fps}")
+        if not 0 <= int(crf) <= 51:
+            raise RecordError(f"crf must be in 0..51 (lower is better), got {crf}")
+        if self.final_path.exists() and not force:
+            raise RecordError(f"{self.final_path} exists (--force to overwrite)")
+        self.fps, self.crf, self.preset, self.codec, self.pixelformat = float(fps), int(crf), preset, codec, pixelformat
+        self.temp_path = partial_path(self.final_path)
+        self.frames = 0
+        """Frames handed to ffmpeg."""
+        self.size: tuple[int, int] | None = None
+        """(width, height), fixed by the first frame."""
+        self.partial = False
+        """The file kept holds less than was meant: closed by an exception or ``close(partial=True)``."""
+        self.path: Path | None = None
+        """The finished file once closed (None while recording, and when no frame was written)."""
+        self.closed = False
+        self.finalize_ms = 0.0
+        """How long ffmpeg took to finish the file at close."""
+        self._proc: subprocess.Popen | None = None
+        self._log = None
+
+    # -- writing -------------------------------------------------------------------------------
+
+    def _start(self, width: int, height: int) -> None:
+        import imageio_ffmpeg
+        if width % 2 or height % 2:
+            raise RecordError(f"frame size {width}x{height}: width and height must be even for {self.pixelformat} "
+                              f"(try {width + width % 2}x{height + height % 2})")
+        self.final_path.parent.mkdir(parents=True, exist_ok=True)
+        rate = Fraction(self.fps).limit_denominator(1001)
+        cmd = [imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-hide_banner", "-loglevel", "error", "-nostats",
+               "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{width}x{height}", "-r", str(rate), "-i", "-",
+               "-an", "-c:v", self.codec, "-pix_fmt", self.pixelformat]
+        if self.codec == "libx264":
+            cmd += ["-crf", str(self.crf), "-preset", self.preset]
+        if self.temp_path.suffix.lower() in (".mp4", ".mov", ".m4v"):
+            cmd += ["-movflags", "+faststart"]
+        cmd.append(str(self.temp_path))
+        self._log = tempfile.TemporaryFile()
+        kw: dict[str, Any] = {}
+        if os.name == "posix":
+            kw["start_new_session"] = True  # Ctrl-C goes to us, not ffmpeg: we close it properly
+        else:  # pragma: no cover
+            kw["creationflags"] = subprocess.CREATE_NEW_PROCESS_GROUP
+        self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=self._log, **kw)
+        self.size = (width, height)
+
+    def append(self, rgb: np.ndarray) -> None:
+        """Add one frame: (H, W, 3) uint8, top row first."""
+        if self.closed:
+            raise RuntimeError("the video writer is closed")
+        a = np.asarray(rgb)
+        if a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] != 3:
+            raise ValueError(f"a frame must be (H, W, 3) uint8, got {a.shape} {a.dtype}")
+        h, w = a.shape[:2]
+        if self._proc is None:
+            self._start(w, h)
+        elif (w, h) != self.size:
+            raise ValueError(f"frame size {w}x{h} differs from the video's {self.size[0]}x{self.size[1]}")
+        try:
+            self._proc.stdin.write(np.ascontiguousarray(a).tobytes())
+        except (BrokenPipeError, OSError) as e:
+            raise RuntimeError(f"ffmpeg stopped taking frames: {self._ffmpeg_log() or e}") from e
+        self.frames += 1
+
+    # -- finishing -----------------------------------------------------------------------------
+
+    def _ffmpeg_log(self) -> str:
+        if self._log is None:
+            return ""
+        try:
+            self._log.seek(0)
+            return self._log.read().decode("utf-8", "replace").strip()
+        except (OSError, ValueError):
+            return ""
+
+    def _finish_ffmpeg(self) -> int:
+        """Close ffmpeg's input and wait for it to write the file (a Ctrl-C meanwhile is held back
+        until it has, within reason); its exit status."""
+        p = self._proc
+        interrupted = False
+        try:
+            p.stdin.close()
+        except (BrokenPipeError, OSError):
+            pass
+        deadline = time.monotonic() + 60.0
+        while True:
+            try:
+                rc = p.wait(timeout=max(0.1, deadline - time.monotonic()))
+                break
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+                rc = -9
+                break
+            except KeyboardInterrupt:  # a second Ctrl-C while ffmpeg writes the index: let it finish
+                if interrupted:
+                    p.kill()
+                    p.wait()
+                    rc = -9
+                    break
+                interrupted = True
+                deadline = min(deadline, time.monotonic() + 10.0)
+        if interrupted:
+            self.partial = True
+            self._pending_interrupt = True
+        return rc
+
+    def close(self, partial: bool = False) -> Path | None:
+        """Let ffmpeg finish the file and rename it to the output; returns the output, or None when no
+        frame was written (nothing is left then). ``partial``: the recording stopped short."""
+        if self.closed:
+            return self.path
+        self.closed = True
+        self._pending_interrupt = False
+        try:
+            if self._proc is None:
+                return None
+            t = time.perf_counter()
+            rc = self._finish_ffmpeg()
+            self.finalize_ms = (time.perf_counter() - t) * 1e3
+            if rc != 0 or self.frames == 0:
+                _unlink(self.temp_path)
+                if self.frames and rc != 0:
+                    raise RuntimeError(f"ffmpeg failed (exit status {rc}) writing {self.final_path}: "
+                                       f"{self._ffmpeg_log() or 'no message'}")
+                return None
+            os.replace(self.temp_path, self.final_path)
+            self.path = self.final_path
+            self.partial = self.partial or bool(partial)
+            return self.path
+        finally:
+            if self._log is not None:
+                self._log.close()
+                self._log = None
+            if self._pending_interrupt:
+                raise KeyboardInterrupt
+
+    def discard(self) -> None:
+        """Stop and delete what was written (nothing is left at the output)."""
+        if self.closed:
+            return
+        self.closed = True
+        if self._proc is not None:
+            try:
+                self._proc.stdin.close()
+            except (BrokenPipeError, OSError):
+                pass
+            self._proc.kill()
+            self._proc.wait()
+        _unlink(self.temp_path)
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+
+    def __enter__(self) -> "VideoWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        self.close(partial=exc_type is not None)
+        return False
+
+    def __del__(self) -> None:  # a writer dropped unclosed still leaves a playable file
+        try:
+            if not self.closed and self._proc is not None:
+                self.close(partial=True)
+        except Exception:
+            pass
+
+
+def _unlink(path: Path) -> None:
+    try:
+        path.unlink()
+    except FileNotFoundError:
+        pass
+
+
+# ----------------------------------------------------------------------------------------------
+# Sequences of files
+
+
+def _write_atomic(path: Path, write: Callable[[Path], None]) -> None:
+    """``write(tmp)`` then rename ``tmp`` to ``path``: a reader never sees half a file."""
+    tmp = path.with_name(f".{path.name}.part")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        _unlink(tmp)
+        raise
+
+
+def save_png(path: str | Path, rgb: np.ndarray) -> Path:
+    """(H, W, 3) uint8 -> PNG at ``path``, atomically."""
+    from PIL import Image
+    path = Path(path)
+    _write_atomic(path, lambda tmp: Image.fromarray(np.ascontiguousarray(rgb)).save(tmp, format="PNG", compress_level=3))
+    return path
+
+
+def save_ply(path: str | Path, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | None = None,
+             comment: str = "") -> Path:
+    """Binary little-endian PLY with per-vertex normals (x y z nx ny nz float32, then the triangles),
+    atomically. Normals come from the faces when ``normals`` is None."""
+    from runtime.mesh import vertex_normals
+    path = Path(path)
+    v = np.asarray(vertices, dtype=np.float32).reshape(-1, 3)
+    f = np.asarray(faces, dtype=np.int32).reshape(-1, 3)
+    if normals is None:
+        normals = vertex_normals(v, f) if len(f) else np.zeros_like(v)
+    n = np.asarray(normals, dtype=np.float32).reshape(-1, 3)
+    if len(n) != len(v):
+        raise ValueError(f"{len(n)} normals for {len(v)} vertices")
+    header = ["ply", "format binary_little_endian 1.0"]
+    header += [f"comment {c}" for c in comment.splitlines() if c.strip()]
+    header += [f"element vertex {len(v)}"] + [f"property float {k}" for k in ("x", "y", "z", "nx", "ny", "nz")]
+    header += [f"element face {len(f)}", "property list uchar int vertex_indices", "end_header"]
+    vert = np.hstack([v, n]).astype("<f4")
+    tri = np.empty(len(f), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+    tri["n"], tri["i"] = 3, f
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as fh:
+            fh.write(("\n".join(header) + "\n").encode("ascii"))
+            fh.write(vert.tobytes())
+            fh.write(tri.tobytes())
+    _write_atomic(path, write)
+    return path
+
+
+def _frame_files(folder: Path, suffix: str) -> list[Path]:
+    return sorted(folder.glob(f"frame_*{suffix}")) if folder.is_dir() else []
+
+
+def _prepare_dir(folder: Path | None, suffix: str, force: bool, flag: str) -> None:
+    """A folder for a frame sequence: refuses one holding a sequence unless ``force``, which clears it
+    (so no frame of an older, longer recording stays in the new sequence)."""
+    if folder is None:
+        return
+    if folder.exists() and not folder.is_dir():
+        raise RecordError(f"{flag} {folder}: not a folder")
+    old = _frame_files(folder, suffix)
+    if old and not force:
+        raise RecordError(f"{flag} {folder} already holds {len(old)} frame{suffix} files (--force to replace them)")
+    folder.mkdir(parents=True, exist_ok=True)
+    for p in old:
+        _unlink(p)
+
+
+def frame_name(k: int, suffix: str) -> str:
+    return f"frame_{k:06d}{suffix}"
+
+
+# ----------------------------------------------------------------------------------------------
+# Time and camera
+
+
+def parse_size(text: str | Sequence[int], even: bool = True) -> tuple[int, int]:
+    """``"1280x720"`` (or a (w, h) pair) -> (1280, 720); ``even``: both must be even (yuv420p)."""
+    if isinstance(text, str):
+        parts = text.lower().replace("*", "x").split("x")
+        try:
+            w, h = (int(p) for p in parts)
+        except ValueError:
+            raise RecordError(f"size {text!r}: expected WIDTHxHEIGHT in pixels, like 1280x720") from None
+    else:
+        w, h = (int(x) for x in text)
+    if not (16 <= w <= 8192 and 16 <= h <= 8192):
+        raise RecordError(f"size {w}x{h}: width and height must be 16 to 8192 pixels")
+    if even and (w % 2 or h % 2):
+        raise RecordError(f"size {w}x{h}: width and height must be even for H.264 yuv420p "
+                          f"(try {w + w % 2}x{h + h % 2})")
+    return w, h
+
+
+def motion_indices(n_video: int, fps: float, motion_fps: float, motion_frames: int, speed: float = 1.0,
+                   hold: int | None = None) -> np.ndarray:
+    """The motion frame of each video frame: video frame k at time k / fps plays motion frame
+    round(k / fps * speed * motion_fps), looping over the motion; every one is ``hold`` when given."""
+    if hold is not None:
+        return np.full(n_video, int(hold), dtype=np.int64)
+    t = np.arange(n_video, dtype=np.float64) / fps * speed
+    return np.rint(t * motion_fps + 1e-9).astype(np.int64) % int(motion_frames)
+
+
+def azimuths(n_video: int, start_deg: float = 0.0, turntable: bool = False, turns: float = 1.0) -> np.ndarray:
+    """Camera azimuth of each video frame, degrees about +Y (0: the subject's front): ``turns`` full
+    turns over the video (the last frame one step short of the first, so the video loops)."""
+    k = np.arange(n_video, dtype=np.float64)
+    return start_deg + (360.0 * turns * k / max(n_video, 1) if turntable else 0.0 * k)
+
+
+def view_azimuth(view: str | float) -> float:
+    """A named view (``front``, ``left``, ``back``, ``right``, ``side``) or degrees."""
+    from app.render.camera import VIEWS
+    if isinstance(view, str) and view in VIEWS:
+        return VIEWS[view]
+    try:
+        return float(view)
+    except ValueError:
+        raise RecordError(f"view {view!r}: expected {', '.join(VIEWS)} or degrees") from None
+
+
+def orbit_camera(lo_rel: np.ndarray, hi_rel: np.ndarray, centre_xz: np.ndarray, azimuth_deg: float, aspect: float,
+                 elevation_deg: float = 8.0, fov_deg: float = 30.0, margin: float = 1.02):
+    """A camera on a circle about the vertical axis through ``centre_xz`` that sees the box
+    [lo_rel, hi_rel] (x and z relative to that axis, y absolute) whole from every azimuth, at the same
+    distance from all of them (the box is taken as its circumscribed vertical cylinder)."""
+    from app.render.camera import Camera
+    lo_rel, hi_rel = np.asarray(lo_rel, float), np.asarray(hi_rel, float)
+    corners_xz = np.array([[x, z] for x in (lo_rel[0], hi_rel[0]) for z in (lo_rel[2], hi_rel[2])])
+    r = float(np.linalg.norm(corners_xz, axis=1).max())
+    half_y = (hi_rel[1] - lo_rel[1]) / 2
+    el, az = np.radians(elevation_deg), np.radians(azimuth_deg)
+    up = half_y * np.cos(el) + r * np.sin(el)
+    tv = np.tan(np.radians(fov_deg) / 2)
+    dist = margin * max(up / tv, r / (tv * aspect)) + r
+    target = np.array([centre_xz[0], (lo_rel[1] + hi_rel[1]) / 2, centre_xz[1]])
+    d = np.array([np.sin(az) * np.cos(el), np.sin(el), np.cos(az) * np.cos(el)])
+    return Camera(eye=target + dist * d, target=target, fov_deg=fov_deg, near=dist / 20, far=dist * 4)
+
+
+def fixed_camera(lo_rel: np.ndarray, hi_rel: np.ndarray, centre_xz: np.ndarray, azimuth_deg: float, aspect: float,
+                 elevation_deg: float = 8.0, fov_deg: float = 30.0, margin: float = 1.02):
+    """The tighter camera of a single view: :func:`app.render.camera.frame_box` of the box moved to
+    ``centre_xz``."""
+    from app.render.camera import frame_box
+    shift = np.array([centre_xz[0], 0.0, centre_xz[1]])
+    return frame_box(np.asarray(lo_rel) + shift, np.asarray(hi_rel) + shift, float(azimuth_deg), fov_deg=fov_deg,
+                     aspect=aspect, margin=margin, elevation_deg=elevation_deg)
+
+
+def framing(field, seq, indices: np.ndarray, follow: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One framing for the whole recording, from the posed bounds (joints plus the garment margin) of
+    every motion frame in ``indices``: the box relative to the camera's vertical axis, and that axis
+    per motion frame (``follow``: through the pelvis, so a walk stays in the middle of the picture;
+    else fixed at the centre of all the bounds). -> (lo_rel (3,), hi_rel (3,), centre_xz {index: (2,)})."""
+    uniq = np.unique(indices)
+    los, his, pelvis = [], [], []
+    betas = seq.betas if field.profile.takes_betas else None
+    for i in uniq:
+        fr = seq.frame(int(i))
+        consts = field.set_frame(fr.pose, fr.trans, betas)
+        lo, hi = field.posed_bounds()
+        los.append(lo)
+        his.append(hi)
+        pelvis.append(consts.joints[0][[0, 2]])
+    los, his, pelvis = np.asarray(los, float), np.asarray(his, float), np.asarray(pelvis, float)
+    if follow:
+        axis = pelvis
+    else:
+        mid = (los.min(0) + his.max(0)) / 2
+        axis = np.broadcast_to(mid[[0, 2]], pelvis.shape)
+    shift = np.zeros_like(los)
+    shift[:, [0, 2]] = axis
+    lo_rel, hi_rel = (los - shift).min(0), (his - shift).max(0)
+    return lo_rel, hi_rel, {int(i): axis[k].copy() for k, i in enumerate(uniq)}
+
+
+# ----------------------------------------------------------------------------------------------
+# The recording loop
+
+
+@dataclass(frozen=True)
+class RecordedFrame:
+    """What :func:`record` hands ``on_frame`` after each frame is written."""
+
+    index: int
+    """Video frame, from 0."""
+    motion_index: int
+    """The motion frame shown."""
+    azimuth_deg: float
+    camera: Any
+    """The :class:`app.render.camera.Camera` it was rendered with."""
+    image: np.ndarray
+    """(H, W, 3) uint8, as rendered (before encoding)."""
+    mesh: Any
+    """The :class:`runtime.mesh.Mesh` drawn."""
+    timings: dict[str, float]
+    """Milliseconds of this frame's stages (surface stages only when a mesh was made for it)."""
+
+
+def _mesh_scene(mesh, scene_options: dict[str, Any] | None = None):
+    """The scene of one frame: the mesh with its predicted normals; ``scene_options`` are further
+    :class:`app.render.renderer.Scene` fields (the others keep their defaults, so what the renderer
+    adds to scenes applies here too)."""
+    from app.render.renderer import MeshItem, Scene
+    meshes = [] if mesh is None or len(mesh.faces) == 0 else [MeshItem(mesh.vertices, mesh.faces, mesh.normals)]
+    return Scene(meshes=meshes, **(scene_options or {}))
+
+
+def _frame_image(renderer, mesh, camera, size: tuple[int, int], scene_options: dict[str, Any] | None = None) -> np.ndarray:
+    """The rendered frame, (H, W, 3) uint8."""
+    return renderer.render(_mesh_scene(mesh, scene_options), camera, size)
+
+
+def _gl_name(renderer) -> str | None:
+    """The OpenGL renderer's name (llvmpipe, a GPU...), asked with its context current."""
+    try:
+        with renderer.ctx:
+            return renderer.ctx.info.get("GL_RENDERER") or None
+    except Exception:  # noqa: BLE001 - only for the summary
+        return None
+
+
+def _mean(values: list[float]) -> float | None:
+    return float(np.mean(values)) if values else None
+
+
+def record(*, profile: str | Path = "default", motion: str | Path | None = "default", out: str | Path | None = None,
+           seconds: float | None = None, fps: float = 30.0, size: str | Sequence[int] = (1280, 720),
+           resolution: int = 256, turntable: bool = False, turns: float = 1.0, view: str | float = "front",
+           elevation: float = 8.0, follow: bool = True, frame: int | None = None, speed: float = 1.0,
+           png_dir: str | Path | None = None, mesh_dir: str | Path | None = None, force: bool = False,
+           crf: int = 18, preset: str = "medium", threads: int = 0, renderer=None,
+           scene_options: dict[str, Any] | None = None, progress: bool = True,
+           on_frame: Callable[[RecordedFrame], None] | None = None, command: str = "") -> dict[str, Any]:
+    """Record ``profile`` playing ``motion`` (or holding its frame ``frame``) for ``seconds`` of video
+    at ``fps``: an H.264 video at ``out``, PNGs in ``png_dir``, one PLY (with the predicted normals)
+    per video frame in ``mesh_dir`` (at least one of the three).
+
+    Video frame k shows motion frame round(k / fps * speed * motion fps), looping; ``seconds`` defaults
+    to the motion once through (6 s for a held pose). The camera is framed once from the posed bounds
+    of every frame recorded; ``turntable`` orbits it ``turns`` times about the vertical axis through
+    the subject (``follow``: the pelvis, else the centre of all the bounds), from azimuth ``view``, at
+    ``elevation`` degrees; otherwise it stays at ``view``.
+
+    ``renderer``: a :class:`app.render.renderer.Renderer` to draw with (default: a headless one, made
+    and released here); ``scene_options``: further ``Scene`` fields for every frame; ``on_frame``: called
+    with a :class:`RecordedFrame` after each frame is written; ``progress``: a tqdm bar on stderr.
+
+    A Ctrl-C stops the recording with what was done so far kept (the summary says ``interrupted`` and
+    ``partial``); another exception keeps it too and is raised. Returns the summary: frames, size, fps,
+    resolution, seconds, wall time, mean milliseconds per stage, outputs, partial.
+    """
+    from runtime import bundled
+    from runtime.field import FieldConfig, SubjectField
+    from runtime.poses import open_motion
+    from runtime.profile import load_profile
+    from runtime.stream import run_sequence, surface_producer
+    from runtime.surface import SurfaceConfig, SurfaceExtractor
+
+    t_start = time.perf_counter()
+    # -- the options, checked before anything slow ----------------------------------------------
+    if out is None and png_dir is None and mesh_dir is None:
+        raise RecordError("nothing to write: give an output video, a PNG folder or a mesh folder")
+    w, h = parse_size(size, even=out is not None)
+    if not (math.isfinite(fps) and 0 < fps <= 240):
+        raise RecordError(f"fps {fps}: expected a rate in (0, 240]")
+    if not (math.isfinite(speed) and speed > 0):
+        raise RecordError(f"speed {speed}: expected a positive factor")
+    if seconds is not None and not (math.isfinite(seconds) and seconds > 0):
+        raise RecordError(f"seconds {seconds}: expected a positive duration")
+    if not 16 <= int(resolution) <= 1024:
+        raise RecordError(f"resolution {resolution}: expected 16 to 1024 cells")
+    if not (math.isfinite(turns) and turns != 0):
+        raise RecordError(f"turns {turns}: expected a non-zero number of turns")
+    if not -89 <= elevation <= 89:
+        raise RecordError(f"elevation {elevation}: expected -89 to 89 degrees")
+    start_az = view_azimuth(view)
+    out_path = Path(out) if out is not None else None
+    png_dir = Path(png_dir) if png_dir is not None else None
+    mesh_dir = Path(mesh_dir) if mesh_dir is not None else None
+    if out_path is not None:
+        if out_path.suffix.lower() not in VIDEO_SUFFIXES:
+            raise RecordError(f"{out_path}: the video needs one of the suffixes {', '.join(VIDEO_SUFFIXES)}")
+        if out_path.exists() and not force:
+            raise RecordError(f"{out_path} exists (--force to overwrite)")
+        if out_path.is_dir():
+            raise RecordError(f"{out_path}: a folder, not a video file")
+    for folder, suffix, flag in ((png_dir, ".png", "--png-dir"), (mesh_dir, ".ply", "--mesh-dir")):
+        if folder is not None and folder.exists() and not folder.is_dir():
+            raise RecordError(f"{flag} {folder}: not a folder")
+        if folder is not None and _frame_files(folder, suffix) and not force:
+            raise RecordError(f"{flag} {folder} already holds frame{suffix} files (--force to replace them)")
+
+    # -- the subject and the motion -------------------------------------------------------------
+    prof = load_profile(profile)
+    if prof.needs_point_weights:
+        raise RecordError(f"{prof.path} copies weights from the body (an ablation); the runtime streams profiles with f_w")
+    seq = open_motion(bundled.resolve(bundled.MOTIONS, motion))
+    if frame is not None and not 0 <= int(frame) < seq.num_frames:
+        raise RecordError(f"frame {frame}: {seq.source} has frames 0 to {seq.num_frames - 1}")
+    if seconds is None:
+        seconds = 6.0 if frame is not None else seq.duration / speed
+    n = max(1, int(round(seconds * fps)))
+    mot = motion_indices(n, fps, seq.fps, seq.num_frames, speed, frame)
+    az = azimuths(n, start_az, turntable, turns)
+    from app.render.renderer import STAGE
+    scene_options = {**STAGE, **(scene_options or {})}  # the app's look unless told otherwise
+    field = SubjectField(prof, FieldConfig(threads=threads))
+    extractor = SurfaceExtractor(field, SurfaceConfig(resolution=int(resolution)))
+    lo_rel, hi_rel, axis = framing(field, seq, mot, follow=follow)
+    aspect = w / h
+    make_camera = orbit_camera if turntable else fixed_camera
+    # consecutive video frames showing the same motion frame share its mesh
+    runs: list[tuple[int, int]] = []  # (motion index, video frames)
+    for m in mot.tolist():
+        if runs and runs[-1][0] == m:
+            runs[-1] = (m, runs[-1][1] + 1)
+        else:
+            runs.append((m, 1))
+
+    writer = VideoWriter(out_path, fps, force=force, crf=crf, preset=preset) if out_path is not None else None
+    _prepare_dir(png_dir, ".png", force, "--png-dir")
+    _prepare_dir(mesh_dir, ".ply", force, "--mesh-dir")
+    own_renderer = renderer is None
+    if own_renderer:
+        from app.render.renderer import Renderer
+        renderer = Renderer()
+    gl_name = _gl_name(renderer)
+
+    surface_ms: dict[str, list[float]] = {k: [] for k in SURFACE_STAGES}
+    frame_ms: dict[str, list[float]] = {k: [] for k in FRAME_STAGES}
+    counters: dict[str, list[float]] = {}
+    done, meshes, empty = 0, 0, 0
+    interrupted, error = False, None
+    setup_s = time.perf_counter() - t_start
+    t_loop = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=n, unit="frame", desc="record", file=sys.stderr, dynamic_ncols=True, leave=True)
+    try:
+        produce = surface_producer(extractor)
+        results = run_sequence(seq, produce, [m for m, _ in runs])
+        for (m, count), res in zip(runs, results):
+            meshes += 1
+            for k_ in SURFACE_STAGES:
+                if k_ in res.timings:
+                    surface_ms[k_].append(float(res.timings[k_]))
+            for k_, v in res.counters.items():
+                counters.setdefault(k_, []).append(float(v))
+            mesh = res.mesh
+            empty += int(len(mesh.faces) == 0)
+            for rep in range(count):
+                k = done
+                t0 = time.perf_counter()
+                cam = make_camera(lo_rel, hi_rel, axis[m], float(az[k]), aspect, elevation_deg=elevation)
+                img = _frame_image(renderer, mesh, cam, (w, h), scene_options)
+                t1 = time.perf_counter()
+                if writer is not None:
+                    writer.append(img)
+                t2 = time.perf_counter()
+                if png_dir is not None:
+                    save_png(png_dir / frame_name(k, ".png"), img)
+                if mesh_dir is not None:
+                    save_ply(mesh_dir / frame_name(k, ".ply"), mesh.vertices, mesh.faces, mesh.normals,
+                             comment=f"ngif record: video frame {k}, motion frame {m} of {seq.source}")
+                t3 = time.perf_counter()
+                timings = {"render": (t1 - t0) * 1e3, "encode": (t2 - t1) * 1e3, "write": (t3 - t2) * 1e3}
+                total = (t3 - t0) * 1e3 + (res.compute_ms if rep == 0 else 0.0)
+                timings["frame"] = total
+                for k_, v in timings.items():
+                    frame_ms[k_].append(v)
+                done += 1
+                if bar is not None:
+                    bar.update(1)
+                if on_frame is not None:
+                    on_frame(RecordedFrame(index=k, motion_index=m, azimuth_deg=float(az[k]), camera=cam, image=img,
+                                           mesh=mesh, timings={**(res.timings if rep == 0 else {}), **timings}))
+    except KeyboardInterrupt:
+        interrupted = True
+    except BaseException as e:
+        error = e
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+        loop_s = time.perf_counter() - t_loop
+        stopped = interrupted or error is not None
+        written = None
+        try:
+            if writer is not None:
+                written = writer.close(partial=stopped)
+        finally:
+            if own_renderer:
+                renderer.release()
+        if error is not None and written is not None:
+            print(f"ngif record: kept the partial recording {written} ({writer.frames} of {n} frames)", file=sys.stderr)
+
+    stages = {k: _mean(v) for k, v in surface_ms.items()}
+    stages.update({k: _mean(v) for k, v in frame_ms.items()})
+    wall_s = time.perf_counter() - t_start
+    return {
+        "out": str(written) if written is not None else None,
+        "partial": done < n,
+        "interrupted": interrupted,
+        "frames": done,
+        "planned_frames": n,
+        "size": [w, h],
+        "fps": fps,
+        "seconds": done / fps,
+        "planned_seconds": n / fps,
+        "resolution": int(resolution),
+        "profile": str(prof.path),
+        "motion": str(seq.source),
+        "motion_fps": float(seq.fps),
+        "motion_frames": seq.num_frames,
+        "hold_frame": None if frame is None else int(frame),
+        "speed": float(speed),
+        "turntable": bool(turntable),
+        "turns": float(turns) if turntable else 0.0,
+        "view_deg": start_az,
+        "elevation_deg": float(elevation),
+        "camera": "follow" if follow else "fixed",
+        "meshes": meshes,
+        "empty_meshes": empty,
+        "png_dir": str(png_dir) if png_dir is not None else None,
+        "mesh_dir": str(mesh_dir) if mesh_dir is not None else None,
+        "wall_s": wall_s,
+        "setup_s": setup_s,
+        "loop_s": loop_s,
+        "frames_per_s": done / loop_s if loop_s > 0 else None,
+        "finalize_ms": writer.finalize_ms if writer is not None else 0.0,
+        "stages_ms": stages,
+        "counters": {k: float(np.mean(v)) for k, v in counters.items()},
+        "gl_renderer": gl_name,
+        "providers": list(field.providers),
+        "command": command,
+    }
+
+
+def summary_text(res: dict[str, Any]) -> str:
+    """The summary of :func:`record` for people."""
+    w, h = res["size"]
+    what = ("turntable" + (f" x{res['turns']:g}" if res["turns"] not in (1.0, -1.0) else "")) if res["turntable"] \
+        else f"fixed view {res['view_deg']:g} deg"
+    pose = f"holding frame {res['hold_frame']}" if res["hold_frame"] is not None else \
+        f"{res['motion_frames']} frames at {res['motion_fps']:g} fps" + (f", speed {res['speed']:g}" if res["speed"] != 1 else "")
+    outs = [p for p in (res["out"], res["png_dir"], res["mesh_dir"]) if p]
+    head = (f"{'PARTIAL ' if res['partial'] else ''}{res['frames']} frames {w}x{h} at {res['fps']:g} fps "
+            f"({res['seconds']:.2f} s of video"
+            + (f" of {res['planned_seconds']:.2f} s" if res["partial"] else "") + f"), grid {res['resolution']}, {what}")
+    lines = [head,
+             f"  subject {Path(res['profile']).name}, motion {Path(res['motion']).name} ({pose}); "
+             f"{res['meshes']} meshes made" + (f", {res['empty_meshes']} empty" if res["empty_meshes"] else "")]
+    st = res["stages_ms"]
+    parts = [f"{k} {st[k]:.1f}" for k in SURFACE_STAGES + FRAME_STAGES if st.get(k) is not None
+             and not (k == "write" and not (res["png_dir"] or res["mesh_dir"]))
+             and not (k == "encode" and not res["out"])]
+    lines.append("  mean ms: " + "  ".join(parts) + "  (surface stages per mesh, the rest per video frame)")
+    fps_s = f"{res['frames_per_s']:.1f} frames/s" if res["frames_per_s"] else "-"
+    lines.append(f"  wall {res['wall_s']:.1f} s (setup {res['setup_s']:.1f} s, frames {res['loop_s']:.1f} s, "
+                 f"{fps_s}, finishing the video {res['finalize_ms'] / 1e3:.1f} s); GL {res['gl_renderer']}")
+    if outs:
+        lines.append("  wrote " + ", ".join(outs) + (" (partial: interrupted)" if res["interrupted"] else
+                                                     " (partial)" if res["partial"] else ""))
+    else:
+        lines.append("  nothing written (interrupted before the first frame)")
+    return "\n".join(lines)

@@ -1,0 +1,94 @@
+"""``ngif preview``: the live preview window, fed by a motion file (looping) or a live source."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_source_arguments(p: argparse.ArgumentParser) -> None:
+    """--profile and the pose source, shared with ``ngif demo``."""
+    p.add_argument("--profile", default="default", help="profile file or bundled name (default: %(default)s)")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--motion", default=None, metavar="FILE|NAME",
+                     help="BVH or AMASS motion, played at its own rate and looped (default: the bundled walk)")
+    src.add_argument("--listen", default=None, metavar="URL",
+                     help="a live pose stream: tcp://HOST:PORT or udp://HOST:PORT (the native protocol; "
+                          "`ngif send` speaks it)")
+    src.add_argument("--vmc", nargs="?", const=-1, type=int, default=None, metavar="PORT",
+                     help="a VMC (Virtual Motion Capture) stream over UDP (default port 39539)")
+
+
+def add_parser(sub) -> None:
+    from app.window.preview import KEYS, MOUSE_HELP
+    keys = "; ".join(f"{b.label}: {b.help}" for b in KEYS if b.label)
+    mouse = "; ".join(f"{k}: {v}" for k, v in MOUSE_HELP)
+    p = sub.add_parser("preview", help="live preview window of a profile animated by a motion file or a stream",
+                       description="Open a window that draws the subject as the runtime meshes it, pose after pose. "
+                                   f"Keys: {keys}. Mouse: {mouse}.")
+    add_source_arguments(p)
+    p.add_argument("--resolution", type=int, choices=(64, 128, 256), default=128,
+                   help="grid resolution at start (default: %(default)s)")
+    p.add_argument("--size", default="1280x720", help="window size WxH (default: %(default)s)")
+    p.add_argument("--speed", type=float, default=1.0, help="playback speed of --motion (default: %(default)s)")
+    p.add_argument("--skeleton", action="store_true", help="draw the skeleton at start (key K)")
+    p.add_argument("--seconds", type=float, default=None, help="close by itself after this long (scripts, tests)")
+    p.add_argument("--out-dir", type=Path, default=Path("."), help="where screenshots and recordings go")
+    p.set_defaults(func=run)
+
+
+def parse_size(text: str, what: str = "--size") -> tuple[int, int]:
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise SystemExit(f"ngif: error: {what}: expected WIDTHxHEIGHT like 1280x720, got {text!r}") from None
+    if not (16 <= w <= 8192 and 16 <= h <= 8192):
+        raise SystemExit(f"ngif: error: {what}: {w}x{h} is outside 16..8192")
+    return w, h
+
+
+def open_source(args: argparse.Namespace, speed: float = 1.0):
+    """(source, label, parents of the retargeted body) for --motion/--listen/--vmc (the walk by default)."""
+    if args.listen:
+        from app.verbs.motion import open_live
+        return open_live(args.listen), args.listen
+    if args.vmc is not None:
+        from app.verbs.motion import open_live
+        url = "vmc://127.0.0.1" + ("" if args.vmc < 0 else f":{args.vmc}")
+        return open_live(url), url
+    from runtime import bundled
+    from runtime.poses import open_motion
+    from runtime.stream import SequencePlayer
+    path = bundled.resolve(bundled.MOTIONS, args.motion or "default")
+    seq = open_motion(path)
+    return SequencePlayer(seq, speed=speed, loop=True).start(), Path(path).name
+
+
+def make_producer_factory(profile):
+    from runtime.field import FieldConfig, SubjectField
+    from runtime.stream import surface_producer
+    from runtime.surface import SurfaceConfig, SurfaceExtractor
+    # No spinning: the window's drawing (a software renderer, often) needs the cores between calls.
+    fld = SubjectField(profile, FieldConfig(spin=False))
+
+    def make(res: int):
+        return surface_producer(SurfaceExtractor(fld, SurfaceConfig(resolution=res)))
+    return make
+
+
+def run(args: argparse.Namespace) -> int:
+    from runtime.profile import load_profile
+    from app.window.preview import PreviewApp, PreviewConfig
+    size = parse_size(args.size)
+    prof = load_profile(args.profile)
+    make = make_producer_factory(prof)
+    source, label = open_source(args, args.speed)
+    try:
+        app = PreviewApp(source, make, PreviewConfig(size=size, resolution=args.resolution, skeleton=args.skeleton,
+                                                     screenshot_dir=args.out_dir),
+                         parents=prof.parents, source_label=label)
+    except Exception:
+        source.close()
+        raise
+    app.rest_joints = prof.rest_joints
+    app.run(args.seconds)
+    return 0

@@ -1,0 +1,40 @@
+"""``ngif demo``, the README's main job: without a display (or when no window opens) it records
+a short turntable of the default subject walking and says where it is."""
+import json
+
+import pytest
+
+from app.cli import main
+
+
+def _frames(path):
+    import imageio.v2 as iio
+    r = iio.get_reader(str(path))
+    try:
+        return [f for f in r]
+    finally:
+        r.close()
+
+
+@pytest.mark.parametrize("display", [None, ":4242"], ids=["no display", "a display no window opens on"])
+def test_demo_records_without_a_window(tmp_path, monkeypatch, capsys, display):
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    if display is None:
+        monkeypatch.delenv("DISPLAY", raising=False)
+    else:
+        monkeypatch.setenv("DISPLAY", display)  # nothing listens there: glfw cannot open a window
+    out = tmp_path / "demo.mp4"
+    assert main(["demo", "--out", str(out), "--seconds", "0.5", "--resolution", "32", "--size", "160x96",
+                 "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["out"] == str(out) and out.exists() and not res["partial"]
+    frames = _frames(out)
+    assert len(frames) == 12 and frames[0].shape == (96, 160, 3)  # 0.5 s at 24 fps
+
+
+def test_demo_refuses_to_overwrite(tmp_path, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    out = tmp_path / "demo.mp4"
+    out.write_bytes(b"x")
+    with pytest.raises(SystemExit, match="exists"):
+        main(["demo", "--out", str(out)])

@@ -1,0 +1,187 @@
+"""The live preview window under Xvfb: it draws the subject, keys change what it shows, a lost
+source shows in the HUD, and it closes cleanly while a socket peer is still connected."""
+import json
+import os
+import shutil
+import socket
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from runtime.poses import open_motion
+from runtime.poses.model_assets import DEFAULT_MOTION_PATH
+
+
+@pytest.fixture(scope="module")
+def xvfb():
+    exe = shutil.which("Xvfb")
+    if exe is None:
+        pytest.fail("Xvfb is missing (scripts/setup.sh installs it: apt-get install xvfb)")
+    for n in range(91, 120):
+        if not Path(f"/tmp/.X{n}-lock").exists() and not Path(f"/tmp/.X11-unix/X{n}").exists():
+            break
+    proc = subprocess.Popen([exe, f":{n}", "-screen", "0", "1024x768x24", "-nolisten", "tcp"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 10
+    while not Path(f"/tmp/.X11-unix/X{n}").exists():
+        if time.monotonic() > deadline or proc.poll() is not None:
+            proc.kill()
+            pytest.fail(f"Xvfb :{n} did not start")
+        time.sleep(0.05)
+    old = os.environ.get("DISPLAY")
+    os.environ["DISPLAY"] = f":{n}"
+    yield f":{n}"
+    if old is None:
+        os.environ.pop("DISPLAY", None)
+    else:
+        os.environ["DISPLAY"] = old
+    proc.terminate()
+    proc.wait(timeout=10)
+
+
+@pytest.fixture(scope="module")
+def producer_factory():
+    from app.verbs.preview import make_producer_factory
+    from runtime.profile import load_profile
+    return make_producer_factory(load_profile("default"))
+
+
+def _app(source, producer_factory, **kw):
+    from app.window.preview import PreviewApp, PreviewConfig
+    from runtime.profile import load_profile
+    prof = load_profile("default")
+    cfg = PreviewConfig(size=(320, 240), resolution=kw.pop("resolution", 48), vsync=False, max_fps=0, follow=False,
+                        **kw)
+    app = PreviewApp(source, producer_factory, cfg, parents=prof.parents, source_label="test")
+    app.rest_joints = prof.rest_joints
+    return app
+
+
+def _until(app, cond, timeout=30.0):
+    t0 = time.monotonic()
+    while not cond():
+        assert time.monotonic() - t0 < timeout, "timed out waiting"
+        app.step()
+
+
+def _draw(app):
+    """Redraw and read the window back, with the HUD's panel blanked (its figures change by themselves)."""
+    app._dirty = True
+    app.step()
+    img = app.read_pixels()
+    h, w = app._hud[1].shape[:2]
+    img[: h + 12, : w + 12] = (214, 217, 222)  # the background colour
+    return img
+
+
+def _subject(img, bg=(0.84, 0.85, 0.87)):
+    """Pixels of the subject: far from the background colour (the ground is grey too, so compare
+    against both the background and the ground's range)."""
+    d = np.abs(img.astype(float) - np.array(bg) * 255).max(axis=2)
+    return d > 40
+
+
+def _ngif_threads():
+    return [t.name for t in threading.enumerate() if t.name.startswith("ngif")]
+
+
+def test_window_draws_and_keys_change_what_it_shows(xvfb, producer_factory):
+    from runtime.stream import SequencePlayer
+    player = SequencePlayer(open_motion(DEFAULT_MOTION_PATH), loop=True).start()
+    app = _app(player, producer_factory)
+    try:
+        _until(app, lambda: app._last_result is not None)
+        app.press("SPACE")  # pause: the same pose from here on
+        assert not player.playing
+        time.sleep(0.1)  # the player's thread may still offer the frame at the paused position
+        idx, last = player.index, player.latest_arrival().seq
+        # wait until the mesh of the paused pose is the one drawn
+        _until(app, lambda: app._last_result.arrival == last)
+        base = _draw(app)
+        fg = _subject(base)
+        assert fg[40:, 100:220].mean() > 0.05, "the subject is drawn in the middle of the window"
+        time.sleep(0.3)
+        assert player.index == idx and np.array_equal(_draw(app), base), "paused: nothing moves"
+        app.press("W")
+        wire = _draw(app)
+        changed = (np.abs(wire.astype(int) - base).max(axis=2) > 8)
+        assert changed.sum() > 150 and changed[fg].mean() > 0.1, f"wireframe changes the subject ({changed.sum()} px)"
+        app.press("W")
+        assert np.abs(_draw(app).astype(int) - base).max() <= 2, "wireframe off again"
+        app.press("N")
+        geo = _draw(app)
+        changed = (np.abs(geo.astype(int) - base).max(axis=2) > 3)
+        assert changed.sum() > 150 and changed[fg].mean() > 0.1, f"normals shade differently ({changed.sum()} px)"
+        app.press("N")
+        app.press("RIGHT")  # one frame on (the player's thread offers it)
+        _until(app, lambda: player.index == (idx + 1) % player.seq.num_frames, timeout=5)
+        assert not player.playing
+        app.press("H")
+        assert app.show_help and np.abs(_draw(app).astype(int) - base).max(axis=2).mean() > 3
+    finally:
+        app.close()
+    assert _ngif_threads() == []
+
+
+def test_screenshot_and_recording_keys(xvfb, producer_factory, tmp_path):
+    from runtime.stream import SequencePlayer
+    player = SequencePlayer(open_motion(DEFAULT_MOTION_PATH), loop=True).start()
+    app = _app(player, producer_factory, screenshot_dir=tmp_path)
+    try:
+        _until(app, lambda: app._last_result is not None)
+        png = app.action_screenshot()
+        app.press("R")
+        for _ in range(6):
+            _draw(app)
+        app.press("R")
+    finally:
+        app.close()
+    from PIL import Image
+    assert Image.open(png).size == (320, 240)
+    mp4 = sorted(tmp_path.glob("*.mp4"))
+    assert len(mp4) == 1
+    import imageio.v2 as iio2
+    r = iio2.get_reader(str(mp4[0]))
+    n = sum(1 for _ in r)
+    r.close()
+    assert n >= 6
+
+
+def test_lost_source_and_clean_close_with_a_peer_connected(xvfb, producer_factory):
+    from runtime.poses.socket_source import SocketConfig, SocketPoseSource
+    src = SocketPoseSource(SocketConfig("tcp://127.0.0.1:0")).start()
+    host, port = src.address
+    app = _app(src, producer_factory, lost_after=1.0)
+    peer = socket.create_connection((host, port), timeout=5)
+    seq = open_motion(DEFAULT_MOTION_PATH)
+    try:
+        assert "waiting for poses" in app._source_status(app.loop.stats())
+        for i in range(5):
+            msg = {"pose": seq.poses[i * 10].tolist(), "trans": seq.trans[i * 10].tolist(), "t": i / 30}
+            peer.sendall((json.dumps(msg) + "\n").encode())
+        _until(app, lambda: app._last_result is not None)
+        peer.sendall((json.dumps({"pose": seq.poses[60].tolist(), "t": 1.0}) + "\n").encode())
+        _until(app, lambda: app.source.latest() is not None and app.source.latest().t == 1.0, timeout=5)
+        assert "live" in app._source_status(app.loop.stats())
+        time.sleep(1.3)  # the peer stays connected but sends nothing
+        status = app._source_status(app.loop.stats())
+        assert "LOST" in status, status
+        assert app.step()  # the window keeps going with the last mesh
+        t0 = time.monotonic()
+        app.close()  # the peer is still connected
+        assert time.monotonic() - t0 < 5
+    finally:
+        app.close()
+    assert _ngif_threads() == []
+    # the listening socket is released: the same port can be bound again
+    s = socket.socket()
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    s.bind((host, port))
+    s.close()
+    peer.settimeout(5)
+    assert peer.recv(1) == b""  # the server side closed the connection
+    peer.close()

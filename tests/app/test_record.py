@@ -1,0 +1,295 @@
+"""``ngif record``: offscreen turntables (frame count, size, the subject in frame, the silhouette turning),
+held poses, PNG/PLY sequences, no overwriting without --force, and interruptions that leave a playable
+video or none. Tiny frames (160x120), a coarse grid (48) and 8 fps keep it to seconds."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from app.cli import main
+
+SMALL = dict(size=(160, 120), resolution=48, fps=8.0, progress=False)
+SMALL_ARGS = ["--size", "160x120", "--resolution", "48", "--fps", "8"]
+HELD = 100
+"""A walking pose of the bundled walk (its first frames are a T-pose)."""
+
+
+def read_video(path):
+    """(meta, [(H, W, 3) uint8 frames]) decoded by ffmpeg."""
+    import imageio_ffmpeg
+    gen = imageio_ffmpeg.read_frames(str(path))
+    meta = next(gen)
+    w, h = meta["size"]
+    return meta, [np.frombuffer(b, np.uint8).reshape(h, w, 3) for b in gen]
+
+
+def leftovers(folder):
+    """Temporary files a recording must not leave behind."""
+    return sorted(p.name for p in folder.rglob("*") if ".part" in p.name)
+
+
+@pytest.fixture(scope="module")
+def renderer():
+    from app.render.renderer import Renderer
+    r = Renderer()
+    yield r
+    r.release()
+
+
+def silhouette(renderer, image, camera, mesh):
+    """Pixels the subject covers in ``image``: the frame's mesh drawn alone on black from the same
+    camera (whatever ground or background the recording has), checked to be drawn in the image."""
+    from app.render.renderer import STAGE, MeshItem, Scene
+    h, w = image.shape[:2]
+    ref = renderer.render(Scene(meshes=[MeshItem(mesh.vertices, mesh.faces, mesh.normals)], background=(0, 0, 0)),
+                          camera, (w, h))
+    mask = ref.max(axis=2) > 0
+    bg = np.array(STAGE["background"]) * 255
+    if mask.any():  # the subject is in the video frame there, not the background
+        assert (np.abs(image[mask].astype(float) - bg).max(axis=1) > 20).mean() > 0.8
+    return mask
+
+
+def iou(a, b):
+    return (a & b).sum() / max((a | b).sum(), 1)
+
+
+def _collect(into):
+    return lambda f: into.append(f)
+
+
+@pytest.fixture(scope="module")
+def walk(tmp_path_factory, renderer):
+    """A 2 s turntable of the walk at 8 fps, with its PNG and PLY sequences."""
+    from app.record import record
+    d = tmp_path_factory.mktemp("walk")
+    frames = []
+    res = record(out=d / "walk.mp4", turntable=True, seconds=2, png_dir=d / "png", mesh_dir=d / "mesh",
+                 renderer=renderer, on_frame=_collect(frames), **SMALL)
+    return res, d, frames
+
+
+@pytest.fixture(scope="module")
+def spin(tmp_path_factory, renderer):
+    """A 2 s turntable of one held pose: only the camera moves."""
+    from app.record import record
+    d = tmp_path_factory.mktemp("spin")
+    frames = []
+    res = record(out=d / "spin.mp4", turntable=True, seconds=2, frame=HELD, renderer=renderer,
+                 on_frame=_collect(frames), **SMALL)
+    return res, d, frames
+
+
+def test_turntable_has_the_frames_and_size(walk):
+    from app.record import motion_indices
+    res, d, frames = walk
+    meta, video = read_video(d / "walk.mp4")
+    assert tuple(meta["size"]) == (160, 120) and len(video) == 16
+    assert res["frames"] == 16 and res["size"] == [160, 120] and res["seconds"] == 2.0
+    assert res["out"] == str(d / "walk.mp4") and not res["partial"] and not res["interrupted"]
+    assert leftovers(d) == []
+    # the motion plays at its own rate: video frame k shows motion frame k / 8 s * 120 fps
+    shown = [f.motion_index for f in frames]
+    assert shown == motion_indices(16, 8.0, res["motion_fps"], res["motion_frames"]).tolist() == list(range(0, 240, 15))
+    assert res["meshes"] == 16 and res["empty_meshes"] == 0
+    for k in ("field", "grid", "mesh", "normals", "render", "encode", "write", "frame"):
+        assert res["stages_ms"][k] > 0, k
+
+
+def test_subject_in_frame_in_every_frame(walk, renderer):
+    res, d, frames = walk
+    _, video = read_video(d / "walk.mp4")
+    for f, img in zip(frames, video):
+        m = silhouette(renderer, img, f.camera, f.mesh)
+        assert 0.02 < m.mean() < 0.5, (f.index, m.mean())
+        border = np.concatenate([m[:2].ravel(), m[-2:].ravel(), m[:, :2].ravel(), m[:, -2:].ravel()])
+        assert border.mean() < 0.02, (f.index, border.mean())
+        rows, cols = np.flatnonzero(m.any(1)), np.flatnonzero(m.any(0))
+        assert rows[-1] - rows[0] > 0.5 * m.shape[0]  # the whole body, not a sliver of it
+        assert abs((cols[0] + cols[-1]) / 2 - m.shape[1] / 2) < 0.2 * m.shape[1]  # the camera follows the walk
+
+
+def test_silhouette_changes_as_the_camera_turns(spin, renderer):
+    res, d, frames = spin
+    assert res["meshes"] == 1 and res["frames"] == 16  # one mesh, seen from 16 azimuths
+    az = [f.azimuth_deg for f in frames]
+    assert az[0] == 0 and az[4] == 90 and az[8] == 180
+    masks = [silhouette(renderer, f.image, f.camera, f.mesh) for f in frames]
+    for k in range(4):  # a quarter turn apart: front against side, side against back...
+        assert iou(masks[k], masks[k + 4]) < 0.7, (k, iou(masks[k], masks[k + 4]))
+    # a half turn mirrors the silhouette (an orthographic camera would make them equal)
+    assert iou(masks[0], masks[8][:, ::-1]) > 0.6
+    _, video = read_video(d / "spin.mp4")
+    assert len(video) == 16 and np.abs(video[4].astype(int) - frames[4].image).mean() < 4  # encoded faithfully
+
+
+def test_png_and_mesh_sequences(walk):
+    import trimesh
+    from PIL import Image
+    res, d, frames = walk
+    pngs, plys = sorted((d / "png").iterdir()), sorted((d / "mesh").iterdir())
+    assert [p.name for p in pngs] == [f"frame_{k:06d}.png" for k in range(16)]
+    assert [p.name for p in plys] == [f"frame_{k:06d}.ply" for k in range(16)]
+    for k in (0, 9):
+        assert np.array_equal(np.asarray(Image.open(pngs[k]).convert("RGB")), frames[k].image)
+        raw = plys[k].read_bytes()
+        header = raw[:raw.index(b"end_header")].decode()
+        assert "format binary_little_endian" in header and "property float nx" in header
+        m = trimesh.load(plys[k], process=False)
+        mesh = frames[k].mesh
+        assert m.vertices.shape == mesh.vertices.shape and np.array_equal(m.faces, mesh.faces)
+        np.testing.assert_allclose(m.vertices, mesh.vertices, atol=1e-6)
+        # the predicted normals as written, not ones trimesh made up from the faces
+        np.testing.assert_allclose(m.vertex_normals, mesh.normals / np.linalg.norm(mesh.normals, axis=1, keepdims=True),
+                                   atol=1e-5)
+    assert not np.allclose(trimesh.load(plys[0], process=False).bounds, trimesh.load(plys[8], process=False).bounds)
+
+
+def test_held_pose_without_turntable_gives_nearly_identical_frames(tmp_path, capsys):
+    out = tmp_path / "still.mp4"
+    assert main(["record", "--frame", str(HELD), "--seconds", "1", *SMALL_ARGS, "--out", str(out), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["frames"] == 8 and res["meshes"] == 1 and not res["turntable"] and res["hold_frame"] == HELD
+    for k in ("field", "grid", "mesh", "normals", "render", "encode", "frame"):
+        assert res["stages_ms"][k] is not None
+    _, video = read_video(out)
+    assert len(video) == 8
+    first = video[0].astype(int)
+    assert np.abs(first - 245).max() > 100  # something is drawn
+    for img in video[1:]:
+        assert np.abs(img.astype(int) - first).mean() < 1.0
+
+
+def test_refuses_to_overwrite_without_force(tmp_path, capsys):
+    out = tmp_path / "a.mp4"
+    out.write_bytes(b"precious")
+    png = tmp_path / "png"
+    png.mkdir()
+    (png / "frame_000005.png").write_bytes(b"old")
+    argv = ["record", "--frame", str(HELD), "--seconds", "0.25", *SMALL_ARGS]
+    assert main(argv + ["--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("ngif record: error:") and "exists" in err and "--force" in err and "\n" not in err
+    assert out.read_bytes() == b"precious"
+    assert main(argv + ["--png-dir", str(png)]) == 2
+    assert "already holds" in capsys.readouterr().err and (png / "frame_000005.png").read_bytes() == b"old"
+    assert main(argv + ["--out", str(out), "--png-dir", str(png), "--force", "--quiet"]) == 0
+    assert len(read_video(out)[1]) == 2
+    assert sorted(p.name for p in png.iterdir()) == ["frame_000000.png", "frame_000001.png"]  # the old sequence went
+    assert leftovers(tmp_path) == []
+
+
+def test_size_and_option_errors(tmp_path, capsys):
+    from app.record import RecordError, parse_size
+    assert parse_size("1280x720") == (1280, 720)
+    with pytest.raises(RecordError, match="even"):
+        parse_size("161x120")
+    out = str(tmp_path / "o.mp4")
+    assert main(["record", "--size", "161x120", "--out", out]) == 2
+    assert "must be even" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        main(["record", "--size", "huge", "--out", out])
+    assert e.value.code == 2 and "WIDTHxHEIGHT" in capsys.readouterr().err
+    assert main(["record", "--out", str(tmp_path / "o.gif")]) == 2
+    assert ".mp4" in capsys.readouterr().err
+    assert main(["record", "--motion", str(tmp_path / "nope.bvh"), "--out", out]) == 2
+    assert "no such file" in capsys.readouterr().err
+    assert main(["record", "--frame", "99999", "--out", out, *SMALL_ARGS]) == 2
+    assert "has frames 0 to" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_interrupt_keeps_a_playable_partial_video(tmp_path, renderer):
+    from app.record import record, summary_text
+
+    def stop(f):
+        if f.index == 2:
+            raise KeyboardInterrupt
+    out = tmp_path / "cut.mp4"
+    res = record(out=out, turntable=True, seconds=2, frame=HELD, renderer=renderer, on_frame=stop, **SMALL)
+    assert res["interrupted"] and res["partial"] and res["frames"] == 3 and res["out"] == str(out)
+    meta, video = read_video(out)
+    assert len(video) == 3 and tuple(meta["size"]) == (160, 120)
+    assert leftovers(tmp_path) == [] and "PARTIAL" in summary_text(res)
+
+
+def _fail_after(monkeypatch, n, exc):
+    import app.record as rec
+    real, calls = rec._frame_image, [0]
+
+    def image(*a, **k):
+        calls[0] += 1
+        if calls[0] > n:
+            raise exc
+        return real(*a, **k)
+    monkeypatch.setattr(rec, "_frame_image", image)
+
+
+def test_ctrl_c_in_the_cli_exits_130_with_what_was_done(tmp_path, monkeypatch, capsys):
+    _fail_after(monkeypatch, 3, KeyboardInterrupt())
+    out = tmp_path / "cut.mp4"
+    assert main(["record", "--frame", str(HELD), "--seconds", "2", *SMALL_ARGS, "--out", str(out), "--json"]) == 130
+    res = json.loads(capsys.readouterr().out)
+    assert res["interrupted"] and res["frames"] == 3 and len(read_video(out)[1]) == 3
+    assert leftovers(tmp_path) == []
+
+
+def test_interrupt_before_the_first_frame_leaves_nothing(tmp_path, monkeypatch, renderer):
+    from app.record import record
+    _fail_after(monkeypatch, 0, KeyboardInterrupt())
+    res = record(out=tmp_path / "none.mp4", seconds=1, frame=HELD, renderer=renderer, **SMALL)
+    assert res["interrupted"] and res["frames"] == 0 and res["out"] is None
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_an_error_keeps_the_frames_written_and_is_raised(tmp_path, monkeypatch, renderer, capsys):
+    from app.record import record
+    _fail_after(monkeypatch, 2, RuntimeError("GL went away"))
+    out = tmp_path / "err.mp4"
+    with pytest.raises(RuntimeError, match="GL went away"):
+        record(out=out, seconds=1, frame=HELD, renderer=renderer, **SMALL)
+    assert len(read_video(out)[1]) == 2 and leftovers(tmp_path) == []
+    assert "partial recording" in capsys.readouterr().err
+
+
+def test_video_writer(tmp_path):
+    from app.record import RecordError, VideoWriter, partial_path
+    rgb = np.zeros((48, 64, 3), np.uint8)
+    with VideoWriter(tmp_path / "w.mp4", fps=10) as w:
+        for k in range(5):
+            rgb[:, :, 1] = 50 * k
+            w.append(rgb)
+            assert not (tmp_path / "w.mp4").exists()  # only once finished
+    assert w.path == tmp_path / "w.mp4" and w.frames == 5 and not w.partial
+    assert not partial_path(w.path).exists()
+    meta, video = read_video(w.path)
+    assert len(video) == 5 and tuple(meta["size"]) == (64, 48) and abs(int(video[4][10, 10, 1]) - 200) < 8
+    with pytest.raises(RecordError, match="exists"):
+        VideoWriter(tmp_path / "w.mp4", fps=10)
+    with pytest.raises(ValueError):
+        with VideoWriter(tmp_path / "p.mp4", fps=10) as w:
+            w.append(rgb)
+            w.append(rgb)
+            w.append(rgb[:, :32])  # another size: refused, and the two frames before are kept
+    assert w.partial and w.frames == 2 and len(read_video(tmp_path / "p.mp4")[1]) == 2
+    with VideoWriter(tmp_path / "none.mp4", fps=10) as w:
+        pass
+    assert w.path is None and not (tmp_path / "none.mp4").exists()
+    with pytest.raises(RecordError, match="even"):
+        VideoWriter(tmp_path / "odd.mp4", fps=10).append(np.zeros((47, 64, 3), np.uint8))
+    w = VideoWriter(tmp_path / "gone.mp4", fps=10)
+    w.append(rgb)
+    w.discard()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["p.mp4", "w.mp4"]
+
+
+def test_motion_time_loops_and_holds():
+    from app.record import azimuths, motion_indices
+    assert motion_indices(25, 30.0, 30.0, 10).tolist() == list(range(10)) * 2 + list(range(5))  # a short motion loops
+    assert motion_indices(4, 30.0, 120.0, 524).tolist() == [0, 4, 8, 12]
+    assert motion_indices(4, 30.0, 120.0, 524, speed=0.5).tolist() == [0, 2, 4, 6]
+    assert motion_indices(3, 30.0, 120.0, 524, hold=7).tolist() == [7, 7, 7]
+    assert azimuths(4, 0.0, turntable=True).tolist() == [0, 90, 180, 270]
+    assert azimuths(3, 90.0, turntable=False).tolist() == [90, 90, 90]
