@@ -31,6 +31,9 @@ def add_parser(sub) -> None:
     p.add_argument("--layout", choices=("folder", "clothseq", "cape"), default=None,
                    help="dataset layout (default: detected)")
     p.add_argument("--scale", type=float, default=1.0, help="multiply scan vertices by this (e.g. 0.001 for mm)")
+    p.add_argument("--shard", default=None, metavar="K/N",
+                   help="only build the sample cache, for shard K of N (0-based; every N-th scan from K), and exit: "
+                        "split a large collection's sampling over processes and machines; each shard resumes")
     p.add_argument("--list-options", action="store_true", help="print every setting with its default and meaning")
     add_json_flag(p)
     p.set_defaults(func=run)
@@ -43,13 +46,29 @@ def run(args: argparse.Namespace) -> int:
     if args.list_options:
         print("\n".join(describe(cfg)))
         return 0
+    if args.shard is not None:
+        if not args.data:
+            raise SystemExit("ngif train: error: --data is required with --shard")
+        from training.train.run import build_cache_shard
+        try:
+            k, n = (int(x) for x in args.shard.split("/"))
+        except ValueError:
+            raise SystemExit(f"ngif train: error: --shard: expected K/N like 0/4, got {args.shard!r}") from None
+        if not (n >= 1 and 0 <= k < n):
+            raise SystemExit(f"ngif train: error: --shard {args.shard}: expected 0 <= K < N")
+        r = build_cache_shard(args.data, cfg, k, n, cache=args.cache, body_path=args.body, layout=args.layout,
+                              scale=args.scale, progress=not args.json)
+        emit(r, args.json, f"shard {k}/{n}: {r['scans']} scans, {r['computed']} sampled now, {r['fresh']} already cached")
+        return 0
     if not args.data or args.out is None:
-        raise SystemExit("ngif train: error: --data and --out are required (or --list-options)")
+        raise SystemExit("ngif train: error: --data and --out are required (or --list-options, or --shard)")
     from training.train.run import train_profile
     s = train_profile(args.data, args.out, cfg, work=args.work, resume=args.resume, cache=args.cache,
                       body_path=args.body, layout=args.layout, scale=args.scale, progress=not args.json,
                       command=args.command_line)
     val = ", ".join(f"{k[4:]} {v:.2f}" for k, v in s.items() if k.startswith("val_"))
+    if "profile" not in s:  # a process other than rank 0 under torchrun: rank 0 reports
+        return 0
     emit(s, args.json, f"wrote {s['profile']} ({s['profile_bytes'] / 1e6:.1f} MB) from {s['train_scans']} scans in "
                        f"{s['total_seconds'] / 60:.1f} min ({s['steps']} steps, {s['precision']}, "
                        + (f"{s['points_per_second']:,} points/s)" if s.get("steps_this_run")

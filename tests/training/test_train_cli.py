@@ -80,3 +80,47 @@ def test_a_profile_records_the_commands_that_made_its_data(tmp_path):
     (tmp_path / "scans").mkdir()
     got = dataset_commands([tmp_path / "synth", tmp_path / "broken", tmp_path / "scans"])
     assert got == {str(tmp_path / "synth"): "ngif synth --subject default"}
+
+
+def test_cache_shards_split_the_sampling_and_resume(tiny_data, tmp_path, capsys):
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps(TINY))
+    cache = tmp_path / "cache"
+    base = ["train", "--data", str(tiny_data), "--config", str(cfg), "--cache", str(cache), "--json"]
+    got = []
+    for k in (0, 1, 2):
+        assert main(base + ["--shard", f"{k}/3"]) == 0
+        got.append(json.loads(capsys.readouterr().out))
+    assert [g["scans"] for g in got] == [2, 2, 2] and [g["computed"] for g in got] == [2, 2, 2]
+    assert main(base + ["--shard", "1/3"]) == 0  # a shard run again (resumed): nothing to do
+    assert json.loads(capsys.readouterr().out) == {"shard": "1/3", "scans": 2, "computed": 0, "fresh": 2}
+    # then training finds every scan sampled
+    out = tmp_path / "p.ngif"
+    steps = [x for k in range(4) for x in ("--set", f"stages.{k}.steps=1")]
+    assert main(base + ["--out", str(out), *steps]) == 0
+    assert json.loads(capsys.readouterr().out)["cache_computed"] == 0
+    for bad in ("3/3", "x", "1/0"):
+        with pytest.raises(SystemExit, match="--shard"):
+            main(base + ["--shard", bad])
+
+
+def test_ngif_train_under_torchrun_two_processes(tiny_data, tmp_path):
+    """The real command under torchrun: both processes sample the cache (their shards), train their
+    shards of the scans, and rank 0 alone writes the log, the checkpoint and the profile."""
+    import os
+    import subprocess
+    import sys
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps(TINY))
+    out = tmp_path / "p.ngif"
+    steps = [x for k in range(4) for x in ("--set", f"stages.{k}.steps=2")]
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m", "app.cli",
+           "train", "--data", str(tiny_data), "--out", str(out), "--config", str(cfg), "--cache", str(tmp_path / "c"),
+           *steps, "--json"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = json.loads(r.stdout[r.stdout.index("{"):])
+    assert s["processes"] == 2 and s["steps"] == 8
+    assert load_profile(out).meta["training"]["steps"] == 8
+    rows = [json.loads(x) for x in (tmp_path / "p.train" / "log.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in rows] == list(range(1, 9))  # one log, from rank 0

@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -23,10 +24,15 @@ from training.config import to_dict
 from training.model.networks import NETWORKS, NeuralGIF
 from training.train.config import StageConfig, TrainConfig
 from training.train.data import Batch, SampleBank
+from training.train.distributed import DistInfo, average_gradients, barrier, broadcast_module, mean_scalar
 
 CHECKPOINT = "checkpoint.safetensors"
 LOG = "log.jsonl"
 CHECKPOINT_FORMAT = 1
+
+
+RANK_SEED = 7919
+"""Each process's batch generator is seeded with seed + RANK_SEED * rank."""
 
 
 class TrainError(ValueError):
@@ -109,8 +115,15 @@ class Trainer:
     """Runs ``cfg.stages`` on ``train`` samples; ``work`` holds the checkpoint and the log."""
 
     def __init__(self, cfg: TrainConfig, train: SampleBank, val: SampleBank | None, work: Path,
-                 device: torch.device | None = None) -> None:
+                 device: torch.device | None = None, dist: DistInfo | None = None) -> None:
         self.cfg, self.train_bank, self.val_bank = cfg, train, val
+        self.dist = dist or DistInfo()
+        # Each process draws its share of the global batch (cfg.batch.frames scans) from its own shard.
+        self.batch_cfg = cfg.batch
+        if self.dist.active:
+            if cfg.batch.frames % self.dist.world:
+                raise TrainError(f"batch.frames={cfg.batch.frames} does not split over {self.dist.world} processes")
+            self.batch_cfg = replace(cfg.batch, frames=cfg.batch.frames // self.dist.world)
         self.work = Path(work)
         self.work.mkdir(parents=True, exist_ok=True)
         self.device = device or pick_device(cfg.device)
@@ -122,7 +135,8 @@ class Trainer:
         check_stages(cfg, self.model)
         if cfg.weights_loss not in ("kl", "l1"):
             raise TrainError(f"weights_loss: expected kl or l1, got {cfg.weights_loss!r}")
-        self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.gen = torch.Generator().manual_seed(cfg.seed + RANK_SEED * self.dist.rank)
+        broadcast_module(self.model, self.dist)  # the same seed made the same model; make sure
         self.step = 0
         self.optimizer: torch.optim.Optimizer | None = None
         self._opt_stage = -1
@@ -216,15 +230,17 @@ class Trainer:
             self._begin_stage(index, st)
         for g in self.optimizer.param_groups:
             g["lr"] = self.lr_at(st, k)
-        batch = self._to_device(self.train_bank.sample(self.cfg.batch, self.gen))
+        batch = self._to_device(self.train_bank.sample(self.batch_cfg, self.gen))
         self.model.train()
         terms = self.losses(st, batch)
         loss = self.total(st, terms)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        average_gradients([p for g in self.optimizer.param_groups for p in g["params"]], self.dist)
         self.optimizer.step()
         self.step += 1
-        return StepResult(float(loss.detach()), {k: float(v.detach()) for k, v in terms.items()})
+        d = self.dist
+        return StepResult(mean_scalar(float(loss.detach()), d), {k: mean_scalar(float(v.detach()), d) for k, v in terms.items()})
 
     def validate(self) -> dict[str, float]:
         with flush_denormals(), torch.no_grad():
@@ -266,7 +282,7 @@ class Trainer:
                         tensors[f"optim.{i}.{key}"] = v.detach().cpu().contiguous()
         tensors["rng.batch"] = self.gen.get_state()
         meta = {"format": str(CHECKPOINT_FORMAT), "step": str(self.step), "opt_stage": str(self._opt_stage),
-                "config": json.dumps(to_dict(self.cfg), sort_keys=True)}
+                "world": str(self.dist.world), "config": json.dumps(to_dict(self.cfg), sort_keys=True)}
         path = self.work / CHECKPOINT
         with atomic_write(path) as f:
             f.write(save(tensors, metadata=meta))
@@ -305,41 +321,47 @@ class Trainer:
             self.optimizer.load_state_dict(sd)
         else:
             self.optimizer, self._opt_stage = None, -1
-        self.gen.set_state(tensors["rng.batch"])
+        if self.dist.world == 1 and int(meta.get("world", "1")) == 1:
+            self.gen.set_state(tensors["rng.batch"])  # the same batches as the run that was stopped
+        else:  # several processes (now or then): each rank's own stream, from the step it resumes at
+            self.gen.manual_seed(self.cfg.seed + RANK_SEED * self.dist.rank + 104729 * self.step)
         return self.step
 
     # -- the run --------------------------------------------------------------------------------
     def run(self, progress: bool = True, resume: bool = False, stop_after: int | None = None) -> dict:
         """Train to the end of the last stage (or ``stop_after`` steps, for tests); returns a summary."""
         from tqdm import tqdm
+        main = self.dist.is_main
         log_path = self.work / LOG
         if resume and (self.work / CHECKPOINT).exists():
             self.load_checkpoint()
-            _truncate_log(log_path, self.step)
-        elif log_path.exists():
+            if main:
+                _truncate_log(log_path, self.step)
+        elif log_path.exists() and main:
             log_path.unlink()
+        barrier(self.dist)  # no rank starts before rank 0 has settled the log
         total = self.cfg.total_steps
         end = total if stop_after is None else min(total, stop_after)
-        bar = tqdm(total=total, initial=self.step, disable=not progress, unit="step", dynamic_ncols=True)
+        bar = tqdm(total=total, initial=self.step, disable=not (progress and main), unit="step", dynamic_ncols=True)
         t_start = time.perf_counter()
         rate, steps_done = None, 0
-        with open(log_path, "a") as log:
+        with open(log_path if main else os.devnull, "a") as log:
             while self.step < end:
                 index, st, _ = self.stage_at(self.step)
                 t0 = time.perf_counter()
                 r = self.train_step()
                 dt = time.perf_counter() - t0
-                b = self.cfg.batch
+                b = self.cfg.batch  # the global batch: every process's points
                 npts = b.frames * (b.surface + sum(b.near) + b.uniform + b.body)
                 rate = npts / dt if rate is None else 0.95 * rate + 0.05 * npts / dt
                 steps_done += 1
                 row = {"step": self.step, "stage": st.name, "loss": r.loss, **r.terms,
                        "lr": self.optimizer.param_groups[0]["lr"], "points_per_s": round(rate)}
                 stage_end = self.stage_at(self.step)[0] != index or self.step == total
-                if self.cfg.validation.every and (self.step % self.cfg.validation.every == 0 or stage_end):
+                if main and self.cfg.validation.every and (self.step % self.cfg.validation.every == 0 or stage_end):
                     row.update(self.validate())
                 log.write(json.dumps(row) + "\n")
-                if self.step % self.cfg.checkpoint_every == 0 or stage_end:
+                if main and (self.step % self.cfg.checkpoint_every == 0 or stage_end):
                     log.flush()
                     self.save_checkpoint()
                 bar.set_description(f"{st.name} {index + 1}/{len(self.cfg.stages)}")

@@ -22,7 +22,7 @@ from training.export.profile import export_profile, pose_identity
 from training.model.networks import fit_bone_radii
 from training.train.config import TrainConfig
 from training.train.data import SampleBank, split_sequences
-from training.train.loop import Trainer
+from training.train.loop import Trainer, pick_device
 
 CACHE_DIRNAME = ".ngif-cache"
 
@@ -114,6 +114,28 @@ def common_betas(records: list[ScanRecord]) -> np.ndarray | None:
     return first
 
 
+def build_cache_shard(data: list[Path], cfg: TrainConfig, k: int, n: int, cache: Path | None = None,
+                      body_path: Path | None = None, layout: str | None = None, scale: float = 1.0,
+                      progress: bool = True) -> dict:
+    """Sample shard ``k`` of ``n`` of the scans in ``data`` into the cache (every n-th scan from k):
+    the sampling of a large collection split over processes or machines that share the cache folder.
+    A shard resumes where it stopped (finished scans are kept); ``ngif train`` then finds every scan
+    cached."""
+    from training.train.distributed import DistInfo, shard
+    body = load_body_model(body_path)
+    sets = open_datasets(data, body, layout, scale)
+    info = DistInfo(rank=k, world=n)
+    out = {"shard": f"{k}/{n}", "scans": 0, "computed": 0, "fresh": 0}
+    for s in sets:
+        recs = [s.records[i] for i in shard(len(s.records), info)]
+        r = build_cache(recs, cache_root(s.root, cache), cfg.sampling, body=body, workers=cfg.cache_workers,
+                        progress=progress)
+        out["scans"] += len(recs)
+        out["computed"] += r["computed"]
+        out["fresh"] += len(recs) - r["computed"]
+    return out
+
+
 def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | None = None, resume: bool = False,
                   cache: Path | None = None, body_path: Path | None = None, layout: str | None = None,
                   scale: float = 1.0, progress: bool = True, command: str = "") -> dict:
@@ -133,9 +155,18 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
     files: list[Path] = []
     t_cache = time.perf_counter()
     computed = 0
+    from training.train.distributed import barrier, init, shard
+    dist = init(pick_device(cfg.device))
+    main = dist.is_main
+    if dist.active:  # each process samples its share of the scans first; then every file is there
+        for s in sets:
+            recs = [s.records[i] for i in shard(len(s.records), dist)]
+            computed += build_cache(recs, cache_root(s.root, cache), cfg.sampling, body=body,
+                                    workers=cfg.cache_workers, progress=progress and main)["computed"]
+        barrier(dist)
     for s in sets:
         r = build_cache(s.records, cache_root(s.root, cache), cfg.sampling, body=body,
-                        workers=cfg.cache_workers, progress=progress)
+                        workers=cfg.cache_workers, progress=progress and main)
         files += r["files"]
         computed += r["computed"]
     cache_secs = time.perf_counter() - t_cache
@@ -144,8 +175,12 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
     tr = [i for i, q in enumerate(seqs) if q in train_seqs]
     va = [i for i, q in enumerate(seqs) if q in val_seqs]
     train_bank, val_bank = bank.subset(tr), (bank.subset(va) if va else None)
-    trainer = Trainer(cfg, train_bank, val_bank, work)
-    result = trainer.run(progress=progress, resume=resume)
+    # every process trains on its shard of the training scans (rank 0 validates and writes)
+    trainer = Trainer(cfg, train_bank.subset(shard(train_bank.num_scans, dist)), val_bank, work, dist=dist)
+    result = trainer.run(progress=progress and main, resume=resume)
+    if not main:  # rank 0 fits the bound, exports and writes the summary
+        barrier(dist)
+        return {"rank": dist.rank, "world": dist.world, "steps": result["steps"]}
 
     trainer.model.bone_radii.copy_(fit_bone_radii_to(train_bank))
     meta = {
@@ -178,5 +213,7 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
                **{k: v for k, v in result.items()}, "profile_bytes": exported["bytes"],
                "export_max_abs_diff": exported["export_max_abs_diff"],
                "total_seconds": round(time.perf_counter() - t0, 1)}
+    summary["processes"] = dist.world
     (work / "summary.json").write_text(json.dumps(summary, indent=1))
+    barrier(dist)
     return summary
