@@ -487,7 +487,7 @@ def record(*, profile: str | Path = "default", motion: str | Path | None = "defa
            elevation: float = 8.0, follow: bool = True, frame: int | None = None, speed: float = 1.0,
            png_dir: str | Path | None = None, mesh_dir: str | Path | None = None, force: bool = False,
            crf: int = 18, preset: str = "medium", threads: int = 0, renderer=None,
-           scene_options: dict[str, Any] | None = None, progress: bool = True,
+           scene_options: dict[str, Any] | None = None, progress: bool = True, betas: Sequence[float] | None = None,
            on_frame: Callable[[RecordedFrame], None] | None = None, command: str = "") -> dict[str, Any]:
     """Record ``profile`` playing ``motion`` (or holding its frame ``frame``) for ``seconds`` of video
     at ``fps``: an H.264 video at ``out``, PNGs in ``png_dir``, one PLY (with the predicted normals)
@@ -550,6 +550,8 @@ def record(*, profile: str | Path = "default", motion: str | Path | None = "defa
 
     # -- the subject and the motion -------------------------------------------------------------
     prof = load_profile(profile)
+    if betas is not None and not prof.takes_betas:
+        raise RecordError(f"--betas: {prof.path} is a single-subject profile (its body shape is fixed)")
     if prof.needs_point_weights:
         raise RecordError(f"{prof.path} copies weights from the body (an ablation); the runtime streams profiles with f_w")
     seq = open_motion(bundled.resolve(bundled.MOTIONS, motion))
@@ -597,6 +599,10 @@ def record(*, profile: str | Path = "default", motion: str | Path | None = "defa
         bar = tqdm(total=n, unit="frame", desc="record", file=sys.stderr, dynamic_ncols=True, leave=True)
     try:
         produce = surface_producer(extractor)
+        if betas is not None:  # a multi-subject profile in the body shape asked for
+            from runtime.poses.frame import PoseFrame
+            shape, inner = np.asarray(betas, dtype=float), produce
+            produce = lambda fr: inner(PoseFrame(pose=fr.pose, trans=fr.trans, t=fr.t, betas=shape))  # noqa: E731
         results = run_sequence(seq, produce, [m for m, _ in runs])
         for (m, count), res in zip(runs, results):
             meshes += 1

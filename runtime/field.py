@@ -71,7 +71,9 @@ def frame_constants(profile: Profile, pose: np.ndarray, trans: np.ndarray | None
     f32 = lambda a: np.ascontiguousarray(a, dtype=np.float32)  # noqa: E731
     b = None
     if profile.takes_betas:
-        b = f32(profile.betas if betas is None else np.resize(np.asarray(betas, float), profile.betas.shape))
+        n = profile.betas.shape[0]
+        given = profile.betas if betas is None else np.asarray(betas, float).reshape(-1)[:n]
+        b = f32(np.pad(given, (0, n - len(given))))  # fewer coefficients given: the rest are 0
     return FrameConstants(transforms=f32(A[0]), joints=f32(joints[0]), rest_joints=f32(rest), pose=f32(pose), betas=b)
 
 

@@ -31,6 +31,9 @@ def add_parser(sub) -> None:
     p.add_argument("--size", default="1280x720", help="window size WxH (default: %(default)s)")
     p.add_argument("--speed", type=float, default=1.0, help="playback speed of --motion (default: %(default)s)")
     p.add_argument("--skeleton", action="store_true", help="draw the skeleton at start (key K)")
+    p.add_argument("--betas", default=None, metavar="B0,B1,...",
+                   help="body shape of a multi-subject profile (keys B, Z, X change it live); default: the "
+                        "source's betas when it has them, else the profile's")
     p.add_argument("--seconds", type=float, default=None, help="close by itself after this long (scripts, tests)")
     p.add_argument("--out-dir", type=Path, default=Path("."), help="where screenshots and recordings go")
     p.set_defaults(func=run)
@@ -63,15 +66,45 @@ def open_source(args: argparse.Namespace, speed: float = 1.0):
     return SequencePlayer(seq, speed=speed, loop=True).start(), Path(path).name
 
 
-def make_producer_factory(profile):
+def parse_betas(text: str | None, what: str = "--betas"):
+    """``"0.5,-1,2"`` -> array, or None; errors name the option."""
+    import numpy as np
+    if text is None:
+        return None
+    try:
+        b = np.array([float(x) for x in text.split(",") if x.strip()], dtype=float)
+    except ValueError:
+        raise SystemExit(f"ngif: error: {what}: expected comma-separated numbers, got {text!r}") from None
+    if not (len(b) and np.all(np.isfinite(b)) and np.all(np.abs(b) <= 10)):
+        raise SystemExit(f"ngif: error: {what}: expected 1 to N finite values within +-10, got {text!r}")
+    return b
+
+
+class BetasHolder:
+    """The body shape the window asks for (None: the source's or the profile's), read by the producer."""
+
+    def __init__(self, betas=None) -> None:
+        self.betas = betas
+
+
+def make_producer_factory(profile, holder: BetasHolder | None = None):
     from runtime.field import FieldConfig, SubjectField
+    from runtime.poses.frame import PoseFrame
     from runtime.stream import surface_producer
     from runtime.surface import SurfaceConfig, SurfaceExtractor
     # No spinning: the window's drawing (a software renderer, often) needs the cores between calls.
     fld = SubjectField(profile, FieldConfig(spin=False))
 
     def make(res: int):
-        return surface_producer(SurfaceExtractor(fld, SurfaceConfig(resolution=res)))
+        produce = surface_producer(SurfaceExtractor(fld, SurfaceConfig(resolution=res)))
+        if holder is None:
+            return produce
+
+        def with_betas(frame: PoseFrame):
+            if holder.betas is not None:
+                frame = PoseFrame(pose=frame.pose, trans=frame.trans, t=frame.t, betas=holder.betas)
+            return produce(frame)
+        return with_betas
     return make
 
 
@@ -80,7 +113,11 @@ def run(args: argparse.Namespace) -> int:
     from app.window.preview import PreviewApp, PreviewConfig
     size = parse_size(args.size)
     prof = load_profile(args.profile)
-    make = make_producer_factory(prof)
+    betas = parse_betas(args.betas)
+    if betas is not None and not prof.takes_betas:
+        raise SystemExit(f"ngif preview: error: --betas: {prof.path} is a single-subject profile (its shape is fixed)")
+    holder = BetasHolder(betas)
+    make = make_producer_factory(prof, holder)
     source, label = open_source(args, args.speed)
     try:
         app = PreviewApp(source, make, PreviewConfig(size=size, resolution=args.resolution, skeleton=args.skeleton,
@@ -90,5 +127,7 @@ def run(args: argparse.Namespace) -> int:
         source.close()
         raise
     app.rest_joints = prof.rest_joints
+    if prof.takes_betas:
+        app.enable_betas(holder, prof.betas)
     app.run(args.seconds)
     return 0

@@ -42,6 +42,8 @@ def add_parser(sub) -> None:
                    help="frame size in pixels, even for the video (default: 1280x720)")
     p.add_argument("--resolution", type=int, default=256,
                    help="grid cells along the subject's height (default: %(default)s)")
+    p.add_argument("--betas", default=None, metavar="B0,B1,...",
+                   help="body shape of a multi-subject profile (default: the profile's mean shape)")
     p.add_argument("--turntable", action="store_true", help="orbit the camera about the subject while it plays")
     p.add_argument("--turns", type=float, default=1.0,
                    help="turns of the turntable over the video; negative: clockwise (default: %(default)s)")
@@ -69,13 +71,16 @@ def run(args: argparse.Namespace) -> int:
     if args.out is None and args.png_dir is None and args.mesh_dir is None:
         print("ngif record: error: nothing to write: give --out VIDEO, --png-dir or --mesh-dir", file=sys.stderr)
         return 2
+    from app.verbs.preview import parse_betas
+    betas = parse_betas(args.betas)
     try:
         res = record(profile=args.profile, motion=args.motion, out=args.out, seconds=args.seconds, fps=args.fps,
                      size=args.size, resolution=args.resolution, turntable=args.turntable, turns=args.turns,
                      view=args.view, elevation=args.elevation, follow=not args.fixed_camera, frame=args.frame,
                      speed=args.speed, png_dir=args.png_dir, mesh_dir=args.mesh_dir, force=args.force,
                      crf=args.crf, preset=args.preset, threads=args.threads,
-                     progress=not (args.json or args.quiet), command=getattr(args, "command_line", ""))
+                     progress=not (args.json or args.quiet), command=getattr(args, "command_line", ""),
+                     betas=betas)
     except RecordError as e:  # an option the recording cannot take: one line, exit 2 like the other user errors
         print(f"ngif record: error: {e}", file=sys.stderr)
         return 2

@@ -72,6 +72,9 @@ KEYS: tuple[Binding, ...] = (
     Binding("W", ("W",), "wireframe", "wireframe"),
     Binding("K", ("K",), "skeleton overlay", "skeleton"),
     Binding("F", ("F",), "camera follows the subject", "follow"),
+    Binding("B / Z / X", ("B",), "body shape (multi-subject profiles): next beta / less / more", "beta_next"),
+    Binding("", ("Z",), "", "beta_down"),
+    Binding("", ("X",), "", "beta_up"),
     Binding("C", ("C",), "reset the camera", "reset_camera"),
     Binding("P", ("P",), "screenshot (PNG)", "screenshot"),
     Binding("R", ("R",), "start / stop recording (mp4)", "record"),
@@ -252,6 +255,39 @@ class PreviewApp:
         self.show_help = not self.show_help
         self._hud = None
 
+    # -- body shape (multi-subject profiles) ------------------------------------------------------
+    betas_holder = None
+    beta_index = 0
+
+    def enable_betas(self, holder, default) -> None:
+        """Let keys B/Z/X change ``holder.betas`` (starting from ``default`` when it holds none)."""
+        self.betas_holder = holder
+        if holder.betas is None:
+            holder.betas = np.array(default, dtype=float)
+
+    def _beta(self, delta: float) -> None:
+        h = self.betas_holder
+        if h is None:
+            self._say("this profile has one body shape")
+            return
+        b = np.array(h.betas, dtype=float)
+        if self.beta_index >= len(b):
+            b = np.pad(b, (0, self.beta_index + 1 - len(b)))
+        b[self.beta_index] = float(np.clip(b[self.beta_index] + delta, -3.0, 3.0))
+        h.betas = b  # the producer reads it for the next mesh
+        self._say(f"beta {self.beta_index} = {b[self.beta_index]:+.1f}")
+
+    def action_beta_next(self) -> None:
+        if self.betas_holder is not None:
+            self.beta_index = (self.beta_index + 1) % max(len(self.betas_holder.betas), 1)
+        self._beta(0.0)
+
+    def action_beta_down(self) -> None:
+        self._beta(-0.5)
+
+    def action_beta_up(self) -> None:
+        self._beta(+0.5)
+
     def action_quit(self) -> None:
         self.glfw.set_window_should_close(self.window, True)
 
@@ -368,6 +404,9 @@ class PreviewApp:
             lines.append(f"{q:,} queries   {len(r.mesh.vertices):,} vertices   ms: {stages}")
             lines.append(f"pose-to-mesh {r.latency_ms:.0f} ms   skipped poses {st.get('skipped', 0)}")
         lines.append(self._source_status(st))
+        if self.betas_holder is not None and self.betas_holder.betas is not None:
+            b = self.betas_holder.betas
+            lines.append("betas " + " ".join(("[%+.1f]" if k == self.beta_index else "%+.1f") % v for k, v in enumerate(b)))
         lines.append(("normals: f_norm" if self.predicted else "normals: geometric")
                      + ("   wireframe" if self.wire else "") + ("   recording" if self._recorder else "")
                      + "   H: help")

@@ -293,3 +293,15 @@ def test_motion_time_loops_and_holds():
     assert motion_indices(3, 30.0, 120.0, 524, hold=7).tolist() == [7, 7, 7]
     assert azimuths(4, 0.0, turntable=True).tolist() == [0, 90, 180, 270]
     assert azimuths(3, 90.0, turntable=False).tolist() == [90, 90, 90]
+
+
+def test_betas_are_refused_for_a_single_subject_profile(tmp_path, capsys):
+    from app.cli import main
+    from app.verbs.preview import parse_betas
+    assert main(["record", "--betas", "1,0.5", "--frame", "0", "--seconds", "0.1", "--size", "64x48",
+                 "--resolution", "24", "--out", str(tmp_path / "b.mp4")]) == 2
+    assert "single-subject" in capsys.readouterr().err and not (tmp_path / "b.mp4").exists()
+    assert list(parse_betas("1, -0.5,2")) == [1.0, -0.5, 2.0] and parse_betas(None) is None
+    for bad in ("a,b", "nan", "", "1,99"):
+        with pytest.raises(SystemExit, match="--betas"):
+            parse_betas(bad)

@@ -50,9 +50,21 @@ def test_unposing_inverts_posing_with_the_bodys_own_weights(default_body, rng):
     assert err < 2e-5, f"un-posing is off by {err * 1000:.4f} mm"
 
 
+@pytest.fixture(scope="module")
+def shaped_bank(default_body):
+    return standin_bank(default_body, scans=6, points=1024, shapes=True)
+
+
+@pytest.mark.parametrize("multi", [False, True], ids=["one subject", "multi-subject"])
 @pytest.mark.parametrize("stage", range(4))
-def test_each_stage_trains_exactly_its_networks(bank, stage, tmp_path):
-    cfg = small_config()
+def test_each_stage_trains_exactly_its_networks(bank, shaped_bank, stage, multi, tmp_path):
+    """Every network's weights change in the stages that train it and in no other; with several
+    subjects f_def-beta too (the official code's optimiser never owned its parameters)."""
+    from training.train.config import multi_subject
+    cfg = multi_subject(small_config()) if multi else small_config()
+    if multi:
+        bank = shaped_bank
+        assert "shape" in cfg.stages[1].train and "shape" in cfg.stages[2].train
     tr = Trainer(cfg, bank, None, tmp_path)
     st = cfg.stages[stage]
     tr._begin_stage(stage, st)

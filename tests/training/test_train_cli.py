@@ -124,3 +124,56 @@ def test_ngif_train_under_torchrun_two_processes(tiny_data, tmp_path):
     assert load_profile(out).meta["training"]["steps"] == 8
     rows = [json.loads(x) for x in (tmp_path / "p.train" / "log.jsonl").read_text().splitlines()]
     assert [x["step"] for x in rows] == list(range(1, 9))  # one log, from rank 0
+
+
+@pytest.fixture(scope="module")
+def two_shapes(tmp_path_factory, default_body):
+    """Two subjects (bare bodies of different shapes), two short sequences each."""
+    from training.data.meshio import save_mesh
+    root = tmp_path_factory.mktemp("shapes")
+    (root / "scans").mkdir()
+    rng = np.random.default_rng(9)
+    shapes = {"tall": np.r_[2.0, np.zeros(9)], "broad": np.r_[0.0, -2.0, np.zeros(8)]}
+    k = 0
+    for name, betas in shapes.items():
+        for seq in ("x", "y"):
+            for frame in range(2):
+                pose = rng.normal(scale=0.15, size=72)
+                v = pose_body(default_body, pose, betas).vertices[0]
+                save_mesh(root / "scans" / f"{k:06d}.ply", v, default_body.faces)
+                np.savez(root / "scans" / f"{k:06d}.npz", pose=pose, trans=np.zeros(3), betas=betas,
+                         sequence=np.str_(f"{name}-{seq}"), frame=np.int64(frame))
+                k += 1
+    return root, shapes
+
+
+def test_multi_subject_training_and_its_profile(two_shapes, tmp_path, capsys):
+    """Scans of several body shapes: refused by a single-subject model, trained by --config
+    multi-subject into a profile that takes betas at run time."""
+    root, shapes = two_shapes
+    small = ["--set", "model.weights_net.width=16", "--set", "model.deform_net.width=16",
+             "--set", "model.sdf_net.width=16", "--set", "model.normal_net.width=16",
+             "--set", "model.shape_net.width=16", "--set", "batch.frames=2", "--set", "batch.surface=16",
+             "--set", "batch.near=[16,16]", "--set", "batch.body=16", "--set", "sampling.surface=300",
+             "--set", "sampling.per_sigma=300", "--set", "validation.points=64", "--set", "validation.every=2",
+             "--set", "cache_workers=1", "--set", "precision=fp32",
+             "--set", "validation.sequences=[\"broad-y\"]"]
+    steps = [x for k in range(4) for x in ("--set", f"stages.{k}.steps=2")]
+    out = tmp_path / "multi.ngif"
+    base = ["train", "--data", str(root), "--cache", str(tmp_path / "c"), "--out", str(out), *small, *steps, "--json"]
+    assert main(base) == 2  # a single-subject model: the betas differ
+    assert "multi-subject" in capsys.readouterr().err
+    assert main(base + ["--config", "multi-subject"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["steps"] == 8
+    prof = load_profile(out)
+    assert prof.takes_betas and "betas" in prof.inputs["sdf"] and prof.betas.shape == (10,)
+    np.testing.assert_allclose(prof.betas, np.mean(list(shapes.values()), axis=0))
+    from runtime.field import SubjectField
+    fld = SubjectField(prof)
+    p = np.random.default_rng(0).normal(scale=0.3, size=(500, 3)) + [0, 0.9, 0]
+    fld.set_frame(np.zeros(72), betas=shapes["tall"])
+    a = fld.sdf(p)
+    fld.set_frame(np.zeros(72), betas=shapes["broad"])
+    assert np.abs(fld.sdf(p) - a).max() > 1e-4  # the body shape reaches the field
+    assert not np.allclose(fld.frame.rest_joints, SubjectField(prof).set_frame(np.zeros(72)).rest_joints)

@@ -100,7 +100,8 @@ def evaluate(profile: Profile | str | Path, data: list[Path], cfg: EvalConfig = 
         wfn = nearest_body_weights(body, rec) if prof.needs_point_weights else None
         if fld is None or wfn is not None:
             fld = SubjectField(prof, FieldConfig(), weights_fn=wfn)
-        fld.set_frame(rec.pose, rec.trans)
+        # a multi-subject profile is told each scan's body shape; a single-subject one has its own
+        fld.set_frame(rec.pose, rec.trans, rec.betas if prof.takes_betas else None)
         q0 = fld.queries
         mesh, grid = frame_surface(fld, cfg.surface)
         spacings.append(grid.spec.spacing)

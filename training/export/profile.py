@@ -66,8 +66,8 @@ def _example_inputs(graph: FieldGraph, n: int, rest_joints: np.ndarray, seed: in
     f = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
     args = [f(pts), f(A[0]), f(joints[0]), f(rest_joints), f(pose)]
     for name in graph.input_names[5:]:
-        if name == "betas":
-            args.append(torch.zeros(graph.model.cfg.num_betas))
+        if name == "betas":  # random shapes: the check covers what the betas change
+            args.append(f(rng.normal(size=graph.model.cfg.num_betas)))
         else:
             w = rng.dirichlet(np.full(NUM_JOINTS, 0.3), size=n)
             args.append(f(w))

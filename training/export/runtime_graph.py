@@ -89,6 +89,7 @@ class RuntimeGraph(nn.Module):
         self.register_buffer("S_def", _sincos_matrix(cfg.deform_freqs, s), persistent=False)
         self.register_buffer("S_sdf", _sincos_matrix(cfg.sdf_freqs, s), persistent=False)
         self.register_buffer("S_norm", _sincos_matrix(cfg.normal_freqs, s), persistent=False)
+        self.register_buffer("S_shape", _sincos_matrix(cfg.shape_freqs, s), persistent=False)
         self.parent = _PARENT
         r = model.bone_radii
         self.register_buffer("bone_radius", torch.maximum(r, r[_PARENT]), persistent=False)
@@ -102,7 +103,8 @@ class RuntimeGraph(nn.Module):
         xs = u @ S
         return [torch.sin(xs), torch.cos(xs)]
 
-    def _weights(self, q: Tensor, c: Tensor, R: Tensor, t: Tensor, rest: Tensor, dist: Tensor) -> Tensor:
+    def _weights(self, q: Tensor, c: Tensor, R: Tensor, t: Tensor, rest: Tensor, dist: Tensor,
+                 betas: Tensor | None = None) -> Tensor:
         """f_w's blend weights (P, 24) for points ``q`` = p - c."""
         cfg, mlp = self.cfg, self.model.f_w
         W, b = mlp.hidden[0].weight, mlp.hidden[0].bias  # (width, in)
@@ -121,13 +123,17 @@ class RuntimeGraph(nn.Module):
         mats += [W[:, 3:n_pe].T] if sc else []
         cols.append(dist)
         mats.append(W[:, n_pe:n_pe + NUM_JOINTS].T)
+        off = n_pe + NUM_JOINTS
         if cfg.bone_coordinates:
             # bc_j = R_j^T (p - t_j) - r_j = q @ R_j + k_j
-            Wbc = W[:, n_pe + NUM_JOINTS:].reshape(W.shape[0], NUM_JOINTS, 3)  # (width, 24, 3)
+            Wbc = W[:, off:off + 3 * NUM_JOINTS].reshape(W.shape[0], NUM_JOINTS, 3)  # (width, 24, 3)
+            off += 3 * NUM_JOINTS
             kj = torch.einsum("ja,jab->jb", c[None] - t, R) - rest  # (24, 3)
             A = A + torch.einsum("jab,ojb->ao", R, Wbc)
             mats[0] = A
             bias = bias + torch.einsum("jb,ojb->o", kj, Wbc)
+        if cfg.num_betas:  # the same for every point: part of the bias
+            bias = bias + betas @ W[:, off:off + cfg.num_betas].T
         x = torch.cat(cols, dim=-1)
         h = mlp.act(x @ torch.cat(mats, dim=0) + bias)
         return torch.softmax(_Layers(mlp).rest(h, {}), dim=-1)
@@ -162,6 +168,21 @@ class RuntimeGraph(nn.Module):
                 skips[k] = x @ mk + bk
         return _Layers(mlp).rest(h, skips)
 
+    def _shape(self, p_bar: Tensor, rest: Tensor, betas: Tensor) -> Tensor:
+        """f_def-beta on canonical points: its betas columns folded into the first layer's bias."""
+        cfg, mlp = self.cfg, self.model.f_shape
+        u = (p_bar - rest[0]) / cfg.coordinate_scale
+        x = torch.cat([u, *self._pe(u, self.S_shape, cfg.shape_freqs)], dim=-1)
+        W, b = mlp.hidden[0].weight, mlp.hidden[0].bias
+        n_pe = 3 + 6 * cfg.shape_freqs
+        h = mlp.act(x @ W[:, :n_pe].T + b + betas[:cfg.num_betas] @ W[:, n_pe:n_pe + cfg.num_betas].T)
+        skips = {}
+        for k in mlp.skips:
+            if 0 < k < len(mlp.hidden):
+                Wk = mlp.hidden[k].weight[:, mlp.hidden[k - 1].out_features:]
+                skips[k] = x @ Wk[:, :n_pe].T + betas[:cfg.num_betas] @ Wk[:, n_pe:].T
+        return _Layers(mlp).rest(h, skips)
+
     def _bone_bound(self, q: Tensor, Jc: Tensor) -> Tensor:
         """(P,) the model's bone bound: min over bones of (distance to the bone - its radius)."""
         a = Jc[self.parent]  # (24, 3) start of each bone (the pelvis' bone is its joint)
@@ -186,7 +207,7 @@ class RuntimeGraph(nn.Module):
         if model.f_w is None:
             w = named["point_weights"]
         else:
-            w = self._weights(q, c, R, t, rest_joints, dist_posed)
+            w = self._weights(q, c, R, t, rest_joints, dist_posed, betas)
         # p_bar = (sum_i w_i B_i)^-1 p (Eq. 2), as NeuralGIF.unpose
         T = (w @ transforms[:, :3, :].reshape(NUM_JOINTS, 12)).reshape(-1, 3, 4)
         inv = inverse_3x3(T[:, :, :3])
@@ -204,6 +225,8 @@ class RuntimeGraph(nn.Module):
             dp = cfg.deform_scale * self._first(model.f_def, cfg.deform_freqs, self.S_def, p_bar, w, dist,
                                                 rest_joints, theta, betas)
             p_c = p_bar + dp
+        if model.f_shape is not None:  # Eq. 6: the shape offset, from p_bar and the betas
+            p_c = p_c + cfg.shape_scale * self._shape(p_bar, rest_joints, betas)
         if self.output == "sdf":
             sdf = self._first(model.f_csdf, cfg.sdf_freqs, self.S_sdf, p_c, w, dist, rest_joints, theta, betas)[:, 0]
             return torch.maximum(sdf, self._bone_bound(q, Jc))

@@ -71,5 +71,12 @@ class ModelConfig:
     posed ones carry the pose to points whose blend weights do not: a skirt point weighted to the
     pelvis learns nothing of the legs from w o theta, but its distances to the knees tell it."""
     num_betas: int = 0
-    """Shape coefficients fed to the networks (0: a single-subject model). Room for the
-    multi-subject model of Sec. 3.4; a later issue adds f_def-beta."""
+    """Shape coefficients fed to every network (0: a single-subject model). Above 0 the model is the
+    multi-subject one of Sec. 3.4: betas join every sub-network's input and f_def-beta adds a
+    shape-dependent offset before f_CSDF and f_norm."""
+    shape_net: MLPConfig = field(default_factory=lambda: MLPConfig(width=64, depth=3))
+    """f_def-beta (with ``num_betas`` > 0): canonical point and betas -> 3D offset (Eq. 6)."""
+    shape_freqs: int = 4
+    """Positional-encoding frequencies of the canonical point for f_def-beta."""
+    shape_scale: float = 0.05
+    """f_def-beta's output is multiplied by this (metres)."""

@@ -145,8 +145,8 @@ class MLP(nn.Module):
         return self.out(h)
 
 
-NETWORKS = ("weights", "deform", "sdf", "normal")
-"""The sub-network names stages refer to: f_w, f_def, f_CSDF, f_norm."""
+NETWORKS = ("weights", "deform", "sdf", "normal", "shape")
+"""The sub-network names stages refer to: f_w, f_def, f_CSDF, f_norm, f_def-beta."""
 
 
 class NeuralGIF(nn.Module):
@@ -161,19 +161,23 @@ class NeuralGIF(nn.Module):
         self.cfg = cfg
         J = NUM_JOINTS
         feat = 3 * J + J + cfg.num_betas  # w o theta, joint distances, betas
-        w_in = encoding_dim(cfg.weights_freqs) + J + (3 * J if cfg.bone_coordinates else 0)
+        w_in = encoding_dim(cfg.weights_freqs) + J + (3 * J if cfg.bone_coordinates else 0) + cfg.num_betas
         self.f_w = MLP(w_in, J, cfg.weights_net) if cfg.skinning == "learned" else None
         self.f_def = MLP(encoding_dim(cfg.deform_freqs) + feat, 3, cfg.deform_net, out_scale=0.1) \
             if cfg.displacement else None
         self.f_csdf = MLP(encoding_dim(cfg.sdf_freqs) + feat, 1, cfg.sdf_net)
         self.f_norm = MLP(encoding_dim(cfg.normal_freqs) + feat, 3, cfg.normal_net)
+        # f_def-beta (Sec. 3.4, Eq. 6): a shape-dependent offset, for multi-subject models
+        self.f_shape = MLP(encoding_dim(cfg.shape_freqs) + cfg.num_betas, 3, cfg.shape_net, out_scale=0.1) \
+            if cfg.num_betas else None
         # Radius around each bone that holds the whole clothed surface (fitted to the training scans
         # after training, see fit_bone_radii); 100 m until then, which bounds nothing.
         self.register_buffer("bone_radii", torch.full((J,), 100.0))
 
     def networks(self) -> dict[str, nn.Module]:
         """Name -> sub-network, for the ones this configuration has."""
-        nets = {"weights": self.f_w, "deform": self.f_def, "sdf": self.f_csdf, "normal": self.f_norm}
+        nets = {"weights": self.f_w, "deform": self.f_def, "sdf": self.f_csdf, "normal": self.f_norm,
+                "shape": self.f_shape}
         return {k: v for k, v in nets.items() if v is not None}
 
     # -- Sec. 3.1: canonical mapping -----------------------------------------------------------
@@ -191,7 +195,18 @@ class NeuralGIF(nn.Module):
             # B_i^-1 p, relative to rest joint i: what stays put while the point moves with bone i.
             x = torch.einsum("fjki,fpjk->fpji", R, points[:, :, None, :] - t[:, None]) - frames.rest_joints[:, None]
             parts.append(x.flatten(-2))
+        if self.cfg.num_betas:
+            parts.append(self._betas(frames, points.shape[1]))
         return torch.softmax(self._run(self.f_w, torch.cat(parts, dim=-1)), dim=-1)
+
+    def _betas(self, frames: Frames, n: int) -> Tensor:
+        """(F, P, num_betas): each frame's betas for its points."""
+        if frames.betas is None:
+            raise ValueError("betas: this model takes body shape; the frames carry none")
+        b = frames.betas[:, :self.cfg.num_betas]
+        if b.shape[1] < self.cfg.num_betas:  # fewer coefficients given: the rest are 0
+            b = torch.nn.functional.pad(b, (0, self.cfg.num_betas - b.shape[1]))
+        return b[:, None, :].expand(-1, n, -1)
 
     @staticmethod
     def blended_transforms(weights: Tensor, frames: Frames) -> Tensor:
@@ -216,9 +231,7 @@ class NeuralGIF(nn.Module):
             else joint_distances(posed, frames.joints, self.cfg.distances)
         parts = [wt, dist]
         if self.cfg.num_betas:
-            if frames.betas is None:
-                raise ValueError("betas: this model takes body shape; the frames carry none")
-            parts.append(frames.betas[:, None, :self.cfg.num_betas].expand(-1, wt.shape[1], -1))
+            parts.append(self._betas(frames, wt.shape[1]))
         return torch.cat(parts, dim=-1)
 
     def _encode(self, p: Tensor, frames: Frames, freqs: int) -> Tensor:
@@ -263,6 +276,11 @@ class NeuralGIF(nn.Module):
             # of the example's shape and break the exported graph for any other point count.)
             dp, p_c = torch.zeros_like(p_bar), p_bar
         out = {"weights": w, "canonical": p_bar, "offset": dp}
+        if self.f_shape is not None:  # Eq. 6: the shape offset, added before f_CSDF and f_norm
+            x = torch.cat([self._encode(p_bar, frames, self.cfg.shape_freqs), self._betas(frames, p_bar.shape[1])], -1)
+            dpb = self.cfg.shape_scale * self._run(self.f_shape, x)
+            p_c = p_c + dpb
+            out["shape_offset"] = dpb
         if with_sdf:
             sdf = self._run(self.f_csdf, torch.cat([self._encode(p_c, frames, self.cfg.sdf_freqs), feat], -1))[..., 0]
             out["sdf"] = torch.maximum(sdf, self.bone_bound(points, frames)) if bounded else sdf

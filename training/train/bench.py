@@ -14,13 +14,16 @@ from training.train.data import PointSet, SampleBank, frames_from_params
 from training.train.loop import Trainer
 
 
-def standin_bank(body: BodyModel, scans: int = 8, points: int = 4096, seed: int = 0) -> SampleBank:
-    """Scans of the bare body in random poses: surface = body vertices, near points jittered from them.
-    The targets are rough (distance to the nearest vertex); the bank only exercises the maths."""
+def standin_bank(body: BodyModel, scans: int = 8, points: int = 4096, seed: int = 0,
+                 shapes: bool = False) -> SampleBank:
+    """Scans of the bare body in random poses (and, with ``shapes``, random body shapes): surface =
+    body vertices, near points jittered from them. The targets are rough (distance to the nearest
+    vertex); the bank only exercises the maths."""
     rng = np.random.default_rng(seed)
     poses = rng.normal(scale=0.2, size=(scans, 72))
     trans = np.zeros((scans, 3))
-    pb = pose_body(body, poses, None, trans)
+    betas = rng.normal(scale=1.0, size=(scans, body.num_betas)) if shapes else None
+    pb = pose_body(body, poses, betas, trans)
     V = pb.vertices
     t = lambda a, dt=torch.float32: torch.as_tensor(np.ascontiguousarray(a), dtype=dt)  # noqa: E731
     idx = rng.integers(0, body.num_vertices, size=(scans, points))
@@ -33,7 +36,7 @@ def standin_bank(body: BodyModel, scans: int = 8, points: int = 4096, seed: int 
         sets[name] = PointSet(t(surf + off), t(np.linalg.norm(off, axis=-1)), t(nrm), t(idx, torch.int64))
     return SampleBank(ids=[f"standin:{i}" for i in range(scans)], sequences=["standin"] * scans, sets=sets,
                       body_vertices=t(V), body_weights=t(body.weights),
-                      frames=frames_from_params(body, poses, None, trans), sigmas=(0.01, 0.1), poses=poses)
+                      frames=frames_from_params(body, poses, betas, trans), sigmas=(0.01, 0.1), poses=poses)
 
 
 def bench_training(cfg: TrainConfig, steps: int = 30, warmup: int = 5, precisions: tuple[str, ...] = ("fp32", "bf16"),

@@ -154,7 +154,17 @@ def ablation_no_displacement(base: TrainConfig | None = None) -> TrainConfig:
     return replace(base, model=replace(base.model, displacement=False), stages=stages)
 
 
+def multi_subject(base: TrainConfig | None = None, num_betas: int = 10) -> TrainConfig:
+    """Sec. 3.4: one model for several body shapes. Betas join every sub-network's input and f_def-beta
+    trains wherever f_CSDF trains with the whole field (the end-to-end stages), with the same budget."""
+    from dataclasses import replace
+    base = base or TrainConfig()
+    stages = tuple(replace(s, train=(*s.train, "shape")) if "sdf" in s.train and "normal" not in s.train else s
+                   for s in base.stages)
+    return replace(base, model=replace(base.model, num_betas=num_betas), stages=stages)
+
+
 PRESETS = {"default": TrainConfig, "ablation-nearest-weights": ablation_nearest_weights,
-           "ablation-no-displacement": ablation_no_displacement}
+           "ablation-no-displacement": ablation_no_displacement, "multi-subject": multi_subject}
 """Named configurations ``--config NAME`` takes: the default, and the paper's Table 2 ablations
 derived from it (so their step budgets follow the default's)."""

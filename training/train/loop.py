@@ -203,6 +203,8 @@ class Trainer:
                 out["sdf"] = err.mean() if b.sdf_weight is None else (err * b.sdf_weight).sum() / b.sdf_weight.sum()
             if L.offset:
                 out["offset"] = (r["offset"] ** 2).sum(-1).mean()
+                if "shape_offset" in r:  # ||dp_beta||^2 as well: the shape offset stays small too
+                    out["offset"] = out["offset"] + (r["shape_offset"] ** 2).sum(-1).mean()
             if L.normal:
                 band = (b.sdf.abs() < st.normal_band).float()
                 cos = (r["normals"] * b.normals).sum(-1)

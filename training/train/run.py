@@ -102,6 +102,13 @@ def dataset_commands(roots: list[Path]) -> dict[str, str]:
     return {r: c for r, c in cmds.items() if isinstance(c, str) and c}
 
 
+def mean_betas(records: list[ScanRecord]) -> np.ndarray:
+    """The mean shape of the scans (betas padded with zeros to the longest)."""
+    bs = [np.zeros(0) if r.betas is None else np.asarray(r.betas, float).reshape(-1) for r in records]
+    n = max(len(b) for b in bs)
+    return np.mean([np.pad(b, (0, n - len(b))) for b in bs], axis=0) if n else np.zeros(0)
+
+
 def common_betas(records: list[ScanRecord]) -> np.ndarray | None:
     """The subject's betas; a single-subject model needs every scan to share them."""
     first = records[0].betas
@@ -110,7 +117,7 @@ def common_betas(records: list[ScanRecord]) -> np.ndarray | None:
         b = np.zeros(0) if first is None else first
         if a.shape != b.shape or not np.allclose(a, b, atol=1e-6):
             raise DatasetError(f"{r.scan}: betas differ from {records[0].scan}'s; a single-subject model needs "
-                               "one body shape (the multi-subject model is a later feature)")
+                               "one body shape (train several subjects with --config multi-subject)")
     return first
 
 
@@ -148,7 +155,8 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
     body = load_body_model(body_path)
     sets = open_datasets(data, body, layout, scale)
     records = [r for s in sets for r in s.records]
-    betas = common_betas(records)
+    # one subject: its betas; several (a multi-subject model): their mean is the profile's default shape
+    betas = common_betas(records) if not cfg.model.num_betas else mean_betas(records)
     seqs = [q for s in sets for q in s.sequences]
     train_seqs, val_seqs = split_sequences(seqs, cfg.validation.sequences, cfg.validation.fraction, cfg.seed)
 
