@@ -488,6 +488,7 @@ def record(*, profile: str | Path = "default", motion: str | Path | None = "defa
            png_dir: str | Path | None = None, mesh_dir: str | Path | None = None, force: bool = False,
            crf: int = 18, preset: str = "medium", threads: int = 0, renderer=None,
            scene_options: dict[str, Any] | None = None, progress: bool = True, betas: Sequence[float] | None = None,
+           zoom: float = 1.0,
            on_frame: Callable[[RecordedFrame], None] | None = None, command: str = "") -> dict[str, Any]:
     """Record ``profile`` playing ``motion`` (or holding its frame ``frame``) for ``seconds`` of video
     at ``fps``: an H.264 video at ``out``, PNGs in ``png_dir``, one PLY (with the predicted normals)
@@ -529,6 +530,8 @@ def record(*, profile: str | Path = "default", motion: str | Path | None = "defa
         raise RecordError(f"resolution {resolution}: expected 16 to 1024 cells")
     if not (math.isfinite(turns) and turns != 0):
         raise RecordError(f"turns {turns}: expected a non-zero number of turns")
+    if not (math.isfinite(zoom) and 0.2 <= zoom <= 5):
+        raise RecordError(f"zoom {zoom}: expected 0.2 to 5 (1: the posed bounds with the garment margin fill the frame)")
     if not -89 <= elevation <= 89:
         raise RecordError(f"elevation {elevation}: expected -89 to 89 degrees")
     start_az = view_azimuth(view)
@@ -616,7 +619,8 @@ def record(*, profile: str | Path = "default", motion: str | Path | None = "defa
             for rep in range(count):
                 k = done
                 t0 = time.perf_counter()
-                cam = make_camera(lo_rel, hi_rel, axis[m], float(az[k]), aspect, elevation_deg=elevation)
+                cam = make_camera(lo_rel, hi_rel, axis[m], float(az[k]), aspect, elevation_deg=elevation,
+                                  margin=1.02 / zoom)
                 img = _frame_image(renderer, mesh, cam, (w, h), scene_options)
                 t1 = time.perf_counter()
                 if writer is not None:

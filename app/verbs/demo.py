@@ -47,6 +47,7 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(f"ngif demo: error: {out} exists (--force to overwrite, or --out elsewhere)")
     res = record(profile="default", motion="default", out=out, seconds=args.seconds, fps=24.0, size=size,
                  resolution=args.resolution, turntable=True, elevation=10.0, force=args.force, preset="veryfast",
+                 zoom=1.3,
                  progress=not args.json, command=args.command_line)
     emit(res, args.json, summary_text(res) + f"\nthe demo video is {Path(res['out']).resolve()}"
          if res.get("out") else summary_text(res))

@@ -42,6 +42,9 @@ def add_parser(sub) -> None:
                    help="frame size in pixels, even for the video (default: 1280x720)")
     p.add_argument("--resolution", type=int, default=256,
                    help="grid cells along the subject's height (default: %(default)s)")
+    p.add_argument("--zoom", type=float, default=1.0,
+                   help="closer (>1) or farther (<1) than the framing of the posed bounds, which include the "
+                        "garment margin around the joints (default: %(default)s)")
     p.add_argument("--betas", default=None, metavar="B0,B1,...",
                    help="body shape of a multi-subject profile (default: the profile's mean shape)")
     p.add_argument("--turntable", action="store_true", help="orbit the camera about the subject while it plays")
@@ -80,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
                      speed=args.speed, png_dir=args.png_dir, mesh_dir=args.mesh_dir, force=args.force,
                      crf=args.crf, preset=args.preset, threads=args.threads,
                      progress=not (args.json or args.quiet), command=getattr(args, "command_line", ""),
-                     betas=betas)
+                     betas=betas, zoom=args.zoom)
     except RecordError as e:  # an option the recording cannot take: one line, exit 2 like the other user errors
         print(f"ngif record: error: {e}", file=sys.stderr)
         return 2

@@ -84,15 +84,21 @@ def _synth_meta(root: Path) -> dict:
 
 
 def subject_info(roots: list[Path]) -> dict:
-    """What a synth folder says of its subject (name, description, betas), if it says anything."""
+    """What the synth folders say of their subject (name, description, betas), if they say anything;
+    with several subjects (a multi-subject model), the first, and ``subjects`` lists them all."""
+    found: list[dict] = []
     for r in roots:
         s = _synth_meta(r)
         try:
-            return {"name": s["subject"]["name"], "description": s["subject"].get("description", ""),
+            info = {"name": s["subject"]["name"], "description": s["subject"].get("description", ""),
                     "betas": s.get("betas")}
         except (KeyError, TypeError, AttributeError):
-            pass
-    return {}
+            continue
+        if all(f["name"] != info["name"] for f in found):
+            found.append(info)
+    if not found:
+        return {}
+    return {**found[0], "subjects": found} if len(found) > 1 else found[0]
 
 
 def dataset_commands(roots: list[Path]) -> dict[str, str]:
