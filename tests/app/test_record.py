@@ -305,3 +305,16 @@ def test_betas_are_refused_for_a_single_subject_profile(tmp_path, capsys):
     for bad in ("a,b", "nan", "", "1,99"):
         with pytest.raises(SystemExit, match="--betas"):
             parse_betas(bad)
+
+
+def test_zoom_brings_the_camera_closer(tmp_path):
+    from app.record import RecordError, record
+    sizes = []
+    for zoom in (1.0, 1.5):
+        got = []
+        record(out=None, png_dir=tmp_path / f"z{zoom}", frame=0, seconds=0.1, fps=10, size=(96, 64), resolution=24,
+               zoom=zoom, progress=False, on_frame=lambda f: got.append(f.camera))
+        sizes.append(np.linalg.norm(np.asarray(got[0].eye) - np.asarray(got[0].target)))
+    assert sizes[1] == pytest.approx(sizes[0] / 1.5, rel=0.15)
+    with pytest.raises(RecordError, match="zoom"):
+        record(out=None, png_dir=tmp_path / "bad", frame=0, seconds=0.1, zoom=10, progress=False)
