@@ -80,8 +80,6 @@ class SurfaceExtractor:
         self.reuse = cfg.reuse if reuse is None else reuse
         self._prev: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # world cells, joints, rotations
         self._since_full = 0
-        r = field.profile.meta.get("bounds", {}).get("bone_radii")
-        self._reach = float(np.max(r)) if r else 0.3
 
     def reset(self) -> None:
         """Forget the previous frame (the next one takes a full pass)."""
