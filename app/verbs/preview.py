@@ -123,6 +123,9 @@ def run(args: argparse.Namespace) -> int:
         app = PreviewApp(source, make, PreviewConfig(size=size, resolution=args.resolution, skeleton=args.skeleton,
                                                      screenshot_dir=args.out_dir),
                          parents=prof.parents, source_label=label)
+    except RuntimeError as e:  # no display, or no OpenGL 3.3 window on it: say so in one line
+        source.close()
+        raise SystemExit(f"ngif preview: error: {e}") from None
     except Exception:
         source.close()
         raise

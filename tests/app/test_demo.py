@@ -38,3 +38,12 @@ def test_demo_refuses_to_overwrite(tmp_path, monkeypatch):
     out.write_bytes(b"x")
     with pytest.raises(SystemExit, match="exists"):
         main(["demo", "--out", str(out)])
+
+
+def test_preview_without_a_display_says_so(monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    with pytest.raises(SystemExit, match="ngif preview: error: glfw could not"):
+        main(["preview", "--seconds", "0.1"])
+    import threading
+    assert not [t for t in threading.enumerate() if t.name.startswith("ngif")]  # the player was closed
