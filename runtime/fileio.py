@@ -77,10 +77,18 @@ def atomic_write(path: str | Path, mode: str = "wb") -> Iterator[IO[Any]]:
         raise
 
 
-def remove_partials(folder: str | Path) -> int:
-    """Delete the temporaries a killed writer left in ``folder``; returns how many."""
+def remove_partials(folder: str | Path, older_than: float = 0.0) -> int:
+    """Delete the temporaries a killed writer left in ``folder``; returns how many. ``older_than``
+    (seconds) spares younger ones: other processes writing into the same folder now."""
+    import time
     n = 0
+    now = time.time()
     for p in Path(folder).glob(f".*{PART_SUFFIX}"):
+        try:
+            if older_than and now - p.stat().st_mtime < older_than:
+                continue
+        except FileNotFoundError:  # its writer just finished
+            continue
         p.unlink(missing_ok=True)
         n += 1
     return n

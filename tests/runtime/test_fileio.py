@@ -99,3 +99,17 @@ def test_a_finished_file_has_the_mode_open_would_give(tmp_path):
         f.write(b"x")
     mode = lambda p: stat.S_IMODE(os.stat(p).st_mode)  # noqa: E731
     assert mode(tmp_path / "a.bin") == mode(tmp_path / "b.bin")
+
+
+def test_remove_partials_spares_young_ones_when_asked(tmp_path):
+    import os
+    import time
+    from runtime.fileio import remove_partials
+    old, young = tmp_path / ".a.npz.x1.part", tmp_path / ".b.npz.x2.part"
+    for p in (old, young):
+        p.write_bytes(b"x")
+    t = time.time() - 7200
+    os.utime(old, (t, t))
+    assert remove_partials(tmp_path, older_than=3600) == 1  # another process may be writing the young one
+    assert not old.exists() and young.exists()
+    assert remove_partials(tmp_path) == 1 and not young.exists()

@@ -118,7 +118,8 @@ def test_ngif_train_under_torchrun_two_processes(tiny_data, tmp_path):
            "train", "--data", str(tiny_data), "--out", str(out), "--config", str(cfg), "--cache", str(tmp_path / "c"),
            *steps, "--json"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env={**os.environ, "OMP_NUM_THREADS": "1"})
-    assert r.returncode == 0, r.stderr[-3000:]
+    said = [ln for ln in r.stderr.splitlines() if "error:" in ln]  # a rank's one-line error, before the tracebacks
+    assert r.returncode == 0, "\n".join(said) + "\n" + r.stderr[-2000:]
     s = json.loads(r.stdout[r.stdout.index("{"):])
     assert s["processes"] == 2 and s["steps"] == 8
     assert load_profile(out).meta["training"]["steps"] == 8

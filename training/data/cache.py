@@ -67,8 +67,11 @@ def _work(args) -> tuple[str, str]:
 
 
 def build_cache(records: list[ScanRecord], root: Path, cfg: SamplingConfig = SamplingConfig(),
-                body: BodyModel | None = None, workers: int = 2, progress: bool = True) -> dict:
-    """Make sure every record has current samples in ``root``; returns counts and the file list."""
+                body: BodyModel | None = None, workers: int = 2, progress: bool = True,
+                shared: bool = False) -> dict:
+    """Make sure every record has current samples in ``root``; returns counts and the file list.
+    ``shared``: other processes (shards, training ranks) may be writing into ``root`` now, so only
+    temporaries older than an hour count as a killed run's leftovers."""
     from tqdm import tqdm
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
@@ -83,7 +86,7 @@ def build_cache(records: list[ScanRecord], root: Path, cfg: SamplingConfig = Sam
             fresh += 1
             continue
         jobs.append((rec, cfg, body_path, key, out, k))
-    remove_partials(root)  # leftovers of a killed run
+    remove_partials(root, older_than=3600.0 if shared else 0.0)  # leftovers of a killed run
     done = 0
     bar = tqdm(total=len(jobs), desc="sampling", unit="scan", disable=not progress)
     if workers > 1 and len(jobs) > 1:

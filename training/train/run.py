@@ -142,7 +142,7 @@ def build_cache_shard(data: list[Path], cfg: TrainConfig, k: int, n: int, cache:
     for s in sets:
         recs = [s.records[i] for i in shard(len(s.records), info)]
         r = build_cache(recs, cache_root(s.root, cache), cfg.sampling, body=body, workers=cfg.cache_workers,
-                        progress=progress)
+                        progress=progress, shared=True)  # other shards may be writing into the same cache
         out["scans"] += len(recs)
         out["computed"] += r["computed"]
         out["fresh"] += len(recs) - r["computed"]
@@ -176,11 +176,11 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
         for s in sets:
             recs = [s.records[i] for i in shard(len(s.records), dist)]
             computed += build_cache(recs, cache_root(s.root, cache), cfg.sampling, body=body,
-                                    workers=cfg.cache_workers, progress=progress and main)["computed"]
+                                    workers=cfg.cache_workers, progress=progress and main, shared=True)["computed"]
         barrier(dist)
     for s in sets:
         r = build_cache(s.records, cache_root(s.root, cache), cfg.sampling, body=body,
-                        workers=cfg.cache_workers, progress=progress and main)
+                        workers=cfg.cache_workers, progress=progress and main, shared=dist.active)
         files += r["files"]
         computed += r["computed"]
     cache_secs = time.perf_counter() - t_cache
