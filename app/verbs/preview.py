@@ -36,6 +36,11 @@ def add_parser(sub) -> None:
                         "source's betas when it has them, else the profile's")
     p.add_argument("--seconds", type=float, default=None, help="close by itself after this long (scripts, tests)")
     p.add_argument("--out-dir", type=Path, default=Path("."), help="where screenshots and recordings go")
+    p.add_argument("--max-fps", type=float, default=30.0,
+                   help="redraws per second at most (0: redraw every refresh, even when nothing changed)")
+    p.add_argument("--json", action="store_true",
+                   help="at the end, the run's rates as JSON: redraws and draw time (render), meshes per second, "
+                        "latency and ms per stage (field)")
     p.set_defaults(func=run)
 
 
@@ -121,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
     source, label = open_source(args, args.speed)
     try:
         app = PreviewApp(source, make, PreviewConfig(size=size, resolution=args.resolution, skeleton=args.skeleton,
-                                                     screenshot_dir=args.out_dir),
+                                                     screenshot_dir=args.out_dir, max_fps=args.max_fps),
                          parents=prof.parents, source_label=label)
     except RuntimeError as e:  # no display, or no OpenGL 3.3 window on it: say so in one line
         source.close()
@@ -132,5 +137,10 @@ def run(args: argparse.Namespace) -> int:
     app.rest_joints = prof.rest_joints
     if prof.takes_betas:
         app.enable_betas(holder, prof.betas)
-    app.run(args.seconds)
+    if args.max_fps == 0:
+        app.always_redraw = True
+    st = app.run(args.seconds)
+    from app.verbs.common import emit
+    emit(st, args.json, f"preview: {st['draws_per_s']} redraws/s ({st['draw_ms_mean']} ms each), "
+                        f"{st['meshes_per_s']} meshes/s at grid {st['resolution']}")
     return 0

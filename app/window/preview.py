@@ -255,6 +255,9 @@ class PreviewApp:
         self.show_help = not self.show_help
         self._hud = None
 
+    always_redraw = False
+    """Redraw at every refresh even when nothing changed (``ngif preview --max-fps 0``: the render's own rate)."""
+
     # -- body shape (multi-subject profiles) ------------------------------------------------------
     betas_holder = None
     beta_index = 0
@@ -456,6 +459,8 @@ class PreviewApp:
             self._dirty = True
         # Redraw for a new mesh, input, or the HUD's clock; otherwise wait for events: on a software
         # renderer an idle redraw takes CPU from the field.
+        if self.always_redraw:
+            self._dirty = True
         if not self._dirty and now - self._last_draw < self.cfg.idle_redraw and self._recorder is None:
             g.wait_events_timeout(1.0 / self.cfg.max_fps if self.cfg.max_fps > 0 else 0.001)
             return True
@@ -490,15 +495,37 @@ class PreviewApp:
                 g.wait_events_timeout(rest)  # still wakes for input at once
         return True
 
-    def run(self, seconds: float | None = None) -> None:
-        """Refresh until the window closes (or ``seconds`` pass)."""
+    def run(self, seconds: float | None = None) -> dict[str, Any]:
+        """Refresh until the window closes (or ``seconds`` pass); returns :meth:`stats` of the run."""
         t0 = time.monotonic()
+        self._run_draws, self._run_draw_s = 0, 0.0
         try:
-            while self.step():
+            while True:
+                d0, t = self._last_draw, time.perf_counter()
+                if not self.step():
+                    break
+                if self._last_draw != d0:
+                    self._run_draws += 1
+                    self._run_draw_s += time.perf_counter() - t
                 if seconds is not None and time.monotonic() - t0 >= seconds:
                     break
+            st = self.stats(time.monotonic() - t0)
         finally:
             self.close()
+        return st
+
+    def stats(self, seconds: float) -> dict[str, Any]:
+        """Rates of the run so far: redraws (the render thread) and meshes (the frame loop's field)."""
+        loop = self.loop.stats()
+        draws = getattr(self, "_run_draws", 0)
+        return {"seconds": round(seconds, 2), "resolution": self.resolution,
+                "size": list(self.glfw.get_framebuffer_size(self.window)),
+                "draws_per_s": round(draws / seconds, 2) if seconds > 0 else 0.0,
+                "draw_ms_mean": round(1000 * self._run_draw_s / draws, 1) if draws else None,
+                "meshes_per_s": round(loop.get("fps") or 0.0, 2), "meshes": loop.get("frames"),
+                "skipped_poses": loop.get("skipped"), "latency_ms": loop.get("latency_ms"),
+                "compute_ms": loop.get("compute_ms"), "stages_ms": loop.get("stages_ms"),
+                "gl_renderer": self.ctx.info.get("GL_RENDERER")}
 
     def close(self) -> None:
         """Stop the frame loop, the source and any recording; release GL and the window. Idempotent."""

@@ -185,3 +185,12 @@ def test_lost_source_and_clean_close_with_a_peer_connected(xvfb, producer_factor
     peer.settimeout(5)
     assert peer.recv(1) == b""  # the server side closed the connection
     peer.close()
+
+
+def test_preview_command_reports_its_rates(xvfb, capsys):
+    from app.cli import main
+    assert main(["preview", "--seconds", "3", "--size", "320x240", "--resolution", "64", "--json"]) == 0
+    st = json.loads(capsys.readouterr().out)
+    assert st["size"] == [320, 240] and st["meshes"] >= 1 and st["draws_per_s"] > 0 and st["draw_ms_mean"] > 0
+    assert set(st["stages_ms"]) >= {"field", "grid", "mesh", "normals"}
+    assert _ngif_threads() == []
