@@ -25,11 +25,11 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from runtime.fileio import atomic_write
+from runtime.stream import STAGES as SURFACE_STAGES
+
 VIDEO_SUFFIXES = (".mp4", ".mov", ".m4v", ".mkv")
 """Containers ffmpeg picks from the output's name, all holding H.264."""
-
-SURFACE_STAGES = ("pose", "field", "grid", "mesh", "normals")
-"""The producer's stages (``runtime.stream.STAGES``), timed once per mesh made."""
 
 FRAME_STAGES = ("render", "encode", "write", "frame")
 """Timed once per video frame: the render, the hand-over to ffmpeg, the PNG/PLY files, and the whole
@@ -253,22 +253,12 @@ def _unlink(path: Path) -> None:
 # Sequences of files
 
 
-def _write_atomic(path: Path, write: Callable[[Path], None]) -> None:
-    """``write(tmp)`` then rename ``tmp`` to ``path``: a reader never sees half a file."""
-    tmp = path.with_name(f".{path.name}.part")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        _unlink(tmp)
-        raise
-
-
 def save_png(path: str | Path, rgb: np.ndarray) -> Path:
     """(H, W, 3) uint8 -> PNG at ``path``, atomically."""
     from PIL import Image
     path = Path(path)
-    _write_atomic(path, lambda tmp: Image.fromarray(np.ascontiguousarray(rgb)).save(tmp, format="PNG", compress_level=3))
+    with atomic_write(path) as f:  # a reader never sees half a file
+        Image.fromarray(np.ascontiguousarray(rgb)).save(f, format="PNG", compress_level=3)
     return path
 
 
@@ -292,13 +282,10 @@ def save_ply(path: str | Path, vertices: np.ndarray, faces: np.ndarray, normals:
     vert = np.hstack([v, n]).astype("<f4")
     tri = np.empty(len(f), dtype=[("n", "u1"), ("i", "<i4", (3,))])
     tri["n"], tri["i"] = 3, f
-
-    def write(tmp: Path) -> None:
-        with open(tmp, "wb") as fh:
-            fh.write(("\n".join(header) + "\n").encode("ascii"))
-            fh.write(vert.tobytes())
-            fh.write(tri.tobytes())
-    _write_atomic(path, write)
+    with atomic_write(path) as fh:
+        fh.write(("\n".join(header) + "\n").encode("ascii"))
+        fh.write(vert.tobytes())
+        fh.write(tri.tobytes())
     return path
 
 

@@ -106,8 +106,9 @@ class _Runner:
     def __init__(self, f: SdfFn, spec: GridSpec, chunk: int) -> None:
         self.f, self.spec, self.chunk, self.queries = f, spec, chunk, 0
 
-    def __call__(self, idx: np.ndarray) -> np.ndarray:
-        pts = self.spec.lo + idx * self.spec.spacing
+    def __call__(self, idx: np.ndarray, level: int = 0) -> np.ndarray:
+        """(K, 3) indices on the lattice of ``level`` (spacing x 2**level) -> (K,) float32 values."""
+        pts = self.spec.lo + idx * (self.spec.spacing * 2 ** level)
         out = np.empty(len(pts), dtype=np.float32)
         for i in range(0, len(pts), self.chunk):
             out[i:i + self.chunk] = self.f(pts[i:i + self.chunk])
@@ -115,16 +116,21 @@ class _Runner:
         return out
 
 
-def _coarsest(f: SdfFn, spec: GridSpec, chunk: int) -> tuple[_Runner, np.ndarray]:
-    """Check that ``spec`` holds whole coarse cells and evaluate its coarsest lattice."""
+def _check_whole(spec: GridSpec) -> None:
     n = np.array(spec.shape)
     s = 2 ** spec.levels
     if np.any((n - 1) % s):
         raise ValueError(f"grid shape {tuple(n)} does not fit whole coarse cells of {s}; use GridSpec.around")
-    run = _Runner(f, spec, chunk)
-    shape = (n - 1) // s + 1
+
+
+def _coarsest(run: _Runner) -> np.ndarray:
+    """Check that ``run``'s spec holds whole coarse cells and evaluate its coarsest lattice."""
+    spec = run.spec
+    _check_whole(spec)
+    s = 2 ** spec.levels
+    shape = tuple(int(k) for k in (np.array(spec.shape) - 1) // s + 1)
     idx = np.stack(np.meshgrid(*[np.arange(k) * s for k in shape], indexing="ij"), -1).reshape(-1, 3)
-    return run, run(idx).reshape(tuple(shape))
+    return run(idx).reshape(shape)
 
 
 def evaluate_sparse(f: SdfFn, spec: GridSpec, margin: float = 0.6, chunk: int = 65536) -> SparseGrid:
@@ -134,7 +140,8 @@ def evaluate_sparse(f: SdfFn, spec: GridSpec, margin: float = 0.6, chunk: int = 
     has a corner within half a diagonal of it, so 0.5 is the bound for an exact SDF; the default
     0.6 adds a safety factor; use more for functions that only bound the distance loosely.
     """
-    run, vals = _coarsest(f, spec, chunk)
+    run = _Runner(f, spec, chunk)
+    vals = _coarsest(run)
     L, coarse_shape = spec.levels, np.array(vals.shape)
     active_nodes = np.ones(coarse_shape, dtype=bool)
     for level in range(L, 0, -1):
@@ -160,11 +167,7 @@ def evaluate_dense(f: SdfFn, spec: GridSpec, chunk: int = 65536) -> np.ndarray:
     """Every node, for reference and tests: (nx, ny, nz) float32."""
     n = spec.shape
     idx = np.stack(np.meshgrid(*[np.arange(k) for k in n], indexing="ij"), -1).reshape(-1, 3)
-    pts = spec.lo + idx * spec.spacing
-    out = np.empty(len(pts), dtype=np.float32)
-    for i in range(0, len(pts), chunk):
-        out[i:i + chunk] = f(pts[i:i + chunk])
-    return out.reshape(n)
+    return _Runner(f, spec, chunk)(idx).reshape(n)
 
 
 # -- The runtime's evaluator: bounds instead of values where the sign is certain, surface tracking
@@ -174,11 +177,8 @@ _OFFS = np.stack(np.meshgrid(*[np.arange(3)] * 3, indexing="ij"), -1).reshape(-1
 """(27, 3) node offsets of a cell's children lattice (a cell of 2 child spacings)."""
 _CORNER_OFFS = np.stack(np.meshgrid(*[np.arange(2)] * 3, indexing="ij"), -1).reshape(-1, 3)
 """(8, 3) corner offsets of a cell."""
-_IS_CORNER = np.all(_OFFS % 2 == 0, axis=1)
-_NEW_OFFS = _OFFS[~_IS_CORNER]
+_NEW_OFFS = _OFFS[~np.all(_OFFS % 2 == 0, axis=1)]
 """(19, 3) the child nodes a cell adds."""
-_NEW_DIST = np.linalg.norm(_NEW_OFFS[:, None, :] - 2 * _CORNER_OFFS[None, :, :], axis=-1)
-"""(19, 8) distance (child spacings) from each new node to each corner of its cell."""
 _CHILD_CELLS = _CORNER_OFFS
 """(8, 3) a cell's 8 child cells, as offsets of their base node (child lattice, from 2 x base)."""
 _FACES = [(ax, side) for ax in range(3) for side in (0, 1)]
@@ -251,33 +251,34 @@ class BandGrid:
 
 
 class _Evaluator:
-    """One call of :func:`evaluate_band`."""
+    """One call of :func:`evaluate_band`: the function, what was evaluated per level, and which nodes
+    of the current level are exact (``exact``, set as the levels go)."""
 
     def __init__(self, f: SdfFn, spec: GridSpec, cfg: BandConfig) -> None:
-        self.f, self.spec, self.cfg = f, spec, cfg
+        self.spec, self.cfg = spec, cfg
+        self.runner = _Runner(f, spec, cfg.chunk)
         self.level_queries: list[int] = []
+        self.exact: np.ndarray | None = None
+        """None while the coarsest lattice (all exact) is the current one."""
 
     def run(self, idx: np.ndarray, level: int) -> np.ndarray:
-        pts = self.spec.lo + idx * (self.spec.spacing * 2 ** level)
-        out = np.empty(len(pts), dtype=np.float32)
-        for i in range(0, len(pts), self.cfg.chunk):
-            out[i:i + self.cfg.chunk] = self.f(pts[i:i + self.cfg.chunk])
-        self.level_queries[-1] += len(pts)
-        return out
+        self.level_queries[-1] += len(idx)
+        return self.runner(idx, level)
 
     @staticmethod
     def level_shape(n: np.ndarray, level: int) -> tuple[int, ...]:
         return tuple(int(k) for k in (n - 1) // 2 ** level + 1)
 
 
-def _flat(idx: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
-    return np.ravel_multi_index((idx[:, 0], idx[:, 1], idx[:, 2]), shape)
+def _mixed(v: np.ndarray) -> np.ndarray:
+    """(K, m) values -> (K,) bool: both sides of the surface among them (scikit-image counts v <= level
+    as inside)."""
+    return (v.min(1) <= 0) & (v.max(1) > 0)
 
 
 def _refine_rule(corner_vals: np.ndarray, threshold: float) -> np.ndarray:
     """(K, 8) corner values (exact or signed bounds) -> (K,) bool: the surface may cross the cell."""
-    mixed = (corner_vals.min(1) <= 0) & (corner_vals.max(1) > 0)  # scikit-image: v <= level is inside
-    return mixed | (np.abs(corner_vals).min(1) < threshold)
+    return _mixed(corner_vals) | (np.abs(corner_vals).min(1) < threshold)
 
 
 def evaluate_band(f: SdfFn, spec: GridSpec, cfg: BandConfig = BandConfig(),
@@ -302,18 +303,15 @@ def evaluate_band(f: SdfFn, spec: GridSpec, cfg: BandConfig = BandConfig(),
     L = spec.levels
     if L < 1:
         raise ValueError("evaluate_band needs at least one coarse level")
-    if np.any((n - 1) % 2 ** L):
-        raise ValueError(f"grid shape {tuple(n)} does not fit whole coarse cells of {2 ** L}; use GridSpec.around")
+    _check_whole(spec)
     ev = _Evaluator(f, spec, cfg)
     h = spec.spacing
     thr = lambda level: cfg.lip(level) * (h * 2 ** level) * np.sqrt(3.0) / 2  # noqa: E731  refine a cell of this level
 
     if start is None:
-        ev.level_queries.append(0)
-        shp = ev.level_shape(n, L)
-        idx = np.stack(np.meshgrid(*[np.arange(k) for k in shp], indexing="ij"), -1).reshape(-1, 3)
-        vals = ev.run(idx, L).reshape(shp)
-        cells = np.argwhere(np.ones(tuple(k - 1 for k in shp), dtype=bool))
+        vals = _coarsest(ev.runner)
+        ev.level_queries.append(vals.size)
+        cells = np.argwhere(np.ones(tuple(k - 1 for k in vals.shape), dtype=bool))
         level = L
         reused = False
     else:
@@ -322,8 +320,7 @@ def evaluate_band(f: SdfFn, spec: GridSpec, cfg: BandConfig = BandConfig(),
         reused = True
     # cells: (K, 3) candidate cells at ``level``, every corner set in ``vals``.
     while level > 0:
-        st = _strides(vals.shape)
-        cv = vals.reshape(-1)[(cells @ st)[:, None] + _CORNER_OFFS @ st]  # (K, 8)
+        cv = vals.reshape(-1)[_cell_corner_flat(cells, vals.shape)]  # (K, 8)
         keep = _refine_rule(cv, thr(level))
         cells, cv = cells[keep], cv[keep]
         ev.level_queries.append(0)
@@ -336,7 +333,7 @@ def evaluate_band(f: SdfFn, spec: GridSpec, cfg: BandConfig = BandConfig(),
 
 
 # Per-level node state while refining: values (float32 array) hold exact values at evaluated nodes,
-# signed lower bounds at bounded ones; ``_EXACT`` marks the former (kept on the evaluator).
+# signed lower bounds at bounded ones; the evaluator's ``exact`` marks the former.
 
 def _unique(flat: np.ndarray, size: int) -> np.ndarray:
     """Sorted unique values of ``flat`` (indices below ``size``): by a marker array, which beats
@@ -366,12 +363,11 @@ def _children(ev: _Evaluator, vals: np.ndarray, cells: np.ndarray, cv: np.ndarra
     base = (2 * cells) @ st  # (K,) flat base node of each cell on the finer lattice
     corner_flat = (base[:, None] + (2 * _CORNER_OFFS) @ st).reshape(-1)
     of[corner_flat] = cv.reshape(-1)
-    prev_exact = getattr(ev, "exact", None)
+    prev_exact = ev.exact
     if prev_exact is None:
         ef[corner_flat] = True
     else:
-        pst = _strides(vals.shape)
-        ef[corner_flat] = prev_exact.reshape(-1)[((cells @ pst)[:, None] + _CORNER_OFFS @ pst).reshape(-1)]
+        ef[corner_flat] = prev_exact.reshape(-1)[_cell_corner_flat(cells, vals.shape).reshape(-1)]
     # new nodes: the bound their nearest corners give (2 for an edge's midpoint, 4 for a face's
     # centre, 8 for the cell's centre; farther corners hardly ever bound better)
     hc = ev.spec.spacing * 2 ** (level - 1)
@@ -431,21 +427,19 @@ def _track(ev: _Evaluator, vals: np.ndarray, cells: np.ndarray) -> tuple[np.ndar
         corners = cand[:, None] + coff[None]  # (K, 8)
         cs = vf[corners]
         if first:  # signs known from bounds: evaluate the corners of the cells that may cross
-            mixed = (cs.min(1) <= 0) & (cs.max(1) > 0)
+            mixed = _mixed(cs)
             cand, corners = cand[mixed], corners[mixed]
             evaluate(corners.reshape(-1))
             cs = vf[corners]
             first = False
-        really = (cs.min(1) <= 0) & (cs.max(1) > 0)
+        really = _mixed(cs)
         cand, cs = cand[really], cs[really]
         seen[cand] = True
         crossed_all.append(cand)
         # follow the surface: a face whose four (exact) corners differ in sign is shared with a crossed cell
         nxt = []
         for ax, side, on_face in face_masks:
-            fv = cs[:, on_face]
-            m = (fv.min(1) <= 0) & (fv.max(1) > 0)
-            c = cand[m]
+            c = cand[_mixed(cs[:, on_face])]
             coord = (c // st[ax]) % shp[ax]
             if side:
                 nxt.append(c[coord + 1 < ncell[ax]] + st[ax])
@@ -486,7 +480,7 @@ def _start_from(ev: _Evaluator, n: np.ndarray, start: np.ndarray, level: int,
     have = np.zeros(vals.size, dtype=bool)  # cells, by base node
     start = start[np.all((start >= 0) & (start < ncell), axis=1)]
     cand = _unique(start @ st, vals.size)
-    coff = _CORNER_OFFS @ st
+    coff = _CORNER_OFFS @ st  # (8,) the corners of a cell, flat
     nboff = (_OFFS - 1) @ st  # (27,)
     all_cells = []
     while len(cand):
@@ -519,7 +513,8 @@ def evaluate_mise(f: SdfFn, spec: GridSpec, chunk: int = 1 << 20) -> SparseGrid:
     whose corners differ in sign (no distance bound: thin parts between coarse nodes are lost) and
     evaluate their new nodes; nodes never refined keep trilinear values. ``mask`` marks the nodes of
     the finest refined cells for marching cubes."""
-    run, vals = _coarsest(f, spec, chunk)
+    run = _Runner(f, spec, chunk)
+    vals = _coarsest(run)
     L, coarse_shape = spec.levels, np.array(vals.shape)
     evaluated = np.ones(coarse_shape, dtype=bool)
     cells = np.zeros(tuple(coarse_shape - 1), dtype=bool)

@@ -27,8 +27,8 @@ class SurfaceConfig:
     predicted_normals: bool = True
     """Normals from f_norm at the vertices (else the SDF gradient that marching cubes gives)."""
     reuse: bool = True
-    """Start a frame from the previous frame's band, grown by how far the body moved, instead of
-    from the coarsest level (:class:`SurfaceExtractor` only)."""
+    """Start a frame from the previous frame's band, carried by the bones and grown where the surface
+    reaches its edge, instead of from the coarsest level (:class:`SurfaceExtractor` only)."""
     full_every: int = 30
     """With ``reuse``: a full coarse-to-fine pass every this many frames, so nothing is lost for good."""
     max_reuse_motion: float = 0.3
@@ -88,10 +88,12 @@ class SurfaceExtractor:
     def _moved_cells(self, spec: GridSpec) -> np.ndarray | None:
         """The previous frame's crossed cells carried to this frame by the bone each is nearest to
         (B'_j B_j^-1 x), as this spec's cells of the reuse level grown by one; None when a joint moved
-        by more than ``max_reuse_motion`` (a cut, a new clip: take a full pass)."""
+        by more than ``max_reuse_motion``."""
         cells_w, j0, r0 = self._prev
         fr = self.field.frame
         j1, r1 = fr.joints.astype(np.float64), fr.transforms[:, :3, :3].astype(np.float64)
+        if np.max(np.linalg.norm(j1 - j0, axis=1)) > self.cfg.max_reuse_motion:
+            return None  # a joint jumped: a cut, a new clip; start afresh
         lv = reuse_level(spec)
         s = 2 ** lv
         # carry cells of the reuse level (s fine cells wide: far fewer than the crossed fine cells)
@@ -100,10 +102,7 @@ class SurfaceExtractor:
         bone = _nearest_bone(x, j0, self.field.profile.parents)
         rel = np.einsum("jab,jcb->jac", r1, r0)  # R1 R0^T per joint
         y = np.einsum("kab,kb->ka", rel[bone], x - j0[bone]) + j1[bone]
-        # The carried band is only a start: evaluate_band grows it wherever the surface reaches its
-        # edge. A joint that jumped beyond max_reuse_motion is a cut: start afresh.
-        if np.max(np.linalg.norm(j1 - j0, axis=1)) > self.cfg.max_reuse_motion:
-            return None
+        # The carried band is only a start: evaluate_band grows it wherever the surface reaches its edge.
         origin = spec.lo / spec.spacing
         c = np.floor((y / spec.spacing - origin) / s).astype(np.int64)
         return _dilate(c, spec, lv, 1)
@@ -158,14 +157,14 @@ def _nearest_bone(x: np.ndarray, joints: np.ndarray, parents: np.ndarray) -> np.
     return d.argmin(1)
 
 
-def _dilate(c1: np.ndarray, spec: GridSpec, level: int, k: int) -> np.ndarray:
+def _dilate(cells: np.ndarray, spec: GridSpec, level: int, k: int) -> np.ndarray:
     """Cells (K, 3) of ``level`` (any, even outside the spec) -> those inside, grown by ``k`` cells."""
     from scipy import ndimage
-    shp1 = np.array([(s - 1) // 2 ** level for s in spec.shape])  # cells per axis at that level
-    c1 = c1[np.all((c1 >= -k) & (c1 < shp1 + k), axis=1)]
-    c1 = np.clip(c1, 0, shp1 - 1)
-    m = np.zeros(tuple(shp1), dtype=bool)
-    if len(c1):
-        m[c1[:, 0], c1[:, 1], c1[:, 2]] = True
+    shape = np.array([(s - 1) // 2 ** level for s in spec.shape])  # cells per axis at that level
+    cells = cells[np.all((cells >= -k) & (cells < shape + k), axis=1)]
+    cells = np.clip(cells, 0, shape - 1)
+    m = np.zeros(tuple(shape), dtype=bool)
+    if len(cells):
+        m[cells[:, 0], cells[:, 1], cells[:, 2]] = True
     m = ndimage.maximum_filter(m, size=2 * k + 1, mode="constant")
     return np.argwhere(m)

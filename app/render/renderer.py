@@ -103,7 +103,6 @@ class Renderer:
         self._owns_ctx = ctx is None
         self.ctx = ctx if ctx is not None else create_headless_context()
         self._mgl = moderngl
-        self._cache = {}
         # Every GL call runs with this context current: another context made meanwhile (a second
         # Renderer, a preview from the CLI) must not receive our draws under clashing GL names.
         with self.ctx:
@@ -115,7 +114,7 @@ class Renderer:
         self.mesh_prog = self.ctx.program(vertex_shader=shaders.load("mesh.vert"),
                                           fragment_shader=shaders.load("mesh.frag"))
         self.stage_prog = self.ctx.program(vertex_shader=shaders.load("mesh.vert"),
-                                           fragment_shader=shaders.load("stage.frag"))
+                                           fragment_shader=shaders.load("mesh.frag", {"THREE_POINT": 1}))
         self.shadow_prog = self.ctx.program(vertex_shader=shaders.load("shadow.vert"),
                                             fragment_shader=shaders.load("shadow.frag"))
         self.ground_prog = self.ctx.program(vertex_shader=shaders.load("ground.vert"),
@@ -131,7 +130,10 @@ class Renderer:
         self._shadow_tex.filter = (self._mgl.LINEAR, self._mgl.LINEAR)
         self._shadow_tex.repeat_x = self._shadow_tex.repeat_y = False
         self._shadow_fbo = self.ctx.framebuffer(color_attachments=[self._shadow_tex])
-        self._cache: dict[int, tuple[object, tuple]] = {}
+        self._cache: dict[int, dict] = {}
+        """Mesh slot -> its GPU buffers (``vbo``, ``ibo``), one vertex array per program (``vaos``),
+        and what they hold (``key``; ``item`` and ``draw`` for meshes without a key)."""
+        self._draws = 0
         self.line_prog = self.ctx.program(vertex_shader=shaders.load("lines.vert"),
                                           geometry_shader=shaders.load("lines.geom"),
                                           fragment_shader=shaders.load("lines.frag"))
@@ -159,29 +161,40 @@ class Renderer:
             data = fbo.read(components=3, alignment=1)
         return np.frombuffer(data, dtype=np.uint8).reshape(size[1], size[0], 3)[::-1].copy()
 
-    def _mesh_buffers(self, prog, slot: int, m: MeshItem):
-        """(vao, buffers) for ``m`` with ``prog``; reused while ``m.key`` stays the same."""
-        ck = (id(prog), slot)
-        hit = self._cache.get(ck)
-        if m.key is not None and hit is not None and hit[0] == m.key:
-            return hit[1][0]
-        if hit is not None:
-            for obj in hit[1]:
-                obj.release()
-        n = m.normals if m.normals is not None else vertex_normals(m.vertices, m.faces)
-        c = m.colors if m.colors is not None else np.broadcast_to(np.asarray(m.color, float), m.vertices.shape)
-        vbo = self.ctx.buffer(np.hstack([m.vertices, n, c]).astype("f4").tobytes())
-        ibo = self.ctx.buffer(np.asarray(m.faces, dtype="i4").tobytes())
-        names = [k for k in ("in_position", "in_normal", "in_color") if k in prog]
-        fmt = " ".join("3f" if k in names else "12x" for k in ("in_position", "in_normal", "in_color"))
-        vao = self.ctx.vertex_array(prog, [(vbo, fmt, *names)], ibo)
-        self._cache[ck] = (m.key, (vao, vbo, ibo))
+    def _mesh_vao(self, prog, slot: int, m: MeshItem):
+        """The vertex array of mesh slot ``slot`` for ``prog``. The mesh is uploaded once per draw
+        (the shadow pass and the lit pass share its buffers), and kept across draws while ``m.key``
+        stays the same."""
+        e = self._cache.get(slot)
+        same = e is not None and ((m.key is not None and e["key"] == m.key)
+                                  or (e["item"] is m and e["draw"] == self._draws))
+        if not same:
+            self._release_slot(slot)
+            n = m.normals if m.normals is not None else vertex_normals(m.vertices, m.faces)
+            c = m.colors if m.colors is not None else np.broadcast_to(np.asarray(m.color, float), m.vertices.shape)
+            e = {"key": m.key, "item": m, "draw": self._draws, "vaos": {},
+                 "vbo": self.ctx.buffer(np.hstack([m.vertices, n, c]).astype("f4").tobytes()),
+                 "ibo": self.ctx.buffer(np.asarray(m.faces, dtype="i4").tobytes())}
+            self._cache[slot] = e
+        vao = e["vaos"].get(id(prog))
+        if vao is None:
+            names = [k for k in ("in_position", "in_normal", "in_color") if k in prog]
+            fmt = " ".join("3f" if k in names else "12x" for k in ("in_position", "in_normal", "in_color"))
+            vao = e["vaos"][id(prog)] = self.ctx.vertex_array(prog, [(e["vbo"], fmt, *names)], e["ibo"])
         return vao
 
+    def _release_slot(self, slot: int) -> None:
+        e = self._cache.pop(slot, None)
+        if e is not None:
+            for vao in e["vaos"].values():
+                vao.release()
+            e["vbo"].release()
+            e["ibo"].release()
+
     def _drop_cache(self, keep: int) -> None:
-        for ck in [k for k in self._cache if k[1] >= keep]:
-            for obj in self._cache.pop(ck)[1]:
-                obj.release()
+        """Release the slots from ``keep`` on (meshes the scene no longer has)."""
+        for slot in [k for k in self._cache if k >= keep]:
+            self._release_slot(slot)
 
     @staticmethod
     def _ground_square(scene: Scene) -> tuple[float, float, float, float]:
@@ -205,12 +218,13 @@ class Renderer:
         p["u_half"].value = half
         p["u_ground"].value = g
         for k, m in enumerate(scene.meshes):
-            self._mesh_buffers(p, k, m).render(self._mgl.TRIANGLES)
+            self._mesh_vao(p, k, m).render(self._mgl.TRIANGLES)
         ctx.blend_equation = self._mgl.FUNC_ADD
         ctx.disable(self._mgl.BLEND)
 
     def draw(self, scene: Scene, camera: Camera, size: tuple[int, int]) -> None:
         ctx = self.ctx
+        self._draws += 1
         stage = scene.style == "stage"
         if scene.style not in ("sheet", "stage"):
             raise ValueError(f"scene.style: expected 'sheet' or 'stage', got {scene.style!r}")
@@ -250,7 +264,7 @@ class Renderer:
         ctx.wireframe = bool(scene.wireframe)
         try:
             for k, m in enumerate(scene.meshes):
-                self._mesh_buffers(prog, k, m).render(self._mgl.TRIANGLES)
+                self._mesh_vao(prog, k, m).render(self._mgl.TRIANGLES)
         finally:
             ctx.wireframe = False
         self._drop_cache(len(scene.meshes))

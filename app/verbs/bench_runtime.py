@@ -206,28 +206,33 @@ def _timed_frames(fld, seq, idx: list[int], res: int, reuse: bool, keep: set[int
     return rows, meshes
 
 
+def _dense_mesh(fld, spec):
+    """(mesh, nodes) of the official code's extraction on ``spec``: every node in chunks of 1M
+    points, then marching cubes."""
+    from runtime.grid import SparseGrid, evaluate_dense
+    from runtime.mesh import extract_surface
+    vals = evaluate_dense(fld.sdf, spec, chunk=1 << 20)
+    return extract_surface(SparseGrid(values=vals, mask=np.ones(vals.shape, bool), spec=spec, queries=vals.size)), \
+        int(vals.size)
+
+
 def _baselines(fld, seq, frames: list[int], res: int, meshes: dict) -> dict[str, Any]:
     """Dense and MISE on ``frames``, each compared with the sparse mesh of the same frame."""
-    from runtime.grid import GridSpec, evaluate_dense, evaluate_mise
+    from runtime.grid import evaluate_mise
     from runtime.mesh import extract_surface
-    from runtime.grid import SparseGrid
-    from runtime.surface import subject_spacing
+    from runtime.surface import SurfaceConfig, grid_for_frame
     out = {"frames": frames, "dense_ms": [], "dense_queries": [], "mise_ms": [], "mise_queries": [],
            "sparse_vs_dense": [], "mise_vs_dense": []}
     for i in frames:
         fld.set_frame(seq.poses[i], seq.trans[i])
         sparse, spec = meshes[i]
         t = time.perf_counter()
-        vals = evaluate_dense(fld.sdf, spec, chunk=1 << 20)  # the official code's 1M-point chunks
-        dense = extract_surface(SparseGrid(values=vals, mask=np.ones(vals.shape, bool), spec=spec, queries=vals.size))
+        dense, nodes = _dense_mesh(fld, spec)
         out["dense_ms"].append((time.perf_counter() - t) * 1e3)
-        out["dense_queries"].append(int(vals.size))
-        # MISE from a 32-cell grid (along the subject's height) up to this resolution
+        out["dense_queries"].append(nodes)
+        # MISE from a 32-cell grid (along the subject's height) up to this resolution, on the same lattice
         levels = max(1, int(round(np.log2(res / 32))))
-        h = subject_spacing(fld, res)
-        stride = h * 2 ** levels
-        lo, hi = fld.posed_bounds()
-        mspec = GridSpec.around(np.floor(np.asarray(lo) / stride) * stride, hi, h, levels=levels, pad=0.0)
+        mspec = grid_for_frame(fld, SurfaceConfig(resolution=res, levels=levels))
         t = time.perf_counter()
         mg = evaluate_mise(fld.sdf, mspec)
         mise = extract_surface(mg)
@@ -242,8 +247,7 @@ def _baselines(fld, seq, frames: list[int], res: int, meshes: dict) -> dict[str,
 def _cube_baseline(fld, seq, frames: list[int], res: int) -> list[float]:
     """Milliseconds of the official code's extraction: every node of a (res+1)^3 cube around the
     posed subject (its box's longest side) in chunks of 1M points, then marching cubes."""
-    from runtime.grid import GridSpec, SparseGrid, evaluate_dense
-    from runtime.mesh import extract_surface
+    from runtime.grid import GridSpec
     out = []
     for i in frames:
         fld.set_frame(seq.poses[i], seq.trans[i])
@@ -252,8 +256,7 @@ def _cube_baseline(fld, seq, frames: list[int], res: int) -> list[float]:
         centre = (lo + hi) / 2
         spec = GridSpec(lo=centre - side / 2, hi=centre + side / 2, spacing=side / res, levels=0)
         t = time.perf_counter()
-        vals = evaluate_dense(fld.sdf, spec, chunk=1 << 20)
-        extract_surface(SparseGrid(values=vals, mask=np.ones(vals.shape, bool), spec=spec, queries=vals.size))
+        _dense_mesh(fld, spec)
         out.append((time.perf_counter() - t) * 1e3)
     return out
 

@@ -55,21 +55,14 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _window(args: argparse.Namespace) -> int:
-    from app.verbs.preview import make_producer_factory
-    from app.window.preview import PreviewApp, PreviewConfig
+    from app.verbs.preview import open_preview
+    from app.window.preview import PreviewConfig
     from runtime.poses import open_motion
     from runtime.poses.model_assets import DEFAULT_MOTION_PATH
     from runtime.profile import load_profile
     from runtime.stream import SequencePlayer
-    prof = load_profile("default")
     player = SequencePlayer(open_motion(DEFAULT_MOTION_PATH), loop=True).start()
-    try:
-        app = PreviewApp(player, make_producer_factory(prof), PreviewConfig(resolution=args.resolution),
-                         parents=prof.parents, source_label="CMU walk")
-    except Exception:
-        player.close()
-        raise
-    app.rest_joints = prof.rest_joints
+    app = open_preview(load_profile("default"), player, "CMU walk", PreviewConfig(resolution=args.resolution))
     print("ngif demo: the live preview (H: keys, Esc: quit)", file=sys.stderr)
     app.run()
     return 0

@@ -44,16 +44,6 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
-def parse_size(text: str, what: str = "--size") -> tuple[int, int]:
-    try:
-        w, h = (int(x) for x in text.lower().split("x"))
-    except ValueError:
-        raise SystemExit(f"ngif: error: {what}: expected WIDTHxHEIGHT like 1280x720, got {text!r}") from None
-    if not (16 <= w <= 8192 and 16 <= h <= 8192):
-        raise SystemExit(f"ngif: error: {what}: {w}x{h} is outside 16..8192")
-    return w, h
-
-
 def open_source(args: argparse.Namespace, speed: float = 1.0):
     """(source, label, parents of the retargeted body) for --motion/--listen/--vmc (the walk by default)."""
     if args.listen:
@@ -113,30 +103,41 @@ def make_producer_factory(profile, holder: BetasHolder | None = None):
     return make
 
 
-def run(args: argparse.Namespace) -> int:
-    from runtime.profile import load_profile
-    from app.window.preview import PreviewApp, PreviewConfig
-    size = parse_size(args.size)
-    prof = load_profile(args.profile)
-    betas = parse_betas(args.betas)
-    if betas is not None and not prof.takes_betas:
-        raise SystemExit(f"ngif preview: error: --betas: {prof.path} is a single-subject profile (its shape is fixed)")
+def open_preview(prof, source, label: str, cfg, betas=None):
+    """The window for profile ``prof`` fed by ``source`` (owned from here on: closed if the window
+    cannot open); ``betas`` for a multi-subject profile (keys B/Z/X then change them)."""
+    from app.window.preview import PreviewApp
     holder = BetasHolder(betas)
-    make = make_producer_factory(prof, holder)
-    source, label = open_source(args, args.speed)
     try:
-        app = PreviewApp(source, make, PreviewConfig(size=size, resolution=args.resolution, skeleton=args.skeleton,
-                                                     screenshot_dir=args.out_dir, max_fps=args.max_fps),
-                         parents=prof.parents, source_label=label)
-    except RuntimeError as e:  # no display, or no OpenGL 3.3 window on it: say so in one line
-        source.close()
-        raise SystemExit(f"ngif preview: error: {e}") from None
-    except Exception:
+        app = PreviewApp(source, make_producer_factory(prof, holder), cfg, parents=prof.parents, source_label=label)
+    except BaseException:
         source.close()
         raise
     app.rest_joints = prof.rest_joints
     if prof.takes_betas:
         app.enable_betas(holder, prof.betas)
+    return app
+
+
+def run(args: argparse.Namespace) -> int:
+    from runtime.profile import load_profile
+    from app.window.preview import PreviewConfig
+    from app.record import RecordError, parse_size
+    try:
+        size = parse_size(args.size, even=False)  # a window may be odd-sized (recordings crop to even)
+    except RecordError as e:
+        raise SystemExit(f"ngif preview: error: --size: {e}") from None
+    prof = load_profile(args.profile)
+    betas = parse_betas(args.betas)
+    if betas is not None and not prof.takes_betas:
+        raise SystemExit(f"ngif preview: error: --betas: {prof.path} is a single-subject profile (its shape is fixed)")
+    source, label = open_source(args, args.speed)
+    cfg = PreviewConfig(size=size, resolution=args.resolution, skeleton=args.skeleton, screenshot_dir=args.out_dir,
+                        max_fps=args.max_fps)
+    try:
+        app = open_preview(prof, source, label, cfg, betas)
+    except RuntimeError as e:  # no display, or no OpenGL 3.3 window on it: say so in one line
+        raise SystemExit(f"ngif preview: error: {e}") from None
     if args.max_fps == 0:
         app.always_redraw = True
     st = app.run(args.seconds)

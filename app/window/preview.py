@@ -138,6 +138,10 @@ class PreviewApp:
         self._draw_times: list[float] = []
         self._recorder = None
         self._dirty, self._last_draw = True, 0.0
+        self._run_draws, self._run_draw_s = 0, 0.0  # redraws made by run(), and their time
+        self.always_redraw = False  # redraw at every refresh (``ngif preview --max-fps 0``: the render's own rate)
+        self.betas_holder = None  # the body shape keys B/Z/X change (multi-subject profiles: enable_betas)
+        self.beta_index = 0
         if not glfw.init():
             raise RuntimeError("glfw could not initialise (no display? set DISPLAY, or use ngif record)")
         try:
@@ -255,13 +259,7 @@ class PreviewApp:
         self.show_help = not self.show_help
         self._hud = None
 
-    always_redraw = False
-    """Redraw at every refresh even when nothing changed (``ngif preview --max-fps 0``: the render's own rate)."""
-
     # -- body shape (multi-subject profiles) ------------------------------------------------------
-    betas_holder = None
-    beta_index = 0
-
     def enable_betas(self, holder, default) -> None:
         """Let keys B/Z/X change ``holder.betas`` (starting from ``default`` when it holds none)."""
         self.betas_holder = holder
@@ -517,7 +515,7 @@ class PreviewApp:
     def stats(self, seconds: float) -> dict[str, Any]:
         """Rates of the run so far: redraws (the render thread) and meshes (the frame loop's field)."""
         loop = self.loop.stats()
-        draws = getattr(self, "_run_draws", 0)
+        draws = self._run_draws
         return {"seconds": round(seconds, 2), "resolution": self.resolution,
                 "size": list(self.glfw.get_framebuffer_size(self.window)),
                 "draws_per_s": round(draws / seconds, 2) if seconds > 0 else 0.0,

@@ -176,25 +176,20 @@ def load_run_model(run: str | Path, bone_radii: Any = None) -> NeuralGIF:
     ``bone_radii`` (24,) replaces the checkpoint's (they are fitted after training, kept in the profile)."""
     import json
 
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
-
     from training.config import load_config
     from training.train.config import TrainConfig
-    from training.train.loop import TrainError
+    from training.train.loop import CHECKPOINT, TrainError, load_model_state, read_checkpoint
     run = Path(run)
-    for need in ("config.json", "checkpoint.safetensors"):
+    for need in ("config.json", CHECKPOINT):
         if not (run / need).is_file():
             raise TrainError(f"{run}: not a training work folder (no {need})")
     try:
         cfg = load_config(TrainConfig, run / "config.json")
-        tensors = load_file(str(run / "checkpoint.safetensors"))
-    except (OSError, SafetensorError, json.JSONDecodeError) as e:
+    except (OSError, json.JSONDecodeError) as e:
         raise TrainError(f"{run}: unreadable run ({e})") from None
+    _, tensors = read_checkpoint(run / CHECKPOINT)
     model = NeuralGIF(cfg.model)
-    state = {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}
-    state.setdefault("bone_radii", model.bone_radii)
-    model.load_state_dict(state)
+    load_model_state(model, tensors)
     if bone_radii is not None:
         model.bone_radii.copy_(torch.as_tensor(np.asarray(bone_radii, dtype=np.float32)))
     return model.eval()

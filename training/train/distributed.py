@@ -84,14 +84,14 @@ def average_gradients(params: list[torch.Tensor], info: DistInfo) -> None:
         k += g.numel()
 
 
-def mean_scalar(x: float, info: DistInfo) -> float:
-    """The mean of a number over the processes (the global batch's loss for the log)."""
+def mean_values(values: list[float], info: DistInfo) -> list[float]:
+    """Each number's mean over the processes, in one all-reduce (the global batch's losses for the log)."""
     if not info.active:
-        return x
+        return values
     import torch.distributed as dist
-    t = torch.tensor([x], dtype=torch.float64)
+    t = torch.tensor(values, dtype=torch.float64)
     dist.all_reduce(t, op=dist.ReduceOp.SUM)
-    return float(t[0]) / info.world
+    return (t / info.world).tolist()
 
 
 def broadcast_module(module: torch.nn.Module, info: DistInfo) -> None:

@@ -24,7 +24,7 @@ from training.config import to_dict
 from training.model.networks import NETWORKS, NeuralGIF
 from training.train.config import StageConfig, TrainConfig
 from training.train.data import Batch, SampleBank
-from training.train.distributed import DistInfo, average_gradients, barrier, broadcast_module, mean_scalar
+from training.train.distributed import DistInfo, average_gradients, barrier, broadcast_module, mean_values
 
 CHECKPOINT = "checkpoint.safetensors"
 LOG = "log.jsonl"
@@ -109,6 +109,28 @@ def flush_denormals():
 class StepResult:
     loss: float
     terms: dict[str, float]
+
+
+def read_checkpoint(path: Path) -> tuple[dict[str, str], dict[str, Tensor]]:
+    """(metadata, tensors) of a checkpoint file, its format checked; errors name the file."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file, safe_open
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+        tensors = load_file(str(path))
+    except (OSError, SafetensorError) as e:
+        raise TrainError(f"{path}: not a readable checkpoint ({e})") from None
+    if meta.get("format") != str(CHECKPOINT_FORMAT):
+        raise TrainError(f"{path}: checkpoint format {meta.get('format')!r}, expected {CHECKPOINT_FORMAT}")
+    return meta, tensors
+
+
+def load_model_state(model: NeuralGIF, tensors: dict[str, Tensor]) -> None:
+    """Load a checkpoint's ``model.*`` tensors into ``model``, strictly."""
+    state = {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}
+    state.setdefault("bone_radii", model.bone_radii)  # checkpoints older than the bone bound
+    model.load_state_dict(state)
 
 
 class Trainer:
@@ -241,8 +263,8 @@ class Trainer:
         average_gradients([p for g in self.optimizer.param_groups for p in g["params"]], self.dist)
         self.optimizer.step()
         self.step += 1
-        d = self.dist
-        return StepResult(mean_scalar(float(loss.detach()), d), {k: mean_scalar(float(v.detach()), d) for k, v in terms.items()})
+        total, *parts = mean_values([float(loss.detach()), *(float(v.detach()) for v in terms.values())], self.dist)
+        return StepResult(total, dict(zip(terms, parts)))
 
     def validate(self) -> dict[str, float]:
         with flush_denormals(), torch.no_grad():
@@ -292,24 +314,13 @@ class Trainer:
 
     def load_checkpoint(self, path: Path | None = None) -> int:
         """Restore model, optimiser, batch generator and step; returns the step."""
-        from safetensors import SafetensorError
-        from safetensors.torch import load_file, safe_open
         path = Path(path or self.work / CHECKPOINT)
-        try:
-            with safe_open(str(path), framework="pt") as f:
-                meta = f.metadata() or {}
-            tensors = load_file(str(path))
-        except (OSError, SafetensorError) as e:
-            raise TrainError(f"{path}: not a readable checkpoint ({e})") from None
-        if meta.get("format") != str(CHECKPOINT_FORMAT):
-            raise TrainError(f"{path}: checkpoint format {meta.get('format')!r}, expected {CHECKPOINT_FORMAT}")
+        meta, tensors = read_checkpoint(path)
         saved_cfg = json.loads(meta.get("config", "{}"))
         if saved_cfg.get("model") != to_dict(self.cfg.model):
             raise TrainError(f"{path}: the checkpoint's model configuration differs from this run's; "
                              "resume with the configuration it was trained with")
-        state = {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}
-        state.setdefault("bone_radii", self.model.bone_radii)  # checkpoints older than the bone bound
-        self.model.load_state_dict(state)
+        load_model_state(self.model, tensors)
         self.step = int(meta["step"])
         opt_stage = int(meta.get("opt_stage", -1))
         index, st, _ = self.stage_at(self.step)

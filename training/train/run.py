@@ -134,19 +134,24 @@ def build_cache_shard(data: list[Path], cfg: TrainConfig, k: int, n: int, cache:
     the sampling of a large collection split over processes or machines that share the cache folder.
     A shard resumes where it stopped (finished scans are kept); ``ngif train`` then finds every scan
     cached."""
-    from training.train.distributed import DistInfo, shard
+    from training.train.distributed import DistInfo
     body = load_body_model(body_path)
     sets = open_datasets(data, body, layout, scale)
-    info = DistInfo(rank=k, world=n)
-    out = {"shard": f"{k}/{n}", "scans": 0, "computed": 0, "fresh": 0}
+    scans, computed = _sample_shard(sets, cfg, DistInfo(rank=k, world=n), body, cache, progress)
+    return {"shard": f"{k}/{n}", "scans": scans, "computed": computed, "fresh": scans - computed}
+
+
+def _sample_shard(sets, cfg: TrainConfig, info, body, cache: Path | None, progress: bool) -> tuple[int, int]:
+    """Sample ``info``'s shard (every world-th scan from its rank) of each dataset into the cache,
+    which other shards may be writing into now; returns (scans in the shard, scans sampled now)."""
+    from training.train.distributed import shard
+    scans = computed = 0
     for s in sets:
         recs = [s.records[i] for i in shard(len(s.records), info)]
-        r = build_cache(recs, cache_root(s.root, cache), cfg.sampling, body=body, workers=cfg.cache_workers,
-                        progress=progress, shared=True)  # other shards may be writing into the same cache
-        out["scans"] += len(recs)
-        out["computed"] += r["computed"]
-        out["fresh"] += len(recs) - r["computed"]
-    return out
+        computed += build_cache(recs, cache_root(s.root, cache), cfg.sampling, body=body,
+                                workers=cfg.cache_workers, progress=progress, shared=True)["computed"]
+        scans += len(recs)
+    return scans, computed
 
 
 def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | None = None, resume: bool = False,
@@ -173,10 +178,7 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
     dist = init(pick_device(cfg.device))
     main = dist.is_main
     if dist.active:  # each process samples its share of the scans first; then every file is there
-        for s in sets:
-            recs = [s.records[i] for i in shard(len(s.records), dist)]
-            computed += build_cache(recs, cache_root(s.root, cache), cfg.sampling, body=body,
-                                    workers=cfg.cache_workers, progress=progress and main, shared=True)["computed"]
+        computed += _sample_shard(sets, cfg, dist, body, cache, progress and main)[1]
         barrier(dist)
     for s in sets:
         r = build_cache(s.records, cache_root(s.root, cache), cfg.sampling, body=body,
