@@ -53,6 +53,8 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
                 continue
         raise ConfigError(f"{where}: {value!r} fits none of {tp}")
     if origin in (tuple, list):
+        if isinstance(value, str):  # ``--set a.b=x,y`` on the command line
+            value = [_parse_value(v.strip()) for v in value.split(",")] if value.strip() else []
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{where}: expected a list, got {value!r}")
         if origin is tuple and len(args) == 2 and args[1] is Ellipsis:

@@ -18,7 +18,8 @@ def _source_options(p) -> None:
                         "(default: the CMU walk)")
     p.add_argument("--joint-map", type=Path, default=None,
                    help="JSON {BVH joint: SMPL joint} for skeletons no built-in convention covers")
-    p.add_argument("--up", choices=("y", "z"), default="y", help="up axis of a BVH file (default: y)")
+    p.add_argument("--up", choices=("auto", "y", "z"), default="auto",
+                   help="up axis of a BVH file (default: auto, read from the skeleton's rest pose)")
     p.add_argument("--body", default=None, metavar="FILE|NAME",
                    help="SMPL-format body to retarget onto, or a bundled body by name (default: default)")
 
@@ -82,7 +83,7 @@ def _summary(seq) -> dict:
     info = {"file": seq.source, "frames": seq.num_frames, "fps": round(seq.fps, 6),
             "duration_s": round(seq.duration, 4)}
     for k in ("convention", "joint_map", "missing_smpl_joints", "folded_bvh_joints", "scale_m_per_unit",
-              "layout", "gender", "up_in_file"):
+              "up", "up_from", "layout", "gender", "up_in_file"):
         if k in m:
             info[k] = m[k]
     return info
@@ -106,6 +107,7 @@ def run_inspect(args: argparse.Namespace) -> int:
         lines.append("  joint map: " + ", ".join(f"{k}->{v}" for k, v in info["joint_map"].items()))
         lines.append(f"  SMPL joints missing (identity): {', '.join(info['missing_smpl_joints']) or 'none'}")
         lines.append(f"  BVH joints folded into their parent: {', '.join(info['folded_bvh_joints']) or 'none'}")
+        lines.append(f"  up axis: {info['up']} ({info['up_from']})")
         err = info["retarget_limb_direction_error_deg"]
         lines.append(f"  scale: {info['scale_m_per_unit']:.5f} m per file unit; limb direction error "
                      + ("n/a (no limbs mapped)" if err is None else f"{err:.2f} deg"))

@@ -14,7 +14,7 @@ from runtime.poses.frame import PoseFrame, PoseSequence, PoseSourceError
 
 
 def _read_bvh(path: Path, body: BodyModel | None, fps: float | None = None,
-              joint_map: str | Path | None = None, up: str = "y") -> PoseSequence:
+              joint_map: str | Path | None = None, up: str = "auto") -> PoseSequence:
     from runtime.poses.bvh import load_bvh
     from runtime.poses.retarget import retarget_bvh
     from runtime.poses.retarget_maps import load_joint_map

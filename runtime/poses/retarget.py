@@ -41,13 +41,57 @@ def _unit(x: np.ndarray) -> np.ndarray:
     return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
 
 
+UP_AXES = ("auto", "y", "z")
+"""What ``up`` takes: the file's up axis, or "auto" to read it from the skeleton."""
+
+
+def _vertical(points: np.ndarray, bvh_of: dict[int, int]) -> np.ndarray | None:
+    """(..., 3) feet-to-head vectors of joint positions ``points`` (..., J, 3), from the mapped
+    joints highest and lowest in SMPL's tree; None when the skeleton maps too little."""
+    top = next((bvh_of[j] for j in (JOINT_INDEX[n] for n in ("head", "neck", "spine3", "spine2"))
+                if j in bvh_of), None)
+    low = [bvh_of[j] for j in (JOINT_INDEX[f"{s}_{n}"] for n in ("ankle", "knee") for s in ("left", "right"))
+           if j in bvh_of]
+    low = low[:2] if len(low) >= 2 else [bvh_of[0]]
+    if top is None or top in low:
+        return None
+    return points[..., top, :] - points[..., low, :].mean(-2)
+
+
+def detect_up(motion: BvhMotion, bvh_of: dict[int, int]) -> tuple[str, str]:
+    """The file's up axis ("y" or "z") and what told it: the rest pose when it stands along +Y or
+    +Z (nearly every rig), else the motion itself (the median feet-to-head direction over up to
+    200 frames), else "y"."""
+    v = _vertical(motion.rest_positions(), bvh_of)
+    if v is not None and np.linalg.norm(v) > 0:
+        v = v / np.linalg.norm(v)
+        if v[1] > 0.8:
+            return "y", "rest pose"
+        if v[2] > 0.8:
+            return "z", "rest pose"
+    if motion.num_frames:
+        idx = np.unique(np.linspace(0, motion.num_frames - 1, min(200, motion.num_frames)).astype(int))
+        used = sorted(set(bvh_of.values()))
+        _, pos = motion.global_transforms(motion.frames[idx], joints=used)
+        full = np.zeros((len(idx), len(motion.names), 3))
+        full[:, used] = pos
+        d = _vertical(full, bvh_of)
+        if d is not None:
+            d = np.median(d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12), axis=0)
+            if d[2] > max(d[1], 0.5):
+                return "z", "motion"
+            if d[1] > 0.5:
+                return "y", "motion"
+    return "y", "default (no clear up axis)"
+
+
 def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] | None = None,
-                 betas: np.ndarray | None = None, up: str = "y", convention: str | None = None) -> PoseSequence:
+                 betas: np.ndarray | None = None, up: str = "auto", convention: str | None = None) -> PoseSequence:
     """Retarget ``motion`` onto ``body`` (rest joints from ``betas``); returns a PoseSequence.
 
     ``joint_map`` {BVH joint: SMPL joint} overrides the detected convention. ``up`` is the
-    file's up axis ("y" or "z"). Root translation is scaled from file units to metres by the
-    ratio of the body's leg length to the skeleton's.
+    file's up axis ("y" or "z"), or "auto" (:func:`detect_up`). Root translation is scaled from
+    file units to metres by the ratio of the body's leg length to the skeleton's.
     """
     names = motion.names
     if joint_map is None:
@@ -57,8 +101,11 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
     bvh_of = {JOINT_INDEX[s]: names.index(b) for b, s in joint_map.items()}
     if 0 not in bvh_of:
         raise PoseSourceError(f"{motion.source}: no BVH joint maps to SMPL's pelvis")
-    if up.lower() not in ("y", "z"):
-        raise PoseSourceError(f"{motion.source}: up axis must be 'y' or 'z', got {up!r}")
+    if not isinstance(up, str) or up.lower() not in UP_AXES:
+        raise PoseSourceError(f"{motion.source}: up axis must be one of {', '.join(UP_AXES)}, got {up!r}")
+    up_from = "given"
+    if up.lower() == "auto":
+        up, up_from = detect_up(motion, bvh_of)
     C = Z_UP_TO_Y_UP if up.lower() == "z" else np.eye(3)
     rest = motion.rest_positions() @ C.T
     _, J = shape_body(body, betas)
@@ -141,7 +188,7 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
     missing = [n for i, n in enumerate(JOINT_NAMES) if i not in bvh_of]
     folded = [n for n in names if n not in joint_map]
     meta = dict(convention=convention, joint_map=dict(joint_map), missing_smpl_joints=missing,
-                folded_bvh_joints=folded, scale_m_per_unit=float(scale), up=up.lower(),
+                folded_bvh_joints=folded, scale_m_per_unit=float(scale), up=up.lower(), up_from=up_from,
                 bvh_joints=len(names))
     return PoseSequence(poses=poses, trans=trans, fps=motion.fps, betas=None if betas is None else np.asarray(betas),
                         source=motion.source, meta=meta)

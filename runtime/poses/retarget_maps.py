@@ -19,7 +19,7 @@ def _sided(pairs: dict[str, str]) -> dict[str, str]:
     out: dict[str, str] = {}
     for k, v in pairs.items():
         for S, s, C in (("Left", "left", "L"), ("Right", "right", "R")):
-            out[k.format(S=S, C=C)] = v.format(s=s)
+            out[k.format(S=S, C=C, s=s)] = v.format(s=s)
     return out
 
 
@@ -46,7 +46,52 @@ CONVENTIONS: dict[str, dict[str, str]] = {
         "Neck": "neck", "Head": "head",
         **_sided({"{S}UpLeg": "{s}_hip", "{S}Leg": "{s}_knee", "{S}Foot": "{s}_ankle",
                   "{S}ToeBase": "{s}_foot", "{S}Shoulder": "{s}_collar", "{S}Arm": "{s}_shoulder",
-                  "{S}ForeArm": "{s}_elbow", "{S}Hand": "{s}_wrist", "{S}HandMiddle1": "{s}_hand"}),
+                  "{S}ForeArm": "{s}_elbow", "{S}Hand": "{s}_wrist", "{S}HandMiddle1": "{s}_hand",
+                  "{S}Toe": "{s}_foot"}),  # LAFAN1 (Ubisoft) uses these names with LeftToe
+    },
+    # SMPL's own joints as BVH exporters of SMPL/AMASS motion write them (Pelvis, L_Hip, ...).
+    "smpl": {
+        "Pelvis": "pelvis", "Spine1": "spine1", "Spine2": "spine2", "Spine3": "spine3",
+        "Neck": "neck", "Head": "head",
+        **_sided({"{C}_Hip": "{s}_hip", "{C}_Knee": "{s}_knee", "{C}_Ankle": "{s}_ankle", "{C}_Foot": "{s}_foot",
+                  "{C}_Collar": "{s}_collar", "{C}_Shoulder": "{s}_shoulder", "{C}_Elbow": "{s}_elbow",
+                  "{C}_Wrist": "{s}_wrist", "{C}_Hand": "{s}_hand",
+                  **{f"{{s}}_{n}": f"{{s}}_{n}" for n in ("hip", "knee", "ankle", "foot", "collar", "shoulder",
+                                                           "elbow", "wrist", "hand")}}),
+    },
+    # Unreal Engine's mannequin and the many game rigs named after it (thigh_l, calf_l, ...).
+    "unreal": {
+        "pelvis": "pelvis", "spine_01": "spine1", "spine_02": "spine2", "spine_03": "spine3",
+        "neck_01": "neck", "head": "head",
+        **_sided({"thigh_{C}": "{s}_hip", "calf_{C}": "{s}_knee", "foot_{C}": "{s}_ankle", "ball_{C}": "{s}_foot",
+                  "clavicle_{C}": "{s}_collar", "upperarm_{C}": "{s}_shoulder", "lowerarm_{C}": "{s}_elbow",
+                  "hand_{C}": "{s}_wrist", "middle_01_{C}": "{s}_hand"}),
+    },
+    # DAZ / Poser figures, and CMU in the DAZ-friendly conversion (hip, abdomen, chest, lThigh, ...).
+    "daz": {
+        "hip": "pelvis", "abdomen": "spine1", "abdomenLower": "spine1", "abdomen2": "spine2",
+        "abdomenUpper": "spine2", "chest": "spine3", "chestUpper": "spine3", "neck": "neck",
+        "neckLower": "neck", "head": "head",
+        **_sided({"{C}Thigh": "{s}_hip", "{C}ThighBend": "{s}_hip", "{C}Shin": "{s}_knee", "{C}Foot": "{s}_ankle",
+                  "{C}Toe": "{s}_foot", "{C}Collar": "{s}_collar", "{C}Shldr": "{s}_shoulder",
+                  "{C}ShldrBend": "{s}_shoulder", "{C}ForeArm": "{s}_elbow", "{C}ForearmBend": "{s}_elbow",
+                  "{C}Hand": "{s}_wrist", "{C}Mid1": "{s}_hand"}),
+    },
+    # 3ds Max Biped ("Bip01 L Thigh"; the "Bip01 " prefix is stripped).
+    "biped": {
+        "Pelvis": "pelvis", "Spine": "spine1", "Spine1": "spine2", "Spine2": "spine3", "Neck": "neck", "Head": "head",
+        **_sided({"{C} Thigh": "{s}_hip", "{C} Calf": "{s}_knee", "{C} Foot": "{s}_ankle", "{C} Toe0": "{s}_foot",
+                  "{C} Clavicle": "{s}_collar", "{C} UpperArm": "{s}_shoulder", "{C} Forearm": "{s}_elbow",
+                  "{C} Hand": "{s}_wrist", "{C} Finger2": "{s}_hand"}),
+    },
+    # Bandai Namco's research motion sets and VRM/Unity-humanoid-like rigs (UpperLeg_L, ...).
+    "bandai": {
+        "Hips": "pelvis", "Spine": "spine1", "Chest": "spine2", "UpperChest": "spine3", "Neck": "neck", "Head": "head",
+        **_sided({"UpperLeg_{C}": "{s}_hip", "LowerLeg_{C}": "{s}_knee", "Foot_{C}": "{s}_ankle",
+                  "Toes_{C}": "{s}_foot", "Shoulder_{C}": "{s}_collar", "UpperArm_{C}": "{s}_shoulder",
+                  "LowerArm_{C}": "{s}_elbow", "Hand_{C}": "{s}_wrist",
+                  "{S}UpperLeg": "{s}_hip", "{S}LowerLeg": "{s}_knee", "{S}Toes": "{s}_foot",
+                  "{S}UpperArm": "{s}_shoulder", "{S}LowerArm": "{s}_elbow"}),
     },
     # Generic Hips/Chest/LeftShoulder/LeftElbow skeletons (many exporters and hand-made rigs).
     "generic": {
@@ -61,7 +106,7 @@ CONVENTIONS: dict[str, dict[str, str]] = {
 }
 """Convention name -> {BVH joint name: SMPL joint name}."""
 
-_PREFIX = re.compile(r"^(mixamorig\d*[:_]|[A-Za-z0-9]+:)")
+_PREFIX = re.compile(r"^(mixamorig\d*[:_]|[A-Za-z0-9_ ]+:|[mf]_avg_|bip0?1[ _])", re.IGNORECASE)
 
 
 def normalize_name(name: str) -> str:

@@ -178,3 +178,12 @@ def test_multi_subject_training_and_its_profile(two_shapes, tmp_path, capsys):
     fld.set_frame(np.zeros(72), betas=shapes["broad"])
     assert np.abs(fld.sdf(p) - a).max() > 1e-4  # the body shape reaches the field
     assert not np.allclose(fld.frame.rest_joints, SubjectField(prof).set_frame(np.zeros(72)).rest_joints)
+
+
+def test_set_takes_a_comma_list_for_a_list_field():
+    from training.config import load_config
+    from training.train.config import TrainConfig
+    cfg = load_config(TrainConfig, None, ["validation.sequences=a/random_003, b/walk"])
+    assert cfg.validation.sequences == ("a/random_003", "b/walk")
+    assert load_config(TrainConfig, None, ['validation.sequences=["x,y"]']).validation.sequences == ("x,y",)
+    assert load_config(TrainConfig, None, ["validation.sequences="]).validation.sequences == ()

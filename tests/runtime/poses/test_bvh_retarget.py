@@ -34,6 +34,11 @@ CASES = [
     ("cmu_3dsmax", "", True, {}, dict()),
     ("mixamo", "mixamorig:", True, {}, dict(tabs=True, crlf=True)),
     ("generic", "", True, {}, dict()),
+    ("smpl", "m_avg_", False, {}, dict()),
+    ("unreal", "", True, {"spine3": "spine_04"}, dict()),
+    ("daz", "", False, {}, dict()),
+    ("biped", "Bip01 ", True, {}, dict()),
+    ("bandai", "", False, {}, dict(tabs=True)),
 ]
 
 
@@ -106,3 +111,35 @@ def test_bvh_to_npz_to_frames_equals_bvh_to_frames(tmp_path, walk_seq, default_b
     z = np.load(out)
     assert z["poses"].shape == (524, 72) and z["joints"].shape == (524, 24, 3)
     assert z["mocap_framerate"] == pytest.approx(walk_seq.fps)
+
+
+def test_up_axis_is_read_from_the_skeleton(tmp_path, rng, default_body):
+    """A Z-up file (rest pose and root path along +Z) comes out standing, without --up."""
+    from runtime.body import pose_body
+    from runtime.skeleton import JOINT_INDEX as JI, Z_UP_TO_Y_UP
+    joints, _ = build_skeleton(default_body, "mixamo", "mixamorig:")
+    channels, frames = random_motion(joints, rng, frames=6, amp_deg=5.0)
+    frames[:, 3:] = 0  # rest pose every frame, root moving
+    y_path, z_path = tmp_path / "y_up.bvh", tmp_path / "z_up.bvh"
+    write_bvh(y_path, joints, channels, frames)
+    to_z = Z_UP_TO_Y_UP.T  # (x, y, z) -> (x, -z, y)
+    z_joints = [(n, p, to_z @ off) for n, p, off in joints]
+    z_frames = frames.copy()
+    z_frames[:, :3] = frames[:, :3] @ to_z.T
+    write_bvh(z_path, z_joints, channels, z_frames)
+    seqs = {}
+    for path, axis in ((y_path, "y"), (z_path, "z")):
+        motion = load_bvh(path)
+        seq = retarget_bvh(motion, default_body)
+        assert (seq.meta["up"], seq.meta["up_from"]) == (axis, "rest pose")
+        given = retarget_bvh(motion, default_body, up=axis)
+        assert np.allclose(seq.poses, given.poses) and np.allclose(seq.trans, given.trans)
+        seqs[axis] = seq
+    assert np.allclose(seqs["y"].trans, seqs["z"].trans, atol=1e-6)
+    J = pose_body(default_body, seqs["z"].poses[0], with_vertices=False).joints[0]
+    assert J[JI["head"], 1] - J[JI["pelvis"], 1] > 0.3  # standing: the head above the pelvis
+    wrong = retarget_bvh(load_bvh(z_path), default_body, up="y")
+    Jw = pose_body(default_body, wrong.poses[0], with_vertices=False).joints[0]
+    assert abs(Jw[JI["head"], 1] - Jw[JI["pelvis"], 1]) < 0.1  # told the wrong axis: lying down
+    with pytest.raises(Exception, match="up axis must be one of auto, y, z"):
+        retarget_bvh(load_bvh(z_path), default_body, up="x")
