@@ -95,7 +95,7 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
     """
     names = motion.names
     if joint_map is None:
-        convention, joint_map = detect_convention(names, motion.source)
+        convention, joint_map = detect_convention(names, motion.source, motion.parents)
     else:
         convention = convention or "joint-map file"
     bvh_of = {JOINT_INDEX[s]: names.index(b) for b, s in joint_map.items()}

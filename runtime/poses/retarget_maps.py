@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import json
 import re
+
+import numpy as np
 from pathlib import Path
 
 from runtime.poses.frame import PoseSourceError
@@ -114,9 +116,105 @@ def normalize_name(name: str) -> str:
     return _PREFIX.sub("", name.strip()).lower()
 
 
-def detect_convention(names: list[str], source: str = "<memory>") -> tuple[str, dict[str, str]]:
+_SIDES = (re.compile(r"(left|right)", re.IGNORECASE),  # the word, anywhere
+          re.compile(r"(?:^|(?<=[_.\s-]))([LlRr])(?=$|[_.\s-])"),  # a lone L/R: "Thigh.L", "L_Hip"
+          re.compile(r"^([LlRr])(?=[A-Z])"))  # a leading one: "LThigh", "lShin"
+"""Where a joint name says its side, strongest first."""
+_SKIP = {"end", "nub", "site", "twist", "roll", "top", "tip", "eye", "jaw", "tongue", "ear", "breast", "hair",
+         "prop", "weapon", "ik", "target", "pole", "null", "helper", "ctrl", "fk", "mch"}
+"""Words of joints that are no body joint (or not one SMPL has): end sites, twist bones, face, rig helpers."""
+
+
+def _words(name: str) -> list[str]:
+    return [w.lower() for w in re.findall(r"[A-Z]?[a-z]+|[A-Z]+(?![a-z])|\d+", name)]
+_PARTS: tuple[tuple[str, str], ...] = (  # (pattern on the side-less, separator-less lower-case name, SMPL part)
+    (r"(up(per)?leg|legup(per)?|thigh)", "hip"),
+    (r"(low(er)?leg|leglow(er)?|shin|calf|knee|^leg$|^crus$)", "knee"),
+    (r"(toe|ball)", "foot"),
+    (r"(foot|ankle)", "ankle"),
+    (r"(clavicle|collar|scapula)", "collar"),
+    (r"(fore?arm|low(er)?arm|armlow(er)?|elbow)", "elbow"),
+    (r"(up(per)?arm|armup(per)?|shldr|^arm$)", "shoulder"),
+    (r"^shoulder$", "shoulder?"),  # the collar where an arm joint hangs below it, else the shoulder
+    (r"(middle|mid)(finger)?(1|01|a)?$", "hand"),
+    (r"^(hand|wrist)$", "wrist"),
+)
+_TRUNK: tuple[tuple[str, str], ...] = (
+    (r"^(hips?|pelvis)$", "pelvis"),
+    (r"(spine|abdomen|chest|torso|back|waist|belly)", "spine"),
+    (r"neck", "neck"),
+    (r"^head$", "head"),
+)
+
+
+def _side_and_part(name: str) -> tuple[str | None, str]:
+    """("left"/"right"/None, the rest of the name lower-cased without separators)."""
+    base = _PREFIX.sub("", name.strip())
+    side = None
+    for pattern in _SIDES:
+        m = pattern.search(base)
+        if m:
+            side = "left" if m.group(1)[0] in "lL" else "right"
+            base = base[:m.start()] + base[m.end():]
+            break
+    return side, re.sub(r"[_.\s:-]+", "", base).lower()
+
+
+def fuzzy_map(names: list[str], parents: list[int] | np.ndarray) -> dict[str, str]:
+    """{BVH joint: SMPL joint} guessed from the words in the joint names and the tree, for rigs no
+    table covers ("Thigh.L", "LeftUpperLeg", "leg_upper_l", ...). Candidates for one SMPL joint:
+    the one nearest the root wins; spine joints between the pelvis and the neck are spread over
+    spine1..3 in order."""
+    parents = list(int(p) for p in parents)
+    depth = [0] * len(names)
+    for i, p in enumerate(parents):
+        depth[i] = depth[p] + 1 if p >= 0 else 0
+
+    def ancestors(i: int):
+        while parents[i] >= 0:
+            i = parents[i]
+            yield i
+
+    part: dict[int, str] = {}
+    for i, n in enumerate(names):
+        side, rest = _side_and_part(n)
+        if not rest or _SKIP.intersection(_words(_PREFIX.sub("", n.strip()))):
+            continue
+        table = _PARTS if side else _TRUNK
+        for pat, what in table:
+            if re.search(pat, rest):
+                part[i] = f"{side}_{what}" if side else what
+                break
+    for i, what in list(part.items()):  # "Shoulder": the collar if an upper arm hangs below it
+        if what.endswith("shoulder?"):
+            side = what.split("_")[0]
+            below = any(part.get(j) == f"{side}_shoulder" and i in ancestors(j) for j in part)
+            part[i] = f"{side}_collar" if below else f"{side}_shoulder"
+    spines = sorted((i for i, w in part.items() if w == "spine"), key=lambda i: depth[i])
+    for i in spines:
+        del part[i]
+    if spines:
+        k = len(spines)
+        picks = {"spine1": spines[0]} if k == 1 else {"spine1": spines[0], "spine3": spines[-1]}
+        if k >= 3:
+            picks["spine2"] = spines[k // 2]
+        for smpl, i in picks.items():
+            part[i] = smpl
+    if "pelvis" not in part.values() and names:  # the root stands for the pelvis
+        roots = [i for i, p in enumerate(parents) if p < 0]
+        part.setdefault(roots[0], "pelvis")
+    out: dict[str, str] = {}
+    for i in sorted(part, key=lambda i: depth[i]):
+        if part[i] in JOINT_INDEX and part[i] not in out.values():
+            out[names[i]] = part[i]
+    return out
+
+
+def detect_convention(names: list[str], source: str = "<memory>", parents: list[int] | np.ndarray | None = None
+                      ) -> tuple[str, dict[str, str]]:
     """Pick the convention matching most joint names; returns (name, {bvh name: smpl name}).
-    Errors name ``source``."""
+    With ``parents``, a rig no table covers well is mapped by :func:`fuzzy_map` ("names"),
+    when that finds clearly more. Errors name ``source``."""
     norm = {normalize_name(n): n for n in names}
     has_mixamo = any(n.lower().startswith("mixamorig") for n in names)
     best, best_score, best_map = "generic", -1, {}
@@ -128,6 +226,10 @@ def detect_convention(names: list[str], source: str = "<memory>") -> tuple[str, 
         score = len(matched) + (100 if conv == "mixamo" and has_mixamo else 0)
         if score > best_score:
             best, best_score, best_map = conv, score, matched
+    if parents is not None and len(best_map) < 20 and not has_mixamo:
+        guess = fuzzy_map(names, parents)
+        if len(guess) >= len(best_map) + 3 and "pelvis" in guess.values():
+            best, best_map = "names", guess
     if "pelvis" not in best_map.values():
         raise PoseSourceError(f"{source}: no joint of this skeleton maps to SMPL's pelvis (joints: {names[:8]}...); "
                               "write a joint map file (--joint-map) naming the root")

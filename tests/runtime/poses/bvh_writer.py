@@ -12,15 +12,17 @@ from runtime.skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS
 ROT_ORDERS = ("Zrotation Xrotation Yrotation", "Xrotation Yrotation Zrotation", "Yrotation Zrotation Xrotation")
 
 
-def names_for(convention: str, prefix: str = "") -> dict[str, str]:
-    """SMPL joint -> BVH name in ``convention`` (first listed name wins)."""
+def names_for(convention: str | dict[str, str], prefix: str = "") -> dict[str, str]:
+    """SMPL joint -> BVH name in ``convention`` (first listed name wins); a dict is that map itself."""
+    if isinstance(convention, dict):
+        return {k: prefix + v for k, v in convention.items()}
     out: dict[str, str] = {}
     for bvh, smpl in CONVENTIONS[convention].items():
         out.setdefault(smpl, prefix + bvh)
     return out
 
 
-def build_skeleton(body, convention: str, prefix: str = "", a_pose: bool = False, units: float = 100.0,
+def build_skeleton(body, convention: str | dict[str, str], prefix: str = "", a_pose: bool = False, units: float = 100.0,
                    extra: dict[str, str] | None = None):
     """Joints (name, parent index, offset) mirroring the body's rest joints.
 

@@ -143,3 +143,48 @@ def test_up_axis_is_read_from_the_skeleton(tmp_path, rng, default_body):
     assert abs(Jw[JI["head"], 1] - Jw[JI["pelvis"], 1]) < 0.1  # told the wrong axis: lying down
     with pytest.raises(Exception, match="up axis must be one of auto, y, z"):
         retarget_bvh(load_bvh(z_path), default_body, up="x")
+
+
+def _rig(fmt: dict[str, str], spines: tuple[str, ...], sides: tuple[str, str]) -> dict[str, str]:
+    """SMPL joint -> name for a rig no table covers: ``fmt`` {SMPL part: pattern with {side}}."""
+    out = {"pelvis": fmt["pelvis"], "neck": fmt["neck"], "head": fmt["head"]}
+    out.update({f"spine{k + 1}": n for k, n in enumerate(spines)})
+    for side, word in zip(("left", "right"), sides):
+        for part in ("hip", "knee", "ankle", "foot", "collar", "shoulder", "elbow", "wrist"):
+            out[f"{side}_{part}"] = fmt[part].format(side=word)
+    return out
+
+
+UNSEEN_RIGS = [
+    # Blender-style: Thigh.L, Shin.L, a "Shoulder" that is the collar above an UpperArm.
+    (_rig({"pelvis": "Hips", "neck": "Neck", "head": "Head", "hip": "Thigh.{side}", "knee": "Shin.{side}",
+           "ankle": "Foot.{side}", "foot": "Toe.{side}", "collar": "Shoulder.{side}", "shoulder": "UpperArm.{side}",
+           "elbow": "ForeArm.{side}", "wrist": "Hand.{side}"}, ("Spine", "Spine.001", "Spine.002"), ("L", "R"))),
+    # Word order reversed and snake case: leg_upper_l, arm_lower_r; one spine joint.
+    (_rig({"pelvis": "pelvis", "neck": "neck", "head": "head", "hip": "leg_upper_{side}", "knee": "leg_lower_{side}",
+           "ankle": "ankle_{side}", "foot": "toes_{side}", "collar": "clavicle_{side}", "shoulder": "arm_upper_{side}",
+           "elbow": "arm_lower_{side}", "wrist": "wrist_{side}"}, ("torso",), ("l", "r"))),
+    # LeftUpperLeg / RightLowerArm with a "Shoulder" that is the upper arm (no collar joint below it).
+    (_rig({"pelvis": "Hip", "neck": "Neck", "head": "Head", "hip": "{side}UpperLeg", "knee": "{side}Knee",
+           "ankle": "{side}Ankle", "foot": "{side}Toes", "collar": "{side}Clavicle", "shoulder": "{side}Shoulder",
+           "elbow": "{side}LowerArm", "wrist": "{side}Wrist"}, ("Waist", "Chest"), ("Left", "Right"))),
+]
+
+
+@pytest.mark.parametrize("names", UNSEEN_RIGS)
+def test_rigs_no_table_covers_are_mapped_from_their_names(tmp_path, rng, default_body, names):
+    joints, _ = build_skeleton(default_body, names, extra={"left_elbow": "ForeArmTwist.L"})
+    channels, frames = random_motion(joints, rng)
+    path = tmp_path / "rig.bvh"
+    write_bvh(path, joints, channels, frames)
+    motion = load_bvh(path)
+    seq = retarget_bvh(motion, default_body)
+    assert seq.meta["convention"] == "names"
+    jm = seq.meta["joint_map"]
+    assert set(jm) == set(names.values())  # every joint found, the twist bone left out
+    assert all(jm[n] == smpl for smpl, n in names.items() if not smpl.startswith("spine"))
+    spine = [jm[n] for smpl, n in sorted(names.items()) if smpl.startswith("spine")]
+    assert spine == sorted(spine)  # spine joints keep their order up the back
+    assert "ForeArmTwist.L" not in jm
+    err = direction_errors(seq, motion, default_body, origin="limb")
+    assert err.mean() < 1.0, err.mean()
