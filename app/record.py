@@ -475,7 +475,7 @@ def record(*, profile: str | Path = "default", motion: str | Path | None = "defa
            png_dir: str | Path | None = None, mesh_dir: str | Path | None = None, force: bool = False,
            crf: int = 18, preset: str = "medium", threads: int = 0, renderer=None,
            scene_options: dict[str, Any] | None = None, progress: bool = True, betas: Sequence[float] | None = None,
-           zoom: float = 1.0,
+           zoom: float = 1.0, motion_options: dict[str, Any] | None = None,
            on_frame: Callable[[RecordedFrame], None] | None = None, command: str = "") -> dict[str, Any]:
     """Record ``profile`` playing ``motion`` (or holding its frame ``frame``) for ``seconds`` of video
     at ``fps``: an H.264 video at ``out``, PNGs in ``png_dir``, one PLY (with the predicted normals)
@@ -485,7 +485,8 @@ def record(*, profile: str | Path = "default", motion: str | Path | None = "defa
     to the motion once through (6 s for a held pose). The camera is framed once from the posed bounds
     of every frame recorded; ``turntable`` orbits it ``turns`` times about the vertical axis through
     the subject (``follow``: the pelvis, else the centre of all the bounds), from azimuth ``view``, at
-    ``elevation`` degrees; otherwise it stays at ``view``.
+    ``elevation`` degrees; otherwise it stays at ``view``. ``motion_options``: how the motion file
+    is read (``joint_map``, ``up`` for a BVH; see :func:`runtime.poses.open_motion`).
 
     ``renderer``: a :class:`app.render.renderer.Renderer` to draw with (default: a headless one, made
     and released here); ``scene_options``: further ``Scene`` fields for every frame; ``on_frame``: called
@@ -544,7 +545,7 @@ def record(*, profile: str | Path = "default", motion: str | Path | None = "defa
         raise RecordError(f"--betas: {prof.path} is a single-subject profile (its body shape is fixed)")
     if prof.needs_point_weights:
         raise RecordError(f"{prof.path} copies weights from the body (an ablation); the runtime streams profiles with f_w")
-    seq = open_motion(bundled.resolve(bundled.MOTIONS, motion))
+    seq = open_motion(bundled.resolve(bundled.MOTIONS, motion), **(motion_options or {}))
     if frame is not None and not 0 <= int(frame) < seq.num_frames:
         raise RecordError(f"frame {frame}: {seq.source} has frames 0 to {seq.num_frames - 1}")
     if seconds is None:

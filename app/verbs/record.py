@@ -30,6 +30,8 @@ def add_parser(sub) -> None:
     p.add_argument("--profile", default="default", help="profile file or bundled name (default: %(default)s)")
     p.add_argument("--motion", default="default", metavar="FILE|NAME",
                    help="BVH or AMASS .npz motion, or a bundled motion by name (default: %(default)s, the CMU walk)")
+    from app.verbs.preview import add_bvh_arguments
+    add_bvh_arguments(p)
     p.add_argument("--out", type=Path, default=None, metavar="VIDEO",
                    help="the video (.mp4, .mov, .m4v or .mkv); may be left out with --png-dir or --mesh-dir")
     p.add_argument("--force", action="store_true", help="overwrite the video and replace the frames in --png-dir/--mesh-dir")
@@ -74,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     if args.out is None and args.png_dir is None and args.mesh_dir is None:
         print("ngif record: error: nothing to write: give --out VIDEO, --png-dir or --mesh-dir", file=sys.stderr)
         return 2
-    from app.verbs.preview import parse_betas
+    from app.verbs.preview import bvh_options, parse_betas
     betas = parse_betas(args.betas)
     try:
         res = record(profile=args.profile, motion=args.motion, out=args.out, seconds=args.seconds, fps=args.fps,
@@ -83,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
                      speed=args.speed, png_dir=args.png_dir, mesh_dir=args.mesh_dir, force=args.force,
                      crf=args.crf, preset=args.preset, threads=args.threads,
                      progress=not (args.json or args.quiet), command=getattr(args, "command_line", ""),
-                     betas=betas, zoom=args.zoom)
+                     betas=betas, zoom=args.zoom, motion_options=bvh_options(args))
     except RecordError as e:  # an option the recording cannot take: one line, exit 2 like the other user errors
         print(f"ngif record: error: {e}", file=sys.stderr)
         return 2

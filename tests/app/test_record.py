@@ -198,6 +198,14 @@ def test_size_and_option_errors(tmp_path, capsys):
     assert "no such file" in capsys.readouterr().err
     assert main(["record", "--frame", "99999", "--out", out, *SMALL_ARGS]) == 2
     assert "has frames 0 to" in capsys.readouterr().err
+    # How a BVH is read reaches the reader: a joint map that maps no legs cannot scale the walk.
+    jm = tmp_path / "map.json"
+    jm.write_text('{"Hips": "pelvis", "Spine": "spine1"}')
+    assert main(["record", "--joint-map", str(jm), "--out", out, *SMALL_ARGS]) == 2
+    assert "maps neither legs nor head" in capsys.readouterr().err
+    jm.unlink()
+    assert main(["record", "--joint-map", str(tmp_path / "none.json"), "--out", out, *SMALL_ARGS]) == 2
+    assert "none.json: cannot read" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
 
 
