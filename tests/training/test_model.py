@@ -141,6 +141,19 @@ def test_onnx_export_matches_torch(default_body, skinning, displacement):
         assert worst < 1e-4 and list(spec) == inputs
 
 
+def test_export_refuses_a_folded_graph_that_is_not_the_model(default_body, monkeypatch):
+    """The folded runtime graph is checked against the model's forward in float64: a folding slip of
+    1e-4 (invisible beside float32 rounding of normals) is refused."""
+    from training.export import profile as export_profile
+    from training.export.profile import ExportError, body_arrays, export_graph
+    forward = export_profile.RuntimeGraph.forward
+    monkeypatch.setattr(export_profile.RuntimeGraph, "forward", lambda self, *a: forward(self, *a) + 1e-4)
+    model = NeuralGIF(SMALL).eval()
+    rest = body_arrays(default_body, None)["rest_joints"]
+    with pytest.raises(ExportError, match="folded runtime graph differs from the model"):
+        export_graph(model, "sdf", rest, check_points=256)
+
+
 def test_training_leaves_subnormal_numbers_alone(bank, tmp_path):
     """Flushing denormals is global processor state: on while training, off again after."""
     assert 5e-324 * 1.0 != 0.0

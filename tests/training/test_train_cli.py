@@ -58,6 +58,27 @@ def test_train_writes_a_profile_and_resumes(tiny_data, tmp_path, capsys):
     assert s2["steps"] == 8 and s2["steps_this_run"] == 0 and s2["cache_computed"] == 0
 
 
+def test_a_failed_export_keeps_the_training_and_says_how_to_export(tiny_data, tmp_path, capsys, monkeypatch):
+    from training.export import profile as export_profile
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps(TINY))
+    out = tmp_path / "p.ngif"
+    args = ["train", "--data", str(tiny_data), "--out", str(out), "--config", str(cfg),
+            *[x for k in range(4) for x in ("--set", f"stages.{k}.steps=2")]]
+
+    def broken(*a, **k):
+        raise export_profile.ExportError("normal graph: onnxruntime differs from torch by 0.1 (> 0.0001)")
+    monkeypatch.setattr("training.train.run.export_profile", broken)
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "p.ngif: not written: normal graph" in err and "--resume" in err and "Traceback" not in err
+    assert not out.exists() and (tmp_path / "p.train" / "checkpoint.safetensors").exists()
+    monkeypatch.undo()
+    assert main(args + ["--resume", "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["steps_this_run"] == 0 and out.exists()
+
+
 def test_config_errors_name_the_field(tiny_data, tmp_path, capsys):
     out = str(tmp_path / "p.ngif")
     assert main(["train", "--data", str(tiny_data), "--out", out, "--set", "model.sdf_net.widht=3"]) == 2

@@ -74,10 +74,19 @@ def _example_inputs(graph: FieldGraph, n: int, rest_joints: np.ndarray, seed: in
     return tuple(args)
 
 
+FOLD_TOLERANCE = 1e-4
+"""Largest difference (float64) allowed between the folded runtime graph and the model's forward:
+the two compute the same algebra in different orders (about 5e-7 on the SDF; up to 1.3e-5 on
+normals at random far points, where a near-singular blend of rotations is normalised); a folding
+error is orders larger."""
+
+
 def export_graph(model: nn.Module, output: str, rest_joints: np.ndarray, check_points: int = 4096,
                  tolerance: float = 1e-4) -> tuple[bytes, dict[str, list], float]:
     """ONNX bytes of ``model``'s ``output`` path ("sdf" or "normal"), its input spec, and the largest
-    difference from torch over random points and poses (must stay under ``tolerance``)."""
+    difference between onnxruntime and torch running the exported function over random points and
+    poses (must stay under ``tolerance``); a folded graph must also equal the model's forward in
+    float64 (to ``FOLD_TOLERANCE``)."""
     import onnxruntime as ort
     graph = FieldGraph(model, output).eval()  # the reference: the model's own forward
     # What is exported: for Neural-GIF the same function with its features folded into the first
@@ -98,16 +107,40 @@ def export_graph(model: nn.Module, output: str, rest_joints: np.ndarray, check_p
                               dynamic_axes=dyn, opset_version=OPSET, dynamo=False)
         blob = buf.getvalue()
         sess = ort.InferenceSession(blob, providers=["CPUExecutionProvider"])
-        worst = 0.0
+        # Two checks: onnxruntime against torch running the exported function (float32 both), and,
+        # when that function is the folded one, the folding against the model's own forward in float64
+        # (exact algebra: float32 would only measure rounding, which normalising a short normal
+        # amplifies at points far from any surface).
+        folded = exported is not graph
+        if folded:
+            import copy
+            ref64, exp64 = copy.deepcopy(graph).double(), copy.deepcopy(exported).double()
+        # Normals are compared where f_norm's posed vector is not short (at least a tenth of the median):
+        # normalising a near-zero vector (far from any surface, where f_norm never trained and no
+        # mesh vertex lies) turns float32 rounding into any difference at all.
+        raw = RuntimeGraph(model, "normal", normalize=False).eval() if folded and output == "normal" else None
+        worst = fold = 0.0
         for seed in range(3):
             test = _example_inputs(graph, check_points, rest_joints, seed=seed + 1)
             with torch.no_grad():
-                ref = graph(*test).numpy()
+                mine = exported(*test).numpy()
+                if folded:
+                    t64 = [a.double() for a in test]
+                    fold_d = (exp64(*t64) - ref64(*t64)).abs().numpy()
+                keep = np.ones(len(mine), dtype=bool)
+                if raw is not None:
+                    length = np.linalg.norm(raw(*test).numpy(), axis=-1)
+                    keep = length >= 0.1 * np.median(length)
             kept = {i.name for i in sess.get_inputs()}
             got = sess.run(None, {n: a.numpy() for n, a in zip(graph.input_names, test) if n in kept})[0]
-            worst = max(worst, float(np.abs(got - ref).max()))
+            worst = max(worst, float(np.abs(got - mine)[keep].max()))
+            if folded:
+                fold = max(fold, float(fold_d[keep].max()))
         if worst > tolerance:
             raise ExportError(f"{output} graph: onnxruntime differs from torch by {worst:.3g} (> {tolerance})")
+        if fold > FOLD_TOLERANCE:
+            raise ExportError(f"{output} graph: the folded runtime graph differs from the model by {fold:.3g} "
+                              f"in float64 (> {FOLD_TOLERANCE})")
     finally:
         if hasattr(model, "autocast_dtype"):
             model.autocast_dtype = dtype

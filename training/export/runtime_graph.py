@@ -73,8 +73,11 @@ class RuntimeGraph(nn.Module):
     """One frame of a :class:`NeuralGIF` as (points, per-frame constants) -> sdf or normals,
     with the same inputs as ``FieldGraph`` and the same values (see the module docstring)."""
 
-    def __init__(self, model: NeuralGIF, output: str) -> None:
+    def __init__(self, model: NeuralGIF, output: str, normalize: bool = True) -> None:
+        """``normalize=False``: the normal path returns the posed vector before its normalisation
+        (what the export check needs to leave out points where the direction is ill-conditioned)."""
         super().__init__()
+        self.normalize = normalize
         if output not in ("sdf", "normal"):
             raise ValueError(f"output: expected 'sdf' or 'normal', got {output!r}")
         self.model, self.output, self.cfg = model, output, model.cfg
@@ -232,4 +235,6 @@ class RuntimeGraph(nn.Module):
             return torch.maximum(sdf, self._bone_bound(q, Jc))
         n_c = self._first(model.f_norm, cfg.normal_freqs, self.S_norm, p_c, w, dist, rest_joints, theta, betas)
         n = (T[:, :, :3] @ n_c[:, :, None])[:, :, 0]
+        if not self.normalize:
+            return n
         return n / torch.sqrt((n * n).sum(-1, keepdim=True) + 1e-12)

@@ -18,11 +18,11 @@ from runtime.body import BodyModel, load_body_model
 from training.config import to_dict
 from training.data.cache import build_cache
 from training.data.scans import DatasetError, ScanRecord, open_dataset
-from training.export.profile import export_profile, pose_identity
+from training.export.profile import ExportError, export_profile, pose_identity
 from training.model.networks import fit_bone_radii
 from training.train.config import TrainConfig
 from training.train.data import SampleBank, split_sequences
-from training.train.loop import Trainer, pick_device
+from training.train.loop import Trainer, TrainError, pick_device
 
 CACHE_DIRNAME = ".ngif-cache"
 
@@ -215,7 +215,11 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
         "validation": {k: round(v, 4) for k, v in result.items() if k.startswith("val_")},
         "training": {k: result[k] for k in ("steps", "seconds", "points_per_second", "precision", "device")},
     }
-    exported = export_profile(trainer.model, out, body, betas, meta)
+    try:
+        exported = export_profile(trainer.model, out, body, betas, meta)
+    except ExportError as e:  # the training is not lost: the last checkpoint holds it
+        raise TrainError(f"{out}: not written: {e}. The trained networks are kept in {work}: the same "
+                         "ngif train command with --resume exports them without training again") from None
     png = None
     try:
         from training.train.plot import plot_losses
