@@ -270,15 +270,45 @@ class _Evaluator:
         return tuple(int(k) for k in (n - 1) // 2 ** level + 1)
 
 
+_ROW_VIEW = {8: (np.uint64, 0x0101010101010101), 4: (np.uint32, 0x01010101), 2: (np.uint16, 0x0101)}
+"""Row width -> (unsigned type of that many bytes, the value of a row of all True)."""
+
+
+def _rows(b: np.ndarray) -> tuple[np.ndarray, int]:
+    """(K, m) bool, m in 2/4/8 -> (K,) integers whose bytes are the rows, and the value of all True:
+    any/all along a row in one comparison (numpy's reductions along a short axis are 20-40x slower)."""
+    tp, full = _ROW_VIEW[b.shape[1]]
+    return np.ascontiguousarray(b).view(tp)[:, 0], full
+
+
+def _any_row(b: np.ndarray) -> np.ndarray:
+    if b.shape[1] not in _ROW_VIEW:
+        return b.any(1)
+    return _rows(b)[0] != 0
+
+
 def _mixed(v: np.ndarray) -> np.ndarray:
     """(K, m) values -> (K,) bool: both sides of the surface among them (scikit-image counts v <= level
     as inside)."""
-    return (v.min(1) <= 0) & (v.max(1) > 0)
+    if v.shape[1] not in _ROW_VIEW:
+        return (v.min(1) <= 0) & (v.max(1) > 0)
+    r, full = _rows(v <= 0)
+    return (r != 0) & (r != full)
 
 
 def _refine_rule(corner_vals: np.ndarray, threshold: float) -> np.ndarray:
     """(K, 8) corner values (exact or signed bounds) -> (K,) bool: the surface may cross the cell."""
-    return _mixed(corner_vals) | (np.abs(corner_vals).min(1) < threshold)
+    t = np.float32(threshold)
+    return _mixed(corner_vals) | _any_row((corner_vals < t) & (corner_vals > -t))
+
+
+def _largest_magnitude(v: np.ndarray) -> np.ndarray:
+    """(..., m) values -> (...,) the value of largest magnitude along the last axis (the first of equals)."""
+    best = v[..., 0]
+    for j in range(1, v.shape[-1]):
+        c = v[..., j]
+        best = np.where(np.abs(c) > np.abs(best), c, best)
+    return best
 
 
 def evaluate_band(f: SdfFn, spec: GridSpec, cfg: BandConfig = BandConfig(),
@@ -372,13 +402,11 @@ def _children(ev: _Evaluator, vals: np.ndarray, cells: np.ndarray, cv: np.ndarra
     # centre, 8 for the cell's centre; farther corners hardly ever bound better)
     hc = ev.spec.spacing * 2 ** (level - 1)
     lip = ev.cfg.lip(level) * hc
-    av = np.abs(cv)
     lbs, negs, flats = [], [], []
     for offs, near, d in _NEAR:
-        a = av[:, near]  # (K, n, m)
-        best = a.argmax(-1)
-        lbs.append((np.take_along_axis(a, best[..., None], -1)[..., 0] - np.float32(lip * d)).reshape(-1))
-        negs.append((np.take_along_axis(cv[:, near], best[..., None], -1)[..., 0] < 0).reshape(-1))
+        best = _largest_magnitude(cv[:, near])  # (K, n): the nearest corners' farthest from zero
+        lbs.append((np.abs(best) - np.float32(lip * d)).reshape(-1))
+        negs.append((best < 0).reshape(-1))
         flats.append((base[:, None] + offs @ st).reshape(-1))
     lb, neg, flat = np.concatenate(lbs), np.concatenate(negs), np.concatenate(flats)
     # A node shared by cells may be bounded by any of them (every bound is valid); one bounded with
@@ -449,7 +477,7 @@ def _track(ev: _Evaluator, vals: np.ndarray, cells: np.ndarray) -> tuple[np.ndar
         cand = nb[~seen[nb]]
         evaluate((cand[:, None] + coff[None]).reshape(-1))
     crossed_flat = np.concatenate(crossed_all) if crossed_all else np.zeros(0, np.int64)
-    crossed = np.stack(np.unravel_index(np.sort(crossed_flat), shp), -1)
+    crossed = np.stack(np.unravel_index(_unique(crossed_flat, vals.size), shp), -1)
     return vals, exact, crossed
 
 

@@ -97,7 +97,7 @@ class SurfaceExtractor:
         lv = reuse_level(spec)
         s = 2 ** lv
         # carry cells of the reuse level (s fine cells wide: far fewer than the crossed fine cells)
-        cw = np.unique(np.floor_divide(cells_w, s), axis=0)
+        cw = _unique_rows(np.floor_divide(cells_w, s))
         x = (s * cw + s / 2) * spec.spacing  # their centres, world
         bone = _nearest_bone(x, j0, self.field.profile.parents)
         rel = np.einsum("jab,jcb->jac", r1, r0)  # R1 R0^T per joint
@@ -145,6 +145,23 @@ class SurfaceExtractor:
             counters={"queries": grid.queries, "normal_queries": len(mesh.vertices) if cfg.predicted_normals else 0,
                       "vertices": len(mesh.vertices), "faces": len(mesh.faces), "reused": float(grid.reused),
                       "dense_nodes": n[0] * n[1] * n[2]})
+
+
+def _unique_rows(c: np.ndarray) -> np.ndarray:
+    """Unique rows of (K, 3) integers, sorted; one int64 key per row (np.unique(axis=0) sorts rows
+    lexically in Python-level passes: 50 ms for 100k rows here)."""
+    if not len(c):
+        return c.reshape(0, 3)
+    lo = c.min(0)
+    ext = c.max(0) - lo + 1
+    key = ((c[:, 0] - lo[0]) * ext[1] + (c[:, 1] - lo[1])) * ext[2] + (c[:, 2] - lo[2])
+    u = np.unique(key)
+    out = np.empty((len(u), 3), dtype=c.dtype)
+    out[:, 2] = u % ext[2]
+    u = u // ext[2]
+    out[:, 1] = u % ext[1]
+    out[:, 0] = u // ext[1]
+    return out + lo
 
 
 def _nearest_bone(x: np.ndarray, joints: np.ndarray, parents: np.ndarray) -> np.ndarray:
