@@ -535,6 +535,57 @@ def _start_from(ev: _Evaluator, n: np.ndarray, start: np.ndarray, level: int,
     return vals, np.stack(np.unravel_index(flat, shp), -1)
 
 
+def track_surface(f: SdfFn, spec: GridSpec, seeds: np.ndarray, cfg: BandConfig = BandConfig(),
+                  steps: int = 3, max_step: float = 4.0) -> BandGrid:
+    """Temporal reuse by surface tracking at the finest level alone: the corners of ``seeds`` (K, 3)
+    fine cells (where the previous frame's surface is predicted to be, a few per region) evaluated;
+    a seed whose corners agree in sign steps toward the surface along the gradient its corners give
+    (``steps`` times at most, ``max_step`` cells a step); the crossed cells found start the surface
+    following of :func:`evaluate_band`, which closes every component a seed reached. No coarse level
+    is evaluated, so a component no seed reaches is not found: the caller takes full passes
+    (``runtime.surface.SurfaceExtractor`` does, periodically and when the surface shrinks)."""
+    n = np.array(spec.shape)
+    _check_whole(spec)
+    ev = _Evaluator(f, spec, cfg)
+    ev.level_queries = [0] * (spec.levels + 1)
+    shp = tuple(int(k) for k in n)
+    vals = np.ones(shp, dtype=np.float32)
+    ev.exact = np.zeros(shp, dtype=bool)
+    vf, ef = vals.reshape(-1), ev.exact.reshape(-1)
+    st = _strides(shp)
+    ncell = n - 1
+    coff = _CORNER_OFFS @ st
+    up = _CORNER_OFFS == 1  # (8, 3): the corners on each axis' upper face
+    cells = np.asarray(seeds, dtype=np.int64).reshape(-1, 3)
+    found = []
+    for step in range(steps + 1):
+        cells = cells[np.all((cells >= 0) & (cells < ncell), axis=1)]
+        if not len(cells):
+            break
+        flat = _unique(cells @ st, vals.size)
+        corners = flat[:, None] + coff[None]
+        need = _unique(corners[~ef[corners]], vals.size)
+        if len(need):
+            vf[need] = ev.run(np.stack(np.unravel_index(need, shp), -1), 0)
+            ef[need] = True
+        cv = vf[corners]
+        hit = _mixed(cv)
+        found.append(flat[hit])
+        if step == steps:
+            break
+        c = cv[~hit].astype(np.float64)
+        g = np.stack([c[:, up[:, a]].mean(1) - c[:, ~up[:, a]].mean(1) for a in range(3)], 1)  # per cell
+        gg = (g * g).sum(1)
+        ok = gg > 1e-20
+        move = np.clip(-c.mean(1)[ok, None] * g[ok] / gg[ok, None], -max_step, max_step)
+        base = np.stack(np.unravel_index(flat[~hit][ok], shp), -1)
+        cells = np.floor(base + 0.5 + move).astype(np.int64)
+    start = np.concatenate(found) if found else np.zeros(0, np.int64)
+    values, exact, crossed = _track(ev, vals, np.stack(np.unravel_index(start, shp), -1))
+    return BandGrid(values=values, exact=exact, crossed=crossed, spec=spec, queries=sum(ev.level_queries),
+                    level_queries=ev.level_queries, reused=True)
+
+
 def evaluate_mise(f: SdfFn, spec: GridSpec, chunk: int = 1 << 20) -> SparseGrid:
     """Multiresolution iso-surface extraction (MISE, Occupancy Networks; also NASA, LEAP, SNARF), a
     baseline: evaluate the coarsest lattice of ``spec``, then at every level refine only the cells

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from runtime.field import SubjectField
-from runtime.grid import BandConfig, BandGrid, GridSpec, evaluate_band, reuse_level
+from runtime.grid import BandConfig, BandGrid, GridSpec, evaluate_band, reuse_level, track_surface
 from runtime.mesh import Mesh, extract_surface
 
 
@@ -34,6 +34,18 @@ class SurfaceConfig:
     max_reuse_motion: float = 0.3
     """With ``reuse``: metres a joint may move between two frames and still reuse the band; a
     larger jump (a cut, a new clip) takes a full pass."""
+    reuse_mode: str = "band"
+    """With ``reuse``: "band" re-refines the carried band from level ``runtime.grid.reuse_level``
+    (the same mesh as a full pass); "track" follows the surface from seeds (one previous crossed
+    cell per block of ``2**seed_level`` fine cells, carried by its bone) at the finest level alone,
+    about half the queries, and takes a full pass when it finds under ``min_kept`` of the previous
+    frame's crossed cells; a part that appears apart from the tracked surface (a new blob) waits
+    for the next full pass (``full_every``). The preview tracks."""
+    seed_level: int = 2
+    """With ``reuse_mode="track"``: seeds per block of 2**seed_level fine cells (one per block)."""
+    min_kept: float = 0.9
+    """With ``reuse_mode="track"``: a tracked frame with fewer crossed cells than this share of the
+    previous frame's is redone as a full pass (a part lost, or a large change)."""
 
 
 def subject_spacing(field: SubjectField, resolution: int) -> float:
@@ -80,32 +92,50 @@ class SurfaceExtractor:
         self.reuse = cfg.reuse if reuse is None else reuse
         self._prev: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # world cells, joints, rotations
         self._since_full = 0
+        if cfg.reuse_mode not in ("track", "band"):
+            raise ValueError(f"reuse_mode: expected 'track' or 'band', got {cfg.reuse_mode!r}")
 
     def reset(self) -> None:
         """Forget the previous frame (the next one takes a full pass)."""
         self._prev = None
 
-    def _moved_cells(self, spec: GridSpec) -> np.ndarray | None:
-        """The previous frame's crossed cells carried to this frame by the bone each is nearest to
-        (B'_j B_j^-1 x), as this spec's cells of the reuse level grown by one; None when a joint moved
-        by more than ``max_reuse_motion``."""
-        cells_w, j0, r0 = self._prev
+    def _carry(self, cells_w: np.ndarray, s: int, spec: GridSpec) -> np.ndarray | None:
+        """World cells of size ``s`` fine cells from the previous frame -> this spec's cells of that
+        size, each carried by the bone nearest its centre (B'_j B_j^-1 x); None after a jump."""
+        _, j0, r0 = self._prev
         fr = self.field.frame
         j1, r1 = fr.joints.astype(np.float64), fr.transforms[:, :3, :3].astype(np.float64)
         if np.max(np.linalg.norm(j1 - j0, axis=1)) > self.cfg.max_reuse_motion:
             return None  # a joint jumped: a cut, a new clip; start afresh
-        lv = reuse_level(spec)
-        s = 2 ** lv
-        # carry cells of the reuse level (s fine cells wide: far fewer than the crossed fine cells)
-        cw = _unique_rows(np.floor_divide(cells_w, s))
-        x = (s * cw + s / 2) * spec.spacing  # their centres, world
+        x = (s * cells_w + s / 2) * spec.spacing  # their centres, world
         bone = _nearest_bone(x, j0, self.field.profile.parents)
         rel = np.einsum("jab,jcb->jac", r1, r0)  # R1 R0^T per joint
         y = np.einsum("kab,kb->ka", rel[bone], x - j0[bone]) + j1[bone]
-        # The carried band is only a start: evaluate_band grows it wherever the surface reaches its edge.
         origin = spec.lo / spec.spacing
-        c = np.floor((y / spec.spacing - origin) / s).astype(np.int64)
-        return _dilate(c, spec, lv, 1)
+        return np.floor((y / spec.spacing - origin) / s).astype(np.int64)
+
+    def _seeds(self, spec: GridSpec) -> np.ndarray | None:
+        """One of the previous frame's crossed cells per block of 2**seed_level, carried to this frame."""
+        cells_w = self._prev[0]
+        if not len(cells_w):
+            return None
+        blocks = np.floor_divide(cells_w, 2 ** self.cfg.seed_level)
+        lo = blocks.min(0)
+        ext = blocks.max(0) - lo + 1
+        key = ((blocks[:, 0] - lo[0]) * ext[1] + (blocks[:, 1] - lo[1])) * ext[2] + (blocks[:, 2] - lo[2])
+        _, first = np.unique(key, return_index=True)
+        return self._carry(cells_w[first], 1, spec)
+
+    def _moved_cells(self, spec: GridSpec) -> np.ndarray | None:
+        """The previous frame's crossed cells carried to this frame by the bone each is nearest to
+        (B'_j B_j^-1 x), as this spec's cells of the reuse level grown by one; None when a joint moved
+        by more than ``max_reuse_motion``."""
+        lv = reuse_level(spec)
+        s = 2 ** lv
+        # carry cells of the reuse level (s fine cells wide: far fewer than the crossed fine cells)
+        c = self._carry(_unique_rows(np.floor_divide(self._prev[0], s)), s, spec)
+        # The carried band is only a start: evaluate_band grows it wherever the surface reaches its edge.
+        return None if c is None else _dilate(c, spec, lv, 1)
 
     def extract(self) -> FrameSurface:
         """The surface of the frame the field is set to."""
@@ -119,11 +149,21 @@ class SurfaceExtractor:
             field_ms[0] += (time.perf_counter() - t) * 1e3
             return out
 
-        start = None
+        start = seeds = None
         if self.reuse and self._prev is not None and self._since_full < cfg.full_every:
-            start = self._moved_cells(spec)
+            if cfg.reuse_mode == "track":
+                seeds = self._seeds(spec)
+            else:
+                start = self._moved_cells(spec)
         t0 = time.perf_counter()
-        grid = evaluate_band(sdf, spec, cfg.band, start=start)
+        grid, spent = None, 0
+        if seeds is not None:
+            grid = track_surface(sdf, spec, seeds, cfg.band)
+            if len(grid.crossed) < cfg.min_kept * len(self._prev[0]):
+                grid, spent = None, grid.queries  # a part lost, or a large change: a full pass instead
+        if grid is None:
+            grid = evaluate_band(sdf, spec, cfg.band, start=start)
+            grid.queries += spent
         band_ms = (time.perf_counter() - t0) * 1e3
         self._since_full = self._since_full + 1 if grid.reused else 0
         t1 = time.perf_counter()

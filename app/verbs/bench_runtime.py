@@ -52,6 +52,10 @@ def add_arguments(p: argparse.ArgumentParser, dest_prefix: str = "") -> None:
                    help="the same for the coarser levels (default: BandConfig's)")
     p.add_argument("--no-reuse", dest=d + "no_reuse", action="store_true",
                    help="a full coarse-to-fine pass every frame (no temporal reuse)")
+    p.add_argument("--reuse-mode", dest=d + "reuse_mode", choices=("band", "track"), default="band",
+                   help="temporal reuse: re-refine the carried band (the full pass's mesh) or track the surface "
+                        "from seeds (half the queries; a new blob waits for the next full pass; what the "
+                        "preview does). Default: %(default)s")
     p.add_argument("--threads", dest=d + "threads", metavar="N", type=int, default=0, help="onnxruntime threads (0: its default)")
     p.add_argument("--chunk", dest=d + "chunk", metavar="N", type=int, default=None,
                    help="points per graph call (default: FieldConfig's)")
@@ -75,7 +79,7 @@ def add_parser(bsub) -> None:
 def run(args: argparse.Namespace, prefix: str = "") -> int:
     a = {k[len(prefix):]: v for k, v in vars(args).items() if k.startswith(prefix)} if prefix else vars(args)
     res = bench_runtime(**{k: a[k] for k in ("profile", "motion", "frames", "rate", "start", "resolutions", "dense_frames", "cube_frames",
-                                               "precision", "compare", "no_reuse", "lipschitz", "coarse_lipschitz", "threads", "chunk", "cuda",
+                                               "precision", "compare", "no_reuse", "lipschitz", "coarse_lipschitz", "threads", "chunk", "cuda", "reuse_mode",
                                                "live_seconds", "plot")})
     res["command"] = getattr(args, "command_line", "")
     emit(res, args.json, _summary(res))
@@ -185,8 +189,16 @@ def matmul_peak(width: int, chunk: int = 8192, threads: int = 0, seconds: float 
 
 
 def _surface_cfg(res: int, band):
+    """``band``: the BandConfig, and the reuse mode riding on it (``_Band``)."""
     from runtime.surface import SurfaceConfig
-    return SurfaceConfig(resolution=res, band=band)
+    return SurfaceConfig(resolution=res, band=band.config, reuse_mode=band.reuse_mode)
+
+
+class _Band:
+    """The evaluator's settings for every timed run: a BandConfig and the temporal reuse mode."""
+
+    def __init__(self, config, reuse_mode: str) -> None:
+        self.config, self.reuse_mode = config, reuse_mode
 
 
 def _timed_frames(fld, seq, idx: list[int], res: int, reuse: bool, keep: set[int], band):
@@ -294,7 +306,7 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
                   start: int = 0, resolutions: str = "128,256", dense_frames: int = 2, cube_frames: int = 1, precision: str = "fp32",
                   compare: str | None = None, no_reuse: bool = False, lipschitz: float | None = None,
                   coarse_lipschitz: float | None = None, threads: int = 0, chunk: int | None = None,
-                  cuda: bool = False,
+                  cuda: bool = False, reuse_mode: str = "band",
                   live_seconds: float = 4.0, plot: Path | None = None) -> dict[str, Any]:
     import os
     import platform
@@ -327,12 +339,16 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
         band = _replace(band, lipschitz=float(lipschitz))
     if coarse_lipschitz is not None:
         band = _replace(band, coarse_lipschitz=float(coarse_lipschitz))
+    if reuse_mode not in ("band", "track"):
+        raise ValueError(f"reuse_mode: expected 'band' or 'track', got {reuse_mode!r}")
+    timed = _Band(band, reuse_mode)
     flops = _flops_per_point(prof.meta)
     widths = [int((prof.meta.get("model") or {}).get("sdf_net", {}).get("width", 128))]
     peak = matmul_peak(widths[0], threads=threads)
     out: dict[str, Any] = {
         "bench": "runtime", "profile": str(prof.path), "motion": str(seq.source), "motion_frames": seq.num_frames,
         "band": {"lipschitz": band.lipschitz, "coarse_lipschitz": band.coarse_lipschitz},
+        "reuse_mode": reuse_mode,
         "frames": idx, "every": every, "playback_fps": round(seq.fps / every, 2), "precision": precision, "reuse": not no_reuse, "providers": list(fld.providers),
         "cpu_count": os.cpu_count(), "machine": platform.machine(),
         "matmul_peak_gflops": round(peak / 1e9, 1), "matmul_peak_shape": f"8192x{widths[0]} @ {widths[0]}x{widths[0]}",
@@ -340,7 +356,7 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
     per_frame_rows = {}
     worst = 0.0
     for res in res_list:
-        rows, meshes = _timed_frames(fld, seq, idx, res, not no_reuse, set(dense_frames_), band)
+        rows, meshes = _timed_frames(fld, seq, idx, res, not no_reuse, set(dense_frames_), timed)
         per_frame_rows[res] = rows
         total = sum(r["total_ms"] for r in rows)
         q = np.array([r["queries"] for r in rows], float)
@@ -384,7 +400,7 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
             out[f"speedup_vs_dense_cube_{res}"] = r_out["speedup_vs_dense_cube"]
             if compare:
                 fq = _field(prof, compare, threads, cuda, chunk)
-                rows_q, meshes_q = _timed_frames(fq, seq, idx, res, not no_reuse, set(dense_frames_), band)
+                rows_q, meshes_q = _timed_frames(fq, seq, idx, res, not no_reuse, set(dense_frames_), timed)
                 r_out[compare] = {
                     "fps": round(1000 * len(rows_q) / sum(r["total_ms"] for r in rows_q), 2),
                     "p2s_mm_vs_fp32": [round(_p2s_mm(meshes_q[i][0], meshes[i][0]), 3) for i in dense_frames_],
@@ -400,7 +416,7 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
     out["missing_area_fraction"] = round(worst, 6) if dense_frames_ else None
     out["peak_fraction"] = max(r["peak_fraction"] for r in out["resolutions"].values())
     if live_seconds > 0:
-        out["live"] = {"resolution": res_list[0], **_live(fld, seq, res_list[0], not no_reuse, live_seconds, band)}
+        out["live"] = {"resolution": res_list[0], **_live(fld, seq, res_list[0], not no_reuse, live_seconds, timed)}
     if plot is not None:
         out["plot"] = _plot(per_frame_rows, plot)
     return out

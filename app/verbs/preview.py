@@ -104,7 +104,8 @@ def make_producer_factory(profile, holder: BetasHolder | None = None):
     fld = SubjectField(profile, FieldConfig(spin=False))
 
     def make(res: int):
-        produce = surface_producer(SurfaceExtractor(fld, SurfaceConfig(resolution=res)))
+        # Surface tracking: half the queries of the band; a new blob waits for the next full pass.
+        produce = surface_producer(SurfaceExtractor(fld, SurfaceConfig(resolution=res, reuse_mode="track")))
         if holder is None:
             return produce
 

@@ -26,9 +26,10 @@ def test_bench_runtime_json(capsys, tmp_path):
     assert res["live"]["frames"] >= 1 and res["frames"] == [0, 4, 8]  # 120 fps walk played at 30
     assert png.stat().st_size > 1000
     # the same benchmark as a subcommand
-    assert main(["bench", "runtime", "--frames", "1", "--resolutions", "32", "--dense-frames", "0",
-                 "--live-seconds", "0", "--json"]) == 0
-    assert json.loads(capsys.readouterr().out)["fps_32"] > 0
+    assert main(["bench", "runtime", "--frames", "3", "--resolutions", "32", "--dense-frames", "0",
+                 "--live-seconds", "0", "--reuse-mode", "track", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["fps_32"] > 0 and res["reuse_mode"] == "track" and res["resolutions"]["32"]["reused_frames"] >= 1
 
 
 def test_bench_runtime_rejects_bad_options():

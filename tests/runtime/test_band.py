@@ -188,3 +188,64 @@ def test_reuse_takes_periodic_full_passes():
         fld.set(0.01 * k, 0.0)
         flags.append(ex.extract().grid.reused)
     assert flags == [False, True, True, True, True, True, False, True, True, True, True, True]
+
+
+class TwoSpheresField(MovingSphereField):
+    """Two spheres drifting apart; a third appears at ``appear`` (a part no seed can reach)."""
+
+    def __init__(self, appear=None):
+        super().__init__(radius=0.12)
+        self.appear, self.k = appear, 0
+
+    def step(self, k):
+        self.k = k
+        self.set(0.01 * k, np.deg2rad(1.0 * k))
+
+    def sdf(self, p):
+        self.queries += len(p)
+        a = np.linalg.norm(p - self.centre, axis=1) - self.radius
+        b = np.linalg.norm(p - (self.centre + [0, 0.3 + 0.01 * self.k, 0]), axis=1) - self.radius
+        d = np.minimum(a, b)
+        if self.appear is not None and self.k >= self.appear:
+            d = np.minimum(d, np.linalg.norm(p - (self.centre + [0, -0.3, 0]), axis=1) - 0.03)
+        return d.astype(np.float32)
+
+
+def test_tracking_follows_every_part_and_full_passes_find_new_ones():
+    from runtime.grid import track_surface
+    from runtime.surface import SurfaceConfig, SurfaceExtractor, grid_for_frame
+    fld = TwoSpheresField(appear=12)
+    cfg = SurfaceConfig(resolution=64, levels=3, band=BandConfig(lipschitz=1.0, coarse_lipschitz=1.0),
+                        predicted_normals=False, full_every=10, min_kept=0.5)
+    ex = SurfaceExtractor(fld, cfg)
+    kinds = []
+    for k in range(25):
+        fld.step(k)
+        s = ex.extract()
+        kinds.append(s.grid.reused)
+        dense = crossed_cells(evaluate_dense(fld.sdf, grid_for_frame(fld, cfg)))
+        got = set(map(tuple, s.grid.crossed))
+        if 12 <= k < 22:  # the new small sphere: missed until the full pass (frame 22)
+            assert got < dense, f"frame {k}"
+        else:
+            assert got == dense, f"frame {k}"
+    assert kinds == [False] + [True] * 10 + [False] + [True] * 10 + [False] + [True] * 2
+    # Seeds that miss the surface walk to it; seeds far from any surface find nothing.
+    fld.appear = None
+    spec = grid_for_frame(fld, cfg)
+    dense = crossed_cells(evaluate_dense(fld.sdf, spec))
+    some = np.array(sorted(dense)[::50]) + [3, -2, 2]  # off the surface by a few cells
+    assert set(map(tuple, track_surface(fld.sdf, spec, some).crossed)) == dense
+    assert len(track_surface(fld.sdf, spec, np.array([[0, 0, 0]])).crossed) == 0
+
+
+def test_tracking_falls_back_to_a_full_pass_when_the_surface_shrinks():
+    from runtime.surface import SurfaceConfig, SurfaceExtractor
+    fld = MovingSphereField()
+    ex = SurfaceExtractor(fld, SurfaceConfig(resolution=48, levels=3, predicted_normals=False))
+    ex.extract()
+    fld.radius = 0.12  # a quarter of the area: tracking keeps under 90 % of the crossed cells
+    s = ex.extract()
+    assert not s.grid.reused and len(s.grid.crossed)
+    with pytest.raises(ValueError, match="reuse_mode"):
+        SurfaceExtractor(fld, SurfaceConfig(reuse_mode="nope"))
