@@ -270,15 +270,45 @@ class _Evaluator:
         return tuple(int(k) for k in (n - 1) // 2 ** level + 1)
 
 
+_ROW_VIEW = {8: (np.uint64, 0x0101010101010101), 4: (np.uint32, 0x01010101), 2: (np.uint16, 0x0101)}
+"""Row width -> (unsigned type of that many bytes, the value of a row of all True)."""
+
+
+def _rows(b: np.ndarray) -> tuple[np.ndarray, int]:
+    """(K, m) bool, m in 2/4/8 -> (K,) integers whose bytes are the rows, and the value of all True:
+    any/all along a row in one comparison (numpy's reductions along a short axis are 20-40x slower)."""
+    tp, full = _ROW_VIEW[b.shape[1]]
+    return np.ascontiguousarray(b).view(tp)[:, 0], full
+
+
+def _any_row(b: np.ndarray) -> np.ndarray:
+    if b.shape[1] not in _ROW_VIEW:
+        return b.any(1)
+    return _rows(b)[0] != 0
+
+
 def _mixed(v: np.ndarray) -> np.ndarray:
     """(K, m) values -> (K,) bool: both sides of the surface among them (scikit-image counts v <= level
     as inside)."""
-    return (v.min(1) <= 0) & (v.max(1) > 0)
+    if v.shape[1] not in _ROW_VIEW:
+        return (v.min(1) <= 0) & (v.max(1) > 0)
+    r, full = _rows(v <= 0)
+    return (r != 0) & (r != full)
 
 
 def _refine_rule(corner_vals: np.ndarray, threshold: float) -> np.ndarray:
     """(K, 8) corner values (exact or signed bounds) -> (K,) bool: the surface may cross the cell."""
-    return _mixed(corner_vals) | (np.abs(corner_vals).min(1) < threshold)
+    t = np.float32(threshold)
+    return _mixed(corner_vals) | _any_row((corner_vals < t) & (corner_vals > -t))
+
+
+def _largest_magnitude(v: np.ndarray) -> np.ndarray:
+    """(..., m) values -> (...,) the value of largest magnitude along the last axis (the first of equals)."""
+    best = v[..., 0]
+    for j in range(1, v.shape[-1]):
+        c = v[..., j]
+        best = np.where(np.abs(c) > np.abs(best), c, best)
+    return best
 
 
 def evaluate_band(f: SdfFn, spec: GridSpec, cfg: BandConfig = BandConfig(),
@@ -372,13 +402,11 @@ def _children(ev: _Evaluator, vals: np.ndarray, cells: np.ndarray, cv: np.ndarra
     # centre, 8 for the cell's centre; farther corners hardly ever bound better)
     hc = ev.spec.spacing * 2 ** (level - 1)
     lip = ev.cfg.lip(level) * hc
-    av = np.abs(cv)
     lbs, negs, flats = [], [], []
     for offs, near, d in _NEAR:
-        a = av[:, near]  # (K, n, m)
-        best = a.argmax(-1)
-        lbs.append((np.take_along_axis(a, best[..., None], -1)[..., 0] - np.float32(lip * d)).reshape(-1))
-        negs.append((np.take_along_axis(cv[:, near], best[..., None], -1)[..., 0] < 0).reshape(-1))
+        best = _largest_magnitude(cv[:, near])  # (K, n): the nearest corners' farthest from zero
+        lbs.append((np.abs(best) - np.float32(lip * d)).reshape(-1))
+        negs.append((best < 0).reshape(-1))
         flats.append((base[:, None] + offs @ st).reshape(-1))
     lb, neg, flat = np.concatenate(lbs), np.concatenate(negs), np.concatenate(flats)
     # A node shared by cells may be bounded by any of them (every bound is valid); one bounded with
@@ -449,7 +477,7 @@ def _track(ev: _Evaluator, vals: np.ndarray, cells: np.ndarray) -> tuple[np.ndar
         cand = nb[~seen[nb]]
         evaluate((cand[:, None] + coff[None]).reshape(-1))
     crossed_flat = np.concatenate(crossed_all) if crossed_all else np.zeros(0, np.int64)
-    crossed = np.stack(np.unravel_index(np.sort(crossed_flat), shp), -1)
+    crossed = np.stack(np.unravel_index(_unique(crossed_flat, vals.size), shp), -1)
     return vals, exact, crossed
 
 
@@ -505,6 +533,57 @@ def _start_from(ev: _Evaluator, n: np.ndarray, start: np.ndarray, level: int,
     ev.exact = exact
     flat = np.concatenate(all_cells) if all_cells else np.zeros(0, np.int64)
     return vals, np.stack(np.unravel_index(flat, shp), -1)
+
+
+def track_surface(f: SdfFn, spec: GridSpec, seeds: np.ndarray, cfg: BandConfig = BandConfig(),
+                  steps: int = 3, max_step: float = 4.0) -> BandGrid:
+    """Temporal reuse by surface tracking at the finest level alone: the corners of ``seeds`` (K, 3)
+    fine cells (where the previous frame's surface is predicted to be, a few per region) evaluated;
+    a seed whose corners agree in sign steps toward the surface along the gradient its corners give
+    (``steps`` times at most, ``max_step`` cells a step); the crossed cells found start the surface
+    following of :func:`evaluate_band`, which closes every component a seed reached. No coarse level
+    is evaluated, so a component no seed reaches is not found: the caller takes full passes
+    (``runtime.surface.SurfaceExtractor`` does, periodically and when the surface shrinks)."""
+    n = np.array(spec.shape)
+    _check_whole(spec)
+    ev = _Evaluator(f, spec, cfg)
+    ev.level_queries = [0] * (spec.levels + 1)
+    shp = tuple(int(k) for k in n)
+    vals = np.ones(shp, dtype=np.float32)
+    ev.exact = np.zeros(shp, dtype=bool)
+    vf, ef = vals.reshape(-1), ev.exact.reshape(-1)
+    st = _strides(shp)
+    ncell = n - 1
+    coff = _CORNER_OFFS @ st
+    up = _CORNER_OFFS == 1  # (8, 3): the corners on each axis' upper face
+    cells = np.asarray(seeds, dtype=np.int64).reshape(-1, 3)
+    found = []
+    for step in range(steps + 1):
+        cells = cells[np.all((cells >= 0) & (cells < ncell), axis=1)]
+        if not len(cells):
+            break
+        flat = _unique(cells @ st, vals.size)
+        corners = flat[:, None] + coff[None]
+        need = _unique(corners[~ef[corners]], vals.size)
+        if len(need):
+            vf[need] = ev.run(np.stack(np.unravel_index(need, shp), -1), 0)
+            ef[need] = True
+        cv = vf[corners]
+        hit = _mixed(cv)
+        found.append(flat[hit])
+        if step == steps:
+            break
+        c = cv[~hit].astype(np.float64)
+        g = np.stack([c[:, up[:, a]].mean(1) - c[:, ~up[:, a]].mean(1) for a in range(3)], 1)  # per cell
+        gg = (g * g).sum(1)
+        ok = gg > 1e-20
+        move = np.clip(-c.mean(1)[ok, None] * g[ok] / gg[ok, None], -max_step, max_step)
+        base = np.stack(np.unravel_index(flat[~hit][ok], shp), -1)
+        cells = np.floor(base + 0.5 + move).astype(np.int64)
+    start = np.concatenate(found) if found else np.zeros(0, np.int64)
+    values, exact, crossed = _track(ev, vals, np.stack(np.unravel_index(start, shp), -1))
+    return BandGrid(values=values, exact=exact, crossed=crossed, spec=spec, queries=sum(ev.level_queries),
+                    level_queries=ev.level_queries, reused=True)
 
 
 def evaluate_mise(f: SdfFn, spec: GridSpec, chunk: int = 1 << 20) -> SparseGrid:
