@@ -4,7 +4,9 @@ runtime frame by frame at 128 and 256, beside dense evaluation and MISE on the s
 Per frame: the body posed, the SDF evaluated on the sparse band, marching cubes on the crossed
 cells, f_norm at the vertices. Baselines, on the same frames and graphs: the whole grid evaluated in
 chunks of 1M points then marching cubes (what the official code does), and MISE from a 32-cell
-grid. The sparse mesh is compared with the dense one cell by cell (area missing and extra). The
+grid; speed-ups compare like with like, SDF to mesh (the baselines neither pose a body nor run
+f_norm: ``sparse_ms_same_frames`` is our field + grid + marching cubes on those frames, the whole
+frame is in ``fps``). The sparse mesh is compared with the dense one cell by cell (area missing and extra). The
 field's matrix work is set against this machine's matmul peak on the networks' own layer shapes.
 """
 from __future__ import annotations
@@ -212,6 +214,8 @@ def _timed_frames(fld, seq, idx: list[int], res: int, reuse: bool, keep: set[int
     for r in run_sequence(seq, produce, idx):
         row = {"frame": r.arrival, "total_ms": r.compute_ms, **{f"{k}_ms": v for k, v in r.timings.items()},
                **r.counters}
+        # the work the baselines do too: SDF to mesh (they neither pose a body nor run f_norm)
+        row["extract_ms"] = sum(r.timings.get(k, 0.0) for k in ("field", "grid", "mesh"))
         rows.append(row)
         if r.arrival in keep:
             meshes[r.arrival] = (r.mesh, grid_for_frame(fld, ex.cfg))
@@ -378,7 +382,7 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
         r_out["peak_fraction"] = round(r_out["field_points_per_s"] * flops["sdf"] / peak, 3)
         if dense_frames_:
             b = _baselines(fld, seq, dense_frames_, res, meshes)
-            sparse_ms = [next(r["total_ms"] for r in rows if r["frame"] == i) for i in dense_frames_]
+            sparse_ms = [next(r["extract_ms"] for r in rows if r["frame"] == i) for i in dense_frames_]
             r_out["dense"] = {"frames": dense_frames_, "ms": [round(x) for x in b["dense_ms"]],
                               "queries": b["dense_queries"]}
             r_out["mise"] = {"frames": dense_frames_, "ms": [round(x) for x in b["mise_ms"]],
@@ -394,7 +398,7 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
         if cube_frames > 0:
             cf = dense_frames_[:cube_frames] if dense_frames_ else idx[:cube_frames]
             cube_ms = _cube_baseline(fld, seq, cf, res)
-            sparse_ms = [next(r["total_ms"] for r in rows if r["frame"] == i) for i in cf]
+            sparse_ms = [next(r["extract_ms"] for r in rows if r["frame"] == i) for i in cf]
             r_out["dense_cube"] = {"frames": cf, "ms": [round(x) for x in cube_ms], "nodes": (res + 1) ** 3}
             r_out["speedup_vs_dense_cube"] = round(float(np.mean(cube_ms) / np.mean(sparse_ms)), 2)
             out[f"speedup_vs_dense_cube_{res}"] = r_out["speedup_vs_dense_cube"]

@@ -158,11 +158,12 @@ class MovingSphereField:
         return j.min(0) - self.profile.margin, j.max(0) + self.profile.margin
 
 
-def test_temporal_reuse_loses_nothing_over_100_frames():
+@pytest.mark.parametrize("mode", ["band", "track"])
+def test_temporal_reuse_loses_nothing_over_100_frames(mode):
     from runtime.surface import SurfaceConfig, SurfaceExtractor, grid_for_frame
     fld = MovingSphereField()
     cfg = SurfaceConfig(resolution=64, levels=3, band=BandConfig(lipschitz=1.0, coarse_lipschitz=1.0),
-                        predicted_normals=False, full_every=1000)
+                        predicted_normals=False, full_every=1000, reuse_mode=mode)
     ex = SurfaceExtractor(fld, cfg)
     reused = 0
     queries = {True: [], False: []}
@@ -216,7 +217,7 @@ def test_tracking_follows_every_part_and_full_passes_find_new_ones():
     from runtime.surface import SurfaceConfig, SurfaceExtractor, grid_for_frame
     fld = TwoSpheresField(appear=12)
     cfg = SurfaceConfig(resolution=64, levels=3, band=BandConfig(lipschitz=1.0, coarse_lipschitz=1.0),
-                        predicted_normals=False, full_every=10, min_kept=0.5)
+                        predicted_normals=False, full_every=10, min_kept=0.5, reuse_mode="track")
     ex = SurfaceExtractor(fld, cfg)
     kinds = []
     for k in range(25):
@@ -242,8 +243,10 @@ def test_tracking_follows_every_part_and_full_passes_find_new_ones():
 def test_tracking_falls_back_to_a_full_pass_when_the_surface_shrinks():
     from runtime.surface import SurfaceConfig, SurfaceExtractor
     fld = MovingSphereField()
-    ex = SurfaceExtractor(fld, SurfaceConfig(resolution=48, levels=3, predicted_normals=False))
+    ex = SurfaceExtractor(fld, SurfaceConfig(resolution=48, levels=3, predicted_normals=False, reuse_mode="track"))
     ex.extract()
+    fld.set(0.01, 0.0)
+    assert ex.extract().grid.reused  # tracked
     fld.radius = 0.12  # a quarter of the area: tracking keeps under 90 % of the crossed cells
     s = ex.extract()
     assert not s.grid.reused and len(s.grid.crossed)
