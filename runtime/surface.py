@@ -32,15 +32,18 @@ class SurfaceConfig:
     full_every: int = 30
     """With ``reuse``: a full coarse-to-fine pass every this many frames, so nothing is lost for good."""
     max_reuse_motion: float = 0.3
-    """With ``reuse``: metres a joint may move between two frames and still reuse the band; a
-    larger jump (a cut, a new clip) takes a full pass."""
-    reuse_mode: str = "band"
-    """With ``reuse``: "band" re-refines the carried band from level ``runtime.grid.reuse_level``
-    (the same mesh as a full pass); "track" follows the surface from seeds (one previous crossed
-    cell per block of ``2**seed_level`` fine cells, carried by its bone) at the finest level alone,
-    about half the queries, and takes a full pass when it finds under ``min_kept`` of the previous
-    frame's crossed cells; a part that appears apart from the tracked surface (a new blob) waits
-    for the next full pass (``full_every``). The preview tracks."""
+    """With ``reuse_mode="band"``: metres a joint may move between two frames and still reuse the
+    band; a larger jump (a cut, a new clip) takes a full pass. Tracking has no such limit: its seeds
+    ride on the bones however far they move, and ``min_kept`` catches a frame they do not explain
+    (a live stream at 4 meshes/s moves the walking body 0.3 m between meshes)."""
+    reuse_mode: str = "track"
+    """With ``reuse``: "track" follows the surface from seeds (one previous crossed cell per block of
+    ``2**seed_level`` fine cells, carried by its bone) at the finest level alone, and takes a full
+    pass when it finds under ``min_kept`` of the previous frame's crossed cells; a part that appears
+    apart from the tracked surface (a new blob) waits for the next full pass (``full_every``): on
+    the walk at most 0.05 % of the dense mesh's area (the model's floaters near a hand), for 40 %
+    fewer queries than "band". "band" re-refines the carried band from level
+    ``runtime.grid.reuse_level`` (the full pass's mesh, always)."""
     seed_level: int = 2
     """With ``reuse_mode="track"``: seeds per block of 2**seed_level fine cells (one per block)."""
     min_kept: float = 0.9
@@ -99,13 +102,15 @@ class SurfaceExtractor:
         """Forget the previous frame (the next one takes a full pass)."""
         self._prev = None
 
-    def _carry(self, cells_w: np.ndarray, s: int, spec: GridSpec) -> np.ndarray | None:
+    def _carry(self, cells_w: np.ndarray, s: int, spec: GridSpec, max_motion: float | None = None
+               ) -> np.ndarray | None:
         """World cells of size ``s`` fine cells from the previous frame -> this spec's cells of that
-        size, each carried by the bone nearest its centre (B'_j B_j^-1 x); None after a jump."""
+        size, each carried by the bone nearest its centre (B'_j B_j^-1 x); None when a joint moved
+        more than ``max_motion`` metres."""
         _, j0, r0 = self._prev
         fr = self.field.frame
         j1, r1 = fr.joints.astype(np.float64), fr.transforms[:, :3, :3].astype(np.float64)
-        if np.max(np.linalg.norm(j1 - j0, axis=1)) > self.cfg.max_reuse_motion:
+        if max_motion is not None and np.max(np.linalg.norm(j1 - j0, axis=1)) > max_motion:
             return None  # a joint jumped: a cut, a new clip; start afresh
         x = (s * cells_w + s / 2) * spec.spacing  # their centres, world
         bone = _nearest_bone(x, j0, self.field.profile.parents)
@@ -133,7 +138,7 @@ class SurfaceExtractor:
         lv = reuse_level(spec)
         s = 2 ** lv
         # carry cells of the reuse level (s fine cells wide: far fewer than the crossed fine cells)
-        c = self._carry(_unique_rows(np.floor_divide(self._prev[0], s)), s, spec)
+        c = self._carry(_unique_rows(np.floor_divide(self._prev[0], s)), s, spec, self.cfg.max_reuse_motion)
         # The carried band is only a start: evaluate_band grows it wherever the surface reaches its edge.
         return None if c is None else _dilate(c, spec, lv, 1)
 

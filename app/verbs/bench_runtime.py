@@ -54,10 +54,10 @@ def add_arguments(p: argparse.ArgumentParser, dest_prefix: str = "") -> None:
                    help="the same for the coarser levels (default: BandConfig's)")
     p.add_argument("--no-reuse", dest=d + "no_reuse", action="store_true",
                    help="a full coarse-to-fine pass every frame (no temporal reuse)")
-    p.add_argument("--reuse-mode", dest=d + "reuse_mode", choices=("band", "track"), default="band",
-                   help="temporal reuse: re-refine the carried band (the full pass's mesh) or track the surface "
-                        "from seeds (half the queries; a new blob waits for the next full pass; what the "
-                        "preview does). Default: %(default)s")
+    p.add_argument("--reuse-mode", dest=d + "reuse_mode", choices=("band", "track"), default="track",
+                   help="temporal reuse: track the surface from seeds (the runtime's default: a new blob waits for "
+                        "the next full pass) or re-refine the carried band (the full pass's mesh, more queries). "
+                        "Default: %(default)s")
     p.add_argument("--threads", dest=d + "threads", metavar="N", type=int, default=0, help="onnxruntime threads (0: its default)")
     p.add_argument("--chunk", dest=d + "chunk", metavar="N", type=int, default=None,
                    help="points per graph call (default: FieldConfig's)")
@@ -310,7 +310,7 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
                   start: int = 0, resolutions: str = "128,256", dense_frames: int = 2, cube_frames: int = 1, precision: str = "fp32",
                   compare: str | None = None, no_reuse: bool = False, lipschitz: float | None = None,
                   coarse_lipschitz: float | None = None, threads: int = 0, chunk: int | None = None,
-                  cuda: bool = False, reuse_mode: str = "band",
+                  cuda: bool = False, reuse_mode: str = "track",
                   live_seconds: float = 4.0, plot: Path | None = None) -> dict[str, Any]:
     import os
     import platform

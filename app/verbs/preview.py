@@ -104,8 +104,7 @@ def make_producer_factory(profile, holder: BetasHolder | None = None):
     fld = SubjectField(profile, FieldConfig(spin=False))
 
     def make(res: int):
-        # Surface tracking: half the queries of the band; a new blob waits for the next full pass.
-        produce = surface_producer(SurfaceExtractor(fld, SurfaceConfig(resolution=res, reuse_mode="track")))
+        produce = surface_producer(SurfaceExtractor(fld, SurfaceConfig(resolution=res)))
         if holder is None:
             return produce
 

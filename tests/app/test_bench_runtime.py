@@ -27,9 +27,9 @@ def test_bench_runtime_json(capsys, tmp_path):
     assert png.stat().st_size > 1000
     # the same benchmark as a subcommand
     assert main(["bench", "runtime", "--frames", "3", "--resolutions", "32", "--dense-frames", "0",
-                 "--live-seconds", "0", "--reuse-mode", "track", "--json"]) == 0
+                 "--live-seconds", "0", "--reuse-mode", "band", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
-    assert res["fps_32"] > 0 and res["reuse_mode"] == "track" and res["resolutions"]["32"]["reused_frames"] >= 1
+    assert res["fps_32"] > 0 and res["reuse_mode"] == "band" and res["resolutions"]["32"]["reused_frames"] >= 1
 
 
 def test_bench_runtime_rejects_bad_options():

@@ -175,8 +175,10 @@ def test_temporal_reuse_loses_nothing_over_100_frames(mode):
         queries[s.grid.reused].append(s.grid.queries)
         dense = evaluate_dense(fld.sdf, grid_for_frame(fld, cfg))
         assert set(map(tuple, s.grid.crossed)) == crossed_cells(dense), f"frame {k}"
-        assert s.grid.reused == (k not in (0, 60)), f"frame {k}: reuse expected except after a cut"
-    assert reused == 98
+        # the band takes a full pass after the cut; tracking's seeds ride the bones across it
+        cuts = (0, 60) if mode == "band" else (0,)
+        assert s.grid.reused == (k not in cuts), f"frame {k}: reuse expected except after a cut"
+    assert reused == 100 - len(cuts)
     assert np.mean(queries[True]) < np.mean(queries[False])  # reuse is cheaper than a full pass
 
 
