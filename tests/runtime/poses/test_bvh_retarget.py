@@ -188,3 +188,23 @@ def test_rigs_no_table_covers_are_mapped_from_their_names(tmp_path, rng, default
     assert "ForeArmTwist.L" not in jm
     err = direction_errors(seq, motion, default_body, origin="limb")
     assert err.mean() < 1.0, err.mean()
+
+
+def test_any_joint_names_map_a_pelvis_or_say_why():
+    """Joint names of any kind (hypothesis): a map with a pelvis, or the error that asks for a joint map."""
+    from hypothesis import given, settings, strategies as st
+    from runtime.poses.frame import PoseSourceError
+    from runtime.poses.retarget_maps import detect_convention
+
+    @settings(max_examples=300, deadline=None, derandomize=True)
+    @given(st.lists(st.text(max_size=20), min_size=1, max_size=30), st.data())
+    def check(names, data):
+        parents = [-1] + [data.draw(st.integers(0, i - 1)) for i in range(1, len(names))]
+        try:
+            _, jm = detect_convention(names, "f.bvh", parents)
+        except PoseSourceError as e:
+            assert "f.bvh" in str(e) and "joint map" in str(e)
+            return
+        assert "pelvis" in jm.values() and set(jm) <= set(names)
+        assert len(set(jm.values())) == len(jm)  # one BVH joint per SMPL joint
+    check()
