@@ -6,6 +6,7 @@
 # multi-subject model at 9,000 and at 27,000 steps, nine evaluations at 256 cells).
 # Usage: scripts/multi_subject_comparison.sh
 set -euo pipefail
+if [ "${1:-}" = "--help" ] || [ "${1:-}" = "-h" ]; then sed -n '2,7p' "$0" | sed 's/^# \{0,1\}//'; exit 0; fi
 cd "$(dirname "$0")/.."
 NG=.venv/bin/ngif
 O=out/ms2
