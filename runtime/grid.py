@@ -430,6 +430,16 @@ def _children(ev: _Evaluator, vals: np.ndarray, cells: np.ndarray, cv: np.ndarra
     return out
 
 
+def _evaluate_missing(ev: _Evaluator, vf: np.ndarray, ef: np.ndarray, flat_nodes: np.ndarray,
+                      shp: tuple[int, ...], level: int) -> None:
+    """Evaluate the nodes among ``flat_nodes`` (flat indices into a lattice of shape ``shp`` at
+    ``level``) that are not exact yet, each once, into the flat views ``vf`` (values), ``ef`` (exact)."""
+    need = _unique(flat_nodes[~ef[flat_nodes]], vf.size)
+    if len(need):
+        vf[need] = ev.run(np.stack(np.unravel_index(need, shp), -1), level)
+        ef[need] = True
+
+
 def _track(ev: _Evaluator, vals: np.ndarray, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Finest level: the cells among ``cells`` whose corner signs differ, their corners evaluated,
     then the surface followed through faces with a sign change until no new cell turns up."""
@@ -442,12 +452,6 @@ def _track(ev: _Evaluator, vals: np.ndarray, cells: np.ndarray) -> tuple[np.ndar
     seen = np.zeros(vals.size, dtype=bool)  # by base node
     face_masks = [(ax, side, _CORNER_OFFS[:, ax] == side) for ax, side in _FACES]
 
-    def evaluate(flat_nodes: np.ndarray) -> None:
-        need = _unique(flat_nodes[~ef[flat_nodes]], vf.size)
-        if len(need):
-            vf[need] = ev.run(np.stack(np.unravel_index(need, shp), -1), 0)
-            ef[need] = True
-
     crossed_all = []
     cand = _unique(cells @ st, vals.size)
     first = True
@@ -457,7 +461,7 @@ def _track(ev: _Evaluator, vals: np.ndarray, cells: np.ndarray) -> tuple[np.ndar
         if first:  # signs known from bounds: evaluate the corners of the cells that may cross
             mixed = _mixed(cs)
             cand, corners = cand[mixed], corners[mixed]
-            evaluate(corners.reshape(-1))
+            _evaluate_missing(ev, vf, ef, corners.reshape(-1), shp, 0)
             cs = vf[corners]
             first = False
         really = _mixed(cs)
@@ -475,7 +479,7 @@ def _track(ev: _Evaluator, vals: np.ndarray, cells: np.ndarray) -> tuple[np.ndar
                 nxt.append(c[coord > 0] - st[ax])
         nb = _unique(np.concatenate(nxt), vals.size)
         cand = nb[~seen[nb]]
-        evaluate((cand[:, None] + coff[None]).reshape(-1))
+        _evaluate_missing(ev, vf, ef, (cand[:, None] + coff[None]).reshape(-1), shp, 0)
     crossed_flat = np.concatenate(crossed_all) if crossed_all else np.zeros(0, np.int64)
     crossed = np.stack(np.unravel_index(_unique(crossed_flat, vals.size), shp), -1)
     return vals, exact, crossed
@@ -514,10 +518,7 @@ def _start_from(ev: _Evaluator, n: np.ndarray, start: np.ndarray, level: int,
     while len(cand):
         have[cand] = True
         corners = cand[:, None] + coff[None]
-        need = _unique(corners[~ef[corners]], vals.size)
-        if len(need):
-            vf[need] = ev.run(np.stack(np.unravel_index(need, shp), -1), level)
-            ef[need] = True
+        _evaluate_missing(ev, vf, ef, corners.reshape(-1), shp, level)
         all_cells.append(cand)
         active = cand[_refine_rule(vf[corners], threshold)]
         coords = np.stack(np.unravel_index(active, shp), -1)
@@ -533,6 +534,11 @@ def _start_from(ev: _Evaluator, n: np.ndarray, start: np.ndarray, level: int,
     ev.exact = exact
     flat = np.concatenate(all_cells) if all_cells else np.zeros(0, np.int64)
     return vals, np.stack(np.unravel_index(flat, shp), -1)
+
+
+REUSE_MODES = ("track", "band")
+"""How a frame may start from the previous one: :func:`track_surface`, or :func:`evaluate_band`
+with ``start`` (``runtime.surface.SurfaceConfig.reuse_mode``)."""
 
 
 def track_surface(f: SdfFn, spec: GridSpec, seeds: np.ndarray, cfg: BandConfig = BandConfig(),
@@ -564,10 +570,7 @@ def track_surface(f: SdfFn, spec: GridSpec, seeds: np.ndarray, cfg: BandConfig =
             break
         flat = _unique(cells @ st, vals.size)
         corners = flat[:, None] + coff[None]
-        need = _unique(corners[~ef[corners]], vals.size)
-        if len(need):
-            vf[need] = ev.run(np.stack(np.unravel_index(need, shp), -1), 0)
-            ef[need] = True
+        _evaluate_missing(ev, vf, ef, corners.reshape(-1), shp, 0)
         cv = vf[corners]
         hit = _mixed(cv)
         found.append(flat[hit])

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from runtime.field import SubjectField
-from runtime.grid import BandConfig, BandGrid, GridSpec, evaluate_band, reuse_level, track_surface
+from runtime.grid import REUSE_MODES, BandConfig, BandGrid, GridSpec, evaluate_band, reuse_level, track_surface
 from runtime.mesh import Mesh, extract_surface
 
 
@@ -49,6 +49,10 @@ class SurfaceConfig:
     min_kept: float = 0.9
     """With ``reuse_mode="track"``: a tracked frame with fewer crossed cells than this share of the
     previous frame's is redone as a full pass (a part lost, or a large change)."""
+
+    def __post_init__(self) -> None:
+        if self.reuse_mode not in REUSE_MODES:
+            raise ValueError(f"reuse_mode: expected one of {', '.join(REUSE_MODES)}, got {self.reuse_mode!r}")
 
 
 def subject_spacing(field: SubjectField, resolution: int) -> float:
@@ -95,8 +99,6 @@ class SurfaceExtractor:
         self.reuse = cfg.reuse if reuse is None else reuse
         self._prev: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # world cells, joints, rotations
         self._since_full = 0
-        if cfg.reuse_mode not in ("track", "band"):
-            raise ValueError(f"reuse_mode: expected 'track' or 'band', got {cfg.reuse_mode!r}")
 
     def reset(self) -> None:
         """Forget the previous frame (the next one takes a full pass)."""
@@ -124,10 +126,7 @@ class SurfaceExtractor:
         cells_w = self._prev[0]
         if not len(cells_w):
             return None
-        blocks = np.floor_divide(cells_w, 2 ** self.cfg.seed_level)
-        lo = blocks.min(0)
-        ext = blocks.max(0) - lo + 1
-        key = ((blocks[:, 0] - lo[0]) * ext[1] + (blocks[:, 1] - lo[1])) * ext[2] + (blocks[:, 2] - lo[2])
+        key, _, _ = _row_keys(np.floor_divide(cells_w, 2 ** self.cfg.seed_level))
         _, first = np.unique(key, return_index=True)
         return self._carry(cells_w[first], 1, spec)
 
@@ -192,14 +191,20 @@ class SurfaceExtractor:
                       "dense_nodes": n[0] * n[1] * n[2]})
 
 
+def _row_keys(c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(K, 3) integers (K > 0) -> one int64 key per row, ordered like the rows lexically, and the
+    (lo, extent) that decode it."""
+    lo = c.min(0)
+    ext = c.max(0) - lo + 1
+    return ((c[:, 0] - lo[0]) * ext[1] + (c[:, 1] - lo[1])) * ext[2] + (c[:, 2] - lo[2]), lo, ext
+
+
 def _unique_rows(c: np.ndarray) -> np.ndarray:
-    """Unique rows of (K, 3) integers, sorted; one int64 key per row (np.unique(axis=0) sorts rows
+    """Unique rows of (K, 3) integers, sorted; by their keys (np.unique(axis=0) sorts rows
     lexically in Python-level passes: 50 ms for 100k rows here)."""
     if not len(c):
         return c.reshape(0, 3)
-    lo = c.min(0)
-    ext = c.max(0) - lo + 1
-    key = ((c[:, 0] - lo[0]) * ext[1] + (c[:, 1] - lo[1])) * ext[2] + (c[:, 2] - lo[2])
+    key, lo, ext = _row_keys(c)
     u = np.unique(key)
     out = np.empty((len(u), 3), dtype=c.dtype)
     out[:, 2] = u % ext[2]

@@ -23,6 +23,7 @@ from app.verbs.common import add_json_flag, emit
 
 def add_arguments(p: argparse.ArgumentParser, dest_prefix: str = "") -> None:
     """The runtime benchmark's options (``dest_prefix`` keeps them apart from a subcommand's own)."""
+    from runtime.grid import REUSE_MODES
     d = dest_prefix
     p.add_argument("--profile", dest=d + "profile", metavar="PROFILE", default="default",
                    help="profile file or bundled name (default: %(default)s)")
@@ -54,7 +55,7 @@ def add_arguments(p: argparse.ArgumentParser, dest_prefix: str = "") -> None:
                    help="the same for the coarser levels (default: BandConfig's)")
     p.add_argument("--no-reuse", dest=d + "no_reuse", action="store_true",
                    help="a full coarse-to-fine pass every frame (no temporal reuse)")
-    p.add_argument("--reuse-mode", dest=d + "reuse_mode", choices=("band", "track"), default="track",
+    p.add_argument("--reuse-mode", dest=d + "reuse_mode", choices=REUSE_MODES, default="track",
                    help="temporal reuse: track the surface from seeds (the runtime's default: a new blob waits for "
                         "the next full pass) or re-refine the carried band (the full pass's mesh, more queries). "
                         "Default: %(default)s")
@@ -190,23 +191,16 @@ def matmul_peak(width: int, chunk: int = 8192, threads: int = 0, seconds: float 
     return 4 * 2 * chunk * width * width / best
 
 
-def _surface_cfg(res: int, band):
-    """``band``: the BandConfig, and the reuse mode riding on it (``_Band``)."""
-    from runtime.surface import SurfaceConfig
-    return SurfaceConfig(resolution=res, band=band.config, reuse_mode=band.reuse_mode)
+def _surface_cfg(res: int, timed):
+    """``timed`` (a SurfaceConfig: the band and the reuse mode of every timed run) at ``res`` cells."""
+    from dataclasses import replace
+    return replace(timed, resolution=res)
 
 
-class _Band:
-    """The evaluator's settings for every timed run: a BandConfig and the temporal reuse mode."""
-
-    def __init__(self, config, reuse_mode: str) -> None:
-        self.config, self.reuse_mode = config, reuse_mode
-
-
-def _timed_frames(fld, seq, idx: list[int], res: int, reuse: bool, keep: set[int], band):
+def _timed_frames(fld, seq, idx: list[int], res: int, reuse: bool, keep: set[int], timed):
     from runtime.stream import run_sequence, surface_producer
     from runtime.surface import SurfaceExtractor, grid_for_frame
-    ex = SurfaceExtractor(fld, _surface_cfg(res, band), reuse=reuse)
+    ex = SurfaceExtractor(fld, _surface_cfg(res, timed), reuse=reuse)
     produce = surface_producer(ex)
     list(run_sequence(seq, produce, [idx[0]]))  # warm-up (sessions, caches)
     ex.reset()
@@ -290,11 +284,11 @@ def _p2s_mm(a, b, samples: int = 30000) -> float:
     return float(point_to_mesh(p, b.vertices, b.faces).mean() * 1000)
 
 
-def _live(fld, seq, res: int, reuse: bool, seconds: float, band) -> dict[str, Any]:
+def _live(fld, seq, res: int, reuse: bool, seconds: float, timed) -> dict[str, Any]:
     """The motion played at its own rate into the frame loop for ``seconds``."""
     from runtime.stream import FrameLoop, SequencePlayer, surface_producer
     from runtime.surface import SurfaceExtractor
-    ex = SurfaceExtractor(fld, _surface_cfg(res, band), reuse=reuse)
+    ex = SurfaceExtractor(fld, _surface_cfg(res, timed), reuse=reuse)
     with SequencePlayer(seq, loop=True) as player, FrameLoop(player, surface_producer(ex)) as loop:
         time.sleep(seconds)
         st = loop.stats()
@@ -343,9 +337,8 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
         band = _replace(band, lipschitz=float(lipschitz))
     if coarse_lipschitz is not None:
         band = _replace(band, coarse_lipschitz=float(coarse_lipschitz))
-    if reuse_mode not in ("band", "track"):
-        raise ValueError(f"reuse_mode: expected 'band' or 'track', got {reuse_mode!r}")
-    timed = _Band(band, reuse_mode)
+    from runtime.surface import SurfaceConfig
+    timed = SurfaceConfig(band=band, reuse_mode=reuse_mode)  # checks the mode before anything slow
     flops = _flops_per_point(prof.meta)
     widths = [int((prof.meta.get("model") or {}).get("sdf_net", {}).get("width", 128))]
     peak = matmul_peak(widths[0], threads=threads)

@@ -12,14 +12,25 @@ def _motion_file(arg: str) -> Path:
     return bundled.resolve(bundled.MOTIONS, arg)
 
 
+def add_bvh_arguments(p) -> None:
+    """How a BVH file is read: --joint-map, --up (here, and for ``ngif preview``/``ngif record``'s --motion)."""
+    from runtime.poses.retarget import UP_AXES
+    p.add_argument("--joint-map", type=Path, default=None, metavar="JSON",
+                   help="for a BVH file: {BVH joint: SMPL joint} when the detected map is wrong or finds too little")
+    p.add_argument("--up", choices=UP_AXES, default="auto",
+                   help="for a BVH file: its up axis (default: auto, read from the skeleton's rest pose)")
+
+
+def bvh_options(args: argparse.Namespace) -> dict:
+    """The keyword arguments of ``runtime.poses.open_motion`` that --joint-map and --up give."""
+    return dict(joint_map=args.joint_map, up=args.up)
+
+
 def _source_options(p) -> None:
     p.add_argument("file", type=_motion_file, metavar="FILE|NAME",
                    help="motion file: .bvh (any skeleton) or AMASS-style .npz, or a bundled motion by name "
                         "(default: the CMU walk)")
-    p.add_argument("--joint-map", type=Path, default=None,
-                   help="JSON {BVH joint: SMPL joint} for skeletons no built-in convention covers")
-    p.add_argument("--up", choices=("auto", "y", "z"), default="auto",
-                   help="up axis of a BVH file (default: auto, read from the skeleton's rest pose)")
+    add_bvh_arguments(p)
     p.add_argument("--body", default=None, metavar="FILE|NAME",
                    help="SMPL-format body to retarget onto, or a bundled body by name (default: default)")
 
@@ -57,9 +68,7 @@ def _open(args, fps=None):
     from runtime.body import load_body_model
     from runtime.poses import open_motion
     body = load_body_model(args.body)
-    opts = {}
-    if args.file.suffix.lower() == ".bvh":
-        opts = dict(joint_map=args.joint_map, up=args.up)
+    opts = bvh_options(args) if args.file.suffix.lower() == ".bvh" else {}
     return body, open_motion(args.file, body=body, fps=fps, **opts)
 
 

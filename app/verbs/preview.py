@@ -16,19 +16,8 @@ def add_source_arguments(p: argparse.ArgumentParser) -> None:
                           "`ngif send` speaks it)")
     src.add_argument("--vmc", nargs="?", const=-1, type=int, default=None, metavar="PORT",
                      help="a VMC (Virtual Motion Capture) stream over UDP (default port 39539)")
+    from app.verbs.motion import add_bvh_arguments
     add_bvh_arguments(p)
-
-
-def add_bvh_arguments(p: argparse.ArgumentParser) -> None:
-    """How a BVH --motion is read (shared with ``ngif record``)."""
-    p.add_argument("--joint-map", type=Path, default=None, metavar="JSON",
-                   help="for a BVH --motion: {BVH joint: SMPL joint} when the detected map is wrong")
-    p.add_argument("--up", choices=("auto", "y", "z"), default="auto",
-                   help="for a BVH --motion: its up axis (default: auto, read from the skeleton)")
-
-
-def bvh_options(args: argparse.Namespace) -> dict:
-    return dict(joint_map=getattr(args, "joint_map", None), up=getattr(args, "up", "auto"))
 
 
 def add_parser(sub) -> None:
@@ -70,6 +59,7 @@ def open_source(args: argparse.Namespace, speed: float = 1.0):
     from runtime.poses import open_motion
     from runtime.stream import SequencePlayer
     path = bundled.resolve(bundled.MOTIONS, args.motion or "default")
+    from app.verbs.motion import bvh_options
     seq = open_motion(path, **bvh_options(args))
     return SequencePlayer(seq, speed=speed, loop=True).start(), Path(path).name
 

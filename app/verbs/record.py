@@ -30,7 +30,7 @@ def add_parser(sub) -> None:
     p.add_argument("--profile", default="default", help="profile file or bundled name (default: %(default)s)")
     p.add_argument("--motion", default="default", metavar="FILE|NAME",
                    help="BVH or AMASS .npz motion, or a bundled motion by name (default: %(default)s, the CMU walk)")
-    from app.verbs.preview import add_bvh_arguments
+    from app.verbs.motion import add_bvh_arguments
     add_bvh_arguments(p)
     p.add_argument("--out", type=Path, default=None, metavar="VIDEO",
                    help="the video (.mp4, .mov, .m4v or .mkv); may be left out with --png-dir or --mesh-dir")
@@ -76,7 +76,8 @@ def run(args: argparse.Namespace) -> int:
     if args.out is None and args.png_dir is None and args.mesh_dir is None:
         print("ngif record: error: nothing to write: give --out VIDEO, --png-dir or --mesh-dir", file=sys.stderr)
         return 2
-    from app.verbs.preview import bvh_options, parse_betas
+    from app.verbs.motion import bvh_options
+    from app.verbs.preview import parse_betas
     betas = parse_betas(args.betas)
     try:
         res = record(profile=args.profile, motion=args.motion, out=args.out, seconds=args.seconds, fps=args.fps,

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import json
 import re
+from pathlib import Path
 
 import numpy as np
-from pathlib import Path
 
 from runtime.poses.frame import PoseSourceError
 from runtime.skeleton import JOINT_INDEX
@@ -126,7 +126,10 @@ _SKIP = {"end", "nub", "site", "twist", "roll", "top", "tip", "eye", "jaw", "ton
 
 
 def _words(name: str) -> list[str]:
+    """The words of a joint name, lower case: "HeadTop_End" -> head, top, end."""
     return [w.lower() for w in re.findall(r"[A-Z]?[a-z]+|[A-Z]+(?![a-z])|\d+", name)]
+
+
 _PARTS: tuple[tuple[str, str], ...] = (  # (pattern on the side-less, separator-less lower-case name, SMPL part)
     (r"(up(per)?leg|legup(per)?|thigh)", "hip"),
     (r"(low(er)?leg|leglow(er)?|shin|calf|knee|^leg$|^crus$)", "knee"),
@@ -147,9 +150,9 @@ _TRUNK: tuple[tuple[str, str], ...] = (
 )
 
 
-def _side_and_part(name: str) -> tuple[str | None, str]:
-    """("left"/"right"/None, the rest of the name lower-cased without separators)."""
-    base = _PREFIX.sub("", name.strip())
+def _side_and_part(base: str) -> tuple[str | None, str]:
+    """A joint name without its rig prefix -> ("left"/"right"/None, the rest of it lower-cased
+    without separators)."""
     side = None
     for pattern in _SIDES:
         m = pattern.search(base)
@@ -177,8 +180,9 @@ def fuzzy_map(names: list[str], parents: list[int] | np.ndarray) -> dict[str, st
 
     part: dict[int, str] = {}
     for i, n in enumerate(names):
-        side, rest = _side_and_part(n)
-        if not rest or _SKIP.intersection(_words(_PREFIX.sub("", n.strip()))):
+        base = _PREFIX.sub("", n.strip())
+        side, rest = _side_and_part(base)
+        if not rest or _SKIP.intersection(_words(base)):
             continue
         table = _PARTS if side else _TRUNK
         for pat, what in table:
