@@ -12,8 +12,8 @@ from typing import Callable
 import numpy as np
 
 from runtime.body.lbs import pose_joints
-from runtime.profile import Profile, ProfileError
-from runtime.skeleton import POSE_DIM
+from runtime.profile import HEAD_GRAPH, Profile, ProfileError
+from runtime.skeleton import NUM_JOINTS, POSE_DIM
 
 WeightsFn = Callable[[np.ndarray], np.ndarray]
 """posed points (N, 3) -> blend weights (N, 24), for profiles without f_w."""
@@ -102,7 +102,7 @@ def quantize_int8(blob: bytes) -> bytes:
 
 
 class SubjectField:
-    """The profile's SDF and normal graphs, evaluated for one frame at a time."""
+    """The profile's SDF and normal graphs (and its normal head), evaluated for one frame at a time."""
 
     def __init__(self, profile: Profile, cfg: FieldConfig = FieldConfig(), weights_fn: WeightsFn | None = None) -> None:
         import onnxruntime as ort
@@ -132,38 +132,63 @@ class SubjectField:
         self.frame = frame_constants(self.profile, pose, trans, betas)
         return self.frame
 
-    def _run(self, graph: str, points: np.ndarray, width: int) -> np.ndarray:
+    def _run(self, graph: str, points: np.ndarray, outputs: dict[str, int],
+             per_point: dict[str, np.ndarray] | None = None) -> list[np.ndarray]:
+        """Run ``graph`` on ``points`` in chunks; ``outputs``: name -> values per point;
+        ``per_point``: further inputs with a row per point."""
         if self.frame is None:
             raise RuntimeError("set_frame() first")
         pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
-        out = np.empty((len(pts), width), dtype=np.float32)
+        outs = {k: np.empty((len(pts), w), dtype=np.float32) for k, w in outputs.items()}
         sess = self.sessions[graph]
         takes = self.profile.inputs[graph]
         feeds = {k: v for k, v in self.frame.feeds().items() if k in takes}
-        name = sess.get_outputs()[0].name
+        rows = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in (per_point or {}).items() if k in takes}
+        names = list(outputs)
         for i in range(0, len(pts), self.cfg.chunk):
             chunk = pts[i:i + self.cfg.chunk]
-            f = {**feeds, "points": chunk}
-            if "point_weights" in takes:
+            f = {**feeds, "points": chunk, **{k: v[i:i + self.cfg.chunk] for k, v in rows.items()}}
+            if "point_weights" in takes and "point_weights" not in f:
                 f["point_weights"] = np.ascontiguousarray(self.weights_fn(chunk), dtype=np.float32)
             try:
-                res = sess.run([name], f)[0]
+                res = sess.run(names, f)
             except RuntimeError as e:  # onnxruntime's errors: a graph that loads but cannot run
                 raise ProfileError(f"{self.profile.path}: graphs.{graph}: fails to run ({str(e)[:200]})") from None
-            if res.size != len(chunk) * width:
-                raise ProfileError(f"{self.profile.path}: graphs.{graph}: gave shape {res.shape} for "
-                                   f"{len(chunk)} points (expected {len(chunk)} x {width})")
-            out[i:i + len(chunk)] = res.reshape(len(chunk), width)
+            for name, r in zip(names, res):
+                width = outputs[name]
+                if r.size != len(chunk) * width:
+                    raise ProfileError(f"{self.profile.path}: graphs.{graph}: gave {name} of shape {r.shape} for "
+                                       f"{len(chunk)} points (expected {len(chunk)} x {width})")
+                outs[name][i:i + len(chunk)] = r.reshape(len(chunk), width)
         self.queries += len(pts)
-        return out
+        return [outs[k] for k in names]
 
     def sdf(self, points: np.ndarray) -> np.ndarray:
         """(N, 3) posed points -> (N,) signed distance, metres, negative inside."""
-        return self._run("sdf", points, 1)[:, 0]
+        return self._run("sdf", points, {"sdf": 1})[0][:, 0]
+
+    def sdf_features(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3) posed points -> (N,) signed distance and (N, 27) features: the blend weights (24)
+        and the offset p_c - p_bar (3) the SDF pass computed there, what :meth:`head_normals` takes
+        (profiles with a normal head)."""
+        if not self.profile.has_normal_head:
+            raise ProfileError(f"{self.profile.path}: this profile has no normal head (version 1, or "
+                               "exported without it); use normals()")
+        s, w, off = self._run("sdf", points, {"sdf": 1, "weights": NUM_JOINTS, "offsets": 3})
+        return s[:, 0], np.concatenate([w, off], axis=1)
 
     def normals(self, points: np.ndarray) -> np.ndarray:
         """(N, 3) posed points -> (N, 3) unit outward normals predicted by f_norm."""
-        return self._run("normal", points, 3)
+        return self._run("normal", points, {"normals": 3})[0]
+
+    def head_normals(self, points: np.ndarray, features: np.ndarray) -> np.ndarray:
+        """(N, 3) posed points and their (N, 27) features (:meth:`sdf_features`, or interpolated
+        from it) -> (N, 3) f_norm's unit normals, without running f_w and f_def again."""
+        feats = np.asarray(features, dtype=np.float32).reshape(-1, NUM_JOINTS + 3)
+        if len(feats) != len(points):
+            raise ValueError(f"features: {len(feats)} rows for {len(points)} points")
+        return self._run(HEAD_GRAPH, points, {"normals": 3},
+                         {"point_weights": feats[:, :NUM_JOINTS], "offsets": feats[:, NUM_JOINTS:]})[0]
 
     def posed_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Box of this frame's posed joints grown by the profile's garment margin: where the surface can be."""

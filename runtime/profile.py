@@ -3,8 +3,13 @@
     profile.json   format, version, the graphs' inputs and outputs, the body reference and betas,
                    bounds and garment margin, the training configuration, evaluation figures,
                    the identities of the training poses, and the command that produced it
-    sdf.onnx       posed points + per-frame constants -> signed distance (the SDF path)
+    sdf.onnx       posed points + per-frame constants -> signed distance (the SDF path); from
+                   version 2 optionally also each point's blend weights and offset (``weights``,
+                   ``offsets``), what the normal head takes
     normal.onnx    posed points + per-frame constants -> unit normal (the normal path, f_norm)
+    normal_head.onnx  (optional, with the sdf graph's features) posed points, blend weights and
+                   offsets + per-frame constants -> the same unit normal without f_w and f_def: the
+                   runtime interpolates a vertex's features along its grid edge from the SDF pass
     body.npz       rest_joints (24, 3) of the subject's shape, parents (24,), betas (B,),
                    joint_template (24, 3) and joint_shapedirs (24, 3, B) (rest joints for other betas)
 
@@ -27,7 +32,9 @@ from runtime.fileio import EXPANSION_FLOOR, MAX_EXPANSION, ZIP_ERRORS, atomic_wr
 from runtime.skeleton import NUM_JOINTS, PARENTS, POSE_DIM
 
 PROFILE_FORMAT = "ngif-profile"
-PROFILE_VERSION = 1
+PROFILE_VERSION = 2
+"""2: the sdf graph may give ``weights`` and ``offsets`` and the profile may hold ``normal_head``;
+version 1 profiles (neither) load as they are."""
 PROFILE_SUFFIX = ".ngif"
 
 FRAME_INPUTS: dict[str, tuple[Any, ...]] = {
@@ -39,9 +46,18 @@ FRAME_INPUTS: dict[str, tuple[Any, ...]] = {
 }
 """What a graph may take: the query points and the per-frame constants (bone transforms B_i,
 posed joints, rest joints, the 72 axis-angle pose values). A graph declares the ones it uses."""
-OPTIONAL_INPUTS: dict[str, tuple[Any, ...]] = {"betas": ("B",), "point_weights": ("N", NUM_JOINTS)}
-"""``betas`` for multi-subject models; ``point_weights`` for models without f_w (nearest-body ablation)."""
+OPTIONAL_INPUTS: dict[str, tuple[Any, ...]] = {"betas": ("B",), "point_weights": ("N", NUM_JOINTS), "offsets": ("N", 3)}
+"""``betas`` for multi-subject models; ``point_weights`` for models without f_w (nearest-body
+ablation) and for the normal head, with ``offsets`` (p_c - p_bar)."""
 GRAPH_OUTPUTS: dict[str, dict[str, tuple[Any, ...]]] = {"sdf": {"sdf": ("N",)}, "normal": {"normals": ("N", 3)}}
+"""The graphs every profile holds and what each gives."""
+FEATURE_OUTPUTS: dict[str, tuple[Any, ...]] = {"weights": ("N", NUM_JOINTS), "offsets": ("N", 3)}
+"""What the sdf graph may give besides ``sdf`` (both or neither): each point's blend weights and
+offset p_c - p_bar (f_def's, plus f_def-beta's)."""
+HEAD_GRAPH = "normal_head"
+HEAD_OUTPUTS: dict[str, tuple[Any, ...]] = {"normals": ("N", 3)}
+HEAD_INPUTS = ("points", "point_weights", "offsets")
+"""The optional normal head: it takes these (and the frame's constants) and needs the sdf graph's features."""
 
 
 class ProfileError(ValueError):
@@ -56,7 +72,7 @@ class Profile:
     meta: dict[str, Any]
     """profile.json."""
     graphs: dict[str, bytes]
-    """``sdf`` and ``normal``: serialised ONNX models."""
+    """``sdf``, ``normal`` and optionally ``normal_head``: serialised ONNX models."""
     rest_joints: np.ndarray
     """(24, 3) rest joints of the subject's shape, metres, Y up."""
     parents: np.ndarray
@@ -69,6 +85,8 @@ class Profile:
     """(24, 3, B) rest-joint offsets per beta: rest joints = template + shapedirs @ betas."""
     inputs: dict[str, dict[str, tuple[Any, ...]]] = field(default_factory=dict)
     """Graph name -> its input names and shapes."""
+    outputs: dict[str, dict[str, tuple[Any, ...]]] = field(default_factory=dict)
+    """Graph name -> its output names and shapes."""
 
     @property
     def name(self) -> str:
@@ -82,6 +100,11 @@ class Profile:
     @property
     def needs_point_weights(self) -> bool:
         return "point_weights" in self.inputs["sdf"]
+
+    @property
+    def has_normal_head(self) -> bool:
+        """The sdf graph gives each point's blend weights and offset, and the normal head takes them."""
+        return HEAD_GRAPH in self.graphs
 
     @property
     def takes_betas(self) -> bool:
@@ -152,17 +175,25 @@ def load_profile(name_or_path: str | Path | None = None) -> Profile:
     if not isinstance(meta, dict):
         raise _fail(path, "profile.json: expected a JSON object")
     _check_header(path, meta)
-    graphs, inputs = {}, {}
-    for g, outs in GRAPH_OUTPUTS.items():
-        spec = meta["graphs"].get(g) if isinstance(meta.get("graphs"), dict) else None
+    graphs, inputs, outputs = {}, {}, {}
+    declared = meta["graphs"] if isinstance(meta.get("graphs"), dict) else {}
+    for g in [*GRAPH_OUTPUTS, *([HEAD_GRAPH] if HEAD_GRAPH in declared else [])]:
+        spec = declared.get(g)
         if not isinstance(spec, dict) or not isinstance(spec.get("file"), str):
             raise _fail(path, f"graphs.{g}: missing (expected file, inputs, outputs)")
         if spec["file"] not in members:
             raise _fail(path, f"graphs.{g}.file: {spec['file']!r} is not in the profile")
         graphs[g] = members[spec["file"]]
-        inputs[g] = _check_graph_spec(path, g, spec, outs)
+        inputs[g], outputs[g] = _check_graph_spec(path, g, spec)
+    if HEAD_GRAPH in graphs:
+        if set(FEATURE_OUTPUTS) - set(outputs["sdf"]):
+            raise _fail(path, f"graphs.{HEAD_GRAPH}: needs the sdf graph's outputs {sorted(FEATURE_OUTPUTS)}, "
+                              f"which it does not give")
+        lacking = [n for n in HEAD_INPUTS if n not in inputs[HEAD_GRAPH]]
+        if lacking:
+            raise _fail(path, f"graphs.{HEAD_GRAPH}.inputs: missing {', '.join(lacking)}")
     body = _read_body(path, members["body.npz"])
-    prof = Profile(path=path, meta=meta, graphs=graphs, inputs=inputs, **body)
+    prof = Profile(path=path, meta=meta, graphs=graphs, inputs=inputs, outputs=outputs, **body)
     _check_onnx(prof)
     return prof
 
@@ -185,7 +216,16 @@ def _check_header(path: Path, meta: dict) -> None:
         raise _fail(path, f"bounds.margin: expected metres in (0, 2), got {None if not isinstance(b, dict) else b.get('margin')!r}")
 
 
-def _check_graph_spec(path: Path, g: str, spec: dict, outs: dict) -> dict[str, tuple[Any, ...]]:
+def _allowed_outputs(g: str) -> list[dict[str, tuple[Any, ...]]]:
+    """The output sets graph ``g`` may declare."""
+    if g == HEAD_GRAPH:
+        return [HEAD_OUTPUTS]
+    if g == "sdf":
+        return [GRAPH_OUTPUTS["sdf"], {**GRAPH_OUTPUTS["sdf"], **FEATURE_OUTPUTS}]
+    return [GRAPH_OUTPUTS[g]]
+
+
+def _check_graph_spec(path: Path, g: str, spec: dict) -> tuple[dict[str, tuple[Any, ...]], dict[str, tuple[Any, ...]]]:
     declared = spec.get("inputs")
     if not isinstance(declared, dict):
         raise _fail(path, f"graphs.{g}.inputs: expected an object of name -> shape")
@@ -200,12 +240,15 @@ def _check_graph_spec(path: Path, g: str, spec: dict, outs: dict) -> dict[str, t
             raise _fail(path, f"graphs.{g}.inputs.{name}: shape {value!r}, expected {list(known[name])}")
         inputs[name] = tuple(value)
     declared_out = spec.get("outputs")
-    if not isinstance(declared_out, dict) or set(declared_out) != set(outs):
-        raise _fail(path, f"graphs.{g}.outputs: expected {sorted(outs)}, got {declared_out!r}")
+    allowed = _allowed_outputs(g)
+    outs = next((o for o in allowed if isinstance(declared_out, dict) and set(declared_out) == set(o)), None)
+    if outs is None:
+        expected = " or ".join(str(sorted(o)) for o in allowed)
+        raise _fail(path, f"graphs.{g}.outputs: expected {expected}, got {declared_out!r}")
     for name, shape in outs.items():
         if not isinstance(declared_out[name], list) or not _shape_ok(shape, declared_out[name]):
             raise _fail(path, f"graphs.{g}.outputs.{name}: shape {declared_out[name]!r}, expected {list(shape)}")
-    return inputs
+    return inputs, dict(outs)
 
 
 def _read_body(path: Path, raw: bytes) -> dict[str, np.ndarray]:
@@ -252,8 +295,8 @@ def _check_onnx(prof: Profile) -> None:
                 raise _fail(prof.path, f"graphs.{g}.inputs.{name}: the ONNX graph has shape {got[name]}, "
                                        f"the manifest {list(shape)}")
         outs = {o.name for o in sess.get_outputs()}
-        if outs != set(GRAPH_OUTPUTS[g]):
-            raise _fail(prof.path, f"graphs.{g}: the ONNX graph gives {sorted(outs)}, expected {sorted(GRAPH_OUTPUTS[g])}")
+        if outs != set(prof.outputs[g]):
+            raise _fail(prof.path, f"graphs.{g}: the ONNX graph gives {sorted(outs)}, the manifest says {sorted(prof.outputs[g])}")
 
 
 def write_profile(path: str | Path, meta: dict[str, Any], graphs: dict[str, bytes], body: dict[str, np.ndarray]) -> Path:

@@ -13,6 +13,9 @@ from runtime.grid import REUSE_MODES, BandConfig, BandGrid, GridSpec, evaluate_b
 from runtime.mesh import Mesh, extract_surface
 
 
+NORMAL_SOURCES = ("interpolated", "exact")
+
+
 @dataclass(frozen=True)
 class SurfaceConfig:
     """How finely and how carefully the surface is extracted."""
@@ -26,6 +29,12 @@ class SurfaceConfig:
     """Where the surface can be: the refinement bounds (see ``runtime.grid.BandConfig``)."""
     predicted_normals: bool = True
     """Normals from f_norm at the vertices (else the SDF gradient that marching cubes gives)."""
+    normal_source: str = "interpolated"
+    """With ``predicted_normals``: "interpolated" runs f_norm alone (the profile's normal head) on the
+    blend weights and offsets the SDF pass computed at the two grid nodes of each vertex's edge,
+    interpolated like the vertex itself (a profile without a head, or a vertex whose nodes were not
+    evaluated, gets "exact"); "exact" runs the whole normal path, f_w, f_def and f_norm, at every
+    vertex (about 6x the work at the default sizes)."""
     reuse: bool = True
     """Start a frame from the previous frame's band, carried by the bones and grown where the surface
     reaches its edge, instead of from the coarsest level (:class:`SurfaceExtractor` only)."""
@@ -51,6 +60,8 @@ class SurfaceConfig:
     previous frame's is redone as a full pass (a part lost, or a large change)."""
 
     def __post_init__(self) -> None:
+        if self.normal_source not in NORMAL_SOURCES:
+            raise ValueError(f"normal_source: expected one of {', '.join(NORMAL_SOURCES)}, got {self.normal_source!r}")
         if self.reuse_mode not in REUSE_MODES:
             raise ValueError(f"reuse_mode: expected one of {', '.join(REUSE_MODES)}, got {self.reuse_mode!r}")
 
@@ -98,6 +109,7 @@ class SurfaceExtractor:
         self.field, self.cfg = field, cfg
         self.reuse = cfg.reuse if reuse is None else reuse
         self._prev: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # world cells, joints, rotations
+        self._rows: np.ndarray | None = None  # NodeFeatures' node -> row buffer, kept between frames
         self._since_full = 0
 
     def reset(self) -> None:
@@ -146,10 +158,17 @@ class SurfaceExtractor:
         fld, cfg = self.field, self.cfg
         spec = grid_for_frame(fld, cfg)
         field_ms = [0.0]
+        head = (cfg.predicted_normals and cfg.normal_source == "interpolated"
+                and getattr(fld.profile, "has_normal_head", False))
+        log = NodeFeatures(spec, self._rows) if head else None
 
         def sdf(p: np.ndarray) -> np.ndarray:
             t = time.perf_counter()
-            out = fld.sdf(p)
+            if log is None:
+                out = fld.sdf(p)
+            else:
+                out, feats = fld.sdf_features(p)
+                log.add(p, feats)
             field_ms[0] += (time.perf_counter() - t) * 1e3
             return out
 
@@ -174,8 +193,20 @@ class SurfaceExtractor:
         mesh = extract_surface(grid)
         mesh_ms = (time.perf_counter() - t1) * 1e3
         t2 = time.perf_counter()
+        fallbacks = 0
         if cfg.predicted_normals and len(mesh.vertices):
-            mesh = Mesh(mesh.vertices, mesh.faces, fld.normals(mesh.vertices))
+            if log is None:
+                normals = fld.normals(mesh.vertices)
+            else:
+                self._rows = log.rows
+                feats, found = log.at_vertices(mesh.vertices, grid.exact)
+                normals = np.empty((len(found), 3), dtype=np.float32)
+                if found.any():
+                    normals[found] = fld.head_normals(mesh.vertices[found], feats[found])
+                fallbacks = int((~found).sum())
+                if fallbacks:
+                    normals[~found] = fld.normals(mesh.vertices[~found])
+            mesh = Mesh(mesh.vertices, mesh.faces, normals)
         normals_ms = (time.perf_counter() - t2) * 1e3
         if self.reuse:
             origin = np.round(spec.lo / spec.spacing).astype(np.int64)
@@ -187,8 +218,67 @@ class SurfaceExtractor:
             mesh=mesh, grid=grid,
             timings={"field": field_ms[0], "grid": band_ms - field_ms[0], "mesh": mesh_ms, "normals": normals_ms},
             counters={"queries": grid.queries, "normal_queries": len(mesh.vertices) if cfg.predicted_normals else 0,
+                      "normal_fallbacks": fallbacks,
                       "vertices": len(mesh.vertices), "faces": len(mesh.faces), "reused": float(grid.reused),
                       "dense_nodes": n[0] * n[1] * n[2]})
+
+
+class NodeFeatures:
+    """What one frame's SDF pass computed at the grid nodes it evaluated (blend weights and offset),
+    looked up at mesh vertices: marching cubes puts each vertex on a grid edge whose two nodes were
+    evaluated, at the fraction the SDF crosses zero; the features are interpolated at the same
+    fraction. ``rows`` is a reusable int32 buffer (node -> row), so a frame touches no new memory."""
+
+    def __init__(self, spec: GridSpec, rows: np.ndarray | None = None) -> None:
+        self.spec = spec
+        n = spec.shape
+        self.size = n[0] * n[1] * n[2]
+        self.strides = np.array([n[1] * n[2], n[2], 1], dtype=np.int64)
+        self.rows = rows if rows is not None and len(rows) >= self.size else np.empty(self.size, dtype=np.int32)
+        self._count = 0
+        self._feats: list[np.ndarray] = []
+
+    def add(self, points: np.ndarray, features: np.ndarray) -> None:
+        """Features (K, F) at lattice nodes ``points`` (K, 3)."""
+        idx = np.rint((np.asarray(points, dtype=np.float64) - self.spec.lo) / self.spec.spacing).astype(np.int64)
+        self.rows[idx @ self.strides] = np.arange(self._count, self._count + len(idx), dtype=np.int32)
+        self._count += len(idx)
+        self._feats.append(np.asarray(features, dtype=np.float32))
+
+    def at_vertices(self, vertices: np.ndarray, exact: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(V, 3) vertices and the grid's ``exact`` nodes -> (V, F) features and (V,) whether both
+        nodes of the vertex's edge were evaluated this frame (rows where not are zero)."""
+        v = len(vertices)
+        width = self._feats[0].shape[1] if self._feats else 0
+        if not self._feats or not v:
+            return np.zeros((v, width), np.float32), np.zeros(v, dtype=bool)
+        feats = np.concatenate(self._feats)
+        g = (np.asarray(vertices, dtype=np.float64) - self.spec.lo) / self.spec.spacing
+        r = np.rint(g)
+        frac = np.abs(g - r)
+        rows = np.arange(v)
+        axis = frac.argmax(1)  # the edge's direction: the one coordinate off the lattice
+        a = r.astype(np.int64)
+        a[rows, axis] = np.floor(g[rows, axis])
+        t = g[rows, axis] - a[rows, axis]
+        step = self.strides[axis]
+        on_node = frac[rows, axis] < 1e-4  # a vertex on a node (the SDF is zero there): that node alone
+        a[on_node] = r[on_node]
+        t[on_node] = 0.0
+        step[on_node] = 0
+        n = np.array(self.spec.shape)
+        inside = np.all((a >= 0) & (a < n), axis=1)
+        ka = np.where(inside, a @ self.strides, 0)
+        kb = np.where(inside & (ka + step < self.size), ka + step, 0)
+        ex = exact.reshape(-1)
+        found = inside & ex[ka] & ex[kb]
+        ra, rb = self.rows[ka], self.rows[kb]
+        found &= (ra >= 0) & (ra < self._count) & (rb >= 0) & (rb < self._count)
+        ra, rb = np.where(found, ra, 0), np.where(found, rb, 0)
+        t = t.astype(np.float32)[:, None]
+        out = (1.0 - t) * feats[ra] + t * feats[rb]
+        out[~found] = 0.0
+        return out, found
 
 
 def _row_keys(c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -184,14 +184,20 @@ def _time_field(args: argparse.Namespace, prof, label: str, name: str) -> int:
     res = {"bench": "field", "profile": label, "settings": _settings(args),
            "points": args.points, "chunk": args.chunk,
            "threads": args.threads, **_machine()}
-    for graph, fn in (("sdf", fld.sdf), ("normal", fld.normals)):
+    paths = [("sdf", fld.sdf), ("normal", fld.normals)]
+    if prof.has_normal_head:  # the SDF pass with its features, and the head on them (what a frame runs)
+        feats = fld.sdf_features(pts)[1]
+        paths += [("sdf_features", fld.sdf_features), ("normal_head", lambda p: fld.head_normals(p, feats[:len(p)]))]
+    for graph, fn in paths:
         fn(pts[: args.chunk])  # warm-up
         best = min(_timed(fn, pts) for _ in range(max(1, args.repeat)))
         res[f"{graph}_points_per_s"] = int(args.points / best)
         res[f"{graph}_ms_per_100k"] = round(1e5 * 1000 * best / args.points, 1)
+    head = (f", normal head {res['normal_head_points_per_s']:,} points/s ({res['normal_head_ms_per_100k']} ms per 100k)"
+            if prof.has_normal_head else "")
     emit(res, args.json, f"{name}: SDF path {res['sdf_points_per_s']:,} points/s "
                          f"({res['sdf_ms_per_100k']} ms per 100k), normal path {res['normal_points_per_s']:,} points/s "
-                         f"({res['normal_ms_per_100k']} ms per 100k); chunks of {args.chunk}")
+                         f"({res['normal_ms_per_100k']} ms per 100k){head}; chunks of {args.chunk}")
     return 0
 
 

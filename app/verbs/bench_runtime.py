@@ -24,6 +24,7 @@ from app.verbs.common import add_json_flag, emit
 def add_arguments(p: argparse.ArgumentParser, dest_prefix: str = "") -> None:
     """The runtime benchmark's options (``dest_prefix`` keeps them apart from a subcommand's own)."""
     from runtime.grid import REUSE_MODES
+    from runtime.surface import NORMAL_SOURCES
     d = dest_prefix
     p.add_argument("--profile", dest=d + "profile", metavar="PROFILE", default="default",
                    help="profile file or bundled name (default: %(default)s)")
@@ -59,6 +60,10 @@ def add_arguments(p: argparse.ArgumentParser, dest_prefix: str = "") -> None:
                    help="temporal reuse: track the surface from seeds (the runtime's default: a new blob waits for "
                         "the next full pass) or re-refine the carried band (the full pass's mesh, more queries). "
                         "Default: %(default)s")
+    p.add_argument("--normal-source", dest=d + "normal_source", choices=NORMAL_SOURCES, default="interpolated",
+                   help="f_norm at the vertices on the SDF pass's blend weights and offsets interpolated along each "
+                        "vertex's edge (the runtime's default; the angle to the exact path is reported), or the whole "
+                        "normal path at every vertex. Default: %(default)s")
     p.add_argument("--threads", dest=d + "threads", metavar="N", type=int, default=0, help="onnxruntime threads (0: its default)")
     p.add_argument("--chunk", dest=d + "chunk", metavar="N", type=int, default=None,
                    help="points per graph call (default: FieldConfig's)")
@@ -83,7 +88,7 @@ def run(args: argparse.Namespace, prefix: str = "") -> int:
     a = {k[len(prefix):]: v for k, v in vars(args).items() if k.startswith(prefix)} if prefix else vars(args)
     res = bench_runtime(**{k: a[k] for k in ("profile", "motion", "frames", "rate", "start", "resolutions", "dense_frames", "cube_frames",
                                                "precision", "compare", "no_reuse", "lipschitz", "coarse_lipschitz", "threads", "chunk", "cuda", "reuse_mode",
-                                               "live_seconds", "plot")})
+                                               "normal_source", "live_seconds", "plot")})
     res["command"] = getattr(args, "command_line", "")
     emit(res, args.json, _summary(res))
     return 0
@@ -271,6 +276,19 @@ def _cube_baseline(fld, seq, frames: list[int], res: int) -> list[float]:
     return out
 
 
+def _normals_vs_exact(fld, seq, meshes: dict) -> dict[str, float]:
+    """Angle (degrees) between the mesh's normals and the whole normal path run at its vertices."""
+    ang = []
+    for i, (mesh, _) in meshes.items():
+        fld.set_frame(seq.poses[i], seq.trans[i])
+        exact = fld.normals(mesh.vertices)
+        ang.append(np.degrees(np.arccos(np.clip((exact * mesh.normals).sum(1), -1.0, 1.0))))
+    a = np.concatenate(ang) if ang else np.zeros(1)
+    return {"median": round(float(np.median(a)), 3), "mean": round(float(a.mean()), 3),
+            "p95": round(float(np.percentile(a, 95)), 2), "p99": round(float(np.percentile(a, 99)), 2),
+            "max": round(float(a.max()), 1), "frames": sorted(meshes)}
+
+
 def _p2s_mm(a, b, samples: int = 30000) -> float:
     """Mean distance (mm) from points on mesh ``a`` to mesh ``b``."""
     try:
@@ -304,7 +322,7 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
                   start: int = 0, resolutions: str = "128,256", dense_frames: int = 2, cube_frames: int = 1, precision: str = "fp32",
                   compare: str | None = None, no_reuse: bool = False, lipschitz: float | None = None,
                   coarse_lipschitz: float | None = None, threads: int = 0, chunk: int | None = None,
-                  cuda: bool = False, reuse_mode: str = "track",
+                  cuda: bool = False, reuse_mode: str = "track", normal_source: str = "interpolated",
                   live_seconds: float = 4.0, plot: Path | None = None) -> dict[str, Any]:
     import os
     import platform
@@ -338,14 +356,15 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
     if coarse_lipschitz is not None:
         band = _replace(band, coarse_lipschitz=float(coarse_lipschitz))
     from runtime.surface import SurfaceConfig
-    timed = SurfaceConfig(band=band, reuse_mode=reuse_mode)  # checks the mode before anything slow
+    # checks the modes before anything slow
+    timed = SurfaceConfig(band=band, reuse_mode=reuse_mode, normal_source=normal_source)
     flops = _flops_per_point(prof.meta)
     widths = [int((prof.meta.get("model") or {}).get("sdf_net", {}).get("width", 128))]
     peak = matmul_peak(widths[0], threads=threads)
     out: dict[str, Any] = {
         "bench": "runtime", "profile": str(prof.path), "motion": str(seq.source), "motion_frames": seq.num_frames,
         "band": {"lipschitz": band.lipschitz, "coarse_lipschitz": band.coarse_lipschitz},
-        "reuse_mode": reuse_mode,
+        "reuse_mode": reuse_mode, "normal_source": normal_source if prof.has_normal_head else "exact",
         "frames": idx, "every": every, "playback_fps": round(seq.fps / every, 2), "precision": precision, "reuse": not no_reuse, "providers": list(fld.providers),
         "cpu_count": os.cpu_count(), "machine": platform.machine(),
         "matmul_peak_gflops": round(peak / 1e9, 1), "matmul_peak_shape": f"8192x{widths[0]} @ {widths[0]}x{widths[0]}",
@@ -365,6 +384,7 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
             "fps": round(1000 * len(rows) / total, 2), "ms_per_frame": round(total / len(rows), 1),
             "stage_ms": stages, "queries_per_frame": int(q.mean()), "queries_max": int(q.max()),
             "normal_queries_per_frame": int(np.mean([r["normal_queries"] for r in rows])),
+            "normal_fallbacks_per_frame": round(float(np.mean([r.get("normal_fallbacks", 0) for r in rows])), 1),
             "query_fraction": round(float((q / dn).mean()), 5), "query_fraction_max": round(float((q / dn).max()), 5),
             "query_fraction_of_cube": round(float(q.mean() / (res + 1) ** 3), 5),
             "dense_nodes": int(dn.mean()), "reused_frames": int(sum(r["reused"] for r in rows)),
@@ -373,6 +393,8 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
             "field_points_per_s": int(q.sum() / (field_ms / 1000)) if field_ms else 0}
         r_out["field_gflops"] = round(r_out["field_points_per_s"] * flops["sdf"] / 1e9, 1)
         r_out["peak_fraction"] = round(r_out["field_points_per_s"] * flops["sdf"] / peak, 3)
+        if meshes and out["normal_source"] == "interpolated":
+            r_out["normals_vs_exact_deg"] = _normals_vs_exact(fld, seq, meshes)
         if dense_frames_:
             b = _baselines(fld, seq, dense_frames_, res, meshes)
             sparse_ms = [next(r["extract_ms"] for r in rows if r["frame"] == i) for i in dense_frames_]

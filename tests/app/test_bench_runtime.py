@@ -25,11 +25,15 @@ def test_bench_runtime_json(capsys, tmp_path):
     assert 0 < res["peak_fraction"] < 1.5 and res["matmul_peak_gflops"] > 0
     assert res["live"]["frames"] >= 1 and res["frames"] == [0, 4, 8]  # 120 fps walk played at 30
     assert png.stat().st_size > 1000
+    # interpolated normals (the default) against the whole normal path, on the kept frame
+    assert res["normal_source"] == "interpolated" and r["normal_fallbacks_per_frame"] == 0
+    assert 0 <= r["normals_vs_exact_deg"]["median"] < 2.0
     # the same benchmark as a subcommand
     assert main(["bench", "runtime", "--frames", "3", "--resolutions", "32", "--dense-frames", "0",
-                 "--live-seconds", "0", "--reuse-mode", "band", "--json"]) == 0
+                 "--live-seconds", "0", "--reuse-mode", "band", "--normal-source", "exact", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["fps_32"] > 0 and res["reuse_mode"] == "band" and res["resolutions"]["32"]["reused_frames"] >= 1
+    assert res["normal_source"] == "exact" and "normals_vs_exact_deg" not in res["resolutions"]["32"]
 
 
 def test_bench_runtime_rejects_bad_options():

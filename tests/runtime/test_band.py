@@ -254,3 +254,45 @@ def test_tracking_falls_back_to_a_full_pass_when_the_surface_shrinks():
     assert not s.grid.reused and len(s.grid.crossed)
     with pytest.raises(ValueError, match="reuse_mode"):
         SurfaceExtractor(fld, SurfaceConfig(reuse_mode="nope"))
+
+
+class FeatureSphereField(MovingSphereField):
+    """A moving sphere whose SDF pass also gives per-point features (the point itself, a linear
+    function, so interpolating it along an edge is exact) and a "normal head" that turns them into
+    the sphere's normal: the interpolated normals must equal the exact ones."""
+
+    def __init__(self):
+        super().__init__()
+        self.profile.has_normal_head = True
+        self.head_points = 0
+
+    def sdf_features(self, p):
+        return self.sdf(p), np.concatenate([p, np.ones((len(p), 1))], axis=1).astype(np.float32)
+
+    def head_normals(self, p, feats):
+        self.head_points += len(p)
+        assert np.allclose(feats[:, 3], 1.0, atol=1e-6)  # a convex combination of the two nodes' rows
+        return self.normals(feats[:, :3].astype(np.float64))
+
+
+@pytest.mark.parametrize("mode", ["band", "track"])
+def test_interpolated_normals_are_the_features_at_each_vertex(mode):
+    """Marching cubes puts a vertex on a grid edge; the features of its two nodes, interpolated at its
+    fraction, are the features at the vertex (exact for a linear feature), frame after frame."""
+    from runtime.surface import SurfaceConfig, SurfaceExtractor
+    fld = FeatureSphereField()
+    cfg = SurfaceConfig(resolution=64, levels=3, band=BandConfig(lipschitz=1.0, coarse_lipschitz=1.0),
+                        reuse_mode=mode)
+    ex = SurfaceExtractor(fld, cfg)
+    for k in range(6):
+        fld.set(0.02 * k, np.deg2rad(3.0 * k))
+        s = ex.extract()
+        v = s.mesh.vertices.astype(np.float64)
+        assert s.counters["normal_fallbacks"] == 0 and fld.head_points >= len(v) > 100
+        np.testing.assert_allclose(s.mesh.normals, fld.normals(v), atol=2e-5)
+    before = fld.head_points
+    exact = SurfaceExtractor(fld, SurfaceConfig(resolution=64, levels=3, normal_source="exact")).extract()
+    assert fld.head_points == before  # the exact source never calls the head
+    np.testing.assert_allclose(exact.mesh.normals, fld.normals(exact.mesh.vertices.astype(np.float64)), atol=1e-6)
+    with pytest.raises(ValueError, match="normal_source: expected one of interpolated, exact"):
+        SurfaceConfig(normal_source="gradient")

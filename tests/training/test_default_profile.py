@@ -44,3 +44,23 @@ def test_bench_field_times_the_bundled_profile_and_untrained_sizes(capsys):
     assert res["sdf_points_per_s"] > 0 and res["normal_points_per_s"] > 0
     assert main(["bench", "field", "--set", "model.sdf_net.widht=48"]) == 2
     assert "widht" in capsys.readouterr().err
+
+
+def test_the_bundled_profiles_normal_head_gives_its_normal_path(walk_seq):
+    """On a walk frame, f_norm on the SDF pass's blend weights and offsets interpolated at each vertex
+    (the runtime's default) agrees with the whole normal path run at the vertex: f_norm's own
+    sensitivity makes a few vertices differ, not most (features swapped or misread would)."""
+    import numpy as np
+
+    from runtime.field import SubjectField
+    from runtime.surface import SurfaceConfig, frame_surface
+    prof = load_profile("default")
+    assert prof.has_normal_head
+    fld = SubjectField(prof)
+    fld.set_frame(walk_seq.poses[300], walk_seq.trans[300])
+    mesh, _ = frame_surface(fld, SurfaceConfig(resolution=128))
+    exact = fld.normals(mesh.vertices)
+    angle = np.degrees(np.arccos(np.clip((exact * mesh.normals).sum(1), -1.0, 1.0)))
+    # (0.13 deg median, 3.7 deg at the 95th percentile here)
+    assert len(angle) > 10000 and np.median(angle) < 0.5 and np.percentile(angle, 95) < 6.0, \
+        (np.median(angle), np.percentile(angle, 95))

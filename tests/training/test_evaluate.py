@@ -132,6 +132,36 @@ def test_a_bad_profile_is_refused_naming_the_field(good_profile, tmp_path, edit,
         load_profile(bad)
 
 
+def test_a_version_1_profile_without_a_normal_head_loads_and_runs(good_profile):
+    """The sphere profile has the two graphs of version 1 and no normal head: the runtime gives it the
+    exact normal path."""
+    from runtime.field import SubjectField
+    from runtime.surface import SurfaceConfig, frame_surface
+    p = load_profile(_rewrite(good_profile, good_profile.with_name("v1.ngif"), edit_json=lambda m: m.update(version=1)))
+    assert p.meta["version"] == 1 and not p.has_normal_head
+    fld = SubjectField(p)
+    fld.set_frame(np.zeros(72))
+    mesh, _ = frame_surface(fld, SurfaceConfig(resolution=48))
+    d = mesh.vertices - fld.frame.joints[0]
+    np.testing.assert_allclose(mesh.normals, d / np.linalg.norm(d, axis=1, keepdims=True), atol=1e-5)
+    with pytest.raises(ProfileError, match="has no normal head"):
+        fld.sdf_features(mesh.vertices[:3])
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda m: m["graphs"]["sdf"]["outputs"].pop("weights"), "graphs.sdf.outputs: expected"),
+    (lambda m: [m["graphs"]["sdf"]["outputs"].pop(k) for k in ("weights", "offsets")],
+     "graphs.normal_head: needs the sdf graph's outputs"),
+    (lambda m: m["graphs"]["normal_head"]["inputs"].pop("offsets"), "graphs.normal_head.inputs: missing offsets"),
+    (lambda m: m["graphs"]["normal_head"].update(file="head.onnx"), "graphs.normal_head.file: 'head.onnx' is not"),
+])
+def test_a_bad_normal_head_is_refused_naming_the_field(tmp_path, edit, message):
+    from runtime.profile import resolve_profile_path
+    bad = _rewrite(resolve_profile_path("default"), tmp_path / "bad.ngif", edit_json=edit)
+    with pytest.raises(ProfileError, match=message):
+        load_profile(bad)
+
+
 def test_damaged_profiles_are_refused(good_profile, tmp_path):
     raw = good_profile.read_bytes()
     (tmp_path / "cut.ngif").write_bytes(raw[: len(raw) // 2])

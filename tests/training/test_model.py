@@ -139,6 +139,50 @@ def test_onnx_export_matches_torch(default_body, skinning, displacement):
     for graph in ("sdf", "normal"):
         _, spec, worst = export_graph(model, graph, rest, check_points=2048)
         assert worst < 1e-4 and list(spec) == inputs
+    _, spec, worst = export_graph(model, "sdf", rest, check_points=2048, features=True)
+    assert worst < 1e-4 and list(spec) == inputs
+    _, spec, worst = export_graph(model, "normal_head", rest, check_points=2048)
+    assert worst < 1e-4 and list(spec) == inputs[:5] + ["point_weights", "offsets"]
+
+
+def test_export_refuses_a_normal_head_that_is_not_the_normal_path(default_body, monkeypatch):
+    """The normal head, fed the SDF path's own blend weights and offsets, must be the model's normal
+    path (float64): a head that dropped the offsets is refused."""
+    from training.export import profile as export_profile
+    from training.export.profile import ExportError, body_arrays, export_graph
+    forward = export_profile.RuntimeGraph.forward
+
+    def no_offsets(self, *a):
+        if self.output == "normal_head":
+            a = (*a[:-1], 0.0 * a[-1])
+        return forward(self, *a)
+    torch.manual_seed(0)
+    model = NeuralGIF(SMALL).eval()
+    with torch.no_grad():
+        model.f_def.out.bias.fill_(0.5)  # offsets of about 2.5 cm, which f_norm sees
+    rest = body_arrays(default_body, None)["rest_joints"]
+    export_graph(model, "normal_head", rest, check_points=256)
+    monkeypatch.setattr(export_profile.RuntimeGraph, "forward", no_offsets)
+    with pytest.raises(ExportError, match="the normal head differs from the model's normal path"):
+        export_graph(model, "normal_head", rest, check_points=256)
+
+
+def test_export_refuses_onnx_that_differs_from_torch_beyond_rounding(default_body, monkeypatch):
+    """onnxruntime is held to torch within 1e-4 beyond float32 rounding: a graph whose traced
+    constant differs from what torch then computes (by 1e-3) is refused."""
+    from training.export import profile as export_profile
+    from training.export.profile import ExportError, body_arrays, export_graph
+    forward = export_profile.RuntimeGraph.forward
+    calls = []
+
+    def drifting(self, *a):
+        calls.append(1)
+        return forward(self, *a) + 1e-3 * (len(calls) == 1)  # the trace sees +1e-3, torch later 0
+    monkeypatch.setattr(export_profile.RuntimeGraph, "forward", drifting)
+    model = NeuralGIF(SMALL).eval()
+    rest = body_arrays(default_body, None)["rest_joints"]
+    with pytest.raises(ExportError, match="onnxruntime differs from torch by .* beyond float32 rounding"):
+        export_graph(model, "sdf", rest, check_points=256)
 
 
 def test_export_refuses_a_folded_graph_that_is_not_the_model(default_body, monkeypatch):

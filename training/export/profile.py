@@ -1,8 +1,10 @@
-"""Export a trained model to a subject profile (``runtime.profile``): two ONNX graphs, the body's
+"""Export a trained model to a subject profile (``runtime.profile``): its ONNX graphs, the body's
 joints and shape, the bounds, and the metadata that says how the profile was made.
 
 The SDF path and the normal path are separate graphs (normals are needed only at mesh vertices);
-both take the query points and the per-frame constants ``runtime.field`` computes. The export is
+both take the query points and the per-frame constants ``runtime.field`` computes. The SDF path
+also gives each point's blend weights and offset, which the normal head takes in place of f_w and
+f_def at a mesh vertex. The export is
 checked against torch on random points and poses before the profile is written.
 """
 from __future__ import annotations
@@ -18,7 +20,8 @@ import torch
 from torch import nn
 
 from runtime.body import BodyModel, shape_body
-from runtime.profile import FRAME_INPUTS, GRAPH_OUTPUTS, OPTIONAL_INPUTS, write_profile
+from runtime.profile import (FEATURE_OUTPUTS, FRAME_INPUTS, GRAPH_OUTPUTS, HEAD_GRAPH, HEAD_OUTPUTS, OPTIONAL_INPUTS,
+                             write_profile)
 from runtime.skeleton import NUM_JOINTS
 from training.model.config import ModelConfig
 from training.export.runtime_graph import RuntimeGraph
@@ -32,11 +35,12 @@ class ExportError(RuntimeError):
 
 
 class FieldGraph(nn.Module):
-    """One frame of ``model`` as an ONNX-friendly function of (points, per-frame constants)."""
+    """One frame of ``model`` as an ONNX-friendly function of (points, per-frame constants): the
+    reference the exported graph is checked against (the model's own forward)."""
 
-    def __init__(self, model: nn.Module, output: str) -> None:
+    def __init__(self, model: nn.Module, output: str, features: bool = False) -> None:
         super().__init__()
-        self.model, self.output = model, output
+        self.model, self.output, self.features = model, output, features
         self.input_names = list(FRAME_INPUTS)
         if getattr(model, "cfg", None) is not None and model.cfg.num_betas:
             self.input_names.append("betas")
@@ -52,11 +56,17 @@ class FieldGraph(nn.Module):
         r = self.model(points[None], frames, point_weights=None if pw is None else pw[None],
                        with_sdf=self.output == "sdf", with_normals=self.output == "normal",
                        bounded=self.output == "sdf")
-        return r["sdf"][0] if self.output == "sdf" else r["normals"][0]
+        if self.output == "normal":
+            return r["normals"][0]
+        if not self.features:
+            return r["sdf"][0]
+        off = r["offset"][0] + (r["shape_offset"][0] if "shape_offset" in r else 0.0)
+        return r["sdf"][0], r["weights"][0], off
 
 
-def _example_inputs(graph: FieldGraph, n: int, rest_joints: np.ndarray, seed: int = 0) -> tuple[torch.Tensor, ...]:
-    """Random points around the body and a random pose, posed by runtime.body."""
+def _example_inputs(graph: nn.Module, n: int, rest_joints: np.ndarray, seed: int = 0) -> tuple[torch.Tensor, ...]:
+    """Random points around the body and a random pose, posed by runtime.body (and for the inputs a
+    graph has beyond the frame's: random betas, blend weights, offsets)."""
     from runtime.body.lbs import pose_joints
     rng = np.random.default_rng(seed)
     pose = rng.normal(scale=0.3, size=72)
@@ -68,9 +78,10 @@ def _example_inputs(graph: FieldGraph, n: int, rest_joints: np.ndarray, seed: in
     for name in graph.input_names[5:]:
         if name == "betas":  # random shapes: the check covers what the betas change
             args.append(f(rng.normal(size=graph.model.cfg.num_betas)))
+        elif name == "offsets":
+            args.append(f(rng.normal(scale=0.01, size=(n, 3))))
         else:
-            w = rng.dirichlet(np.full(NUM_JOINTS, 0.3), size=n)
-            args.append(f(w))
+            args.append(f(rng.dirichlet(np.full(NUM_JOINTS, 0.3), size=n)))
     return tuple(args)
 
 
@@ -80,73 +91,102 @@ the two compute the same algebra in different orders (about 5e-7 on the SDF; up 
 normals at random far points, where a near-singular blend of rotations is normalised); a folding
 error is orders larger."""
 
+GRAPH_NAMES = {"sdf": ["sdf"], "normal": ["normals"], "normal_head": ["normals"]}
+PER_POINT = ("points", "point_weights", "offsets")
+"""Inputs with one row per point (the graph's dynamic axis)."""
+
 
 def export_graph(model: nn.Module, output: str, rest_joints: np.ndarray, check_points: int = 4096,
-                 tolerance: float = 1e-4) -> tuple[bytes, dict[str, list], float]:
-    """ONNX bytes of ``model``'s ``output`` path ("sdf" or "normal"), its input spec, and the largest
-    difference between onnxruntime and torch running the exported function over random points and
-    poses (must stay under ``tolerance``); a folded graph must also equal the model's forward in
-    float64 (to ``FOLD_TOLERANCE``)."""
+                 tolerance: float = 1e-4, features: bool = False) -> tuple[bytes, dict[str, list], float]:
+    """ONNX bytes of ``model``'s ``output`` path ("sdf", "normal", or for a Neural-GIF model
+    "normal_head"; ``features``: the SDF path also gives ``weights`` and ``offsets``), its input
+    spec, and the largest difference between onnxruntime and torch running the exported function
+    over random points and poses.
+
+    onnxruntime must agree with torch to ``tolerance`` beyond float32 rounding: at each point its
+    error against the float64 function may exceed twice torch's own float32 error there by at most
+    ``tolerance`` (a large network's normal at a near-singular blend of rotations differs by more
+    than 1e-4 between any two float32 evaluations; a wrong graph differs where torch is exact). A
+    folded graph must also equal the model's forward in float64 (to ``FOLD_TOLERANCE``); the normal
+    head, fed the model's own blend weights and offsets, must equal its normal path."""
+    import copy
+
     import onnxruntime as ort
-    graph = FieldGraph(model, output).eval()  # the reference: the model's own forward
-    # What is exported: for Neural-GIF the same function with its features folded into the first
-    # layers (runtime_graph.py); the check below compares it with the reference.
-    exported = RuntimeGraph(model, output).eval() if isinstance(model, NeuralGIF) else graph
+    neural = isinstance(model, NeuralGIF)
+    if (output == "normal_head" or features) and not neural:
+        raise ValueError(f"{output}: features and the normal head need a Neural-GIF model")
+    # The reference: the model's own forward. What is exported: for Neural-GIF the same function with
+    # its features folded into the first layers (runtime_graph.py).
+    graph = FieldGraph(model, "normal" if output == "normal_head" else output, features=features).eval()
+    exported = RuntimeGraph(model, output, features=features).eval() if neural else graph
+    out_names = GRAPH_NAMES[output] + (["weights", "offsets"] if features else [])
     dtype = getattr(model, "autocast_dtype", None)
     if hasattr(model, "autocast_dtype"):
         model.autocast_dtype = None  # the exported graphs run in float32
     try:
-        args = _example_inputs(graph, 64, rest_joints)
-        out_name = next(iter(GRAPH_OUTPUTS[output]))
+        args = _example_inputs(exported, 64, rest_joints)
         buf = io.BytesIO()
-        dyn = {"points": {0: "N"}, out_name: {0: "N"}}
-        if "point_weights" in graph.input_names:
-            dyn["point_weights"] = {0: "N"}
+        dyn = {**{n: {0: "N"} for n in exported.input_names if n in PER_POINT}, **{n: {0: "N"} for n in out_names}}
         with torch.no_grad():
-            torch.onnx.export(exported, args, buf, input_names=graph.input_names, output_names=[out_name],
+            torch.onnx.export(exported, args, buf, input_names=exported.input_names, output_names=out_names,
                               dynamic_axes=dyn, opset_version=OPSET, dynamo=False)
         blob = buf.getvalue()
         sess = ort.InferenceSession(blob, providers=["CPUExecutionProvider"])
-        # Two checks: onnxruntime against torch running the exported function (float32 both), and,
-        # when that function is the folded one, the folding against the model's own forward in float64
-        # (exact algebra: float32 would only measure rounding, which normalising a short normal
-        # amplifies at points far from any surface).
+        kept = {i.name for i in sess.get_inputs()}
+        exp64 = copy.deepcopy(exported).double()
         folded = exported is not graph
         if folded:
-            import copy
-            ref64, exp64 = copy.deepcopy(graph).double(), copy.deepcopy(exported).double()
+            ref64 = copy.deepcopy(graph).double()
+            if output == "normal_head":
+                sdf64 = copy.deepcopy(RuntimeGraph(model, "sdf", features=True)).double().eval()
+                raw_normal = RuntimeGraph(model, "normal", normalize=False).eval()
         # Normals are compared where f_norm's posed vector is not short (at least a tenth of the median):
         # normalising a near-zero vector (far from any surface, where f_norm never trained and no
         # mesh vertex lies) turns float32 rounding into any difference at all.
-        raw = RuntimeGraph(model, "normal", normalize=False).eval() if folded and output == "normal" else None
-        worst = fold = 0.0
+        raw = RuntimeGraph(model, output, normalize=False).eval() if neural and output != "sdf" else None
+        worst = fold = excess = 0.0
+        as_list = lambda r: [t.numpy() for t in (r if isinstance(r, tuple) else (r,))]  # noqa: E731
         for seed in range(3):
-            test = _example_inputs(graph, check_points, rest_joints, seed=seed + 1)
+            test = _example_inputs(exported, check_points, rest_joints, seed=seed + 1)
+            t64 = [a.double() for a in test]
             with torch.no_grad():
-                mine = exported(*test).numpy()
-                if folded:
-                    t64 = [a.double() for a in test]
-                    fold_d = (exp64(*t64) - ref64(*t64)).abs().numpy()
-                keep = np.ones(len(mine), dtype=bool)
+                mine, exact = as_list(exported(*test)), as_list(exp64(*t64))
+                keep = np.ones(len(test[0]), dtype=bool)
                 if raw is not None:
                     length = np.linalg.norm(raw(*test).numpy(), axis=-1)
                     keep = length >= 0.1 * np.median(length)
-            kept = {i.name for i in sess.get_inputs()}
-            got = sess.run(None, {n: a.numpy() for n, a in zip(graph.input_names, test) if n in kept})[0]
-            worst = max(worst, float(np.abs(got - mine)[keep].max()))
-            if folded:
-                fold = max(fold, float(fold_d[keep].max()))
-        if worst > tolerance:
-            raise ExportError(f"{output} graph: onnxruntime differs from torch by {worst:.3g} (> {tolerance})")
+                if folded:
+                    if output == "normal_head":  # the head on the model's own weights and offsets
+                        named = dict(zip(exported.input_names, t64))
+                        ref_in = [named[n] for n in graph.input_names]
+                        _, named["point_weights"], named["offsets"] = sdf64(*ref_in)
+                        pairs = [(exp64(*(named[n] for n in exported.input_names)), ref64(*ref_in))]
+                        length = np.linalg.norm(raw_normal(*(a.float() for a in ref_in)).numpy(), axis=-1)
+                        fold_keep = length >= 0.1 * np.median(length)
+                    else:
+                        pairs = list(zip(as_list(exp64(*t64)), as_list(ref64(*t64))))
+                        fold_keep = keep
+                    for a, b in pairs:
+                        d = np.abs(np.asarray(a) - np.asarray(b)).reshape(len(keep), -1)
+                        fold = max(fold, float(d[fold_keep].max()))
+            got = sess.run(out_names, {n: a.numpy() for n, a in zip(exported.input_names, test) if n in kept})
+            for g, m, e in zip(got, mine, exact):
+                g, m = g.reshape(len(keep), -1)[keep], m.reshape(len(keep), -1)[keep]
+                e = e.reshape(len(keep), -1)[keep]
+                worst = max(worst, float(np.abs(g - m).max()))
+                excess = max(excess, float((np.abs(g - e) - 2.0 * np.abs(m - e)).max()))
+        if excess > tolerance:
+            raise ExportError(f"{output} graph: onnxruntime differs from torch by {worst:.3g}, "
+                              f"{excess:.3g} beyond float32 rounding (> {tolerance})")
         if fold > FOLD_TOLERANCE:
-            raise ExportError(f"{output} graph: the folded runtime graph differs from the model by {fold:.3g} "
-                              f"in float64 (> {FOLD_TOLERANCE})")
+            what = "the normal head differs from the model's normal path" if output == "normal_head" else \
+                "the folded runtime graph differs from the model"
+            raise ExportError(f"{output} graph: {what} by {fold:.3g} in float64 (> {FOLD_TOLERANCE})")
     finally:
         if hasattr(model, "autocast_dtype"):
             model.autocast_dtype = dtype
     # The graph declares the inputs it kept (an input the function never reads is pruned by the exporter).
-    kept = [i.name for i in sess.get_inputs()]
-    spec = {n: list(FRAME_INPUTS.get(n) or OPTIONAL_INPUTS[n]) for n in graph.input_names if n in kept}
+    spec = {n: list(FRAME_INPUTS.get(n) or OPTIONAL_INPUTS[n]) for n in exported.input_names if n in kept}
     return blob, spec, worst
 
 
@@ -180,10 +220,14 @@ def export_profile(model: NeuralGIF, out: str | Path, body: BodyModel, betas: np
     t = time.perf_counter()
     arrays = body_arrays(body, betas)
     graphs, specs, errors = {}, {}, {}
-    for g in GRAPH_OUTPUTS:
-        blob, spec, worst = export_graph(model, g, arrays["rest_joints"])
+    # The sdf graph also gives each point's blend weights and offset, and the normal head turns a
+    # vertex's (interpolated from the SDF pass) into f_norm's normal without running f_w and f_def again.
+    outputs = {**GRAPH_OUTPUTS, HEAD_GRAPH: HEAD_OUTPUTS}
+    outputs["sdf"] = {**outputs["sdf"], **FEATURE_OUTPUTS}
+    for g, outs in outputs.items():
+        blob, spec, worst = export_graph(model, g, arrays["rest_joints"], features=g == "sdf")
         graphs[g], errors[g] = blob, worst
-        specs[g] = {"inputs": spec, "outputs": {k: list(v) for k, v in GRAPH_OUTPUTS[g].items()}}
+        specs[g] = {"inputs": spec, "outputs": {k: list(v) for k, v in outs.items()}}
     full = {**meta, "graphs": specs, "body": body_reference(body), "export_check_max_abs_diff": errors}
     path = write_profile(out, full, graphs, arrays)
     return {"profile": str(path), "bytes": path.stat().st_size, "graph_bytes": {g: len(b) for g, b in graphs.items()},

@@ -73,20 +73,29 @@ class RuntimeGraph(nn.Module):
     """One frame of a :class:`NeuralGIF` as (points, per-frame constants) -> sdf or normals,
     with the same inputs as ``FieldGraph`` and the same values (see the module docstring)."""
 
-    def __init__(self, model: NeuralGIF, output: str, normalize: bool = True) -> None:
-        """``normalize=False``: the normal path returns the posed vector before its normalisation
-        (what the export check needs to leave out points where the direction is ill-conditioned)."""
+    def __init__(self, model: NeuralGIF, output: str, normalize: bool = True, features: bool = False) -> None:
+        """``output``: ``sdf``, ``normal`` (f_norm's posed unit normal at posed points) or ``normal_head``
+        (the same normal from a point's blend weights and offset instead of f_w and f_def: the
+        runtime interpolates those along a mesh vertex's grid edge from the SDF pass).
+        ``features``: the SDF path also returns each point's blend weights (P, 24) and its offset
+        p_c - p_bar (P, 3), what ``normal_head`` takes. ``normalize=False``: the normal paths return
+        the posed vector before its normalisation (what the export check needs to leave out points
+        where the direction is ill-conditioned)."""
         super().__init__()
-        self.normalize = normalize
-        if output not in ("sdf", "normal"):
-            raise ValueError(f"output: expected 'sdf' or 'normal', got {output!r}")
+        self.normalize, self.features = normalize, features
+        if output not in ("sdf", "normal", "normal_head"):
+            raise ValueError(f"output: expected 'sdf', 'normal' or 'normal_head', got {output!r}")
+        if features and output != "sdf":
+            raise ValueError("features: only the sdf path gives them")
         self.model, self.output, self.cfg = model, output, model.cfg
         cfg = model.cfg
         self.input_names = ["points", "transforms", "joints", "rest_joints", "pose"]
         if cfg.num_betas:
             self.input_names.append("betas")
-        if model.f_w is None:
+        if model.f_w is None or output == "normal_head":
             self.input_names.append("point_weights")
+        if output == "normal_head":
+            self.input_names.append("offsets")
         s = cfg.coordinate_scale
         self.register_buffer("S_w", _sincos_matrix(cfg.weights_freqs, s), persistent=False)
         self.register_buffer("S_def", _sincos_matrix(cfg.deform_freqs, s), persistent=False)
@@ -207,7 +216,7 @@ class RuntimeGraph(nn.Module):
         q = points - c
         Jc = joints - c
         dist_posed = _distances(q, Jc, cfg.distances)
-        if model.f_w is None:
+        if "point_weights" in named:
             w = named["point_weights"]
         else:
             w = self._weights(q, c, R, t, rest_joints, dist_posed, betas)
@@ -223,16 +232,22 @@ class RuntimeGraph(nn.Module):
             dist = _distances(p_bar - r0, rest_joints - r0, cfg.distances)
         else:
             dist = dist_posed
-        p_c = p_bar
-        if model.f_def is not None:
-            dp = cfg.deform_scale * self._first(model.f_def, cfg.deform_freqs, self.S_def, p_bar, w, dist,
-                                                rest_joints, theta, betas)
-            p_c = p_bar + dp
-        if model.f_shape is not None:  # Eq. 6: the shape offset, from p_bar and the betas
-            p_c = p_c + cfg.shape_scale * self._shape(p_bar, rest_joints, betas)
+        off = named.get("offsets")  # p_c - p_bar: f_def's offset plus f_def-beta's
+        if self.output != "normal_head":
+            if model.f_def is not None:
+                off = cfg.deform_scale * self._first(model.f_def, cfg.deform_freqs, self.S_def, p_bar, w, dist,
+                                                     rest_joints, theta, betas)
+            if model.f_shape is not None:  # Eq. 6: the shape offset, from p_bar and the betas
+                shape = cfg.shape_scale * self._shape(p_bar, rest_joints, betas)
+                off = shape if off is None else off + shape
+        p_c = p_bar if off is None else p_bar + off
         if self.output == "sdf":
             sdf = self._first(model.f_csdf, cfg.sdf_freqs, self.S_sdf, p_c, w, dist, rest_joints, theta, betas)[:, 0]
-            return torch.maximum(sdf, self._bone_bound(q, Jc))
+            sdf = torch.maximum(sdf, self._bone_bound(q, Jc))
+            if not self.features:
+                return sdf
+            # no offset (ablation (b)): zeros of the points' length (zeros_like would trace to a fixed one)
+            return sdf, w, (0.0 * p_bar if off is None else off)
         n_c = self._first(model.f_norm, cfg.normal_freqs, self.S_norm, p_c, w, dist, rest_joints, theta, betas)
         n = (T[:, :, :3] @ n_c[:, :, None])[:, :, 0]
         if not self.normalize:
