@@ -240,9 +240,12 @@ class NodeFeatures:
 
     def add(self, points: np.ndarray, features: np.ndarray) -> None:
         """Features (K, F) at lattice nodes ``points`` (K, 3)."""
-        idx = np.rint((np.asarray(points, dtype=np.float64) - self.spec.lo) / self.spec.spacing).astype(np.int64)
-        self.rows[idx @ self.strides] = np.arange(self._count, self._count + len(idx), dtype=np.int32)
-        self._count += len(idx)
+        q = (np.asarray(points, dtype=np.float64) - self.spec.lo) * (1.0 / self.spec.spacing)
+        q += 0.5  # nodes: round to nearest (non-negative, so truncation after +0.5)
+        i = q.astype(np.int64)
+        s = self.strides
+        self.rows[i[:, 0] * s[0] + i[:, 1] * s[1] + i[:, 2]] = np.arange(self._count, self._count + len(i), dtype=np.int32)
+        self._count += len(i)
         self._feats.append(np.asarray(features, dtype=np.float32))
 
     def at_vertices(self, vertices: np.ndarray, exact: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
