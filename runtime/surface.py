@@ -157,7 +157,7 @@ class SurfaceExtractor:
         """The surface of the frame the field is set to."""
         fld, cfg = self.field, self.cfg
         spec = grid_for_frame(fld, cfg)
-        field_ms = [0.0]
+        field_ms, book_ms = [0.0], [0.0]  # graph calls; recording the normals' features (timed with the normals)
         head = (cfg.predicted_normals and cfg.normal_source == "interpolated"
                 and getattr(fld.profile, "has_normal_head", False))
         log = NodeFeatures(spec, self._rows) if head else None
@@ -166,10 +166,13 @@ class SurfaceExtractor:
             t = time.perf_counter()
             if log is None:
                 out = fld.sdf(p)
+                field_ms[0] += (time.perf_counter() - t) * 1e3
             else:
                 out, feats = fld.sdf_features(p)
+                field_ms[0] += (time.perf_counter() - t) * 1e3
+                t = time.perf_counter()
                 log.add(p, feats)
-            field_ms[0] += (time.perf_counter() - t) * 1e3
+                book_ms[0] += (time.perf_counter() - t) * 1e3
             return out
 
         start = seeds = None
@@ -207,7 +210,7 @@ class SurfaceExtractor:
                 if fallbacks:
                     normals[~found] = fld.normals(mesh.vertices[~found])
             mesh = Mesh(mesh.vertices, mesh.faces, normals)
-        normals_ms = (time.perf_counter() - t2) * 1e3
+        normals_ms = (time.perf_counter() - t2) * 1e3 + book_ms[0]
         if self.reuse:
             origin = np.round(spec.lo / spec.spacing).astype(np.int64)
             fr = fld.frame
@@ -216,7 +219,8 @@ class SurfaceExtractor:
         n = spec.shape
         return FrameSurface(
             mesh=mesh, grid=grid,
-            timings={"field": field_ms[0], "grid": band_ms - field_ms[0], "mesh": mesh_ms, "normals": normals_ms},
+            timings={"field": field_ms[0], "grid": band_ms - field_ms[0] - book_ms[0], "mesh": mesh_ms,
+                     "normals": normals_ms},
             counters={"queries": grid.queries, "normal_queries": len(mesh.vertices) if cfg.predicted_normals else 0,
                       "normal_fallbacks": fallbacks,
                       "vertices": len(mesh.vertices), "faces": len(mesh.faces), "reused": float(grid.reused),
