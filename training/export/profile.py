@@ -9,6 +9,7 @@ checked against torch on random points and poses before the profile is written.
 """
 from __future__ import annotations
 
+import copy
 import hashlib
 import io
 import time
@@ -109,8 +110,6 @@ def export_graph(model: nn.Module, output: str, rest_joints: np.ndarray, check_p
     than 1e-4 between any two float32 evaluations; a wrong graph differs where torch is exact). A
     folded graph must also equal the model's forward in float64 (to ``FOLD_TOLERANCE``); the normal
     head, fed the model's own blend weights and offsets, must equal its normal path."""
-    import copy
-
     import onnxruntime as ort
     neural = isinstance(model, NeuralGIF)
     if (output == "normal_head" or features) and not neural:
@@ -124,55 +123,23 @@ def export_graph(model: nn.Module, output: str, rest_joints: np.ndarray, check_p
     if hasattr(model, "autocast_dtype"):
         model.autocast_dtype = None  # the exported graphs run in float32
     try:
-        args = _example_inputs(exported, 64, rest_joints)
-        buf = io.BytesIO()
-        dyn = {**{n: {0: "N"} for n in exported.input_names if n in PER_POINT}, **{n: {0: "N"} for n in out_names}}
-        with torch.no_grad():
-            torch.onnx.export(exported, args, buf, input_names=exported.input_names, output_names=out_names,
-                              dynamic_axes=dyn, opset_version=OPSET, dynamo=False)
-        blob = buf.getvalue()
+        blob = _trace(exported, out_names, rest_joints)
         sess = ort.InferenceSession(blob, providers=["CPUExecutionProvider"])
         kept = {i.name for i in sess.get_inputs()}
         exp64 = copy.deepcopy(exported).double()
-        folded = exported is not graph
-        if folded:
-            ref64 = copy.deepcopy(graph).double()
-            if output == "normal_head":
-                sdf64 = copy.deepcopy(RuntimeGraph(model, "sdf", features=True)).double().eval()
-                raw_normal = RuntimeGraph(model, "normal", normalize=False).eval()
-        # Normals are compared where f_norm's posed vector is not short (at least a tenth of the median):
-        # normalising a near-zero vector (far from any surface, where f_norm never trained and no
-        # mesh vertex lies) turns float32 rounding into any difference at all.
-        raw = RuntimeGraph(model, output, normalize=False).eval() if neural and output != "sdf" else None
+        fold_check = _FoldCheck(model, output, graph, exp64) if exported is not graph else None
         worst = fold = excess = 0.0
-        as_list = lambda r: [t.numpy() for t in (r if isinstance(r, tuple) else (r,))]  # noqa: E731
         for seed in range(3):
             test = _example_inputs(exported, check_points, rest_joints, seed=seed + 1)
             t64 = [a.double() for a in test]
             with torch.no_grad():
-                mine, exact = as_list(exported(*test)), as_list(exp64(*t64))
-                keep = np.ones(len(test[0]), dtype=bool)
-                if raw is not None:
-                    length = np.linalg.norm(raw(*test).numpy(), axis=-1)
-                    keep = length >= 0.1 * np.median(length)
-                if folded:
-                    if output == "normal_head":  # the head on the model's own weights and offsets
-                        named = dict(zip(exported.input_names, t64))
-                        ref_in = [named[n] for n in graph.input_names]
-                        _, named["point_weights"], named["offsets"] = sdf64(*ref_in)
-                        pairs = [(exp64(*(named[n] for n in exported.input_names)), ref64(*ref_in))]
-                        length = np.linalg.norm(raw_normal(*(a.float() for a in ref_in)).numpy(), axis=-1)
-                        fold_keep = length >= 0.1 * np.median(length)
-                    else:
-                        pairs = list(zip(as_list(exp64(*t64)), as_list(ref64(*t64))))
-                        fold_keep = keep
-                    for a, b in pairs:
-                        d = np.abs(np.asarray(a) - np.asarray(b)).reshape(len(keep), -1)
-                        fold = max(fold, float(d[fold_keep].max()))
+                mine, exact = _arrays(exported(*test)), _arrays(exp64(*t64))
+                keep = _long_normals(model, output, test) if neural and output != "sdf" else np.ones(len(test[0]), bool)
+                if fold_check is not None:
+                    fold = max(fold, fold_check(t64, keep))
             got = sess.run(out_names, {n: a.numpy() for n, a in zip(exported.input_names, test) if n in kept})
             for g, m, e in zip(got, mine, exact):
-                g, m = g.reshape(len(keep), -1)[keep], m.reshape(len(keep), -1)[keep]
-                e = e.reshape(len(keep), -1)[keep]
+                g, m, e = (x.reshape(len(keep), -1)[keep] for x in (g, m, e))
                 worst = max(worst, float(np.abs(g - m).max()))
                 excess = max(excess, float((np.abs(g - e) - 2.0 * np.abs(m - e)).max()))
         if excess > tolerance:
@@ -188,6 +155,53 @@ def export_graph(model: nn.Module, output: str, rest_joints: np.ndarray, check_p
     # The graph declares the inputs it kept (an input the function never reads is pruned by the exporter).
     spec = {n: list(FRAME_INPUTS.get(n) or OPTIONAL_INPUTS[n]) for n in exported.input_names if n in kept}
     return blob, spec, worst
+
+
+def _trace(exported: nn.Module, out_names: list[str], rest_joints: np.ndarray) -> bytes:
+    """The ONNX bytes of ``exported``, every per-point input and output with a dynamic length."""
+    args = _example_inputs(exported, 64, rest_joints)
+    buf = io.BytesIO()
+    dyn = {**{n: {0: "N"} for n in exported.input_names if n in PER_POINT}, **{n: {0: "N"} for n in out_names}}
+    with torch.no_grad():
+        torch.onnx.export(exported, args, buf, input_names=exported.input_names, output_names=out_names,
+                          dynamic_axes=dyn, opset_version=OPSET, dynamo=False)
+    return buf.getvalue()
+
+
+def _arrays(result: Any) -> list[np.ndarray]:
+    """A graph's output or tuple of outputs as a list of arrays."""
+    return [t.numpy() for t in (result if isinstance(result, tuple) else (result,))]
+
+
+def _long_normals(model: NeuralGIF, output: str, args: list[torch.Tensor]) -> np.ndarray:
+    """(P,) where the normal path's posed vector is at least a tenth of the median length: normalising a
+    near-zero vector (far from any surface, where f_norm never trained and no mesh vertex lies) turns
+    float32 rounding into any difference at all, so only these points are compared."""
+    length = np.linalg.norm(RuntimeGraph(model, output, normalize=False).eval()(*args).numpy(), axis=-1)
+    return length >= 0.1 * np.median(length)
+
+
+class _FoldCheck:
+    """The exported function against the model's own forward in float64 (exact algebra: float32 would
+    only measure rounding). For the normal head: fed the SDF path's own weights and offsets, it must be
+    the model's normal path."""
+
+    def __init__(self, model: NeuralGIF, output: str, graph: FieldGraph, exp64: nn.Module) -> None:
+        self.model, self.output, self.graph, self.exp64 = model, output, graph, exp64
+        self.ref64 = copy.deepcopy(graph).double()
+        self.sdf64 = copy.deepcopy(RuntimeGraph(model, "sdf", features=True)).double().eval() \
+            if output == "normal_head" else None
+
+    def __call__(self, t64: list[torch.Tensor], keep: np.ndarray) -> float:
+        if self.sdf64 is None:
+            pairs = list(zip(_arrays(self.exp64(*t64)), _arrays(self.ref64(*t64))))
+        else:
+            named = dict(zip(self.exp64.input_names, t64))
+            ref_in = [named[n] for n in self.graph.input_names]
+            _, named["point_weights"], named["offsets"] = self.sdf64(*ref_in)
+            pairs = [(self.exp64(*(named[n] for n in self.exp64.input_names)).numpy(), self.ref64(*ref_in).numpy())]
+            keep = _long_normals(self.model, "normal", [a.float() for a in ref_in])
+        return max(float(np.abs(a - b).reshape(len(keep), -1)[keep].max()) for a, b in pairs)
 
 
 def body_arrays(body: BodyModel, betas: np.ndarray | None) -> dict[str, np.ndarray]:
