@@ -549,7 +549,7 @@ def track_surface(f: SdfFn, spec: GridSpec, seeds: np.ndarray, cfg: BandConfig =
     (``steps`` times at most, ``max_step`` cells a step); the crossed cells found start the surface
     following of :func:`evaluate_band`, which closes every component a seed reached. No coarse level
     is evaluated, so a component no seed reaches is not found: the caller takes full passes
-    (``runtime.surface.SurfaceExtractor`` does, periodically and when the surface shrinks)."""
+    (``runtime.surface.SurfaceExtractor`` does, periodically and when the seeds find too little)."""
     n = np.array(spec.shape)
     _check_whole(spec)
     ev = _Evaluator(f, spec, cfg)

@@ -57,7 +57,9 @@ class SurfaceConfig:
     """With ``reuse_mode="track"``: seeds per block of 2**seed_level fine cells (one per block)."""
     min_kept: float = 0.9
     """With ``reuse_mode="track"``: a tracked frame with fewer crossed cells than this share of the
-    previous frame's is redone as a full pass (a part lost, or a large change)."""
+    previous frame's is redone as a full pass (a part lost, or a large change), unless this share of
+    its seeds lies within one seed block of the surface it found (the surface shrank: arms coming
+    down beside the body, a first frame in T-pose)."""
 
     def __post_init__(self) -> None:
         if self.normal_source not in NORMAL_SOURCES:
@@ -185,7 +187,8 @@ class SurfaceExtractor:
         grid, spent = None, 0
         if seeds is not None:
             grid = track_surface(sdf, spec, seeds, cfg.band)
-            if len(grid.crossed) < cfg.min_kept * len(self._prev[0]):
+            if len(grid.crossed) < cfg.min_kept * len(self._prev[0]) and \
+                    _near_share(seeds, grid.crossed, 2 ** cfg.seed_level) < cfg.min_kept:
                 grid, spent = None, grid.queries  # a part lost, or a large change: a full pass instead
         if grid is None:
             grid = evaluate_band(sdf, spec, cfg.band, start=start)
@@ -286,6 +289,24 @@ class NodeFeatures:
         out = (1.0 - t) * feats[ra] + t * feats[rb]
         out[~found] = 0.0
         return out, found
+
+
+def _near_share(seeds: np.ndarray, crossed: np.ndarray, block: int) -> float:
+    """Share of ``seeds`` (K, 3) cells within one ``block`` (in blocks of that many cells) of a
+    ``crossed`` cell: a surface that shrank keeps its seeds near it, a part that was lost does not."""
+    if not len(seeds):
+        return 1.0
+    if not len(crossed):
+        return 0.0
+    near = np.floor_divide(crossed, block)
+    near = (near[:, None, :] + _NEIGHBOURS[None]).reshape(-1, 3)
+    sb = np.floor_divide(np.asarray(seeds, dtype=np.int64), block)
+    key, _, _ = _row_keys(np.concatenate([near, sb]))
+    return float(np.isin(key[len(near):], key[:len(near)]).mean())
+
+
+_NEIGHBOURS = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
+"""The 27 offsets of a block and its neighbours."""
 
 
 def _row_keys(c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

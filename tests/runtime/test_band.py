@@ -242,16 +242,24 @@ def test_tracking_follows_every_part_and_full_passes_find_new_ones():
     assert len(track_surface(fld.sdf, spec, np.array([[0, 0, 0]])).crossed) == 0
 
 
-def test_tracking_falls_back_to_a_full_pass_when_the_surface_shrinks():
-    from runtime.surface import SurfaceConfig, SurfaceExtractor
+def test_tracking_falls_back_to_a_full_pass_when_a_part_is_lost():
+    from runtime.surface import SurfaceConfig, SurfaceExtractor, grid_for_frame
     fld = MovingSphereField()
-    ex = SurfaceExtractor(fld, SurfaceConfig(resolution=48, levels=3, predicted_normals=False, reuse_mode="track"))
+    cfg = SurfaceConfig(resolution=48, levels=3, band=BandConfig(lipschitz=1.0, coarse_lipschitz=1.0),
+                        predicted_normals=False, reuse_mode="track")
+    ex = SurfaceExtractor(fld, cfg)
     ex.extract()
     fld.set(0.01, 0.0)
     assert ex.extract().grid.reused  # tracked
-    fld.radius = 0.12  # a quarter of the area: tracking keeps under 90 % of the crossed cells
+    # A quarter of the area, but every seed still beside the surface: tracked, and nothing is missed.
+    fld.radius = 0.12
     s = ex.extract()
-    assert not s.grid.reused and len(s.grid.crossed)
+    assert s.grid.reused and set(map(tuple, s.grid.crossed)) == crossed_cells(evaluate_dense(fld.sdf, grid_for_frame(fld, cfg)))
+    # The sphere jumps 0.9 m while the bones stay, farther than a seed walks (3 steps of 4 cells):
+    # no seed finds it, so a full pass does.
+    fld.centre = fld.centre + [-0.9, 0.0, 0.0]
+    s = ex.extract()
+    assert not s.grid.reused and set(map(tuple, s.grid.crossed)) == crossed_cells(evaluate_dense(fld.sdf, grid_for_frame(fld, cfg)))
     with pytest.raises(ValueError, match="reuse_mode"):
         SurfaceExtractor(fld, SurfaceConfig(reuse_mode="nope"))
 
