@@ -391,6 +391,16 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
             "latency_ms_mean": round(total / len(rows), 1), "latency_ms_max": round(max(r["total_ms"] for r in rows), 1),
             "vertices": int(np.mean([r["vertices"] for r in rows])),
             "field_points_per_s": int(q.sum() / (field_ms / 1000)) if field_ms else 0}
+        # Frames of each kind, and the rate over one reuse cycle (a full pass every full_every frames)
+        # that a long stream sees: the timed frames hold one full pass in len(rows), a stream one in full_every.
+        kinds = {k: [r["total_ms"] for r in rows if bool(r["reused"]) == k] for k in (False, True)}
+        if kinds[False]:
+            r_out["full_pass_ms"] = round(float(np.mean(kinds[False])), 1)
+        if kinds[True]:
+            r_out["tracked_ms"] = round(float(np.mean(kinds[True])), 1)
+        if kinds[False] and kinds[True]:
+            n = timed.full_every
+            r_out["fps_cycle"] = round(1000 * n / (r_out["full_pass_ms"] + (n - 1) * r_out["tracked_ms"]), 2)
         r_out["field_gflops"] = round(r_out["field_points_per_s"] * flops["sdf"] / 1e9, 1)
         r_out["peak_fraction"] = round(r_out["field_points_per_s"] * flops["sdf"] / peak, 3)
         if meshes and out["normal_source"] == "interpolated":
@@ -475,7 +485,8 @@ def _summary(r: dict) -> str:
              f"{len(r['frames'])} frames; matmul peak {r['matmul_peak_gflops']} GFLOP/s"]
     for res, x in r["resolutions"].items():
         s = ", ".join(f"{k} {v:.0f}" for k, v in x["stage_ms"].items())
-        line = (f"  {res}: {x['fps']} fps ({x['ms_per_frame']} ms: {s}), {x['queries_per_frame']:,} queries "
+        cycle = f"; {x['fps_cycle']} fps over a reuse cycle" if "fps_cycle" in x else ""
+        line = (f"  {res}: {x['fps']} fps{cycle} ({x['ms_per_frame']} ms: {s}), {x['queries_per_frame']:,} queries "
                 f"({100 * x['query_fraction']:.2f}% of the grid), field {x['field_points_per_s']:,} points/s = "
                 f"{100 * x['peak_fraction']:.0f}% of peak")
         if "speedup_vs_dense" in x:

@@ -21,6 +21,9 @@ def test_bench_runtime_json(capsys, tmp_path):
     assert r["fps"] > 0 and 0 < r["query_fraction"] < 1 and r["queries_per_frame"] > 0
     assert set(r["stage_ms"]) == {"pose", "field", "grid", "mesh", "normals"}
     assert r["speedup_vs_dense"] > 1  # even at 48 cells the band queries less than the whole grid
+    # one full pass and two tracked frames: the rate over a reuse cycle weighs them 1 : 29
+    full, tracked = r["full_pass_ms"], r["tracked_ms"]
+    assert r["fps_cycle"] == pytest.approx(30000 / (full + 29 * tracked), rel=1e-2)
     assert res["missing_area_fraction"] <= 1e-3  # the sparse mesh is the dense one
     assert 0 < res["peak_fraction"] < 1.5 and res["matmul_peak_gflops"] > 0
     assert res["live"]["frames"] >= 1 and res["frames"] == [0, 4, 8]  # 120 fps walk played at 30
