@@ -263,3 +263,12 @@ def test_runtime_graph_is_the_models_function(default_body, rng, change):
         with torch.no_grad():
             a, b = ref(*args), fast(*args)
         assert torch.allclose(a, b, atol=2e-5), (output, float((a - b).abs().max()))
+    # the SDF path's features fed to the normal head give the normal path
+    with torch.no_grad():
+        sdf, w, off = RuntimeGraph(model, "sdf", features=True)(*args)
+        head = RuntimeGraph(model, "normal_head")
+        named = {**dict(zip(ref.input_names, args)), "point_weights": w, "offsets": off}
+        n_head = head(*(named[k] for k in head.input_names))
+        n_ref = FieldGraph(model, "normal")(*args)
+    assert torch.allclose(sdf, RuntimeGraph(model, "sdf")(*args))
+    assert torch.allclose(n_head, n_ref, atol=2e-5), float((n_head - n_ref).abs().max())
