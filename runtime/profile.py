@@ -56,6 +56,9 @@ FEATURE_OUTPUTS: dict[str, tuple[Any, ...]] = {"weights": ("N", NUM_JOINTS), "of
 offset p_c - p_bar (f_def's, plus f_def-beta's)."""
 HEAD_GRAPH = "normal_head"
 HEAD_OUTPUTS: dict[str, tuple[Any, ...]] = {"normals": ("N", 3)}
+HEADED_OUTPUTS: dict[str, dict[str, tuple[Any, ...]]] = {
+    **GRAPH_OUTPUTS, "sdf": {**GRAPH_OUTPUTS["sdf"], **FEATURE_OUTPUTS}, HEAD_GRAPH: HEAD_OUTPUTS}
+"""Every graph of a profile with a normal head, and what each gives (what the exporter writes)."""
 HEAD_INPUTS = ("points", "point_weights", "offsets")
 """The optional normal head: it takes these (and the frame's constants) and needs the sdf graph's features."""
 
@@ -218,11 +221,9 @@ def _check_header(path: Path, meta: dict) -> None:
 
 def _allowed_outputs(g: str) -> list[dict[str, tuple[Any, ...]]]:
     """The output sets graph ``g`` may declare."""
-    if g == HEAD_GRAPH:
-        return [HEAD_OUTPUTS]
-    if g == "sdf":
-        return [GRAPH_OUTPUTS["sdf"], {**GRAPH_OUTPUTS["sdf"], **FEATURE_OUTPUTS}]
-    return [GRAPH_OUTPUTS[g]]
+    if g == "sdf":  # version 1 gives the distance alone
+        return [GRAPH_OUTPUTS["sdf"], HEADED_OUTPUTS["sdf"]]
+    return [HEADED_OUTPUTS[g]]
 
 
 def _check_graph_spec(path: Path, g: str, spec: dict) -> tuple[dict[str, tuple[Any, ...]], dict[str, tuple[Any, ...]]]:

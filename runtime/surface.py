@@ -163,18 +163,17 @@ class SurfaceExtractor:
         head = (cfg.predicted_normals and cfg.normal_source == "interpolated"
                 and getattr(fld.profile, "has_normal_head", False))
         log = NodeFeatures(spec, self._rows) if head else None
+        if log is not None:
+            self._rows = log.rows
 
         def sdf(p: np.ndarray) -> np.ndarray:
             t = time.perf_counter()
-            if log is None:
-                out = fld.sdf(p)
-                field_ms[0] += (time.perf_counter() - t) * 1e3
-            else:
-                out, feats = fld.sdf_features(p)
-                field_ms[0] += (time.perf_counter() - t) * 1e3
-                t = time.perf_counter()
+            out, feats = fld.sdf_features(p) if log is not None else (fld.sdf(p), None)
+            t1 = time.perf_counter()
+            field_ms[0] += (t1 - t) * 1e3
+            if log is not None:
                 log.add(p, feats)
-                book_ms[0] += (time.perf_counter() - t) * 1e3
+                book_ms[0] += (time.perf_counter() - t1) * 1e3
             return out
 
         start = seeds = None
@@ -204,7 +203,6 @@ class SurfaceExtractor:
             if log is None:
                 normals = fld.normals(mesh.vertices)
             else:
-                self._rows = log.rows
                 feats, found = log.at_vertices(mesh.vertices, grid.exact)
                 normals = np.empty((len(found), 3), dtype=np.float32)
                 if found.any():

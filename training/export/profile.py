@@ -21,8 +21,7 @@ import torch
 from torch import nn
 
 from runtime.body import BodyModel, shape_body
-from runtime.profile import (FEATURE_OUTPUTS, FRAME_INPUTS, GRAPH_OUTPUTS, HEAD_GRAPH, HEAD_OUTPUTS, OPTIONAL_INPUTS,
-                             write_profile)
+from runtime.profile import FRAME_INPUTS, HEADED_OUTPUTS, OPTIONAL_INPUTS, write_profile
 from runtime.skeleton import NUM_JOINTS
 from training.model.config import ModelConfig
 from training.export.runtime_graph import RuntimeGraph
@@ -187,7 +186,7 @@ class _FoldCheck:
     the model's normal path."""
 
     def __init__(self, model: NeuralGIF, output: str, graph: FieldGraph, exp64: nn.Module) -> None:
-        self.model, self.output, self.graph, self.exp64 = model, output, graph, exp64
+        self.model, self.graph, self.exp64 = model, graph, exp64
         self.ref64 = copy.deepcopy(graph).double()
         self.sdf64 = copy.deepcopy(RuntimeGraph(model, "sdf", features=True)).double().eval() \
             if output == "normal_head" else None
@@ -236,9 +235,7 @@ def export_profile(model: NeuralGIF, out: str | Path, body: BodyModel, betas: np
     graphs, specs, errors = {}, {}, {}
     # The sdf graph also gives each point's blend weights and offset, and the normal head turns a
     # vertex's (interpolated from the SDF pass) into f_norm's normal without running f_w and f_def again.
-    outputs = {**GRAPH_OUTPUTS, HEAD_GRAPH: HEAD_OUTPUTS}
-    outputs["sdf"] = {**outputs["sdf"], **FEATURE_OUTPUTS}
-    for g, outs in outputs.items():
+    for g, outs in HEADED_OUTPUTS.items():
         blob, spec, worst = export_graph(model, g, arrays["rest_joints"], features=g == "sdf")
         graphs[g], errors[g] = blob, worst
         specs[g] = {"inputs": spec, "outputs": {k: list(v) for k, v in outs.items()}}
