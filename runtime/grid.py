@@ -8,6 +8,7 @@ needs. The same evaluator serves synthetic scans (an analytic SDF) and the runti
 """
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 from typing import Callable
 
@@ -365,14 +366,25 @@ def evaluate_band(f: SdfFn, spec: GridSpec, cfg: BandConfig = BandConfig(),
 # Per-level node state while refining: values (float32 array) hold exact values at evaluated nodes,
 # signed lower bounds at bounded ones; the evaluator's ``exact`` marks the former.
 
+_SCRATCH = threading.local()
+
+
 def _unique(flat: np.ndarray, size: int) -> np.ndarray:
-    """Sorted unique values of ``flat`` (indices below ``size``): by a marker array, which beats
-    np.unique from a few thousand indices on (600k indices: 8 ms against 300 ms here)."""
-    if len(flat) < 4096:
+    """Sorted unique values of ``flat`` (indices below ``size``).
+
+    Each index writes its position into a scratch array of ``size`` entries kept between calls (one
+    per thread), and the positions that read back their own mark one copy of every value: the work
+    follows ``len(flat)``, not the grid (a marker array that is zeroed and scanned cost 3-5 ms a
+    call on a 256-cell grid, 30 ms a frame; np.unique sorts all of ``flat``, 300 ms for 600k)."""
+    flat = np.asarray(flat)
+    if len(flat) < 1024:
         return np.unique(flat)
-    m = np.zeros(size, dtype=bool)
-    m[flat] = True
-    return np.flatnonzero(m)
+    buf = getattr(_SCRATCH, "positions", None)
+    if buf is None or len(buf) < size:
+        buf = _SCRATCH.positions = np.empty(max(size, 1), dtype=np.int32)
+    pos = np.arange(len(flat), dtype=np.int32)
+    buf[flat] = pos  # any one of a value's positions is left: every value keeps exactly one
+    return np.sort(flat[buf[flat] == pos])
 
 
 def _strides(shp: tuple[int, ...]) -> np.ndarray:

@@ -55,3 +55,28 @@ def test_empty_and_bad_grid():
     assert len(m.faces) == 0
     with pytest.raises(ValueError, match="whole coarse cells"):
         evaluate_sparse(sphere, GridSpec(np.zeros(3), np.ones(3) * 0.33, 0.01, levels=3))
+
+
+def test_unique_indices_match_numpy_across_calls_and_threads():
+    """runtime.grid._unique keeps a scratch array between calls (per thread): stale entries from
+    a larger grid, a smaller grid after it, and two threads at once must not change the answer."""
+    import threading
+
+    from runtime.grid import _unique
+    rng = np.random.default_rng(1)
+    for size in (5000, 2_000_000, 70_000, 2_000_000, 300):
+        for n in (0, 10, 1500, 40_000, 600_000):
+            flat = rng.integers(0, size, n)
+            np.testing.assert_array_equal(_unique(flat, size), np.unique(flat))
+    errors = []
+
+    def worker(seed):
+        r = np.random.default_rng(seed)
+        for _ in range(20):
+            flat = r.integers(0, 100_000, 30_000)
+            if not np.array_equal(_unique(flat, 100_000), np.unique(flat)):
+                errors.append(seed)
+    threads = [threading.Thread(target=worker, args=(s,)) for s in (2, 3)]
+    [t.start() for t in threads]
+    [t.join() for t in threads]
+    assert not errors
