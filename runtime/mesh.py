@@ -43,19 +43,43 @@ def barycentric(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
     return out / np.maximum(out.sum(1, keepdims=True), 1e-12)
 
 
+def _empty_mesh() -> Mesh:
+    return Mesh(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.float32))
+
+
 def extract_surface(grid: SparseGrid | BandGrid, level: float = 0.0) -> Mesh:
-    """The ``level`` isosurface of ``grid`` (outward normals, faces oriented outward)."""
+    """The ``level`` isosurface of ``grid`` (outward normals, faces oriented outward).
+
+    A band grid's surface (level 0) is meshed on the box of its crossed cells alone: marching
+    cubes walks every cell of the volume it is given, mask or not, and that box is a part of the
+    grid fitted around the posed subject (the same vertices, faces and normals as the whole grid)."""
     from skimage.measure import marching_cubes
     v = grid.values
-    mask = grid.mask
-    if not (v.min() < level < v.max()) or not mask.any():
-        return Mesh(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.float32))
+    offset = np.zeros(3)
+    if isinstance(grid, BandGrid) and level == 0.0:
+        if not len(grid.crossed):
+            return _empty_mesh()
+        # a cell's nodes are its base and base + 1; one node more on each side keeps the central
+        # differences skimage takes its normals from
+        lo = np.maximum(grid.crossed.min(0) - 1, 0)
+        hi = np.minimum(grid.crossed.max(0) + 3, v.shape)
+        v = v[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+        mask = np.zeros(v.shape, dtype=bool)
+        c = grid.crossed - lo + 1  # skimage meshes the cell whose upper corner is a True node
+        mask[c[:, 0], c[:, 1], c[:, 2]] = True
+        offset = lo * grid.spec.spacing
+    else:
+        mask = grid.mask
+        if not mask.any():
+            return _empty_mesh()
+    if not (v.min() < level < v.max()):
+        return _empty_mesh()
     try:
         verts, faces, normals, _ = marching_cubes(v, level=level, spacing=(grid.spec.spacing,) * 3,
                                                   mask=mask, gradient_direction="descent")
     except RuntimeError:  # scikit-image: "No surface found" within the mask
-        return Mesh(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.float32))
-    verts = verts + grid.spec.lo
+        return _empty_mesh()
+    verts = verts + (grid.spec.lo + offset)
     # With "descent" skimage winds faces outward for a field that grows outward (an SDF), and
     # its normals point down the field: negate them to point outward.
     return Mesh(verts.astype(np.float32), faces.astype(np.int32), (-normals).astype(np.float32))

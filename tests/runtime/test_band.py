@@ -304,3 +304,22 @@ def test_interpolated_normals_are_the_features_at_each_vertex(mode):
     np.testing.assert_allclose(exact.mesh.normals, fld.normals(exact.mesh.vertices.astype(np.float64)), atol=1e-6)
     with pytest.raises(ValueError, match="normal_source: expected one of interpolated, exact"):
         SurfaceConfig(normal_source="gradient")
+
+
+@pytest.mark.parametrize("centre", [(0.1, 0.0, -0.05), (0.35, -0.3, 0.2)], ids=["inside", "at-the-edge"])
+def test_band_mesh_on_the_crossed_box_is_the_whole_grids_mesh(centre):
+    """extract_surface meshes a band grid on the box of its crossed cells (plus a node for the
+    normals' differences): the same vertices, faces and normals as marching cubes on the whole grid,
+    also when the surface runs off the grid's edge."""
+    from skimage.measure import marching_cubes
+    f = lambda p: sphere(p, c=centre, r=0.25)  # noqa: E731
+    spec = spec_for()
+    g = evaluate_band(f, spec, BandConfig(lipschitz=1.0, coarse_lipschitz=1.0))
+    box = (g.crossed.max(0) - g.crossed.min(0) + 3).prod()
+    assert box < 0.7 * g.values.size  # a box smaller than the grid, or this tests nothing
+    v, faces, normals, _ = marching_cubes(g.values, level=0.0, spacing=(spec.spacing,) * 3, mask=g.mask,
+                                          gradient_direction="descent")
+    m = extract_surface(g)
+    np.testing.assert_array_equal(m.faces, faces)
+    np.testing.assert_allclose(m.vertices, v + spec.lo, atol=1e-6)
+    np.testing.assert_allclose(m.normals, -normals, atol=1e-5)
