@@ -37,6 +37,9 @@ class FieldConfig:
     spin: bool = True
     """Let onnxruntime's worker threads spin between calls (faster for the many small calls of a
     frame; off saves CPU when idle)."""
+    flush_denormals: bool = True
+    """Flush subnormal floats to zero in the graphs (onnxruntime's ``session.set_denormal_as_zero``):
+    the softmax of f_w and the leaky slopes make them, and a CPU takes many cycles for each."""
 
 
 @dataclass(frozen=True)
@@ -118,6 +121,8 @@ class SubjectField:
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if cfg.spin else "0")
+        if cfg.flush_denormals:
+            opts.add_session_config_entry("session.set_denormal_as_zero", "1")
         available = ort.get_available_providers()
         providers = [p for p in (cfg.providers or ("CUDAExecutionProvider", "CPUExecutionProvider")) if p in available]
         if not providers:
