@@ -98,6 +98,31 @@ class ValidationConfig:
 
 
 @dataclass(frozen=True)
+class PointWeightsConfig:
+    """The blend weights f_w is taught at query points (the ``weights_points`` loss).
+
+    ``nearest`` copies the weights of the nearest posed body vertex, as the official code does.
+    Off the body that target jumps where the nearest vertex changes bone: halfway between the legs
+    a skirt point is the left thigh's on one side and the right thigh's on the other, so the
+    canonical skirt is torn there and f_CSDF has to learn the tear for every pose. ``diffused``
+    spreads the body's weights outwards (a kernel over body vertices whose width grows with the
+    point's distance to the body), so such a point blends both thighs and moves with both; on
+    the body it is the nearest vertex's weights still."""
+    kind: str = "nearest"
+    """``nearest`` or ``diffused``. Measured on the default subject (README, "Training"): diffused
+    fits the held-out random poses' skirt a little better and tears the hand that hangs beside the
+    skirt in the walk (it blends hand and hip weights there), so nearest stays the default."""
+    spread: float = 1.0
+    """Kernel width as a fraction of the point's distance to the body (diffused)."""
+    blend: float = 0.02
+    """Metres: within this of the body the target fades to the nearest vertex's weights (diffused)."""
+    neighbours: int = 48
+    """Body vertices the kernel reaches (the nearest of every ``stride``-th vertex)."""
+    stride: int = 8
+    """Every stride-th body vertex carries the kernel (a coarser body reaches farther)."""
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """Everything ``ngif train`` does, with its defaults."""
 
@@ -107,6 +132,8 @@ class TrainConfig:
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
     """Training samples per scan (the sample cache)."""
     validation: ValidationConfig = field(default_factory=ValidationConfig)
+    point_weights: PointWeightsConfig = field(default_factory=PointWeightsConfig)
+    """Targets of f_w at query points."""
     weights_loss: str = "kl"
     """How f_w's weights are compared with target weights: ``kl`` (KL divergence of the softmax from the
     target) or ``l1`` (the official code's). L1 through a softmax stops learning once the softmax

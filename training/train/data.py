@@ -16,7 +16,7 @@ from torch import Tensor
 from runtime.body import BodyModel, pose_body
 from runtime.fileio import read_npz
 from training.model.networks import Frames
-from training.train.config import BatchConfig
+from training.train.config import BatchConfig, PointWeightsConfig
 
 
 class SampleError(ValueError):
@@ -52,6 +52,12 @@ class Batch:
     """(F, Pb, 24) their skinning weights."""
     sdf_weight: Tensor | None = None
     """(F, P) weight of each point in the SDF loss (by the set it was drawn from); None: all 1."""
+    target_weights: Tensor | None = None
+    """(F, P, 24) what f_w is taught at the points (``PointWeightsConfig``); None: ``nearest_weights``."""
+
+    @property
+    def point_targets(self) -> Tensor:
+        return self.nearest_weights if self.target_weights is None else self.target_weights
 
     @property
     def num_points(self) -> int:
@@ -70,9 +76,39 @@ class PointSet:
     """(S, P, 3) normal of the closest scan surface point."""
     body_index: Tensor
     """(S, P) int64 nearest posed body vertex."""
+    target_weights: Tensor | None = None
+    """(S, P, 24) float16 blend weights f_w is taught at each point; None: the nearest vertex's."""
 
     def index(self, i: Tensor) -> "PointSet":
-        return PointSet(self.points[i], self.sdf[i], self.normals[i], self.body_index[i])
+        t = None if self.target_weights is None else self.target_weights[i]
+        return PointSet(self.points[i], self.sdf[i], self.normals[i], self.body_index[i], t)
+
+
+def diffused_weights(points: np.ndarray, body_vertices: np.ndarray, nearest: np.ndarray,
+                     body_weights: np.ndarray, cfg: PointWeightsConfig) -> np.ndarray:
+    """(P, 24) blend weights spread off the body (``PointWeightsConfig``) at (P, 3) posed points.
+
+    A kernel over the ``neighbours`` nearest of every ``stride``-th posed body vertex, of width
+    ``spread`` times the point's distance to the body (at least ``spread * blend``), relative to
+    the nearest of them, so two bones the point is about equally far from share it; within
+    ``blend`` of the body it fades to the weights of the nearest vertex (``nearest``, of the whole
+    body). Every row sums to 1."""
+    from scipy.spatial import cKDTree
+    points = np.asarray(points, np.float64)
+    coarse = np.arange(0, len(body_vertices), max(1, cfg.stride))
+    k = min(cfg.neighbours, len(coarse))
+    d, j = cKDTree(body_vertices[coarse]).query(points, k=k, workers=-1)
+    d, j = d.reshape(len(points), k), j.reshape(len(points), k)
+    dmin = np.linalg.norm(points - body_vertices[nearest], axis=1)
+    sigma = cfg.spread * np.maximum(dmin, cfg.blend)
+    kern = np.exp(-(d ** 2 - d[:, :1] ** 2) / (2 * sigma[:, None] ** 2))
+    kern /= kern.sum(1, keepdims=True)
+    from scipy.sparse import csr_matrix
+    spread_to = csr_matrix((kern.ravel(), j.ravel(), np.arange(0, kern.size + 1, k)), shape=(len(points), len(coarse)))
+    far = spread_to @ body_weights[coarse]
+    lam = np.clip(dmin / max(cfg.blend, 1e-9), 0.0, 1.0)[:, None]
+    w = (1 - lam) * body_weights[nearest] + lam * far
+    return w / w.sum(1, keepdims=True)
 
 
 @dataclass
@@ -140,6 +176,27 @@ class SampleBank:
                           body_vertices=t("body_vertices"), body_weights=torch.as_tensor(body.weights, dtype=torch.float32),
                           frames=frames, sigmas=sigmas, poses=poses)
 
+    def with_point_weights(self, cfg: PointWeightsConfig, progress: bool = False) -> "SampleBank":
+        """This bank with each set's f_w targets made by ``cfg`` (nothing to make for ``nearest``)."""
+        if cfg.kind == "nearest":
+            return self
+        if cfg.kind != "diffused":
+            raise SampleError(f"point_weights.kind: expected nearest or diffused, got {cfg.kind!r}")
+        from tqdm import tqdm
+        W = self.body_weights.numpy().astype(np.float64)
+        sets = {}
+        bar = tqdm(total=self.num_scans * len(self.sets), desc="f_w targets", unit="set", disable=not progress)
+        for name, ps in self.sets.items():
+            out = torch.empty(ps.points.shape[:2] + (W.shape[1],), dtype=torch.float16)
+            for s in range(self.num_scans):
+                out[s] = torch.from_numpy(diffused_weights(ps.points[s].numpy(), self.body_vertices[s].numpy().astype(np.float64),
+                                                           ps.body_index[s].numpy(), W, cfg).astype(np.float16))
+                bar.update()
+            sets[name] = PointSet(ps.points, ps.sdf, ps.normals, ps.body_index, out)
+        bar.close()
+        return SampleBank(ids=self.ids, sequences=self.sequences, sets=sets, body_vertices=self.body_vertices,
+                          body_weights=self.body_weights, frames=self.frames, sigmas=self.sigmas, poses=self.poses)
+
     def subset(self, idx: list[int]) -> "SampleBank":
         i = torch.as_tensor(idx, dtype=torch.int64)
         return SampleBank(ids=[self.ids[k] for k in idx], sequences=[self.sequences[k] for k in idx],
@@ -160,7 +217,7 @@ class SampleBank:
         return {n: c for n, c in want.items() if c}
 
     def _gather(self, scans: Tensor, counts: dict[str, int], gen: torch.Generator | None, first: bool = False):
-        pts, sdf, nrm, idx = [], [], [], []
+        pts, sdf, nrm, idx, tw = [], [], [], [], []
         for name, n in counts.items():
             ps = self.sets[name]
             avail = ps.points.shape[1]
@@ -173,7 +230,9 @@ class SampleBank:
             sdf.append(ps.sdf[s, k])
             nrm.append(ps.normals[s, k])
             idx.append(ps.body_index[s, k])
-        return torch.cat(pts, 1), torch.cat(sdf, 1), torch.cat(nrm, 1), torch.cat(idx, 1)
+            tw.append(None if ps.target_weights is None else ps.target_weights[s, k])
+        targets = None if any(t is None for t in tw) else torch.cat(tw, 1).float()
+        return torch.cat(pts, 1), torch.cat(sdf, 1), torch.cat(nrm, 1), torch.cat(idx, 1), targets
 
     def sample(self, cfg: BatchConfig, gen: torch.Generator) -> Batch:
         """A random batch: ``cfg.frames`` scans (without repeats while there are enough), their points."""
@@ -181,7 +240,7 @@ class SampleBank:
         scans = torch.randperm(S, generator=gen)[:cfg.frames] if cfg.frames <= S else \
             torch.randint(S, (cfg.frames,), generator=gen)
         counts = self.counts(cfg)
-        pts, sdf, nrm, idx = self._gather(scans, counts, gen)
+        pts, sdf, nrm, idx, targets = self._gather(scans, counts, gen)
         vb = torch.randint(self.body_vertices.shape[1], (len(scans), cfg.body), generator=gen)
         per_set = {"surface": cfg.surface_weight, "uniform": cfg.uniform_weight,
                    **{f"near{k}": w for k, w in enumerate(cfg.near_weights)}}
@@ -191,15 +250,15 @@ class SampleBank:
             weight = weight.expand(len(scans), -1)
         return Batch(frames=self.frames.index(scans), points=pts, sdf=sdf, normals=nrm,
                      nearest_weights=self.body_weights[idx], body_points=self.body_vertices[scans[:, None], vb],
-                     body_weights=self.body_weights[vb], sdf_weight=weight)
+                     body_weights=self.body_weights[vb], sdf_weight=weight, target_weights=targets)
 
     def fixed(self, scans: list[int], counts: dict[str, int]) -> Batch:
         """A deterministic batch (the first points of each set): for validation."""
         s = torch.as_tensor(scans, dtype=torch.int64)
-        pts, sdf, nrm, idx = self._gather(s, counts, None, first=True)
+        pts, sdf, nrm, idx, targets = self._gather(s, counts, None, first=True)
         empty = torch.zeros(len(scans), 0, 3)
         return Batch(frames=self.frames.index(s), points=pts, sdf=sdf, normals=nrm, nearest_weights=self.body_weights[idx],
-                     body_points=empty, body_weights=torch.zeros(len(scans), 0, 24))
+                     body_points=empty, body_weights=torch.zeros(len(scans), 0, 24), target_weights=targets)
 
 
 def split_sequences(sequences: list[str], held_out: tuple[str, ...], fraction: float, seed: int

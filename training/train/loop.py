@@ -91,6 +91,11 @@ def check_stages(cfg: TrainConfig, model: NeuralGIF) -> None:
             raise TrainError(f"{where}.loss: every loss weight is 0")
 
 
+def check_point_weights(cfg: TrainConfig) -> None:
+    if cfg.point_weights.kind not in ("nearest", "diffused"):
+        raise TrainError(f"point_weights.kind: expected nearest or diffused, got {cfg.point_weights.kind!r}")
+
+
 @contextmanager
 def flush_denormals():
     """Denormals flushed to zero while training (they make LeakyReLU/softplus layers crawl on CPU),
@@ -157,6 +162,7 @@ class Trainer:
         check_stages(cfg, self.model)
         if cfg.weights_loss not in ("kl", "l1"):
             raise TrainError(f"weights_loss: expected kl or l1, got {cfg.weights_loss!r}")
+        check_point_weights(cfg)
         self.gen = torch.Generator().manual_seed(cfg.seed + RANK_SEED * self.dist.rank)
         broadcast_module(self.model, self.dist)  # the same seed made the same model; make sure
         self.step = 0
@@ -200,7 +206,8 @@ class Trainer:
         d = self.device
         return Batch(frames=b.frames.to(d), points=b.points.to(d), sdf=b.sdf.to(d), normals=b.normals.to(d),
                      nearest_weights=b.nearest_weights.to(d), body_points=b.body_points.to(d),
-                     body_weights=b.body_weights.to(d), sdf_weight=None if b.sdf_weight is None else b.sdf_weight.to(d))
+                     body_weights=b.body_weights.to(d), sdf_weight=None if b.sdf_weight is None else b.sdf_weight.to(d),
+                     target_weights=None if b.target_weights is None else b.target_weights.to(d))
 
     def losses(self, st: StageConfig, b: Batch) -> dict[str, Tensor]:
         L, m = st.loss, self.model
@@ -219,7 +226,7 @@ class Trainer:
             else:
                 r, w = {}, m.blend_weights(b.points, b.frames)
             if L.weights_points:
-                out["weights_points"] = self.weights_distance(w, b.nearest_weights)
+                out["weights_points"] = self.weights_distance(w, b.point_targets)
             if L.sdf:
                 err = (r["sdf"] - b.sdf).abs()
                 out["sdf"] = err.mean() if b.sdf_weight is None else (err * b.sdf_weight).sum() / b.sdf_weight.sum()

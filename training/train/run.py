@@ -22,7 +22,7 @@ from training.export.profile import ExportError, export_profile, pose_identity
 from training.model.networks import fit_bone_radii
 from training.train.config import TrainConfig
 from training.train.data import SampleBank, split_sequences
-from training.train.loop import Trainer, TrainError, pick_device
+from training.train.loop import Trainer, TrainError, check_point_weights, pick_device
 
 CACHE_DIRNAME = ".ngif-cache"
 
@@ -162,6 +162,7 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
     out = Path(out)
     work = Path(work) if work is not None else out.with_name(out.stem + ".train")
     work.mkdir(parents=True, exist_ok=True)
+    check_point_weights(cfg)  # before the sampling, not after it
     (work / "config.json").write_text(json.dumps(to_dict(cfg), indent=1))
     body = load_body_model(body_path)
     sets = open_datasets(data, body, layout, scale)
@@ -188,6 +189,8 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
     cache_secs = time.perf_counter() - t_cache
 
     bank = SampleBank.load(files, seqs, body)
+    if any(st.loss.weights_points for st in cfg.stages) and cfg.model.skinning == "learned":
+        bank = bank.with_point_weights(cfg.point_weights, progress=progress and main)
     tr = [i for i, q in enumerate(seqs) if q in train_seqs]
     va = [i for i, q in enumerate(seqs) if q in val_seqs]
     train_bank, val_bank = bank.subset(tr), (bank.subset(va) if va else None)
