@@ -54,7 +54,7 @@ def default_stages() -> tuple[StageConfig, ...]:
                     loss=LossWeights(weights_body=1.0, weights_points=1.0)),
         StageConfig("sdf", 4000, ("weights", "sdf"), displacement=False, lr=1e-3, lr_end=3e-4,
                     loss=LossWeights(sdf=1.0, weights_body=0.02, weights_points=0.005)),
-        StageConfig("deform", 12000, ("deform", "sdf"), displacement=True, lr=5e-4, lr_end=2e-5,
+        StageConfig("deform", 17000, ("deform", "sdf"), displacement=True, lr=5e-4, lr_end=2e-5,
                     loss=LossWeights(sdf=1.0, offset=1.0)),
         StageConfig("normals", 1500, ("normal",), displacement=True, lr=1e-3, lr_end=5e-5,
                     loss=LossWeights(normal=1.0)),
