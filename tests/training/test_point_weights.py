@@ -63,3 +63,12 @@ def test_ngif_train_refuses_an_unknown_kind_before_sampling(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "point_weights.kind" in err and "nowhere" not in err  # refused before the data is opened
     assert not out.exists()
+
+
+@pytest.mark.parametrize("setting", ["point_weights.spread=0", "point_weights.blend=-1",
+                                     "point_weights.neighbours=0", "point_weights.stride=0"])
+def test_bad_diffusion_settings_are_named(tmp_path, capsys, setting):
+    from app.cli import main
+    assert main(["train", "--data", str(tmp_path / "nowhere"), "--out", str(tmp_path / "p.ngif"),
+                 "--set", "point_weights.kind=diffused", "--set", setting]) == 2
+    assert setting.split("=")[0] in capsys.readouterr().err

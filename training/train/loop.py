@@ -92,8 +92,16 @@ def check_stages(cfg: TrainConfig, model: NeuralGIF) -> None:
 
 
 def check_point_weights(cfg: TrainConfig) -> None:
-    if cfg.point_weights.kind not in ("nearest", "diffused"):
-        raise TrainError(f"point_weights.kind: expected nearest or diffused, got {cfg.point_weights.kind!r}")
+    pw = cfg.point_weights
+    if pw.kind not in ("nearest", "diffused"):
+        raise TrainError(f"point_weights.kind: expected nearest or diffused, got {pw.kind!r}")
+    for name in ("spread", "blend"):
+        v = getattr(pw, name)
+        if not (v > 0 and math.isfinite(v)):
+            raise TrainError(f"point_weights.{name}: expected a positive number, got {v!r}")
+    for name in ("neighbours", "stride"):
+        if getattr(pw, name) < 1:
+            raise TrainError(f"point_weights.{name}: expected 1 or more, got {getattr(pw, name)!r}")
 
 
 @contextmanager
