@@ -59,10 +59,10 @@ def extract_surface(grid: SparseGrid | BandGrid, level: float = 0.0) -> Mesh:
     if isinstance(grid, BandGrid) and level == 0.0:
         if not len(grid.crossed):
             return _empty_mesh()
-        # a cell's nodes are its base and base + 1; one node more on each side keeps the central
-        # differences skimage takes its normals from
-        lo = np.maximum(grid.crossed.min(0) - 1, 0)
-        hi = np.minimum(grid.crossed.max(0) + 3, v.shape)
+        # a cell's nodes are its base and base + 1 (skimage takes a vertex's normal from its
+        # cell's own corners, so nothing outside the box changes the mesh)
+        lo = grid.crossed.min(0)
+        hi = grid.crossed.max(0) + 2
         v = v[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
         mask = np.zeros(v.shape, dtype=bool)
         c = grid.crossed - lo + 1  # skimage meshes the cell whose upper corner is a True node

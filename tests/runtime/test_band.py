@@ -308,14 +308,13 @@ def test_interpolated_normals_are_the_features_at_each_vertex(mode):
 
 @pytest.mark.parametrize("centre", [(0.1, 0.0, -0.05), (0.35, -0.3, 0.2)], ids=["inside", "at-the-edge"])
 def test_band_mesh_on_the_crossed_box_is_the_whole_grids_mesh(centre):
-    """extract_surface meshes a band grid on the box of its crossed cells (plus a node for the
-    normals' differences): the same vertices, faces and normals as marching cubes on the whole grid,
-    also when the surface runs off the grid's edge."""
+    """extract_surface meshes a band grid on the box of its crossed cells: the same vertices, faces
+    and normals as marching cubes on the whole grid, also when the surface runs off the grid's edge."""
     from skimage.measure import marching_cubes
     f = lambda p: sphere(p, c=centre, r=0.25)  # noqa: E731
     spec = spec_for()
     g = evaluate_band(f, spec, BandConfig(lipschitz=1.0, coarse_lipschitz=1.0))
-    box = (g.crossed.max(0) - g.crossed.min(0) + 3).prod()
+    box = (g.crossed.max(0) - g.crossed.min(0) + 2).prod()
     assert box < 0.7 * g.values.size  # a box smaller than the grid, or this tests nothing
     v, faces, normals, _ = marching_cubes(g.values, level=0.0, spacing=(spec.spacing,) * 3, mask=g.mask,
                                           gradient_direction="descent")
