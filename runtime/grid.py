@@ -244,9 +244,14 @@ class BandGrid:
     def mask(self) -> np.ndarray:
         """(nx, ny, nz) bool for scikit-image's ``marching_cubes(mask=)``, which meshes the cell whose
         upper corner is a True node: the crossed cells only."""
-        m = np.zeros(self.values.shape, dtype=bool)
+        return self.box_mask(np.zeros(3, dtype=np.int64), self.values.shape)
+
+    def box_mask(self, lo: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+        """:attr:`mask` on the nodes of a box starting at node ``lo`` (3,) of this grid, of ``shape``
+        (holding every crossed cell)."""
+        m = np.zeros(shape, dtype=bool)
         if len(self.crossed):
-            c = self.crossed + 1
+            c = self.crossed - lo + 1
             m[c[:, 0], c[:, 1], c[:, 2]] = True
         return m
 

@@ -64,9 +64,7 @@ def extract_surface(grid: SparseGrid | BandGrid, level: float = 0.0) -> Mesh:
         lo = grid.crossed.min(0)
         hi = grid.crossed.max(0) + 2
         v = v[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
-        mask = np.zeros(v.shape, dtype=bool)
-        c = grid.crossed - lo + 1  # skimage meshes the cell whose upper corner is a True node
-        mask[c[:, 0], c[:, 1], c[:, 2]] = True
+        mask = grid.box_mask(lo, v.shape)
         offset = lo * grid.spec.spacing
     else:
         mask = grid.mask

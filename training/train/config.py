@@ -97,6 +97,10 @@ class ValidationConfig:
     """Near-surface points per validation scan."""
 
 
+POINT_WEIGHT_KINDS = ("nearest", "diffused")
+"""What ``PointWeightsConfig.kind`` may be."""
+
+
 @dataclass(frozen=True)
 class PointWeightsConfig:
     """The blend weights f_w is taught at query points (the ``weights_points`` loss).

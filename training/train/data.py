@@ -16,7 +16,7 @@ from torch import Tensor
 from runtime.body import BodyModel, pose_body
 from runtime.fileio import read_npz
 from training.model.networks import Frames
-from training.train.config import BatchConfig, PointWeightsConfig
+from training.train.config import POINT_WEIGHT_KINDS, BatchConfig, PointWeightsConfig
 
 
 class SampleError(ValueError):
@@ -178,22 +178,23 @@ class SampleBank:
 
     def with_point_weights(self, cfg: PointWeightsConfig, progress: bool = False) -> "SampleBank":
         """This bank with each set's f_w targets made by ``cfg`` (nothing to make for ``nearest``)."""
+        if cfg.kind not in POINT_WEIGHT_KINDS:
+            raise SampleError(f"point_weights.kind: expected one of {', '.join(POINT_WEIGHT_KINDS)}, got {cfg.kind!r}")
         if cfg.kind == "nearest":
             return self
-        if cfg.kind != "diffused":
-            raise SampleError(f"point_weights.kind: expected nearest or diffused, got {cfg.kind!r}")
         from tqdm import tqdm
         W = self.body_weights.numpy().astype(np.float64)
-        sets = {}
-        bar = tqdm(total=self.num_scans * len(self.sets), desc="f_w targets", unit="set", disable=not progress)
-        for name, ps in self.sets.items():
-            out = torch.empty(ps.points.shape[:2] + (W.shape[1],), dtype=torch.float16)
-            for s in range(self.num_scans):
-                out[s] = torch.from_numpy(diffused_weights(ps.points[s].numpy(), self.body_vertices[s].numpy().astype(np.float64),
-                                                           ps.body_index[s].numpy(), W, cfg).astype(np.float16))
-                bar.update()
-            sets[name] = PointSet(ps.points, ps.sdf, ps.normals, ps.body_index, out)
-        bar.close()
+        names = list(self.sets)
+        sizes = [self.sets[n].points.shape[1] for n in names]
+        out = {n: torch.empty((self.num_scans, k, W.shape[1]), dtype=torch.float16) for n, k in zip(names, sizes)}
+        for s in tqdm(range(self.num_scans), desc="f_w targets", unit="scan", disable=not progress):
+            # every set of a scan at once: one tree over its posed body
+            pts = np.concatenate([self.sets[n].points[s].numpy() for n in names])
+            idx = np.concatenate([self.sets[n].body_index[s].numpy() for n in names])
+            w = diffused_weights(pts, self.body_vertices[s].numpy().astype(np.float64), idx, W, cfg).astype(np.float16)
+            for n, part in zip(names, np.split(w, np.cumsum(sizes)[:-1])):
+                out[n][s] = torch.from_numpy(part)
+        sets = {n: PointSet(ps.points, ps.sdf, ps.normals, ps.body_index, out[n]) for n, ps in self.sets.items()}
         return SampleBank(ids=self.ids, sequences=self.sequences, sets=sets, body_vertices=self.body_vertices,
                           body_weights=self.body_weights, frames=self.frames, sigmas=self.sigmas, poses=self.poses)
 

@@ -22,7 +22,7 @@ from torch import Tensor
 from runtime.fileio import atomic_write
 from training.config import to_dict
 from training.model.networks import NETWORKS, NeuralGIF
-from training.train.config import StageConfig, TrainConfig
+from training.train.config import POINT_WEIGHT_KINDS, StageConfig, TrainConfig
 from training.train.data import Batch, SampleBank
 from training.train.distributed import DistInfo, average_gradients, barrier, broadcast_module, mean_values
 
@@ -93,8 +93,8 @@ def check_stages(cfg: TrainConfig, model: NeuralGIF) -> None:
 
 def check_point_weights(cfg: TrainConfig) -> None:
     pw = cfg.point_weights
-    if pw.kind not in ("nearest", "diffused"):
-        raise TrainError(f"point_weights.kind: expected nearest or diffused, got {pw.kind!r}")
+    if pw.kind not in POINT_WEIGHT_KINDS:
+        raise TrainError(f"point_weights.kind: expected one of {', '.join(POINT_WEIGHT_KINDS)}, got {pw.kind!r}")
     for name in ("spread", "blend"):
         v = getattr(pw, name)
         if not (v > 0 and math.isfinite(v)):
