@@ -646,6 +646,7 @@ def record(*, profile: str | Path = "default", motion: str | Path | None = "defa
             if writer is not None:
                 written = writer.close(partial=stopped)
         finally:
+            field.close()
             if own_renderer:
                 renderer.release()
         if error is not None and written is not None:

@@ -6,6 +6,8 @@ forward kinematics, the code training uses) and keeps the per-frame constants; `
 """
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Callable
 
@@ -26,7 +28,15 @@ class FieldConfig:
     chunk: int = 8192
     """Points per graph call: 2k-16k beat one large batch here (cache-sized activations)."""
     threads: int = 0
-    """onnxruntime intra-op threads (0: its default, all cores)."""
+    """CPU threads the field uses in all (0: one per core)."""
+    workers: int = 0
+    """Python threads that run graph calls side by side, each on its own share of the points, with
+    every operator on one thread (0: as many as ``threads``; on CUDA always one). 1: a single caller
+    whose operators use onnxruntime's own thread pool of ``threads``. The chunks' Gemms (8k x 128 @
+    128 x 128) and the operators between them split poorly over onnxruntime's threads: on two cores
+    here two workers make a tracked frame at 128 cells 1.4x faster (``ngif bench runtime --workers``)."""
+    min_split: int = 512
+    """Smallest share of a call worth handing to another worker (fewer points run in one piece)."""
     providers: tuple[str, ...] = ()
     """Execution providers in order of preference; empty: CUDA when available (``onnxruntime-gpu``
     and a GPU), then CPU."""
@@ -35,8 +45,8 @@ class FieldConfig:
     constant-weight layers at load, through onnxruntime.quantization, which needs the ``onnx``
     package). ``ngif bench runtime --precision int8`` measures what it costs in accuracy."""
     spin: bool = True
-    """Let onnxruntime's worker threads spin between calls (faster for the many small calls of a
-    frame; off saves CPU when idle)."""
+    """Let onnxruntime's worker threads spin between calls (with ``workers=1``: faster for the many
+    small calls of a frame; off saves CPU when idle)."""
     flush_denormals: bool = True
     """Flush subnormal floats to zero in the graphs (onnxruntime's ``session.set_denormal_as_zero``):
     the softmax of f_w and the leaky slopes make them, and a CPU takes many cycles for each."""
@@ -104,6 +114,26 @@ def quantize_int8(blob: bytes) -> bytes:
             return f.read()
 
 
+def _cores() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def split_points(n: int, chunk: int, workers: int, min_split: int) -> list[tuple[int, int]]:
+    """(start, stop) of the pieces a call of ``n`` points runs in: at most ``chunk`` points each,
+    as many pieces as a multiple of ``workers`` (so each worker gets the same share), but no more
+    pieces under ``min_split`` points than the chunk alone makes."""
+    if n <= 0:
+        return []
+    k = -(-n // max(1, chunk))
+    if workers > 1:
+        k = max(k, min(-(-k // workers) * workers, n // max(1, min_split)))
+    size = -(-n // k)
+    return [(i, min(i + size, n)) for i in range(0, n, size)]
+
+
 class SubjectField:
     """The profile's SDF and normal graphs (and its normal head), evaluated for one frame at a time."""
 
@@ -115,23 +145,40 @@ class SubjectField:
                                "(no f_w); it needs a weights_fn to evaluate")
         if cfg.precision not in ("fp32", "int8"):
             raise ValueError(f"precision: expected 'fp32' or 'int8', got {cfg.precision!r}")
+        available = ort.get_available_providers()
+        providers = [p for p in (cfg.providers or ("CUDAExecutionProvider", "CPUExecutionProvider")) if p in available]
+        if not providers:
+            raise ValueError(f"providers: none of {list(cfg.providers)} is available (onnxruntime has {available})")
+        if cfg.workers < 0 or cfg.threads < 0:
+            raise ValueError(f"workers, threads: expected 0 (automatic) or more, got {cfg.workers}, {cfg.threads}")
+        on_gpu = providers[0] != "CPUExecutionProvider"
+        self.workers = 1 if on_gpu else (cfg.workers or cfg.threads or _cores())
+
+        graphs = {g: (quantize_int8(blob) if cfg.precision == "int8" else blob) for g, blob in profile.graphs.items()}
         opts = ort.SessionOptions()
-        if cfg.threads:
-            opts.intra_op_num_threads = cfg.threads
+        # Beside several workers every operator runs on one thread: a session with a thread pool of
+        # its own splits each small operator, and spins its threads after each call against the
+        # workers and the frame's numpy work (half the points per second here).
+        threads = max(1, cfg.threads // self.workers) if cfg.threads else (1 if self.workers > 1 else 0)
+        if threads:
+            opts.intra_op_num_threads = threads
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if cfg.spin else "0")
         if cfg.flush_denormals:
             opts.add_session_config_entry("session.set_denormal_as_zero", "1")
-        available = ort.get_available_providers()
-        providers = [p for p in (cfg.providers or ("CUDAExecutionProvider", "CPUExecutionProvider")) if p in available]
-        if not providers:
-            raise ValueError(f"providers: none of {list(cfg.providers)} is available (onnxruntime has {available})")
-        graphs = {g: (quantize_int8(blob) if cfg.precision == "int8" else blob) for g, blob in profile.graphs.items()}
+        # one session serves every worker: onnxruntime's run is thread-safe
         self.sessions = {g: ort.InferenceSession(blob, opts, providers=providers) for g, blob in graphs.items()}
         self.providers = self.sessions["sdf"].get_providers()
         self.frame: FrameConstants | None = None
         self.queries = 0
+        self._pool: ThreadPoolExecutor | None = None
+
+    def close(self) -> None:
+        """Stop the worker threads (the field still works: a later call starts them again)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
 
     def set_frame(self, pose: np.ndarray, trans: np.ndarray | None = None, betas: np.ndarray | None = None) -> FrameConstants:
         self.frame = frame_constants(self.profile, pose, trans, betas)
@@ -145,14 +192,15 @@ class SubjectField:
             raise RuntimeError("set_frame() first")
         pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
         outs = {k: np.empty((len(pts), w), dtype=np.float32) for k, w in outputs.items()}
-        sess = self.sessions[graph]
         takes = self.profile.inputs[graph]
         feeds = {k: v for k, v in self.frame.feeds().items() if k in takes}
         rows = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in (per_point or {}).items() if k in takes}
         names = list(outputs)
-        for i in range(0, len(pts), self.cfg.chunk):
-            chunk = pts[i:i + self.cfg.chunk]
-            f = {**feeds, "points": chunk, **{k: v[i:i + self.cfg.chunk] for k, v in rows.items()}}
+        sess = self.sessions[graph]
+
+        def piece(lo: int, hi: int) -> None:
+            chunk = pts[lo:hi]
+            f = {**feeds, "points": chunk, **{k: v[lo:hi] for k, v in rows.items()}}
             if "point_weights" in takes and "point_weights" not in f:
                 f["point_weights"] = np.ascontiguousarray(self.weights_fn(chunk), dtype=np.float32)
             try:
@@ -164,7 +212,17 @@ class SubjectField:
                 if r.size != len(chunk) * width:
                     raise ProfileError(f"{self.profile.path}: graphs.{graph}: gave {name} of shape {r.shape} for "
                                        f"{len(chunk)} points (expected {len(chunk)} x {width})")
-                outs[name][i:i + len(chunk)] = r.reshape(len(chunk), width)
+                outs[name][lo:hi] = r.reshape(len(chunk), width)
+
+        bounds = split_points(len(pts), self.cfg.chunk, self.workers, self.cfg.min_split)
+        if len(bounds) < 2 or self.workers < 2:
+            for lo, hi in bounds:
+                piece(lo, hi)
+        else:
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="ngif-field-worker")
+            for fut in [self._pool.submit(piece, lo, hi) for lo, hi in bounds]:
+                fut.result()  # in order, so the first failing piece's error is the one raised
         self.queries += len(pts)
         return [outs[k] for k in names]
 

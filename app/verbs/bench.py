@@ -62,7 +62,10 @@ def add_parser(sub) -> None:
                          "size before training it, e.g. --set model.sdf_net.width=256")
     fl.add_argument("--points", type=int, default=100_000, help="points per timed call (default: %(default)s)")
     fl.add_argument("--chunk", type=int, default=8192, help="points per graph call (default: %(default)s)")
-    fl.add_argument("--threads", type=int, default=0, help="onnxruntime threads (0: its default)")
+    fl.add_argument("--threads", type=int, default=0, help="CPU threads the field uses (0: one per core)")
+    fl.add_argument("--workers", type=int, default=0,
+                    help="threads running graph calls side by side, each operator on one thread (0: as many as "
+                         "--threads; 1: one caller on onnxruntime's thread pool)")
     fl.add_argument("--repeat", type=int, default=3, help="timed calls; the best is reported")
     add_json_flag(fl)
     fl.set_defaults(func=run_field)
@@ -176,14 +179,14 @@ def _time_field(args: argparse.Namespace, prof, label: str, name: str) -> int:
     if prof.needs_point_weights:
         raise SystemExit(f"ngif bench field: error: {prof.path} copies weights from the body (an ablation); "
                          "it has no standalone graph to time")
-    fld = SubjectField(prof, FieldConfig(chunk=args.chunk, threads=args.threads))
+    fld = SubjectField(prof, FieldConfig(chunk=args.chunk, threads=args.threads, workers=args.workers))
     seq = open_motion(DEFAULT_MOTION_PATH)
     fr = fld.set_frame(seq.poses[seq.num_frames // 2], seq.trans[seq.num_frames // 2])
     rng = np.random.default_rng(0)
     pts = fr.joints[rng.integers(0, 24, args.points)] + rng.normal(scale=0.1, size=(args.points, 3))
     res = {"bench": "field", "profile": label, "settings": _settings(args),
            "points": args.points, "chunk": args.chunk,
-           "threads": args.threads, **_machine()}
+           "threads": args.threads, "workers": fld.workers, **_machine()}
     paths = [("sdf", fld.sdf), ("normal", fld.normals)]
     if prof.has_normal_head:  # the SDF pass with its features, and the head on them (what a frame runs)
         feats = fld.sdf_features(pts)[1]

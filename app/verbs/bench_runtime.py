@@ -64,7 +64,11 @@ def add_arguments(p: argparse.ArgumentParser, dest_prefix: str = "") -> None:
                    help="f_norm at the vertices on the SDF pass's blend weights and offsets interpolated along each "
                         "vertex's edge (the runtime's default; the angle to the exact path is reported), or the whole "
                         "normal path at every vertex. Default: %(default)s")
-    p.add_argument("--threads", dest=d + "threads", metavar="N", type=int, default=0, help="onnxruntime threads (0: its default)")
+    p.add_argument("--threads", dest=d + "threads", metavar="N", type=int, default=0,
+                   help="CPU threads the field uses in all (0: one per core)")
+    p.add_argument("--workers", dest=d + "workers", metavar="N", type=int, default=0,
+                   help="threads running graph calls side by side on shares of the points, each operator on "
+                        "one thread (0: as many as --threads; 1: one caller on onnxruntime's thread pool)")
     p.add_argument("--chunk", dest=d + "chunk", metavar="N", type=int, default=None,
                    help="points per graph call (default: FieldConfig's)")
     p.add_argument("--cuda", dest=d + "cuda", action="store_true",
@@ -87,7 +91,7 @@ def add_parser(bsub) -> None:
 def run(args: argparse.Namespace, prefix: str = "") -> int:
     a = {k[len(prefix):]: v for k, v in vars(args).items() if k.startswith(prefix)} if prefix else vars(args)
     res = bench_runtime(**{k: a[k] for k in ("profile", "motion", "frames", "rate", "start", "resolutions", "dense_frames", "cube_frames",
-                                               "precision", "compare", "no_reuse", "lipschitz", "coarse_lipschitz", "threads", "chunk", "cuda", "reuse_mode",
+                                               "precision", "compare", "no_reuse", "lipschitz", "coarse_lipschitz", "threads", "workers", "chunk", "cuda", "reuse_mode",
                                                "normal_source", "live_seconds", "plot")})
     res["command"] = getattr(args, "command_line", "")
     emit(res, args.json, _summary(res))
@@ -96,11 +100,11 @@ def run(args: argparse.Namespace, prefix: str = "") -> int:
 
 # -- the measurement ----------------------------------------------------------------------------
 
-def _field(prof, precision: str, threads: int, cuda: bool, chunk: int | None = None):
+def _field(prof, precision: str, threads: int, cuda: bool, chunk: int | None = None, workers: int = 0):
     from runtime.field import FieldConfig, SubjectField
     providers = ("CUDAExecutionProvider",) if cuda else ()
     extra = {"chunk": int(chunk)} if chunk else {}
-    return SubjectField(prof, FieldConfig(precision=precision, threads=threads, providers=providers, **extra))
+    return SubjectField(prof, FieldConfig(precision=precision, threads=threads, workers=workers, providers=providers, **extra))
 
 
 def _frames(n_frames: int, n: int) -> list[int]:
@@ -167,9 +171,15 @@ def _flops_per_point(meta: dict) -> dict[str, int]:
 
 def matmul_peak(width: int, chunk: int = 8192, threads: int = 0, seconds: float = 1.0) -> float:
     """FLOP/s of onnxruntime on this machine for a stack of Gemm + LeakyReLU layers of the networks'
-    hidden shape (chunk x width) @ (width x width): the ceiling the field can approach."""
+    hidden shape (chunk x width) @ (width x width): the ceiling the field can approach. The better
+    of the two ways the field can run on ``threads`` threads (0: one per core): one session using
+    them all, and as many single-threaded runs side by side, each on its own chunk."""
+    from concurrent.futures import ThreadPoolExecutor
+
     import onnxruntime as ort
     from onnx import TensorProto, helper, numpy_helper
+
+    from runtime.field import _cores
     rng = np.random.default_rng(0)
     nodes, inits, x = [], [], "x"
     for k in range(4):
@@ -182,18 +192,34 @@ def matmul_peak(width: int, chunk: int = 8192, threads: int = 0, seconds: float 
                           [helper.make_tensor_value_info(x, TensorProto.FLOAT, ["N", width])], inits)
     model = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
-    opts = ort.SessionOptions()
-    if threads:
-        opts.intra_op_num_threads = threads
-    s = ort.InferenceSession(model.SerializeToString(), opts, providers=["CPUExecutionProvider"])
+
+    def session(n_threads: int):
+        opts = ort.SessionOptions()
+        if n_threads:
+            opts.intra_op_num_threads = n_threads
+        return ort.InferenceSession(model.SerializeToString(), opts, providers=["CPUExecutionProvider"])
+
     xin = rng.normal(size=(chunk, width)).astype(np.float32)
-    s.run(None, {"x": xin})
-    best, t_end = np.inf, time.perf_counter() + seconds
-    while time.perf_counter() < t_end:
-        t = time.perf_counter()
-        s.run(None, {"x": xin})
-        best = min(best, time.perf_counter() - t)
-    return 4 * 2 * chunk * width * width / best
+    flop = 4 * 2 * chunk * width * width
+
+    def best_rate(run, chunks: int) -> float:
+        run()
+        best, t_end = np.inf, time.perf_counter() + seconds / 2
+        while time.perf_counter() < t_end:
+            t = time.perf_counter()
+            run()
+            best = min(best, time.perf_counter() - t)
+        return chunks * flop / best
+
+    n = threads or _cores()
+    whole = session(n)
+    rate = best_rate(lambda: whole.run(None, {"x": xin}), 1)
+    if n > 1:
+        one = session(1)
+        with ThreadPoolExecutor(n) as pool:
+            side = best_rate(lambda: list(pool.map(lambda _: one.run(None, {"x": xin}), range(n))), n)
+        rate = max(rate, side)
+    return rate
 
 
 def _surface_cfg(res: int, timed):
@@ -321,7 +347,7 @@ def _live(fld, seq, res: int, reuse: bool, seconds: float, timed) -> dict[str, A
 def bench_runtime(profile: str = "default", motion: Path | None = None, frames: int = 12, rate: float = 30.0,
                   start: int = 0, resolutions: str = "128,256", dense_frames: int = 2, cube_frames: int = 1, precision: str = "fp32",
                   compare: str | None = None, no_reuse: bool = False, lipschitz: float | None = None,
-                  coarse_lipschitz: float | None = None, threads: int = 0, chunk: int | None = None,
+                  coarse_lipschitz: float | None = None, threads: int = 0, chunk: int | None = None, workers: int = 0,
                   cuda: bool = False, reuse_mode: str = "track", normal_source: str = "interpolated",
                   live_seconds: float = 4.0, plot: Path | None = None) -> dict[str, Any]:
     import os
@@ -334,7 +360,7 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
         raise SystemExit(f"ngif bench runtime: error: {prof.path} copies weights from the body (an ablation); "
                          "the runtime streams profiles with f_w")
     seq = open_motion(motion or DEFAULT_MOTION_PATH)
-    fld = _field(prof, precision, threads, cuda, chunk)
+    fld = _field(prof, precision, threads, cuda, chunk, workers)
     try:
         res_list = [int(r) for r in str(resolutions).split(",") if r.strip()]
     except ValueError:
@@ -428,7 +454,7 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
             r_out["speedup_vs_dense_cube"] = round(float(np.mean(cube_ms) / np.mean(sparse_ms)), 2)
             out[f"speedup_vs_dense_cube_{res}"] = r_out["speedup_vs_dense_cube"]
             if compare:
-                fq = _field(prof, compare, threads, cuda, chunk)
+                fq = _field(prof, compare, threads, cuda, chunk, workers)
                 rows_q, meshes_q = _timed_frames(fq, seq, idx, res, not no_reuse, set(dense_frames_), timed)
                 r_out[compare] = {
                     "fps": round(1000 * len(rows_q) / sum(r["total_ms"] for r in rows_q), 2),

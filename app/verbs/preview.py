@@ -103,6 +103,7 @@ def make_producer_factory(profile, holder: BetasHolder | None = None):
                 frame = PoseFrame(pose=frame.pose, trans=frame.trans, t=frame.t, betas=holder.betas)
             return produce(frame)
         return with_betas
+    make.close = fld.close  # the app calls it when it closes: the field's worker threads stop
     return make
 
 

@@ -108,7 +108,8 @@ class PreviewApp:
 
     ``source`` is any pose source (``runtime.stream.SequencePlayer`` for files, a socket or VMC
     source); the app owns it and closes it. ``make_producer(resolution)`` builds the frame loop's
-    producer for a grid resolution (called again when the resolution changes).
+    producer for a grid resolution (called again when the resolution changes); its ``close()``,
+    if it has one, is called when the app closes (the field's worker threads).
     """
 
     def __init__(self, source, make_producer: Callable[[int], Callable], cfg: PreviewConfig = PreviewConfig(),
@@ -532,6 +533,9 @@ class PreviewApp:
         self.closed = True
         try:
             self.loop.close()
+            release = getattr(self._make_producer, "close", None)
+            if release is not None:
+                release()
         finally:
             try:
                 self.source.close()

@@ -99,6 +99,8 @@ def evaluate(profile: Profile | str | Path, data: list[Path], cfg: EvalConfig = 
         t0 = time.perf_counter()
         wfn = nearest_body_weights(body, rec) if prof.needs_point_weights else None
         if fld is None or wfn is not None:
+            if fld is not None:
+                fld.close()
             fld = SubjectField(prof, FieldConfig(), weights_fn=wfn)
         # a multi-subject profile is told each scan's body shape; a single-subject one has its own
         fld.set_frame(rec.pose, rec.trans, rec.betas if prof.takes_betas else None)
@@ -125,6 +127,8 @@ def evaluate(profile: Profile | str | Path, data: list[Path], cfg: EvalConfig = 
         frames.append(fr)
         bar.set_postfix({"p2s": f"{m['p2s_mm']:.2f}mm", "iou": f"{m['iou']:.3f}"}, refresh=False)
     bar.close()
+    if fld is not None:
+        fld.close()
     summary = summarise(prof, frames, data, cfg, skipped_trained, float(np.mean(spacings)))
     summary["preview"] = [f for f in frames if f.mesh is not None]
     return summary
