@@ -114,7 +114,8 @@ def quantize_int8(blob: bytes) -> bytes:
             return f.read()
 
 
-def _cores() -> int:
+def cpu_cores() -> int:
+    """The cores this process may run on."""
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # not on Linux
@@ -152,7 +153,7 @@ class SubjectField:
         if cfg.workers < 0 or cfg.threads < 0:
             raise ValueError(f"workers, threads: expected 0 (automatic) or more, got {cfg.workers}, {cfg.threads}")
         on_gpu = providers[0] != "CPUExecutionProvider"
-        self.workers = 1 if on_gpu else (cfg.workers or cfg.threads or _cores())
+        self.workers = 1 if on_gpu else (cfg.workers or cfg.threads or cpu_cores())
 
         graphs = {g: (quantize_int8(blob) if cfg.precision == "int8" else blob) for g, blob in profile.graphs.items()}
         opts = ort.SessionOptions()

@@ -179,7 +179,7 @@ def matmul_peak(width: int, chunk: int = 8192, threads: int = 0, seconds: float 
     import onnxruntime as ort
     from onnx import TensorProto, helper, numpy_helper
 
-    from runtime.field import _cores
+    from runtime.field import cpu_cores
     rng = np.random.default_rng(0)
     nodes, inits, x = [], [], "x"
     for k in range(4):
@@ -211,7 +211,7 @@ def matmul_peak(width: int, chunk: int = 8192, threads: int = 0, seconds: float 
             best = min(best, time.perf_counter() - t)
         return chunks * flop / best
 
-    n = threads or _cores()
+    n = threads or cpu_cores()
     whole = session(n)
     rate = best_rate(lambda: whole.run(None, {"x": xin}), 1)
     if n > 1:
@@ -391,7 +391,7 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
         "bench": "runtime", "profile": str(prof.path), "motion": str(seq.source), "motion_frames": seq.num_frames,
         "band": {"lipschitz": band.lipschitz, "coarse_lipschitz": band.coarse_lipschitz},
         "reuse_mode": reuse_mode, "normal_source": normal_source if prof.has_normal_head else "exact",
-        "frames": idx, "every": every, "playback_fps": round(seq.fps / every, 2), "precision": precision, "reuse": not no_reuse, "providers": list(fld.providers),
+        "frames": idx, "every": every, "playback_fps": round(seq.fps / every, 2), "precision": precision, "reuse": not no_reuse, "providers": list(fld.providers), "workers": fld.workers,
         "cpu_count": os.cpu_count(), "machine": platform.machine(),
         "matmul_peak_gflops": round(peak / 1e9, 1), "matmul_peak_shape": f"8192x{widths[0]} @ {widths[0]}x{widths[0]}",
         "flops_per_point": flops, "resolutions": {}}
@@ -461,6 +461,7 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
                     "p2s_mm_vs_fp32": [round(_p2s_mm(meshes_q[i][0], meshes[i][0]), 3) for i in dense_frames_],
                     "p2s_mm_vs_dense_fp32": [round(_p2s_mm(meshes_q[i][0], b["dense_meshes"][i]), 3)
                                              for i in dense_frames_]}
+                fq.close()
         out["resolutions"][str(res)] = r_out
         out[f"fps_{res}"] = r_out["fps"]
         out[f"query_fraction_{res}"] = r_out["query_fraction"]
@@ -472,6 +473,7 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
     out["peak_fraction"] = max(r["peak_fraction"] for r in out["resolutions"].values())
     if live_seconds > 0:
         out["live"] = {"resolution": res_list[0], **_live(fld, seq, res_list[0], not no_reuse, live_seconds, timed)}
+    fld.close()
     if plot is not None:
         out["plot"] = _plot(per_frame_rows, plot)
     return out
