@@ -7,7 +7,8 @@ forward kinematics, the code training uses) and keeps the per-frame constants; `
 from __future__ import annotations
 
 import os
-from concurrent.futures import ThreadPoolExecutor
+import threading
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from typing import Callable
 
@@ -28,13 +29,15 @@ class FieldConfig:
     chunk: int = 8192
     """Points per graph call: 2k-16k beat one large batch here (cache-sized activations)."""
     threads: int = 0
-    """CPU threads the field uses in all (0: one per core)."""
+    """CPU threads the field uses (0: one per core): that many workers, or with ``workers=1`` the
+    size of onnxruntime's own thread pool."""
     workers: int = 0
     """Python threads that run graph calls side by side, each on its own share of the points, with
-    every operator on one thread (0: as many as ``threads``; on CUDA always one). 1: a single caller
-    whose operators use onnxruntime's own thread pool of ``threads``. The chunks' Gemms (8k x 128 @
-    128 x 128) and the operators between them split poorly over onnxruntime's threads: on two cores
-    here two workers make a tracked frame at 128 cells 1.4x faster (``ngif bench runtime --workers``)."""
+    every operator on one thread, so the field uses ``workers`` threads (0: as many as ``threads``;
+    on CUDA always one). 1: a single caller whose operators use onnxruntime's thread pool of
+    ``threads``. The chunks' Gemms (8k x 128 @ 128 x 128) and the operators between them split
+    poorly over onnxruntime's threads: on two cores here two workers make a tracked frame at 128
+    cells 1.4x faster (``ngif bench runtime --workers``)."""
     min_split: int = 512
     """Smallest share of a call worth handing to another worker (fewer points run in one piece)."""
     providers: tuple[str, ...] = ()
@@ -124,8 +127,8 @@ def cpu_cores() -> int:
 
 def split_points(n: int, chunk: int, workers: int, min_split: int) -> list[tuple[int, int]]:
     """(start, stop) of the pieces a call of ``n`` points runs in: at most ``chunk`` points each,
-    as many pieces as a multiple of ``workers`` (so each worker gets the same share), but no more
-    pieces under ``min_split`` points than the chunk alone makes."""
+    of equal size (but the last), about a multiple of ``workers`` of them so each worker gets the
+    same share, and no more pieces under ``min_split`` points than the chunk alone makes."""
     if n <= 0:
         return []
     k = -(-n // max(1, chunk))
@@ -152,34 +155,43 @@ class SubjectField:
             raise ValueError(f"providers: none of {list(cfg.providers)} is available (onnxruntime has {available})")
         if cfg.workers < 0 or cfg.threads < 0:
             raise ValueError(f"workers, threads: expected 0 (automatic) or more, got {cfg.workers}, {cfg.threads}")
-        on_gpu = providers[0] != "CPUExecutionProvider"
-        self.workers = 1 if on_gpu else (cfg.workers or cfg.threads or cpu_cores())
-
+        cpu_workers = cfg.workers or cfg.threads or cpu_cores()
         graphs = {g: (quantize_int8(blob) if cfg.precision == "int8" else blob) for g, blob in profile.graphs.items()}
-        opts = ort.SessionOptions()
-        # Beside several workers every operator runs on one thread: a session with a thread pool of
-        # its own splits each small operator, and spins its threads after each call against the
-        # workers and the frame's numpy work (half the points per second here).
-        threads = max(1, cfg.threads // self.workers) if cfg.threads else (1 if self.workers > 1 else 0)
-        if threads:
-            opts.intra_op_num_threads = threads
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if cfg.spin else "0")
-        if cfg.flush_denormals:
-            opts.add_session_config_entry("session.set_denormal_as_zero", "1")
-        # one session serves every worker: onnxruntime's run is thread-safe
-        self.sessions = {g: ort.InferenceSession(blob, opts, providers=providers) for g, blob in graphs.items()}
+
+        def sessions(workers: int) -> dict:
+            opts = ort.SessionOptions()
+            # Beside several workers every operator runs on one thread: a session with a thread pool
+            # of its own splits each small operator, and spins its threads after each call against
+            # the workers and the frame's numpy work (half the points per second here).
+            threads = 1 if workers > 1 else cfg.threads
+            if threads:
+                opts.intra_op_num_threads = threads
+            opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+            opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+            opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if cfg.spin else "0")
+            if cfg.flush_denormals:
+                opts.add_session_config_entry("session.set_denormal_as_zero", "1")
+            # one session serves every worker: onnxruntime's run is thread-safe
+            return {g: ort.InferenceSession(blob, opts, providers=providers) for g, blob in graphs.items()}
+
+        self.workers = 1 if providers[0] != "CPUExecutionProvider" else cpu_workers
+        self.sessions = sessions(self.workers)
+        if self.workers == 1 < cpu_workers and self.sessions["sdf"].get_providers()[0] == "CPUExecutionProvider":
+            self.workers = cpu_workers  # CUDA was asked for but is not there: the CPU's way after all
+            self.sessions = sessions(self.workers)
         self.providers = self.sessions["sdf"].get_providers()
         self.frame: FrameConstants | None = None
         self.queries = 0
         self._pool: ThreadPoolExecutor | None = None
+        self._pool_lock = threading.Lock()
 
     def close(self) -> None:
-        """Stop the worker threads (the field still works: a later call starts them again)."""
-        if self._pool is not None:
-            self._pool.shutdown(wait=True)
-            self._pool = None
+        """Stop the worker threads once the pieces under way are done (the field still works: a
+        later call starts them again)."""
+        with self._pool_lock:
+            pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
 
     def set_frame(self, pose: np.ndarray, trans: np.ndarray | None = None, betas: np.ndarray | None = None) -> FrameConstants:
         self.frame = frame_constants(self.profile, pose, trans, betas)
@@ -196,14 +208,14 @@ class SubjectField:
         takes = self.profile.inputs[graph]
         feeds = {k: v for k, v in self.frame.feeds().items() if k in takes}
         rows = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in (per_point or {}).items() if k in takes}
+        if "point_weights" in takes and "point_weights" not in rows:  # once, here: it may use every core itself
+            rows["point_weights"] = np.ascontiguousarray(self.weights_fn(pts), dtype=np.float32).reshape(len(pts), -1)
         names = list(outputs)
         sess = self.sessions[graph]
 
         def piece(lo: int, hi: int) -> None:
             chunk = pts[lo:hi]
             f = {**feeds, "points": chunk, **{k: v[lo:hi] for k, v in rows.items()}}
-            if "point_weights" in takes and "point_weights" not in f:
-                f["point_weights"] = np.ascontiguousarray(self.weights_fn(chunk), dtype=np.float32)
             try:
                 res = sess.run(names, f)
             except RuntimeError as e:  # onnxruntime's errors: a graph that loads but cannot run
@@ -220,10 +232,18 @@ class SubjectField:
             for lo, hi in bounds:
                 piece(lo, hi)
         else:
-            if self._pool is None:
-                self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="ngif-field-worker")
-            for fut in [self._pool.submit(piece, lo, hi) for lo, hi in bounds]:
-                fut.result()  # in order, so the first failing piece's error is the one raised
+            with self._pool_lock:
+                if self._pool is None:
+                    self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="ngif-field-worker")
+                futures = [self._pool.submit(piece, lo, hi) for lo, hi in bounds]
+            try:
+                for fut in futures:
+                    fut.result()  # in order, so the first failing piece's error is the one raised
+            except BaseException:
+                for fut in futures:
+                    fut.cancel()
+                wait(futures)  # nothing of this call runs on after it has failed
+                raise
         self.queries += len(pts)
         return [outs[k] for k in names]
 

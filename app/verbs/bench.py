@@ -198,6 +198,7 @@ def _time_field(args: argparse.Namespace, prof, label: str, name: str) -> int:
         res[f"{graph}_ms_per_100k"] = round(1e5 * 1000 * best / args.points, 1)
     head = (f", normal head {res['normal_head_points_per_s']:,} points/s ({res['normal_head_ms_per_100k']} ms per 100k)"
             if prof.has_normal_head else "")
+    fld.close()
     emit(res, args.json, f"{name}: SDF path {res['sdf_points_per_s']:,} points/s "
                          f"({res['sdf_ms_per_100k']} ms per 100k), normal path {res['normal_points_per_s']:,} points/s "
                          f"({res['normal_ms_per_100k']} ms per 100k){head}; chunks of {args.chunk}")

@@ -214,6 +214,7 @@ def matmul_peak(width: int, chunk: int = 8192, threads: int = 0, seconds: float 
     n = threads or cpu_cores()
     whole = session(n)
     rate = best_rate(lambda: whole.run(None, {"x": xin}), 1)
+    del whole  # its thread pool would spin beside the runs below
     if n > 1:
         one = session(1)
         with ThreadPoolExecutor(n) as pool:

@@ -58,6 +58,7 @@ def test_workers_give_the_single_callers_values(frame):
     np.testing.assert_allclose(f2, f1, atol=1e-6)
     np.testing.assert_allclose(two.head_normals(pts[:700], f1[:700]), one.head_normals(pts[:700], f1[:700]), atol=1e-6)
     assert one.queries == two.queries == 9001 + 700
+    two.close()
 
 
 def test_a_piece_that_fails_raises_in_the_caller(frame):
@@ -76,6 +77,37 @@ def test_a_piece_that_fails_raises_in_the_caller(frame):
     with pytest.raises(ProfileError, match="graphs.sdf: fails to run.*broken on purpose"):
         f.sdf(np.zeros((100, 3), np.float32))
     assert sorted(calls) == [50, 50]
+    f.close()
+
+
+def test_blend_weights_from_outside_are_computed_once_per_call_for_all_workers(frame):
+    """An ablation profile's weights_fn (a nearest-vertex search that may use every core itself)
+    runs once in the caller, not once per worker's share."""
+    prof, pose, trans, rng = frame
+    one = SubjectField(prof, FieldConfig(workers=1))
+    one.set_frame(pose, trans)
+    lo, hi = one.posed_bounds()
+    pts = (lo + rng.random((3000, 3)) * (hi - lo)).astype(np.float32)
+    weights = one.sdf_features(pts)[1][:, :24]  # f_w's own weights stand in for the body's
+    calls = []
+
+    def weights_fn(p):
+        calls.append(len(p))
+        return weights[:len(p)]
+
+    class Ablation:  # the bundled profile's graphs, with the head fed weights from outside
+        def __getattr__(self, k):
+            return getattr(prof, k)
+        needs_point_weights = True
+    f = SubjectField(Ablation(), FieldConfig(workers=2, min_split=100), weights_fn=weights_fn)
+    f.set_frame(pose, trans)
+    assert "point_weights" in f.profile.inputs["normal_head"]
+    feats = np.concatenate([weights, np.zeros((len(pts), 3), np.float32)], axis=1)
+    a = one.head_normals(pts, feats)
+    b = f._run("normal_head", pts, {"normals": 3}, {"offsets": feats[:, 24:]})[0]
+    np.testing.assert_allclose(b, a, atol=1e-6)
+    assert calls == [3000]
+    f.close()
 
 
 def test_bad_worker_counts_are_refused():
