@@ -8,7 +8,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from app.verbs.common import add_json_flag, emit
+from app.verbs.common import FIELD_THREADS_HELP, FIELD_WORKERS_HELP, add_json_flag, emit
 
 
 def add_parser(sub) -> None:
@@ -62,10 +62,8 @@ def add_parser(sub) -> None:
                          "size before training it, e.g. --set model.sdf_net.width=256")
     fl.add_argument("--points", type=int, default=100_000, help="points per timed call (default: %(default)s)")
     fl.add_argument("--chunk", type=int, default=8192, help="points per graph call (default: %(default)s)")
-    fl.add_argument("--threads", type=int, default=0, help="CPU threads the field uses (0: one per core)")
-    fl.add_argument("--workers", type=int, default=0,
-                    help="threads running graph calls side by side, each operator on one thread (0: as many as "
-                         "--threads; 1: one caller on onnxruntime's thread pool)")
+    fl.add_argument("--threads", type=int, default=0, help=FIELD_THREADS_HELP)
+    fl.add_argument("--workers", type=int, default=0, help=FIELD_WORKERS_HELP)
     fl.add_argument("--repeat", type=int, default=3, help="timed calls; the best is reported")
     add_json_flag(fl)
     fl.set_defaults(func=run_field)

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from app.verbs.common import add_json_flag, emit
+from app.verbs.common import FIELD_THREADS_HELP, FIELD_WORKERS_HELP, add_json_flag, emit
 
 
 def add_arguments(p: argparse.ArgumentParser, dest_prefix: str = "") -> None:
@@ -64,11 +64,8 @@ def add_arguments(p: argparse.ArgumentParser, dest_prefix: str = "") -> None:
                    help="f_norm at the vertices on the SDF pass's blend weights and offsets interpolated along each "
                         "vertex's edge (the runtime's default; the angle to the exact path is reported), or the whole "
                         "normal path at every vertex. Default: %(default)s")
-    p.add_argument("--threads", dest=d + "threads", metavar="N", type=int, default=0,
-                   help="CPU threads the field uses in all (0: one per core)")
-    p.add_argument("--workers", dest=d + "workers", metavar="N", type=int, default=0,
-                   help="threads running graph calls side by side on shares of the points, each operator on "
-                        "one thread (0: as many as --threads; 1: one caller on onnxruntime's thread pool)")
+    p.add_argument("--threads", dest=d + "threads", metavar="N", type=int, default=0, help=FIELD_THREADS_HELP)
+    p.add_argument("--workers", dest=d + "workers", metavar="N", type=int, default=0, help=FIELD_WORKERS_HELP)
     p.add_argument("--chunk", dest=d + "chunk", metavar="N", type=int, default=None,
                    help="points per graph call (default: FieldConfig's)")
     p.add_argument("--cuda", dest=d + "cuda", action="store_true",

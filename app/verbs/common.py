@@ -29,5 +29,11 @@ def emit(result: dict, as_json: bool, text: str) -> None:
         print(text)
 
 
+FIELD_THREADS_HELP = "CPU threads the field uses (0: one per core)"
+FIELD_WORKERS_HELP = ("threads running graph calls side by side on shares of the points, each operator on one thread "
+                      "(0: as many as --threads; 1: one caller on onnxruntime's thread pool)")
+"""Help of the ``--threads`` and ``--workers`` flags of every verb that runs a field (``FieldConfig``)."""
+
+
 def add_json_flag(p) -> None:
     p.add_argument("--json", action="store_true", help="machine-readable output on stdout")

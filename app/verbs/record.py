@@ -5,7 +5,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from app.verbs.common import add_json_flag, emit
+from app.verbs.common import FIELD_THREADS_HELP, add_json_flag, emit
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -65,7 +65,7 @@ def add_parser(sub) -> None:
                         "a numbered sequence that Blender and MeshLab import")
     p.add_argument("--crf", type=int, default=18, help="x264 quality, 0-51, lower is better (default: %(default)s)")
     p.add_argument("--preset", default="medium", help="x264 preset (ultrafast ... veryslow; default: %(default)s)")
-    p.add_argument("--threads", type=int, default=0, help="CPU threads the field uses (0: one per core)")
+    p.add_argument("--threads", type=int, default=0, help=FIELD_THREADS_HELP)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_json_flag(p)
     p.set_defaults(func=run)

@@ -13,7 +13,7 @@ import math
 import os
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import torch
@@ -211,11 +211,8 @@ class Trainer:
 
     # -- losses ---------------------------------------------------------------------------------
     def _to_device(self, b: Batch) -> Batch:
-        d = self.device
-        return Batch(frames=b.frames.to(d), points=b.points.to(d), sdf=b.sdf.to(d), normals=b.normals.to(d),
-                     nearest_weights=b.nearest_weights.to(d), body_points=b.body_points.to(d),
-                     body_weights=b.body_weights.to(d), sdf_weight=None if b.sdf_weight is None else b.sdf_weight.to(d),
-                     target_weights=None if b.target_weights is None else b.target_weights.to(d))
+        # every field is a tensor, the frames (which move like one) or None
+        return Batch(**{f.name: None if (v := getattr(b, f.name)) is None else v.to(self.device) for f in fields(Batch)})
 
     def losses(self, st: StageConfig, b: Batch) -> dict[str, Tensor]:
         L, m = st.loss, self.model
