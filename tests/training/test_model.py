@@ -11,7 +11,7 @@ from training.model.networks import NeuralGIF, inverse_3x3
 from training.train.bench import standin_bank
 from training.train.config import BatchConfig, TrainConfig, ValidationConfig
 from training.train.data import frames_from_params
-from training.train.loop import Trainer, read_log
+from training.train.loop import Trainer, TrainError, read_log
 
 SMALL = ModelConfig(weights_net=MLPConfig(width=32, depth=2), deform_net=MLPConfig(width=32, depth=2),
                     sdf_net=MLPConfig(width=32, depth=3, skips=(1,)), normal_net=MLPConfig(width=32, depth=2))
@@ -103,6 +103,36 @@ def test_a_resumed_run_continues_the_same_loss_curve(bank, tmp_path):
         torch.testing.assert_close(x, y)
 
 
+def test_a_run_saved_before_full_pose_existed_loads_and_resumes_as_trained(bank, tmp_path):
+    """Run folders written before ``model.full_pose`` (its default now True) have no such field:
+    they were trained without theta and must load, export and resume that way."""
+    import json
+    from safetensors.torch import load_file, save_file
+    from training.config import to_dict
+    from training.export.profile import load_run_model
+    cfg = small_config(steps=(2, 2, 2, 2), model=replace(SMALL, full_pose=False))
+    work = tmp_path / "old"
+    Trainer(cfg, bank, None, work).run(progress=False, stop_after=4)
+    old = to_dict(cfg)
+    del old["model"]["full_pose"]  # what such a folder holds
+    (work / "config.json").write_text(json.dumps(old))
+    ck = work / "checkpoint.safetensors"
+    from safetensors import safe_open
+    with safe_open(str(ck), "pt") as f:
+        meta = dict(f.metadata())
+    saved = json.loads(meta["config"])
+    del saved["model"]["full_pose"]
+    meta["config"] = json.dumps(saved)
+    save_file(load_file(str(ck)), str(ck), metadata=meta)
+    model = load_run_model(work)
+    assert model.cfg.full_pose is False
+    resumed = Trainer(cfg, bank, None, work)
+    resumed.run(progress=False, resume=True)
+    assert resumed.step == 8
+    with pytest.raises(TrainError, match="model configuration differs"):  # today's default is not that run
+        Trainer(small_config(steps=(2, 2, 2, 2)), bank, None, work).run(progress=False, resume=True)
+
+
 def test_same_seed_same_run(bank, tmp_path):
     cfg = small_config(steps=(2, 2, 2, 2))
     runs = []
@@ -143,6 +173,24 @@ def test_onnx_export_matches_torch(default_body, skinning, displacement):
     assert worst < 1e-4 and list(spec) == inputs
     _, spec, worst = export_graph(model, "normal_head", rest, check_points=2048)
     assert worst < 1e-4 and list(spec) == inputs[:5] + ["point_weights", "offsets"]
+
+
+@pytest.mark.parametrize("num_betas", [0, 4])
+def test_full_pose_folds_into_the_bias_and_exports(default_body, num_betas):
+    """``full_pose``: theta joins f_def/f_CSDF/f_norm's inputs (between the distances and the betas);
+    the exported graph folds it into the first layers' biases and still equals the model."""
+    from training.export.profile import body_arrays, export_graph
+    torch.manual_seed(0)
+    cfg = replace(SMALL, full_pose=True, num_betas=num_betas)
+    model = NeuralGIF(cfg).eval()
+    extra = 3 * 24 + num_betas
+    assert model.f_csdf.hidden[0].in_features == NeuralGIF(replace(SMALL, full_pose=False, num_betas=0)).f_csdf.hidden[0].in_features + extra
+    with torch.no_grad():  # the theta columns must matter, or the check below proves nothing
+        model.f_csdf.hidden[0].weight[:, -extra:-extra + 72].mul_(20.0)
+    rest = body_arrays(default_body, None)["rest_joints"]
+    for graph, kw in (("sdf", {}), ("normal", {}), ("sdf", {"features": True}), ("normal_head", {})):
+        _, _, worst = export_graph(model, graph, rest, check_points=1024, **kw)
+        assert worst < 1e-4, (graph, kw, worst)
 
 
 def test_export_refuses_a_normal_head_that_is_not_the_normal_path(default_body, monkeypatch):

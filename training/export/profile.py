@@ -264,7 +264,8 @@ def load_run_model(run: str | Path, bone_radii: Any = None) -> NeuralGIF:
     ``bone_radii`` (24,) replaces the checkpoint's (they are fitted after training, kept in the profile)."""
     import json
 
-    from training.config import load_config
+    from training.config import ConfigError, from_dict
+    from training.model.config import saved_model_dict
     from training.train.config import TrainConfig
     from training.train.loop import CHECKPOINT, TrainError, load_model_state, read_checkpoint
     run = Path(run)
@@ -272,8 +273,11 @@ def load_run_model(run: str | Path, bone_radii: Any = None) -> NeuralGIF:
         if not (run / need).is_file():
             raise TrainError(f"{run}: not a training work folder (no {need})")
     try:
-        cfg = load_config(TrainConfig, run / "config.json")
-    except (OSError, json.JSONDecodeError) as e:
+        saved = json.loads((run / "config.json").read_text())
+        if isinstance(saved, dict) and isinstance(saved.get("model"), dict):
+            saved["model"] = saved_model_dict(saved["model"])
+        cfg = from_dict(TrainConfig, saved, str(run / "config.json"))
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError, ConfigError) as e:
         raise TrainError(f"{run}: unreadable run ({e})") from None
     _, tensors = read_checkpoint(run / CHECKPOINT)
     model = NeuralGIF(cfg.model)

@@ -9,6 +9,7 @@ in the blend weights is folded, once per call, into the first layer's weight mat
 - ``B_i^-1 p - r_i`` (72 values) and the pelvis-frame point are affine in p: their share of the
   first layer of f_w is ``p @ A + a`` with A (3 x width), computed from the bone transforms;
 - ``w o theta`` (72 values) is linear in w: its share is ``w @ M_theta`` with M_theta (24 x width);
+- theta itself (``full_pose``) and the betas are the same for every point: their share is bias;
 - joint distances come from one (P, 3) x (3, 24) product (``|q|^2 - 2 q.j + |j|^2``, points
   centred on the pelvis so float32 keeps its precision);
 - the bone bound ``min_j min_{b touches j} (d_b - r_j)`` equals ``min_b (d_b - max(r_b, r_parent(b)))``,
@@ -166,8 +167,12 @@ class RuntimeGraph(nn.Module):
             off = n_pe + 3 * NUM_JOINTS
             mat = torch.cat([Wx[:, :n_pe].T, M_theta, Wx[:, off:off + NUM_JOINTS].T], dim=0)
             b = torch.zeros(Wx.shape[0], dtype=Wx.dtype) if bias is None else bias
+            off += NUM_JOINTS
+            if cfg.full_pose:  # the same for every point: part of the bias
+                b = b + theta.reshape(-1) @ Wx[:, off:off + 3 * NUM_JOINTS].T
+                off += 3 * NUM_JOINTS
             if betas is not None:
-                b = b + betas[:cfg.num_betas] @ Wx[:, off + NUM_JOINTS:].T
+                b = b + betas[:cfg.num_betas] @ Wx[:, off:].T
             return mat, b
 
         mat0, b0 = fold(mlp.hidden[0].weight, mlp.hidden[0].bias)

@@ -70,6 +70,14 @@ class ModelConfig:
     paper's P-bar); off (the default, as the official code): the posed-space distances f_w gets. The
     posed ones carry the pose to points whose blend weights do not: a skirt point weighted to the
     pelvis learns nothing of the legs from w o theta, but its distances to the knees tell it."""
+    full_pose: bool = True
+    """Also give f_def, f_CSDF and f_norm the whole pose theta (72 values, the root as ``pose_root``
+    says) beside w o theta (the paper gives w o theta alone: False). A skirt's shape depends on both
+    legs, and a skirt point weighted to one thigh sees only that hip's angles in w o theta. On the
+    default subject's held-out poses it took Point2Surface from 2.71 to 1.88 mm and IoU from 0.941
+    to 0.961 (README, "The model"). The same for every point of a frame, so the runtime folds it into
+    the first layers' biases: it costs nothing a point. With few training poses (a handful of real
+    scans) it may learn correlations that do not hold; compare on held-out poses."""
     num_betas: int = 0
     """Shape coefficients fed to every network (0: a single-subject model). Above 0 the model is the
     multi-subject one of Sec. 3.4: betas join every sub-network's input and f_def-beta adds a
@@ -80,3 +88,13 @@ class ModelConfig:
     """Positional-encoding frequencies of the canonical point for f_def-beta."""
     shape_scale: float = 0.05
     """f_def-beta's output is multiplied by this (metres)."""
+
+
+SAVED_BEFORE: dict[str, object] = {"full_pose": False}
+"""Model fields added after runs were first saved, with the value that reproduces those runs: a
+saved configuration without the field means this value, not today's default."""
+
+
+def saved_model_dict(model: dict) -> dict:
+    """A saved run's ``model`` configuration (dict) with the fields it predates filled as it was trained."""
+    return {**SAVED_BEFORE, **model}

@@ -160,7 +160,7 @@ class NeuralGIF(nn.Module):
             raise ValueError(f"model.distances: expected 'l1' or 'metres', got {cfg.distances!r}")
         self.cfg = cfg
         J = NUM_JOINTS
-        feat = 3 * J + J + cfg.num_betas  # w o theta, joint distances, betas
+        feat = 3 * J + J + (3 * J if cfg.full_pose else 0) + cfg.num_betas  # w o theta, distances, theta, betas
         w_in = encoding_dim(cfg.weights_freqs) + J + (3 * J if cfg.bone_coordinates else 0) + cfg.num_betas
         self.f_w = MLP(w_in, J, cfg.weights_net) if cfg.skinning == "learned" else None
         self.f_def = MLP(encoding_dim(cfg.deform_freqs) + feat, 3, cfg.deform_net, out_scale=0.1) \
@@ -222,7 +222,8 @@ class NeuralGIF(nn.Module):
 
     # -- Sec. 3.2-3.3: displacement, canonical SDF, normals ------------------------------------
     def pose_features(self, canonical: Tensor, weights: Tensor, frames: Frames, posed: Tensor) -> Tensor:
-        """[w o theta (72), joint distances (24), betas]: what f_def, f_CSDF and f_norm are conditioned on."""
+        """[w o theta (72), joint distances (24), theta (72, with ``full_pose``), betas]: what f_def, f_CSDF
+        and f_norm are conditioned on."""
         theta = frames.pose
         if not self.cfg.pose_root:
             theta = torch.cat([torch.zeros_like(theta[:, :1]), theta[:, 1:]], dim=1)
@@ -230,6 +231,8 @@ class NeuralGIF(nn.Module):
         dist = joint_distances(canonical, frames.rest_joints, self.cfg.distances) if self.cfg.canonical_distances \
             else joint_distances(posed, frames.joints, self.cfg.distances)
         parts = [wt, dist]
+        if self.cfg.full_pose:
+            parts.append(theta.flatten(1)[:, None].expand(-1, wt.shape[1], -1))
         if self.cfg.num_betas:
             parts.append(self._betas(frames, wt.shape[1]))
         return torch.cat(parts, dim=-1)

@@ -21,6 +21,7 @@ from torch import Tensor
 
 from runtime.fileio import atomic_write
 from training.config import to_dict
+from training.model.config import saved_model_dict
 from training.model.networks import NETWORKS, NeuralGIF
 from training.train.config import POINT_WEIGHT_KINDS, StageConfig, TrainConfig
 from training.train.data import Batch, SampleBank
@@ -329,7 +330,7 @@ class Trainer:
         path = Path(path or self.work / CHECKPOINT)
         meta, tensors = read_checkpoint(path)
         saved_cfg = json.loads(meta.get("config", "{}"))
-        if saved_cfg.get("model") != to_dict(self.cfg.model):
+        if saved_model_dict(saved_cfg.get("model") or {}) != to_dict(self.cfg.model):
             raise TrainError(f"{path}: the checkpoint's model configuration differs from this run's; "
                              "resume with the configuration it was trained with")
         load_model_state(self.model, tensors)
