@@ -4,15 +4,18 @@
 # summaries and evaluations (JSON) under out/ms2; a step already done is skipped when run again.
 # About 2 h on a 2-core CPU (synthesis 11 min, three single models of 9,000 steps 9 min each, the
 # multi-subject model at 9,000 and at 27,000 steps, nine evaluations at 256 cells).
-# Usage: scripts/multi_subject_comparison.sh
+# The README's figures were measured with w o theta alone (model.full_pose=false, kept here so
+# the script repeats them); FULL_POSE=true trains with the whole pose, today's default.
+# Usage: [FULL_POSE=true] scripts/multi_subject_comparison.sh
 set -euo pipefail
-if [ "${1:-}" = "--help" ] || [ "${1:-}" = "-h" ]; then sed -n '2,7p' "$0" | sed 's/^# \{0,1\}//'; exit 0; fi
+if [ "${1:-}" = "--help" ] || [ "${1:-}" = "-h" ]; then sed -n '2,9p' "$0" | sed 's/^# \{0,1\}//'; exit 0; fi
 cd "$(dirname "$0")/.."
 NG=.venv/bin/ngif
 O=out/ms2
 mkdir -p "$O"
-S9="--set stages.0.steps=500 --set stages.1.steps=2000 --set stages.2.steps=5800 --set stages.3.steps=700"
-S27="--set stages.0.steps=1500 --set stages.1.steps=5800 --set stages.2.steps=17600 --set stages.3.steps=2100"
+POSE="--set model.full_pose=${FULL_POSE:-false}"
+S9="$POSE --set stages.0.steps=500 --set stages.1.steps=2000 --set stages.2.steps=5800 --set stages.3.steps=700"
+S27="$POSE --set stages.0.steps=1500 --set stages.1.steps=5800 --set stages.2.steps=17600 --set stages.3.steps=2100"
 VAL_M="--set validation.sequences=default-random/random_003,dress-random/random_003,trousers-random/random_003"
 ALL=""
 for s in default dress trousers; do
