@@ -14,6 +14,7 @@ mocap_framerate; Z up, the body standing), so ``ngif synth --motion`` and every 
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 import numpy as np
@@ -53,14 +54,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=10, help="frames from one key pose to the next (default: %(default)s)")
     ap.add_argument("--fps", type=float, default=30.0, help="frame rate written in the file (default: %(default)s)")
     args = ap.parse_args(argv)
-    if args.steps < 1 or not args.fps > 0:
-        ap.error("--steps must be at least 1 and --fps above 0")
+    if args.steps < 1 or not (math.isfinite(args.fps) and args.fps > 0):
+        ap.error("--steps must be at least 1 and --fps a finite number above 0")
+    if args.out.is_dir():
+        ap.error(f"--out {args.out}: a folder; give the file to write (e.g. {args.out / 'keyposes.npz'})")
     from runtime.poses.amass import save_amass
     from runtime.poses.frame import PoseSequence
     from training.data.poses import interpolate_keyposes
     poses = interpolate_keyposes(key_poses(), args.steps)
     n = len(poses)
-    out = args.out if args.out.suffix == ".npz" else args.out.with_suffix(".npz")
+    out = args.out if args.out.suffix == ".npz" else args.out.with_name(args.out.name + ".npz")
     out.parent.mkdir(parents=True, exist_ok=True)
     # Y up as SMPL's rest pose stands; save_amass turns it to AMASS's Z up (root and translation)
     save_amass(PoseSequence(poses=poses, trans=np.zeros((n, 3)), fps=args.fps, source="keyposes"), out)

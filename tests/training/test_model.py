@@ -103,7 +103,7 @@ def test_a_resumed_run_continues_the_same_loss_curve(bank, tmp_path):
         torch.testing.assert_close(x, y)
 
 
-def test_a_run_saved_before_full_pose_existed_loads_and_resumes_as_trained(bank, tmp_path):
+def test_a_run_saved_before_full_pose_existed_loads_and_resumes_as_trained(bank, tmp_path, default_body):
     """Run folders written before ``model.full_pose`` (its default now True) have no such field:
     they were trained without theta and must load, export and resume that way."""
     import json
@@ -126,6 +126,11 @@ def test_a_run_saved_before_full_pose_existed_loads_and_resumes_as_trained(bank,
     save_file(load_file(str(ck)), str(ck), metadata=meta)
     model = load_run_model(work)
     assert model.cfg.full_pose is False
+    from training.export.profile import body_arrays, export_graph
+    _, _, worst = export_graph(model, "sdf", body_arrays(default_body, None)["rest_joints"], check_points=512)
+    assert worst < 1e-4
+    (work / "config.json").write_text(json.dumps(to_dict(small_config())))  # a later command's settings
+    assert load_run_model(work).cfg.full_pose is False  # the model comes from the checkpoint
     resumed = Trainer(cfg, bank, None, work)
     resumed.run(progress=False, resume=True)
     assert resumed.step == 8
@@ -186,7 +191,7 @@ def test_full_pose_folds_into_the_bias_and_exports(default_body, num_betas):
     extra = 3 * 24 + num_betas
     assert model.f_csdf.hidden[0].in_features == NeuralGIF(replace(SMALL, full_pose=False, num_betas=0)).f_csdf.hidden[0].in_features + extra
     with torch.no_grad():  # the theta columns must matter, or the check below proves nothing
-        model.f_csdf.hidden[0].weight[:, -extra:-extra + 72].mul_(20.0)
+        model.f_csdf.hidden[0].weight[:, -extra:][:, :72].mul_(20.0)
     rest = body_arrays(default_body, None)["rest_joints"]
     for graph, kw in (("sdf", {}), ("normal", {}), ("sdf", {"features": True}), ("normal_head", {})):
         _, _, worst = export_graph(model, graph, rest, check_points=1024, **kw)
@@ -291,9 +296,10 @@ def test_bone_bound_holds_the_surface_and_clips_far_points(default_body, rng):
 
 @pytest.mark.parametrize("change", [
     {}, {"distances": "l1"}, {"canonical_distances": True}, {"pose_root": True}, {"bone_coordinates": False},
-    {"weights_freqs": 0, "sdf_freqs": 0}, {"num_betas": 3},
+    {"weights_freqs": 0, "sdf_freqs": 0}, {"num_betas": 3}, {"full_pose": False},
+    {"full_pose": False, "num_betas": 3}, {"full_pose": False, "pose_root": True},
     {"sdf_net": MLPConfig(width=24, depth=4, skips=(1, 3), activation="relu")},
-], ids=lambda c: ",".join(c) or "default")
+], ids=lambda c: ",".join(f"{k}={v}" if isinstance(v, bool) else k for k, v in c.items()) or "default")
 def test_runtime_graph_is_the_models_function(default_body, rng, change):
     """The exported form (features folded into the first layers) against the model's own forward,
     for the settings that change what is folded."""

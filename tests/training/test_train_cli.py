@@ -58,6 +58,26 @@ def test_train_writes_a_profile_and_resumes(tiny_data, tmp_path, capsys):
     assert s2["steps"] == 8 and s2["steps_this_run"] == 0 and s2["cache_computed"] == 0
 
 
+def test_resuming_with_another_model_names_the_fields_and_keeps_the_run(tiny_data, tmp_path, capsys):
+    """A run trained without the whole pose, resumed with today's default: refused before the
+    folder's config.json is touched, naming the field and the --set that resumes it; the folder
+    still exports (``ngif export`` takes the model from the checkpoint)."""
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps(TINY))
+    out = tmp_path / "p.ngif"
+    args = ["train", "--data", str(tiny_data), "--out", str(out), "--config", str(cfg),
+            *[x for k in range(4) for x in ("--set", f"stages.{k}.steps=2")]]
+    assert main(args + ["--set", "model.full_pose=false"]) == 0
+    capsys.readouterr()
+    saved = (tmp_path / "p.train" / "config.json").read_text()
+    assert main(args + ["--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "model.full_pose: checkpoint false, this run true" in err and "--set model.full_pose=false" in err
+    assert (tmp_path / "p.train" / "config.json").read_text() == saved
+    assert main(["export", "--run", str(tmp_path / "p.train"), "--like", str(out), "--out", str(tmp_path / "again.ngif")]) == 0
+    assert load_profile(tmp_path / "again.ngif").meta["model"]["full_pose"] is False
+
+
 def test_a_failed_export_keeps_the_training_and_says_how_to_export(tiny_data, tmp_path, capsys, monkeypatch):
     from training.export import profile as export_profile
     cfg = tmp_path / "tiny.json"

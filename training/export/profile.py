@@ -267,21 +267,26 @@ def load_run_model(run: str | Path, bone_radii: Any = None) -> NeuralGIF:
     from training.config import ConfigError, from_dict
     from training.model.config import saved_model_dict
     from training.train.config import TrainConfig
-    from training.train.loop import CHECKPOINT, TrainError, load_model_state, read_checkpoint
+    from training.train.loop import CHECKPOINT, TrainError, checkpoint_model_config, load_model_state, read_checkpoint
     run = Path(run)
     for need in ("config.json", CHECKPOINT):
         if not (run / need).is_file():
             raise TrainError(f"{run}: not a training work folder (no {need})")
+    meta, tensors = read_checkpoint(run / CHECKPOINT)
     try:
         saved = json.loads((run / "config.json").read_text())
         if isinstance(saved, dict) and isinstance(saved.get("model"), dict):
             saved["model"] = saved_model_dict(saved["model"])
+        # the checkpoint's own model configuration, which always matches its tensors (config.json
+        # is this folder's last command's)
+        from_ckpt = checkpoint_model_config(meta)
+        if isinstance(saved, dict) and from_ckpt is not None:
+            saved["model"] = from_ckpt
         cfg = from_dict(TrainConfig, saved, str(run / "config.json"))
     except (OSError, json.JSONDecodeError, UnicodeDecodeError, ConfigError) as e:
         raise TrainError(f"{run}: unreadable run ({e})") from None
-    _, tensors = read_checkpoint(run / CHECKPOINT)
     model = NeuralGIF(cfg.model)
-    load_model_state(model, tensors)
+    load_model_state(model, tensors, str(run / CHECKPOINT))
     if bone_radii is not None:
         model.bone_radii.copy_(torch.as_tensor(np.asarray(bone_radii, dtype=np.float32)))
     return model.eval()

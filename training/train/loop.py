@@ -140,11 +140,51 @@ def read_checkpoint(path: Path) -> tuple[dict[str, str], dict[str, Tensor]]:
     return meta, tensors
 
 
-def load_model_state(model: NeuralGIF, tensors: dict[str, Tensor]) -> None:
+def load_model_state(model: NeuralGIF, tensors: dict[str, Tensor], where: str = "checkpoint") -> None:
     """Load a checkpoint's ``model.*`` tensors into ``model``, strictly."""
     state = {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}
     state.setdefault("bone_radii", model.bone_radii)  # checkpoints older than the bone bound
-    model.load_state_dict(state)
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as e:  # missing, unexpected or mis-shaped tensors
+        raise TrainError(f"{where}: its networks do not fit this model configuration "
+                         f"({str(e).splitlines()[0][:200]})") from None
+
+
+def checkpoint_model_config(meta: dict[str, str]) -> dict | None:
+    """The model configuration a checkpoint was trained with (its metadata), with the fields it
+    predates filled as it was trained; None if it records none."""
+    try:
+        saved = json.loads(meta.get("config", "{}")).get("model")
+    except (json.JSONDecodeError, AttributeError):
+        return None
+    return saved_model_dict(saved) if isinstance(saved, dict) else None
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def check_resumable(path: Path, cfg: TrainConfig) -> None:
+    """Refuse to resume checkpoint ``path`` with another model configuration, naming each field
+    that differs and the --set that gives the checkpoint's value."""
+    saved = checkpoint_model_config(read_checkpoint(path)[0])
+    if saved is None:
+        return
+    a, b = _flat(saved), _flat(to_dict(cfg.model))
+    diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+    if diff:
+        said = "; ".join(f"model.{k}: checkpoint {json.dumps(a.get(k))}, this run {json.dumps(b.get(k))}"
+                         for k in diff[:6])
+        sets = " ".join(f"--set model.{k}={json.dumps(a[k])}" for k in diff[:6] if k in a)
+        raise TrainError(f"{path}: the checkpoint's model configuration differs from this run's ({said}); "
+                         f"resume with the configuration it was trained with ({sets})")
 
 
 class Trainer:
@@ -328,12 +368,9 @@ class Trainer:
     def load_checkpoint(self, path: Path | None = None) -> int:
         """Restore model, optimiser, batch generator and step; returns the step."""
         path = Path(path or self.work / CHECKPOINT)
+        check_resumable(path, self.cfg)
         meta, tensors = read_checkpoint(path)
-        saved_cfg = json.loads(meta.get("config", "{}"))
-        if saved_model_dict(saved_cfg.get("model") or {}) != to_dict(self.cfg.model):
-            raise TrainError(f"{path}: the checkpoint's model configuration differs from this run's; "
-                             "resume with the configuration it was trained with")
-        load_model_state(self.model, tensors)
+        load_model_state(self.model, tensors, str(path))
         self.step = int(meta["step"])
         opt_stage = int(meta.get("opt_stage", -1))
         index, st, _ = self.stage_at(self.step)

@@ -22,7 +22,7 @@ from training.export.profile import ExportError, export_profile, pose_identity
 from training.model.networks import fit_bone_radii
 from training.train.config import TrainConfig
 from training.train.data import SampleBank, split_sequences
-from training.train.loop import Trainer, TrainError, check_point_weights, pick_device
+from training.train.loop import CHECKPOINT, Trainer, TrainError, check_point_weights, check_resumable, pick_device
 
 CACHE_DIRNAME = ".ngif-cache"
 
@@ -163,6 +163,8 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
     work = Path(work) if work is not None else out.with_name(out.stem + ".train")
     work.mkdir(parents=True, exist_ok=True)
     check_point_weights(cfg)  # before the sampling, not after it
+    if resume and (work / CHECKPOINT).exists():  # before config.json is rewritten with this run's settings
+        check_resumable(work / CHECKPOINT, cfg)
     (work / "config.json").write_text(json.dumps(to_dict(cfg), indent=1))
     body = load_body_model(body_path)
     sets = open_datasets(data, body, layout, scale)

@@ -4,6 +4,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from runtime.body import pose_body
 from runtime.poses import open_motion
@@ -35,7 +36,18 @@ def test_keypose_motion_reads_back_standing_with_its_key_poses(tmp_path, default
     assert abs(thigh[1]) < 0.5 * np.linalg.norm(thigh)
 
 
-def test_keypose_motion_refuses_bad_arguments(tmp_path):
-    run = subprocess.run([sys.executable, str(ROOT / "scripts" / "keypose_motion.py"), "--out", str(tmp_path / "k"),
-                          "--steps", "0"], capture_output=True, text=True, cwd=ROOT, timeout=120)
-    assert run.returncode == 2 and "--steps" in run.stderr
+@pytest.mark.parametrize("args,msg", [(["--steps", "0"], "--steps"), (["--fps", "inf"], "--fps"),
+                                      (["--fps", "nan"], "--fps"), ([], "a folder")])
+def test_keypose_motion_refuses_bad_arguments(tmp_path, args, msg):
+    out = tmp_path if msg == "a folder" else tmp_path / "k"
+    run = subprocess.run([sys.executable, str(ROOT / "scripts" / "keypose_motion.py"), "--out", str(out), *args],
+                         capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert run.returncode == 2 and msg in run.stderr
+    assert not list(tmp_path.iterdir())
+
+
+def test_keypose_motion_appends_npz_to_a_name_without_it(tmp_path):
+    run = subprocess.run([sys.executable, str(ROOT / "scripts" / "keypose_motion.py"), "--out", str(tmp_path / "keys.v2")],
+                         capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert [p.name for p in tmp_path.iterdir()] == ["keys.v2.npz"]
