@@ -30,6 +30,17 @@ def to_dict(cfg: Any) -> Any:
     return cfg
 
 
+def flat_dict(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A nested dict (``to_dict`` of a config) as ``{"a.b.c": value}``, the paths ``--set`` takes."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(flat_dict(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
 def _hints(cls: type) -> dict[str, Any]:
     return typing.get_type_hints(cls)
 

@@ -11,7 +11,7 @@ from training.model.networks import NeuralGIF, inverse_3x3
 from training.train.bench import standin_bank
 from training.train.config import BatchConfig, TrainConfig, ValidationConfig
 from training.train.data import frames_from_params
-from training.train.loop import Trainer, TrainError, read_log
+from training.train.loop import Trainer, TrainError, read_checkpoint, read_log
 
 SMALL = ModelConfig(weights_net=MLPConfig(width=32, depth=2), deform_net=MLPConfig(width=32, depth=2),
                     sdf_net=MLPConfig(width=32, depth=3, skips=(1,)), normal_net=MLPConfig(width=32, depth=2))
@@ -107,7 +107,7 @@ def test_a_run_saved_before_full_pose_existed_loads_and_resumes_as_trained(bank,
     """Run folders written before ``model.full_pose`` (its default now True) have no such field:
     they were trained without theta and must load, export and resume that way."""
     import json
-    from safetensors.torch import load_file, save_file
+    from safetensors.torch import save_file
     from training.config import to_dict
     from training.export.profile import load_run_model
     cfg = small_config(steps=(2, 2, 2, 2), model=replace(SMALL, full_pose=False))
@@ -117,13 +117,11 @@ def test_a_run_saved_before_full_pose_existed_loads_and_resumes_as_trained(bank,
     del old["model"]["full_pose"]  # what such a folder holds
     (work / "config.json").write_text(json.dumps(old))
     ck = work / "checkpoint.safetensors"
-    from safetensors import safe_open
-    with safe_open(str(ck), "pt") as f:
-        meta = dict(f.metadata())
+    meta, tensors = read_checkpoint(ck)
     saved = json.loads(meta["config"])
     del saved["model"]["full_pose"]
     meta["config"] = json.dumps(saved)
-    save_file(load_file(str(ck)), str(ck), metadata=meta)
+    save_file(tensors, str(ck), metadata=meta)
     model = load_run_model(work)
     assert model.cfg.full_pose is False
     from training.export.profile import body_arrays, export_graph

@@ -275,13 +275,14 @@ def load_run_model(run: str | Path, bone_radii: Any = None) -> NeuralGIF:
     meta, tensors = read_checkpoint(run / CHECKPOINT)
     try:
         saved = json.loads((run / "config.json").read_text())
-        if isinstance(saved, dict) and isinstance(saved.get("model"), dict):
-            saved["model"] = saved_model_dict(saved["model"])
-        # the checkpoint's own model configuration, which always matches its tensors (config.json
-        # is this folder's last command's)
-        from_ckpt = checkpoint_model_config(meta)
-        if isinstance(saved, dict) and from_ckpt is not None:
-            saved["model"] = from_ckpt
+        if isinstance(saved, dict):
+            # the checkpoint's own model configuration, which always matches its tensors (config.json
+            # is this folder's last command's); else config.json's, as that run was trained
+            model = checkpoint_model_config(meta)
+            if model is None and isinstance(saved.get("model"), dict):
+                model = saved_model_dict(saved["model"])
+            if model is not None:
+                saved["model"] = model
         cfg = from_dict(TrainConfig, saved, str(run / "config.json"))
     except (OSError, json.JSONDecodeError, UnicodeDecodeError, ConfigError) as e:
         raise TrainError(f"{run}: unreadable run ({e})") from None

@@ -20,7 +20,7 @@ import torch
 from torch import Tensor
 
 from runtime.fileio import atomic_write
-from training.config import to_dict
+from training.config import flat_dict, to_dict
 from training.model.config import saved_model_dict
 from training.model.networks import NETWORKS, NeuralGIF
 from training.train.config import POINT_WEIGHT_KINDS, StageConfig, TrainConfig
@@ -125,18 +125,29 @@ class StepResult:
     terms: dict[str, float]
 
 
-def read_checkpoint(path: Path) -> tuple[dict[str, str], dict[str, Tensor]]:
-    """(metadata, tensors) of a checkpoint file, its format checked; errors name the file."""
+def read_checkpoint_meta(path: Path) -> dict[str, str]:
+    """A checkpoint file's metadata (its header only), its format checked; errors name the file."""
     from safetensors import SafetensorError
-    from safetensors.torch import load_file, safe_open
+    from safetensors.torch import safe_open
     try:
         with safe_open(str(path), framework="pt") as f:
             meta = f.metadata() or {}
-        tensors = load_file(str(path))
     except (OSError, SafetensorError) as e:
         raise TrainError(f"{path}: not a readable checkpoint ({e})") from None
     if meta.get("format") != str(CHECKPOINT_FORMAT):
         raise TrainError(f"{path}: checkpoint format {meta.get('format')!r}, expected {CHECKPOINT_FORMAT}")
+    return meta
+
+
+def read_checkpoint(path: Path) -> tuple[dict[str, str], dict[str, Tensor]]:
+    """(metadata, tensors) of a checkpoint file, its format checked; errors name the file."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+    meta = read_checkpoint_meta(path)
+    try:
+        tensors = load_file(str(path))
+    except (OSError, SafetensorError) as e:
+        raise TrainError(f"{path}: not a readable checkpoint ({e})") from None
     return meta, tensors
 
 
@@ -161,23 +172,14 @@ def checkpoint_model_config(meta: dict[str, str]) -> dict | None:
     return saved_model_dict(saved) if isinstance(saved, dict) else None
 
 
-def _flat(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
-def check_resumable(path: Path, cfg: TrainConfig) -> None:
+def check_resumable(path: Path, cfg: TrainConfig, meta: dict[str, str] | None = None) -> None:
     """Refuse to resume checkpoint ``path`` with another model configuration, naming each field
-    that differs and the --set that gives the checkpoint's value."""
-    saved = checkpoint_model_config(read_checkpoint(path)[0])
+    that differs and the --set that gives the checkpoint's value. ``meta``: its metadata, if read
+    already (else its header is read)."""
+    saved = checkpoint_model_config(read_checkpoint_meta(path) if meta is None else meta)
     if saved is None:
         return
-    a, b = _flat(saved), _flat(to_dict(cfg.model))
+    a, b = flat_dict(saved), flat_dict(to_dict(cfg.model))
     diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
     if diff:
         said = "; ".join(f"model.{k}: checkpoint {json.dumps(a.get(k))}, this run {json.dumps(b.get(k))}"
@@ -368,8 +370,8 @@ class Trainer:
     def load_checkpoint(self, path: Path | None = None) -> int:
         """Restore model, optimiser, batch generator and step; returns the step."""
         path = Path(path or self.work / CHECKPOINT)
-        check_resumable(path, self.cfg)
         meta, tensors = read_checkpoint(path)
+        check_resumable(path, self.cfg, meta)
         load_model_state(self.model, tensors, str(path))
         self.step = int(meta["step"])
         opt_stage = int(meta.get("opt_stage", -1))
