@@ -457,6 +457,26 @@ def _evaluate_missing(ev: _Evaluator, vf: np.ndarray, ef: np.ndarray, flat_nodes
         ef[need] = True
 
 
+def _face_table() -> np.ndarray:
+    """(256,) uint8: for a cell's corner signs packed as bits (bit j: corner j of ``_CORNER_OFFS`` is
+    <= 0, as ``np.packbits(..., bitorder="little")`` packs them), bit k set when face k of ``_FACES``
+    has both signs among its four corners."""
+    masks = [int(np.sum(1 << np.flatnonzero(_CORNER_OFFS[:, ax] == side))) for ax, side in _FACES]
+    codes = np.arange(256)
+    out = np.zeros(256, dtype=np.uint8)
+    for k, m in enumerate(masks):
+        out |= (((codes & m) != 0) & ((codes & m) != m)).astype(np.uint8) << k
+    return out
+
+
+_FACE_MIXED = _face_table()
+
+
+def _sign_codes(v: np.ndarray) -> np.ndarray:
+    """(K, 8) corner values -> (K,) uint8, bit j set when corner j is <= 0 (inside, as scikit-image counts)."""
+    return np.packbits(v <= 0, axis=1, bitorder="little")[:, 0]
+
+
 def _track(ev: _Evaluator, vals: np.ndarray, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Finest level: the cells among ``cells`` whose corner signs differ, their corners evaluated,
     then the surface followed through faces with a sign change until no new cell turns up."""
@@ -467,7 +487,6 @@ def _track(ev: _Evaluator, vals: np.ndarray, cells: np.ndarray) -> tuple[np.ndar
     ncell = np.array(shp) - 1
     coff = _CORNER_OFFS @ st  # (8,)
     seen = np.zeros(vals.size, dtype=bool)  # by base node
-    face_masks = [(ax, side, _CORNER_OFFS[:, ax] == side) for ax, side in _FACES]
 
     crossed_all = []
     cand = _unique(cells @ st, vals.size)
@@ -481,14 +500,15 @@ def _track(ev: _Evaluator, vals: np.ndarray, cells: np.ndarray) -> tuple[np.ndar
             _evaluate_missing(ev, vf, ef, corners.reshape(-1), shp, 0)
             cs = vf[corners]
             first = False
-        really = _mixed(cs)
-        cand, cs = cand[really], cs[really]
+        code = _sign_codes(cs)
+        really = (code != 0) & (code != 255)
+        cand, faces = cand[really], _FACE_MIXED[code[really]]
         seen[cand] = True
         crossed_all.append(cand)
         # follow the surface: a face whose four (exact) corners differ in sign is shared with a crossed cell
         nxt = []
-        for ax, side, on_face in face_masks:
-            c = cand[_mixed(cs[:, on_face])]
+        for k, (ax, side) in enumerate(_FACES):
+            c = cand[(faces & np.uint8(1 << k)) != 0]
             coord = (c // st[ax]) % shp[ax]
             if side:
                 nxt.append(c[coord + 1 < ncell[ax]] + st[ax])

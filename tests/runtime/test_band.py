@@ -322,3 +322,20 @@ def test_band_mesh_on_the_crossed_box_is_the_whole_grids_mesh(centre):
     np.testing.assert_array_equal(m.faces, faces)
     np.testing.assert_allclose(m.vertices, v + spec.lo, atol=1e-6)
     np.testing.assert_allclose(m.normals, -normals, atol=1e-5)
+
+
+def test_face_table_marks_the_faces_with_both_signs():
+    """The packed-sign lookup that surface following uses agrees with the faces' own corner values."""
+    from runtime.grid import _CORNER_OFFS, _FACE_MIXED, _FACES, _sign_codes
+    rng = np.random.default_rng(5)
+    v = rng.normal(size=(4096, 8)).astype(np.float32)
+    v[::7] = np.abs(v[::7])  # all outside
+    v[1::7] = -np.abs(v[1::7])  # all inside
+    v[2::7, 3] = 0.0  # zero counts as inside
+    code = _sign_codes(v)
+    assert np.array_equal(code, ((v <= 0) * (1 << np.arange(8))).sum(1))
+    faces = _FACE_MIXED[code]
+    for k, (ax, side) in enumerate(_FACES):
+        on = v[:, _CORNER_OFFS[:, ax] == side] <= 0
+        expect = on.any(1) & ~on.all(1)
+        assert np.array_equal((faces >> k) & 1 == 1, expect), (ax, side)
