@@ -2,8 +2,8 @@
 # Network size against accuracy and runtime speed (issue 8's size table): trains the default
 # subject at each size with the bundled profile's command and step budget, evaluates it on the
 # README's held-out motions (256 cells) and times it in the streaming runtime (128 and 256 cells,
-# surface tracking, no baselines; two rounds after all training, alternating sizes, as this machine's
-# speed drifts), one job at a time so nothing shares the cores.
+# surface tracking, no baselines; two rounds after all training, the second in reverse order, as
+# this machine's speed drifts), one job at a time so nothing shares the cores.
 # Needs the README's training and held-out data (data/default-walk, data/default-random40,
 # data/test-random, data/test-walk). About 30 min a size on a 2-core CPU. Writes profiles and JSON
 # under out/sizes; a step already done is skipped when run again. SIZES="mid small" picks sizes.
@@ -28,18 +28,24 @@ size_flags() {
 }
 SIZES=${SIZES:-"default mid small tiny"}
 for s in $SIZES; do size_flags "$s" > /dev/null; done
+# run "$@" with its stdout into file $1 (written whole or not at all, so a rerun redoes a failed step)
+into() { local out=$1; shift; [ -s "$out" ] && return 0; "$@" > "$out.tmp" && mv "$out.tmp" "$out"; }
 for s in $SIZES; do
   F=$(size_flags "$s")
   # shellcheck disable=SC2086
-  [ -f $O/$s.ngif ] || $NG train --data data/default-walk --data data/default-random40 --out $O/$s.ngif $F --json > $O/train_$s.json
-  [ -f $O/eval_$s.json ] || $NG eval --profile $O/$s.ngif --data data/test-random --data data/test-walk --json > $O/eval_$s.json
+  [ -f $O/$s.ngif ] && [ -s $O/train_$s.json ] || \
+    into $O/train_$s.json $NG train --data data/default-walk --data data/default-random40 --out $O/$s.ngif $F --json
+  into $O/eval_$s.json $NG eval --profile $O/$s.ngif --data data/test-random --data data/test-walk --json
 done
-# timed after all training, every size once a round, two rounds: this machine's speed drifts
+# timed after all training, every size once a round, two rounds (the second in reverse order): this
+# machine's speed drifts
+REV=$(echo $SIZES | tr ' ' '\n' | tac | tr '\n' ' ')
 for r in 1 2; do
-  for s in $SIZES; do
-    [ -f $O/bench_${s}_r$r.json ] || $NG bench --profile $O/$s.ngif --frames 12 --dense-frames 0 --cube-frames 0 \
-       --live-seconds 0 --json > $O/bench_${s}_r$r.json
-    [ -f $O/field_${s}_r$r.json ] || $NG bench field --profile $O/$s.ngif --json > $O/field_${s}_r$r.json
+  [ $r = 1 ] && ORDER=$SIZES || ORDER=$REV
+  for s in $ORDER; do
+    into $O/bench_${s}_r$r.json $NG bench --profile $O/$s.ngif --frames 12 --dense-frames 0 --cube-frames 0 \
+       --live-seconds 0 --json
+    into $O/field_${s}_r$r.json $NG bench field --profile $O/$s.ngif --json
   done
 done
 .venv/bin/python - "$O" $SIZES <<'PY'
