@@ -11,6 +11,7 @@
 set -euo pipefail
 if [ "${1:-}" = "--help" ] || [ "${1:-}" = "-h" ]; then sed -n '2,10p' "$0" | sed 's/^# \{0,1\}//'; exit 0; fi
 cd "$(dirname "$0")/.."
+. scripts/_steps.sh
 NG=.venv/bin/ngif
 case "${FULL_POSE:-false}" in true) O=out/ms2-full-pose ;; false) O=out/ms2 ;;
   *) echo "FULL_POSE: expected true or false, got '$FULL_POSE'" >&2; exit 2 ;; esac
@@ -27,15 +28,15 @@ for s in default dress trousers; do
   ALL="$ALL --data data/ms/$s-walk --data data/ms/$s-random"
 done
 for s in default dress trousers; do
-  [ -f $O/single-$s.ngif ] || $NG train --data data/ms/$s-walk --data data/ms/$s-random \
-     --set validation.sequences=$s-random/random_003 --out $O/single-$s.ngif $S9 --json > $O/train_single_$s.json
+  [ -f $O/single-$s.ngif ] || into $O/train_single_$s.json $NG train --data data/ms/$s-walk --data data/ms/$s-random \
+     --set validation.sequences=$s-random/random_003 --out $O/single-$s.ngif $S9 --json
 done
-[ -f $O/multi9k.ngif ] || $NG train --config multi-subject $ALL $VAL_M --out $O/multi9k.ngif $S9 --json > $O/train_multi9k.json
-[ -f $O/multi27k.ngif ] || $NG train --config multi-subject $ALL $VAL_M --out $O/multi27k.ngif $S27 --json > $O/train_multi27k.json
+[ -f $O/multi9k.ngif ] || into $O/train_multi9k.json $NG train --config multi-subject $ALL $VAL_M --out $O/multi9k.ngif $S9 --json
+[ -f $O/multi27k.ngif ] || into $O/train_multi27k.json $NG train --config multi-subject $ALL $VAL_M --out $O/multi27k.ngif $S27 --json
 for s in default dress trousers; do
   for m in single-$s multi9k multi27k; do
-    [ -f $O/eval_${m}_$s.json ] || $NG eval --profile $O/$m.ngif --data data/ms/$s-test --resolution 256 \
-       --samples 100000 --json > $O/eval_${m}_$s.json
+    [ -s $O/eval_${m}_$s.json ] || into $O/eval_${m}_$s.json $NG eval --profile $O/$m.ngif --data data/ms/$s-test \
+       --resolution 256 --samples 100000 --json
   done
 done
 .venv/bin/python - "$O" <<'PY'

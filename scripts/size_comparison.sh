@@ -11,6 +11,7 @@
 set -euo pipefail
 if [ "${1:-}" = "--help" ] || [ "${1:-}" = "-h" ]; then sed -n '2,10p' "$0" | sed 's/^# \{0,1\}//'; exit 0; fi
 cd "$(dirname "$0")/.."
+. scripts/_steps.sh
 NG=.venv/bin/ngif
 O=out/sizes
 mkdir -p "$O"
@@ -28,14 +29,12 @@ size_flags() {
 }
 SIZES=${SIZES:-"default mid small tiny"}
 for s in $SIZES; do size_flags "$s" > /dev/null; done
-# run "$@" with its stdout into file $1 (written whole or not at all, so a rerun redoes a failed step)
-into() { local out=$1; shift; [ -s "$out" ] && return 0; "$@" > "$out.tmp" && mv "$out.tmp" "$out"; }
 for s in $SIZES; do
   F=$(size_flags "$s")
   # shellcheck disable=SC2086
   [ -f $O/$s.ngif ] && [ -s $O/train_$s.json ] || \
     into $O/train_$s.json $NG train --data data/default-walk --data data/default-random40 --out $O/$s.ngif $F --json
-  into $O/eval_$s.json $NG eval --profile $O/$s.ngif --data data/test-random --data data/test-walk --json
+  [ -s $O/eval_$s.json ] || into $O/eval_$s.json $NG eval --profile $O/$s.ngif --data data/test-random --data data/test-walk --json
 done
 # timed after all training, every size once a round, two rounds (the second in reverse order): this
 # machine's speed drifts
@@ -43,9 +42,9 @@ REV=$(echo $SIZES | tr ' ' '\n' | tac | tr '\n' ' ')
 for r in 1 2; do
   [ $r = 1 ] && ORDER=$SIZES || ORDER=$REV
   for s in $ORDER; do
-    into $O/bench_${s}_r$r.json $NG bench --profile $O/$s.ngif --frames 12 --dense-frames 0 --cube-frames 0 \
+    [ -s $O/bench_${s}_r$r.json ] || into $O/bench_${s}_r$r.json $NG bench --profile $O/$s.ngif --frames 12 --dense-frames 0 --cube-frames 0 \
        --live-seconds 0 --json
-    into $O/field_${s}_r$r.json $NG bench field --profile $O/$s.ngif --json
+    [ -s $O/field_${s}_r$r.json ] || into $O/field_${s}_r$r.json $NG bench field --profile $O/$s.ngif --json
   done
 done
 .venv/bin/python - "$O" $SIZES <<'PY'
