@@ -19,7 +19,8 @@ from runtime.profile import HEAD_GRAPH, Profile, ProfileError
 from runtime.skeleton import NUM_JOINTS, POSE_DIM
 
 WeightsFn = Callable[[np.ndarray], np.ndarray]
-"""posed points (N, 3) -> blend weights (N, 24), for profiles without f_w."""
+"""posed points (N, 3) -> the nearest body vertex's weights (N, 24), for profiles whose graphs take
+them and hold no body vertices to find them (:mod:`runtime.skin` does it for those that do)."""
 
 
 @dataclass(frozen=True)
@@ -144,9 +145,9 @@ class SubjectField:
     def __init__(self, profile: Profile, cfg: FieldConfig = FieldConfig(), weights_fn: WeightsFn | None = None) -> None:
         import onnxruntime as ort
         self.profile, self.cfg, self.weights_fn = profile, cfg, weights_fn
-        if profile.needs_point_weights and weights_fn is None:
-            raise ProfileError(f"{profile.path}: this profile copies blend weights from the nearest body vertex "
-                               "(no f_w); it needs a weights_fn to evaluate")
+        if profile.takes_body_weights and weights_fn is None and not profile.has_skin:
+            raise ProfileError(f"{profile.path}: this profile's graphs take the nearest body vertex's weights and "
+                               "it holds no body vertices (body.npz: skin_vertices); it needs a weights_fn")
         if cfg.precision not in ("fp32", "int8"):
             raise ValueError(f"precision: expected 'fp32' or 'int8', got {cfg.precision!r}")
         available = ort.get_available_providers()
@@ -195,7 +196,23 @@ class SubjectField:
 
     def set_frame(self, pose: np.ndarray, trans: np.ndarray | None = None, betas: np.ndarray | None = None) -> FrameConstants:
         self.frame = frame_constants(self.profile, pose, trans, betas)
+        self._skin = None
+        if self.profile.takes_body_weights and self.weights_fn is None:
+            from runtime.skin import FrameSkin
+            self._skin = FrameSkin(self.profile, self.frame.transforms, betas)
         return self.frame
+
+    _skin = None
+    """This frame's posed body (:mod:`runtime.skin`), for graphs that take its nearest vertex's weights."""
+
+    def body_weights(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) posed points -> (N, 24) the nearest posed body vertex's skinning weights (the
+        ``weights_fn`` given, else the profile's body posed for this frame)."""
+        if self.weights_fn is not None:
+            return np.asarray(self.weights_fn(points), dtype=np.float32).reshape(len(points), -1)
+        if self._skin is None:
+            raise RuntimeError("set_frame() first")
+        return self._skin.weights(points, self.workers)
 
     def _run(self, graph: str, points: np.ndarray, outputs: dict[str, int],
              per_point: dict[str, np.ndarray] | None = None) -> list[np.ndarray]:
@@ -208,14 +225,21 @@ class SubjectField:
         takes = self.profile.inputs[graph]
         feeds = {k: v for k, v in self.frame.feeds().items() if k in takes}
         rows = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in (per_point or {}).items() if k in takes}
-        if "point_weights" in takes and "point_weights" not in rows:  # once, here: it may use every core itself
-            rows["point_weights"] = np.ascontiguousarray(self.weights_fn(pts), dtype=np.float32).reshape(len(pts), -1)
+        # the nearest body vertex's weights, once for the whole call (the search uses every worker itself)
+        derive = [k for k in ("point_weights", "body_weights") if k in takes and k not in rows]
+        if derive:
+            w = np.ascontiguousarray(self.body_weights(pts), dtype=np.float32)
+            rows.update({k: w for k in derive})
+            derive = []
         names = list(outputs)
         sess = self.sessions[graph]
 
         def piece(lo: int, hi: int) -> None:
             chunk = pts[lo:hi]
             f = {**feeds, "points": chunk, **{k: v[lo:hi] for k, v in rows.items()}}
+            if derive:
+                w = np.ascontiguousarray(self.body_weights(chunk), dtype=np.float32)
+                f.update({k: w for k in derive})
             try:
                 res = sess.run(names, f)
             except RuntimeError as e:  # onnxruntime's errors: a graph that loads but cannot run

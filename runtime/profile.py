@@ -46,9 +46,11 @@ FRAME_INPUTS: dict[str, tuple[Any, ...]] = {
 }
 """What a graph may take: the query points and the per-frame constants (bone transforms B_i,
 posed joints, rest joints, the 72 axis-angle pose values). A graph declares the ones it uses."""
-OPTIONAL_INPUTS: dict[str, tuple[Any, ...]] = {"betas": ("B",), "point_weights": ("N", NUM_JOINTS), "offsets": ("N", 3)}
+OPTIONAL_INPUTS: dict[str, tuple[Any, ...]] = {"betas": ("B",), "point_weights": ("N", NUM_JOINTS),
+                                              "body_weights": ("N", NUM_JOINTS), "offsets": ("N", 3)}
 """``betas`` for multi-subject models; ``point_weights`` for models without f_w (nearest-body
-ablation) and for the normal head, with ``offsets`` (p_c - p_bar)."""
+ablation) and for the normal head, with ``offsets`` (p_c - p_bar); ``body_weights``, the skinning
+weights of each point's nearest posed body vertex, for models whose f_w refines them."""
 GRAPH_OUTPUTS: dict[str, dict[str, tuple[Any, ...]]] = {"sdf": {"sdf": ("N",)}, "normal": {"normals": ("N", 3)}}
 """The graphs every profile holds and what each gives."""
 FEATURE_OUTPUTS: dict[str, tuple[Any, ...]] = {"weights": ("N", NUM_JOINTS), "offsets": ("N", 3)}
@@ -86,6 +88,13 @@ class Profile:
     """(24, 3) rest joints of the mean shape."""
     joint_shapedirs: np.ndarray
     """(24, 3, B) rest-joint offsets per beta: rest joints = template + shapedirs @ betas."""
+    skin_vertices: np.ndarray | None = None
+    """(V, 3) the body's rest vertices for ``betas``: for graphs that take the nearest posed body
+    vertex's weights (``point_weights`` in the sdf graph, or ``body_weights``), else None."""
+    skin_weights: np.ndarray | None = None
+    """(V, 24) their skinning weights."""
+    skin_shapedirs: np.ndarray | None = None
+    """(V, 3, B) how the rest vertices move with betas (multi-subject profiles), else None."""
     inputs: dict[str, dict[str, tuple[Any, ...]]] = field(default_factory=dict)
     """Graph name -> its input names and shapes."""
     outputs: dict[str, dict[str, tuple[Any, ...]]] = field(default_factory=dict)
@@ -103,6 +112,28 @@ class Profile:
     @property
     def needs_point_weights(self) -> bool:
         return "point_weights" in self.inputs["sdf"]
+
+    @property
+    def takes_body_weights(self) -> bool:
+        """The graphs take each point's nearest posed body vertex's weights: as its blend weights
+        (``point_weights``, no f_w) or as what f_w refines (``body_weights``)."""
+        return self.needs_point_weights or "body_weights" in self.inputs["sdf"]
+
+    @property
+    def has_skin(self) -> bool:
+        """The profile holds the body's vertices and weights, so the runtime finds those weights itself."""
+        return self.skin_vertices is not None
+
+    def skin_rest_vertices(self, betas: np.ndarray | None) -> np.ndarray:
+        """(V, 3) the body's rest vertices for ``betas`` (the profile's own when None)."""
+        if self.skin_vertices is None:
+            raise ProfileError(f"{self.path}: body.npz: skin_vertices: missing")
+        if betas is None or self.skin_shapedirs is None:
+            return self.skin_vertices
+        b = np.zeros(self.skin_shapedirs.shape[2])
+        given = np.asarray(betas, dtype=np.float64).reshape(-1)[: len(b)]
+        b[: len(given)] = given
+        return self.skin_vertices + self.skin_shapedirs @ (b - self.betas[: len(b)]).astype(np.float32)
 
     @property
     def has_normal_head(self) -> bool:
@@ -196,6 +227,9 @@ def load_profile(name_or_path: str | Path | None = None) -> Profile:
         if lacking:
             raise _fail(path, f"graphs.{HEAD_GRAPH}.inputs: missing {', '.join(lacking)}")
     body = _read_body(path, members["body.npz"])
+    if "body_weights" in inputs["sdf"] and "skin_vertices" not in body:
+        raise _fail(path, "body.npz: skin_vertices: missing (the sdf graph takes body_weights, found from the "
+                          "body's vertices and weights)")
     prof = Profile(path=path, meta=meta, graphs=graphs, inputs=inputs, outputs=outputs, **body)
     _check_onnx(prof)
     return prof
@@ -276,6 +310,37 @@ def _read_body(path: Path, raw: bytes) -> dict[str, np.ndarray]:
     out["parents"][0] = -1
     if tuple(out["parents"].tolist()) != PARENTS:
         raise _fail(path, f"body.npz: parents: {out['parents'].tolist()} differ from SMPL's {list(PARENTS)}")
+    out.update(_read_skin(path, arrays, nb))
+    return out
+
+
+def _read_skin(path: Path, arrays: dict[str, np.ndarray], nb: int) -> dict[str, np.ndarray]:
+    """The optional body vertices and skinning weights (both or neither), and their shape directions."""
+    have = [k for k in ("skin_vertices", "skin_weights") if k in arrays]
+    if not have:
+        if "skin_shapedirs" in arrays:
+            raise _fail(path, "body.npz: skin_shapedirs without skin_vertices and skin_weights")
+        return {}
+    if len(have) == 1:
+        raise _fail(path, f"body.npz: {have[0]} without {'skin_weights' if have[0] == 'skin_vertices' else 'skin_vertices'}")
+    out = {}
+    for k in ("skin_vertices", "skin_weights", "skin_shapedirs"):
+        if k not in arrays:
+            continue
+        a = arrays[k]
+        if a.dtype.kind != "f":
+            raise _fail(path, f"body.npz: {k}: expected floats, got {a.dtype}")
+        if not np.all(np.isfinite(a)):
+            raise _fail(path, f"body.npz: {k}: NaN/inf")
+        out[k] = np.ascontiguousarray(a, dtype=np.float32)
+    V = out["skin_vertices"].shape[0] if out["skin_vertices"].ndim == 2 else -1
+    want = {"skin_vertices": (V, 3), "skin_weights": (V, NUM_JOINTS), "skin_shapedirs": (V, 3, nb)}
+    for k, a in out.items():
+        if V < 1 or a.shape != want[k]:
+            raise _fail(path, f"body.npz: {k}: shape {a.shape}, expected {want[k] if V >= 1 else '(V, 3), V >= 1'}")
+    w = out["skin_weights"]
+    if w.min() < 0 or np.abs(w.sum(1) - 1).max() > 1e-3:
+        raise _fail(path, "body.npz: skin_weights: expected non-negative rows summing to 1")
     return out
 
 

@@ -55,13 +55,16 @@ def shaped_bank(default_body):
     return standin_bank(default_body, scans=6, points=1024, shapes=True)
 
 
-@pytest.mark.parametrize("multi", [False, True], ids=["one subject", "multi-subject"])
+@pytest.mark.parametrize("multi", [False, True, "residual"], ids=["one subject", "multi-subject", "residual f_w"])
 @pytest.mark.parametrize("stage", range(4))
 def test_each_stage_trains_exactly_its_networks(bank, shaped_bank, stage, multi, tmp_path):
     """Every network's weights change in the stages that train it and in no other; with several
     subjects f_def-beta too (the official code's optimiser never owned its parameters)."""
     from training.train.config import multi_subject
-    cfg = multi_subject(small_config()) if multi else small_config()
+    if multi == "residual":
+        cfg, multi = small_config(model=replace(SMALL, skinning="residual")), False
+    else:
+        cfg = multi_subject(small_config()) if multi else small_config()
     if multi:
         bank = shaped_bank
         assert "shape" in cfg.stages[1].train and "shape" in cfg.stages[2].train
@@ -159,16 +162,20 @@ def test_nearest_body_ablation_has_no_f_w_and_trains(bank, tmp_path):
 
 
 @pytest.mark.parametrize("skinning,displacement", [("learned", True), ("learned", False),
-                                                    ("nearest_body", True), ("nearest_body", False)])
+                                                    ("nearest_body", True), ("nearest_body", False),
+                                                    ("residual", True), ("residual", False)])
 def test_onnx_export_matches_torch(default_body, skinning, displacement):
     """Every configuration exports (the ablations too), checked at another point count than the
     one the graph was traced with."""
     from training.export.profile import body_arrays, export_graph
     torch.manual_seed(0)
     model = NeuralGIF(replace(SMALL, skinning=skinning, displacement=displacement)).eval()
+    if skinning == "residual":  # its f_w starts at zero; make it matter
+        with torch.no_grad():
+            model.f_w.out.weight.normal_(std=0.5)
     rest = body_arrays(default_body, None)["rest_joints"]
     inputs = ["points", "transforms", "joints", "rest_joints", "pose"] + \
-        (["point_weights"] if skinning == "nearest_body" else [])
+        {"nearest_body": ["point_weights"], "residual": ["body_weights"]}.get(skinning, [])
     for graph in ("sdf", "normal"):
         _, spec, worst = export_graph(model, graph, rest, check_points=2048)
         assert worst < 1e-4 and list(spec) == inputs
@@ -296,7 +303,7 @@ def test_bone_bound_holds_the_surface_and_clips_far_points(default_body, rng):
     {}, {"distances": "l1"}, {"canonical_distances": True}, {"pose_root": True}, {"bone_coordinates": False},
     {"weights_freqs": 0, "sdf_freqs": 0}, {"num_betas": 3}, {"full_pose": False},
     {"full_pose": False, "num_betas": 3}, {"full_pose": False, "pose_root": True},
-    {"sdf_net": MLPConfig(width=24, depth=4, skips=(1, 3), activation="relu")},
+    {"sdf_net": MLPConfig(width=24, depth=4, skips=(1, 3), activation="relu")}, {"skinning": "residual"},
 ], ids=lambda c: ",".join(f"{k}={v}" if isinstance(v, bool) else k for k, v in c.items()) or "default")
 def test_runtime_graph_is_the_models_function(default_body, rng, change):
     """The exported form (features folded into the first layers) against the model's own forward,
@@ -306,6 +313,9 @@ def test_runtime_graph_is_the_models_function(default_body, rng, change):
     torch.manual_seed(1)
     model = NeuralGIF(replace(SMALL, **change)).eval()
     model.bone_radii.copy_(torch.rand(24) * 0.2 + 0.05)  # a bound that matters somewhere
+    if model.takes_prior:  # a residual f_w starts at zero; make it matter
+        with torch.no_grad():
+            model.f_w.out.weight.normal_(std=0.5)
     rest = body_arrays(default_body, None)["rest_joints"]
     for output in ("sdf", "normal"):
         ref, fast = FieldGraph(model, output), RuntimeGraph(model, output)

@@ -97,7 +97,8 @@ def evaluate(profile: Profile | str | Path, data: list[Path], cfg: EvalConfig = 
     bar = tqdm(todo, desc="eval", unit="frame", disable=not progress)
     for k, (prefix, rec) in enumerate(bar):
         t0 = time.perf_counter()
-        wfn = nearest_body_weights(body, rec) if prof.needs_point_weights else None
+        # profiles that hold the body's vertices find the weights as the runtime does; older ones are told them
+        wfn = nearest_body_weights(body, rec) if prof.takes_body_weights and not prof.has_skin else None
         if fld is None or wfn is not None:
             if fld is not None:
                 fld.close()

@@ -46,6 +46,8 @@ class FieldGraph(nn.Module):
             self.input_names.append("betas")
         if getattr(model, "f_w", 1) is None:
             self.input_names.append("point_weights")
+        if getattr(model, "takes_prior", False):
+            self.input_names.append("body_weights")
 
     def forward(self, points, transforms, joints, rest_joints, pose, *extra):
         named = dict(zip(self.input_names[5:], extra))
@@ -53,7 +55,9 @@ class FieldGraph(nn.Module):
         frames = Frames(transforms[None], joints[None], rest_joints[None], pose.reshape(1, NUM_JOINTS, 3),
                         None if betas is None else betas[None])
         pw = named.get("point_weights")
-        r = self.model(points[None], frames, point_weights=None if pw is None else pw[None],
+        prior = named.get("body_weights")
+        extra = {} if prior is None else {"prior": prior[None]}  # stand-in models take no prior
+        r = self.model(points[None], frames, point_weights=None if pw is None else pw[None], **extra,
                        with_sdf=self.output == "sdf", with_normals=self.output == "normal",
                        bounded=self.output == "sdf")
         if self.output == "normal":
@@ -92,7 +96,7 @@ normals at random far points, where a near-singular blend of rotations is normal
 error is orders larger."""
 
 GRAPH_NAMES = {"sdf": ["sdf"], "normal": ["normals"], "normal_head": ["normals"]}
-PER_POINT = ("points", "point_weights", "offsets")
+PER_POINT = ("points", "point_weights", "body_weights", "offsets")
 """Inputs with one row per point (the graph's dynamic axis)."""
 
 
@@ -196,6 +200,9 @@ class _FoldCheck:
             pairs = list(zip(_arrays(self.exp64(*t64)), _arrays(self.ref64(*t64))))
         else:
             named = dict(zip(self.exp64.input_names, t64))
+            if "body_weights" in self.graph.input_names:  # the head takes the blend, not what f_w refined
+                rng = np.random.default_rng(len(t64[0]))
+                named["body_weights"] = torch.as_tensor(rng.dirichlet(np.full(NUM_JOINTS, 0.3), size=len(t64[0])))
             ref_in = [named[n] for n in self.graph.input_names]
             _, named["point_weights"], named["offsets"] = self.sdf64(*ref_in)
             pairs = [(self.exp64(*(named[n] for n in self.exp64.input_names)).numpy(), self.ref64(*ref_in).numpy())]
@@ -203,17 +210,27 @@ class _FoldCheck:
         return max(float(np.abs(a - b).reshape(len(keep), -1)[keep].max()) for a, b in pairs)
 
 
-def body_arrays(body: BodyModel, betas: np.ndarray | None) -> dict[str, np.ndarray]:
-    """The body part of a profile: rest joints of the subject and how joints move with betas."""
+def body_arrays(body: BodyModel, betas: np.ndarray | None, skin: bool = False,
+                skin_shapes: bool = False) -> dict[str, np.ndarray]:
+    """The body part of a profile: rest joints of the subject and how joints move with betas. With
+    ``skin`` (graphs that take the nearest body vertex's weights) also the body's rest vertices for
+    these betas and its skinning weights, which the runtime poses to find each point's nearest
+    vertex; with ``skin_shapes`` (multi-subject) how those vertices move with betas."""
     nb = body.num_betas
     b = np.zeros(nb)
     if betas is not None:
         given = np.asarray(betas, dtype=np.float64).reshape(-1)[:nb]
         b[: len(given)] = given
-    _, J = shape_body(body, b)
+    v, J = shape_body(body, b)
     jshape = np.einsum("jv,vcb->jcb", body.J_regressor, body.shapedirs)  # (24, 3, B)
-    return {"rest_joints": J[0].astype(np.float64), "parents": np.asarray(body.parents, np.int64),
-            "betas": b, "joint_template": body.J_regressor @ body.v_template, "joint_shapedirs": jshape}
+    out = {"rest_joints": J[0].astype(np.float64), "parents": np.asarray(body.parents, np.int64),
+           "betas": b, "joint_template": body.J_regressor @ body.v_template, "joint_shapedirs": jshape}
+    if skin:
+        out["skin_vertices"] = np.asarray(v[0], np.float32)
+        out["skin_weights"] = np.asarray(body.weights, np.float32)
+        if skin_shapes:
+            out["skin_shapedirs"] = np.asarray(body.shapedirs, np.float32)
+    return out
 
 
 def body_reference(body: BodyModel) -> dict[str, Any]:
@@ -231,7 +248,7 @@ def export_profile(model: NeuralGIF, out: str | Path, body: BodyModel, betas: np
                    meta: dict[str, Any]) -> dict[str, Any]:
     """Write ``out`` (a .ngif profile); returns what was written (sizes, export check)."""
     t = time.perf_counter()
-    arrays = body_arrays(body, betas)
+    arrays = body_arrays(body, betas, skin=model.f_w is None or model.takes_prior, skin_shapes=bool(model.cfg.num_betas))
     graphs, specs, errors = {}, {}, {}
     # The sdf graph also gives each point's blend weights and offset, and the normal head turns a
     # vertex's (interpolated from the SDF pass) into f_norm's normal without running f_w and f_def again.

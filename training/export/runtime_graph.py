@@ -97,6 +97,8 @@ class RuntimeGraph(nn.Module):
             self.input_names.append("point_weights")
         if output == "normal_head":
             self.input_names.append("offsets")
+        elif model.takes_prior:  # f_w refines the nearest body vertex's weights
+            self.input_names.append("body_weights")
         s = cfg.coordinate_scale
         self.register_buffer("S_w", _sincos_matrix(cfg.weights_freqs, s), persistent=False)
         self.register_buffer("S_def", _sincos_matrix(cfg.deform_freqs, s), persistent=False)
@@ -117,7 +119,7 @@ class RuntimeGraph(nn.Module):
         return [torch.sin(xs), torch.cos(xs)]
 
     def _weights(self, q: Tensor, c: Tensor, R: Tensor, t: Tensor, rest: Tensor, dist: Tensor,
-                 betas: Tensor | None = None) -> Tensor:
+                 betas: Tensor | None = None, prior: Tensor | None = None) -> Tensor:
         """f_w's blend weights (P, 24) for points ``q`` = p - c."""
         cfg, mlp = self.cfg, self.model.f_w
         W, b = mlp.hidden[0].weight, mlp.hidden[0].bias  # (width, in)
@@ -149,7 +151,10 @@ class RuntimeGraph(nn.Module):
             bias = bias + betas @ W[:, off:off + cfg.num_betas].T
         x = torch.cat(cols, dim=-1)
         h = mlp.act(x @ torch.cat(mats, dim=0) + bias)
-        return torch.softmax(_Layers(mlp).rest(h, {}), dim=-1)
+        logits = _Layers(mlp).rest(h, {})
+        if prior is not None:
+            logits = logits + torch.log(prior + cfg.prior_floor)
+        return torch.softmax(logits, dim=-1)
 
     def _first(self, mlp: MLP, freqs: int, S: Tensor, p: Tensor, w: Tensor, dist: Tensor, rest: Tensor,
                theta: Tensor, betas: Tensor | None) -> Tensor:
@@ -224,7 +229,7 @@ class RuntimeGraph(nn.Module):
         if "point_weights" in named:
             w = named["point_weights"]
         else:
-            w = self._weights(q, c, R, t, rest_joints, dist_posed, betas)
+            w = self._weights(q, c, R, t, rest_joints, dist_posed, betas, named.get("body_weights"))
         # p_bar = (sum_i w_i B_i)^-1 p (Eq. 2), as NeuralGIF.unpose
         T = (w @ transforms[:, :3, :].reshape(NUM_JOINTS, 12)).reshape(-1, 3, 4)
         inv = inverse_3x3(T[:, :, :3])

@@ -30,8 +30,13 @@ class ModelConfig:
     """Neural-GIF: f_w (canonical mapping), f_def (displacement), f_CSDF (canonical SDF), f_norm."""
 
     skinning: str = "learned"
-    """How posed points find their blend weights: ``learned`` (f_w, Sec. 3.1) or ``nearest_body``
-    (copied from the nearest posed body vertex: the first ablation of the paper's Table 2)."""
+    """How posed points find their blend weights: ``learned`` (f_w, Sec. 3.1), ``nearest_body``
+    (copied from the nearest posed body vertex: the first ablation of the paper's Table 2) or
+    ``residual`` (f_w's logits added to the log of the nearest body vertex's weights: f_w starts
+    from them and learns where the clothing leaves them)."""
+    prior_floor: float = 1e-3
+    """``residual``: the prior's weights are floored at this before their log, so f_w can give a
+    joint the nearest body vertex has no weight for some (a logit of log(1 / prior_floor) for even odds)."""
     displacement: bool = True
     """Use f_def (Sec. 3.2); off is the second ablation of Table 2."""
     weights_net: MLPConfig = field(default_factory=lambda: MLPConfig(width=128, depth=3))

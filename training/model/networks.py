@@ -145,6 +145,10 @@ class MLP(nn.Module):
         return self.out(h)
 
 
+SKINNING_KINDS = ("learned", "nearest_body", "residual")
+"""``model.skinning``: f_w alone (the paper), the nearest body vertex's weights (Table 2's ablation
+(a)), or f_w refining those (ours)."""
+
 NETWORKS = ("weights", "deform", "sdf", "normal", "shape")
 """The sub-network names stages refer to: f_w, f_def, f_CSDF, f_norm, f_def-beta."""
 
@@ -154,15 +158,20 @@ class NeuralGIF(nn.Module):
 
     def __init__(self, cfg: ModelConfig = ModelConfig()) -> None:
         super().__init__()
-        if cfg.skinning not in ("learned", "nearest_body"):
-            raise ValueError(f"model.skinning: expected 'learned' or 'nearest_body', got {cfg.skinning!r}")
+        if cfg.skinning not in SKINNING_KINDS:
+            raise ValueError(f"model.skinning: expected one of {', '.join(SKINNING_KINDS)}, got {cfg.skinning!r}")
+        if not (0.0 < cfg.prior_floor < 1.0):
+            raise ValueError(f"model.prior_floor: expected a number between 0 and 1, got {cfg.prior_floor!r}")
         if cfg.distances not in ("l1", "metres"):
             raise ValueError(f"model.distances: expected 'l1' or 'metres', got {cfg.distances!r}")
         self.cfg = cfg
         J = NUM_JOINTS
         feat = 3 * J + J + (3 * J if cfg.full_pose else 0) + cfg.num_betas  # w o theta, distances, theta, betas
         w_in = encoding_dim(cfg.weights_freqs) + J + (3 * J if cfg.bone_coordinates else 0) + cfg.num_betas
-        self.f_w = MLP(w_in, J, cfg.weights_net) if cfg.skinning == "learned" else None
+        # residual: f_w's logits are added to the log of the body prior and start at zero, so the
+        # model starts from the nearest body vertex's weights and learns where to leave them
+        self.f_w = None if cfg.skinning == "nearest_body" else \
+            MLP(w_in, J, cfg.weights_net, out_scale=0.0 if cfg.skinning == "residual" else 1.0)
         self.f_def = MLP(encoding_dim(cfg.deform_freqs) + feat, 3, cfg.deform_net, out_scale=0.1) \
             if cfg.displacement else None
         self.f_csdf = MLP(encoding_dim(cfg.sdf_freqs) + feat, 1, cfg.sdf_net)
@@ -181,10 +190,19 @@ class NeuralGIF(nn.Module):
         return {k: v for k, v in nets.items() if v is not None}
 
     # -- Sec. 3.1: canonical mapping -----------------------------------------------------------
-    def blend_weights(self, points: Tensor, frames: Frames) -> Tensor:
-        """(F, P, 3) posed points -> (F, P, 24) blend weights from f_w (Eq. 1)."""
+    @property
+    def takes_prior(self) -> bool:
+        """f_w refines the nearest body vertex's weights (``skinning="residual"``): pass ``prior``."""
+        return self.cfg.skinning == "residual"
+
+    def blend_weights(self, points: Tensor, frames: Frames, prior: Tensor | None = None) -> Tensor:
+        """(F, P, 3) posed points -> (F, P, 24) blend weights from f_w (Eq. 1); with
+        ``skinning="residual"``, softmax(f_w + log(prior + prior_floor)), ``prior`` (F, P, 24) the
+        skinning weights of each point's nearest posed body vertex."""
         if self.f_w is None:
             raise RuntimeError("this model copies its weights from the nearest body vertex; pass point_weights")
+        if self.takes_prior and prior is None:
+            raise RuntimeError("this model refines the nearest body vertex's weights; pass prior")
         B0 = frames.transforms[:, 0]
         # The point in the pelvis' rest frame: global position and heading do not change the answer.
         local = torch.einsum("fji,fpj->fpi", B0[:, :3, :3], points - B0[:, None, :3, 3]) - frames.rest_joints[:, None, 0]
@@ -197,7 +215,10 @@ class NeuralGIF(nn.Module):
             parts.append(x.flatten(-2))
         if self.cfg.num_betas:
             parts.append(self._betas(frames, points.shape[1]))
-        return torch.softmax(self._run(self.f_w, torch.cat(parts, dim=-1)), dim=-1)
+        logits = self._run(self.f_w, torch.cat(parts, dim=-1))
+        if self.takes_prior:
+            logits = logits + torch.log(prior + self.cfg.prior_floor)
+        return torch.softmax(logits, dim=-1)
 
     def _betas(self, frames: Frames, n: int) -> Tensor:
         """(F, P, num_betas): each frame's betas for its points."""
@@ -258,16 +279,17 @@ class NeuralGIF(nn.Module):
         return (joint_region_distances(points, frames.joints) - self.bone_radii).min(-1).values
 
     def forward(self, points: Tensor, frames: Frames, point_weights: Tensor | None = None,
-                with_normals: bool = False, with_sdf: bool = True, displacement: bool = True,
+                prior: Tensor | None = None, with_normals: bool = False, with_sdf: bool = True, displacement: bool = True,
                 bounded: bool = False) -> dict[str, Tensor]:
         """Posed points (F, P, 3) -> ``sdf`` (F, P), ``weights`` (F, P, 24), ``canonical`` p_bar,
         ``offset`` dp (F, P, 3) and, with ``with_normals``, posed unit ``normals`` (F, P, 3).
 
-        ``point_weights`` (F, P, 24) replaces f_w (the nearest-body ablation); ``displacement``
+        ``point_weights`` (F, P, 24) replaces f_w (the nearest-body ablation); ``prior`` (F, P, 24) is
+        what f_w refines with ``skinning="residual"`` (:meth:`blend_weights`); ``displacement``
         False skips f_def (stage ii, before it trains); ``bounded`` raises the SDF to the bones'
         lower bound (:meth:`bone_bound`), which removes stray surface far from the body (the
         exported graph has it on; training supervises the networks' own output)."""
-        w = self.blend_weights(points, frames) if point_weights is None else point_weights
+        w = self.blend_weights(points, frames, prior) if point_weights is None else point_weights
         p_bar, T = self.unpose(points, w, frames)
         feat = self.pose_features(p_bar, w, frames, points)
         if self.f_def is not None and displacement:

@@ -87,7 +87,7 @@ def check_stages(cfg: TrainConfig, model: NeuralGIF) -> None:
             raise TrainError(f"{where}.train: a stage must train at least one network")
         L = st.loss
         if (L.weights_body or L.weights_points) and model.f_w is None:
-            raise TrainError(f"{where}.loss: weight losses need f_w (skinning=learned)")
+            raise TrainError(f"{where}.loss: weight losses need f_w (skinning=learned or residual)")
         if not any((L.sdf, L.weights_body, L.weights_points, L.offset, L.normal)):
             raise TrainError(f"{where}.loss: every loss weight is 0")
 
@@ -262,17 +262,19 @@ class Trainer:
         out: dict[str, Tensor] = {}
         learned = m.f_w is not None
         pw = None if learned else b.nearest_weights
+        # residual skinning refines the nearest body vertex's weights (a body vertex is its own nearest)
+        prior = b.nearest_weights if m.takes_prior else None
         needs_field = bool(L.sdf or L.offset or L.normal or L.weights_points)
         if L.weights_body:
-            wb = m.blend_weights(b.body_points, b.frames)
+            wb = m.blend_weights(b.body_points, b.frames, b.body_weights if m.takes_prior else None)
             out["weights_body"] = self.weights_distance(wb, b.body_weights)
         if needs_field:
             if L.sdf or L.offset or L.normal:
-                r = m(b.points, b.frames, point_weights=pw, with_sdf=bool(L.sdf), with_normals=bool(L.normal),
+                r = m(b.points, b.frames, point_weights=pw, prior=prior, with_sdf=bool(L.sdf), with_normals=bool(L.normal),
                       displacement=st.displacement)
                 w = r["weights"]
             else:
-                r, w = {}, m.blend_weights(b.points, b.frames)
+                r, w = {}, m.blend_weights(b.points, b.frames, prior)
             if L.weights_points:
                 out["weights_points"] = self.weights_distance(w, b.point_targets)
             if L.sdf:
@@ -336,10 +338,11 @@ class Trainer:
         err_sum = {"surface": 0.0, "near": 0.0}
         n_sum = {"surface": 0, "near": 0}
         pw_all = None if m.f_w is not None else b.nearest_weights
+        prior_all = b.nearest_weights if m.takes_prior else None
         for f in range(b.points.shape[0]):  # one scan at a time keeps memory flat
             fr = b.frames.index(torch.tensor([f], device=self.device))
             pw = None if pw_all is None else pw_all[f:f + 1]
-            r = m(b.points[f:f + 1], fr, point_weights=pw)
+            r = m(b.points[f:f + 1], fr, point_weights=pw, prior=None if prior_all is None else prior_all[f:f + 1])
             err = (r["sdf"] - b.sdf[f:f + 1]).abs()[0]
             surf = b.sdf[f] == 0
             for key, mask in (("surface", surf), ("near", ~surf)):

@@ -191,7 +191,7 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
     cache_secs = time.perf_counter() - t_cache
 
     bank = SampleBank.load(files, seqs, body)
-    if any(st.loss.weights_points for st in cfg.stages) and cfg.model.skinning == "learned":
+    if any(st.loss.weights_points for st in cfg.stages) and cfg.model.skinning != "nearest_body":
         bank = bank.with_point_weights(cfg.point_weights, progress=progress and main)
     tr = [i for i, q in enumerate(seqs) if q in train_seqs]
     va = [i for i, q in enumerate(seqs) if q in val_seqs]

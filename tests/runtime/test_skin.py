@@ -1,0 +1,118 @@
+"""Profiles whose graphs take the nearest posed body vertex's weights (residual f_w, the nearest-body
+ablation): the runtime poses the profile's body and finds them itself, as training did."""
+import io
+import zipfile
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from runtime.body import pose_body
+from runtime.field import SubjectField
+from runtime.profile import ProfileError, load_profile
+from training.model.config import MLPConfig, ModelConfig
+from training.model.networks import Frames, NeuralGIF
+
+SMALL = ModelConfig(weights_net=MLPConfig(width=32, depth=2), deform_net=MLPConfig(width=32, depth=2),
+                    sdf_net=MLPConfig(width=32, depth=3, skips=(1,)), normal_net=MLPConfig(width=16, depth=2))
+META = {"name": "t", "bounds": {"margin": 0.3, "bone_radii": [0.4] * 24}}
+
+
+def _export(tmp_path, cfg, name, perturb=True):
+    from training.export.profile import export_profile
+    from runtime.body import load_body_model
+    torch.manual_seed(0)
+    model = NeuralGIF(cfg).eval()
+    if perturb and model.f_w is not None:  # a residual f_w starts at zero; make it matter
+        with torch.no_grad():
+            model.f_w.out.weight.normal_(std=0.5)
+    body = load_body_model()
+    export_profile(model, tmp_path / name, body, None, {**META, "name": name})
+    return model, load_profile(tmp_path / name)
+
+
+@pytest.fixture(scope="module")
+def residual(tmp_path_factory):
+    return _export(tmp_path_factory.mktemp("skin"), replace(SMALL, skinning="residual"), "res.ngif")
+
+
+def _brute_nearest_weights(default_body, pose, trans, pts):
+    v = pose_body(default_body, pose, trans=trans).vertices[0]
+    idx = np.argmin(((pts[:, None] - v[None]) ** 2).sum(-1), axis=1)
+    return default_body.weights[idx]
+
+
+def test_residual_f_w_starts_at_the_body_prior(default_body, rng):
+    model = NeuralGIF(replace(SMALL, skinning="residual")).eval()
+    pose = rng.normal(scale=0.3, size=72)
+    pb = pose_body(default_body, pose, with_vertices=True)
+    f = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
+    frames = Frames(f(pb.transforms), f(pb.joints), f(pb.rest_joints), f(pose.reshape(1, 24, 3)))
+    prior = f(default_body.weights[None, :500])
+    with torch.no_grad():
+        w = model.blend_weights(f(pb.vertices[:, :500]), frames, prior)
+    floor = model.cfg.prior_floor
+    np.testing.assert_allclose(w.numpy(), ((prior + floor) / (1 + 24 * floor)).numpy(), atol=1e-6)
+    with pytest.raises(RuntimeError, match="pass prior"):
+        model.blend_weights(f(pb.vertices[:, :5]), frames)
+
+
+def test_the_profile_holds_the_body_and_the_runtime_finds_the_weights_training_used(residual, default_body, rng):
+    """The field poses the profile's body itself: its weights are the nearest posed vertex's (brute
+    force here), and its SDF is the torch model's with that prior."""
+    model, prof = residual
+    assert "body_weights" in prof.inputs["sdf"] and "body_weights" in prof.inputs["normal"]
+    assert "body_weights" not in prof.inputs["normal_head"]
+    assert prof.skin_vertices.shape == (default_body.num_vertices, 3) and prof.skin_shapedirs is None
+    fld = SubjectField(prof)
+    for k in range(2):
+        pose, trans = rng.normal(scale=0.3, size=72), rng.normal(scale=0.3, size=3)
+        fld.set_frame(pose, trans)
+        np.testing.assert_allclose(fld._skin.vertices, pose_body(default_body, pose, trans=trans).vertices[0], atol=1e-6)
+        pts = fld.frame.joints[rng.integers(0, 24, 3000)] + rng.normal(scale=0.08, size=(3000, 3))
+        prior = _brute_nearest_weights(default_body, pose, trans, pts.astype(np.float32).astype(np.float64))
+        np.testing.assert_array_equal(fld.body_weights(pts), prior.astype(np.float32))
+        s, feats = fld.sdf_features(pts)
+        fr = fld.frame
+        t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32))  # noqa: E731
+        frames = Frames(t(fr.transforms)[None], t(fr.joints)[None], t(fr.rest_joints)[None], t(fr.pose).reshape(1, 24, 3))
+        with torch.no_grad():
+            ref = model(t(pts)[None], frames, prior=t(prior)[None], bounded=True)
+        np.testing.assert_allclose(s, ref["sdf"][0].numpy(), atol=2e-5)
+        np.testing.assert_allclose(feats[:, :24], ref["weights"][0].numpy(), atol=2e-5)
+        assert np.abs(feats[:, :24] - prior).max() > 0.05  # f_w moved away from the prior somewhere
+
+
+def test_the_nearest_body_ablation_streams_from_its_own_body(tmp_path, default_body, rng):
+    _, prof = _export(tmp_path, replace(SMALL, skinning="nearest_body", displacement=False), "near.ngif")
+    assert prof.needs_point_weights and prof.has_skin
+    fld = SubjectField(prof)  # no weights_fn needed any more
+    pose = rng.normal(scale=0.3, size=72)
+    fld.set_frame(pose)
+    pts = fld.frame.joints[rng.integers(0, 24, 500)] + rng.normal(scale=0.05, size=(500, 3))
+    _, feats = fld.sdf_features(pts)
+    want = _brute_nearest_weights(default_body, pose, None, pts.astype(np.float32).astype(np.float64))
+    np.testing.assert_allclose(feats[:, :24], want, atol=1e-6)
+
+
+def _with_body(src, dst, change):
+    from tests.training.test_evaluate import _rewrite
+    with zipfile.ZipFile(src) as z:
+        arrays = dict(np.load(io.BytesIO(z.read("body.npz"))))
+    change(arrays)
+    return _rewrite(src, dst, body=arrays)
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda a: [a.pop("skin_vertices"), a.pop("skin_weights")], "skin_vertices: missing .the sdf graph takes body_weights"),
+    (lambda a: a.pop("skin_weights"), "skin_vertices without skin_weights"),
+    (lambda a: a.update(skin_weights=a["skin_weights"][:-1]), r"skin_weights: shape \(13717, 24\), expected \(13718, 24\)"),
+    (lambda a: a.update(skin_weights=a["skin_weights"] * 2), "skin_weights: expected non-negative rows summing to 1"),
+    (lambda a: a.update(skin_vertices=np.full_like(a["skin_vertices"], np.nan)), "skin_vertices: NaN/inf"),
+    (lambda a: a.update(skin_shapedirs=np.zeros((5, 3, 10), np.float32)), r"skin_shapedirs: shape \(5, 3, 10\)"),
+])
+def test_a_profile_with_a_bad_body_is_refused_naming_the_array(residual, tmp_path, change, message):
+    _, prof = residual
+    with pytest.raises(ProfileError, match=message):
+        load_profile(_with_body(prof.path, tmp_path / "bad.ngif", change))
