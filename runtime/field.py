@@ -147,7 +147,8 @@ class SubjectField:
         self.profile, self.cfg, self.weights_fn = profile, cfg, weights_fn
         if profile.takes_body_weights and weights_fn is None and not profile.has_skin:
             raise ProfileError(f"{profile.path}: this profile's graphs take the nearest body vertex's weights and "
-                               "it holds no body vertices (body.npz: skin_vertices); it needs a weights_fn")
+                               "it holds no body vertices (body.npz: skin_vertices; exported before profiles held "
+                               "them: ngif export --run RUN --like PROFILE --out NEW adds them), or a weights_fn")
         if cfg.precision not in ("fp32", "int8"):
             raise ValueError(f"precision: expected 'fp32' or 'int8', got {cfg.precision!r}")
         available = ort.get_available_providers()
@@ -195,12 +196,13 @@ class SubjectField:
             pool.shutdown(wait=True, cancel_futures=True)
 
     def set_frame(self, pose: np.ndarray, trans: np.ndarray | None = None, betas: np.ndarray | None = None) -> FrameConstants:
-        self.frame = frame_constants(self.profile, pose, trans, betas)
-        self._skin = None
+        frame = frame_constants(self.profile, pose, trans, betas)
+        skin = None
         if self.profile.takes_body_weights and self.weights_fn is None:
             from runtime.skin import FrameSkin
-            self._skin = FrameSkin(self.profile, self.frame.transforms, betas)
-        return self.frame
+            skin = FrameSkin(self.profile, frame.transforms, None if betas is None else np.array(betas, dtype=np.float64))
+        self._skin, self.frame = skin, frame  # the body first: a frame is never paired with another's body
+        return frame
 
     _skin = None
     """This frame's posed body (:mod:`runtime.skin`), for graphs that take its nearest vertex's weights."""
@@ -212,7 +214,7 @@ class SubjectField:
             return np.asarray(self.weights_fn(points), dtype=np.float32).reshape(len(points), -1)
         if self._skin is None:
             raise RuntimeError("set_frame() first")
-        return self._skin.weights(points, self.workers)
+        return self._skin.weights(points, cpu_cores())  # the CPU's cores, also beside a GPU's single caller
 
     def _run(self, graph: str, points: np.ndarray, outputs: dict[str, int],
              per_point: dict[str, np.ndarray] | None = None) -> list[np.ndarray]:
@@ -225,21 +227,17 @@ class SubjectField:
         takes = self.profile.inputs[graph]
         feeds = {k: v for k, v in self.frame.feeds().items() if k in takes}
         rows = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in (per_point or {}).items() if k in takes}
-        # the nearest body vertex's weights, once for the whole call (the search uses every worker itself)
+        # the nearest body vertex's weights, once for the whole call (the search uses every core itself)
         derive = [k for k in ("point_weights", "body_weights") if k in takes and k not in rows]
         if derive:
             w = np.ascontiguousarray(self.body_weights(pts), dtype=np.float32)
             rows.update({k: w for k in derive})
-            derive = []
         names = list(outputs)
         sess = self.sessions[graph]
 
         def piece(lo: int, hi: int) -> None:
             chunk = pts[lo:hi]
             f = {**feeds, "points": chunk, **{k: v[lo:hi] for k, v in rows.items()}}
-            if derive:
-                w = np.ascontiguousarray(self.body_weights(chunk), dtype=np.float32)
-                f.update({k: w for k in derive})
             try:
                 res = sess.run(names, f)
             except RuntimeError as e:  # onnxruntime's errors: a graph that loads but cannot run

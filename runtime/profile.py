@@ -11,7 +11,10 @@
                    offsets + per-frame constants -> the same unit normal without f_w and f_def: the
                    runtime interpolates a vertex's features along its grid edge from the SDF pass
     body.npz       rest_joints (24, 3) of the subject's shape, parents (24,), betas (B,),
-                   joint_template (24, 3) and joint_shapedirs (24, 3, B) (rest joints for other betas)
+                   joint_template (24, 3) and joint_shapedirs (24, 3, B) (rest joints for other betas);
+                   for graphs that take the nearest body vertex's weights also skin_vertices (V, 3)
+                   (rest vertices for betas), skin_weights (V, 24) and, multi-subject, skin_shapedirs
+                   (V, 3, B)
 
 :func:`load_profile` checks the version, every graph input and output (name and shape, in the
 manifest and in the ONNX files themselves) and the body arrays, and names what is wrong.
@@ -117,7 +120,7 @@ class Profile:
     def takes_body_weights(self) -> bool:
         """The graphs take each point's nearest posed body vertex's weights: as its blend weights
         (``point_weights``, no f_w) or as what f_w refines (``body_weights``)."""
-        return self.needs_point_weights or "body_weights" in self.inputs["sdf"]
+        return self.needs_point_weights or any("body_weights" in spec for spec in self.inputs.values())
 
     @property
     def has_skin(self) -> bool:
@@ -227,9 +230,13 @@ def load_profile(name_or_path: str | Path | None = None) -> Profile:
         if lacking:
             raise _fail(path, f"graphs.{HEAD_GRAPH}.inputs: missing {', '.join(lacking)}")
     body = _read_body(path, members["body.npz"])
-    if "body_weights" in inputs["sdf"] and "skin_vertices" not in body:
-        raise _fail(path, "body.npz: skin_vertices: missing (the sdf graph takes body_weights, found from the "
+    takers = [g for g in inputs if "body_weights" in inputs[g]]
+    if takers and "skin_vertices" not in body:
+        raise _fail(path, f"body.npz: skin_vertices: missing (graphs.{takers[0]} takes body_weights, found from the "
                           "body's vertices and weights)")
+    if "skin_vertices" in body and "betas" in inputs["sdf"] and "skin_shapedirs" not in body:
+        raise _fail(path, "body.npz: skin_shapedirs: missing (a multi-subject profile's body vertices must follow "
+                          "its betas)")
     prof = Profile(path=path, meta=meta, graphs=graphs, inputs=inputs, outputs=outputs, **body)
     _check_onnx(prof)
     return prof
@@ -314,6 +321,11 @@ def _read_body(path: Path, raw: bytes) -> dict[str, np.ndarray]:
     return out
 
 
+MAX_SKIN_VERTICES = 200_000
+"""Most body vertices a profile may hold (SMPL has 6,890, the default body 13,718, SMPL-X 10,475):
+the runtime builds a search tree over them every frame."""
+
+
 def _read_skin(path: Path, arrays: dict[str, np.ndarray], nb: int) -> dict[str, np.ndarray]:
     """The optional body vertices and skinning weights (both or neither), and their shape directions."""
     have = [k for k in ("skin_vertices", "skin_weights") if k in arrays]
@@ -323,21 +335,23 @@ def _read_skin(path: Path, arrays: dict[str, np.ndarray], nb: int) -> dict[str, 
         return {}
     if len(have) == 1:
         raise _fail(path, f"body.npz: {have[0]} without {'skin_weights' if have[0] == 'skin_vertices' else 'skin_vertices'}")
+    sv = arrays["skin_vertices"]
+    V = sv.shape[0] if sv.ndim == 2 else -1
+    want = {"skin_vertices": (V, 3), "skin_weights": (V, NUM_JOINTS), "skin_shapedirs": (V, 3, nb)}
     out = {}
     for k in ("skin_vertices", "skin_weights", "skin_shapedirs"):
         if k not in arrays:
             continue
         a = arrays[k]
+        if not 1 <= V <= MAX_SKIN_VERTICES or a.shape != want[k]:
+            expected = want[k] if 1 <= V <= MAX_SKIN_VERTICES else f"(V, 3), 1 <= V <= {MAX_SKIN_VERTICES}"
+            raise _fail(path, f"body.npz: {k}: shape {a.shape}, expected {expected}")
         if a.dtype.kind != "f":
             raise _fail(path, f"body.npz: {k}: expected floats, got {a.dtype}")
-        if not np.all(np.isfinite(a)):
-            raise _fail(path, f"body.npz: {k}: NaN/inf")
-        out[k] = np.ascontiguousarray(a, dtype=np.float32)
-    V = out["skin_vertices"].shape[0] if out["skin_vertices"].ndim == 2 else -1
-    want = {"skin_vertices": (V, 3), "skin_weights": (V, NUM_JOINTS), "skin_shapedirs": (V, 3, nb)}
-    for k, a in out.items():
-        if V < 1 or a.shape != want[k]:
-            raise _fail(path, f"body.npz: {k}: shape {a.shape}, expected {want[k] if V >= 1 else '(V, 3), V >= 1'}")
+        b = np.ascontiguousarray(a, dtype=np.float32)
+        if not np.all(np.isfinite(b)):  # after the cast: 1e300 in float64 is inf in float32
+            raise _fail(path, f"body.npz: {k}: NaN/inf (as float32)")
+        out[k] = b
     w = out["skin_weights"]
     if w.min() < 0 or np.abs(w.sum(1) - 1).max() > 1e-3:
         raise _fail(path, "body.npz: skin_weights: expected non-negative rows summing to 1")

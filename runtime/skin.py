@@ -18,7 +18,7 @@ from runtime.profile import Profile, ProfileError
 
 class FrameSkin:
     """One frame's posed body vertices; ``weights(points)`` -> (N, 24). The tree is built at the
-    first call (by whichever worker gets there first) and shared by the rest."""
+    first call (under a lock, so threads may share one frame) and kept for the frame's later calls."""
 
     def __init__(self, profile: Profile, transforms: np.ndarray, betas: np.ndarray | None = None) -> None:
         if not profile.has_skin:
@@ -29,12 +29,19 @@ class FrameSkin:
         self._betas = betas
         self._tree = None
         self._lock = threading.Lock()
+        if betas is not None and profile.skin_shapedirs is None:
+            b = np.zeros(len(profile.betas))
+            given = np.asarray(betas, dtype=np.float64).reshape(-1)[: len(b)]
+            b[: len(given)] = given
+            if not np.allclose(b, profile.betas):
+                    raise ProfileError(f"{profile.path}: body.npz: skin_shapedirs: missing, so its body vertices "
+                                   "cannot follow other betas than the profile's own")
 
     @property
     def vertices(self) -> np.ndarray:
         """(V, 3) the posed body vertices."""
         rest = self.profile.skin_rest_vertices(self._betas).astype(np.float64)
-        return skin_points(rest[None], self.profile.skin_weights.astype(np.float64), self._transforms[None])[0]
+        return skin_points(rest[None], self.profile.skin_weights, self._transforms[None])[0]
 
     def _get_tree(self):
         with self._lock:

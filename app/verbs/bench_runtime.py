@@ -156,7 +156,7 @@ def _flops_per_point(meta: dict) -> dict[str, int]:
     pe = lambda freqs: 3 + 6 * int(freqs)  # noqa: E731
     try:
         feat = J + J  # w (for w o theta, folded) and the joint distances
-        w_net = mlp(m["weights_net"], pe(m["weights_freqs"]) + J, J) if m.get("skinning", "learned") == "learned" else 0
+        w_net = mlp(m["weights_net"], pe(m["weights_freqs"]) + J, J) if m.get("skinning", "learned") != "nearest_body" else 0
         d_net = mlp(m["deform_net"], pe(m["deform_freqs"]) + feat, 3) if m.get("displacement", True) else 0
         s_net = mlp(m["sdf_net"], pe(m["sdf_freqs"]) + feat, 1)
         n_net = mlp(m["normal_net"], pe(m["normal_freqs"]) + feat, 3)

@@ -17,6 +17,9 @@ def add_parser(sub) -> None:
     p.add_argument("--like", required=True, metavar="PROFILE",
                    help="the profile the run wrote (its metadata is kept), a file or bundled name")
     p.add_argument("--out", type=Path, required=True, metavar="PROFILE.ngif", help="the profile to write")
+    p.add_argument("--body", type=Path, default=None, metavar="FILE",
+                   help="the body model the run was trained on (default: the default body); refused if it is "
+                        "not the one the profile names")
     p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     add_json_flag(p)
     p.set_defaults(func=run)
@@ -26,7 +29,11 @@ def run(args: argparse.Namespace) -> int:
     if args.out.exists() and not args.force:
         raise SystemExit(f"ngif export: error: {args.out} exists (use --force to overwrite)")
     from training.export.profile import reexport_profile
-    r = reexport_profile(args.run, args.like, args.out, command=args.command_line)
+    from training.export.profile import ExportError
+    try:
+        r = reexport_profile(args.run, args.like, args.out, command=args.command_line, body_path=args.body)
+    except ExportError as e:
+        raise SystemExit(f"ngif export: error: {e}") from None
     diffs = ", ".join(f"{g} {d:.1e}" for g, d in r["export_max_abs_diff"].items())
     emit(r, args.json, f"wrote {r['profile']} ({r['bytes'] / 1e6:.1f} MB); onnxruntime vs torch max difference: {diffs}")
     return 0

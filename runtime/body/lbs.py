@@ -98,7 +98,8 @@ def skin_points(points: np.ndarray, weights: np.ndarray, transforms: np.ndarray)
     """Linear blend skinning. points (B, N, 3), weights (N, J) or (B, N, J), transforms (B, J, 4, 4)."""
     B, J = transforms.shape[:2]
     # sum_i w_i B_i as one matrix product (the top three rows): 2.6x the einsum's speed here
-    T = np.matmul(weights, transforms[:, :, :3, :].reshape(B, J, 12)).reshape(B, -1, 3, 4)
+    T = np.matmul(weights, transforms[:, :, :3, :].reshape(B, J, 12))
+    T = T.reshape(*T.shape[:-1], 3, 4)
     return np.einsum("bnik,bnk->bni", T[..., :3], points) + T[..., 3]
 
 

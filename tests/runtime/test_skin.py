@@ -105,7 +105,7 @@ def _with_body(src, dst, change):
 
 
 @pytest.mark.parametrize("change, message", [
-    (lambda a: [a.pop("skin_vertices"), a.pop("skin_weights")], "skin_vertices: missing .the sdf graph takes body_weights"),
+    (lambda a: [a.pop("skin_vertices"), a.pop("skin_weights")], "skin_vertices: missing .graphs.sdf takes body_weights"),
     (lambda a: a.pop("skin_weights"), "skin_vertices without skin_weights"),
     (lambda a: a.update(skin_weights=a["skin_weights"][:-1]), r"skin_weights: shape \(13717, 24\), expected \(13718, 24\)"),
     (lambda a: a.update(skin_weights=a["skin_weights"] * 2), "skin_weights: expected non-negative rows summing to 1"),
@@ -116,3 +116,24 @@ def test_a_profile_with_a_bad_body_is_refused_naming_the_array(residual, tmp_pat
     _, prof = residual
     with pytest.raises(ProfileError, match=message):
         load_profile(_with_body(prof.path, tmp_path / "bad.ngif", change))
+
+
+def test_float64_vertices_that_overflow_float32_are_refused(residual, tmp_path):
+    _, prof = residual
+    bad = _with_body(prof.path, tmp_path / "big.ngif",
+                     lambda a: a.update(skin_vertices=np.full(a["skin_vertices"].shape, 1e300)))
+    with pytest.raises(ProfileError, match=r"skin_vertices: NaN/inf \(as float32\)"):
+        load_profile(bad)
+    with pytest.raises(ProfileError, match=r"skin_vertices: shape \(\), expected \(V, 3\)"):
+        load_profile(_with_body(prof.path, tmp_path / "0d.ngif", lambda a: a.update(skin_vertices=np.float32(1.0))))
+
+
+def test_reexport_refuses_a_body_other_than_the_one_the_profile_names(residual, tmp_path):
+    """``ngif export`` writes the body into the profile again: it must be the body the run trained on."""
+    from tests.training.test_evaluate import _rewrite
+    from training.export.profile import ExportError, reexport_profile
+    _, prof = residual
+    other = _rewrite(prof.path, tmp_path / "smpl.ngif",
+                     edit_json=lambda m: m["body"].update(source="SMPL_NEUTRAL.npz", vertices=6890, sha256="0" * 64))
+    with pytest.raises(ExportError, match=r"trained on the body SMPL_NEUTRAL.npz \(6890 vertices\), not default"):
+        reexport_profile(tmp_path / "no-run", other, tmp_path / "out.ngif")

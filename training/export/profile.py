@@ -310,15 +310,23 @@ def load_run_model(run: str | Path, bone_radii: Any = None) -> NeuralGIF:
     return model.eval()
 
 
-def reexport_profile(run: str | Path, like: str | Path, out: str | Path, command: str = "") -> dict[str, Any]:
+def reexport_profile(run: str | Path, like: str | Path, out: str | Path, command: str = "",
+                     body_path: str | Path | None = None) -> dict[str, Any]:
     """Export the run ``run`` again, keeping every piece of metadata of its profile ``like`` (bounds,
-    figures, commands, training poses): new graphs for the same trained networks."""
+    figures, commands, training poses): new graphs for the same trained networks. ``body_path``: the
+    body it was trained on (the default body when None); a body other than the one ``like`` names is refused."""
     from runtime.body import load_body_model
     from runtime.profile import load_profile
     prof = load_profile(like)
+    body = load_body_model(body_path)
+    was, now = prof.meta.get("body") or {}, body_reference(body)
+    if (was.get("sha256") and now.get("sha256") and was["sha256"] != now["sha256"]) or \
+            was.get("vertices", now["vertices"]) != now["vertices"]:
+        raise ExportError(f"{like} was trained on the body {was.get('source', '?')} ({was.get('vertices', '?')} "
+                          f"vertices), not {now['source']} ({now['vertices']}): pass that body (--body)")
     model = load_run_model(run, prof.meta.get("bounds", {}).get("bone_radii"))
     meta = {k: v for k, v in prof.meta.items() if k not in ("format", "version", "graphs", "body",
                                                             "export_check_max_abs_diff")}
     meta["exports"] = [*prof.meta.get("exports", []), {"command": command, "from": str(run),
                                                       "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}]
-    return export_profile(model, out, load_body_model(), prof.betas, meta)
+    return export_profile(model, out, body, prof.betas, meta)

@@ -136,6 +136,11 @@ def build_cache_shard(data: list[Path], cfg: TrainConfig, k: int, n: int, cache:
     cached."""
     from training.train.distributed import DistInfo
     body = load_body_model(body_path)
+    if cfg.model.skinning != "learned" and body.has_posedirs:
+        import warnings
+        warnings.warn(f"model.skinning={cfg.model.skinning} with {body.source}, which has pose correctives: the "
+                      "sample cache's nearest body vertices are found with them, the runtime's without them, so "
+                      "near the joints the two can differ (the default body has none)", stacklevel=2)
     sets = open_datasets(data, body, layout, scale)
     scans, computed = _sample_shard(sets, cfg, DistInfo(rank=k, world=n), body, cache, progress)
     return {"shard": f"{k}/{n}", "scans": scans, "computed": computed, "fresh": scans - computed}
@@ -167,6 +172,11 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
         check_resumable(work / CHECKPOINT, cfg)
     (work / "config.json").write_text(json.dumps(to_dict(cfg), indent=1))
     body = load_body_model(body_path)
+    if cfg.model.skinning != "learned" and body.has_posedirs:
+        import warnings
+        warnings.warn(f"model.skinning={cfg.model.skinning} with {body.source}, which has pose correctives: the "
+                      "sample cache's nearest body vertices are found with them, the runtime's without them, so "
+                      "near the joints the two can differ (the default body has none)", stacklevel=2)
     sets = open_datasets(data, body, layout, scale)
     records = [r for s in sets for r in s.records]
     # one subject: its betas; several (a multi-subject model): their mean is the profile's default shape
