@@ -240,7 +240,9 @@ class SubjectField:
             f = {**feeds, "points": chunk, **{k: v[lo:hi] for k, v in rows.items()}}
             try:
                 res = sess.run(names, f)
-            except RuntimeError as e:  # onnxruntime's errors: a graph that loads but cannot run
+            except Exception as e:  # onnxruntime's errors (its own classes): a graph that loads but cannot run
+                if not (isinstance(e, RuntimeError) or type(e).__module__.startswith("onnxruntime")):
+                    raise
                 raise ProfileError(f"{self.profile.path}: graphs.{graph}: fails to run ({str(e)[:200]})") from None
             for name, r in zip(names, res):
                 width = outputs[name]

@@ -137,3 +137,12 @@ def test_reexport_refuses_a_body_other_than_the_one_the_profile_names(residual, 
                      edit_json=lambda m: m["body"].update(source="SMPL_NEUTRAL.npz", vertices=6890, sha256="0" * 64))
     with pytest.raises(ExportError, match=r"trained on the body SMPL_NEUTRAL.npz \(6890 vertices\), not default"):
         reexport_profile(tmp_path / "no-run", other, tmp_path / "out.ngif")
+
+
+def test_onnxruntimes_own_errors_are_named_as_the_graph_failing(residual):
+    """onnxruntime raises classes of its own (not RuntimeError) when a call's inputs do not fit."""
+    _, prof = residual
+    fld = SubjectField(prof, weights_fn=lambda x: np.full((len(x), 48), 1 / 48, np.float32))
+    fld.set_frame(np.zeros(72))
+    with pytest.raises(ProfileError, match=r"graphs.sdf: fails to run .*body_weights"):
+        fld.sdf(np.zeros((100, 3), np.float32))
