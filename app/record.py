@@ -543,9 +543,7 @@ def record(*, profile: str | Path = "default", motion: str | Path | None = "defa
     prof = load_profile(profile)
     if betas is not None and not prof.takes_betas:
         raise RecordError(f"--betas: {prof.path} is a single-subject profile (its body shape is fixed)")
-    if prof.takes_body_weights and not prof.has_skin:
-        raise RecordError(f"{prof.path} takes the nearest body vertex's weights and holds no body to find them "
-                          "(exported before profiles held it: ngif export --run RUN --like PROFILE --out NEW adds it)")
+    prof.require_skin()  # before any frame is made
     seq = open_motion(bundled.resolve(bundled.MOTIONS, motion), **(motion_options or {}))
     if frame is not None and not 0 <= int(frame) < seq.num_frames:
         raise RecordError(f"frame {frame}: {seq.source} has frames 0 to {seq.num_frames - 1}")

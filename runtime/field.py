@@ -88,9 +88,7 @@ def frame_constants(profile: Profile, pose: np.ndarray, trans: np.ndarray | None
     f32 = lambda a: np.ascontiguousarray(a, dtype=np.float32)  # noqa: E731
     b = None
     if profile.takes_betas:
-        n = profile.betas.shape[0]
-        given = profile.betas if betas is None else np.asarray(betas, float).reshape(-1)[:n]
-        b = f32(np.pad(given, (0, n - len(given))))  # fewer coefficients given: the rest are 0
+        b = f32(profile.betas if betas is None else profile.full_betas(betas))
     return FrameConstants(transforms=f32(A[0]), joints=f32(joints[0]), rest_joints=f32(rest), pose=f32(pose), betas=b)
 
 
@@ -145,10 +143,8 @@ class SubjectField:
     def __init__(self, profile: Profile, cfg: FieldConfig = FieldConfig(), weights_fn: WeightsFn | None = None) -> None:
         import onnxruntime as ort
         self.profile, self.cfg, self.weights_fn = profile, cfg, weights_fn
-        if profile.takes_body_weights and weights_fn is None and not profile.has_skin:
-            raise ProfileError(f"{profile.path}: this profile's graphs take the nearest body vertex's weights and "
-                               "it holds no body vertices (body.npz: skin_vertices; exported before profiles held "
-                               "them: ngif export --run RUN --like PROFILE --out NEW adds them), or a weights_fn")
+        if weights_fn is None:  # else the caller finds the nearest body vertex's weights itself
+            profile.require_skin()
         if cfg.precision not in ("fp32", "int8"):
             raise ValueError(f"precision: expected 'fp32' or 'int8', got {cfg.precision!r}")
         available = ort.get_available_providers()

@@ -127,16 +127,28 @@ class Profile:
         """The profile holds the body's vertices and weights, so the runtime finds those weights itself."""
         return self.skin_vertices is not None
 
-    def skin_rest_vertices(self, betas: np.ndarray | None) -> np.ndarray:
-        """(V, 3) the body's rest vertices for ``betas`` (the profile's own when None)."""
-        if self.skin_vertices is None:
-            raise ProfileError(f"{self.path}: body.npz: skin_vertices: missing")
-        if betas is None or self.skin_shapedirs is None:
-            return self.skin_vertices
-        b = np.zeros(self.skin_shapedirs.shape[2])
+    def require_skin(self, needed: bool | None = None) -> None:
+        """Refuse, naming the fix, a profile that holds no body to find the nearest body vertex's
+        weights with (exported before profiles held it) when they are ``needed`` (default: when its
+        graphs take them)."""
+        if (self.takes_body_weights if needed is None else needed) and not self.has_skin:
+            raise ProfileError(f"{self.path}: body.npz: skin_vertices: missing (this profile's graphs take the "
+                               "nearest body vertex's weights; exported before profiles held the body: ngif export "
+                               "--run RUN --like PROFILE --out NEW adds it; or give SubjectField a weights_fn)")
+
+    def full_betas(self, betas: np.ndarray) -> np.ndarray:
+        """(B,) ``betas`` as this profile's B coefficients: fewer given are padded with zeros, more are cut."""
+        b = np.zeros(len(self.betas))
         given = np.asarray(betas, dtype=np.float64).reshape(-1)[: len(b)]
         b[: len(given)] = given
-        return self.skin_vertices + self.skin_shapedirs @ (b - self.betas[: len(b)]).astype(np.float32)
+        return b
+
+    def skin_rest_vertices(self, betas: np.ndarray | None) -> np.ndarray:
+        """(V, 3) the body's rest vertices for ``betas`` (the profile's own when None)."""
+        self.require_skin(needed=True)
+        if betas is None or self.skin_shapedirs is None:
+            return self.skin_vertices
+        return self.skin_vertices + self.skin_shapedirs @ (self.full_betas(betas) - self.betas).astype(np.float32)
 
     @property
     def has_normal_head(self) -> bool:
@@ -151,10 +163,7 @@ class Profile:
         """(24, 3) rest joints for ``betas`` (the profile's own when None)."""
         if betas is None:
             return self.rest_joints
-        b = np.zeros(self.joint_shapedirs.shape[2])
-        given = np.asarray(betas, dtype=np.float64).reshape(-1)[: len(b)]
-        b[: len(given)] = given
-        return self.joint_template + self.joint_shapedirs @ b
+        return self.joint_template + self.joint_shapedirs @ self.full_betas(betas)
 
 
 def resolve_profile_path(name_or_path: str | Path | None) -> Path:

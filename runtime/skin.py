@@ -21,21 +21,16 @@ class FrameSkin:
     first call (under a lock, so threads may share one frame) and kept for the frame's later calls."""
 
     def __init__(self, profile: Profile, transforms: np.ndarray, betas: np.ndarray | None = None) -> None:
-        if not profile.has_skin:
-            raise ProfileError(f"{profile.path}: body.npz: skin_vertices: missing (this profile's graphs take the "
-                               "nearest body vertex's weights)")
+        profile.require_skin(needed=True)
+        if betas is not None and profile.skin_shapedirs is None and not np.allclose(profile.full_betas(betas),
+                                                                                     profile.betas):
+            raise ProfileError(f"{profile.path}: body.npz: skin_shapedirs: missing, so its body vertices cannot "
+                               "follow other betas than the profile's own")
         self.profile = profile
         self._transforms = np.asarray(transforms, dtype=np.float64).reshape(-1, 4, 4)
         self._betas = betas
         self._tree = None
         self._lock = threading.Lock()
-        if betas is not None and profile.skin_shapedirs is None:
-            b = np.zeros(len(profile.betas))
-            given = np.asarray(betas, dtype=np.float64).reshape(-1)[: len(b)]
-            b[: len(given)] = given
-            if not np.allclose(b, profile.betas):
-                    raise ProfileError(f"{profile.path}: body.npz: skin_shapedirs: missing, so its body vertices "
-                                   "cannot follow other betas than the profile's own")
 
     @property
     def vertices(self) -> np.ndarray:

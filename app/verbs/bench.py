@@ -174,10 +174,6 @@ def _time_field(args: argparse.Namespace, prof, label: str, name: str) -> int:
     from runtime.field import FieldConfig, SubjectField
     from runtime.poses import open_motion
     from runtime.poses.model_assets import DEFAULT_MOTION_PATH
-    if prof.takes_body_weights and not prof.has_skin:
-        raise SystemExit(f"ngif bench field: error: {prof.path} takes the nearest body vertex's weights and holds "
-                         "no body to find them (exported before profiles held it: ngif export --run RUN --like "
-                         "PROFILE --out NEW adds it)")
     fld = SubjectField(prof, FieldConfig(chunk=args.chunk, threads=args.threads, workers=args.workers))
     seq = open_motion(DEFAULT_MOTION_PATH)
     fr = fld.set_frame(seq.poses[seq.num_frames // 2], seq.trans[seq.num_frames // 2])

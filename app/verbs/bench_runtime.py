@@ -354,10 +354,6 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
     from runtime.poses.model_assets import DEFAULT_MOTION_PATH
     from runtime.profile import load_profile
     prof = load_profile(profile)
-    if prof.takes_body_weights and not prof.has_skin:
-        raise SystemExit(f"ngif bench runtime: error: {prof.path} takes the nearest body vertex's weights and "
-                         "holds no body to find them (exported before profiles held it: ngif export --run RUN "
-                         "--like PROFILE --out NEW adds it)")
     seq = open_motion(motion or DEFAULT_MOTION_PATH)
     fld = _field(prof, precision, threads, cuda, chunk, workers)
     try:

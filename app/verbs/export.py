@@ -28,8 +28,7 @@ def add_parser(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.out.exists() and not args.force:
         raise SystemExit(f"ngif export: error: {args.out} exists (use --force to overwrite)")
-    from training.export.profile import reexport_profile
-    from training.export.profile import ExportError
+    from training.export.profile import ExportError, reexport_profile
     try:
         r = reexport_profile(args.run, args.like, args.out, command=args.command_line, body_path=args.body)
     except ExportError as e:
