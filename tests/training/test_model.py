@@ -55,7 +55,8 @@ def shaped_bank(default_body):
     return standin_bank(default_body, scans=6, points=1024, shapes=True)
 
 
-@pytest.mark.parametrize("multi", [False, True, "residual"], ids=["one subject", "multi-subject", "residual f_w"])
+@pytest.mark.parametrize("multi", [False, True, "residual", "modulated"],
+                         ids=["one subject", "multi-subject", "residual f_w", "pose modulation"])
 @pytest.mark.parametrize("stage", range(4))
 def test_each_stage_trains_exactly_its_networks(bank, shaped_bank, stage, multi, tmp_path):
     """Every network's weights change in the stages that train it and in no other; with several
@@ -63,6 +64,8 @@ def test_each_stage_trains_exactly_its_networks(bank, shaped_bank, stage, multi,
     from training.train.config import multi_subject
     if multi == "residual":
         cfg, multi = small_config(model=replace(SMALL, skinning="residual")), False
+    elif multi == "modulated":
+        cfg, multi = small_config(model=replace(SMALL, pose_modulation=True)), False
     else:
         cfg = multi_subject(small_config()) if multi else small_config()
     if multi:
@@ -163,13 +166,17 @@ def test_nearest_body_ablation_has_no_f_w_and_trains(bank, tmp_path):
 
 @pytest.mark.parametrize("skinning,displacement", [("learned", True), ("learned", False),
                                                     ("nearest_body", True), ("nearest_body", False),
-                                                    ("residual", True), ("residual", False)])
+                                                    ("residual", True), ("residual", False), ("modulated", True)])
 def test_onnx_export_matches_torch(default_body, skinning, displacement):
-    """Every configuration exports (the ablations too), checked at another point count than the
-    one the graph was traced with."""
+    """Every configuration exports (the ablations too, and pose modulation), checked at another
+    point count than the one the graph was traced with."""
     from training.export.profile import body_arrays, export_graph
     torch.manual_seed(0)
-    model = NeuralGIF(replace(SMALL, skinning=skinning, displacement=displacement)).eval()
+    modulated = skinning == "modulated"
+    if modulated:
+        skinning = "learned"
+    model = NeuralGIF(replace(SMALL, skinning=skinning, displacement=displacement, pose_modulation=modulated)).eval()
+    make_modulation_matter(model)
     if skinning == "residual":  # its f_w starts at zero; make it matter
         with torch.no_grad():
             model.f_w.out.weight.normal_(std=0.5)
@@ -299,11 +306,43 @@ def test_bone_bound_holds_the_surface_and_clips_far_points(default_body, rng):
     assert torch.all(bounded >= model.bone_bound(far, frames))
 
 
+def make_modulation_matter(model: NeuralGIF) -> None:
+    """Pose modulation starts at zero (the plain networks); give it gains and shifts of about 0.5."""
+    with torch.no_grad():
+        for net in model.networks().values():
+            if getattr(net, "film", None) is not None:
+                net.film.out.weight.normal_(std=0.5 / net.film.out.in_features ** 0.5)
+                net.film.out.bias.normal_(std=0.3)
+
+
+def test_pose_modulation_starts_as_the_plain_model_and_then_depends_on_the_pose(default_body, rng):
+    """FiLM: a modulated model with zero modulation is the same function as the unmodulated one
+    with the same weights; once the modulation is on it changes the SDF, by the frame's pose."""
+    torch.manual_seed(0)
+    plain = NeuralGIF(SMALL).eval()
+    torch.manual_seed(0)
+    mod = NeuralGIF(replace(SMALL, pose_modulation=True)).eval()
+    assert mod.f_w.film is None and all(n.film is not None for k, n in mod.networks().items() if k != "weights")
+    plain.load_state_dict({k: v for k, v in mod.state_dict().items() if ".film." not in k})
+    poses = rng.normal(scale=0.3, size=(2, 72))
+    frames = frames_from_params(default_body, poses, None, np.zeros((2, 3)))
+    pts = torch.as_tensor(rng.normal(scale=0.3, size=(2, 500, 3)), dtype=torch.float32) + frames.joints[:, :1]
+    with torch.no_grad():
+        assert torch.allclose(plain(pts, frames)["sdf"], mod(pts, frames)["sdf"], atol=1e-6)
+        make_modulation_matter(mod)
+        gain, shift = mod.f_csdf.modulation(mod.condition(frames))
+        assert gain.shape == shift.shape == (2, SMALL.sdf_net.depth, SMALL.sdf_net.width)
+        assert (gain[0] - gain[1]).abs().max() > 1e-2  # two poses, two modulations
+        assert (mod(pts, frames)["sdf"] - plain(pts, frames)["sdf"]).abs().max() > 1e-3
+
+
 @pytest.mark.parametrize("change", [
     {}, {"distances": "l1"}, {"canonical_distances": True}, {"pose_root": True}, {"bone_coordinates": False},
     {"weights_freqs": 0, "sdf_freqs": 0}, {"num_betas": 3}, {"full_pose": False},
     {"full_pose": False, "num_betas": 3}, {"full_pose": False, "pose_root": True},
     {"sdf_net": MLPConfig(width=24, depth=4, skips=(1, 3), activation="relu")}, {"skinning": "residual"},
+    {"pose_modulation": True}, {"pose_modulation": True, "num_betas": 3},
+    {"pose_modulation": True, "pose_root": True, "sdf_net": MLPConfig(width=24, depth=4, skips=(1, 3))},
 ], ids=lambda c: ",".join(f"{k}={v}" if isinstance(v, bool) else k for k, v in c.items()) or "default")
 def test_runtime_graph_is_the_models_function(default_body, rng, change):
     """The exported form (features folded into the first layers) against the model's own forward,
@@ -316,6 +355,7 @@ def test_runtime_graph_is_the_models_function(default_body, rng, change):
     if model.takes_prior:  # a residual f_w starts at zero; make it matter
         with torch.no_grad():
             model.f_w.out.weight.normal_(std=0.5)
+    make_modulation_matter(model)
     rest = body_arrays(default_body, None)["rest_joints"]
     for output in ("sdf", "normal"):
         ref, fast = FieldGraph(model, output), RuntimeGraph(model, output)

@@ -57,16 +57,26 @@ class _Layers(nn.Module):
     def act(self, x: Tensor) -> Tensor:
         return self.mlp.act(x)
 
-    def rest(self, h: Tensor, x_folded: dict[int, Tensor]) -> Tensor:
-        """``h`` after layer 0's activation -> the output; ``x_folded[k]`` is skip layer k's input share."""
+    def rest(self, h: Tensor, x_folded: dict[int, Tensor], gain: Tensor | None = None,
+             shift: Tensor | None = None) -> Tensor:
+        """``h`` after layer 0's activation -> the output; ``x_folded[k]`` is skip layer k's input share.
+        With pose modulation, ``gain`` and ``shift`` (depth, width) are the frame's: layer k's shift
+        joins its bias and layer k-1's gain scales layer k's weight columns (``h`` comes without
+        layer 0's gain), so no per-point operation is added."""
         for k in range(1, len(self.mlp.hidden)):
             layer = self.mlp.hidden[k]
-            if k in self.mlp.skips:
-                w_h = layer.weight[:, :self.mlp.hidden[k - 1].out_features]
-                h = F.linear(h, w_h, layer.bias) + x_folded[k]
+            w_h = layer.weight[:, :self.mlp.hidden[k - 1].out_features]
+            if gain is not None:
+                h = F.linear(h, w_h * gain[k - 1], layer.bias + shift[k])
+            elif k in self.mlp.skips:
+                h = F.linear(h, w_h, layer.bias)
             else:
                 h = layer(h)
+            if k in self.mlp.skips:
+                h = h + x_folded[k]
             h = self.act(h)
+        if gain is not None:
+            return F.linear(h, self.mlp.out.weight * gain[-1], self.mlp.out.bias)
         return self.mlp.out(h)
 
 
@@ -181,6 +191,11 @@ class RuntimeGraph(nn.Module):
             return mat, b
 
         mat0, b0 = fold(mlp.hidden[0].weight, mlp.hidden[0].bias)
+        gain = shift = None
+        if mlp.film is not None:  # NeuralGIF.condition for one frame: theta (root as pose_root says), betas
+            cond = theta.reshape(1, -1) if betas is None else torch.cat([theta.reshape(1, -1), betas[None, :cfg.num_betas]], -1)
+            gain, shift = (m[0] for m in mlp.modulation(cond))
+            b0 = b0 + shift[0]
         h = mlp.act(x @ mat0 + b0)
         skips = {}
         for k in mlp.skips:
@@ -188,7 +203,7 @@ class RuntimeGraph(nn.Module):
                 Wk = mlp.hidden[k].weight
                 mk, bk = fold(Wk[:, mlp.hidden[k - 1].weight.shape[0]:], None)
                 skips[k] = x @ mk + bk
-        return _Layers(mlp).rest(h, skips)
+        return _Layers(mlp).rest(h, skips, gain, shift)
 
     def _shape(self, p_bar: Tensor, rest: Tensor, betas: Tensor) -> Tensor:
         """f_def-beta on canonical points: its betas columns folded into the first layer's bias."""

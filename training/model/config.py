@@ -83,6 +83,17 @@ class ModelConfig:
     to 0.961 (README, "The model"). The same for every point of a frame, so the runtime folds it into
     the first layers' biases: it costs nothing a point. With few training poses (a handful of real
     scans) it may learn correlations that do not hold; compare on held-out poses."""
+    pose_modulation: bool = False
+    """FiLM conditioning: a small network of the frame's pose (theta, the root as ``pose_root`` says,
+    and the betas) gives every hidden layer of f_def, f_CSDF and f_norm a gain and a shift, so the
+    pose can switch features on and off instead of only adding to the first layer's input. The
+    same for every point of a frame: the runtime folds the shifts into the layers' biases and the
+    gains into the next layers' weights once per call, so it adds no multiply-add a point (but the
+    modulated layers take per-frame weights, which onnxruntime cannot pre-pack and ``precision=int8``
+    leaves float32). Measured once on the default subject (README, "Pose modulation"): worse on every
+    figure, with an f_w that ran away in stage ii, so it is off until a stabilised run says otherwise."""
+    modulation_net: MLPConfig = field(default_factory=lambda: MLPConfig(width=128, depth=1))
+    """The modulation network (``pose_modulation``): pose -> 2 x depth x width values per network."""
     num_betas: int = 0
     """Shape coefficients fed to every network (0: a single-subject model). Above 0 the model is the
     multi-subject one of Sec. 3.4: betas join every sub-network's input and f_def-beta adds a

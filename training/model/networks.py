@@ -114,7 +114,12 @@ def inverse_3x3(m: Tensor) -> Tensor:
 class MLP(nn.Module):
     """Linear layers with an activation between them and optional input skips; linear output."""
 
-    def __init__(self, n_in: int, n_out: int, cfg: MLPConfig, out_scale: float = 1.0) -> None:
+    def __init__(self, n_in: int, n_out: int, cfg: MLPConfig, out_scale: float = 1.0, n_cond: int = 0,
+                 cond_cfg: MLPConfig | None = None) -> None:
+        """``n_cond`` > 0: a per-frame condition (F, n_cond) modulates every hidden layer (FiLM): a
+        small network ``film`` of it (``cond_cfg``) gives layer k a shift beta_k added before the
+        activation and a gain 1 + gamma_k after it, the same for every point of a frame. Its output
+        starts at zero, so the network starts as the unmodulated one."""
         super().__init__()
         self.skips = set(cfg.skips)
         layers, width = [], n_in
@@ -127,6 +132,9 @@ class MLP(nn.Module):
             with torch.no_grad():
                 self.out.weight.mul_(out_scale)
                 self.out.bias.zero_()
+        self.width = cfg.width
+        self.film = MLP(n_cond, 2 * cfg.depth * cfg.width, cond_cfg or MLPConfig(width=128, depth=1), out_scale=0.0) \
+            if n_cond else None
         if cfg.activation == "leaky_relu":
             self.act = nn.LeakyReLU(cfg.negative_slope)
         elif cfg.activation == "relu":
@@ -136,13 +144,41 @@ class MLP(nn.Module):
         else:
             raise ValueError(f"activation: expected leaky_relu, relu or softplus, got {cfg.activation!r}")
 
-    def forward(self, x: Tensor) -> Tensor:
+    def modulation(self, cond: Tensor) -> tuple[Tensor, Tensor]:
+        """(F, n_cond) -> gains 1 + gamma and shifts beta, each (F, depth, width)."""
+        m = self.film(cond).unflatten(-1, (len(self.hidden), 2, self.width))
+        return 1.0 + m[..., 0, :], m[..., 1, :]
+
+    def forward(self, x: Tensor, cond: Tensor | None = None) -> Tensor:
+        """``x`` (..., n_in); with ``film``, ``cond`` (F, n_cond) and ``x`` (F, P, n_in)."""
+        if self.film is not None:
+            if cond is None:
+                raise RuntimeError("this network is modulated by the frame's pose; pass cond")
+            return self._modulated(x, *self.modulation(cond))
         h = x
         for k, layer in enumerate(self.hidden):
             if k in self.skips and k > 0:
                 h = torch.cat([h, x], dim=-1)
             h = self.act(layer(h))
         return self.out(h)
+
+    def _modulated(self, x: Tensor, gain: Tensor, shift: Tensor) -> Tensor:
+        """act(W_k h + b_k + beta_k) * (1 + gamma_k) per layer, as one batched product per frame: the
+        shift joins the bias and the gain scales the next layer's weight columns (as the export does),
+        so no elementwise pass over the points is added."""
+        h, prev = x, None
+        for k, layer in enumerate(self.hidden):
+            W = layer.weight[None].expand(h.shape[0], -1, -1)  # (F, out, in)
+            if k > 0:
+                scale = prev
+                if k in self.skips:  # the input's columns are not scaled
+                    h = torch.cat([h, x], dim=-1)
+                    scale = torch.cat([prev, prev.new_ones(prev.shape[0], x.shape[-1])], -1)
+                W = W * scale[:, None, :]
+            h = self.act(torch.baddbmm((layer.bias + shift[:, k])[:, None, :], h, W.transpose(1, 2)))
+            prev = gain[:, k]
+        W = self.out.weight[None] * prev[:, None, :]
+        return torch.baddbmm(self.out.bias.expand(h.shape[0], 1, -1), h, W.transpose(1, 2))
 
 
 SKINNING_KINDS = ("learned", "nearest_body", "residual")
@@ -172,16 +208,34 @@ class NeuralGIF(nn.Module):
         # model starts from the nearest body vertex's weights and learns where to leave them
         self.f_w = None if cfg.skinning == "nearest_body" else \
             MLP(w_in, J, cfg.weights_net, out_scale=0.0 if cfg.skinning == "residual" else 1.0)
-        self.f_def = MLP(encoding_dim(cfg.deform_freqs) + feat, 3, cfg.deform_net, out_scale=0.1) \
+        # pose modulation: the frame's pose (and betas) gives f_def, f_CSDF and f_norm per-layer gains and shifts
+        cond = dict(n_cond=self.condition_dim, cond_cfg=cfg.modulation_net) if cfg.pose_modulation else {}
+        self.f_def = MLP(encoding_dim(cfg.deform_freqs) + feat, 3, cfg.deform_net, out_scale=0.1, **cond) \
             if cfg.displacement else None
-        self.f_csdf = MLP(encoding_dim(cfg.sdf_freqs) + feat, 1, cfg.sdf_net)
-        self.f_norm = MLP(encoding_dim(cfg.normal_freqs) + feat, 3, cfg.normal_net)
+        self.f_csdf = MLP(encoding_dim(cfg.sdf_freqs) + feat, 1, cfg.sdf_net, **cond)
+        self.f_norm = MLP(encoding_dim(cfg.normal_freqs) + feat, 3, cfg.normal_net, **cond)
         # f_def-beta (Sec. 3.4, Eq. 6): a shape-dependent offset, for multi-subject models
         self.f_shape = MLP(encoding_dim(cfg.shape_freqs) + cfg.num_betas, 3, cfg.shape_net, out_scale=0.1) \
             if cfg.num_betas else None
         # Radius around each bone that holds the whole clothed surface (fitted to the training scans
         # after training, see fit_bone_radii); 100 m until then, which bounds nothing.
         self.register_buffer("bone_radii", torch.full((J,), 100.0))
+
+    @property
+    def condition_dim(self) -> int:
+        """Width of :meth:`condition`: the pose theta (72) and the betas."""
+        return 3 * NUM_JOINTS + self.cfg.num_betas
+
+    def condition(self, frames: Frames) -> Tensor:
+        """(F, condition_dim) what ``pose_modulation`` modulates by: theta (the root zeroed unless
+        ``pose_root``) and the betas."""
+        theta = frames.pose
+        if not self.cfg.pose_root:
+            theta = torch.cat([torch.zeros_like(theta[:, :1]), theta[:, 1:]], dim=1)
+        parts = [theta.flatten(1)]
+        if self.cfg.num_betas:
+            parts.append(self._betas(frames, 1)[:, 0])
+        return torch.cat(parts, dim=-1)
 
     def networks(self) -> dict[str, nn.Module]:
         """Name -> sub-network, for the ones this configuration has."""
@@ -261,13 +315,15 @@ class NeuralGIF(nn.Module):
     def _encode(self, p: Tensor, frames: Frames, freqs: int) -> Tensor:
         return positional_encoding((p - frames.rest_joints[:, None, 0]) / self.cfg.coordinate_scale, freqs)
 
-    def _run(self, net: nn.Module, x: Tensor) -> Tensor:
+    def _run(self, net: nn.Module, x: Tensor, frames: Frames | None = None) -> Tensor:
         """A sub-network, in reduced precision when ``autocast_dtype`` is set; the geometry
-        around the networks (un-posing, encodings) always stays in float32."""
+        around the networks (un-posing, encodings) always stays in float32. ``frames``: the
+        network's pose modulation reads them (when it has one)."""
+        cond = self.condition(frames) if getattr(net, "film", None) is not None else None
         if self.autocast_dtype is None:
-            return net(x)
+            return net(x, cond)
         with torch.autocast(device_type=x.device.type, dtype=self.autocast_dtype):
-            return net(x).float()
+            return net(x, cond).float()
 
     autocast_dtype: torch.dtype | None = None
     """Set by the trainer (bf16 on CPUs with AMX); None runs everything in float32."""
@@ -294,7 +350,7 @@ class NeuralGIF(nn.Module):
         feat = self.pose_features(p_bar, w, frames, points)
         if self.f_def is not None and displacement:
             x = torch.cat([self._encode(p_bar, frames, self.cfg.deform_freqs), feat], -1)
-            dp = self.cfg.deform_scale * self._run(self.f_def, x)
+            dp = self.cfg.deform_scale * self._run(self.f_def, x, frames)
             p_c = p_bar + dp
         else:
             # No offset: p_c is p_bar itself. (Adding zeros_like(p_bar) would trace to a constant
@@ -307,7 +363,7 @@ class NeuralGIF(nn.Module):
             p_c = p_c + dpb
             out["shape_offset"] = dpb
         if with_sdf:
-            sdf = self._run(self.f_csdf, torch.cat([self._encode(p_c, frames, self.cfg.sdf_freqs), feat], -1))[..., 0]
+            sdf = self._run(self.f_csdf, torch.cat([self._encode(p_c, frames, self.cfg.sdf_freqs), feat], -1), frames)[..., 0]
             out["sdf"] = torch.maximum(sdf, self.bone_bound(points, frames)) if bounded else sdf
         if with_normals:
             out["normals"] = self.posed_normals(p_c, feat, T, frames)
@@ -315,7 +371,7 @@ class NeuralGIF(nn.Module):
 
     def posed_normals(self, p_c: Tensor, feat: Tensor, T: Tensor, frames: Frames) -> Tensor:
         """n* = normalise(R_blend f_norm(...)) (Eq. 5), R_blend the rotation part of sum_i w_i B_i."""
-        n_c = self._run(self.f_norm, torch.cat([self._encode(p_c, frames, self.cfg.normal_freqs), feat], -1))
+        n_c = self._run(self.f_norm, torch.cat([self._encode(p_c, frames, self.cfg.normal_freqs), feat], -1), frames)
         n = torch.einsum("fpij,fpj->fpi", T[..., :3], n_c)
         return n / torch.sqrt((n * n).sum(-1, keepdim=True) + 1e-12)
 
