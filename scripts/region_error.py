@@ -6,7 +6,10 @@ of the ``ngif synth`` folder they came from. Each truth sample is on the skirt w
 analytic skirt surface passes within ``--skirt-band`` of it (``PosedSubject.skirt_sdf``). Per
 frame and over all frames: the share of the truth's area on the skirt, the mean distance there and
 elsewhere, and how much of the truth lies farther than 1 cm from the prediction (F-score's recall
-side) on the skirt and elsewhere.
+side) on the skirt and elsewhere. Per frame ``*_far_share`` counts a part's far samples against
+all the frame's samples; over all frames ``*_far_of_part`` counts them against the part's own,
+``far_fraction`` all far samples against all samples and ``far_share_on_skirt`` the skirt's share
+of the far samples.
 
     .venv/bin/ngif eval --profile default --data data/default-walk --frames 4 --include-trained --mesh-dir out/m
     .venv/bin/python scripts/region_error.py --meshes out/m --data data/default-walk
@@ -43,9 +46,16 @@ def main(argv: list[str] | None = None) -> int:
     meshes = sorted(a.meshes.glob("*.ply"))
     if not meshes:
         ap.error(f"{a.meshes}: no .ply meshes (run ngif eval with --mesh-dir)")
+    if a.samples <= 0:
+        ap.error(f"--samples: expected a positive count, got {a.samples}")
+    if not (a.data / "subject.json").is_file():
+        ap.error(f"{a.data}: no subject.json (expected a folder ngif synth wrote)")
     meta = json.loads((a.data / "subject.json").read_text())
     name = meta["subject"]["name"]
-    subject = get_subject(name)
+    try:
+        subject = get_subject(name)
+    except (KeyError, ValueError) as e:
+        ap.error(f"{a.data}/subject.json: {e}")
     if json.loads(json.dumps(subject.to_dict())) != meta["subject"]:
         ap.error(f"{a.data}/subject.json: subject {name!r} differs from today's definition of it")
     if subject.skirt is None:
@@ -54,13 +64,17 @@ def main(argv: list[str] | None = None) -> int:
     scans = {}
     for npz in sorted((a.data / "scans").glob("*.npz")):
         z = np.load(npz)
-        scans[f"{z['sequence']}_{int(z['frame']):06d}"] = (npz.stem, z["pose"], z["trans"])
+        key = f"{z['sequence']}_{int(z['frame']):06d}"
+        # ngif eval names a mesh SEQUENCE_FRAME, or FOLDER_SEQUENCE_FRAME when given several --data
+        scans[key] = scans[f"{a.data.name}_{key}"] = (npz.stem, z["pose"], z["trans"])
     rng = np.random.default_rng(0)
     rows, acc = [], {"skirt": [], "rest": []}
     for ply in meshes:
         if ply.stem not in scans:
             ap.error(f"{ply}: no scan of {a.data} has this sequence and frame")
         stem, pose, trans = scans[ply.stem]
+        if not (a.data / "gt" / f"{stem}.ply").is_file():
+            ap.error(f"{a.data}/gt/{stem}.ply: missing (the clean truth of scan {stem})")
         gv, gf = load_mesh(a.data / "gt" / f"{stem}.ply")
         pv, pf = load_mesh(ply)
         pts, _, _ = sample_surface(gv, gf, a.samples, rng)
@@ -72,24 +86,26 @@ def main(argv: list[str] | None = None) -> int:
             row[f"{part}_mm"] = float(d[m].mean() * 1e3) if m.any() else None
             row[f"{part}_far_share"] = float((d[m] > a.tau).sum() / len(d))  # of all the frame's samples
         rows.append(row)
-    far = {p: float(np.mean(np.concatenate(v) > a.tau)) for p, v in acc.items()}
-    total_far = sum(float((np.concatenate(v) > a.tau).sum()) for v in acc.values())
-    n_all = sum(len(np.concatenate(v)) for v in acc.values())
+    d_part = {p: np.concatenate(v) for p, v in acc.items()}
+    mean_mm = {p: float(v.mean() * 1e3) if len(v) else None for p, v in d_part.items()}
+    far = {p: float(np.mean(v > a.tau)) if len(v) else None for p, v in d_part.items()}
+    total_far = sum(float((v > a.tau).sum()) for v in d_part.values())
+    n_all = sum(len(v) for v in d_part.values())
     summary = {"frames": len(rows), "skirt_area_share": float(np.mean([r["skirt_area_share"] for r in rows])),
-               "skirt_mm": float(np.concatenate(acc["skirt"]).mean() * 1e3),
-               "rest_mm": float(np.concatenate(acc["rest"]).mean() * 1e3),
-               "skirt_far_fraction": far["skirt"], "rest_far_fraction": far["rest"],
-               "far_share_on_skirt": float((np.concatenate(acc["skirt"]) > a.tau).sum() / max(total_far, 1)),
+               "skirt_mm": mean_mm["skirt"], "rest_mm": mean_mm["rest"],
+               "skirt_far_of_part": far["skirt"], "rest_far_of_part": far["rest"],
+               "far_share_on_skirt": float((d_part["skirt"] > a.tau).sum() / max(total_far, 1)),
                "far_fraction": total_far / n_all, "tau_m": a.tau, "per_frame": rows}
     if a.json:
         print(json.dumps(summary, indent=1))
         return 0
     print(f"{'frame':28s} {'skirt area':>10s} {'skirt mm':>9s} {'rest mm':>8s} {'>tau skirt':>11s} {'>tau rest':>10s}")
+    mm = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731  (a part with no samples)
     for r in rows:
-        print(f"{r['frame']:28s} {r['skirt_area_share']:10.1%} {r['skirt_mm']:9.2f} {r['rest_mm']:8.2f} "
+        print(f"{r['frame']:28s} {r['skirt_area_share']:10.1%} {mm(r['skirt_mm']):>9s} {mm(r['rest_mm']):>8s} "
               f"{r['skirt_far_share']:11.2%} {r['rest_far_share']:10.2%}")
     print(f"all {len(rows)} frames: the skirt is {summary['skirt_area_share']:.1%} of the truth's area, "
-          f"{summary['skirt_mm']:.2f} mm from the prediction there against {summary['rest_mm']:.2f} elsewhere; "
+          f"{mm(summary['skirt_mm'])} mm from the prediction there against {mm(summary['rest_mm'])} elsewhere; "
           f"{summary['far_fraction']:.2%} of the truth is farther than {a.tau * 100:g} cm, "
           f"{summary['far_share_on_skirt']:.0%} of that on the skirt")
     return 0

@@ -50,3 +50,8 @@ def test_region_error_finds_an_error_put_on_the_skirt(tmp_path, capsys):
     assert rb["skirt_mm"] > 5.0 and rb["rest_mm"] < 2.0 and rb["far_share_on_skirt"] > 0.9, rb
     bad = _run("--meshes", tmp_path / "none", "--data", data)
     assert bad.returncode != 0 and "no .ply meshes" in bad.stderr
+    bad = _run("--meshes", same, "--data", tmp_path)  # not a synth folder
+    assert bad.returncode == 2 and "no subject.json" in bad.stderr and "Traceback" not in bad.stderr
+    # a band that labels nothing the skirt's: no figure for the skirt, not a crash
+    c = _run("--meshes", same, "--data", data, "--samples", 5000, "--skirt-band", 0)
+    assert c.returncode == 0 and " - " in c.stdout, c.stderr[-2000:]

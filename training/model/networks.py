@@ -145,8 +145,10 @@ class MLP(nn.Module):
             raise ValueError(f"activation: expected leaky_relu, relu or softplus, got {cfg.activation!r}")
 
     def modulation(self, cond: Tensor) -> tuple[Tensor, Tensor]:
-        """(F, n_cond) -> gains 1 + gamma and shifts beta, each (F, depth, width)."""
-        m = self.film(cond).unflatten(-1, (len(self.hidden), 2, self.width))
+        """(F, n_cond) -> gains 1 + gamma and shifts beta, each (F, depth, width). In float32 even
+        under autocast: bf16 cannot tell a gain of 1.003 from 1, and the export applies it exactly."""
+        with torch.autocast(cond.device.type, enabled=False):
+            m = self.film(cond.to(self.film.out.weight.dtype)).unflatten(-1, (len(self.hidden), 2, self.width))
         return 1.0 + m[..., 0, :], m[..., 1, :]
 
     def forward(self, x: Tensor, cond: Tensor | None = None) -> Tensor:
@@ -154,6 +156,9 @@ class MLP(nn.Module):
         if self.film is not None:
             if cond is None:
                 raise RuntimeError("this network is modulated by the frame's pose; pass cond")
+            if x.dim() != 3 or cond.dim() != 2 or cond.shape[0] != x.shape[0]:
+                raise ValueError(f"a modulated network takes x (F, P, n) and cond (F, n); got {tuple(x.shape)} "
+                                 f"and {tuple(cond.shape)}")
             return self._modulated(x, *self.modulation(cond))
         h = x
         for k, layer in enumerate(self.hidden):
