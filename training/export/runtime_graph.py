@@ -65,15 +65,14 @@ class _Layers(nn.Module):
         layer 0's gain), so no per-point operation is added."""
         for k in range(1, len(self.mlp.hidden)):
             layer = self.mlp.hidden[k]
-            w_h = layer.weight[:, :self.mlp.hidden[k - 1].out_features]
-            if gain is not None:
-                h = F.linear(h, w_h * gain[k - 1], layer.bias + shift[k])
-            elif k in self.mlp.skips:
-                h = F.linear(h, w_h, layer.bias)
-            else:
+            if gain is None and k not in self.mlp.skips:
                 h = layer(h)
-            if k in self.mlp.skips:
-                h = h + x_folded[k]
+            else:  # h's share of the layer (a skip layer's input share comes folded)
+                w_h = layer.weight[:, :self.mlp.hidden[k - 1].out_features]
+                h = F.linear(h, w_h, layer.bias) if gain is None else \
+                    F.linear(h, w_h * gain[k - 1], layer.bias + shift[k])
+                if k in self.mlp.skips:
+                    h = h + x_folded[k]
             h = self.act(h)
         if gain is not None:
             return F.linear(h, self.mlp.out.weight * gain[-1], self.mlp.out.bias)

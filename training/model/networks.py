@@ -231,13 +231,17 @@ class NeuralGIF(nn.Module):
         """Width of :meth:`condition`: the pose theta (72) and the betas."""
         return 3 * NUM_JOINTS + self.cfg.num_betas
 
-    def condition(self, frames: Frames) -> Tensor:
-        """(F, condition_dim) what ``pose_modulation`` modulates by: theta (the root zeroed unless
-        ``pose_root``) and the betas."""
+    def pose_theta(self, frames: Frames) -> Tensor:
+        """(F, 24, 3) the pose the networks see: the root's rotation zeroed unless ``pose_root``."""
         theta = frames.pose
         if not self.cfg.pose_root:
             theta = torch.cat([torch.zeros_like(theta[:, :1]), theta[:, 1:]], dim=1)
-        parts = [theta.flatten(1)]
+        return theta
+
+    def condition(self, frames: Frames) -> Tensor:
+        """(F, condition_dim) what ``pose_modulation`` modulates by: theta (the root zeroed unless
+        ``pose_root``) and the betas."""
+        parts = [self.pose_theta(frames).flatten(1)]
         if self.cfg.num_betas:
             parts.append(self._betas(frames, 1)[:, 0])
         return torch.cat(parts, dim=-1)
@@ -304,9 +308,7 @@ class NeuralGIF(nn.Module):
     def pose_features(self, canonical: Tensor, weights: Tensor, frames: Frames, posed: Tensor) -> Tensor:
         """[w o theta (72), joint distances (24), theta (72, with ``full_pose``), betas]: what f_def, f_CSDF
         and f_norm are conditioned on."""
-        theta = frames.pose
-        if not self.cfg.pose_root:
-            theta = torch.cat([torch.zeros_like(theta[:, :1]), theta[:, 1:]], dim=1)
+        theta = self.pose_theta(frames)
         wt = (weights[..., None] * theta[:, None]).flatten(-2)  # (F, P, 72)
         dist = joint_distances(canonical, frames.rest_joints, self.cfg.distances) if self.cfg.canonical_distances \
             else joint_distances(posed, frames.joints, self.cfg.distances)

@@ -127,6 +127,16 @@ def common_betas(records: list[ScanRecord]) -> np.ndarray | None:
     return first
 
 
+def _warn_pose_correctives(cfg: TrainConfig, body) -> None:
+    """Models that take the nearest body vertex's weights, on a body with pose correctives: the sample
+    cache finds that vertex with them, the runtime (``runtime.skin``) without them."""
+    if cfg.model.skinning != "learned" and body.has_posedirs:
+        import warnings
+        warnings.warn(f"model.skinning={cfg.model.skinning} with {body.source}, which has pose correctives: the "
+                      "sample cache's nearest body vertices are found with them, the runtime's without them, so "
+                      "near the joints the two can differ (the default body has none)", stacklevel=3)
+
+
 def build_cache_shard(data: list[Path], cfg: TrainConfig, k: int, n: int, cache: Path | None = None,
                       body_path: Path | None = None, layout: str | None = None, scale: float = 1.0,
                       progress: bool = True) -> dict:
@@ -136,11 +146,7 @@ def build_cache_shard(data: list[Path], cfg: TrainConfig, k: int, n: int, cache:
     cached."""
     from training.train.distributed import DistInfo
     body = load_body_model(body_path)
-    if cfg.model.skinning != "learned" and body.has_posedirs:
-        import warnings
-        warnings.warn(f"model.skinning={cfg.model.skinning} with {body.source}, which has pose correctives: the "
-                      "sample cache's nearest body vertices are found with them, the runtime's without them, so "
-                      "near the joints the two can differ (the default body has none)", stacklevel=2)
+    _warn_pose_correctives(cfg, body)
     sets = open_datasets(data, body, layout, scale)
     scans, computed = _sample_shard(sets, cfg, DistInfo(rank=k, world=n), body, cache, progress)
     return {"shard": f"{k}/{n}", "scans": scans, "computed": computed, "fresh": scans - computed}
@@ -172,11 +178,7 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
         check_resumable(work / CHECKPOINT, cfg)
     (work / "config.json").write_text(json.dumps(to_dict(cfg), indent=1))
     body = load_body_model(body_path)
-    if cfg.model.skinning != "learned" and body.has_posedirs:
-        import warnings
-        warnings.warn(f"model.skinning={cfg.model.skinning} with {body.source}, which has pose correctives: the "
-                      "sample cache's nearest body vertices are found with them, the runtime's without them, so "
-                      "near the joints the two can differ (the default body has none)", stacklevel=2)
+    _warn_pose_correctives(cfg, body)
     sets = open_datasets(data, body, layout, scale)
     records = [r for s in sets for r in s.records]
     # one subject: its betas; several (a multi-subject model): their mean is the profile's default shape
