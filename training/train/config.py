@@ -81,6 +81,23 @@ class BatchConfig:
     """Weight of the uniform points in the SDF loss: they only need the right sign and a rough size."""
     body: int = 256
     """Posed body vertices per scan (skinning-weight supervision)."""
+    focus: float = 0.5
+    """Hard-example draws: this fraction of each scan's surface and near-surface points is drawn in
+    proportion to the SDF error the model last made at each cached point (at least ``focus_floor``),
+    the rest uniformly; only in stages with an SDF loss. 0: every draw uniform (the paper's). On the
+    default subject's held-out poses 0.5 took Chamfer from 2.01 to 1.80 mm, IoU 0.961 to 0.965 and
+    F-score 97.4 to 97.9 % for 3.5 % more training time (README, "Hard-example draws"). The errors
+    are kept per process and checkpointed by a single process; a run resumed on several processes
+    starts them afresh."""
+    focus_floor: float = 0.001
+    """Metres: the least error a point is drawn by in focused draws, so points already fitted are
+    still drawn now and then."""
+    focus_band: float = 0.01
+    """Metres: a point's error counts in full within this of the surface, and scaled by
+    focus_band / |distance| farther out (an error 10 cm off moves the surface less than one on it)."""
+    focus_init: float = 0.01
+    """Metres: the error a cached point counts as before it is first drawn (above most errors, so
+    focused draws visit every point early on)."""
 
 
 @dataclass(frozen=True)

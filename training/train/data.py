@@ -54,6 +54,12 @@ class Batch:
     """(F, P) weight of each point in the SDF loss (by the set it was drawn from); None: all 1."""
     target_weights: Tensor | None = None
     """(F, P, 24) what f_w is taught at the points (``PointWeightsConfig``); None: ``nearest_weights``."""
+    scan_index: Tensor | None = None
+    """(F,) int64 the bank's scans these are (for ``SampleBank.record_errors``)."""
+    point_index: Tensor | None = None
+    """(F, P) int64 each point's index within its set of the bank (the sets in ``drawn``'s order)."""
+    drawn: tuple[tuple[str, int], ...] = ()
+    """(set name, points per scan) of the point columns, in order."""
 
     @property
     def point_targets(self) -> Tensor:
@@ -129,6 +135,32 @@ class SampleBank:
     sigmas: tuple[float, ...]
     poses: np.ndarray
     """(S, 72) float64, as in the scans' parameters (for identities and evaluation)."""
+    errors: dict[str, Tensor] | None = None
+    """Hard-example draws (``BatchConfig.focus``): (S, P) float16 |SDF error| the model last made at
+    each point of the surface and near-surface sets, metres; None: draws are uniform."""
+
+    FOCUS_SETS = ("surface", "near")
+    """Sets (by name prefix) that hard-example draws reach; the uniform points stay uniform."""
+
+    def start_focus(self, init: float) -> None:
+        """Keep an error per cached point, each starting at ``init`` metres, for hard-example draws."""
+        self.errors = {n: torch.full(ps.sdf.shape, init, dtype=torch.float16)
+                       for n, ps in self.sets.items() if n.startswith(self.FOCUS_SETS)}
+
+    def record_errors(self, batch: Batch, err: Tensor, band: float = 0.01) -> None:
+        """Store a batch's (F, P) per-point |SDF error| as its points' latest (the sets with a table),
+        scaled by band / |target distance| where that is below 1: an error 10 cm from the surface
+        moves the surface less than one on it."""
+        if self.errors is None or batch.point_index is None:
+            return
+        scans, k, err = batch.scan_index.cpu()[:, None], batch.point_index.cpu(), err.detach().float().cpu()
+        err = err * (band / batch.sdf.cpu().abs().clamp_min(band))
+        lo = 0
+        for name, n in batch.drawn:
+            if name in self.errors:
+                e = torch.nan_to_num(err[:, lo:lo + n], nan=0.0, posinf=60000.0).clamp(0.0, 60000.0)  # float16's range
+                self.errors[name][scans, k[:, lo:lo + n]] = e.half()
+            lo += n
 
     @property
     def num_scans(self) -> int:
@@ -217,15 +249,22 @@ class SampleBank:
             raise SampleError("batch.uniform: the sample cache has no uniform points (sampling.uniform = 0)")
         return {n: c for n, c in want.items() if c}
 
-    def _gather(self, scans: Tensor, counts: dict[str, int], gen: torch.Generator | None, first: bool = False):
-        pts, sdf, nrm, idx, tw = [], [], [], [], []
+    def _gather(self, scans: Tensor, counts: dict[str, int], gen: torch.Generator | None, first: bool = False,
+                focus: float = 0.0, floor: float = 0.0):
+        pts, sdf, nrm, idx, tw, ks = [], [], [], [], [], []
         for name, n in counts.items():
             ps = self.sets[name]
             avail = ps.points.shape[1]
+            nf = int(round(focus * n)) if self.errors is not None and name in self.errors else 0
             if first:
                 k = torch.arange(min(n, avail)).expand(len(scans), -1)
+            elif nf:  # hard examples: in proportion to the last error seen at each point
+                w = self.errors[name][scans].float().clamp_min(floor)
+                k = torch.cat([torch.multinomial(w, nf, replacement=True, generator=gen),
+                               torch.randint(avail, (len(scans), n - nf), generator=gen)], 1)
             else:
                 k = torch.randint(avail, (len(scans), n), generator=gen)
+            ks.append(k)
             s = scans[:, None]
             pts.append(ps.points[s, k])
             sdf.append(ps.sdf[s, k])
@@ -233,15 +272,18 @@ class SampleBank:
             idx.append(ps.body_index[s, k])
             tw.append(None if ps.target_weights is None else ps.target_weights[s, k])
         targets = None if any(t is None for t in tw) else torch.cat(tw, 1).float()
-        return torch.cat(pts, 1), torch.cat(sdf, 1), torch.cat(nrm, 1), torch.cat(idx, 1), targets
+        return torch.cat(pts, 1), torch.cat(sdf, 1), torch.cat(nrm, 1), torch.cat(idx, 1), targets, torch.cat(ks, 1)
 
-    def sample(self, cfg: BatchConfig, gen: torch.Generator) -> Batch:
-        """A random batch: ``cfg.frames`` scans (without repeats while there are enough), their points."""
+    def sample(self, cfg: BatchConfig, gen: torch.Generator, focus: bool = False) -> Batch:
+        """A random batch: ``cfg.frames`` scans (without repeats while there are enough), their points;
+        ``focus``: with ``cfg.focus`` of the surface and near points drawn as hard examples
+        (:meth:`start_focus` first)."""
         S = self.num_scans
         scans = torch.randperm(S, generator=gen)[:cfg.frames] if cfg.frames <= S else \
             torch.randint(S, (cfg.frames,), generator=gen)
         counts = self.counts(cfg)
-        pts, sdf, nrm, idx, targets = self._gather(scans, counts, gen)
+        pts, sdf, nrm, idx, targets, drawn = self._gather(scans, counts, gen, focus=cfg.focus if focus else 0.0,
+                                                          floor=cfg.focus_floor)
         vb = torch.randint(self.body_vertices.shape[1], (len(scans), cfg.body), generator=gen)
         per_set = {"surface": cfg.surface_weight, "uniform": cfg.uniform_weight,
                    **{f"near{k}": w for k, w in enumerate(cfg.near_weights)}}
@@ -251,12 +293,13 @@ class SampleBank:
             weight = weight.expand(len(scans), -1)
         return Batch(frames=self.frames.index(scans), points=pts, sdf=sdf, normals=nrm,
                      nearest_weights=self.body_weights[idx], body_points=self.body_vertices[scans[:, None], vb],
-                     body_weights=self.body_weights[vb], sdf_weight=weight, target_weights=targets)
+                     body_weights=self.body_weights[vb], sdf_weight=weight, target_weights=targets,
+                     scan_index=scans, point_index=drawn, drawn=tuple(counts.items()))
 
     def fixed(self, scans: list[int], counts: dict[str, int]) -> Batch:
         """A deterministic batch (the first points of each set): for validation."""
         s = torch.as_tensor(scans, dtype=torch.int64)
-        pts, sdf, nrm, idx, targets = self._gather(s, counts, None, first=True)
+        pts, sdf, nrm, idx, targets, _ = self._gather(s, counts, None, first=True)
         empty = torch.zeros(len(scans), 0, 3)
         return Batch(frames=self.frames.index(s), points=pts, sdf=sdf, normals=nrm, nearest_weights=self.body_weights[idx],
                      body_points=empty, body_weights=torch.zeros(len(scans), 0, 24), target_weights=targets)

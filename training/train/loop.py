@@ -105,6 +105,16 @@ def check_point_weights(cfg: TrainConfig) -> None:
             raise TrainError(f"point_weights.{name}: expected 1 or more, got {getattr(pw, name)!r}")
 
 
+def check_focus(cfg: TrainConfig) -> None:
+    b = cfg.batch
+    if not (0.0 <= b.focus <= 1.0):
+        raise TrainError(f"batch.focus: expected a fraction from 0 to 1, got {b.focus!r}")
+    for name in ("focus_floor", "focus_band", "focus_init"):
+        v = getattr(b, name)
+        if not (v > 0 and math.isfinite(v)):
+            raise TrainError(f"batch.{name}: expected a positive number of metres, got {v!r}")
+
+
 @contextmanager
 def flush_denormals():
     """Denormals flushed to zero while training (they make LeakyReLU/softplus layers crawl on CPU),
@@ -214,6 +224,9 @@ class Trainer:
         if cfg.weights_loss not in ("kl", "l1"):
             raise TrainError(f"weights_loss: expected kl or l1, got {cfg.weights_loss!r}")
         check_point_weights(cfg)
+        check_focus(cfg)
+        if cfg.batch.focus:
+            train.start_focus(cfg.batch.focus_init)
         self.gen = torch.Generator().manual_seed(cfg.seed + RANK_SEED * self.dist.rank)
         broadcast_module(self.model, self.dist)  # the same seed made the same model; make sure
         self.step = 0
@@ -252,10 +265,13 @@ class Trainer:
         self.optimizer = torch.optim.Adam(params, lr=st.lr)
         self._opt_stage = index
 
+    _sdf_error: Tensor | None = None
+    """The last step's (F, P) |SDF error| per point (what hard-example draws record)."""
+
     # -- losses ---------------------------------------------------------------------------------
     def _to_device(self, b: Batch) -> Batch:
-        # every field is a tensor, the frames (which move like one) or None
-        return Batch(**{f.name: None if (v := getattr(b, f.name)) is None else v.to(self.device) for f in fields(Batch)})
+        # every field is a tensor, the frames (which move like one), None or the drawn sets' names
+        return Batch(**{f.name: v.to(self.device) if hasattr(v := getattr(b, f.name), "to") else v for f in fields(Batch)})
 
     def losses(self, st: StageConfig, b: Batch) -> dict[str, Tensor]:
         L, m = st.loss, self.model
@@ -279,6 +295,7 @@ class Trainer:
                 out["weights_points"] = self.weights_distance(w, b.point_targets)
             if L.sdf:
                 err = (r["sdf"] - b.sdf).abs()
+                self._sdf_error = err.detach()
                 out["sdf"] = err.mean() if b.sdf_weight is None else (err * b.sdf_weight).sum() / b.sdf_weight.sum()
             if L.offset:
                 out["offset"] = (r["offset"] ** 2).sum(-1).mean()
@@ -311,9 +328,13 @@ class Trainer:
             self._begin_stage(index, st)
         for g in self.optimizer.param_groups:
             g["lr"] = self.lr_at(st, k)
-        batch = self._to_device(self.train_bank.sample(self.batch_cfg, self.gen))
+        focus = bool(self.cfg.batch.focus and st.loss.sdf)  # hard-example draws, and their errors recorded
+        drawn = self.train_bank.sample(self.batch_cfg, self.gen, focus=focus)
+        batch = self._to_device(drawn)
         self.model.train()
         terms = self.losses(st, batch)
+        if focus:
+            self.train_bank.record_errors(drawn, self._sdf_error, self.cfg.batch.focus_band)
         loss = self.total(st, terms)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -363,6 +384,8 @@ class Trainer:
                     if torch.is_tensor(v):
                         tensors[f"optim.{i}.{key}"] = v.detach().cpu().contiguous()
         tensors["rng.batch"] = self.gen.get_state()
+        for name, e in (self.train_bank.errors if self.cfg.batch.focus else {}).items():  # hard-example draws' memory
+            tensors[f"focus.{name}"] = e.contiguous()
         meta = {"format": str(CHECKPOINT_FORMAT), "step": str(self.step), "opt_stage": str(self._opt_stage),
                 "world": str(self.dist.world), "config": json.dumps(to_dict(self.cfg), sort_keys=True)}
         path = self.work / CHECKPOINT
@@ -391,6 +414,10 @@ class Trainer:
             self.optimizer, self._opt_stage = None, -1
         if self.dist.world == 1 and int(meta.get("world", "1")) == 1:
             self.gen.set_state(tensors["rng.batch"])  # the same batches as the run that was stopped
+            for name, e in (self.train_bank.errors if self.cfg.batch.focus else {}).items():
+                saved = tensors.get(f"focus.{name}")
+                if saved is not None and saved.shape == e.shape:
+                    e.copy_(saved)
         else:  # several processes (now or then): each rank's own stream, from the step it resumes at
             self.gen.manual_seed(self.cfg.seed + RANK_SEED * self.dist.rank + 104729 * self.step)
         return self.step

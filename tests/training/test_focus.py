@@ -1,0 +1,90 @@
+"""Hard-example draws (``batch.focus``): points drawn by the model's last error there, remembered across a resume."""
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from training.train.bench import standin_bank
+from training.train.loop import Trainer, TrainError, read_checkpoint, read_log
+from tests.training.test_model import SMALL_BATCH, small_config
+
+
+@pytest.fixture()
+def bank(default_body):
+    return standin_bank(default_body, scans=6, points=256)
+
+
+def test_focused_draws_follow_the_recorded_errors(bank):
+    bank.start_focus(0.01)
+    assert set(bank.errors) == {n for n in bank.sets if n != "uniform"}
+    for e in bank.errors.values():
+        e.fill_(1e-5)
+    bank.errors["surface"][:, 7] = 1.0  # one point of every scan is far worse than the rest
+    cfg = replace(SMALL_BATCH, focus=0.5, focus_floor=1e-6)
+    gen = torch.Generator().manual_seed(0)
+    b = bank.sample(cfg, gen, focus=True)
+    n = cfg.surface
+    assert [name for name, _ in b.drawn][:1] == ["surface"]
+    surf = b.point_index[:, :n]
+    assert (surf[:, :n // 2] == 7).float().mean() > 0.95, "focused draws ignore the errors"
+    assert (surf[:, n // 2:] == 7).float().mean() < 0.2, "the uniform half is not uniform"
+    plain = bank.sample(cfg, torch.Generator().manual_seed(0), focus=False)
+    assert (plain.point_index[:, :n] == 7).float().mean() < 0.2, "focus=False must draw uniformly"
+    torch.testing.assert_close(b.points[:, :n], bank.sets["surface"].points[b.scan_index[:, None], surf])
+
+
+def test_recorded_errors_land_on_the_drawn_points(bank):
+    bank.start_focus(0.01)
+    b = bank.sample(SMALL_BATCH, torch.Generator().manual_seed(1))
+    err = torch.rand(b.points.shape[:2])
+    bank.record_errors(b, err, band=1e3)  # within the band everywhere: errors as they are
+    lo = 0
+    for name, n in b.drawn:
+        if name in bank.errors:
+            k = b.point_index[:, lo:lo + n]
+            got = bank.errors[name][b.scan_index[:, None], k].float()
+            # repeated draws of a point keep one of their errors
+            assert torch.isin(got, err[:, lo:lo + n].half().float()).all()
+        lo += n
+    touched = sum(int((e != torch.tensor(0.01).half()).sum()) for e in bank.errors.values())
+    assert touched > 0
+
+
+def test_a_focused_run_differs_and_resumes_on_the_same_curve(bank, tmp_path):
+    focused = small_config(steps=(2, 6, 6, 2), batch=replace(SMALL_BATCH, focus=0.5))
+    plain = small_config(steps=(2, 6, 6, 2), batch=replace(SMALL_BATCH, focus=0.0))
+    a = Trainer(focused, bank, None, tmp_path / "a")
+    a.run(progress=False)
+    Trainer(plain, bank, None, tmp_path / "p").run(progress=False)
+    la, lp = read_log(tmp_path / "a" / "log.jsonl"), read_log(tmp_path / "p" / "log.jsonl")
+    assert [r["loss"] for r in la[:2]] == [r["loss"] for r in lp[:2]], "stage i has no SDF loss: the same draws"
+    assert [r["loss"] for r in la[3:]] != [r["loss"] for r in lp[3:]], "focus changed no draw"
+    assert not torch.equal(bank.errors["surface"], torch.full_like(bank.errors["surface"], 0.01)), "no error recorded"
+    _, tensors = read_checkpoint(tmp_path / "a" / "checkpoint.safetensors")
+    assert {k for k in tensors if k.startswith("focus.")} == {f"focus.{n}" for n in bank.errors}
+    killed = Trainer(focused, bank, None, tmp_path / "b")
+    killed.run(progress=False, stop_after=11)  # the last checkpoint is at step 8, inside stage iii
+    resumed = Trainer(focused, bank, None, tmp_path / "b")  # a fresh table: the checkpoint must bring it back
+    resumed.run(progress=False, resume=True)
+    lb = read_log(tmp_path / "b" / "log.jsonl")
+    assert [r["step"] for r in lb] == list(range(1, 17))
+    np.testing.assert_allclose([r["loss"] for r in lb], [r["loss"] for r in la], rtol=1e-6)
+
+
+@pytest.mark.parametrize("field,value", [("focus", 1.5), ("focus", -0.1), ("focus_floor", 0.0),
+                                         ("focus_init", float("nan")), ("focus_band", -1.0)])
+def test_bad_focus_settings_are_refused_by_name(bank, tmp_path, field, value):
+    cfg = small_config(batch=replace(SMALL_BATCH, **{field: value}))
+    with pytest.raises(TrainError, match=f"batch.{field}"):
+        Trainer(cfg, bank, None, tmp_path)
+
+
+def test_errors_far_from_the_surface_count_less(bank):
+    bank.start_focus(0.01)
+    b = bank.sample(SMALL_BATCH, torch.Generator().manual_seed(2))
+    b.sdf = torch.full_like(b.sdf, 0.1)  # every target 10 cm from the surface
+    bank.record_errors(b, torch.full(b.points.shape[:2], 0.02), band=0.01)
+    n = b.drawn[0][1]
+    got = bank.errors["surface"][b.scan_index[:, None], b.point_index[:, :n]].float()
+    torch.testing.assert_close(got, torch.full_like(got, 0.002), rtol=1e-2, atol=1e-5)
