@@ -73,7 +73,7 @@ def test_a_focused_run_differs_and_resumes_on_the_same_curve(bank, tmp_path):
 
 
 @pytest.mark.parametrize("field,value", [("focus", 1.5), ("focus", -0.1), ("focus_floor", 0.0),
-                                         ("focus_init", float("nan")), ("focus_band", -1.0)])
+                                         ("focus_init", float("nan")), ("focus_band", -1.0), ("focus_init", 1e6)])
 def test_bad_focus_settings_are_refused_by_name(bank, tmp_path, field, value):
     cfg = small_config(batch=replace(SMALL_BATCH, **{field: value}))
     with pytest.raises(TrainError, match=f"batch.{field}"):
@@ -88,3 +88,21 @@ def test_errors_far_from_the_surface_count_less(bank):
     n = b.drawn[0][1]
     got = bank.errors["surface"][b.scan_index[:, None], b.point_index[:, :n]].float()
     torch.testing.assert_close(got, torch.full_like(got, 0.002), rtol=1e-2, atol=1e-5)
+
+
+def test_a_checkpoint_resumes_only_with_the_focus_it_was_trained_with(bank, tmp_path):
+    """A run saved before hard-example draws (uniform) must not silently resume with them."""
+    uniform = small_config(steps=(2, 6, 6, 2), batch=replace(SMALL_BATCH, focus=0.0))
+    Trainer(uniform, bank, None, tmp_path).run(progress=False, stop_after=9)
+    focused = small_config(steps=(2, 6, 6, 2), batch=replace(SMALL_BATCH, focus=0.5))
+    with pytest.raises(TrainError, match=r"batch.focus=0.0"):
+        Trainer(focused, bank, None, tmp_path).run(progress=False, resume=True)
+    Trainer(uniform, bank, None, tmp_path).run(progress=False, resume=True)
+
+
+def test_a_not_a_number_error_keeps_the_points_last_one(bank):
+    bank.start_focus(0.01)
+    b = bank.sample(SMALL_BATCH, torch.Generator().manual_seed(3))
+    bank.record_errors(b, torch.full(b.points.shape[:2], float("nan")), band=1e3)
+    assert torch.isfinite(bank.errors["surface"].float()).all()
+    assert (bank.errors["surface"] == torch.tensor(0.01).half()).all()

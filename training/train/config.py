@@ -87,8 +87,9 @@ class BatchConfig:
     the rest uniformly; only in stages with an SDF loss. 0: every draw uniform (the paper's). On the
     default subject's held-out poses 0.5 took Chamfer from 2.01 to 1.80 mm, IoU 0.961 to 0.965 and
     F-score 97.4 to 97.9 % for 3.5 % more training time (README, "Hard-example draws"). The errors
-    are kept per process and checkpointed by a single process; a run resumed on several processes
-    starts them afresh."""
+    are kept per process and only a single process's run checkpoints and restores them; a run on
+    several processes (or resumed from one) starts them afresh. A checkpoint resumes only with the
+    focus it was trained with."""
     focus_floor: float = 0.001
     """Metres: the least error a point is drawn by in focused draws, so points already fitted are
     still drawn now and then."""

@@ -137,7 +137,9 @@ class SampleBank:
     """(S, 72) float64, as in the scans' parameters (for identities and evaluation)."""
     errors: dict[str, Tensor] | None = None
     """Hard-example draws (``BatchConfig.focus``): (S, P) float16 |SDF error| the model last made at
-    each point of the surface and near-surface sets, metres; None: draws are uniform."""
+    each point of the surface and near-surface sets, metres, scaled as :meth:`record_errors` says
+    (``focus_init`` until a point is first drawn); None: draws are uniform. The trainer that draws
+    focused batches from the bank owns it (a new trainer starts it afresh)."""
 
     FOCUS_SETS = ("surface", "near")
     """Sets (by name prefix) that hard-example draws reach; the uniform points stay uniform."""
@@ -158,8 +160,11 @@ class SampleBank:
         lo = 0
         for name, n in batch.drawn:
             if name in self.errors:
-                e = torch.nan_to_num(err[:, lo:lo + n], nan=0.0, posinf=60000.0).clamp(0.0, 60000.0)  # float16's range
-                self.errors[name][scans, k[:, lo:lo + n]] = e.half()
+                table, cols = self.errors[name], k[:, lo:lo + n]
+                e = err[:, lo:lo + n]
+                # a point whose error is not a number keeps its last one; the rest within float16's range
+                e = torch.where(torch.isnan(e), table[scans, cols].float(), e).clamp(0.0, 60000.0)
+                table[scans, cols] = e.half()
             lo += n
 
     @property
@@ -282,8 +287,8 @@ class SampleBank:
         scans = torch.randperm(S, generator=gen)[:cfg.frames] if cfg.frames <= S else \
             torch.randint(S, (cfg.frames,), generator=gen)
         counts = self.counts(cfg)
-        pts, sdf, nrm, idx, targets, drawn = self._gather(scans, counts, gen, focus=cfg.focus if focus else 0.0,
-                                                          floor=cfg.focus_floor)
+        pts, sdf, nrm, idx, targets, picked = self._gather(scans, counts, gen, focus=cfg.focus if focus else 0.0,
+                                                           floor=cfg.focus_floor)
         vb = torch.randint(self.body_vertices.shape[1], (len(scans), cfg.body), generator=gen)
         per_set = {"surface": cfg.surface_weight, "uniform": cfg.uniform_weight,
                    **{f"near{k}": w for k, w in enumerate(cfg.near_weights)}}
@@ -294,7 +299,7 @@ class SampleBank:
         return Batch(frames=self.frames.index(scans), points=pts, sdf=sdf, normals=nrm,
                      nearest_weights=self.body_weights[idx], body_points=self.body_vertices[scans[:, None], vb],
                      body_weights=self.body_weights[vb], sdf_weight=weight, target_weights=targets,
-                     scan_index=scans, point_index=drawn, drawn=tuple(counts.items()))
+                     scan_index=scans, point_index=picked, drawn=tuple(counts.items()))
 
     def fixed(self, scans: list[int], counts: dict[str, int]) -> Batch:
         """A deterministic batch (the first points of each set): for validation."""

@@ -111,8 +111,27 @@ def check_focus(cfg: TrainConfig) -> None:
         raise TrainError(f"batch.focus: expected a fraction from 0 to 1, got {b.focus!r}")
     for name in ("focus_floor", "focus_band", "focus_init"):
         v = getattr(b, name)
-        if not (v > 0 and math.isfinite(v)):
-            raise TrainError(f"batch.{name}: expected a positive number of metres, got {v!r}")
+        if not (0 < v <= 60000.0):  # the errors are kept in float16
+            raise TrainError(f"batch.{name}: expected a positive number of metres (at most 60000), got {v!r}")
+
+
+def check_focus_resumable(path: Path, cfg: TrainConfig, meta: dict[str, str], tensors: dict[str, Tensor],
+                          tables: dict[str, Tensor]) -> None:
+    """Refuse to resume a checkpoint whose draws were not this run's: another ``batch.focus`` (a run
+    saved before hard-example draws existed drew uniformly), or an error table that does not fit
+    ``tables``, the ones to restore."""
+    try:
+        saved = json.loads(meta.get("config", "{}")).get("batch", {}).get("focus", 0.0)
+    except (json.JSONDecodeError, AttributeError):
+        return
+    if saved != cfg.batch.focus:
+        raise TrainError(f"{path}: the checkpoint was trained with batch.focus={saved}, this run has "
+                         f"{cfg.batch.focus}; resume with --set batch.focus={saved}")
+    for name, e in tables.items():
+        t = tensors.get(f"focus.{name}")
+        if t is not None and t.shape != e.shape:
+            raise TrainError(f"{path}: focus.{name}: the checkpoint's error table is {tuple(t.shape)}, these "
+                             f"samples need {tuple(e.shape)} (other scans or another sample cache)")
 
 
 @contextmanager
@@ -329,12 +348,12 @@ class Trainer:
         for g in self.optimizer.param_groups:
             g["lr"] = self.lr_at(st, k)
         focus = bool(self.cfg.batch.focus and st.loss.sdf)  # hard-example draws, and their errors recorded
-        drawn = self.train_bank.sample(self.batch_cfg, self.gen, focus=focus)
-        batch = self._to_device(drawn)
+        cpu_batch = self.train_bank.sample(self.batch_cfg, self.gen, focus=focus)
+        batch = self._to_device(cpu_batch)
         self.model.train()
         terms = self.losses(st, batch)
         if focus:
-            self.train_bank.record_errors(drawn, self._sdf_error, self.cfg.batch.focus_band)
+            self.train_bank.record_errors(cpu_batch, self._sdf_error, self.cfg.batch.focus_band)
         loss = self.total(st, terms)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -398,6 +417,10 @@ class Trainer:
         path = Path(path or self.work / CHECKPOINT)
         meta, tensors = read_checkpoint(path)
         check_resumable(path, self.cfg, meta)
+        one_process = self.dist.world == 1 and int(meta.get("world", "1")) == 1
+        # the error tables come back on one process only (several processes' shards start afresh)
+        check_focus_resumable(path, self.cfg, meta, tensors,
+                              self.train_bank.errors if self.cfg.batch.focus and one_process else {})
         load_model_state(self.model, tensors, str(path))
         self.step = int(meta["step"])
         opt_stage = int(meta.get("opt_stage", -1))
@@ -412,12 +435,11 @@ class Trainer:
             self.optimizer.load_state_dict(sd)
         else:
             self.optimizer, self._opt_stage = None, -1
-        if self.dist.world == 1 and int(meta.get("world", "1")) == 1:
+        if one_process:
             self.gen.set_state(tensors["rng.batch"])  # the same batches as the run that was stopped
             for name, e in (self.train_bank.errors if self.cfg.batch.focus else {}).items():
-                saved = tensors.get(f"focus.{name}")
-                if saved is not None and saved.shape == e.shape:
-                    e.copy_(saved)
+                if f"focus.{name}" in tensors:
+                    e.copy_(tensors[f"focus.{name}"])
         else:  # several processes (now or then): each rank's own stream, from the step it resumes at
             self.gen.manual_seed(self.cfg.seed + RANK_SEED * self.dist.rank + 104729 * self.step)
         return self.step
