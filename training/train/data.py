@@ -19,6 +19,10 @@ from training.model.networks import Frames
 from training.train.config import POINT_WEIGHT_KINDS, BatchConfig, PointWeightsConfig
 
 
+FOCUS_MAX = 60000.0
+"""The largest error (metres) the hard-example draws' float16 tables hold."""
+
+
 class SampleError(ValueError):
     """The cached samples do not fit the batch settings; the message says which."""
 
@@ -163,7 +167,7 @@ class SampleBank:
                 table, cols = self.errors[name], k[:, lo:lo + n]
                 e = err[:, lo:lo + n]
                 # a point whose error is not a number keeps its last one; the rest within float16's range
-                e = torch.where(torch.isnan(e), table[scans, cols].float(), e).clamp(0.0, 60000.0)
+                e = torch.where(torch.isnan(e), table[scans, cols].float(), e).clamp(0.0, FOCUS_MAX)
                 table[scans, cols] = e.half()
             lo += n
 

@@ -24,7 +24,7 @@ from training.config import flat_dict, to_dict
 from training.model.config import saved_model_dict
 from training.model.networks import NETWORKS, NeuralGIF
 from training.train.config import POINT_WEIGHT_KINDS, StageConfig, TrainConfig
-from training.train.data import Batch, SampleBank
+from training.train.data import FOCUS_MAX, Batch, SampleBank
 from training.train.distributed import DistInfo, average_gradients, barrier, broadcast_module, mean_values
 
 CHECKPOINT = "checkpoint.safetensors"
@@ -111,8 +111,8 @@ def check_focus(cfg: TrainConfig) -> None:
         raise TrainError(f"batch.focus: expected a fraction from 0 to 1, got {b.focus!r}")
     for name in ("focus_floor", "focus_band", "focus_init"):
         v = getattr(b, name)
-        if not (0 < v <= 60000.0):  # the errors are kept in float16
-            raise TrainError(f"batch.{name}: expected a positive number of metres (at most 60000), got {v!r}")
+        if not (0 < v <= FOCUS_MAX):  # the errors are kept in float16
+            raise TrainError(f"batch.{name}: expected a positive number of metres (at most {FOCUS_MAX:g}), got {v!r}")
 
 
 def check_focus_resumable(path: Path, cfg: TrainConfig, meta: dict[str, str], tensors: dict[str, Tensor],
@@ -120,10 +120,10 @@ def check_focus_resumable(path: Path, cfg: TrainConfig, meta: dict[str, str], te
     """Refuse to resume a checkpoint whose draws were not this run's: another ``batch.focus`` (a run
     saved before hard-example draws existed drew uniformly), or an error table that does not fit
     ``tables``, the ones to restore."""
-    try:
-        saved = json.loads(meta.get("config", "{}")).get("batch", {}).get("focus", 0.0)
-    except (json.JSONDecodeError, AttributeError):
+    batch = checkpoint_config(meta).get("batch")
+    if not isinstance(batch, dict):
         return
+    saved = batch.get("focus", 0.0)  # runs saved before hard-example draws drew uniformly
     if saved != cfg.batch.focus:
         raise TrainError(f"{path}: the checkpoint was trained with batch.focus={saved}, this run has "
                          f"{cfg.batch.focus}; resume with --set batch.focus={saved}")
@@ -191,13 +191,19 @@ def load_model_state(model: NeuralGIF, tensors: dict[str, Tensor], where: str = 
                          f"({str(e).splitlines()[0][:200]})") from None
 
 
+def checkpoint_config(meta: dict[str, str]) -> dict:
+    """The training configuration a checkpoint's metadata records (as saved); {} if none or unreadable."""
+    try:
+        saved = json.loads(meta.get("config", "{}"))
+    except json.JSONDecodeError:
+        return {}
+    return saved if isinstance(saved, dict) else {}
+
+
 def checkpoint_model_config(meta: dict[str, str]) -> dict | None:
     """The model configuration a checkpoint was trained with (its metadata), with the fields it
     predates filled as it was trained; None if it records none."""
-    try:
-        saved = json.loads(meta.get("config", "{}")).get("model")
-    except (json.JSONDecodeError, AttributeError):
-        return None
+    saved = checkpoint_config(meta).get("model")
     return saved_model_dict(saved) if isinstance(saved, dict) else None
 
 
@@ -286,6 +292,11 @@ class Trainer:
 
     _sdf_error: Tensor | None = None
     """The last step's (F, P) |SDF error| per point (what hard-example draws record)."""
+
+    @property
+    def _focus_tables(self) -> dict[str, Tensor]:
+        """The hard-example draws' error tables this run keeps (none without ``batch.focus``)."""
+        return self.train_bank.errors if self.cfg.batch.focus else {}
 
     # -- losses ---------------------------------------------------------------------------------
     def _to_device(self, b: Batch) -> Batch:
@@ -403,7 +414,7 @@ class Trainer:
                     if torch.is_tensor(v):
                         tensors[f"optim.{i}.{key}"] = v.detach().cpu().contiguous()
         tensors["rng.batch"] = self.gen.get_state()
-        for name, e in (self.train_bank.errors if self.cfg.batch.focus else {}).items():  # hard-example draws' memory
+        for name, e in self._focus_tables.items():
             tensors[f"focus.{name}"] = e.contiguous()
         meta = {"format": str(CHECKPOINT_FORMAT), "step": str(self.step), "opt_stage": str(self._opt_stage),
                 "world": str(self.dist.world), "config": json.dumps(to_dict(self.cfg), sort_keys=True)}
@@ -419,8 +430,7 @@ class Trainer:
         check_resumable(path, self.cfg, meta)
         one_process = self.dist.world == 1 and int(meta.get("world", "1")) == 1
         # the error tables come back on one process only (several processes' shards start afresh)
-        check_focus_resumable(path, self.cfg, meta, tensors,
-                              self.train_bank.errors if self.cfg.batch.focus and one_process else {})
+        check_focus_resumable(path, self.cfg, meta, tensors, self._focus_tables if one_process else {})
         load_model_state(self.model, tensors, str(path))
         self.step = int(meta["step"])
         opt_stage = int(meta.get("opt_stage", -1))
@@ -437,7 +447,7 @@ class Trainer:
             self.optimizer, self._opt_stage = None, -1
         if one_process:
             self.gen.set_state(tensors["rng.batch"])  # the same batches as the run that was stopped
-            for name, e in (self.train_bank.errors if self.cfg.batch.focus else {}).items():
+            for name, e in self._focus_tables.items():
                 if f"focus.{name}" in tensors:
                     e.copy_(tensors[f"focus.{name}"])
         else:  # several processes (now or then): each rank's own stream, from the step it resumes at
