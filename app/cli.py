@@ -47,10 +47,25 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     return tuple(errors)
 
 
+def _plain_warnings(verb: str) -> None:
+    """Our own warnings about the user's files in one line, like the errors (no source line)."""
+    import warnings
+    from runtime.poses.frame import PoseSourceWarning
+    default = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):  # noqa: ANN001
+        if issubclass(category, PoseSourceWarning):
+            print(f"ngif {verb}: warning: {message}", file=file or sys.stderr)
+        else:
+            default(message, category, filename, lineno, file, line)
+    warnings.showwarning = show
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     args.command_line = "ngif " + " ".join(argv)  # recorded in what the verbs write
+    _plain_warnings(args.verb)
     try:
         return int(args.func(args) or 0)
     except _user_errors() as e:

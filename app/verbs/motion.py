@@ -92,7 +92,7 @@ def _summary(seq) -> dict:
     info = {"file": seq.source, "frames": seq.num_frames, "fps": round(seq.fps, 6),
             "duration_s": round(seq.duration, 4)}
     for k in ("convention", "joint_map", "missing_smpl_joints", "folded_bvh_joints", "scale_m_per_unit",
-              "up", "up_from", "layout", "gender", "up_in_file"):
+              "up", "up_from", "rest_up", "layout", "gender", "up_in_file"):
         if k in m:
             info[k] = m[k]
     return info
@@ -116,7 +116,9 @@ def run_inspect(args: argparse.Namespace) -> int:
         lines.append("  joint map: " + ", ".join(f"{k}->{v}" for k, v in info["joint_map"].items()))
         lines.append(f"  SMPL joints missing (identity): {', '.join(info['missing_smpl_joints']) or 'none'}")
         lines.append(f"  BVH joints folded into their parent: {', '.join(info['folded_bvh_joints']) or 'none'}")
-        lines.append(f"  up axis: {info['up']} ({info['up_from']})")
+        rest = info.get("rest_up", info["up"])
+        lines.append(f"  up axis: {info['up']} ({info['up_from']})"
+                     + (f"; the rest pose's: {rest} (its own)" if rest != info["up"] else ""))
         err = info["retarget_limb_direction_error_deg"]
         lines.append(f"  scale: {info['scale_m_per_unit']:.5f} m per file unit; limb direction error "
                      + ("n/a (no limbs mapped)" if err is None else f"{err:.2f} deg"))

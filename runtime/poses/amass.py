@@ -20,6 +20,35 @@ LAYOUTS = {72: "smpl", 156: "smplh", 165: "smplx"}
 """Width of ``poses`` -> layout name."""
 
 
+MOTION_KEYS = ("poses", "root_orient", "pose_body", "trans", "betas", "up", *FPS_KEYS)
+"""The members ``load_amass`` reads (and checks); any others are never opened."""
+
+
+def npz_names(path: Path) -> list[str]:
+    """The array names of an ``.npz`` (for messages; [] when it cannot be listed)."""
+    import zipfile
+    try:
+        with zipfile.ZipFile(path) as zf:
+            return sorted(n[:-4][:40] for n in zf.namelist() if n.endswith(".npy"))[:20]
+    except (OSError, zipfile.BadZipFile, ValueError):
+        return []
+
+
+def _betas(value: np.ndarray, frames: int, path: Path) -> np.ndarray:
+    """A subject's shape: (n,), or (1, n), or the same row repeated for every frame (N, n)."""
+    b = float_array(value, f"{path}: betas", PoseSourceError, max_abs=MAX_BETA)
+    if b.ndim == 2 and b.shape[0] == 1:
+        b = b[0]
+    elif b.ndim == 2 and b.shape[0] == frames and frames > 0:
+        if not np.allclose(b, b[:1], atol=1e-6):
+            raise PoseSourceError(f"{path}: betas: a shape per frame ({b.shape}) that changes over the motion; "
+                                  "expected one body shape (n,) for the whole motion")
+        b = b[0]
+    if b.ndim != 1:
+        raise PoseSourceError(f"{path}: betas: expected one body shape (n,), got shape {b.shape}")
+    return b
+
+
 def _pelvis(body: BodyModel | None, betas: np.ndarray | None) -> np.ndarray:
     body = body if body is not None else load_body_model()
     return shape_body(body, betas)[1][0, 0]
@@ -31,7 +60,15 @@ def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | Non
     ``body`` gives the rest pelvis the world turn pivots about (default body when None).
     """
     path = Path(path)
-    data = read_npz(path, PoseSourceError)
+    # only the members the motion needs: AMASS's SMPL-X archives also hold metadata such as
+    # markers_latent_vids, a pickled dict, which is never read (let alone unpickled)
+    data = read_npz(path, PoseSourceError, keys=MOTION_KEYS)
+    try:
+        meta = read_npz(path, PoseSourceError, keys=("gender",))
+    except PoseSourceError as e:  # a pickled gender (an object array) is never loaded: metadata only, left out
+        if "object array" not in str(e):
+            raise
+        meta = {}
 
     def floats(key: str) -> np.ndarray:  # NaN/inf are checked below, with the frame they are at
         return float_array(data[key], f"{path}: {key}", PoseSourceError, finite=False)
@@ -52,7 +89,8 @@ def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | Non
                                   f"got {root.shape} and {pb.shape}")
         layout, body_pose = layout or "smplx", np.concatenate([root, pb], axis=1)
     if layout is None:
-        raise PoseSourceError(f"{path}: missing 'poses' (or 'root_orient' + 'pose_body'); keys: {sorted(data)}")
+        raise PoseSourceError(f"{path}: missing 'poses' (or 'root_orient' + 'pose_body'); arrays: "
+                              f"{', '.join(npz_names(path)) or 'none'}")
     N = body_pose.shape[0]
     full = np.zeros((N, POSE_DIM))
     full[:, :body_pose.shape[1]] = body_pose
@@ -69,9 +107,8 @@ def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | Non
     if rate.size != 1:
         raise PoseSourceError(f"{path}: {rate_key}: expected one number, got shape {data[rate_key].shape}")
     rate = float(rate[0])
-    betas = (float_array(data["betas"], f"{path}: betas", PoseSourceError, max_abs=MAX_BETA).reshape(-1)
-             if "betas" in data else None)
-    gender = str(one_value(data["gender"], f"{path}: gender", PoseSourceError)) if "gender" in data else None
+    betas = _betas(data["betas"], N, path) if "betas" in data else None
+    gender = str(one_value(meta["gender"], f"{path}: gender", PoseSourceError)) if "gender" in meta else None
     up = str(one_value(data["up"], f"{path}: up", PoseSourceError)).lower() if "up" in data else "z"
 
     if up == "z":

@@ -3,11 +3,14 @@
 Any rotation-channel order per joint, position channels on any joint, tabs or spaces, CRLF,
 ``End Site`` blocks. Errors name the file and line. Nothing is allocated from a count the file
 states: frames are read as they come, so ``Frames: 99999999`` over five lines costs five lines,
-and a file whose frames fall short of its ``Frames:`` line is refused as truncated. Retargeting
+and a file whose frames fall short of its ``Frames:`` line is refused as truncated (whole frame
+rows past it are read, with a :class:`BvhCountWarning`). Retargeting
 onto SMPL lives in ``runtime.poses.retarget``.
 """
 from __future__ import annotations
 
+import re
+import warnings
 from array import array
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.body.rotations import euler_to_matrix
-from runtime.poses.frame import PoseSourceError
+from runtime.poses.frame import PoseSourceError, PoseSourceWarning
 
 _VALID_CHANNELS = {"Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation", "Zrotation"}
 MAX_JOINTS = 1024
@@ -180,7 +183,7 @@ def _floats(toks: list[str], lines: _Lines, what: str, n: int) -> np.ndarray:
 
 def parse_bvh_text(text: str, source: str = "<memory>") -> BvhMotion:
     """Parse BVH text; see :func:`load_bvh`."""
-    L = _Lines(text, source)
+    L = _Lines(text[1:] if text.startswith("\ufeff") else text, source)  # a byte-order mark, decoded
     L.expect("HIERARCHY")
     joints: list[BvhJoint] = []
     seen: set[str] = set()
@@ -242,20 +245,25 @@ def parse_bvh_text(text: str, source: str = "<memory>") -> BvhMotion:
         raise L.error(f"expected MOTION, found {t[0][:40]!r}")
     if n_channels == 0:
         raise L.error("the hierarchy has no CHANNELS: there is no motion to read")
-    t = L.next_tokens()
+    t = " ".join(L.next_tokens())
+    m = _FRAMES.match(t)
     try:
-        assert t[0].lower().rstrip(":") == "frames"
-        n_frames = int(t[-1])
-    except (AssertionError, ValueError, IndexError):
-        raise L.error(f"expected 'Frames: N', found {' '.join(t)[:80]!r}") from None
+        n_frames = _count(m.group(1)) if m else None
+    except ValueError:
+        n_frames = None
+    if n_frames is None:
+        raise L.error(f"expected 'Frames: N', found {t[:80]!r}")
     if n_frames < 1:
         raise L.error(f"'Frames: {n_frames}': no frames")
-    t = L.next_tokens()
+    t = " ".join(L.next_tokens())
+    m = _FRAME_TIME.match(t)
     try:
-        assert " ".join(t[:2]).lower().rstrip(":") == "frame time"
-        frame_time = float(t[-1])
-    except (AssertionError, ValueError, IndexError):
-        raise L.error(f"expected 'Frame Time: seconds', found {' '.join(t)[:80]!r}") from None
+        # a decimal comma (a European locale's writer) where there is no point
+        frame_time = float(m.group(1).replace(",", ".") if "." not in m.group(1) else m.group(1)) if m else None
+    except ValueError:
+        frame_time = None
+    if frame_time is None:
+        raise L.error(f"expected 'Frame Time: seconds', found {t[:80]!r}")
     if not (np.isfinite(frame_time) and frame_time > 0):
         raise L.error(f"Frame Time must be positive, got {frame_time}")
     if frame_time < MIN_FRAME_TIME:
@@ -282,8 +290,48 @@ def parse_bvh_text(text: str, source: str = "<memory>") -> BvhMotion:
             raise L.error(f"frame {f}: NaN/inf or a value beyond +-{MAX_VALUE:g}")
         values.extend(row)
         f += 1
+    # Rows past the count: an exporter that wrote the wrong count. Read every whole frame row that
+    # follows (what the file holds is bounded by its size) and say so; stop at the first line that
+    # is not one, which is trailing text, ignored as before.
+    declared, at = n_frames, L.i
+    while (line := L.next_line()) is not None:
+        toks = line.split()
+        if not toks:
+            continue
+        if len(toks) != n_channels:
+            break
+        try:
+            row = [float(x) for x in toks]
+        except ValueError:
+            break
+        if not all(abs(x) <= MAX_VALUE for x in row):
+            break  # past the count a bad row ends the frames (the file was read up to its count before)
+        values.extend(row)
+        f += 1
+    if f > declared:
+        warnings.warn(f"{source}:{at}: 'Frames: {declared}' but {f - declared} more frame rows follow; "
+                      f"read all {f} frames", BvhCountWarning, stacklevel=3)
     frames = np.frombuffer(values, dtype=np.float64).reshape(f, n_channels)  # shares the buffer: no copy
     return BvhMotion(tuple(joints), frames, frame_time, source)
+
+
+class BvhCountWarning(PoseSourceWarning):
+    """A BVH file holds more frame rows than its ``Frames:`` line says (all of them are read)."""
+
+
+_FRAMES = re.compile(r"^frames\s*:?\s*(\S+)$", re.IGNORECASE)
+_FRAME_TIME = re.compile(r"^frame\s*time\s*:?\s*(\S+)$", re.IGNORECASE)
+
+
+def _count(s: str) -> int:
+    """A frame count, also written as a float with no fraction ('524.0')."""
+    try:
+        return int(s)
+    except ValueError:
+        v = float(s)
+        if not (np.isfinite(v) and v == int(v)):
+            raise
+        return int(v)
 
 
 def _is_float(s: str) -> bool:
@@ -298,7 +346,9 @@ def load_bvh(path: str | Path) -> BvhMotion:
     """Read a BVH file. Errors name the file and line."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8", errors="replace")
+        raw = path.read_bytes()
     except OSError as e:
         raise PoseSourceError(f"{path}: cannot read ({e.strerror})") from None
-    return parse_bvh_text(text, str(path))
+    # UTF-16 with its byte-order mark (Windows tools), else UTF-8 (its byte-order mark dropped)
+    encoding = "utf-16" if raw[:2] in (b"\xff\xfe", b"\xfe\xff") else "utf-8-sig"
+    return parse_bvh_text(raw.decode(encoding, errors="replace"), str(path))

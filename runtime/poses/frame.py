@@ -19,10 +19,17 @@ MAX_BETA = 1e3
 """Largest shape coefficient read (real ones stay within a few units)."""
 MAX_UPSAMPLE = 100
 """Resampling may make at most this many times the frames there are (so ``--fps`` cannot exhaust memory)."""
+MIN_FPS, MAX_FPS = 1e-3, 1e6
+"""The frame rates a motion may have: a frame every 1000 s to a million frames a second (a BVH's
+``Frame Time`` is at least 1 microsecond)."""
 
 
 class PoseSourceError(ValueError):
     """A motion file or message is malformed; the message names the file/line/key."""
+
+
+class PoseSourceWarning(UserWarning):
+    """A motion file was read, but not quite as it says (the message names the file and line)."""
 
 
 @dataclass(frozen=True)
@@ -75,8 +82,11 @@ class PoseSequence:
 
     def __post_init__(self) -> None:
         check_pose_arrays(self.poses, self.trans, self.source)
-        if not (np.isfinite(self.fps) and self.fps > 0):
-            raise PoseSourceError(f"{self.source}: frame rate must be positive, got {self.fps}")
+        if not len(self.poses):
+            raise PoseSourceError(f"{self.source}: no frames (a motion needs at least one)")
+        if not (np.isfinite(self.fps) and MIN_FPS <= self.fps <= MAX_FPS):
+            raise PoseSourceError(f"{self.source}: frame rate: expected {MIN_FPS:g} to {MAX_FPS:g} frames per second, "
+                                  f"got {self.fps:.6g}")
 
     @property
     def num_frames(self) -> int:

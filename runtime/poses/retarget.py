@@ -9,13 +9,15 @@ the BVH joint's orientation for leaves. Local rotations follow by walking down t
 """
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from runtime.body.lbs import pose_body, shape_body
 from runtime.body.model import BodyModel
 from runtime.body.rotations import matrix_to_axis_angle, rotation_between
 from runtime.poses.bvh import BvhMotion
-from runtime.poses.frame import PoseSequence, PoseSourceError
+from runtime.poses.frame import PoseSequence, PoseSourceError, PoseSourceWarning
 from runtime.poses.retarget_maps import detect_convention
 from runtime.skeleton import JOINT_INDEX, JOINT_NAMES, NUM_JOINTS, PARENTS, Z_UP_TO_Y_UP, children_of
 
@@ -58,17 +60,21 @@ def _vertical(points: np.ndarray, bvh_of: dict[int, int]) -> np.ndarray | None:
     return points[..., top, :] - points[..., low, :].mean(-2)
 
 
-def detect_up(motion: BvhMotion, bvh_of: dict[int, int]) -> tuple[str, str]:
-    """The file's up axis ("y" or "z") and what told it: the rest pose when it stands along +Y or
-    +Z (nearly every rig), else the motion itself (the median feet-to-head direction over up to
-    200 frames), else "y"."""
+def rest_up(motion: BvhMotion, bvh_of: dict[int, int]) -> str | None:
+    """The axis ("y" or "z") the rest pose stands along, or None when it stands along neither."""
     v = _vertical(motion.rest_positions(), bvh_of)
     if v is not None and np.linalg.norm(v) > 0:
         v = v / np.linalg.norm(v)
         if v[1] > 0.8:
-            return "y", "rest pose"
+            return "y"
         if v[2] > 0.8:
-            return "z", "rest pose"
+            return "z"
+    return None
+
+
+def motion_up(motion: BvhMotion, bvh_of: dict[int, int]) -> str | None:
+    """The axis the motion stands along (the median feet-to-head direction over up to 200 frames),
+    or None when it is not clear."""
     if motion.num_frames:
         idx = np.unique(np.linspace(0, motion.num_frames - 1, min(200, motion.num_frames)).astype(int))
         used = sorted(set(bvh_of.values()))
@@ -79,9 +85,29 @@ def detect_up(motion: BvhMotion, bvh_of: dict[int, int]) -> tuple[str, str]:
         if d is not None:
             d = np.median(d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12), axis=0)
             if d[2] > max(d[1], 0.5):
-                return "z", "motion"
+                return "z"
             if d[1] > 0.5:
-                return "y", "motion"
+                return "y"
+    return None
+
+
+def detect_up(motion: BvhMotion, bvh_of: dict[int, int]) -> tuple[str, str]:
+    """The file's up axis ("y" or "z") and what told it: the rest pose when it stands along +Y or
+    +Z (nearly every rig), else the motion itself (the median feet-to-head direction over up to
+    200 frames), else "y". A motion that lies down all along (floor work) does not overrule a
+    rest pose that stands; when the two disagree a warning names ``--up``."""
+    r = rest_up(motion, bvh_of)
+    if r is not None:
+        m = motion_up(motion, bvh_of)
+        if m is not None and m != r:
+            warnings.warn(f"{motion.source}: the rest pose stands along +{r.upper()} but the motion along "
+                          f"+{m.upper()} in most frames; read as {r.upper()}-up. If the body lies down, the file "
+                          f"turns its skeleton upright in the motion: pass --up {m} (the rest pose keeps its own axis)",
+                          PoseSourceWarning, stacklevel=3)
+        return r, "rest pose"
+    m = motion_up(motion, bvh_of)
+    if m is not None:
+        return m, "motion"
     return "y", "default (no clear up axis)"
 
 
@@ -106,13 +132,17 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
     up_from = "given"
     if up.lower() == "auto":
         up, up_from = detect_up(motion, bvh_of)
-    C = Z_UP_TO_Y_UP if up.lower() == "z" else np.eye(3)
-    rest = motion.rest_positions() @ C.T
+        up_rest = up
+    else:  # the motion's axis; a rest pose that clearly stands along the other keeps its own
+        up_rest = rest_up(motion, bvh_of) or up.lower()
+    C = Z_UP_TO_Y_UP if up.lower() == "z" else np.eye(3)  # the motion's world -> Y-up
+    C_rest = Z_UP_TO_Y_UP if up_rest == "z" else np.eye(3)  # the rest pose's
+    rest = motion.rest_positions() @ C_rest.T
     _, J = shape_body(body, betas)
     J = J[0]
     N = motion.num_frames
 
-    leg = _leg_length(J, rest, bvh_of, motion.source)
+    leg = _leg_length(J, rest, bvh_of, motion.source, names)
     scale = leg[0] / leg[1]
     eps = 1e-4 * leg[1]
 
@@ -163,7 +193,8 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
     par = np.asarray(PARENTS[1:])
     for s in range(0, N, RETARGET_CHUNK):  # bounded temporaries, however long the file
         rot, pos = motion.global_transforms(motion.frames[s:s + RETARGET_CHUNK], joints=used)
-        rot, pos = C @ rot @ C.T, pos @ C.T
+        # a joint's global rotation takes its rest frame to the motion's world
+        rot, pos = C @ rot @ C_rest.T, pos @ C.T
         n = rot.shape[0]
         G = np.empty((n, NUM_JOINTS, 3, 3))
         for j, step in enumerate(plan):
@@ -189,12 +220,14 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
     folded = [n for n in names if n not in joint_map]
     meta = dict(convention=convention, joint_map=dict(joint_map), missing_smpl_joints=missing,
                 folded_bvh_joints=folded, scale_m_per_unit=float(scale), up=up.lower(), up_from=up_from,
+                rest_up=up_rest,
                 bvh_joints=len(names))
     return PoseSequence(poses=poses, trans=trans, fps=motion.fps, betas=None if betas is None else np.asarray(betas),
                         source=motion.source, meta=meta)
 
 
-def _leg_length(J: np.ndarray, rest: np.ndarray, bvh_of: dict[int, int], source: str) -> tuple[float, float]:
+def _leg_length(J: np.ndarray, rest: np.ndarray, bvh_of: dict[int, int], source: str,
+                names: list[str]) -> tuple[float, float]:
     """(body, skeleton) leg length hip->knee->ankle, averaged over the sides both have."""
     body_len, bvh_len = [], []
     for side in ("left", "right"):
@@ -205,7 +238,10 @@ def _leg_length(J: np.ndarray, rest: np.ndarray, bvh_of: dict[int, int], source:
     if not body_len:  # no legs: compare pelvis-to-head heights instead
         h = JOINT_INDEX["head"]
         if h not in bvh_of:
-            raise PoseSourceError(f"{source}: cannot scale the motion: the skeleton maps neither legs nor head")
+            mapped = ", ".join(f"{names[i]}->{JOINT_NAMES[j]}" for j, i in sorted(bvh_of.items())) or "none"
+            raise PoseSourceError(f"{source}: cannot scale the motion: no leg (hip, knee and ankle) and no head "
+                                  f"among the joints mapped to SMPL ({mapped[:300]}); write a joint map file "
+                                  "(--joint-map) naming them")
         body_len, bvh_len = [np.linalg.norm(J[h] - J[0])], [np.linalg.norm(rest[bvh_of[h]] - rest[bvh_of[0]])]
     if min(bvh_len) <= 0:
         raise PoseSourceError(f"{source}: cannot scale the motion: zero-length legs (or pelvis-head) "

@@ -7,6 +7,7 @@ fold into their nearest mapped ancestor; SMPL joints no BVH joint maps to keep i
 from __future__ import annotations
 
 import json
+import os
 import re
 from pathlib import Path
 
@@ -111,6 +112,19 @@ CONVENTIONS: dict[str, dict[str, str]] = {
 _PREFIX = re.compile(r"^(mixamorig\d*[:_]|[A-Za-z0-9_ ]+:|[mf]_avg_|bip0?1[ _])", re.IGNORECASE)
 
 
+def without_namespace(names: list[str]) -> list[str]:
+    """The names with a namespace every one of them shares cut off: ``Character1_Hips``,
+    ``Character1_LeftUpLeg``, ... (Maya's HumanIK) -> ``Hips``, ``LeftUpLeg``, ...; a prefix up
+    to its last ``_``, ``-`` or ``.``, on rigs of four joints or more; others as they are."""
+    if len(names) < 4:
+        return list(names)
+    common = os.path.commonprefix([n.strip() for n in names])
+    cut = max(common.rfind(c) for c in "_-.") + 1
+    if cut <= 1 or any(len(n.strip()) <= cut for n in names):
+        return list(names)
+    return [n.strip()[cut:] for n in names]
+
+
 def normalize_name(name: str) -> str:
     """Strip a rig namespace (``mixamorig:``, ``Character1:``) and lower-case."""
     return _PREFIX.sub("", name.strip()).lower()
@@ -179,7 +193,7 @@ def fuzzy_map(names: list[str], parents: list[int] | np.ndarray) -> dict[str, st
             yield i
 
     part: dict[int, str] = {}
-    for i, n in enumerate(names):
+    for i, n in enumerate(without_namespace(names)):
         base = _PREFIX.sub("", n.strip())
         side, rest = _side_and_part(base)
         if not rest or _SKIP.intersection(_words(base)):
@@ -219,7 +233,7 @@ def detect_convention(names: list[str], source: str = "<memory>", parents: list[
     """Pick the convention matching most joint names; returns (name, {bvh name: smpl name}).
     With ``parents``, a rig no table covers well is mapped by :func:`fuzzy_map` ("names"),
     when that finds clearly more. Errors name ``source``."""
-    norm = {normalize_name(n): n for n in names}
+    norm = {normalize_name(b): n for b, n in zip(without_namespace(names), names)}
     has_mixamo = any(n.lower().startswith("mixamorig") for n in names)
     best, best_score, best_map = "generic", -1, {}
     for conv, table in CONVENTIONS.items():
@@ -227,7 +241,7 @@ def detect_convention(names: list[str], source: str = "<memory>", parents: list[
         if len(set(matched.values())) != len(matched):  # two BVH joints on one SMPL joint: keep the first
             seen: set[str] = set()
             matched = {k: v for k, v in matched.items() if not (v in seen or seen.add(v))}
-        score = len(matched) + (100 if conv == "mixamo" and has_mixamo else 0)
+        score = len(matched) + (100 if conv == "mixamo" and has_mixamo else 0) - 2 * _folded_trunk(matched, names, parents)
         if score > best_score:
             best, best_score, best_map = conv, score, matched
     if parents is not None and len(best_map) < 20 and not has_mixamo:
@@ -238,6 +252,22 @@ def detect_convention(names: list[str], source: str = "<memory>", parents: list[
         raise PoseSourceError(f"{source}: no joint of this skeleton maps to SMPL's pelvis (joints: {names[:8]}...); "
                               "write a joint map file (--joint-map) naming the root")
     return best, best_map
+
+
+def _folded_trunk(matched: dict[str, str], names: list[str], parents: list[int] | np.ndarray | None) -> int:
+    """How many of the joints between the root and the joint ``matched`` takes for the neck it
+    leaves unmapped (0 without ``parents`` or a neck). A spine joint folded into another bends the
+    whole upper body, worse than a hand joint missed, so it costs a table two matches: a rig named
+    like Mixamo's (Spine, Spine1, Spine2) whose hands have only an Index1 is not read as CMU's."""
+    neck = next((b for b, smpl in matched.items() if smpl == "neck"), None)
+    if parents is None or neck is None:
+        return 0
+    index = {n: i for i, n in enumerate(names)}
+    folded, i = 0, int(parents[index[neck]])
+    while i >= 0:
+        folded += names[i] not in matched
+        i = int(parents[i])
+    return folded
 
 
 def load_joint_map(path: str | Path, names: list[str]) -> dict[str, str]:

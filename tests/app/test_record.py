@@ -202,7 +202,7 @@ def test_size_and_option_errors(tmp_path, capsys):
     jm = tmp_path / "map.json"
     jm.write_text('{"Hips": "pelvis", "Spine": "spine1"}')
     assert main(["record", "--joint-map", str(jm), "--out", out, *SMALL_ARGS]) == 2
-    assert "maps neither legs nor head" in capsys.readouterr().err
+    assert "no leg (hip, knee and ankle) and no head among the joints mapped" in capsys.readouterr().err
     jm.unlink()
     assert main(["record", "--joint-map", str(tmp_path / "none.json"), "--out", out, *SMALL_ARGS]) == 2
     assert "none.json: cannot read" in capsys.readouterr().err
