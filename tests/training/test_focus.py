@@ -73,7 +73,8 @@ def test_a_focused_run_differs_and_resumes_on_the_same_curve(bank, tmp_path):
 
 
 @pytest.mark.parametrize("field,value", [("focus", 1.5), ("focus", -0.1), ("focus_floor", 0.0),
-                                         ("focus_init", float("nan")), ("focus_band", -1.0), ("focus_init", 1e6)])
+                                         ("focus_init", float("nan")), ("focus_band", -1.0), ("focus_init", 1e6),
+                                         ("scan_focus", 1.01), ("scan_focus", -0.5)])
 def test_bad_focus_settings_are_refused_by_name(bank, tmp_path, field, value):
     cfg = small_config(batch=replace(SMALL_BATCH, **{field: value}))
     with pytest.raises(TrainError, match=f"batch.{field}"):
@@ -106,3 +107,64 @@ def test_a_not_a_number_error_keeps_the_points_last_one(bank):
     bank.record_errors(b, torch.full(b.points.shape[:2], float("nan")), band=1e3)
     assert torch.isfinite(bank.errors["surface"].float()).all()
     assert (bank.errors["surface"] == torch.tensor(0.01).half()).all()
+
+
+def test_error_tables_resume_only_on_the_samples_they_were_kept_for(bank, default_body, tmp_path):
+    """Other scans with as many samples fit the tables' shape; the checkpoint's fingerprint tells them apart."""
+    focused = small_config(steps=(2, 6, 6, 2), batch=replace(SMALL_BATCH, focus=0.5))
+    Trainer(focused, bank, None, tmp_path).run(progress=False, stop_after=9)
+    meta, _ = read_checkpoint(tmp_path / "checkpoint.safetensors")
+    assert len(meta["focus_samples"]) == 32
+    other = standin_bank(default_body, scans=6, points=256, seed=1)
+    assert other.sets["surface"].sdf.shape == bank.sets["surface"].sdf.shape
+    with pytest.raises(TrainError, match="focus_samples: the checkpoint's error tables are for other samples"):
+        Trainer(focused, other, None, tmp_path).run(progress=False, resume=True)
+    Trainer(focused, bank, None, tmp_path).run(progress=False, resume=True)  # its own samples resume
+
+
+def test_scan_focus_draws_the_scans_with_the_larger_errors(bank):
+    """Scan-level hard examples: a scan's error is the mean over its uniformly drawn points, and
+    ``scan_focus`` of each batch's scans follow it while the rest stay uniform."""
+    bank.start_focus(0.01, points=True, scans=True)
+    cfg = replace(SMALL_BATCH, frames=2, focus=0.5, scan_focus=0.5, focus_floor=1e-6)
+    b = bank.sample(cfg, torch.Generator().manual_seed(3), focus=True)
+    assert b.focused and all(nf == round(0.5 * n) for (name, n), nf in zip(b.drawn, b.focused) if name != "uniform")
+    err = torch.zeros(b.points.shape[:2])
+    lo = 0
+    for (name, n), nf in zip(b.drawn, b.focused):
+        if name != "uniform":
+            err[:, lo:lo + nf] = 5.0  # the hard-example columns must not count in the scan's mean
+            err[:, lo + nf:lo + n] = torch.tensor([[0.002], [0.004]])
+        lo += n
+    bank.record_errors(b, err, band=1e3)
+    torch.testing.assert_close(bank.scan_errors[b.scan_index], torch.tensor([0.002, 0.004]))
+    bank.scan_errors.fill_(1e-6)
+    bank.scan_errors[4] = 1.0  # one scan is far worse than the others
+    firsts, seconds = [], []
+    gen = torch.Generator().manual_seed(4)
+    for _ in range(200):
+        s = bank.sample(cfg, gen, focus=True).scan_index
+        assert s[0] != s[1], "a scan repeated within a batch"
+        firsts.append(int(s[0])), seconds.append(int(s[1]))
+    assert np.mean(np.array(firsts) == 4) > 0.95, "scan draws ignore the scans' errors"
+    assert np.mean(np.array(seconds) == 4) < 0.05, "the uniform share drew the focused scan again"
+    counts = np.bincount(seconds, minlength=bank.num_scans)
+    assert (counts[np.arange(bank.num_scans) != 4] > 20).all(), "the uniform share is not uniform"
+    plain = [int(x) for _ in range(50) for x in bank.sample(cfg, gen, focus=False).scan_index]
+    assert np.mean(np.array(plain) == 4) < 0.4, "focus=False must draw scans uniformly"
+
+
+def test_a_scan_focused_run_resumes_on_the_same_curve(bank, tmp_path):
+    cfg = small_config(steps=(2, 6, 6, 2), batch=replace(SMALL_BATCH, frames=2, focus=0.0, scan_focus=0.5))
+    a = Trainer(cfg, bank, None, tmp_path / "a")
+    a.run(progress=False)
+    _, tensors = read_checkpoint(tmp_path / "a" / "checkpoint.safetensors")
+    assert set(k for k in tensors if k.startswith("focus.")) == {"focus.scans"}
+    assert not torch.equal(bank.scan_errors, torch.full_like(bank.scan_errors, 0.01)), "no scan error recorded"
+    Trainer(cfg, bank, None, tmp_path / "b").run(progress=False, stop_after=11)
+    Trainer(cfg, bank, None, tmp_path / "b").run(progress=False, resume=True)  # a fresh table: restored
+    la, lb = read_log(tmp_path / "a" / "log.jsonl"), read_log(tmp_path / "b" / "log.jsonl")
+    np.testing.assert_allclose([r["loss"] for r in lb], [r["loss"] for r in la], rtol=1e-6)
+    other = small_config(steps=(2, 6, 6, 2), batch=replace(SMALL_BATCH, frames=2, focus=0.0))
+    with pytest.raises(TrainError, match=r"batch.scan_focus=0.5"):
+        Trainer(other, bank, None, tmp_path / "b").run(progress=False, resume=True)

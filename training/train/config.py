@@ -90,6 +90,14 @@ class BatchConfig:
     are kept per process and only a single process's run checkpoints and restores them; a run on
     several processes (or resumed from one) starts them afresh. A checkpoint resumes only with the
     focus it was trained with."""
+    scan_focus: float = 0.0
+    """Scan-level hard-example draws: this fraction of a batch's scans is drawn in proportion to the
+    mean SDF error the model made at the scan's uniformly drawn surface and near-surface points the
+    last time it was drawn (scaled as for ``focus``), the rest uniformly; only in stages with an SDF
+    loss. 0 (the default): every scan equally often. Hard poses (a hand against the skirt) then get
+    more of the budget than easy ones. On the default subject 0.5 came out level (README, "Hard-example
+    draws"): its scans' errors differ little (0.9-1.8 mm), so the draws change little. A checkpoint
+    resumes only with the scan_focus it was trained with."""
     focus_floor: float = 0.001
     """Metres: the least error a point is drawn by in focused draws, so points already fitted are
     still drawn now and then."""

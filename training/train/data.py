@@ -64,6 +64,8 @@ class Batch:
     """(F, P) int64 each point's index within its set of the bank (the sets in ``drawn``'s order)."""
     drawn: tuple[tuple[str, int], ...] = ()
     """(set name, points per scan) of the point columns, in order."""
+    focused: tuple[int, ...] = ()
+    """Per entry of ``drawn``: how many of its first columns were hard examples (the rest uniform)."""
 
     @property
     def point_targets(self) -> Tensor:
@@ -145,31 +147,46 @@ class SampleBank:
     (``focus_init`` until a point is first drawn); None: draws are uniform. The trainer that draws
     focused batches from the bank owns it (a new trainer starts it afresh)."""
 
+    scan_errors: Tensor | None = None
+    """Scan-level hard-example draws (``BatchConfig.scan_focus``): (S,) float32 mean |SDF error|
+    (scaled as the point errors are) at the surface and near-surface points drawn uniformly the last
+    time each scan was drawn (``focus_init`` until then); None: scans are drawn uniformly."""
+
     FOCUS_SETS = ("surface", "near")
     """Sets (by name prefix) that hard-example draws reach; the uniform points stay uniform."""
 
-    def start_focus(self, init: float) -> None:
-        """Keep an error per cached point, each starting at ``init`` metres, for hard-example draws."""
+    def start_focus(self, init: float, points: bool = True, scans: bool = False) -> None:
+        """Keep an error per cached point (``points``) and per scan (``scans``), each starting at
+        ``init`` metres, for hard-example draws."""
         self.errors = {n: torch.full(ps.sdf.shape, init, dtype=torch.float16)
-                       for n, ps in self.sets.items() if n.startswith(self.FOCUS_SETS)}
+                       for n, ps in self.sets.items() if n.startswith(self.FOCUS_SETS)} if points else None
+        self.scan_errors = torch.full((self.num_scans,), init, dtype=torch.float32) if scans else None
 
     def record_errors(self, batch: Batch, err: Tensor, band: float = 0.01) -> None:
         """Store a batch's (F, P) per-point |SDF error| as its points' latest (the sets with a table),
         scaled by band / |target distance| where that is below 1: an error 10 cm from the surface
-        moves the surface less than one on it."""
-        if self.errors is None or batch.point_index is None:
+        moves the surface less than one on it; and each scan's mean over its uniformly drawn surface
+        and near points as the scan's (with a scan table)."""
+        if (self.errors is None and self.scan_errors is None) or batch.point_index is None:
             return
         scans, k, err = batch.scan_index.cpu()[:, None], batch.point_index.cpu(), err.detach().float().cpu()
         err = err * (band / batch.sdf.cpu().abs().clamp_min(band))
-        lo = 0
-        for name, n in batch.drawn:
-            if name in self.errors:
+        lo, plain = 0, []
+        focused = batch.focused or (0,) * len(batch.drawn)
+        for (name, n), nf in zip(batch.drawn, focused):
+            e = err[:, lo:lo + n]
+            if name.startswith(self.FOCUS_SETS):
+                plain.append(e[:, nf:])
+            if self.errors is not None and name in self.errors:
                 table, cols = self.errors[name], k[:, lo:lo + n]
-                e = err[:, lo:lo + n]
                 # a point whose error is not a number keeps its last one; the rest within float16's range
                 e = torch.where(torch.isnan(e), table[scans, cols].float(), e).clamp(0.0, FOCUS_MAX)
                 table[scans, cols] = e.half()
             lo += n
+        if self.scan_errors is not None and plain:
+            mean = torch.cat(plain, 1).nanmean(1)  # an unbiased estimate: the uniformly drawn points only
+            s = scans[:, 0]
+            self.scan_errors[s] = torch.where(torch.isnan(mean), self.scan_errors[s], mean.clamp(0.0, FOCUS_MAX))
 
     @property
     def num_scans(self) -> int:
@@ -260,11 +277,12 @@ class SampleBank:
 
     def _gather(self, scans: Tensor, counts: dict[str, int], gen: torch.Generator | None, first: bool = False,
                 focus: float = 0.0, floor: float = 0.0):
-        pts, sdf, nrm, idx, tw, ks = [], [], [], [], [], []
+        pts, sdf, nrm, idx, tw, ks, nfs = [], [], [], [], [], [], []
         for name, n in counts.items():
             ps = self.sets[name]
             avail = ps.points.shape[1]
-            nf = int(round(focus * n)) if self.errors is not None and name in self.errors else 0
+            nf = int(round(focus * n)) if self.errors is not None and name in self.errors and not first else 0
+            nfs.append(nf)
             if first:
                 k = torch.arange(min(n, avail)).expand(len(scans), -1)
             elif nf:  # hard examples: in proportion to the last error seen at each point
@@ -281,18 +299,33 @@ class SampleBank:
             idx.append(ps.body_index[s, k])
             tw.append(None if ps.target_weights is None else ps.target_weights[s, k])
         targets = None if any(t is None for t in tw) else torch.cat(tw, 1).float()
-        return torch.cat(pts, 1), torch.cat(sdf, 1), torch.cat(nrm, 1), torch.cat(idx, 1), targets, torch.cat(ks, 1)
+        return (torch.cat(pts, 1), torch.cat(sdf, 1), torch.cat(nrm, 1), torch.cat(idx, 1), targets, torch.cat(ks, 1),
+                tuple(nfs))
+
+    def _scans(self, cfg: BatchConfig, gen: torch.Generator, focus: bool) -> Tensor:
+        """``cfg.frames`` scans, without repeats while there are enough; with ``focus`` and a scan
+        table, ``cfg.scan_focus`` of them drawn in proportion to each scan's last error (at least
+        ``focus_floor``), the rest uniformly from the others."""
+        S = self.num_scans
+        if cfg.frames > S:
+            return torch.randint(S, (cfg.frames,), generator=gen)
+        nf = int(round(cfg.scan_focus * cfg.frames)) if focus and self.scan_errors is not None else 0
+        if not nf:
+            return torch.randperm(S, generator=gen)[:cfg.frames]
+        hard = torch.multinomial(self.scan_errors.clamp_min(cfg.focus_floor), nf, replacement=False, generator=gen)
+        rest = torch.ones(S, dtype=torch.bool)
+        rest[hard] = False
+        others = torch.nonzero(rest)[:, 0]
+        return torch.cat([hard, others[torch.randperm(len(others), generator=gen)[:cfg.frames - nf]]])
 
     def sample(self, cfg: BatchConfig, gen: torch.Generator, focus: bool = False) -> Batch:
         """A random batch: ``cfg.frames`` scans (without repeats while there are enough), their points;
-        ``focus``: with ``cfg.focus`` of the surface and near points drawn as hard examples
-        (:meth:`start_focus` first)."""
-        S = self.num_scans
-        scans = torch.randperm(S, generator=gen)[:cfg.frames] if cfg.frames <= S else \
-            torch.randint(S, (cfg.frames,), generator=gen)
+        ``focus``: with ``cfg.focus`` of the surface and near points and ``cfg.scan_focus`` of the
+        scans drawn as hard examples (:meth:`start_focus` first)."""
+        scans = self._scans(cfg, gen, focus)
         counts = self.counts(cfg)
-        pts, sdf, nrm, idx, targets, picked = self._gather(scans, counts, gen, focus=cfg.focus if focus else 0.0,
-                                                           floor=cfg.focus_floor)
+        pts, sdf, nrm, idx, targets, picked, nfs = self._gather(scans, counts, gen, focus=cfg.focus if focus else 0.0,
+                                                                floor=cfg.focus_floor)
         vb = torch.randint(self.body_vertices.shape[1], (len(scans), cfg.body), generator=gen)
         per_set = {"surface": cfg.surface_weight, "uniform": cfg.uniform_weight,
                    **{f"near{k}": w for k, w in enumerate(cfg.near_weights)}}
@@ -303,12 +336,12 @@ class SampleBank:
         return Batch(frames=self.frames.index(scans), points=pts, sdf=sdf, normals=nrm,
                      nearest_weights=self.body_weights[idx], body_points=self.body_vertices[scans[:, None], vb],
                      body_weights=self.body_weights[vb], sdf_weight=weight, target_weights=targets,
-                     scan_index=scans, point_index=picked, drawn=tuple(counts.items()))
+                     scan_index=scans, point_index=picked, drawn=tuple(counts.items()), focused=nfs)
 
     def fixed(self, scans: list[int], counts: dict[str, int]) -> Batch:
         """A deterministic batch (the first points of each set): for validation."""
         s = torch.as_tensor(scans, dtype=torch.int64)
-        pts, sdf, nrm, idx, targets, _ = self._gather(s, counts, None, first=True)
+        pts, sdf, nrm, idx, targets, _, _ = self._gather(s, counts, None, first=True)
         empty = torch.zeros(len(scans), 0, 3)
         return Batch(frames=self.frames.index(s), points=pts, sdf=sdf, normals=nrm, nearest_weights=self.body_weights[idx],
                      body_points=empty, body_weights=torch.zeros(len(scans), 0, 24), target_weights=targets)

@@ -8,6 +8,7 @@ resumed run draws the same batches and continues the same loss curve.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -107,8 +108,9 @@ def check_point_weights(cfg: TrainConfig) -> None:
 
 def check_focus(cfg: TrainConfig) -> None:
     b = cfg.batch
-    if not (0.0 <= b.focus <= 1.0):
-        raise TrainError(f"batch.focus: expected a fraction from 0 to 1, got {b.focus!r}")
+    for name in ("focus", "scan_focus"):
+        if not (0.0 <= getattr(b, name) <= 1.0):
+            raise TrainError(f"batch.{name}: expected a fraction from 0 to 1, got {getattr(b, name)!r}")
     for name in ("focus_floor", "focus_band", "focus_init"):
         v = getattr(b, name)
         if not (0 < v <= FOCUS_MAX):  # the errors are kept in float16
@@ -116,22 +118,37 @@ def check_focus(cfg: TrainConfig) -> None:
 
 
 def check_focus_resumable(path: Path, cfg: TrainConfig, meta: dict[str, str], tensors: dict[str, Tensor],
-                          tables: dict[str, Tensor]) -> None:
+                          tables: dict[str, Tensor], samples: str | None = None) -> None:
     """Refuse to resume a checkpoint whose draws were not this run's: another ``batch.focus`` (a run
-    saved before hard-example draws existed drew uniformly), or an error table that does not fit
-    ``tables``, the ones to restore."""
+    saved before hard-example draws existed drew uniformly), or error tables that do not fit
+    ``tables``, the ones to restore, or were kept for other samples than ``samples``
+    (:func:`focus_fingerprint` of this run's training bank)."""
     batch = checkpoint_config(meta).get("batch")
     if not isinstance(batch, dict):
         return
-    saved = batch.get("focus", 0.0)  # runs saved before hard-example draws drew uniformly
-    if saved != cfg.batch.focus:
-        raise TrainError(f"{path}: the checkpoint was trained with batch.focus={saved}, this run has "
-                         f"{cfg.batch.focus}; resume with --set batch.focus={saved}")
+    for name in ("focus", "scan_focus"):
+        saved = batch.get(name, 0.0)  # runs saved before hard-example draws drew uniformly
+        if saved != getattr(cfg.batch, name):
+            raise TrainError(f"{path}: the checkpoint was trained with batch.{name}={saved}, this run has "
+                             f"{getattr(cfg.batch, name)}; resume with --set batch.{name}={saved}")
     for name, e in tables.items():
         t = tensors.get(f"focus.{name}")
         if t is not None and t.shape != e.shape:
             raise TrainError(f"{path}: focus.{name}: the checkpoint's error table is {tuple(t.shape)}, these "
                              f"samples need {tuple(e.shape)} (other scans or another sample cache)")
+    saved_samples = meta.get("focus_samples")  # checkpoints saved before it was kept are matched by shape alone
+    if tables and saved_samples is not None and saved_samples != samples:
+        raise TrainError(f"{path}: focus_samples: the checkpoint's error tables are for other samples (other scans "
+                         "or another sample cache than this run's, though as many); resume on the data it was "
+                         "trained on, or start a new run")
+
+
+def focus_fingerprint(bank: SampleBank) -> str:
+    """What a checkpoint's error tables belong to: the training scans' identities and a strided
+    sample of their cached surface points (other scans of the same count and size differ)."""
+    h = hashlib.sha256("\n".join(bank.ids).encode())
+    h.update(bank.surface_points[:, ::61].contiguous().numpy().tobytes())
+    return h.hexdigest()[:32]
 
 
 @contextmanager
@@ -250,8 +267,8 @@ class Trainer:
             raise TrainError(f"weights_loss: expected kl or l1, got {cfg.weights_loss!r}")
         check_point_weights(cfg)
         check_focus(cfg)
-        if cfg.batch.focus:
-            train.start_focus(cfg.batch.focus_init)
+        if cfg.batch.focus or cfg.batch.scan_focus:
+            train.start_focus(cfg.batch.focus_init, points=bool(cfg.batch.focus), scans=bool(cfg.batch.scan_focus))
         self.gen = torch.Generator().manual_seed(cfg.seed + RANK_SEED * self.dist.rank)
         broadcast_module(self.model, self.dist)  # the same seed made the same model; make sure
         self.step = 0
@@ -295,8 +312,22 @@ class Trainer:
 
     @property
     def _focus_tables(self) -> dict[str, Tensor]:
-        """The hard-example draws' error tables this run keeps (none without ``batch.focus``)."""
-        return self.train_bank.errors if self.cfg.batch.focus else {}
+        """The hard-example draws' error tables this run keeps by name (the point sets', and
+        ``scans`` with ``batch.scan_focus``; none without either)."""
+        b = self.train_bank
+        tables = dict(b.errors) if self.cfg.batch.focus and b.errors is not None else {}
+        if self.cfg.batch.scan_focus and b.scan_errors is not None:
+            tables["scans"] = b.scan_errors
+        return tables
+
+    @property
+    def _focus_samples(self) -> str:
+        """:func:`focus_fingerprint` of the training bank, computed once (checkpoints carry it)."""
+        if self._fingerprint is None:
+            self._fingerprint = focus_fingerprint(self.train_bank)
+        return self._fingerprint
+
+    _fingerprint: str | None = None
 
     # -- losses ---------------------------------------------------------------------------------
     def _to_device(self, b: Batch) -> Batch:
@@ -358,18 +389,19 @@ class Trainer:
             self._begin_stage(index, st)
         for g in self.optimizer.param_groups:
             g["lr"] = self.lr_at(st, k)
-        focus = bool(self.cfg.batch.focus and st.loss.sdf)  # hard-example draws, and their errors recorded
+        # hard-example draws, and their errors recorded
+        focus = bool((self.cfg.batch.focus or self.cfg.batch.scan_focus) and st.loss.sdf)
         cpu_batch = self.train_bank.sample(self.batch_cfg, self.gen, focus=focus)
         batch = self._to_device(cpu_batch)
         self.model.train()
         terms = self.losses(st, batch)
-        if focus:
-            self.train_bank.record_errors(cpu_batch, self._sdf_error, self.cfg.batch.focus_band)
         loss = self.total(st, terms)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         average_gradients([p for g in self.optimizer.param_groups for p in g["params"]], self.dist)
         self.optimizer.step()
+        if focus:  # after the step, so that on a GPU reading the errors back does not hold up backward
+            self.train_bank.record_errors(cpu_batch, self._sdf_error, self.cfg.batch.focus_band)
         self.step += 1
         total, *parts = mean_values([float(loss.detach()), *(float(v.detach()) for v in terms.values())], self.dist)
         return StepResult(total, dict(zip(terms, parts)))
@@ -418,6 +450,8 @@ class Trainer:
             tensors[f"focus.{name}"] = e.contiguous()
         meta = {"format": str(CHECKPOINT_FORMAT), "step": str(self.step), "opt_stage": str(self._opt_stage),
                 "world": str(self.dist.world), "config": json.dumps(to_dict(self.cfg), sort_keys=True)}
+        if self._focus_tables:
+            meta["focus_samples"] = self._focus_samples
         path = self.work / CHECKPOINT
         with atomic_write(path) as f:
             f.write(save(tensors, metadata=meta))
@@ -430,7 +464,8 @@ class Trainer:
         check_resumable(path, self.cfg, meta)
         one_process = self.dist.world == 1 and int(meta.get("world", "1")) == 1
         # the error tables come back on one process only (several processes' shards start afresh)
-        check_focus_resumable(path, self.cfg, meta, tensors, self._focus_tables if one_process else {})
+        check_focus_resumable(path, self.cfg, meta, tensors, self._focus_tables if one_process else {},
+                              self._focus_samples if one_process and self._focus_tables else None)
         load_model_state(self.model, tensors, str(path))
         self.step = int(meta["step"])
         opt_stage = int(meta.get("opt_stage", -1))
