@@ -168,3 +168,11 @@ def test_a_scan_focused_run_resumes_on_the_same_curve(bank, tmp_path):
     other = small_config(steps=(2, 6, 6, 2), batch=replace(SMALL_BATCH, frames=2, focus=0.0))
     with pytest.raises(TrainError, match=r"batch.scan_focus=0.5"):
         Trainer(other, bank, None, tmp_path / "b").run(progress=False, resume=True)
+
+
+def test_scan_errors_are_kept_when_every_point_is_a_hard_example(bank):
+    bank.start_focus(0.01, points=True, scans=True)
+    cfg = replace(SMALL_BATCH, frames=2, focus=1.0, scan_focus=0.5)
+    b = bank.sample(cfg, torch.Generator().manual_seed(5), focus=True)
+    bank.record_errors(b, torch.full(b.points.shape[:2], 0.003), band=1e3)
+    torch.testing.assert_close(bank.scan_errors[b.scan_index], torch.tensor([0.003, 0.003]))

@@ -176,7 +176,7 @@ class SampleBank:
         for (name, n), nf in zip(batch.drawn, focused):
             e = err[:, lo:lo + n]
             if name.startswith(self.FOCUS_SETS):
-                plain.append(e[:, nf:])
+                plain.append((e[:, nf:], e))
             if self.errors is not None and name in self.errors:
                 table, cols = self.errors[name], k[:, lo:lo + n]
                 # a point whose error is not a number keeps its last one; the rest within float16's range
@@ -184,7 +184,9 @@ class SampleBank:
                 table[scans, cols] = e.half()
             lo += n
         if self.scan_errors is not None and plain:
-            mean = torch.cat(plain, 1).nanmean(1)  # an unbiased estimate: the uniformly drawn points only
+            uniform = torch.cat([u for u, _ in plain], 1)
+            # an unbiased estimate: the uniformly drawn points only (all of them with batch.focus=1)
+            mean = (uniform if uniform.shape[1] else torch.cat([a for _, a in plain], 1)).nanmean(1)
             s = scans[:, 0]
             self.scan_errors[s] = torch.where(torch.isnan(mean), self.scan_errors[s], mean.clamp(0.0, FOCUS_MAX))
 
