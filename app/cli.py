@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 VERBS = ("demo", "preview", "body", "motion", "send", "synth", "train", "export", "eval", "record", "bench")
@@ -74,13 +75,15 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         return 130
     except BrokenPipeError:  # output piped into `head` and friends: stop quietly
-        import os
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
     except OSError as e:  # a path the user gave that cannot be read or written
         if e.filename is None:
             raise
-        print(f"ngif {args.verb}: error: {e.filename}: {e.strerror}", file=sys.stderr)
+        why = e.strerror
+        if isinstance(e, FileExistsError) and os.path.isfile(e.filename):  # a folder was to be made there
+            why = "a file is in the way (a folder was wanted there)"
+        print(f"ngif {args.verb}: error: {e.filename}: {why}", file=sys.stderr)
         return 2
 
 

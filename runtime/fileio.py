@@ -7,6 +7,7 @@ what the archive holds before allocating anything, so no file can make a reader 
 """
 from __future__ import annotations
 
+import errno
 import io
 import json
 import lzma
@@ -65,8 +66,11 @@ def atomic_write(path: str | Path, mode: str = "wb") -> Iterator[IO[Any]]:
     The temporary is ``.NAME.XXXX.part`` in the same folder (a rename never crosses file
     systems); on any failure it is removed and ``path`` is left as it was.
     """
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=PART_SUFFIX)
+    path = _writable_target(Path(path))
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=PART_SUFFIX)
+    except OSError as e:  # name the file asked for, not the hidden temporary
+        raise type(e)(e.errno, e.strerror, str(path)) from None
     try:
         with os.fdopen(fd, mode) as f:
             yield f
@@ -75,6 +79,24 @@ def atomic_write(path: str | Path, mode: str = "wb") -> Iterator[IO[Any]]:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def _writable_target(path: Path) -> Path:
+    """The regular file a write to ``path`` replaces: a symbolic link is written through (the link
+    stays, its target gets the new file); a folder, a device, a pipe or a socket there, or a
+    missing folder above, is refused naming ``path`` (a rename over a device would replace it)."""
+    if path.is_symlink():
+        path = Path(os.path.realpath(path))
+    if path.is_dir():
+        raise IsADirectoryError(errno.EISDIR, "is a folder, not a file", str(path))
+    if path.exists() and not path.is_file():
+        raise OSError(errno.EINVAL, "not a regular file (a device, a pipe or a socket): not replaced", str(path))
+    parent = path.parent
+    if not parent.exists():
+        raise FileNotFoundError(errno.ENOENT, f"no folder {parent} to write it in", str(path))
+    if not parent.is_dir():
+        raise NotADirectoryError(errno.ENOTDIR, f"{parent} is a file, not a folder", str(path))
+    return path
 
 
 def remove_partials(folder: str | Path, older_than: float = 0.0) -> int:

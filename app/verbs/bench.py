@@ -8,7 +8,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from app.verbs.common import FIELD_THREADS_HELP, FIELD_WORKERS_HELP, add_json_flag, emit
+from app.verbs.common import FIELD_THREADS_HELP, FIELD_WORKERS_HELP, add_json_flag, bounded, emit
 
 
 def add_parser(sub) -> None:
@@ -48,7 +48,7 @@ def add_parser(sub) -> None:
     t.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE",
                    help="one setting, as ngif train --set")
     t.add_argument("--steps", type=int, default=30, help="timed steps per stage and precision")
-    t.add_argument("--threads", type=int, default=0, help="torch threads (0: all cores)")
+    t.add_argument("--threads", type=bounded(int, 0, 1024), default=0, help="torch threads (0: all cores)")
     add_json_flag(t)
     t.set_defaults(func=run_train)
     fl = bsub.add_parser("field", help="points per second of a profile's SDF and normal graphs (onnxruntime)",
@@ -60,9 +60,9 @@ def add_parser(sub) -> None:
     fl.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE",
                     help="one setting, as ngif train --set (implies an untrained model): the cost of a network "
                          "size before training it, e.g. --set model.sdf_net.width=256")
-    fl.add_argument("--points", type=int, default=100_000, help="points per timed call (default: %(default)s)")
+    fl.add_argument("--points", type=bounded(int, 1, 10_000_000), default=100_000, help="points per timed call (default: %(default)s)")
     fl.add_argument("--chunk", type=int, default=8192, help="points per graph call (default: %(default)s)")
-    fl.add_argument("--threads", type=int, default=0, help=FIELD_THREADS_HELP)
+    fl.add_argument("--threads", type=bounded(int, 0, 1024), default=0, help=FIELD_THREADS_HELP)
     fl.add_argument("--workers", type=int, default=0, help=FIELD_WORKERS_HELP)
     fl.add_argument("--repeat", type=int, default=3, help="timed calls; the best is reported")
     add_json_flag(fl)

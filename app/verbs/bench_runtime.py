@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from app.verbs.common import FIELD_THREADS_HELP, FIELD_WORKERS_HELP, add_json_flag, emit
+from app.verbs.common import FIELD_THREADS_HELP, FIELD_WORKERS_HELP, add_json_flag, bounded, emit
 
 
 def add_arguments(p: argparse.ArgumentParser, dest_prefix: str = "") -> None:
@@ -30,7 +30,7 @@ def add_arguments(p: argparse.ArgumentParser, dest_prefix: str = "") -> None:
                    help="profile file or bundled name (default: %(default)s)")
     p.add_argument("--motion", dest=d + "motion", metavar="FILE", type=Path, default=None,
                    help="BVH or AMASS motion (default: the bundled CMU walk)")
-    p.add_argument("--frames", dest=d + "frames", metavar="N", type=int, default=12,
+    p.add_argument("--frames", dest=d + "frames", metavar="N", type=bounded(int, 1), default=12,
                    help="frames timed per resolution: consecutive frames of the motion played at --rate "
                         "(default: %(default)s)")
     p.add_argument("--rate", dest=d + "rate", metavar="FPS", type=float, default=30.0,
@@ -50,9 +50,9 @@ def add_arguments(p: argparse.ArgumentParser, dest_prefix: str = "") -> None:
     p.add_argument("--compare-precision", dest=d + "compare", choices=("int8",), default=None,
                    help="also run this precision on the same frames and report its fps and Point2Surface "
                         "against the fp32 meshes")
-    p.add_argument("--lipschitz", dest=d + "lipschitz", metavar="L", type=float, default=None,
+    p.add_argument("--lipschitz", dest=d + "lipschitz", metavar="L", type=bounded(float, 0, 1000, above=True), default=None,
                    help="assumed bound of |grad SDF| at the finest two levels (default: BandConfig's)")
-    p.add_argument("--coarse-lipschitz", dest=d + "coarse_lipschitz", metavar="L", type=float, default=None,
+    p.add_argument("--coarse-lipschitz", dest=d + "coarse_lipschitz", metavar="L", type=bounded(float, 0, 1000, above=True), default=None,
                    help="the same for the coarser levels (default: BandConfig's)")
     p.add_argument("--no-reuse", dest=d + "no_reuse", action="store_true",
                    help="a full coarse-to-fine pass every frame (no temporal reuse)")
@@ -64,7 +64,7 @@ def add_arguments(p: argparse.ArgumentParser, dest_prefix: str = "") -> None:
                    help="f_norm at the vertices on the SDF pass's blend weights and offsets interpolated along each "
                         "vertex's edge (the runtime's default; the angle to the exact path is reported), or the whole "
                         "normal path at every vertex. Default: %(default)s")
-    p.add_argument("--threads", dest=d + "threads", metavar="N", type=int, default=0, help=FIELD_THREADS_HELP)
+    p.add_argument("--threads", dest=d + "threads", metavar="N", type=bounded(int, 0, 1024), default=0, help=FIELD_THREADS_HELP)
     p.add_argument("--workers", dest=d + "workers", metavar="N", type=int, default=0, help=FIELD_WORKERS_HELP)
     p.add_argument("--chunk", dest=d + "chunk", metavar="N", type=int, default=None,
                    help="points per graph call (default: FieldConfig's)")

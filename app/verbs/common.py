@@ -1,7 +1,9 @@
-"""Helpers shared by the verbs: JSON output and error reporting."""
+"""Helpers shared by the verbs: JSON output, error reporting and bounded numeric arguments."""
 from __future__ import annotations
 
+import argparse
 import json
+import math
 import sys
 from typing import Any
 
@@ -37,3 +39,31 @@ FIELD_WORKERS_HELP = ("threads running graph calls side by side on shares of the
 
 def add_json_flag(p) -> None:
     p.add_argument("--json", action="store_true", help="machine-readable output on stdout")
+
+
+def bounded(kind: type = float, low: float | None = None, high: float | None = None, above: bool = False):
+    """An argparse ``type`` for a finite number of ``kind`` from ``low`` (``above``: greater than
+    it) to ``high``: a value outside is refused as ``argument --X: expected ..., got ...`` (exit 2)
+    before any work starts, never a traceback or a hang later."""
+    def parse(text: str):
+        try:
+            v = kind(text) if kind is not int else int(text)
+        except ValueError:
+            v = None
+        if v is None or not math.isfinite(v) or (low is not None and (v <= low if above else v < low)) \
+                or (high is not None and v > high):
+            what = "an integer" if kind is int else "a number"
+            if low is None:
+                rng = f" of at most {_num(high)}" if high is not None else ""
+            elif above:
+                rng = f" above {_num(low)}" + (f" and at most {_num(high)}" if high is not None else "")
+            else:
+                rng = f" from {_num(low)} to {_num(high)}" if high is not None else f" of {_num(low)} or more"
+            raise argparse.ArgumentTypeError(f"expected {what}{rng}, got {text!r}")
+        return v
+    parse.__name__ = kind.__name__  # argparse names the type in some messages
+    return parse
+
+
+def _num(x: float) -> str:
+    return f"{int(x):,}" if float(x).is_integer() and abs(x) < 1e15 else f"{x:g}"

@@ -7,7 +7,7 @@ import os
 import sys
 from pathlib import Path
 
-from app.verbs.common import emit
+from app.verbs.common import bounded, emit
 
 
 def add_parser(sub) -> None:
@@ -17,8 +17,8 @@ def add_parser(sub) -> None:
                                    "preview`; without one, `ngif record` writes a short turntable to --out and says "
                                    "where it is. Nothing to download or train.")
     p.add_argument("--out", type=Path, default=Path("demo.mp4"), help="the video without a display (default: %(default)s)")
-    p.add_argument("--seconds", type=float, default=4.0, help="length of the video (default: %(default)s)")
-    p.add_argument("--resolution", type=int, default=128, help="grid resolution (default: %(default)s)")
+    p.add_argument("--seconds", type=bounded(float, 0, 86400, above=True), default=4.0, help="length of the video (default: %(default)s)")
+    p.add_argument("--resolution", type=bounded(int, 16, 1024), default=128, help="grid resolution (default: %(default)s)")
     p.add_argument("--size", default="960x540", help="video frame size WxH (default: %(default)s)")
     p.add_argument("--headless", action="store_true", help="record the video even when there is a display")
     p.add_argument("--force", action="store_true", help="overwrite --out")

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.verbs.common import add_json_flag, emit
+from app.verbs.common import add_json_flag, bounded, emit
 
 
 def add_parser(sub) -> None:
@@ -19,10 +19,10 @@ def add_parser(sub) -> None:
     p.add_argument("--profile", default="default", help="profile file or bundled name (default: %(default)s)")
     p.add_argument("--data", type=Path, action="append", required=True, metavar="DIR",
                    help="dataset folder (ngif synth output keeps the clean truth in gt/); repeat for several")
-    p.add_argument("--resolution", type=int, default=256,
+    p.add_argument("--resolution", type=bounded(int, 16, 2048), default=256,
                    help="grid cells along the longest axis of the posed bounds (default: %(default)s)")
-    p.add_argument("--frames", type=int, default=0, help="at most N frames per dataset, evenly spaced (0: all)")
-    p.add_argument("--samples", type=int, default=100_000, help="surface and IoU samples per frame (default: %(default)s)")
+    p.add_argument("--frames", type=bounded(int, 0), default=0, help="at most N frames per dataset, evenly spaced (0: all)")
+    p.add_argument("--samples", type=bounded(int, 1, 10_000_000), default=100_000, help="surface and IoU samples per frame (default: %(default)s)")
     p.add_argument("--mesh-dir", type=Path, default=None, help="also write each predicted mesh (PLY with normals)")
     p.add_argument("--preview", type=Path, default=None, metavar="PNG",
                    help="predicted meshes coloured by distance to the truth, beside the truth, front and side")

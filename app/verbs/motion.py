@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from app.verbs.common import add_json_flag, emit
+from app.verbs.common import add_json_flag, bounded, emit
 
 
 def _motion_file(arg: str) -> Path:
@@ -59,7 +59,7 @@ def add_parser(sub) -> None:
                                      "the rate, the newest pose and the dropped-message counters once a second.")
     lp.add_argument("url", nargs="?", default="tcp://127.0.0.1:9750",
                     help="tcp://HOST:PORT, udp://HOST:PORT or vmc://HOST:PORT (default: %(default)s)")
-    lp.add_argument("--seconds", type=float, default=None, help="stop after this long (default: until Ctrl-C)")
+    lp.add_argument("--seconds", type=bounded(float, 0, 1e7), default=None, help="stop after this long (default: until Ctrl-C)")
     add_json_flag(lp)
     lp.set_defaults(func=run_listen)
 

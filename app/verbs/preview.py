@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from app.verbs.common import bounded
 
 
 def add_source_arguments(p: argparse.ArgumentParser) -> None:
@@ -31,12 +32,12 @@ def add_parser(sub) -> None:
     p.add_argument("--resolution", type=int, choices=(64, 128, 256), default=128,
                    help="grid resolution at start (default: %(default)s)")
     p.add_argument("--size", default="1280x720", help="window size WxH (default: %(default)s)")
-    p.add_argument("--speed", type=float, default=1.0, help="playback speed of --motion (default: %(default)s)")
+    p.add_argument("--speed", type=bounded(float, 0, 1000, above=True), default=1.0, help="playback speed of --motion (default: %(default)s)")
     p.add_argument("--skeleton", action="store_true", help="draw the skeleton at start (key K)")
     p.add_argument("--betas", default=None, metavar="B0,B1,...",
                    help="body shape of a multi-subject profile (keys B, Z, X change it live); default: the "
                         "source's betas when it has them, else the profile's")
-    p.add_argument("--seconds", type=float, default=None, help="close by itself after this long (scripts, tests)")
+    p.add_argument("--seconds", type=bounded(float, 0, 1e7), default=None, help="close by itself after this long (scripts, tests)")
     p.add_argument("--out-dir", type=Path, default=Path("."), help="where screenshots and recordings go")
     p.add_argument("--max-fps", type=float, default=30.0,
                    help="redraws per second at most (0: redraw every refresh, even when nothing changed)")

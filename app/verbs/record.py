@@ -5,7 +5,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from app.verbs.common import FIELD_THREADS_HELP, add_json_flag, emit
+from app.verbs.common import FIELD_THREADS_HELP, add_json_flag, bounded, emit
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -35,7 +35,7 @@ def add_parser(sub) -> None:
     p.add_argument("--out", type=Path, default=None, metavar="VIDEO",
                    help="the video (.mp4, .mov, .m4v or .mkv); may be left out with --png-dir or --mesh-dir")
     p.add_argument("--force", action="store_true", help="overwrite the video and replace the frames in --png-dir/--mesh-dir")
-    p.add_argument("--seconds", type=float, default=None,
+    p.add_argument("--seconds", type=bounded(float, 0, 86400, above=True), default=None,
                    help="length of the video (default: the motion once through at --speed; 6 s with --frame)")
     p.add_argument("--fps", type=float, default=30.0, help="video frame rate (default: %(default)s)")
     p.add_argument("--speed", type=float, default=1.0, help="motion playback speed factor (default: %(default)s)")
@@ -65,7 +65,7 @@ def add_parser(sub) -> None:
                         "a numbered sequence that Blender and MeshLab import")
     p.add_argument("--crf", type=int, default=18, help="x264 quality, 0-51, lower is better (default: %(default)s)")
     p.add_argument("--preset", default="medium", help="x264 preset (ultrafast ... veryslow; default: %(default)s)")
-    p.add_argument("--threads", type=int, default=0, help=FIELD_THREADS_HELP)
+    p.add_argument("--threads", type=bounded(int, 0, 1024), default=0, help=FIELD_THREADS_HELP)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_json_flag(p)
     p.set_defaults(func=run)

@@ -6,6 +6,7 @@ import socket
 import sys
 import time
 from pathlib import Path
+from app.verbs.common import bounded
 
 
 def add_parser(sub) -> None:
@@ -16,7 +17,7 @@ def add_parser(sub) -> None:
     p.add_argument("--to", default="tcp://127.0.0.1:9750", help="receiver address (default: %(default)s)")
     p.add_argument("--format", choices=("json", "msgpack"), default="json", help="message encoding")
     p.add_argument("--fps", type=float, default=None, help="resample before sending")
-    p.add_argument("--speed", type=float, default=1.0, help="playback speed factor (0 = as fast as possible)")
+    p.add_argument("--speed", type=bounded(float, 0, 1000), default=1.0, help="playback speed factor (0 = as fast as possible)")
     p.add_argument("--loop", action="store_true", help="start over at the end, until interrupted")
     p.add_argument("--frames", type=int, default=None, help="send at most this many frames")
     p.add_argument("--quiet", action="store_true", help="no progress line")

@@ -5,7 +5,7 @@ import argparse
 import os
 from pathlib import Path
 
-from app.verbs.common import add_json_flag, emit
+from app.verbs.common import add_json_flag, bounded, emit
 
 
 def add_parser(sub) -> None:
@@ -16,13 +16,13 @@ def add_parser(sub) -> None:
     p.add_argument("--subject", default="default", help="subject name (see --list; default: %(default)s)")
     p.add_argument("--motion", type=Path, action="append", default=None,
                    help="motion file (.bvh/.npz) or bundled motion name; repeat for several; default: the bundled CMU walk")
-    p.add_argument("--random", type=int, default=0, metavar="K",
+    p.add_argument("--random", type=bounded(int, 0, 100_000), default=0, metavar="K",
                    help="also K sequences of random poses within joint limits, interpolated")
     p.add_argument("--out", type=Path, help="output folder")
-    p.add_argument("--frames", type=int, default=None, help="at most N scans per sequence")
-    p.add_argument("--every", type=int, default=1, metavar="K", help="take every K-th frame")
+    p.add_argument("--frames", type=bounded(int, 1), default=None, help="at most N scans per sequence")
+    p.add_argument("--every", type=bounded(int, 1), default=1, metavar="K", help="take every K-th frame")
     p.add_argument("--start", type=int, default=0, help="first frame")
-    p.add_argument("--resolution", type=float, default=6.0, help="surface grid spacing, mm (default: %(default)s)")
+    p.add_argument("--resolution", type=bounded(float, 0.5, 100), default=6.0, help="surface grid spacing, mm (default: %(default)s)")
     p.add_argument("--noise", type=float, default=1.0, help="scanner noise sigma, mm (0: off)")
     p.add_argument("--no-holes", action="store_true", help="no scanner holes (armpits, soles)")
     p.add_argument("--uneven", type=float, default=0.4, help="uneven triangulation strength 0-0.9 (0: off)")

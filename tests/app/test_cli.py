@@ -104,3 +104,31 @@ def test_overstated_bvh_costs_its_five_lines_not_its_header(tmp_path):
                        capture_output=True, text=True, preexec_fn=limit, env={"OMP_NUM_THREADS": "1"})
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, r.stderr
     assert "over.bvh: truncated: 'Frames: 99999999' but the file ends after 5 frames" in r.stderr
+
+
+@pytest.mark.parametrize("argv,flag", [
+    (["demo", "--seconds", "-1"], "--seconds"), (["demo", "--resolution", "0"], "--resolution"),
+    (["record", "--seconds", "1e9"], "--seconds"), (["record", "--threads", "-1"], "--threads"),
+    (["preview", "--speed", "0"], "--speed"), (["preview", "--seconds", "nan"], "--seconds"),
+    (["eval", "--data", "x", "--samples", "0"], "--samples"), (["eval", "--data", "x", "--resolution", "0"], "--resolution"),
+    (["synth", "--frames", "0"], "--frames"), (["synth", "--resolution", "nan"], "--resolution"),
+    (["bench", "field", "--points", "0"], "--points"), (["bench", "--lipschitz", "nan"], "--lipschitz"),
+    (["send", "--speed", "nan"], "--speed"), (["motion", "listen", "--seconds", "inf"], "--seconds"),
+])
+def test_numbers_out_of_range_are_refused_before_any_work(argv, flag, capsys):
+    """Each of these once crashed, hung or ran for minutes; now argparse refuses them (exit 2)."""
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and f"argument {flag}: expected" in err and "Traceback" not in err
+
+
+def test_an_output_under_a_file_or_on_a_device_is_refused_by_name(tmp_path, capsys):
+    import os
+    (tmp_path / "afile").write_text("keep")
+    assert main(["motion", "convert", "default", "--out", str(tmp_path / "afile" / "x.npz")]) == 2
+    assert "a file is in the way" in capsys.readouterr().err
+    fifo = tmp_path / "pipe.npz"
+    os.mkfifo(fifo)
+    assert main(["motion", "convert", "default", "--out", str(fifo)]) == 2
+    assert "not a regular file" in capsys.readouterr().err and not fifo.is_file()

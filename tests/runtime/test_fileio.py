@@ -113,3 +113,32 @@ def test_remove_partials_spares_young_ones_when_asked(tmp_path):
     assert remove_partials(tmp_path, older_than=3600) == 1  # another process may be writing the young one
     assert not old.exists() and young.exists()
     assert remove_partials(tmp_path) == 1 and not young.exists()
+
+
+def test_atomic_write_never_replaces_what_is_not_a_regular_file(tmp_path):
+    """A rename over a device, a pipe or a folder would replace it: refused naming the path asked for.
+    A symbolic link is written through: the link stays and its target gets the new file."""
+    import os
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    with pytest.raises(OSError, match="not a regular file") as e:
+        with atomic_write(fifo) as f:
+            f.write(b"x")
+    assert e.value.filename == str(fifo) and fifo.exists() and not fifo.is_file()
+    with pytest.raises(IsADirectoryError):
+        with atomic_write(tmp_path) as f:
+            f.write(b"x")
+    (tmp_path / "afile").write_bytes(b"keep")
+    with pytest.raises(NotADirectoryError, match="is a file, not a folder"):
+        with atomic_write(tmp_path / "afile" / "x.bin") as f:
+            f.write(b"x")
+    with pytest.raises(FileNotFoundError, match="no folder") as e:
+        with atomic_write(tmp_path / "nowhere" / "x.bin") as f:
+            f.write(b"x")
+    assert e.value.filename == str(tmp_path / "nowhere" / "x.bin")
+    link = tmp_path / "link.bin"
+    link.symlink_to(tmp_path / "target.bin")
+    with atomic_write(link) as f:
+        f.write(b"new")
+    assert link.is_symlink() and (tmp_path / "target.bin").read_bytes() == b"new"
+    assert not list(tmp_path.glob(f"*{PART_SUFFIX}"))
