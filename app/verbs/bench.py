@@ -27,8 +27,10 @@ def add_parser(sub) -> None:
     s = bsub.add_parser("synth", help="synthetic scans per second", description="Time ngif synth on the bundled walk.")
     s.add_argument("--scans", type=int, default=4, help="scans to make")
     s.add_argument("--resolution", type=float, default=6.0, help="grid spacing, mm")
-    s.add_argument("--subject", default="default")
-    s.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    s.add_argument("--subject", default="default", choices=_subjects(),
+                   help="synthetic subject (default: %(default)s)")
+    s.add_argument("--workers", type=bounded(int, 1, 256), default=min(2, os.cpu_count() or 1),
+                   help="processes (default: %(default)s)")
     add_json_flag(s)
     s.set_defaults(func=run_synth)
     m = bsub.add_parser("sampling", help="scans and points per second of training-sample generation",
@@ -37,7 +39,8 @@ def add_parser(sub) -> None:
                    help="scan folder (default: make --scans synthetic scans first)")
     m.add_argument("--scans", type=int, default=4, help="synthetic scans to make when no dataset is given")
     m.add_argument("--points", type=int, default=20000, help="points per set (surface and each sigma)")
-    m.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    m.add_argument("--workers", type=bounded(int, 1, 256), default=min(2, os.cpu_count() or 1),
+                   help="processes (default: %(default)s)")
     add_json_flag(m)
     m.set_defaults(func=run_sampling)
     t = bsub.add_parser("train", help="training points per second, f32 and bf16, per stage",
@@ -72,6 +75,15 @@ def add_parser(sub) -> None:
 
 def _machine() -> dict:
     return {"cpu_count": os.cpu_count(), "python": platform.python_version(), "machine": platform.machine()}
+
+
+def _subjects() -> tuple[str, ...]:
+    """The synthetic subjects' names (none on a runtime-only install, where the verb cannot run)."""
+    try:
+        from training.data.synth.subjects import SUBJECTS
+    except ImportError:
+        return ("default",)
+    return tuple(SUBJECTS)
 
 
 def _make_scans(n: int, out: Path, resolution_mm: float, subject: str = "default", workers: int = 1) -> dict:

@@ -38,7 +38,7 @@ def _source_options(p) -> None:
 def add_parser(sub) -> None:
     p = sub.add_parser("motion", help="inspect or convert motion files (BVH, AMASS)",
                        description="Inspect or convert motion files; BVH skeletons are retargeted onto SMPL.")
-    msub = p.add_subparsers(dest="motion_cmd", required=True, metavar="{inspect,convert}")
+    msub = p.add_subparsers(dest="motion_cmd", required=True, metavar="{inspect,convert,listen}")
     ip = msub.add_parser("inspect", help="frames, fps, duration, detected convention, joint map",
                          description="Frames, fps, duration, detected convention, joint map, missing joints.")
     _source_options(ip)

@@ -56,6 +56,9 @@ def run(args: argparse.Namespace) -> int:
             if not args.loop:
                 return _done(sent, args)
             loop_offset += seq.duration
+    except ConnectionRefusedError:  # UDP: the port answered that nobody listens there
+        print(f"\nngif send: nobody is listening at {args.to} (refused after {sent} frames)", file=sys.stderr)
+        return 1
     except (BrokenPipeError, ConnectionResetError):
         print(f"\nngif send: receiver at {args.to} closed the connection after {sent} frames", file=sys.stderr)
         return 1

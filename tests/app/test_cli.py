@@ -132,3 +132,20 @@ def test_an_output_under_a_file_or_on_a_device_is_refused_by_name(tmp_path, caps
     os.mkfifo(fifo)
     assert main(["motion", "convert", "default", "--out", str(fifo)]) == 2
     assert "not a regular file" in capsys.readouterr().err and not fifo.is_file()
+
+
+def test_sending_to_a_udp_port_nobody_listens_on_is_one_line(capsys):
+    import socket
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()  # a port just freed: nobody listens there
+    assert main(["send", "default", "--to", f"udp://127.0.0.1:{port}", "--frames", "50", "--speed", "0"]) == 1
+    err = capsys.readouterr().err
+    assert "nobody is listening at" in err and "Traceback" not in err
+
+
+def test_bench_synth_names_the_subjects(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["bench", "synth", "--subject", "nobody"])
+    assert e.value.code == 2 and "choose from 'default'" in capsys.readouterr().err
