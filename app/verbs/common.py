@@ -47,7 +47,7 @@ def bounded(kind: type = float, low: float | None = None, high: float | None = N
     before any work starts, never a traceback or a hang later."""
     def parse(text: str):
         try:
-            v = kind(text) if kind is not int else int(text)
+            v = kind(text)
         except ValueError:
             v = None
         if v is None or not math.isfinite(v) or (low is not None and (v <= low if above else v < low)) \

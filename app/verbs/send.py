@@ -6,6 +6,7 @@ import socket
 import sys
 import time
 from pathlib import Path
+
 from app.verbs.common import bounded
 
 

@@ -258,8 +258,8 @@ def parse_bvh_text(text: str, source: str = "<memory>") -> BvhMotion:
     t = " ".join(L.next_tokens())
     m = _FRAME_TIME.match(t)
     try:
-        # a decimal comma (a European locale's writer) where there is no point
-        frame_time = float(m.group(1).replace(",", ".") if "." not in m.group(1) else m.group(1)) if m else None
+        v = m.group(1) if m else None  # a decimal comma (a European locale's writer) where there is no point
+        frame_time = float(v if "." in v else v.replace(",", ".")) if m else None
     except ValueError:
         frame_time = None
     if frame_time is None:
@@ -269,47 +269,28 @@ def parse_bvh_text(text: str, source: str = "<memory>") -> BvhMotion:
     if frame_time < MIN_FRAME_TIME:
         raise L.error(f"Frame Time {frame_time:g} s is under {MIN_FRAME_TIME:g} s")
 
-    # Read the frames that are there, never ``n_frames`` rows up front: the count is a claim.
+    # Read the frames that are there, never ``n_frames`` rows up front: the count is a claim. Rows
+    # past it (an exporter that wrote the wrong count) are read too, and said; past the count the
+    # first line that is no frame row ends the frames (trailing text, ignored as before).
     values = array("d")
-    f = 0
-    while f < n_frames:
-        line = L.next_line()
-        if line is None:
-            raise PoseSourceError(f"{source}: truncated: 'Frames: {n_frames}' but the file ends after {f} frames")
-        toks = line.split()
-        if not toks:
-            continue
-        if len(toks) != n_channels:
-            raise L.error(f"frame {f}: {len(toks)} values, the hierarchy has {n_channels} channels")
-        try:
-            row = [float(x) for x in toks]
-        except ValueError:
-            bad = next(x for x in toks if not _is_float(x))
-            raise L.error(f"frame {f}: not a number: {bad[:40]!r}") from None
-        if not all(abs(x) <= MAX_VALUE for x in row):  # also NaN
-            raise L.error(f"frame {f}: NaN/inf or a value beyond +-{MAX_VALUE:g}")
-        values.extend(row)
-        f += 1
-    # Rows past the count: an exporter that wrote the wrong count. Read every whole frame row that
-    # follows (what the file holds is bounded by its size) and say so; stop at the first line that
-    # is not one, which is trailing text, ignored as before.
-    declared, at = n_frames, L.i
+    f, at = 0, L.i
     while (line := L.next_line()) is not None:
         toks = line.split()
         if not toks:
             continue
-        if len(toks) != n_channels:
-            break
-        try:
-            row = [float(x) for x in toks]
-        except ValueError:
-            break
-        if not all(abs(x) <= MAX_VALUE for x in row):
-            break  # past the count a bad row ends the frames (the file was read up to its count before)
+        row, problem = _frame_row(toks, n_channels)
+        if problem is not None:
+            if f >= n_frames:
+                break
+            raise L.error(f"frame {f}: {problem}")
         values.extend(row)
         f += 1
-    if f > declared:
-        warnings.warn(f"{source}:{at}: 'Frames: {declared}' but {f - declared} more frame rows follow; "
+        if f == n_frames:
+            at = L.i
+    if f < n_frames:
+        raise PoseSourceError(f"{source}: truncated: 'Frames: {n_frames}' but the file ends after {f} frames")
+    if f > n_frames:
+        warnings.warn(f"{source}:{at}: 'Frames: {n_frames}' but {f - n_frames} more frame rows follow; "
                       f"read all {f} frames", BvhCountWarning, stacklevel=3)
     frames = np.frombuffer(values, dtype=np.float64).reshape(f, n_channels)  # shares the buffer: no copy
     return BvhMotion(tuple(joints), frames, frame_time, source)
@@ -332,6 +313,19 @@ def _count(s: str) -> int:
         if not (np.isfinite(v) and v == int(v)):
             raise
         return int(v)
+
+
+def _frame_row(toks: list[str], n_channels: int) -> tuple[list[float] | None, str | None]:
+    """A motion line's values, or None and what is wrong with it."""
+    if len(toks) != n_channels:
+        return None, f"{len(toks)} values, the hierarchy has {n_channels} channels"
+    try:
+        row = [float(x) for x in toks]
+    except ValueError:
+        return None, f"not a number: {next(x for x in toks if not _is_float(x))[:40]!r}"
+    if not all(abs(x) <= MAX_VALUE for x in row):  # also NaN
+        return None, f"NaN/inf or a value beyond +-{MAX_VALUE:g}"
+    return row, None
 
 
 def _is_float(s: str) -> bool:

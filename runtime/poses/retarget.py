@@ -96,16 +96,14 @@ def detect_up(motion: BvhMotion, bvh_of: dict[int, int]) -> tuple[str, str]:
     +Z (nearly every rig), else the motion itself (the median feet-to-head direction over up to
     200 frames), else "y". A motion that lies down all along (floor work) does not overrule a
     rest pose that stands; when the two disagree a warning names ``--up``."""
-    r = rest_up(motion, bvh_of)
+    r, m = rest_up(motion, bvh_of), motion_up(motion, bvh_of)
     if r is not None:
-        m = motion_up(motion, bvh_of)
         if m is not None and m != r:
             warnings.warn(f"{motion.source}: the rest pose stands along +{r.upper()} but the motion along "
                           f"+{m.upper()} in most frames; read as {r.upper()}-up. If the body lies down, the file "
                           f"turns its skeleton upright in the motion: pass --up {m} (the rest pose keeps its own axis)",
                           PoseSourceWarning, stacklevel=3)
         return r, "rest pose"
-    m = motion_up(motion, bvh_of)
     if m is not None:
         return m, "motion"
     return "y", "default (no clear up axis)"
