@@ -34,7 +34,9 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from runtime.body.smpl_pickle import SmplPickleError
     from runtime.poses.frame import PoseSourceError
     from runtime.profile import ProfileError
-    errors: list[type[BaseException]] = [BodyModelError, SmplPickleError, PoseSourceError, ProfileError,
+    from app.verbs.common import UsageError
+    from app.video import RecordError
+    errors: list[type[BaseException]] = [UsageError, RecordError, BodyModelError, SmplPickleError, PoseSourceError, ProfileError,
                                          FileNotFoundError]
     try:
         from training.config import ConfigError
@@ -62,15 +64,23 @@ def _plain_warnings(verb: str) -> None:
     warnings.showwarning = show
 
 
+def _verb_name(args) -> str:
+    """``bench fuzz``, ``motion convert``: the verb and its sub-verb, as the user typed them."""
+    sub = getattr(args, f"{args.verb}_cmd", None)
+    return f"{args.verb} {sub}" if sub else args.verb
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     args.command_line = "ngif " + " ".join(argv)  # recorded in what the verbs write
-    _plain_warnings(args.verb)
+    verb = _verb_name(args)
+    _plain_warnings(verb)
     try:
         return int(args.func(args) or 0)
     except _user_errors() as e:
-        print(f"ngif {args.verb}: error: {e}", file=sys.stderr)
+        msg = f"{e.filename}: {e.strerror}" if isinstance(e, OSError) and e.filename is not None else e
+        print(f"ngif {verb}: error: {msg}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130
@@ -83,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         why = e.strerror
         if isinstance(e, FileExistsError) and os.path.isfile(e.filename):  # a folder was to be made there
             why = "a file is in the way (a folder was wanted there)"
-        print(f"ngif {args.verb}: error: {e.filename}: {why}", file=sys.stderr)
+        print(f"ngif {verb}: error: {e.filename}: {why}", file=sys.stderr)
         return 2
 
 

@@ -99,6 +99,30 @@ def _writable_target(path: Path) -> Path:
     return path
 
 
+def check_writable(path: str | Path, make_folder: bool = False) -> Path:
+    """Before long work whose result goes to ``path``: refuse now what writing it afterwards would
+    (what :func:`atomic_write` refuses, and a folder that takes no new file), naming ``path``, so
+    no work is lost to a bad output path. ``make_folder``: create the missing folders above it first.
+    Returns the file that will be written (a symbolic link's target)."""
+    import tempfile
+    path = Path(path)
+    if make_folder:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except (FileExistsError, NotADirectoryError):  # a file where a folder should be: said as such
+            raise
+        except OSError as e:
+            raise OSError(e.errno, f"cannot make the folder {path.parent} ({e.strerror})", str(path)) from None
+    target = _writable_target(path)
+    try:
+        fd, probe = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".probe", dir=target.parent)
+    except OSError as e:
+        raise OSError(e.errno, f"cannot write in {target.parent} ({e.strerror})", str(path)) from None
+    os.close(fd)
+    os.unlink(probe)
+    return target
+
+
 def remove_partials(folder: str | Path, older_than: float = 0.0) -> int:
     """Delete the temporaries a killed writer left in ``folder``; returns how many. ``older_than``
     (seconds) spares younger ones: other processes writing into the same folder now."""

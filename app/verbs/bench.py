@@ -8,7 +8,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from app.verbs.common import FIELD_THREADS_HELP, FIELD_WORKERS_HELP, add_json_flag, bounded, emit
+from app.verbs.common import FIELD_THREADS_HELP, FIELD_WORKERS_HELP, UsageError, add_json_flag, bounded, emit
 
 
 def add_parser(sub) -> None:
@@ -25,7 +25,7 @@ def add_parser(sub) -> None:
     bsub = p.add_subparsers(dest="bench_cmd", required=False, metavar="{runtime,synth,sampling,train,field,fuzz}")
     bench_runtime.add_parser(bsub)
     s = bsub.add_parser("synth", help="synthetic scans per second", description="Time ngif synth on the bundled walk.")
-    s.add_argument("--scans", type=int, default=4, help="scans to make")
+    s.add_argument("--scans", type=bounded(int, 1, 100_000), default=4, help="scans to make (default: %(default)s)")
     s.add_argument("--resolution", type=float, default=6.0, help="grid spacing, mm")
     s.add_argument("--subject", default="default", choices=_subjects(),
                    help="synthetic subject (default: %(default)s)")
@@ -37,7 +37,8 @@ def add_parser(sub) -> None:
                         description="Time point sampling (surface, near-surface SDF, normals, body targets).")
     m.add_argument("dataset", nargs="?", type=Path, default=None,
                    help="scan folder (default: make --scans synthetic scans first)")
-    m.add_argument("--scans", type=int, default=4, help="synthetic scans to make when no dataset is given")
+    m.add_argument("--scans", type=bounded(int, 1, 100_000), default=4,
+                   help="synthetic scans to make when no dataset is given (default: %(default)s)")
     m.add_argument("--points", type=int, default=20000, help="points per set (surface and each sigma)")
     m.add_argument("--workers", type=bounded(int, 1, 256), default=min(2, os.cpu_count() or 1),
                    help="processes (default: %(default)s)")
@@ -225,7 +226,7 @@ def _add_fuzz_parser(bsub) -> None:
                         description="Mutate a small valid input of every reader (BVH, AMASS, SMPL pkl/npz, scan "
                                     "folders, ClothSeq, CAPE, the native socket protocol, VMC) and run each case in "
                                     "a watched, memory-limited child process. Exit code 1 on any crash or hang.")
-    f.add_argument("--cases", type=int, default=1000, help="cases per reader (default: %(default)s)")
+    f.add_argument("--cases", type=bounded(int, 1, 10_000_000), default=1000, help="cases per reader (default: %(default)s)")
     f.add_argument("--targets", default="all", metavar="A,B",
                    help="readers to fuzz: bvh, amass_smplh, amass_smpl, amass_smplx, smpl_pkl, smpl_npz, scan_folder, "
                         "clothseq, cape, profile, native_json, native_msgpack, vmc_osc (default: all)")
@@ -244,7 +245,7 @@ def run_fuzz(args: argparse.Namespace) -> int:
     import sys
     from app.fuzz.targets import TARGETS
     if importlib.util.find_spec("hypothesis") is None:
-        raise SystemExit("ngif bench fuzz: error: needs hypothesis (a dev dependency): pip install -e '.[dev]'")
+        raise UsageError("needs hypothesis (a dev dependency): pip install -e '.[dev]'")
     from app.fuzz.harness import replay, run_fuzz as fuzz
     if args.replay:
         outcome, detail = replay(args.replay)
@@ -253,7 +254,7 @@ def run_fuzz(args: argparse.Namespace) -> int:
     names = list(TARGETS) if args.targets == "all" else [n for n in args.targets.split(",") if n]
     unknown = [n for n in names if n not in TARGETS]
     if unknown:
-        raise SystemExit(f"ngif bench fuzz: error: unknown target {unknown[0]!r} (targets: {', '.join(TARGETS)})")
+        raise UsageError(f"--targets: unknown target {unknown[0]!r} (targets: {', '.join(TARGETS)})")
     head = f"{'target':15s} {'cases':>6s} {'accepted':>8s} {'clear':>6s} {'crashes':>7s} {'hangs':>5s} " \
            f"{'peak MB':>7s} {'case MB':>7s} {'s':>6s}"
 

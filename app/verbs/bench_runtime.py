@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from app.verbs.common import FIELD_THREADS_HELP, FIELD_WORKERS_HELP, add_json_flag, bounded, emit
+from app.verbs.common import FIELD_THREADS_HELP, FIELD_WORKERS_HELP, UsageError, add_json_flag, bounded, emit, int_list
 
 
 def add_arguments(p: argparse.ArgumentParser, dest_prefix: str = "") -> None:
@@ -33,16 +33,16 @@ def add_arguments(p: argparse.ArgumentParser, dest_prefix: str = "") -> None:
     p.add_argument("--frames", dest=d + "frames", metavar="N", type=bounded(int, 1), default=12,
                    help="frames timed per resolution: consecutive frames of the motion played at --rate "
                         "(default: %(default)s)")
-    p.add_argument("--rate", dest=d + "rate", metavar="FPS", type=float, default=30.0,
+    p.add_argument("--rate", dest=d + "rate", metavar="FPS", type=bounded(float, 0, 1000, above=True), default=30.0,
                    help="playback rate the timed frames are taken at: every (motion fps / rate)-th frame, so "
                         "consecutive frames are as far apart as in a live stream (default: %(default)s)")
-    p.add_argument("--start", dest=d + "start", metavar="FRAME", type=int, default=0,
+    p.add_argument("--start", dest=d + "start", metavar="FRAME", type=bounded(int, 0), default=0,
                    help="first motion frame timed (default: %(default)s)")
-    p.add_argument("--resolutions", dest=d + "resolutions", metavar="LIST", default="128,256",
-                   help="grid resolutions, cells along the subject's height (default: %(default)s)")
-    p.add_argument("--dense-frames", dest=d + "dense_frames", metavar="N", type=int, default=2,
+    p.add_argument("--resolutions", dest=d + "resolutions", metavar="LIST", type=int_list(16, 1024), default="128,256",
+                   help="grid resolutions, cells along the subject's height, 16 to 1024 (default: %(default)s)")
+    p.add_argument("--dense-frames", dest=d + "dense_frames", metavar="N", type=bounded(int, 0, 10000), default=2,
                    help="frames of the dense and MISE baselines at each resolution (default: %(default)s)")
-    p.add_argument("--cube-frames", dest=d + "cube_frames", metavar="N", type=int, default=1,
+    p.add_argument("--cube-frames", dest=d + "cube_frames", metavar="N", type=bounded(int, 0, 10000), default=1,
                    help="frames of the official code's dense baseline, a full (resolution+1)^3 cube around the "
                         "posed subject, at each resolution (default: %(default)s; slow: about 45 s at 256 here)")
     p.add_argument("--precision", dest=d + "precision", choices=("fp32", "int8"), default="fp32",
@@ -65,12 +65,12 @@ def add_arguments(p: argparse.ArgumentParser, dest_prefix: str = "") -> None:
                         "vertex's edge (the runtime's default; the angle to the exact path is reported), or the whole "
                         "normal path at every vertex. Default: %(default)s")
     p.add_argument("--threads", dest=d + "threads", metavar="N", type=bounded(int, 0, 1024), default=0, help=FIELD_THREADS_HELP)
-    p.add_argument("--workers", dest=d + "workers", metavar="N", type=int, default=0, help=FIELD_WORKERS_HELP)
-    p.add_argument("--chunk", dest=d + "chunk", metavar="N", type=int, default=None,
+    p.add_argument("--workers", dest=d + "workers", metavar="N", type=bounded(int, 0, 1024), default=0, help=FIELD_WORKERS_HELP)
+    p.add_argument("--chunk", dest=d + "chunk", metavar="N", type=bounded(int, 1, 1 << 24), default=None,
                    help="points per graph call (default: FieldConfig's)")
     p.add_argument("--cuda", dest=d + "cuda", action="store_true",
                    help="insist on onnxruntime's CUDA execution provider (an error when it is not there)")
-    p.add_argument("--live-seconds", dest=d + "live_seconds", metavar="S", type=float, default=4.0,
+    p.add_argument("--live-seconds", dest=d + "live_seconds", metavar="S", type=bounded(float, 0, 86400), default=4.0,
                    help="also stream the motion at its own rate through the frame loop for this long at the "
                         "first resolution: latency and skipped poses (0: skip; default: %(default)s)")
     p.add_argument("--plot", dest=d + "plot", metavar="PNG", type=Path, default=None,
@@ -343,7 +343,7 @@ def _live(fld, seq, res: int, reuse: bool, seconds: float, timed) -> dict[str, A
 
 
 def bench_runtime(profile: str = "default", motion: Path | None = None, frames: int = 12, rate: float = 30.0,
-                  start: int = 0, resolutions: str = "128,256", dense_frames: int = 2, cube_frames: int = 1, precision: str = "fp32",
+                  start: int = 0, resolutions: str | list[int] = "128,256", dense_frames: int = 2, cube_frames: int = 1, precision: str = "fp32",
                   compare: str | None = None, no_reuse: bool = False, lipschitz: float | None = None,
                   coarse_lipschitz: float | None = None, threads: int = 0, chunk: int | None = None, workers: int = 0,
                   cuda: bool = False, reuse_mode: str = "track", normal_source: str = "interpolated",
@@ -353,17 +353,20 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
     from runtime.poses import open_motion
     from runtime.poses.model_assets import DEFAULT_MOTION_PATH
     from runtime.profile import load_profile
+    if plot is not None:  # before the benchmark, so a bad path loses none of it
+        from runtime.fileio import check_writable
+        check_writable(plot, make_folder=True)
     prof = load_profile(profile)
     seq = open_motion(motion or DEFAULT_MOTION_PATH)
     fld = _field(prof, precision, threads, cuda, chunk, workers)
     try:
-        res_list = [int(r) for r in str(resolutions).split(",") if r.strip()]
-    except ValueError:
-        raise SystemExit(f"ngif bench runtime: error: --resolutions: expected numbers like 128,256, got {resolutions!r}")
-    if not res_list or min(res_list) < 16:
-        raise SystemExit("ngif bench runtime: error: --resolutions: at least one resolution of 16 or more")
+        if isinstance(resolutions, (list, tuple)):
+            resolutions = ",".join(str(r) for r in resolutions)
+        res_list = int_list(16, 1024)(resolutions)
+    except (ValueError, argparse.ArgumentTypeError) as e:
+        raise UsageError(f"--resolutions: {e}") from None
     if not (rate > 0):
-        raise SystemExit(f"ngif bench runtime: error: --rate: expected a positive rate, got {rate}")
+        raise UsageError(f"--rate: expected a positive rate, got {rate}")
     every = max(1, int(round(seq.fps / rate)))
     idx = _playback_frames(seq.num_frames, frames, every, max(0, start))
     dense_idx = _frames(len(idx), dense_frames)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.verbs.common import add_json_flag, emit
+from app.verbs.common import UsageError, add_json_flag, emit
 from runtime import bundled
 from runtime.body.model import DEFAULT_BODY_PATH
 
@@ -60,7 +60,7 @@ def run_bake(args: argparse.Namespace) -> int:
         from training.bodies.anny_default import BakeConfig, bake_default_body
         import anny  # noqa: F401
     except ImportError as e:
-        raise SystemExit(f"ngif body bake-default needs the bake extra: pip install -e '.[bake]' ({e})")
+        raise UsageError(f"needs the bake extra: pip install -e '.[bake]' ({e})") from None
     bake_default_body(BakeConfig(samples=args.samples, num_betas=args.betas), out=args.out)
     print(f"wrote {args.out} and {args.out.with_suffix('.PROVENANCE.md')}")
     return 0
@@ -80,7 +80,8 @@ def render_body_preview(model, out: Path, motion: Path | None = None, frame: int
     if frame is None:  # the frame with the widest stride shows the most
         la, ra = posed_all.joints[:, 7], posed_all.joints[:, 8]
         frame = int(np.argmax(np.linalg.norm(la - ra, axis=1)))
-    frame = int(np.clip(frame, 0, seq.num_frames - 1))
+    if not 0 <= frame < seq.num_frames:  # it was clamped without a word
+        raise UsageError(f"--frame {frame}: {seq.source} has frames 0 to {seq.num_frames - 1}")
     rest = pose_body(model, np.zeros(72))
     pose = seq.poses[frame].copy()
     pose[:3] = 0.0  # face the camera: drop the root orientation for the picture

@@ -10,6 +10,11 @@ from typing import Any
 import numpy as np
 
 
+class UsageError(ValueError):
+    """What the user asked for cannot be done as asked (an option out of place, an output in the way):
+    ``ngif`` prints ``ngif VERB: error: MESSAGE`` and exits 2, as argparse does for a bad option."""
+
+
 def to_jsonable(x: Any) -> Any:
     if isinstance(x, dict):
         return {str(k): to_jsonable(v) for k, v in x.items()}
@@ -62,6 +67,25 @@ def bounded(kind: type = float, low: float | None = None, high: float | None = N
             raise argparse.ArgumentTypeError(f"expected {what}{rng}, got {text!r}")
         return v
     parse.__name__ = kind.__name__  # argparse names the type in some messages
+    return parse
+
+
+def int_list(low: int, high: int):
+    """An argparse ``type`` for a comma-separated list of integers from ``low`` to ``high`` (at least
+    one; ``128,256``), refused like :func:`bounded` (exit 2) before any work starts."""
+    one = bounded(int, low, high)
+
+    def parse(text: str) -> list[int]:
+        parts = [t.strip() for t in str(text).split(",") if t.strip()]
+        if not parts:
+            raise argparse.ArgumentTypeError(f"expected integers from {_num(low)} to {_num(high)} like 128,256, got {text!r}")
+        try:
+            return [one(t) for t in parts]
+        except argparse.ArgumentTypeError as e:
+            if len(parts) == 1:
+                raise
+            raise argparse.ArgumentTypeError(f"{e} in {text!r}") from None
+    parse.__name__ = "list"
     return parse
 
 

@@ -7,7 +7,7 @@ import os
 import sys
 from pathlib import Path
 
-from app.verbs.common import bounded, emit
+from app.verbs.common import UsageError, bounded, emit
 
 
 def add_parser(sub) -> None:
@@ -41,10 +41,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         size = parse_size(args.size)
     except RecordError as e:
-        raise SystemExit(f"ngif demo: error: --size: {e}") from None
+        raise UsageError(f"--size: {e}") from None
     out = args.out
     if out.exists() and not args.force:
-        raise SystemExit(f"ngif demo: error: {out} exists (--force to overwrite, or --out elsewhere)")
+        raise UsageError(f"{out} exists (--force to overwrite, or --out elsewhere)")
     res = record(profile="default", motion="default", out=out, seconds=args.seconds, fps=24.0, size=size,
                  resolution=args.resolution, turntable=True, elevation=10.0, force=args.force, preset="veryfast",
                  zoom=1.3,

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +39,12 @@ def run(args: argparse.Namespace) -> int:
     from runtime.surface import SurfaceConfig
     from training.evaluate.metrics import MetricsConfig
     from training.evaluate.run import HEADLINE, EvalConfig, evaluate
+    from runtime.fileio import check_writable, save_json
+    for path in (args.out, args.preview):  # before the evaluation, so a bad path loses none of it
+        if path is not None:
+            check_writable(path, make_folder=True)
+    if args.mesh_dir is not None:
+        check_writable(args.mesh_dir / "mesh.ply", make_folder=True)
     cfg = EvalConfig(surface=SurfaceConfig(resolution=args.resolution),
                      metrics=MetricsConfig(surface_samples=args.samples, iou_samples=args.samples),
                      max_frames=args.frames, include_trained=args.include_trained,
@@ -50,8 +55,7 @@ def run(args: argparse.Namespace) -> int:
     if args.preview:
         res["preview_png"] = str(render_preview(preview, args.preview, res))
     if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(res, indent=1))
+        save_json(args.out, res)
     if args.write_profile:
         from runtime.profile import update_profile_meta
         update_profile_meta(res["profile"], {"evaluation": {

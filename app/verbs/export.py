@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from app.verbs.common import add_json_flag, emit
+from app.verbs.common import UsageError, add_json_flag, emit
 
 
 def add_parser(sub) -> None:
@@ -27,12 +27,12 @@ def add_parser(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.out.exists() and not args.force:
-        raise SystemExit(f"ngif export: error: {args.out} exists (use --force to overwrite)")
+        raise UsageError(f"{args.out} exists (use --force to overwrite)")
     from training.export.profile import ExportError, reexport_profile
     try:
         r = reexport_profile(args.run, args.like, args.out, command=args.command_line, body_path=args.body)
     except ExportError as e:
-        raise SystemExit(f"ngif export: error: {e}") from None
+        raise UsageError(str(e)) from None
     diffs = ", ".join(f"{g} {d:.1e}" for g, d in r["export_max_abs_diff"].items())
     emit(r, args.json, f"wrote {r['profile']} ({r['bytes'] / 1e6:.1f} MB); onnxruntime vs torch max difference: {diffs}")
     return 0

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from app.verbs.common import add_json_flag, bounded, emit
+from app.verbs.common import UsageError, add_json_flag, bounded, emit
 
 
 def _motion_file(arg: str) -> Path:
@@ -49,7 +49,9 @@ def add_parser(sub) -> None:
                                      "mocap_framerate, Z-up like AMASS. Without --fps every source frame is kept.")
     _source_options(cp)
     cp.add_argument("--out", type=Path, required=True, help="output .npz")
-    cp.add_argument("--fps", type=float, default=None, help="resample to this frame rate")
+    cp.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    cp.add_argument("--fps", type=bounded(float, 0, 1e6, above=True), default=None,
+                    help="resample to this frame rate (default: keep the source's frames)")
     cp.add_argument("--with-joints", action="store_true",
                     help="also store joints (N, 24, 3): posed SMPL joints of the body, Y-up metres")
     add_json_flag(cp)
@@ -68,7 +70,7 @@ def _open(args, fps=None):
     from runtime.body import load_body_model
     from runtime.poses import open_motion
     body = load_body_model(args.body)
-    opts = bvh_options(args) if args.file.suffix.lower() == ".bvh" else {}
+    opts = bvh_options(args) if args.file.suffix.lower() == ".bvh" else {"joint_map": args.joint_map}
     return body, open_motion(args.file, body=body, fps=fps, **opts)
 
 
@@ -132,6 +134,10 @@ def run_convert(args: argparse.Namespace) -> int:
     import numpy as np
     from runtime.body.lbs import pose_body
     from runtime.poses.amass import save_amass
+    if args.out.suffix.lower() != ".npz":
+        raise UsageError(f"--out {args.out}: expected a .npz file (an AMASS-style archive)")
+    if args.out.is_file() and not args.force:  # what is not a file is refused by name when written
+        raise UsageError(f"{args.out} exists (use --force to overwrite)")
     body, seq = _open(args, fps=args.fps)
     joints = None
     if args.with_joints:  # a few thousand frames at a time: the memory is that of the joints
@@ -147,7 +153,10 @@ def run_convert(args: argparse.Namespace) -> int:
 
 def open_live(url: str):
     """A started live source for ``url`` (tcp://, udp:// native protocol; vmc:// VMC over UDP)."""
+    from runtime.poses.frame import PoseSourceError
     from runtime.poses.socket_source import SocketConfig, SocketPoseSource, parse_url
+    if not url.startswith(("tcp:", "udp:", "vmc:")):
+        raise PoseSourceError(f"{url}: expected tcp://HOST:PORT, udp://HOST:PORT or vmc://HOST:PORT")
     if url.startswith("vmc:"):
         from runtime.poses.vmc import DEFAULT_VMC_PORT, VmcConfig, VmcPoseSource
         _, host, port = parse_url(url, ("vmc",), default_port=DEFAULT_VMC_PORT)

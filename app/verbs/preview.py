@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from app.verbs.common import bounded
+from app.verbs.common import UsageError, bounded
 
 
 def add_source_arguments(p: argparse.ArgumentParser) -> None:
@@ -74,9 +74,9 @@ def parse_betas(text: str | None, what: str = "--betas"):
     try:
         b = np.array([float(x) for x in text.split(",") if x.strip()], dtype=float)
     except ValueError:
-        raise SystemExit(f"ngif: error: {what}: expected comma-separated numbers, got {text!r}") from None
+        raise UsageError(f"{what}: expected comma-separated numbers, got {text!r}") from None
     if not (len(b) and np.all(np.isfinite(b)) and np.all(np.abs(b) <= 10)):
-        raise SystemExit(f"ngif: error: {what}: expected 1 to N finite values within +-10, got {text!r}")
+        raise UsageError(f"{what}: expected one or more finite values within +-10, got {text!r}")
     return b
 
 
@@ -132,18 +132,18 @@ def run(args: argparse.Namespace) -> int:
     try:
         size = parse_size(args.size, even=False)  # a window may be odd-sized (recordings crop to even)
     except RecordError as e:
-        raise SystemExit(f"ngif preview: error: --size: {e}") from None
+        raise UsageError(f"--size: {e}") from None
     prof = load_profile(args.profile)
     betas = parse_betas(args.betas)
     if betas is not None and not prof.takes_betas:
-        raise SystemExit(f"ngif preview: error: --betas: {prof.path} is a single-subject profile (its shape is fixed)")
+        raise UsageError(f"--betas: {prof.path} is a single-subject profile (its shape is fixed)")
     source, label = open_source(args, args.speed)
     cfg = PreviewConfig(size=size, resolution=args.resolution, skeleton=args.skeleton, screenshot_dir=args.out_dir,
                         max_fps=args.max_fps)
     try:
         app = open_preview(prof, source, label, cfg, betas)
     except RuntimeError as e:  # no display, or no OpenGL 3.3 window on it: say so in one line
-        raise SystemExit(f"ngif preview: error: {e}") from None
+        raise UsageError(str(e)) from None
     if args.max_fps == 0:
         app.always_redraw = True
     st = app.run(args.seconds)

@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 from app.verbs.common import FIELD_THREADS_HELP, add_json_flag, bounded, emit
+from app.video import X264_PRESETS
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -50,7 +51,7 @@ def add_parser(sub) -> None:
     p.add_argument("--betas", default=None, metavar="B0,B1,...",
                    help="body shape of a multi-subject profile (default: the profile's mean shape)")
     p.add_argument("--turntable", action="store_true", help="orbit the camera about the subject while it plays")
-    p.add_argument("--turns", type=float, default=1.0,
+    p.add_argument("--turns", type=bounded(float, -1000, 1000), default=1.0,
                    help="turns of the turntable over the video; negative: clockwise (default: %(default)s)")
     p.add_argument("--view", default="front",
                    help="camera azimuth: front, left, back, right, side or degrees; the start of the turntable "
@@ -64,7 +65,8 @@ def add_parser(sub) -> None:
                    help="also write every frame's mesh as DIR/frame_NNNNNN.ply (binary, per-vertex predicted normals), "
                         "a numbered sequence that Blender and MeshLab import")
     p.add_argument("--crf", type=int, default=18, help="x264 quality, 0-51, lower is better (default: %(default)s)")
-    p.add_argument("--preset", default="medium", help="x264 preset (ultrafast ... veryslow; default: %(default)s)")
+    p.add_argument("--preset", default="medium", choices=X264_PRESETS, metavar="PRESET",
+                   help="x264 preset, faster to smaller: " + ", ".join(X264_PRESETS) + " (default: %(default)s)")
     p.add_argument("--threads", type=bounded(int, 0, 1024), default=0, help=FIELD_THREADS_HELP)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_json_flag(p)

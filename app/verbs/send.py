@@ -17,10 +17,11 @@ def add_parser(sub) -> None:
     p.add_argument("file", type=Path, metavar="FILE|NAME", help="motion file (.bvh or .npz), or a bundled motion by name")
     p.add_argument("--to", default="tcp://127.0.0.1:9750", help="receiver address (default: %(default)s)")
     p.add_argument("--format", choices=("json", "msgpack"), default="json", help="message encoding")
-    p.add_argument("--fps", type=float, default=None, help="resample before sending")
+    p.add_argument("--fps", type=bounded(float, 0, 1e6, above=True), default=None,
+                   help="resample before sending (default: the file's own rate)")
     p.add_argument("--speed", type=bounded(float, 0, 1000), default=1.0, help="playback speed factor (0 = as fast as possible)")
     p.add_argument("--loop", action="store_true", help="start over at the end, until interrupted")
-    p.add_argument("--frames", type=int, default=None, help="send at most this many frames")
+    p.add_argument("--frames", type=bounded(int, 1), default=None, help="send at most this many frames (default: all)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=run)
 

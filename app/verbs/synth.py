@@ -5,7 +5,7 @@ import argparse
 import os
 from pathlib import Path
 
-from app.verbs.common import add_json_flag, bounded, emit
+from app.verbs.common import UsageError, add_json_flag, bounded, emit
 
 
 def add_parser(sub) -> None:
@@ -15,20 +15,24 @@ def add_parser(sub) -> None:
     p.add_argument("--list", action="store_true", help="list the subjects and exit")
     p.add_argument("--subject", default="default", help="subject name (see --list; default: %(default)s)")
     p.add_argument("--motion", type=Path, action="append", default=None,
-                   help="motion file (.bvh/.npz) or bundled motion name; repeat for several; default: the bundled CMU walk")
+                   help="motion file (.bvh/.npz) or bundled motion name; repeat for several; default: the bundled CMU "
+                        "walk, unless --random is given")
     p.add_argument("--random", type=bounded(int, 0, 100_000), default=0, metavar="K",
-                   help="also K sequences of random poses within joint limits, interpolated")
+                   help="K sequences of random poses within joint limits, interpolated: beside the --motion files, "
+                        "or alone when no --motion is given (default: 0)")
     p.add_argument("--out", type=Path, help="output folder")
     p.add_argument("--frames", type=bounded(int, 1), default=None, help="at most N scans per sequence")
     p.add_argument("--every", type=bounded(int, 1), default=1, metavar="K", help="take every K-th frame")
-    p.add_argument("--start", type=int, default=0, help="first frame")
+    p.add_argument("--start", type=bounded(int, 0), default=0, help="first frame of each motion (default: 0)")
     p.add_argument("--resolution", type=bounded(float, 0.5, 100), default=6.0, help="surface grid spacing, mm (default: %(default)s)")
-    p.add_argument("--noise", type=float, default=1.0, help="scanner noise sigma, mm (0: off)")
+    p.add_argument("--noise", type=bounded(float, 0, 50), default=1.0, help="scanner noise sigma, mm (0: off; default: %(default)s)")
     p.add_argument("--no-holes", action="store_true", help="no scanner holes (armpits, soles)")
-    p.add_argument("--uneven", type=float, default=0.4, help="uneven triangulation strength 0-0.9 (0: off)")
+    p.add_argument("--uneven", type=bounded(float, 0, 0.9), default=0.4,
+                   help="uneven triangulation strength 0-0.9 (0: off; default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random poses and the scanner")
     p.add_argument("--overwrite", action="store_true", help="redo scans that exist (default: resume)")
-    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="processes (default: %(default)s)")
+    p.add_argument("--workers", type=bounded(int, 1, 1024), default=min(2, os.cpu_count() or 1),
+                   help="processes (default: %(default)s)")
     p.add_argument("--preview", type=Path, metavar="SHEET.png", help="render a contact sheet of the scans")
     add_json_flag(p)
     p.set_defaults(func=run)
@@ -41,11 +45,11 @@ def run(args: argparse.Namespace) -> int:
         emit(info, args.json, "\n".join(f"{n:16s} {d}" for n, d in info.items()))
         return 0
     if args.out is None:
-        raise SystemExit("ngif synth: error: --out is required (or --list)")
+        raise UsageError("--out is required (or --list)")
     try:
         subject = get_subject(args.subject)
     except KeyError as e:
-        raise SystemExit(f"ngif synth: error: {e.args[0]}")
+        raise UsageError(f"--subject: {e.args[0]}") from None
     from runtime.body import load_body_model
     from runtime.poses import open_motion
     from runtime.poses.model_assets import DEFAULT_MOTION_PATH
@@ -61,6 +65,11 @@ def run(args: argparse.Namespace) -> int:
     if args.random:
         col = default_collection(None, random_sequences=args.random, seed=args.seed)
         sequences.update(col.sequences)
+    from training.data.synth.run import plan_frames
+    if not plan_frames(sequences, args.frames, args.every, args.start):
+        longest = max(q.num_frames for q in sequences.values())
+        raise UsageError(f"--start {args.start}: past the end of every motion (the longest has {longest} frames); "
+                         "nothing to make")
     scanner = ScannerConfig(resolution=args.resolution / 1000, noise=args.noise / 1000, holes=not args.no_holes,
                             uneven=args.uneven, seed=args.seed)
     summary = synthesize(subject, body, sequences, args.out, frames=args.frames, every=args.every,

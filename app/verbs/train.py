@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from app.verbs.common import add_json_flag, emit
+from app.verbs.common import UsageError, add_json_flag, emit
 
 
 def add_parser(sub) -> None:
@@ -48,20 +48,20 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.shard is not None:
         if not args.data:
-            raise SystemExit("ngif train: error: --data is required with --shard")
+            raise UsageError("--data is required with --shard")
         from training.train.run import build_cache_shard
         try:
             k, n = (int(x) for x in args.shard.split("/"))
         except ValueError:
-            raise SystemExit(f"ngif train: error: --shard: expected K/N like 0/4, got {args.shard!r}") from None
+            raise UsageError(f"--shard: expected K/N like 0/4, got {args.shard!r}") from None
         if not (n >= 1 and 0 <= k < n):
-            raise SystemExit(f"ngif train: error: --shard {args.shard}: expected 0 <= K < N")
+            raise UsageError(f"--shard {args.shard}: expected 0 <= K < N")
         r = build_cache_shard(args.data, cfg, k, n, cache=args.cache, body_path=args.body, layout=args.layout,
                               scale=args.scale, progress=not args.json)
         emit(r, args.json, f"shard {k}/{n}: {r['scans']} scans, {r['computed']} sampled now, {r['fresh']} already cached")
         return 0
     if not args.data or args.out is None:
-        raise SystemExit("ngif train: error: --data and --out are required (or --list-options, or --shard)")
+        raise UsageError("--data and --out are required (or --list-options, or --shard)")
     from training.train.run import train_profile
     s = train_profile(args.data, args.out, cfg, work=args.work, resume=args.resume, cache=args.cache,
                       body_path=args.body, layout=args.layout, scale=args.scale, progress=not args.json,

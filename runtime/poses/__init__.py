@@ -24,8 +24,12 @@ def _read_bvh(path: Path, body: BodyModel | None, fps: float | None = None,
     return seq.resample(fps) if fps else seq
 
 
-def _read_amass(path: Path, body: BodyModel | None, fps: float | None = None, **_: object) -> PoseSequence:
+def _read_amass(path: Path, body: BodyModel | None, fps: float | None = None,
+                joint_map: str | Path | None = None, **_: object) -> PoseSequence:
     from runtime.poses.amass import load_amass
+    if joint_map is not None:  # it was ignored: the user would think it applied
+        raise PoseSourceError(f"{path}: a joint map ({joint_map}) applies to BVH files only; an AMASS-style "
+                              ".npz holds SMPL's own joints")
     return load_amass(path, fps=fps, body=body)
 
 
@@ -38,6 +42,8 @@ def open_motion(path: str | Path, body: BodyModel | None = None, fps: float | No
     """Read any supported motion file (or a bundled motion by name, ``"default"``) into a
     PoseSequence on ``body`` (default body if None)."""
     path = bundled.resolve(bundled.MOTIONS, path)
+    if path.is_dir():
+        raise PoseSourceError(f"{path}: a folder, not a motion file (.bvh or .npz)")
     reader = FILE_READERS.get(path.suffix.lower())
     if reader is None:
         raise PoseSourceError(f"{path}: unknown motion format {path.suffix!r} "

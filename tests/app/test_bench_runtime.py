@@ -39,11 +39,17 @@ def test_bench_runtime_json(capsys, tmp_path):
     assert res["normal_source"] == "exact" and "normals_vs_exact_deg" not in res["resolutions"]["32"]
 
 
-def test_bench_runtime_rejects_bad_options():
-    with pytest.raises(SystemExit, match="--resolutions: expected numbers"):
-        main(["bench", "--resolutions", "abc"])
-    with pytest.raises(SystemExit, match="--rate"):
-        main(["bench", "--rate", "0"])
+@pytest.mark.parametrize("argv,says", [
+    (["--resolutions", "abc"], "--resolutions: expected an integer from 16 to 1,024, got 'abc'"),
+    (["--resolutions", "128,100000"], "got '100000' in '128,100000'"),  # 1.15 PiB of grid before
+    (["--resolutions", ","], "--resolutions: expected integers from 16"),
+    (["--rate", "0"], "--rate: expected a number above 0"),
+    (["--start", "-1"], "--start"), (["--dense-frames", "-1"], "--dense-frames"),
+    (["--chunk", "0"], "--chunk"), (["--live-seconds", "nan"], "--live-seconds"), (["--workers", "-1"], "--workers")])
+def test_bench_runtime_rejects_bad_options_before_any_work(argv, says, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["bench", *argv])
+    assert e.value.code == 2 and says in capsys.readouterr().err
 
 
 def test_compare_meshes_measures_missing_and_extra_area():

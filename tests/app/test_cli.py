@@ -20,7 +20,7 @@ def test_bad_motion_file_is_one_line(tmp_path, capsys):
     bad.write_text("HIERARCHY\nROOT Hips\n{\n OFFSET 0 0\n")
     assert main(["motion", "inspect", str(bad)]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith("ngif motion: error:") and "broken.bvh:4" in err and "\n" not in err
+    assert err.startswith("ngif motion inspect: error:") and "broken.bvh:4" in err and "\n" not in err
 
 
 def test_missing_motion_file(tmp_path, capsys):
@@ -85,7 +85,46 @@ def test_every_verb_reports_a_broken_input_in_one_line(tmp_path, capsys):
     for argv, expected in _broken_inputs(tmp_path):
         assert main(argv) == 2, argv
         err = capsys.readouterr().err.strip()
-        assert err.startswith(f"ngif {argv[0]}: error:") and expected in err and "\n" not in err, (argv, err)
+        verb = " ".join(argv[:2]) if argv[0] in ("motion", "body", "bench") else argv[0]  # and its sub-verb
+        assert err.startswith(f"ngif {verb}: error:") and expected in err and "\n" not in err, (argv, err)
+
+
+@pytest.mark.parametrize("argv,says", [
+    (["synth"], "ngif synth: error: --out is required"),
+    (["synth", "--subject", "nobody", "--out", "{tmp}/s"], "ngif synth: error: --subject: no subject 'nobody'"),
+    (["train"], "ngif train: error: --data and --out are required"),
+    (["train", "--data", "{tmp}", "--shard", "abc"], "ngif train: error: --shard: expected K/N"),
+    (["demo", "--size", "0x0", "--out", "{tmp}/d.mp4"], "ngif demo: error: --size"),
+    (["bench", "fuzz", "--targets", "nosuch"], "ngif bench fuzz: error: --targets: unknown target"),
+    (["motion", "convert", "default", "--out", "{tmp}/x.npz", "--fps", "0"], "argument --fps"),
+    (["synth", "--start", "99999", "--out", "{tmp}/s"], "ngif synth: error: --start 99999: past the end of every motion"),
+    (["synth", "--uneven", "5", "--out", "{tmp}/s"], "argument --uneven"),
+    (["eval", "--data", "{tmp}", "--out", "/proc/e.json"], "ngif eval: error: /proc/e.json: cannot write in /proc"),
+    (["eval", "--data", "{tmp}", "--preview", "{tmp}/f/e.png", "--mesh-dir", "/proc/m"], "/proc/m/mesh.ply: cannot make the folder /proc/m"),
+    (["bench", "--plot", "/proc/p.png"], "ngif bench: error: /proc/p.png: cannot write in /proc"),
+    (["bench", "synth", "--scans", "0"], "argument --scans"), (["bench", "fuzz", "--cases", "-1"], "argument --cases"),
+    (["send", "default", "--fps", "0"], "argument --fps"), (["send", "default", "--frames", "0"], "argument --frames"),
+    (["record", "--view", "nan", "--out", "{tmp}/v.mp4"], "ngif record: error: view 'nan': expected"),
+    (["record", "--turns", "1e9", "--out", "{tmp}/v.mp4"], "argument --turns"),
+    (["body", "inspect", "--preview", "{tmp}/b.png", "--frame", "-1"], "ngif body inspect: error: --frame -1:"),
+    (["motion", "listen", "foo://x"], "foo://x: expected tcp://HOST:PORT, udp://HOST:PORT or vmc://HOST:PORT"),
+    (["motion", "inspect", "{tmp}"], "a folder, not a motion file"),
+    (["train", "--data", "{tmp}/f.txt", "--out", "{tmp}/q.ngif"], "f.txt: a file, not a dataset folder"),
+    (["motion", "inspect", "{tmp}/m.npz", "--joint-map", "{tmp}/j.json"], "applies to BVH files only"),
+])
+def test_refusals_exit_2_and_name_the_verb(argv, says, tmp_path, capsys):
+    """What cannot be done as asked exits 2 like a bad option (it exited 1), named by verb and sub-verb."""
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    import numpy as np
+    (tmp_path / "f.txt").write_text("not a folder")
+    (tmp_path / "j.json").write_text("{}")
+    np.savez(tmp_path / "m.npz", poses=np.zeros((2, 72)), trans=np.zeros((2, 3)), mocap_framerate=30.0)
+    try:
+        rc = main(argv)
+    except SystemExit as e:  # argparse's own refusals
+        rc = e.code
+    err = capsys.readouterr().err
+    assert rc == 2 and says in err, (rc, err)
 
 
 def test_overstated_bvh_costs_its_five_lines_not_its_header(tmp_path):
@@ -132,6 +171,18 @@ def test_an_output_under_a_file_or_on_a_device_is_refused_by_name(tmp_path, caps
     os.mkfifo(fifo)
     assert main(["motion", "convert", "default", "--out", str(fifo)]) == 2
     assert "not a regular file" in capsys.readouterr().err and not fifo.is_file()
+
+
+def test_motion_convert_keeps_an_existing_file_without_force(tmp_path, capsys):
+    """It replaced an existing --out silently (record, demo and export refuse without --force), and
+    wrote npz data into any name given."""
+    out = tmp_path / "c.npz"
+    out.write_bytes(b"mine")
+    assert main(["motion", "convert", "default", "--out", str(out)]) == 2
+    assert f"{out} exists (use --force to overwrite)" in capsys.readouterr().err and out.read_bytes() == b"mine"
+    assert main(["motion", "convert", "default", "--out", str(out), "--force"]) == 0 and out.stat().st_size > 1000
+    assert main(["motion", "convert", "default", "--out", str(tmp_path / "c.txt")]) == 2
+    assert "expected a .npz file" in capsys.readouterr().err and not (tmp_path / "c.txt").exists()
 
 
 def test_sending_to_a_udp_port_nobody_listens_on_is_one_line(capsys):

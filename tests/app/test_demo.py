@@ -32,18 +32,18 @@ def test_demo_records_without_a_window(tmp_path, monkeypatch, capsys, display):
     assert len(frames) == 12 and frames[0].shape == (96, 160, 3)  # 0.5 s at 24 fps
 
 
-def test_demo_refuses_to_overwrite(tmp_path, monkeypatch):
+def test_demo_refuses_to_overwrite(tmp_path, monkeypatch, capsys):
     monkeypatch.delenv("DISPLAY", raising=False)
     out = tmp_path / "demo.mp4"
     out.write_bytes(b"x")
-    with pytest.raises(SystemExit, match="exists"):
-        main(["demo", "--out", str(out)])
+    assert main(["demo", "--out", str(out)]) == 2
+    assert f"ngif demo: error: {out} exists" in capsys.readouterr().err and out.read_bytes() == b"x"
 
 
-def test_preview_without_a_display_says_so(monkeypatch):
+def test_preview_without_a_display_says_so(monkeypatch, capsys):
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    with pytest.raises(SystemExit, match="ngif preview: error: glfw could not"):
-        main(["preview", "--seconds", "0.1"])
+    assert main(["preview", "--seconds", "0.1"]) == 2
+    assert "ngif preview: error: glfw could not" in capsys.readouterr().err
     import threading
     assert not [t for t in threading.enumerate() if t.name.startswith("ngif")]  # the player was closed

@@ -46,8 +46,8 @@ def test_bench_fuzz_command(tmp_path, capsys):
                  "--save", str(tmp_path)]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["ok"] and set(res["targets"]) == {"native_json", "bvh"} and res["total"]["cases"] == 40
-    with pytest.raises(SystemExit, match="unknown target 'nope'"):
-        main(["bench", "fuzz", "--targets", "nope"])
+    assert main(["bench", "fuzz", "--targets", "nope"]) == 2
+    assert "ngif bench fuzz: error: --targets: unknown target 'nope'" in capsys.readouterr().err
 
 
 def test_children_do_not_inherit_this_process_openmp_pool():

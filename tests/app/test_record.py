@@ -181,6 +181,24 @@ def test_refuses_to_overwrite_without_force(tmp_path, capsys):
     assert leftovers(tmp_path) == []
 
 
+def test_an_output_ffmpeg_cannot_write_or_a_bad_preset_is_refused_before_rendering(tmp_path, capsys, monkeypatch):
+    """Both failed in ffmpeg only after every frame was rendered (a traceback, the work lost)."""
+    import app.record as rec
+    made = []
+    monkeypatch.setattr(rec, "_frame_image", lambda *a, **k: made.append(1))  # any frame rendered is a failure
+    argv = ["record", "--frame", str(HELD), "--seconds", "0.25", *SMALL_ARGS]
+    assert main(argv + ["--out", "/proc/x.mp4"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("ngif record: error: /proc/x.mp4: cannot write in /proc") and "\n" not in err, err
+    with pytest.raises(SystemExit) as e:
+        main(argv + ["--preset", "bogus", "--out", str(tmp_path / "p.mp4")])
+    assert e.value.code == 2 and "argument --preset: invalid choice: 'bogus'" in capsys.readouterr().err
+    from app.video import RecordError, VideoWriter
+    with pytest.raises(RecordError, match="preset 'bogus': expected one of ultrafast"):
+        VideoWriter(tmp_path / "p.mp4", fps=10, preset="bogus")
+    assert made == [] and leftovers(tmp_path) == []
+
+
 def test_size_and_option_errors(tmp_path, capsys):
     from app.record import RecordError, parse_size
     assert parse_size("1280x720") == (1280, 720)
@@ -305,13 +323,14 @@ def test_motion_time_loops_and_holds():
 
 def test_betas_are_refused_for_a_single_subject_profile(tmp_path, capsys):
     from app.cli import main
+    from app.verbs.common import UsageError
     from app.verbs.preview import parse_betas
     assert main(["record", "--betas", "1,0.5", "--frame", "0", "--seconds", "0.1", "--size", "64x48",
                  "--resolution", "24", "--out", str(tmp_path / "b.mp4")]) == 2
     assert "single-subject" in capsys.readouterr().err and not (tmp_path / "b.mp4").exists()
     assert list(parse_betas("1, -0.5,2")) == [1.0, -0.5, 2.0] and parse_betas(None) is None
     for bad in ("a,b", "nan", "", "1,99"):
-        with pytest.raises(SystemExit, match="--betas"):
+        with pytest.raises(UsageError, match="--betas"):
             parse_betas(bad)
 
 

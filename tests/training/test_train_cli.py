@@ -112,6 +112,17 @@ def test_config_errors_name_the_field(tiny_data, tmp_path, capsys):
     assert "missing.json: cannot read" in capsys.readouterr().err
 
 
+def test_a_refused_run_leaves_no_work_folder(tmp_path, capsys):
+    """A dataset that cannot be trained on is refused before PROFILE.train/ is made (it was left
+    holding a config.json)."""
+    (tmp_path / "empty").mkdir()
+    out = tmp_path / "p.ngif"
+    for data in (tmp_path / "empty", tmp_path / "missing"):
+        assert main(["train", "--data", str(data), "--out", str(out)]) == 2
+        assert str(data) in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty"]
+
+
 def test_a_profile_records_the_commands_that_made_its_data(tmp_path):
     from training.train.run import dataset_commands
     (tmp_path / "synth").mkdir()
@@ -141,8 +152,8 @@ def test_cache_shards_split_the_sampling_and_resume(tiny_data, tmp_path, capsys)
     assert main(base + ["--out", str(out), *steps]) == 0
     assert json.loads(capsys.readouterr().out)["cache_computed"] == 0
     for bad in ("3/3", "x", "1/0"):
-        with pytest.raises(SystemExit, match="--shard"):
-            main(base + ["--shard", bad])
+        assert main(base + ["--shard", bad]) == 2
+        assert "ngif train: error: --shard" in capsys.readouterr().err
 
 
 def test_ngif_train_under_torchrun_two_processes(tiny_data, tmp_path):

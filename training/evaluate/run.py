@@ -78,7 +78,7 @@ def evaluate(profile: Profile | str | Path, data: list[Path], cfg: EvalConfig = 
     for root in data:
         root = Path(root)
         if not root.is_dir():
-            raise DatasetError(f"{root}: no such dataset folder")
+            raise DatasetError(f"{root}: " + ("a file, not a dataset folder" if root.exists() else "no such dataset folder"))
         keep = []
         for r in open_dataset(root, body):
             if not cfg.include_trained and pose_identity(r.pose) in trained:

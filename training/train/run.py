@@ -43,7 +43,7 @@ def open_datasets(roots: list[Path], body: BodyModel, layout: str | None = None,
     for root, name in zip(roots, names):
         root = Path(root)
         if not root.is_dir():
-            raise DatasetError(f"{root}: no such dataset folder")
+            raise DatasetError(f"{root}: " + ("a file, not a dataset folder" if root.exists() else "no such dataset folder"))
         recs = open_dataset(root, body, layout, scale)
         seqs = [f"{name}/{r.sequence}" if len(roots) > 1 else r.sequence for r in recs]
         out.append(Dataset(root, recs, seqs))
@@ -172,11 +172,9 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
     t0 = time.perf_counter()
     out = Path(out)
     work = Path(work) if work is not None else out.with_name(out.stem + ".train")
-    work.mkdir(parents=True, exist_ok=True)
     check_point_weights(cfg)  # before the sampling, not after it
     if resume and (work / CHECKPOINT).exists():  # before config.json is rewritten with this run's settings
         check_resumable(work / CHECKPOINT, cfg)
-    (work / "config.json").write_text(json.dumps(to_dict(cfg), indent=1))
     body = load_body_model(body_path)
     _warn_pose_correctives(cfg, body)
     sets = open_datasets(data, body, layout, scale)
@@ -185,6 +183,9 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
     betas = common_betas(records) if not cfg.model.num_betas else mean_betas(records)
     seqs = [q for s in sets for q in s.sequences]
     train_seqs, val_seqs = split_sequences(seqs, cfg.validation.sequences, cfg.validation.fraction, cfg.seed)
+    # the work folder once the data is known to be trainable: a refused run leaves nothing behind
+    work.mkdir(parents=True, exist_ok=True)
+    (work / "config.json").write_text(json.dumps(to_dict(cfg), indent=1))
 
     files: list[Path] = []
     t_cache = time.perf_counter()
