@@ -191,8 +191,10 @@ def _check_member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, where: str, error:
 
 
 def read_npz(path: str | Path | bytes, error: type[Exception], keys: Iterable[str] | None = None,
-             name: str | None = None) -> dict[str, np.ndarray]:
+             name: str | None = None, skip_objects: Iterable[str] = ()) -> dict[str, np.ndarray]:
     """The arrays of an ``.npz`` (all, or those of ``keys`` that it has) as ``{key: array}``.
+    ``skip_objects``: keys left out, instead of refused, when they hold an object array (metadata
+    some writers pickle, such as AMASS's ``gender``).
 
     ``path`` may also be the archive's bytes (an ``.npz`` inside another file), named ``name`` in messages.
 
@@ -204,6 +206,7 @@ def read_npz(path: str | Path | bytes, error: type[Exception], keys: Iterable[st
     raw = path if isinstance(path, (bytes, bytearray)) else None
     path = Path(name or "<bytes>") if raw is not None else Path(path)
     wanted = None if keys is None else set(keys)
+    skip = set(skip_objects)
     try:
         size = len(raw) if raw is not None else path.stat().st_size
         zf = zipfile.ZipFile(io.BytesIO(raw) if raw is not None else path)
@@ -226,6 +229,10 @@ def read_npz(path: str | Path | bytes, error: type[Exception], keys: Iterable[st
         for key, info in members.items():
             where = f"{path}: {key}"
             try:
+                if key in skip:
+                    with zf.open(info) as f:
+                        if _npy_header(f)[2].hasobject:
+                            continue
                 _check_member(zf, info, where, error)
                 with zf.open(info) as f:
                     out[key] = np.lib.format.read_array(f, allow_pickle=False, max_header_size=MAX_HEADER)

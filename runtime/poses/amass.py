@@ -62,13 +62,9 @@ def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | Non
     path = Path(path)
     # only the members the motion needs: AMASS's SMPL-X archives also hold metadata such as
     # markers_latent_vids, a pickled dict, which is never read (let alone unpickled)
-    data = read_npz(path, PoseSourceError, keys=MOTION_KEYS)
-    try:
-        meta = read_npz(path, PoseSourceError, keys=("gender",))
-    except PoseSourceError as e:  # a pickled gender (an object array) is never loaded: metadata only, left out
-        if "object array" not in str(e):
-            raise
-        meta = {}
+    # a pickled gender (an object array) is never loaded: metadata only, left out
+    data = read_npz(path, PoseSourceError, keys=(*MOTION_KEYS, "gender"), skip_objects=("gender",))
+    meta = {"gender": data.pop("gender")} if "gender" in data else {}
 
     def floats(key: str) -> np.ndarray:  # NaN/inf are checked below, with the frame they are at
         return float_array(data[key], f"{path}: {key}", PoseSourceError, finite=False)

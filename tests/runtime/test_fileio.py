@@ -63,6 +63,9 @@ def test_zip_bomb_object_arrays_and_damaged_archives_are_refused(tmp_path):
     np.savez(obj, x=np.array([{"a": 1}], dtype=object))
     with pytest.raises(_Err, match="obj.npz: x: an object array"):
         read_npz(obj, _Err)
+    np.savez(obj, x=np.array([{"a": 1}], dtype=object), y=np.arange(3.0))
+    got = read_npz(obj, _Err, skip_objects=("x", "y"))  # left out, not refused, and never unpickled
+    assert list(got) == ["y"] and got["y"].tolist() == [0.0, 1.0, 2.0]
     good = tmp_path / "good.npz"
     np.savez(good, x=np.arange(100.0))
     raw = bytearray(good.read_bytes())
