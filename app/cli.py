@@ -36,8 +36,8 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from runtime.profile import ProfileError
     from app.verbs.common import UsageError
     from app.video import RecordError
-    errors: list[type[BaseException]] = [UsageError, RecordError, BodyModelError, SmplPickleError, PoseSourceError, ProfileError,
-                                         FileNotFoundError]
+    errors: list[type[BaseException]] = [UsageError, RecordError, BodyModelError, SmplPickleError, PoseSourceError,
+                                         ProfileError, FileNotFoundError]
     try:
         from training.config import ConfigError
         from training.data.meshio import MeshFileError

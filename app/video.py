@@ -16,13 +16,14 @@ from typing import Any
 
 import numpy as np
 
+from runtime.fileio import check_writable
+
 VIDEO_SUFFIXES = (".mp4", ".mov", ".m4v", ".mkv")
 """Containers ffmpeg picks from the output's name, all holding H.264."""
 
 
 class RecordError(ValueError):
     """A recording the options do not allow (a bad size, an output that exists without ``force``...)."""
-
 
 
 X264_PRESETS = ("ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow", "slower", "veryslow",
@@ -65,7 +66,6 @@ class VideoWriter:
             raise RecordError(f"preset {preset!r}: expected one of {', '.join(X264_PRESETS)}")
         if self.final_path.exists() and not force:
             raise RecordError(f"{self.final_path} exists (--force to overwrite)")
-        from runtime.fileio import check_writable
         check_writable(self.final_path, make_folder=True)  # now, not after the rendering
         self.fps, self.crf, self.preset, self.codec, self.pixelformat = float(fps), int(crf), preset, codec, pixelformat
         self.temp_path = partial_path(self.final_path)

@@ -120,6 +120,8 @@ def test_a_refused_run_leaves_no_work_folder(tmp_path, capsys):
     for data in (tmp_path / "empty", tmp_path / "missing"):
         assert main(["train", "--data", str(data), "--out", str(out)]) == 2
         assert str(data) in capsys.readouterr().err
+    assert main(["train", "--data", str(tmp_path / "empty"), "--out", "/proc/p.ngif"]) == 2  # before any sampling
+    assert "/proc/p.ngif: cannot write in /proc" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["empty"]
 
 

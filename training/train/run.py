@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.body import BodyModel, load_body_model
+from runtime.fileio import check_writable
 from training.config import to_dict
 from training.data.cache import build_cache
 from training.data.scans import DatasetError, ScanRecord, open_dataset
@@ -173,6 +174,7 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
     out = Path(out)
     work = Path(work) if work is not None else out.with_name(out.stem + ".train")
     check_point_weights(cfg)  # before the sampling, not after it
+    check_writable(out, make_folder=True)  # before the training, not when the profile is written
     if resume and (work / CHECKPOINT).exists():  # before config.json is rewritten with this run's settings
         check_resumable(work / CHECKPOINT, cfg)
     body = load_body_model(body_path)
