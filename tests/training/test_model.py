@@ -192,22 +192,57 @@ def test_onnx_export_matches_torch(default_body, skinning, displacement):
     assert worst < 1e-4 and list(spec) == inputs[:5] + ["point_weights", "offsets"]
 
 
-@pytest.mark.parametrize("num_betas", [0, 4])
-def test_full_pose_folds_into_the_bias_and_exports(default_body, num_betas):
-    """``full_pose``: theta joins f_def/f_CSDF/f_norm's inputs (between the distances and the betas);
-    the exported graph folds it into the first layers' biases and still equals the model."""
+@pytest.mark.parametrize("num_betas,encoding", [(0, "axis_angle"), (4, "axis_angle"), (0, "rotation_matrix"),
+                                                 (4, "rotation_matrix")])
+def test_full_pose_folds_into_the_bias_and_exports(default_body, num_betas, encoding):
+    """``full_pose``: theta (as ``theta_encoding`` says) joins f_def/f_CSDF/f_norm's inputs (between
+    the distances and the betas); the exported graph folds it into the first layers' biases and
+    still equals the model."""
     from training.export.profile import body_arrays, export_graph
     torch.manual_seed(0)
-    cfg = replace(SMALL, full_pose=True, num_betas=num_betas)
+    cfg = replace(SMALL, full_pose=True, num_betas=num_betas, theta_encoding=encoding)
     model = NeuralGIF(cfg).eval()
-    extra = 3 * 24 + num_betas
+    n_theta = 216 if encoding == "rotation_matrix" else 72
+    extra = n_theta + num_betas
     assert model.f_csdf.hidden[0].in_features == NeuralGIF(replace(SMALL, full_pose=False, num_betas=0)).f_csdf.hidden[0].in_features + extra
     with torch.no_grad():  # the theta columns must matter, or the check below proves nothing
-        model.f_csdf.hidden[0].weight[:, -extra:][:, :72].mul_(20.0)
+        model.f_csdf.hidden[0].weight[:, -extra:][:, :n_theta].mul_(20.0)
     rest = body_arrays(default_body, None)["rest_joints"]
     for graph, kw in (("sdf", {}), ("normal", {}), ("sdf", {"features": True}), ("normal_head", {})):
         _, _, worst = export_graph(model, graph, rest, check_points=1024, **kw)
         assert worst < 1e-4, (graph, kw, worst)
+
+
+@pytest.mark.parametrize("skips", [(), (2,)])
+def test_per_frame_inputs_given_once_equal_them_given_to_every_point(skips):
+    """``MLP(x, const=c)`` is ``MLP(cat([x, c per point]))``: the frame's theta and betas are given
+    once per frame in training (their share of the first layer and of a skip added like a bias)."""
+    from training.model.config import MLPConfig
+    from training.model.networks import MLP
+    torch.manual_seed(0)
+    net = MLP(20, 3, MLPConfig(width=16, depth=3, skips=skips)).double()
+    x, c = torch.randn(2, 50, 14, dtype=torch.float64), torch.randn(2, 6, dtype=torch.float64)
+    full = net(torch.cat([x, c[:, None].expand(-1, 50, -1)], -1))
+    torch.testing.assert_close(net(x, None, c), full)
+    assert not torch.allclose(net(x, None, c + 1.0), full)  # the constant columns count
+
+
+def test_rotation_matrix_theta_is_r_minus_identity():
+    """``theta_encoding=rotation_matrix`` gives each joint's R - I, R as runtime.body turns axis-angle
+    into matrices, at large, small and zero angles (the root is zeroed unless pose_root)."""
+    from runtime.body.rotations import axis_angle_to_matrix
+    from training.model.networks import theta_features
+    rng = np.random.default_rng(3)
+    aa = rng.normal(scale=1.0, size=(5, 24, 3))
+    aa[0] = 0.0
+    aa[1] *= 1e-6
+    aa[2, :, :] = [np.pi - 1e-3, 0.0, 0.0]
+    got = theta_features(torch.as_tensor(aa, dtype=torch.float64), "rotation_matrix").numpy()
+    want = (axis_angle_to_matrix(aa.reshape(-1, 3)) - np.eye(3)).reshape(5, 216)
+    np.testing.assert_allclose(got, want, atol=1e-12)
+    assert theta_features(torch.as_tensor(aa), "axis_angle").shape == (5, 72)
+    with pytest.raises(ValueError, match="theta_encoding"):
+        NeuralGIF(replace(SMALL, theta_encoding="quaternion"))
 
 
 def test_export_refuses_a_normal_head_that_is_not_the_normal_path(default_body, monkeypatch):

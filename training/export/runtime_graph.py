@@ -26,7 +26,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from runtime.skeleton import NUM_JOINTS, PARENTS_ARRAY
-from training.model.networks import MLP, NeuralGIF, inverse_3x3
+from training.model.networks import MLP, NeuralGIF, inverse_3x3, theta_dim, theta_features
 
 _PARENT = [max(int(p), 0) for p in PARENTS_ARRAY.tolist()]
 
@@ -183,8 +183,9 @@ class RuntimeGraph(nn.Module):
             b = torch.zeros(Wx.shape[0], dtype=Wx.dtype) if bias is None else bias
             off += NUM_JOINTS
             if cfg.full_pose:  # the same for every point: part of the bias
-                b = b + theta.reshape(-1) @ Wx[:, off:off + 3 * NUM_JOINTS].T
-                off += 3 * NUM_JOINTS
+                k = theta_dim(cfg.theta_encoding)
+                b = b + theta_features(theta, cfg.theta_encoding) @ Wx[:, off:off + k].T
+                off += k
             if betas is not None:
                 b = b + betas[:cfg.num_betas] @ Wx[:, off:].T
             return mat, b

@@ -83,6 +83,13 @@ class ModelConfig:
     to 0.961 (README, "The model"). The same for every point of a frame, so the runtime folds it into
     the first layers' biases: it costs nothing a point. With few training poses (a handful of real
     scans) it may learn correlations that do not hold; compare on held-out poses."""
+    theta_encoding: str = "axis_angle"
+    """How ``full_pose`` gives the whole pose: ``axis_angle``, its 72 values as the pose holds them, or
+    ``rotation_matrix``, each joint's R - I (216 values, the features SMPL's own pose blend shapes are
+    linear in). The garments' folds follow quantities such as a hip's flexion, arctan2(-R21, R11),
+    which are smooth in R but not in the axis-angle vector once a joint turns about several axes.
+    The same for every point of a frame either way, so the runtime folds it into the first layers'
+    biases; training pays for the wider first layers."""
     pose_modulation: bool = False
     """FiLM conditioning: a small network of the frame's pose (theta, the root as ``pose_root`` says,
     and the betas) gives every hidden layer of f_def, f_CSDF and f_norm a gain and a shift, so the

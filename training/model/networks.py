@@ -111,6 +111,14 @@ def inverse_3x3(m: Tensor) -> Tensor:
     return (co / det[..., None]).unflatten(-1, (3, 3))
 
 
+def _with_const(layer: nn.Linear, h: Tensor, const: Tensor) -> Tensor:
+    """``layer(cat([h, const per point]))`` for h (F, P, n) and const (F, C), the layer's last C
+    input columns: const's share once per frame, broadcast over the points."""
+    n = h.shape[-1]
+    W = layer.weight
+    return torch.nn.functional.linear(h, W[:, :n], layer.bias) + torch.nn.functional.linear(const, W[:, n:])[:, None, :]
+
+
 class MLP(nn.Module):
     """Linear layers with an activation between them and optional input skips; linear output."""
 
@@ -151,8 +159,14 @@ class MLP(nn.Module):
             m = self.film(cond.to(self.film.out.weight.dtype)).unflatten(-1, (len(self.hidden), 2, self.width))
         return 1.0 + m[..., 0, :], m[..., 1, :]
 
-    def forward(self, x: Tensor, cond: Tensor | None = None) -> Tensor:
-        """``x`` (..., n_in); with ``film``, ``cond`` (F, n_cond) and ``x`` (F, P, n_in)."""
+    def forward(self, x: Tensor, cond: Tensor | None = None, const: Tensor | None = None) -> Tensor:
+        """``x`` (..., n_in); with ``film``, ``cond`` (F, n_cond) and ``x`` (F, P, n_in). ``const``
+        (F, C): the last C of the n_in inputs, the same for every point of a frame, given once per
+        frame (``x`` (F, P, n_in - C) then): their share of the first layer (and of a skip) is
+        computed once per frame and added like a bias, as the exported graph does, instead of for
+        every point."""
+        if const is not None and (self.film is not None or x.dim() != 3):
+            x, const = torch.cat([x, const[:, None, :].expand(-1, x.shape[1], -1)], dim=-1), None
         if self.film is not None:
             if cond is None:
                 raise RuntimeError("this network is modulated by the frame's pose; pass cond")
@@ -164,7 +178,7 @@ class MLP(nn.Module):
         for k, layer in enumerate(self.hidden):
             if k in self.skips and k > 0:
                 h = torch.cat([h, x], dim=-1)
-            h = self.act(layer(h))
+            h = self.act(layer(h) if const is None or (k > 0 and k not in self.skips) else _with_const(layer, h, const))
         return self.out(h)
 
     def _modulated(self, x: Tensor, gain: Tensor, shift: Tensor) -> Tensor:
@@ -186,6 +200,37 @@ class MLP(nn.Module):
         return torch.baddbmm(self.out.bias.expand(h.shape[0], 1, -1), h, W.transpose(1, 2))
 
 
+def axis_angle_matrix(aa: Tensor) -> Tensor:
+    """(..., 3) axis-angle -> (..., 3, 3) rotation matrices (Rodrigues; the identity at 0, where the
+    series terms keep it smooth)."""
+    t2 = (aa * aa).sum(-1, keepdim=True)[..., None]  # (..., 1, 1) angle^2
+    t = torch.sqrt(t2 + 1e-12)
+    small = t2 < 1e-8
+    a = torch.where(small, 1.0 - t2 / 6.0, torch.sin(t) / t)  # sin t / t
+    b = torch.where(small, 0.5 - t2 / 24.0, (1.0 - torch.cos(t)) / (t2 + 1e-12))  # (1 - cos t) / t^2
+    x, y, z = aa[..., 0], aa[..., 1], aa[..., 2]
+    o = torch.zeros_like(x)
+    K = torch.stack([o, -z, y, z, o, -x, -y, x, o], -1).unflatten(-1, (3, 3))
+    eye = torch.eye(3, dtype=aa.dtype, device=aa.device).expand(K.shape)
+    return eye + a * K + b * (K @ K)
+
+
+THETA_ENCODINGS = ("axis_angle", "rotation_matrix")
+"""``model.theta_encoding``: how ``full_pose`` gives the whole pose (72 or 216 values)."""
+
+
+def theta_features(theta: Tensor, encoding: str) -> Tensor:
+    """(..., 24, 3) pose -> (..., 72) or (..., 216): ``full_pose``'s share of the pose features."""
+    if encoding == "rotation_matrix":
+        R = axis_angle_matrix(theta)
+        return (R - torch.eye(3, dtype=R.dtype, device=R.device)).flatten(-3)
+    return theta.flatten(-2)
+
+
+def theta_dim(encoding: str) -> int:
+    return (9 if encoding == "rotation_matrix" else 3) * NUM_JOINTS
+
+
 SKINNING_KINDS = ("learned", "nearest_body", "residual")
 """``model.skinning``: f_w alone (the paper), the nearest body vertex's weights (Table 2's ablation
 (a)), or f_w refining those (ours)."""
@@ -203,11 +248,15 @@ class NeuralGIF(nn.Module):
             raise ValueError(f"model.skinning: expected one of {', '.join(SKINNING_KINDS)}, got {cfg.skinning!r}")
         if not (0.0 < cfg.prior_floor < 1.0):
             raise ValueError(f"model.prior_floor: expected a number between 0 and 1, got {cfg.prior_floor!r}")
+        if cfg.theta_encoding not in THETA_ENCODINGS:
+            raise ValueError(f"model.theta_encoding: expected one of {', '.join(THETA_ENCODINGS)}, "
+                             f"got {cfg.theta_encoding!r}")
         if cfg.distances not in ("l1", "metres"):
             raise ValueError(f"model.distances: expected 'l1' or 'metres', got {cfg.distances!r}")
         self.cfg = cfg
         J = NUM_JOINTS
-        feat = 3 * J + J + (3 * J if cfg.full_pose else 0) + cfg.num_betas  # w o theta, distances, theta, betas
+        # w o theta, distances, theta (as theta_encoding says), betas
+        feat = 3 * J + J + (theta_dim(cfg.theta_encoding) if cfg.full_pose else 0) + cfg.num_betas
         w_in = encoding_dim(cfg.weights_freqs) + J + (3 * J if cfg.bone_coordinates else 0) + cfg.num_betas
         # residual: f_w's logits are added to the log of the body prior and start at zero, so the
         # model starts from the nearest body vertex's weights and learns where to leave them
@@ -305,32 +354,35 @@ class NeuralGIF(nn.Module):
         return torch.einsum("fpij,fpj->fpi", inv, points - T[..., 3]), T
 
     # -- Sec. 3.2-3.3: displacement, canonical SDF, normals ------------------------------------
-    def pose_features(self, canonical: Tensor, weights: Tensor, frames: Frames, posed: Tensor) -> Tensor:
-        """[w o theta (72), joint distances (24), theta (72, with ``full_pose``), betas]: what f_def, f_CSDF
-        and f_norm are conditioned on."""
+    def pose_features(self, canonical: Tensor, weights: Tensor, frames: Frames, posed: Tensor
+                      ) -> tuple[Tensor, Tensor | None]:
+        """What f_def, f_CSDF and f_norm are conditioned on, after the encoded point: per point
+        (F, P, 96) [w o theta (72), joint distances (24)], and per frame (F, C) or None [theta (with
+        ``full_pose``: 72 or 216 values, as ``theta_encoding`` says), betas], the networks' last
+        inputs (:meth:`MLP.forward`'s ``const``)."""
         theta = self.pose_theta(frames)
         wt = (weights[..., None] * theta[:, None]).flatten(-2)  # (F, P, 72)
         dist = joint_distances(canonical, frames.rest_joints, self.cfg.distances) if self.cfg.canonical_distances \
             else joint_distances(posed, frames.joints, self.cfg.distances)
-        parts = [wt, dist]
+        const = []
         if self.cfg.full_pose:
-            parts.append(theta.flatten(1)[:, None].expand(-1, wt.shape[1], -1))
+            const.append(theta_features(theta, self.cfg.theta_encoding))
         if self.cfg.num_betas:
-            parts.append(self._betas(frames, wt.shape[1]))
-        return torch.cat(parts, dim=-1)
+            const.append(self._betas(frames, 1)[:, 0])
+        return torch.cat([wt, dist], dim=-1), (torch.cat(const, dim=-1) if const else None)
 
     def _encode(self, p: Tensor, frames: Frames, freqs: int) -> Tensor:
         return positional_encoding((p - frames.rest_joints[:, None, 0]) / self.cfg.coordinate_scale, freqs)
 
-    def _run(self, net: nn.Module, x: Tensor, frames: Frames | None = None) -> Tensor:
+    def _run(self, net: nn.Module, x: Tensor, frames: Frames | None = None, const: Tensor | None = None) -> Tensor:
         """A sub-network, in reduced precision when ``autocast_dtype`` is set; the geometry
         around the networks (un-posing, encodings) always stays in float32. ``frames``: the
-        network's pose modulation reads them (when it has one)."""
+        network's pose modulation reads them (when it has one); ``const``: its per-frame inputs."""
         cond = self.condition(frames) if getattr(net, "film", None) is not None else None
         if self.autocast_dtype is None:
-            return net(x, cond)
+            return net(x, cond, const)
         with torch.autocast(device_type=x.device.type, dtype=self.autocast_dtype):
-            return net(x, cond).float()
+            return net(x, cond, const).float()
 
     autocast_dtype: torch.dtype | None = None
     """Set by the trainer (bf16 on CPUs with AMX); None runs everything in float32."""
@@ -355,9 +407,10 @@ class NeuralGIF(nn.Module):
         w = self.blend_weights(points, frames, prior) if point_weights is None else point_weights
         p_bar, T = self.unpose(points, w, frames)
         feat = self.pose_features(p_bar, w, frames, points)
+        per_point, const = feat
         if self.f_def is not None and displacement:
-            x = torch.cat([self._encode(p_bar, frames, self.cfg.deform_freqs), feat], -1)
-            dp = self.cfg.deform_scale * self._run(self.f_def, x, frames)
+            x = torch.cat([self._encode(p_bar, frames, self.cfg.deform_freqs), per_point], -1)
+            dp = self.cfg.deform_scale * self._run(self.f_def, x, frames, const)
             p_c = p_bar + dp
         else:
             # No offset: p_c is p_bar itself. (Adding zeros_like(p_bar) would trace to a constant
@@ -370,15 +423,19 @@ class NeuralGIF(nn.Module):
             p_c = p_c + dpb
             out["shape_offset"] = dpb
         if with_sdf:
-            sdf = self._run(self.f_csdf, torch.cat([self._encode(p_c, frames, self.cfg.sdf_freqs), feat], -1), frames)[..., 0]
+            x = torch.cat([self._encode(p_c, frames, self.cfg.sdf_freqs), per_point], -1)
+            sdf = self._run(self.f_csdf, x, frames, const)[..., 0]
             out["sdf"] = torch.maximum(sdf, self.bone_bound(points, frames)) if bounded else sdf
         if with_normals:
             out["normals"] = self.posed_normals(p_c, feat, T, frames)
         return out
 
-    def posed_normals(self, p_c: Tensor, feat: Tensor, T: Tensor, frames: Frames) -> Tensor:
-        """n* = normalise(R_blend f_norm(...)) (Eq. 5), R_blend the rotation part of sum_i w_i B_i."""
-        n_c = self._run(self.f_norm, torch.cat([self._encode(p_c, frames, self.cfg.normal_freqs), feat], -1), frames)
+    def posed_normals(self, p_c: Tensor, feat: tuple[Tensor, Tensor | None], T: Tensor, frames: Frames) -> Tensor:
+        """n* = normalise(R_blend f_norm(...)) (Eq. 5), R_blend the rotation part of sum_i w_i B_i;
+        ``feat`` as :meth:`pose_features` gives it."""
+        per_point, const = feat
+        n_c = self._run(self.f_norm, torch.cat([self._encode(p_c, frames, self.cfg.normal_freqs), per_point], -1),
+                        frames, const)
         n = torch.einsum("fpij,fpj->fpi", T[..., :3], n_c)
         return n / torch.sqrt((n * n).sum(-1, keepdim=True) + 1e-12)
 
