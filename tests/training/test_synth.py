@@ -123,5 +123,6 @@ def test_synth_list_and_unknown_subject(capsys):
     assert main(["synth", "--list", "--json"]) == 0
     names = json.loads(capsys.readouterr().out)
     assert "default" in names and len(names) >= 4
-    with pytest.raises(SystemExit, match="no subject 'nobody'"):
-        main(["synth", "--subject", "nobody", "--out", "x"])
+    assert main(["synth", "--subject", "nobody", "--out", "x"]) == 2
+    err = capsys.readouterr().err
+    assert "ngif synth: error: --subject: no subject 'nobody'" in err and "known: default" in err
