@@ -89,7 +89,9 @@ class ModelConfig:
     linear in). The garments' folds follow quantities such as a hip's flexion, arctan2(-R21, R11),
     which are smooth in R but not in the axis-angle vector once a joint turns about several axes.
     The same for every point of a frame either way, so the runtime folds it into the first layers'
-    biases; training pays for the wider first layers."""
+    biases and training computes its share once per frame (a step costs the same). On the default
+    subject's held-out poses it was level with ``axis_angle`` (1.74 against 1.76 mm, IoU 0.9651
+    against 0.9645) and its normals 1 degree worse (README, "The model"), so it is off."""
     pose_modulation: bool = False
     """FiLM conditioning: a small network of the frame's pose (theta, the root as ``pose_root`` says,
     and the betas) gives every hidden layer of f_def, f_CSDF and f_norm a gain and a shift, so the
