@@ -102,22 +102,27 @@ def _writable_target(path: Path) -> Path:
 def check_writable(path: str | Path, make_folder: bool = False) -> Path:
     """Before long work whose result goes to ``path``: refuse now what writing it afterwards would
     (what :func:`atomic_write` refuses, and a folder that takes no new file), naming ``path``, so
-    no work is lost to a bad output path. ``make_folder``: create the missing folders above it first.
+    no work is lost to a bad output path. ``make_folder``: the folders missing above ``path`` will
+    be made when it is written; check that they can be (the nearest existing one is a folder that
+    takes new entries) and make none now, so a run refused later leaves nothing behind.
     Returns the file that will be written (a symbolic link's target)."""
     import tempfile
     path = Path(path)
-    if make_folder:
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-        except (FileExistsError, NotADirectoryError):  # a file where a folder should be: said as such
-            raise
-        except OSError as e:
-            raise OSError(e.errno, f"cannot make the folder {path.parent} ({e.strerror})", str(path)) from None
-    target = _writable_target(path)
+    where = None
+    if make_folder and not path.parent.exists():
+        where = path.parent
+        while not where.exists() and where != where.parent:
+            where = where.parent
+        if not where.is_dir():
+            raise NotADirectoryError(errno.ENOTDIR, f"{where} is a file, not a folder", str(path))
+        target = path
+    else:
+        target = _writable_target(path)
     try:
-        fd, probe = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".probe", dir=target.parent)
+        fd, probe = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".probe", dir=where or target.parent)
     except OSError as e:
-        raise OSError(e.errno, f"cannot write in {target.parent} ({e.strerror})", str(path)) from None
+        what = f"cannot make the folder {path.parent}" if where is not None else f"cannot write in {target.parent}"
+        raise OSError(e.errno, f"{what} ({e.strerror})", str(path)) from None
     os.close(fd)
     os.unlink(probe)
     return target

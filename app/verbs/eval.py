@@ -55,6 +55,7 @@ def run(args: argparse.Namespace) -> int:
     if args.preview:
         res["preview_png"] = str(render_preview(preview, args.preview, res))
     if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)  # check_writable made sure it can be
         save_json(args.out, res)
     if args.write_profile:
         from runtime.profile import update_profile_meta

@@ -155,9 +155,11 @@ def open_live(url: str):
     """A started live source for ``url`` (tcp://, udp:// native protocol; vmc:// VMC over UDP)."""
     from runtime.poses.frame import PoseSourceError
     from runtime.poses.socket_source import SocketConfig, SocketPoseSource, parse_url
-    if not url.startswith(("tcp:", "udp:", "vmc:")):
+    from urllib.parse import urlparse
+    scheme = urlparse(url).scheme.lower()  # as parse_url reads it: TCP:// is tcp://
+    if scheme not in ("tcp", "udp", "vmc"):
         raise PoseSourceError(f"{url}: expected tcp://HOST:PORT, udp://HOST:PORT or vmc://HOST:PORT")
-    if url.startswith("vmc:"):
+    if scheme == "vmc":
         from runtime.poses.vmc import DEFAULT_VMC_PORT, VmcConfig, VmcPoseSource
         _, host, port = parse_url(url, ("vmc",), default_port=DEFAULT_VMC_PORT)
         return VmcPoseSource(VmcConfig(host=host, port=port)).start()

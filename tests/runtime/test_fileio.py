@@ -145,3 +145,22 @@ def test_atomic_write_never_replaces_what_is_not_a_regular_file(tmp_path):
         f.write(b"new")
     assert link.is_symlink() and (tmp_path / "target.bin").read_bytes() == b"new"
     assert not list(tmp_path.glob(f"*{PART_SUFFIX}"))
+
+
+def test_check_writable_makes_no_folder_it_only_checks_they_can_be_made(tmp_path):
+    """check_writable(make_folder=True) before long work: the folders missing above the output are
+    checked (the nearest existing one takes new entries) and not made, so a run refused after it
+    leaves nothing; a file where a folder should be is named."""
+    from runtime.fileio import check_writable
+    out = tmp_path / "a" / "b" / "p.bin"
+    assert check_writable(out, make_folder=True) == out
+    assert list(tmp_path.iterdir()) == []
+    (tmp_path / "f").write_bytes(b"keep")
+    with pytest.raises(NotADirectoryError, match="is a file, not a folder") as e:
+        check_writable(tmp_path / "f" / "x" / "p.bin", make_folder=True)
+    assert e.value.filename == str(tmp_path / "f" / "x" / "p.bin")
+    with pytest.raises(OSError, match="cannot make the folder /proc/nope/x"):
+        check_writable("/proc/nope/x/p.bin", make_folder=True)
+    with pytest.raises(FileNotFoundError, match="no folder"):  # without make_folder the folder must be there
+        check_writable(out)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f"]

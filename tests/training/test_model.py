@@ -109,9 +109,14 @@ def test_a_resumed_run_continues_the_same_loss_curve(bank, tmp_path):
         torch.testing.assert_close(x, y)
 
 
+PREDATED = ("full_pose", "theta_encoding")
+"""Model fields that run folders written before them lack (all of them: the oldest folders)."""
+
+
 def test_a_run_saved_before_full_pose_existed_loads_and_resumes_as_trained(bank, tmp_path, default_body):
-    """Run folders written before ``model.full_pose`` (its default now True) have no such field:
-    they were trained without theta and must load, export and resume that way."""
+    """Run folders written before ``model.full_pose`` (its default now True) and
+    ``model.theta_encoding`` have no such fields: they were trained without theta and must load,
+    export and resume that way."""
     import json
     from safetensors.torch import save_file
     from training.config import to_dict
@@ -120,12 +125,14 @@ def test_a_run_saved_before_full_pose_existed_loads_and_resumes_as_trained(bank,
     work = tmp_path / "old"
     Trainer(cfg, bank, None, work).run(progress=False, stop_after=4)
     old = to_dict(cfg)
-    del old["model"]["full_pose"]  # what such a folder holds
+    for k in PREDATED:  # what such a folder holds
+        del old["model"][k]
     (work / "config.json").write_text(json.dumps(old))
     ck = work / "checkpoint.safetensors"
     meta, tensors = read_checkpoint(ck)
     saved = json.loads(meta["config"])
-    del saved["model"]["full_pose"]
+    for k in PREDATED:
+        del saved["model"][k]
     meta["config"] = json.dumps(saved)
     save_file(tensors, str(ck), metadata=meta)
     model = load_run_model(work)
@@ -225,6 +232,26 @@ def test_per_frame_inputs_given_once_equal_them_given_to_every_point(skips):
     full = net(torch.cat([x, c[:, None].expand(-1, 50, -1)], -1))
     torch.testing.assert_close(net(x, None, c), full)
     assert not torch.allclose(net(x, None, c + 1.0), full)  # the constant columns count
+
+
+def test_per_frame_inputs_under_bf16_autocast_stay_as_close_as_the_whole_product():
+    """Under bf16 autocast (the trainer's on AMX CPUs) the per-frame share and the bias are added in
+    float32, so giving the inputs once per frame is no farther from the float32 result than
+    concatenating them: with a constant share large beside the points' (where a bf16 sum of the
+    two parts would lose digits) the error stays within that of the single bf16 product."""
+    from training.model.config import MLPConfig
+    from training.model.networks import MLP
+    torch.manual_seed(0)
+    net = MLP(20, 3, MLPConfig(width=64, depth=3, skips=(2,)))
+    x, c = torch.randn(2, 400, 14), 30.0 * torch.randn(2, 6)
+    whole = torch.cat([x, c[:, None].expand(-1, 400, -1)], -1)
+    ref = net(whole)
+    with torch.autocast(device_type="cpu", dtype=torch.bfloat16):
+        once, cat = net(x, None, c).float(), net(whole).float()
+    err_once, err_cat = (once - ref).abs().mean().item(), (cat - ref).abs().mean().item()
+    assert err_once <= 1.25 * err_cat, (err_once, err_cat)
+    with pytest.raises(ValueError, match=r"x \(F, P, n\) and const \(F, C\)"):
+        net(x[0], None, c)  # points without the frame axis
 
 
 def test_rotation_matrix_theta_is_r_minus_identity():

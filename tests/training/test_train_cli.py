@@ -122,6 +122,13 @@ def test_a_refused_run_leaves_no_work_folder(tmp_path, capsys):
         assert str(data) in capsys.readouterr().err
     assert main(["train", "--data", str(tmp_path / "empty"), "--out", "/proc/p.ngif"]) == 2  # before any sampling
     assert "/proc/p.ngif: cannot write in /proc" in capsys.readouterr().err
+    # folders that --out names but that do not exist yet are made only once the data is trainable
+    assert main(["train", "--data", str(tmp_path / "empty"), "--out", str(tmp_path / "new" / "dir" / "p.ngif")]) == 2
+    assert "empty" in capsys.readouterr().err
+    # a model setting the networks refuse, before the data is even opened
+    assert main(["train", "--data", str(tmp_path / "missing"), "--out", str(out),
+                 "--set", "model.theta_encoding=quaternion"]) == 2
+    assert "model.theta_encoding: expected one of axis_angle, rotation_matrix, got 'quaternion'" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["empty"]
 
 

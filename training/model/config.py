@@ -115,7 +115,7 @@ class ModelConfig:
     """f_def-beta's output is multiplied by this (metres)."""
 
 
-SAVED_BEFORE: dict[str, object] = {"full_pose": False}
+SAVED_BEFORE: dict[str, object] = {"full_pose": False, "theta_encoding": "axis_angle"}
 """Model fields added after runs were first saved, with the value that reproduces those runs: a
 saved configuration without the field means this value, not today's default."""
 

@@ -113,10 +113,15 @@ def inverse_3x3(m: Tensor) -> Tensor:
 
 def _with_const(layer: nn.Linear, h: Tensor, const: Tensor) -> Tensor:
     """``layer(cat([h, const per point]))`` for h (F, P, n) and const (F, C), the layer's last C
-    input columns: const's share once per frame, broadcast over the points."""
+    input columns: const's share once per frame, broadcast over the points. The share and the bias
+    are computed and added in float32 also under autocast (bf16), so the sum is rounded no more
+    than the single product over the concatenation would be."""
     n = h.shape[-1]
     W = layer.weight
-    return torch.nn.functional.linear(h, W[:, :n], layer.bias) + torch.nn.functional.linear(const, W[:, n:])[:, None, :]
+    with torch.autocast(device_type=h.device.type, enabled=False):
+        share = torch.nn.functional.linear(const.float(), W[:, n:].float(),
+                                           None if layer.bias is None else layer.bias.float())
+    return torch.nn.functional.linear(h, W[:, :n]) + share[:, None, :]
 
 
 class MLP(nn.Module):
@@ -165,8 +170,12 @@ class MLP(nn.Module):
         frame (``x`` (F, P, n_in - C) then): their share of the first layer (and of a skip) is
         computed once per frame and added like a bias, as the exported graph does, instead of for
         every point."""
-        if const is not None and (self.film is not None or x.dim() != 3):
-            x, const = torch.cat([x, const[:, None, :].expand(-1, x.shape[1], -1)], dim=-1), None
+        if const is not None:
+            if x.dim() != 3 or const.dim() != 2 or const.shape[0] != x.shape[0]:
+                raise ValueError(f"per-frame inputs take x (F, P, n) and const (F, C); got {tuple(x.shape)} "
+                                 f"and {tuple(const.shape)}")
+            if self.film is not None:  # the modulated product takes the inputs whole
+                x, const = torch.cat([x, const[:, None, :].expand(-1, x.shape[1], -1)], dim=-1), None
         if self.film is not None:
             if cond is None:
                 raise RuntimeError("this network is modulated by the frame's pose; pass cond")
@@ -200,9 +209,10 @@ class MLP(nn.Module):
         return torch.baddbmm(self.out.bias.expand(h.shape[0], 1, -1), h, W.transpose(1, 2))
 
 
-def axis_angle_matrix(aa: Tensor) -> Tensor:
-    """(..., 3) axis-angle -> (..., 3, 3) rotation matrices (Rodrigues; the identity at 0, where the
-    series terms keep it smooth)."""
+def rotation_minus_identity(aa: Tensor) -> Tensor:
+    """(..., 3) axis-angle -> (..., 3, 3) R - I (Rodrigues: sin t / t K + (1 - cos t) / t^2 K^2, the
+    series terms near 0 keeping it smooth), without subtracting the identity from R (which loses
+    float32 digits on the diagonal at small angles)."""
     t2 = (aa * aa).sum(-1, keepdim=True)[..., None]  # (..., 1, 1) angle^2
     t = torch.sqrt(t2 + 1e-12)
     small = t2 < 1e-8
@@ -211,8 +221,13 @@ def axis_angle_matrix(aa: Tensor) -> Tensor:
     x, y, z = aa[..., 0], aa[..., 1], aa[..., 2]
     o = torch.zeros_like(x)
     K = torch.stack([o, -z, y, z, o, -x, -y, x, o], -1).unflatten(-1, (3, 3))
-    eye = torch.eye(3, dtype=aa.dtype, device=aa.device).expand(K.shape)
-    return eye + a * K + b * (K @ K)
+    return a * K + b * (K @ K)
+
+
+def axis_angle_matrix(aa: Tensor) -> Tensor:
+    """(..., 3) axis-angle -> (..., 3, 3) rotation matrices."""
+    D = rotation_minus_identity(aa)
+    return torch.eye(3, dtype=D.dtype, device=D.device).expand(D.shape) + D
 
 
 THETA_ENCODINGS = ("axis_angle", "rotation_matrix")
@@ -222,8 +237,7 @@ THETA_ENCODINGS = ("axis_angle", "rotation_matrix")
 def theta_features(theta: Tensor, encoding: str) -> Tensor:
     """(..., 24, 3) pose -> (..., 72) or (..., 216): ``full_pose``'s share of the pose features."""
     if encoding == "rotation_matrix":
-        R = axis_angle_matrix(theta)
-        return (R - torch.eye(3, dtype=R.dtype, device=R.device)).flatten(-3)
+        return rotation_minus_identity(theta).flatten(-3)
     return theta.flatten(-2)
 
 

@@ -106,6 +106,15 @@ def check_point_weights(cfg: TrainConfig) -> None:
             raise TrainError(f"point_weights.{name}: expected 1 or more, got {getattr(pw, name)!r}")
 
 
+def check_model(cfg: TrainConfig) -> None:
+    """The model settings as the model itself checks them (kinds, encodings, ranges), refused as a
+    TrainError before any sampling instead of when the trainer builds the networks."""
+    try:
+        NeuralGIF(cfg.model)
+    except ValueError as e:
+        raise TrainError(str(e)) from None
+
+
 def check_focus(cfg: TrainConfig) -> None:
     b = cfg.batch
     for name in ("focus", "scan_focus"):

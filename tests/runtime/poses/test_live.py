@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from runtime.poses.socket_source import SocketConfig, SocketPoseSource, encode_frame
-from runtime.poses.frame import PoseFrame
+from runtime.poses.frame import PoseFrame, PoseSourceError
 
 
 def _pose(i):
@@ -302,3 +302,16 @@ def test_udp_and_vmc_peers_sending_the_fuzz_corpus_never_cost_a_good_pose():
             bad.close()
         assert got.good == list(range(n)), type(src).__name__
         assert st["malformed"] > 50 and st["internal_errors"] == 0, st
+
+
+def test_a_live_url_scheme_is_read_in_any_case():
+    """``TCP://`` is ``tcp://`` (URL schemes are case-insensitive, and parse_url reads them so);
+    another scheme is refused naming the three."""
+    from app.verbs.motion import open_live
+    src = open_live("TCP://127.0.0.1:0")
+    try:
+        assert src.address[1] > 0
+    finally:
+        src.close()
+    with pytest.raises(PoseSourceError, match="expected tcp://HOST:PORT, udp://HOST:PORT or vmc://HOST:PORT"):
+        open_live("osc://127.0.0.1:9000")
