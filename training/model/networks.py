@@ -118,9 +118,10 @@ def _with_const(layer: nn.Linear, h: Tensor, const: Tensor) -> Tensor:
     than the single product over the concatenation would be."""
     n = h.shape[-1]
     W = layer.weight
+    dt = torch.promote_types(W.dtype, torch.float32)  # float32 under bf16 autocast; float64 stays float64
     with torch.autocast(device_type=h.device.type, enabled=False):
-        share = torch.nn.functional.linear(const.float(), W[:, n:].float(),
-                                           None if layer.bias is None else layer.bias.float())
+        share = torch.nn.functional.linear(const.to(dt), W[:, n:].to(dt),
+                                           None if layer.bias is None else layer.bias.to(dt))
     return torch.nn.functional.linear(h, W[:, :n]) + share[:, None, :]
 
 
@@ -222,12 +223,6 @@ def rotation_minus_identity(aa: Tensor) -> Tensor:
     o = torch.zeros_like(x)
     K = torch.stack([o, -z, y, z, o, -x, -y, x, o], -1).unflatten(-1, (3, 3))
     return a * K + b * (K @ K)
-
-
-def axis_angle_matrix(aa: Tensor) -> Tensor:
-    """(..., 3) axis-angle -> (..., 3, 3) rotation matrices."""
-    D = rotation_minus_identity(aa)
-    return torch.eye(3, dtype=D.dtype, device=D.device).expand(D.shape) + D
 
 
 THETA_ENCODINGS = ("axis_angle", "rotation_matrix")
