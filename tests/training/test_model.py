@@ -109,6 +109,34 @@ def test_a_resumed_run_continues_the_same_loss_curve(bank, tmp_path):
         torch.testing.assert_close(x, y)
 
 
+def test_a_checkpoint_resumes_only_on_the_schedule_it_was_trained_with(bank, tmp_path):
+    """A run stopped under one schedule (a checkpoint made before the defaults changed) and resumed
+    with another batch or stage length would not continue its loss curve: refused, naming the
+    fields and the --set of the checkpoint's values; fields the checkpoint predates are not compared."""
+    import json
+    from safetensors.torch import save_file
+    cfg = small_config(steps=(2, 4, 4, 2))
+    Trainer(cfg, bank, None, tmp_path).run(progress=False, stop_after=4)
+    other = replace(cfg, batch=replace(cfg.batch, frames=2),
+                    stages=tuple(replace(s, steps=8) if k == 2 else s for k, s in enumerate(cfg.stages)))
+    with pytest.raises(TrainError, match=r"schedule differs.*batch.frames: checkpoint 4, this run 2.*"
+                                         r"--set batch.frames=4 --set stages.2.steps=4"):
+        Trainer(other, bank, None, tmp_path).run(progress=False, resume=True)
+    fewer = replace(cfg, stages=cfg.stages[:3])
+    with pytest.raises(TrainError, match="trained with 4 stages, this run has 3"):
+        Trainer(fewer, bank, None, tmp_path).run(progress=False, resume=True)
+    # a checkpoint from before batch.uniform_weight existed: not compared, the run resumes
+    ck = tmp_path / "checkpoint.safetensors"
+    meta, tensors = read_checkpoint(ck)
+    saved = json.loads(meta["config"])
+    del saved["batch"]["uniform_weight"]
+    meta["config"] = json.dumps(saved)
+    save_file(tensors, str(ck), metadata=meta)
+    resumed = Trainer(replace(cfg, batch=replace(cfg.batch, uniform_weight=0.25)), bank, None, tmp_path)
+    resumed.run(progress=False, resume=True)
+    assert resumed.step == 12
+
+
 PREDATED = ("full_pose", "theta_encoding")
 """Model fields that run folders written before them lack (all of them: the oldest folders)."""
 

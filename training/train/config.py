@@ -48,15 +48,20 @@ class StageConfig:
 
 
 def default_stages() -> tuple[StageConfig, ...]:
-    """Sec. 3.5: (i) f_w on body points; (ii) f_w + f_CSDF; (iii) f_w frozen, f_CSDF + f_def; then f_norm."""
+    """Sec. 3.5: (i) f_w on body points; (ii) f_w + f_CSDF; (iii) f_w frozen, f_CSDF + f_def; then f_norm.
+
+    The step counts go with ``BatchConfig.frames`` = 8: twice the steps of half the batch that the
+    schedule had until 2026-12-19 (16 scans, 1000 / 4000 / 17000 / 1500 steps), the same points
+    seen for about 5 % more time, and better on every held-out figure (README, "Half the batch,
+    twice the steps")."""
     return (
-        StageConfig("skinning", 1000, ("weights",), displacement=False, lr=2e-3, lr_end=2e-4,
+        StageConfig("skinning", 2000, ("weights",), displacement=False, lr=2e-3, lr_end=2e-4,
                     loss=LossWeights(weights_body=1.0, weights_points=1.0)),
-        StageConfig("sdf", 4000, ("weights", "sdf"), displacement=False, lr=1e-3, lr_end=3e-4,
+        StageConfig("sdf", 8000, ("weights", "sdf"), displacement=False, lr=1e-3, lr_end=3e-4,
                     loss=LossWeights(sdf=1.0, weights_body=0.02, weights_points=0.005)),
-        StageConfig("deform", 17000, ("deform", "sdf"), displacement=True, lr=5e-4, lr_end=2e-5,
+        StageConfig("deform", 34000, ("deform", "sdf"), displacement=True, lr=5e-4, lr_end=2e-5,
                     loss=LossWeights(sdf=1.0, offset=1.0)),
-        StageConfig("normals", 1500, ("normal",), displacement=True, lr=1e-3, lr_end=5e-5,
+        StageConfig("normals", 3000, ("normal",), displacement=True, lr=1e-3, lr_end=5e-5,
                     loss=LossWeights(normal=1.0)),
     )
 
@@ -65,8 +70,9 @@ def default_stages() -> tuple[StageConfig, ...]:
 class BatchConfig:
     """What one optimisation step sees."""
 
-    frames: int = 16
-    """Scans per batch."""
+    frames: int = 8
+    """Scans per batch (16 until 2026-12-19: half the batch for twice the steps learns more from the
+    same points; see ``default_stages``)."""
     surface: int = 128
     """Surface points per scan (target distance 0)."""
     near: tuple[int, ...] = (256, 128)
@@ -117,7 +123,7 @@ class ValidationConfig:
     """Sequence names held out (``folder/sequence`` when several datasets are given); empty: a seeded draw."""
     fraction: float = 0.1
     """Fraction of the sequences drawn when ``sequences`` is empty (at least one, if there are two or more)."""
-    every: int = 250
+    every: int = 500
     """Steps between validation passes."""
     points: int = 4096
     """Near-surface points per validation scan."""
@@ -177,7 +183,7 @@ class TrainConfig:
     """cpu, cuda or auto (a CUDA GPU when present)."""
     threads: int = 0
     """CPU threads for torch (0: all cores)."""
-    checkpoint_every: int = 250
+    checkpoint_every: int = 500
     """Steps between checkpoints (and at every stage end)."""
     cache_workers: int = 2
     """Processes that build the sample cache."""

@@ -234,11 +234,13 @@ def checkpoint_model_config(meta: dict[str, str]) -> dict | None:
 
 
 def check_resumable(path: Path, cfg: TrainConfig, meta: dict[str, str] | None = None) -> None:
-    """Refuse to resume checkpoint ``path`` with another model configuration, naming each field
-    that differs and the --set that gives the checkpoint's value. ``meta``: its metadata, if read
-    already (else its header is read)."""
-    saved = checkpoint_model_config(read_checkpoint_meta(path) if meta is None else meta)
+    """Refuse to resume checkpoint ``path`` with another model configuration or schedule
+    (:func:`check_schedule_resumable`), naming each field that differs and the --set that gives the
+    checkpoint's value. ``meta``: its metadata, if read already (else its header is read)."""
+    meta = read_checkpoint_meta(path) if meta is None else meta
+    saved = checkpoint_model_config(meta)
     if saved is None:
+        check_schedule_resumable(path, cfg, meta)
         return
     a, b = flat_dict(saved), flat_dict(to_dict(cfg.model))
     diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
@@ -248,6 +250,40 @@ def check_resumable(path: Path, cfg: TrainConfig, meta: dict[str, str] | None = 
         sets = " ".join(f"--set model.{k}={json.dumps(a[k])}" for k in diff[:6] if k in a)
         raise TrainError(f"{path}: the checkpoint's model configuration differs from this run's ({said}); "
                          f"resume with the configuration it was trained with ({sets})")
+    check_schedule_resumable(path, cfg, meta)
+
+
+def schedule_dict(cfg: dict) -> dict:
+    """The parts of a saved training configuration (``to_dict``) that decide which batches the steps
+    see and how far each stage goes: ``batch.*`` and ``stages.K.*``, flattened as ``--set`` takes them."""
+    out = {f"batch.{k}": v for k, v in flat_dict(cfg.get("batch") or {}).items()}
+    for k, st in enumerate(cfg.get("stages") or ()):
+        if isinstance(st, dict):
+            out.update({f"stages.{k}.{name}": v for name, v in flat_dict(st).items()})
+    out["stages"] = len(cfg.get("stages") or ())
+    return out
+
+
+def check_schedule_resumable(path: Path, cfg: TrainConfig, meta: dict[str, str]) -> None:
+    """Refuse to resume checkpoint ``path`` with another schedule than it was trained with (the
+    batch, the stages' steps, learning rates and losses): the resumed run would not continue the
+    same loss curve (a checkpoint from before a change of the defaults, resumed with today's). Names
+    each field that differs and the --set that gives the checkpoint's value. Fields the checkpoint
+    predates are not compared (``batch.focus`` has its own check)."""
+    saved = checkpoint_config(meta)
+    if not saved.get("stages") and not saved.get("batch"):
+        return  # records no schedule
+    a, b = schedule_dict(saved), schedule_dict(to_dict(cfg))
+    diff = sorted(k for k in a if k in b and a[k] != b[k] and k not in ("batch.focus", "batch.scan_focus"))
+    if diff:
+        said = "; ".join(f"{k}: checkpoint {json.dumps(a[k])}, this run {json.dumps(b[k])}" for k in diff[:6])
+        if "stages" in diff:
+            raise TrainError(f"{path}: the checkpoint was trained with {a['stages']} stages, this run has "
+                             f"{b['stages']}; resume with the configuration it was trained with (--config)")
+        sets = " ".join(f"--set {k}={json.dumps(a[k], separators=(',', ':'))}" for k in diff[:6])
+        more = f"; {len(diff) - 6} more fields differ" if len(diff) > 6 else ""
+        raise TrainError(f"{path}: the checkpoint's schedule differs from this run's ({said}{more}); a resumed "
+                         f"run continues the same loss curve only on the schedule it was trained with ({sets})")
 
 
 class Trainer:
