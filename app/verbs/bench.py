@@ -142,12 +142,13 @@ def run_train(args: argparse.Namespace) -> int:
     from training.config import load_config
     from training.train.bench import bench_training
     from training.train.config import PRESETS, TrainConfig
-    from training.train.loop import cpu_has_amx
+    from training.train.loop import cpu_bf16_units
     cfg = load_config(TrainConfig, args.config, args.overrides, presets=PRESETS)
     r = bench_training(cfg, steps=args.steps, threads=args.threads)
-    res = {"bench": "train", **r, "amx": cpu_has_amx(), **_machine()}
+    units = cpu_bf16_units()
+    res = {"bench": "train", **r, "amx": units == "amx_bf16", "bf16_units": units, **_machine()}
     lines = [f"training throughput, batch of {r['batch_points']} points, {r['threads']} threads "
-             f"(AMX: {'yes' if res['amx'] else 'no'}):"]
+             f"(bf16 matrix instructions: {units or 'none, so precision=auto trains in fp32 on this CPU'}):"]
     for stage, v in r["stages"].items():
         lines.append(f"  {stage:10s} " + "  ".join(f"{p} {x['points_per_s']:>9,} points/s ({x['steps_per_s']:.1f} steps/s)"
                                               for p, x in v.items()))

@@ -177,6 +177,27 @@ def test_a_run_saved_before_full_pose_existed_loads_and_resumes_as_trained(bank,
         Trainer(small_config(steps=(2, 2, 2, 2)), bank, None, work).run(progress=False, resume=True)
 
 
+def test_auto_precision_is_bf16_only_where_the_cpu_has_bf16_matrix_instructions(monkeypatch, tmp_path):
+    from training.train import loop
+    cpus = {"amd": ("fpu sse avx2 avx512f avx512_bf16 avx512_vnni", "avx512_bf16", torch.bfloat16),
+            "intel": ("fpu avx512f avx512_bf16 amx_bf16 amx_tile", "amx_bf16", torch.bfloat16),
+            "plain": ("fpu sse avx2 fma", None, None),
+            # a flag's name elsewhere than on the flags line is not the CPU's
+            "other": ("fpu avx2\nmodel name\t: not amx_bf16 nor avx512_bf16", None, None)}
+    cpu = torch.device("cpu")
+    for name, (flags, units, auto) in cpus.items():
+        info = tmp_path / name
+        info.write_text(f"processor\t: 0\nflags\t\t: {flags}\n\nprocessor\t: 1\nflags\t\t: {flags}\n")
+        monkeypatch.setattr(loop, "CPUINFO", info)
+        assert loop.cpu_bf16_units() == units, name
+        assert loop.pick_precision("auto", cpu) is auto, name
+        assert loop.pick_precision("fp32", cpu) is None and loop.pick_precision("bf16", cpu) is torch.bfloat16
+    monkeypatch.setattr(loop, "CPUINFO", tmp_path / "missing")  # not Linux: float32
+    assert loop.cpu_bf16_units() is None and loop.pick_precision("auto", cpu) is None
+    with pytest.raises(TrainError, match="precision: expected fp32, bf16 or auto, got 'fp16'"):
+        loop.pick_precision("fp16", cpu)
+
+
 def test_same_seed_same_run(bank, tmp_path):
     cfg = small_config(steps=(2, 2, 2, 2))
     runs = []

@@ -394,7 +394,7 @@ class NeuralGIF(nn.Module):
             return net(x, cond, const).float()
 
     autocast_dtype: torch.dtype | None = None
-    """Set by the trainer (bf16 on CPUs with AMX); None runs everything in float32."""
+    """Set by the trainer (bf16 on CPUs with AMX or AVX-512 BF16); None runs everything in float32."""
 
     def bone_bound(self, points: Tensor, frames: Frames) -> Tensor:
         """(F, P) a lower bound of the signed distance: every surface point lies within

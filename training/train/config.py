@@ -177,8 +177,8 @@ class TrainConfig:
     seed: int = 0
     """Seeds the network initialisation and the batch draws: one machine, same seed, same run."""
     precision: str = "auto"
-    """fp32, bf16 (autocast of the matrix products) or auto (bf16 on CPUs with AMX, fp32 elsewhere on CPU,
-    bf16 on CUDA GPUs that support it)."""
+    """fp32, bf16 (autocast of the matrix products) or auto (bf16 on CPUs with bf16 matrix instructions,
+    AMX or AVX-512 BF16, fp32 elsewhere on CPU; bf16 on CUDA GPUs that support it)."""
     device: str = "auto"
     """cpu, cuda or auto (a CUDA GPU when present)."""
     threads: int = 0

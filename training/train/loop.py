@@ -51,12 +51,28 @@ def pick_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def cpu_has_amx() -> bool:
+BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
+"""CPU flags of bf16 matrix instructions, best first: AMX tiles (Intel Sapphire Rapids on), AVX-512
+BF16 dot products (AMD Zen 4 and 5, Intel Cooper Lake). Without either, bf16 matrix products are
+emulated, and auto keeps float32."""
+
+
+CPUINFO = Path("/proc/cpuinfo")
+
+
+def cpu_bf16_units() -> str | None:
+    """The best of :data:`BF16_CPU_FLAGS` on the ``flags`` lines of :data:`CPUINFO`, or None: none
+    of them, or no such file to read (not Linux)."""
     try:
-        flags = Path("/proc/cpuinfo").read_text()
+        cpuinfo = CPUINFO.read_text()
     except OSError:
-        return False
-    return "amx_bf16" in flags
+        return None
+    flags: set[str] = set()
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == "flags":
+            flags.update(value.split())
+    return next((f for f in BF16_CPU_FLAGS if f in flags), None)
 
 
 def pick_precision(name: str, device: torch.device) -> torch.dtype | None:
@@ -69,7 +85,7 @@ def pick_precision(name: str, device: torch.device) -> torch.dtype | None:
         raise TrainError(f"precision: expected fp32, bf16 or auto, got {name!r}")
     if device.type == "cuda":
         return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
-    return torch.bfloat16 if cpu_has_amx() else None
+    return torch.bfloat16 if cpu_bf16_units() else None
 
 
 def check_stages(cfg: TrainConfig, model: NeuralGIF) -> None:
