@@ -51,6 +51,10 @@ class FieldConfig:
     spin: bool = True
     """Let onnxruntime's worker threads spin between calls (with ``workers=1``: faster for the many
     small calls of a frame; off saves CPU when idle)."""
+    tree: str = "auto"
+    """Profiles that take the nearest posed body vertex's weights (ablation (a), residual f_w): the
+    k-d tree that finds it, ``pykdtree`` (about 3x as fast here; its threads are OpenMP's), ``scipy``
+    (cKDTree) or ``auto`` (pykdtree when installed). Both give the same vertices."""
     flush_denormals: bool = True
     """Flush subnormal floats to zero in the graphs (onnxruntime's ``session.set_denormal_as_zero``):
     the softmax of f_w and the leaky slopes make them, and a CPU takes many cycles for each."""
@@ -151,6 +155,9 @@ class SubjectField:
         providers = [p for p in (cfg.providers or ("CUDAExecutionProvider", "CPUExecutionProvider")) if p in available]
         if not providers:
             raise ValueError(f"providers: none of {list(cfg.providers)} is available (onnxruntime has {available})")
+        from runtime.skin import TREE_KINDS
+        if cfg.tree not in TREE_KINDS:
+            raise ValueError(f"tree: expected one of {', '.join(TREE_KINDS)}, got {cfg.tree!r}")
         if cfg.workers < 0 or cfg.threads < 0:
             raise ValueError(f"workers, threads: expected 0 (automatic) or more, got {cfg.workers}, {cfg.threads}")
         cpu_workers = cfg.workers or cfg.threads or cpu_cores()
@@ -196,21 +203,23 @@ class SubjectField:
         skin = None
         if self.profile.takes_body_weights and self.weights_fn is None:
             from runtime.skin import FrameSkin
-            skin = FrameSkin(self.profile, frame.transforms, None if betas is None else np.array(betas, dtype=np.float64))
+            skin = FrameSkin(self.profile, frame.transforms, None if betas is None else np.array(betas, dtype=np.float64),
+                             tree=self.cfg.tree)
         self._skin, self.frame = skin, frame  # the body first: a frame is never paired with another's body
         return frame
 
     _skin = None
     """This frame's posed body (:mod:`runtime.skin`), for graphs that take its nearest vertex's weights."""
 
-    def body_weights(self, points: np.ndarray) -> np.ndarray:
+    def body_weights(self, points: np.ndarray, workers: int | None = None) -> np.ndarray:
         """(N, 3) posed points -> (N, 24) the nearest posed body vertex's skinning weights (the
-        ``weights_fn`` given, else the profile's body posed for this frame)."""
+        ``weights_fn`` given, else the profile's body posed for this frame); ``workers``: threads of
+        scipy's search (default: the CPU's cores)."""
         if self.weights_fn is not None:
             return np.asarray(self.weights_fn(points), dtype=np.float32).reshape(len(points), -1)
         if self._skin is None:
             raise RuntimeError("set_frame() first")
-        return self._skin.weights(points, cpu_cores())  # the CPU's cores, also beside a GPU's single caller
+        return self._skin.weights(points, cpu_cores() if workers is None else workers)
 
     def _run(self, graph: str, points: np.ndarray, outputs: dict[str, int],
              per_point: dict[str, np.ndarray] | None = None) -> list[np.ndarray]:
@@ -223,17 +232,25 @@ class SubjectField:
         takes = self.profile.inputs[graph]
         feeds = {k: v for k, v in self.frame.feeds().items() if k in takes}
         rows = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in (per_point or {}).items() if k in takes}
-        # the nearest body vertex's weights, once for the whole call (the search uses every core itself)
+        # the nearest body vertex's weights: each piece finds its own on its worker's thread from the
+        # profile's body; a single caller (as beside a GPU) or a caller's ``weights_fn`` (which need
+        # not be thread-safe) finds them for the whole call
         derive = [k for k in ("point_weights", "body_weights") if k in takes and k not in rows]
-        if derive:
+        bounds = split_points(len(pts), self.cfg.chunk, self.workers, self.cfg.min_split)
+        parallel = len(bounds) >= 2 and self.workers >= 2
+        if derive and (not parallel or self.weights_fn is not None):
             w = np.ascontiguousarray(self.body_weights(pts), dtype=np.float32)
             rows.update({k: w for k in derive})
+            derive = []
         names = list(outputs)
         sess = self.sessions[graph]
 
         def piece(lo: int, hi: int) -> None:
             chunk = pts[lo:hi]
             f = {**feeds, "points": chunk, **{k: v[lo:hi] for k, v in rows.items()}}
+            if derive:
+                w = np.ascontiguousarray(self.body_weights(chunk, workers=1), dtype=np.float32)
+                f.update({k: w for k in derive})
             try:
                 res = sess.run(names, f)
             except Exception as e:  # onnxruntime's errors (its own classes): a graph that loads but cannot run
@@ -247,8 +264,7 @@ class SubjectField:
                                        f"{len(chunk)} points (expected {len(chunk)} x {width})")
                 outs[name][lo:hi] = r.reshape(len(chunk), width)
 
-        bounds = split_points(len(pts), self.cfg.chunk, self.workers, self.cfg.min_split)
-        if len(bounds) < 2 or self.workers < 2:
+        if not parallel:
             for lo, hi in bounds:
                 piece(lo, hi)
         else:

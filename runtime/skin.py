@@ -4,10 +4,13 @@ them: a model without f_w copies them (the paper's ablation (a)), a residual f_w
 The profile holds the body's rest vertices and weights; each frame poses them by linear blend
 skinning with the frame's bone transforms (the same ``runtime.body`` code training poses bodies
 with; pose correctives are left out, which the default body has none of) and a k-d tree finds each
-point's nearest vertex.
+point's nearest vertex: pykdtree's, which on the band points of a frame of the walk is about 2x as
+fast as scipy's cKDTree on one thread, with the same answers (``ngif bench field`` times both), or
+scipy's where pykdtree is not installed.
 """
 from __future__ import annotations
 
+import os
 import threading
 
 import numpy as np
@@ -16,11 +19,85 @@ from runtime.body.lbs import skin_points
 from runtime.profile import Profile, ProfileError
 
 
+TREE_KINDS = ("auto", "pykdtree", "scipy")
+_PYKDTREE = None
+_PYKDTREE_LOCK = threading.Lock()
+
+
+def _pykdtree():
+    """pykdtree's KDTree class (None where it is not installed), its queries on one thread: the
+    field's workers share the points out themselves, and pykdtree's own OpenMP threads beside them
+    made a frame of the walk at 128 cells 1.5x slower here. Its bundled OpenMP reads
+    OMP_NUM_THREADS once, when it loads; the variable is set for that moment only."""
+    global _PYKDTREE
+    with _PYKDTREE_LOCK:
+        if _PYKDTREE is None:
+            saved = os.environ.get("OMP_NUM_THREADS")
+            os.environ["OMP_NUM_THREADS"] = "1"
+            try:
+                from pykdtree.kdtree import KDTree
+                _PYKDTREE = KDTree
+            except ImportError:
+                _PYKDTREE = False
+            finally:
+                if saved is None:
+                    os.environ.pop("OMP_NUM_THREADS", None)
+                else:
+                    os.environ["OMP_NUM_THREADS"] = saved
+        return _PYKDTREE or None
+
+
+def have_pykdtree() -> bool:
+    return _pykdtree() is not None
+
+
+class NearestVertex:
+    """Exact nearest neighbours among fixed vertices (float64, as training finds them).
+
+    ``kind``: ``pykdtree`` (one thread a query call), ``scipy`` (cKDTree, ``workers`` threads) or
+    ``auto`` (pykdtree when installed). Queries release the GIL, so threads may share one tree."""
+
+    def __init__(self, vertices: np.ndarray, kind: str = "auto") -> None:
+        if kind not in TREE_KINDS:
+            raise ValueError(f"kind: expected one of {', '.join(TREE_KINDS)}, got {kind!r}")
+        v = np.ascontiguousarray(vertices, dtype=np.float64).reshape(-1, 3)
+        if not len(v) or not np.isfinite(v).all():
+            raise ValueError(f"vertices: expected finite (V, 3) values with V >= 1, got {v.shape}"
+                             + ("" if not len(v) else " with non-finite values"))
+        self.vertices = v
+        self.kind = ("pykdtree" if have_pykdtree() else "scipy") if kind == "auto" else kind
+        if self.kind == "pykdtree":
+            KDTree = _pykdtree()
+            if KDTree is None:
+                raise ValueError("kind: pykdtree is not installed (pip install pykdtree), use 'scipy' or 'auto'")
+            self._tree = KDTree(v, leafsize=16)
+        else:
+            from scipy.spatial import cKDTree
+            self._tree = cKDTree(v)
+
+    def query(self, points: np.ndarray, workers: int = 1) -> np.ndarray:
+        """(N, 3) points -> (N,) index of the nearest vertex (int64)."""
+        pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        if not np.isfinite(pts).all():
+            bad = int(np.flatnonzero(~np.isfinite(pts).all(1))[0])
+            raise ValueError(f"points: expected finite coordinates, got {pts[bad].tolist()} at row {bad}")
+        if self.kind == "scipy":
+            idx = self._tree.query(pts, workers=workers if len(pts) >= 2048 else 1)[1].astype(np.int64)
+        else:
+            idx = self._tree.query(pts, k=1)[1].astype(np.int64)
+        lost = np.flatnonzero(idx >= len(self.vertices))  # "none found": squared distances past float64's range
+        if len(lost):  # argmin |p - v|^2 = argmin |v|^2 - 2 p.v, which does not overflow
+            v = self.vertices
+            idx[lost] = np.argmin((v * v).sum(1)[None] - 2 * pts[lost] @ v.T, axis=1)
+        return idx
+
+
 class FrameSkin:
     """One frame's posed body vertices; ``weights(points)`` -> (N, 24). The tree is built at the
     first call (under a lock, so threads may share one frame) and kept for the frame's later calls."""
 
-    def __init__(self, profile: Profile, transforms: np.ndarray, betas: np.ndarray | None = None) -> None:
+    def __init__(self, profile: Profile, transforms: np.ndarray, betas: np.ndarray | None = None,
+                 tree: str = "auto") -> None:
         profile.require_skin(needed=True)
         if betas is not None and profile.skin_shapedirs is None and not np.allclose(profile.full_betas(betas),
                                                                                      profile.betas):
@@ -29,7 +106,8 @@ class FrameSkin:
         self.profile = profile
         self._transforms = np.asarray(transforms, dtype=np.float64).reshape(-1, 4, 4)
         self._betas = betas
-        self._tree = None
+        self._tree: NearestVertex | None = None
+        self._tree_kind = tree
         self._lock = threading.Lock()
 
     @property
@@ -41,14 +119,12 @@ class FrameSkin:
     def _get_tree(self):
         with self._lock:
             if self._tree is None:
-                from scipy.spatial import cKDTree
-                self._tree = cKDTree(self.vertices)
+                self._tree = NearestVertex(self.vertices, self._tree_kind)
             return self._tree
 
     def nearest(self, points: np.ndarray, workers: int = 1) -> np.ndarray:
         """(N, 3) posed points -> (N,) index of the nearest posed body vertex (``workers`` threads)."""
-        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        return self._get_tree().query(pts, workers=workers if len(pts) >= 2048 else 1)[1]
+        return self._get_tree().query(points, workers)
 
     def weights(self, points: np.ndarray, workers: int = 1) -> np.ndarray:
         """(N, 3) posed points -> (N, 24) the skinning weights of their nearest posed body vertex."""

@@ -69,6 +69,10 @@ def add_parser(sub) -> None:
     fl.add_argument("--threads", type=bounded(int, 0, 1024), default=0, help=FIELD_THREADS_HELP)
     fl.add_argument("--workers", type=int, default=0, help=FIELD_WORKERS_HELP)
     fl.add_argument("--repeat", type=int, default=3, help="timed calls; the best is reported")
+    fl.add_argument("--tree", choices=("auto", "pykdtree", "scipy"), default="auto",
+                    help="profiles that take the nearest body vertex's weights: the k-d tree the SDF path finds it "
+                         "with (default: %(default)s, pykdtree when installed); the lookup alone is also timed "
+                         "with every tree installed")
     add_json_flag(fl)
     fl.set_defaults(func=run_field)
     _add_fuzz_parser(bsub)
@@ -188,7 +192,7 @@ def _time_field(args: argparse.Namespace, prof, label: str, name: str) -> int:
     from runtime.field import FieldConfig, SubjectField
     from runtime.poses import open_motion
     from runtime.poses.model_assets import DEFAULT_MOTION_PATH
-    fld = SubjectField(prof, FieldConfig(chunk=args.chunk, threads=args.threads, workers=args.workers))
+    fld = SubjectField(prof, FieldConfig(chunk=args.chunk, threads=args.threads, workers=args.workers, tree=args.tree))
     seq = open_motion(DEFAULT_MOTION_PATH)
     fr = fld.set_frame(seq.poses[seq.num_frames // 2], seq.trans[seq.num_frames // 2])
     rng = np.random.default_rng(0)
@@ -207,6 +211,15 @@ def _time_field(args: argparse.Namespace, prof, label: str, name: str) -> int:
         res[f"{graph}_ms_per_100k"] = round(1e5 * 1000 * best / args.points, 1)
     head = (f", normal head {res['normal_head_points_per_s']:,} points/s ({res['normal_head_ms_per_100k']} ms per 100k)"
             if prof.has_normal_head else "")
+    if prof.takes_body_weights and prof.has_skin:  # the nearest posed body vertex alone, with each tree
+        from runtime.skin import FrameSkin, have_pykdtree
+        for kind in ("scipy", "pykdtree") if have_pykdtree() else ("scipy",):
+            def lookup(p, kind=kind):  # a new frame each call: the tree's build is part of a frame's cost
+                return FrameSkin(prof, fr.transforms, tree=kind).weights(p, workers=fld.workers)
+            lookup(pts[: args.chunk])
+            best = min(_timed(lookup, pts) for _ in range(max(1, args.repeat)))
+            res[f"nearest_vertex_{kind}_points_per_s"] = int(args.points / best)
+            head += f", nearest body vertex ({kind}) {int(args.points / best):,} points/s"
     fld.close()
     emit(res, args.json, f"{name}: SDF path {res['sdf_points_per_s']:,} points/s "
                          f"({res['sdf_ms_per_100k']} ms per 100k), normal path {res['normal_points_per_s']:,} points/s "

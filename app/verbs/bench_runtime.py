@@ -68,6 +68,9 @@ def add_arguments(p: argparse.ArgumentParser, dest_prefix: str = "") -> None:
     p.add_argument("--workers", dest=d + "workers", metavar="N", type=bounded(int, 0, 1024), default=0, help=FIELD_WORKERS_HELP)
     p.add_argument("--chunk", dest=d + "chunk", metavar="N", type=bounded(int, 1, 1 << 24), default=None,
                    help="points per graph call (default: FieldConfig's)")
+    p.add_argument("--tree", dest=d + "tree", choices=("auto", "pykdtree", "scipy"), default="auto",
+                   help="profiles that take the nearest body vertex's weights: the k-d tree that finds it "
+                        "(default: %(default)s, pykdtree when installed)")
     p.add_argument("--cuda", dest=d + "cuda", action="store_true",
                    help="insist on onnxruntime's CUDA execution provider (an error when it is not there)")
     p.add_argument("--live-seconds", dest=d + "live_seconds", metavar="S", type=bounded(float, 0, 86400), default=4.0,
@@ -89,7 +92,7 @@ def run(args: argparse.Namespace, prefix: str = "") -> int:
     a = {k[len(prefix):]: v for k, v in vars(args).items() if k.startswith(prefix)} if prefix else vars(args)
     res = bench_runtime(**{k: a[k] for k in ("profile", "motion", "frames", "rate", "start", "resolutions", "dense_frames", "cube_frames",
                                                "precision", "compare", "no_reuse", "lipschitz", "coarse_lipschitz", "threads", "workers", "chunk", "cuda", "reuse_mode",
-                                               "normal_source", "live_seconds", "plot")})
+                                               "normal_source", "live_seconds", "plot", "tree")})
     res["command"] = getattr(args, "command_line", "")
     emit(res, args.json, _summary(res))
     return 0
@@ -97,11 +100,20 @@ def run(args: argparse.Namespace, prefix: str = "") -> int:
 
 # -- the measurement ----------------------------------------------------------------------------
 
-def _field(prof, precision: str, threads: int, cuda: bool, chunk: int | None = None, workers: int = 0):
+def _field(prof, precision: str, threads: int, cuda: bool, chunk: int | None = None, workers: int = 0, tree: str = "auto"):
     from runtime.field import FieldConfig, SubjectField
     providers = ("CUDAExecutionProvider",) if cuda else ()
     extra = {"chunk": int(chunk)} if chunk else {}
-    return SubjectField(prof, FieldConfig(precision=precision, threads=threads, workers=workers, providers=providers, **extra))
+    return SubjectField(prof, FieldConfig(precision=precision, threads=threads, workers=workers, providers=providers,
+                                          tree=tree, **extra))
+
+
+def _tree_used(prof, tree: str) -> str | None:
+    """The k-d tree a profile's nearest-body-vertex lookup runs on (None: its graphs need none)."""
+    if not (prof.takes_body_weights and prof.has_skin):
+        return None
+    from runtime.skin import have_pykdtree
+    return ("pykdtree" if have_pykdtree() else "scipy") if tree == "auto" else tree
 
 
 def _frames(n_frames: int, n: int) -> list[int]:
@@ -347,7 +359,7 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
                   compare: str | None = None, no_reuse: bool = False, lipschitz: float | None = None,
                   coarse_lipschitz: float | None = None, threads: int = 0, chunk: int | None = None, workers: int = 0,
                   cuda: bool = False, reuse_mode: str = "track", normal_source: str = "interpolated",
-                  live_seconds: float = 4.0, plot: Path | None = None) -> dict[str, Any]:
+                  live_seconds: float = 4.0, plot: Path | None = None, tree: str = "auto") -> dict[str, Any]:
     import os
     import platform
     from runtime.poses import open_motion
@@ -358,7 +370,7 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
         check_writable(plot, make_folder=True)
     prof = load_profile(profile)
     seq = open_motion(motion or DEFAULT_MOTION_PATH)
-    fld = _field(prof, precision, threads, cuda, chunk, workers)
+    fld = _field(prof, precision, threads, cuda, chunk, workers, tree)
     try:
         if isinstance(resolutions, (list, tuple)):
             resolutions = ",".join(str(r) for r in resolutions)
@@ -390,6 +402,7 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
         "band": {"lipschitz": band.lipschitz, "coarse_lipschitz": band.coarse_lipschitz},
         "reuse_mode": reuse_mode, "normal_source": normal_source if prof.has_normal_head else "exact",
         "frames": idx, "every": every, "playback_fps": round(seq.fps / every, 2), "precision": precision, "reuse": not no_reuse, "providers": list(fld.providers), "workers": fld.workers,
+        "nearest_vertex_tree": _tree_used(prof, tree),
         "cpu_count": os.cpu_count(), "machine": platform.machine(),
         "matmul_peak_gflops": round(peak / 1e9, 1), "matmul_peak_shape": f"8192x{widths[0]} @ {widths[0]}x{widths[0]}",
         "flops_per_point": flops, "resolutions": {}}
@@ -452,7 +465,7 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
             r_out["speedup_vs_dense_cube"] = round(float(np.mean(cube_ms) / np.mean(sparse_ms)), 2)
             out[f"speedup_vs_dense_cube_{res}"] = r_out["speedup_vs_dense_cube"]
             if compare:
-                fq = _field(prof, compare, threads, cuda, chunk, workers)
+                fq = _field(prof, compare, threads, cuda, chunk, workers, tree)
                 rows_q, meshes_q = _timed_frames(fq, seq, idx, res, not no_reuse, set(dense_frames_), timed)
                 r_out[compare] = {
                     "fps": round(1000 * len(rows_q) / sum(r["total_ms"] for r in rows_q), 2),

@@ -146,3 +146,36 @@ def test_onnxruntimes_own_errors_are_named_as_the_graph_failing(residual):
     fld.set_frame(np.zeros(72))
     with pytest.raises(ProfileError, match=r"graphs.sdf: fails to run .*body_weights"):
         fld.sdf(np.zeros((100, 3), np.float32))
+
+
+@pytest.mark.parametrize("kind", ["pykdtree", "scipy"])
+def test_every_tree_finds_the_exact_nearest_vertex(kind, default_body, rng):
+    """Both k-d trees give the brute-force nearest posed vertex, on points near the body and far off it."""
+    from runtime.skin import NearestVertex
+    if kind == "pykdtree":
+        pytest.importorskip("pykdtree")
+    v = pose_body(default_body, rng.normal(scale=0.3, size=72)).vertices[0]
+    pts = np.concatenate([v[rng.integers(0, len(v), 4000)] + rng.normal(scale=0.03, size=(4000, 3)),
+                          rng.uniform(-3, 3, size=(500, 3)), [[1e200, 0, 0], [0, -1e200, 3]]])
+    tree = NearestVertex(v, kind)
+    assert tree.kind == kind
+    got = np.concatenate([tree.query(pts[:2100], workers=2), tree.query(pts[2100:]), tree.query(pts[:0])])
+    want = np.argmin(((pts[:-2, None] - v[None]) ** 2).sum(-1), axis=1)
+    np.testing.assert_array_equal(got[:-2], want)
+    assert got.dtype == np.int64 and set(got[-2:]) <= set(range(len(v)))  # past float64's squares: still a vertex
+    with pytest.raises(ValueError, match=r"points: expected finite coordinates, got \[nan, 0.0, 0.0\] at row 1"):
+        tree.query(np.array([[0.0, 0, 0], [np.nan, 0, 0]]))
+
+
+def test_a_tree_is_refused_bad_vertices_or_an_unknown_kind(default_body):
+    from runtime.field import FieldConfig
+    from runtime.skin import NearestVertex
+    with pytest.raises(ValueError, match="kind: expected one of auto, pykdtree, scipy, got 'octree'"):
+        NearestVertex(np.zeros((3, 3)), "octree")
+    with pytest.raises(ValueError, match="vertices: expected finite"):
+        NearestVertex(np.array([[0.0, np.inf, 0]]))
+    with pytest.raises(ValueError, match="vertices: expected finite"):
+        NearestVertex(np.zeros((0, 3)))
+    prof = load_profile("default")
+    with pytest.raises(ValueError, match="tree: expected one of auto, pykdtree, scipy, got 'octree'"):
+        SubjectField(prof, FieldConfig(tree="octree"))
