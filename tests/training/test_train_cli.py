@@ -248,3 +248,16 @@ def test_set_takes_a_comma_list_for_a_list_field():
     assert cfg.validation.sequences == ("a/random_003", "b/walk")
     assert load_config(TrainConfig, None, ['validation.sequences=["x,y"]']).validation.sequences == ("x,y",)
     assert load_config(TrainConfig, None, ["validation.sequences="]).validation.sequences == ()
+
+
+def test_the_progress_estimate_takes_each_stage_at_its_own_speed():
+    """The bar's time left: a stage's steps at that stage's mean step time, stages not started at the
+    mean of those seen (tqdm's own estimate would put a slow stage's rate on a fast one's steps)."""
+    from training.train.loop import _clock, remaining_seconds
+    stages = [10, 20, 30]
+    assert remaining_seconds(stages, 0, {}) == (0.0, 0.0)
+    assert remaining_seconds(stages, 5, {0: [5.0, 5]}) == (55.0, 5.0)  # everything at 1 s a step
+    # stage 1 at 3 s a step (15 left), stage 2 not started: at the mean of 1 and 3 s
+    assert remaining_seconds(stages, 15, {0: [10.0, 10], 1: [15.0, 5]}) == (15 * 3 + 30 * 2, 45.0)
+    assert remaining_seconds(stages, 60, {0: [10.0, 10], 1: [60.0, 20], 2: [30.0, 30]}) == (0.0, 0.0)
+    assert (_clock(59.4), _clock(61), _clock(3725)) == ("00:59", "01:01", "1:02:05")

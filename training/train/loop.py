@@ -565,9 +565,14 @@ class Trainer:
         barrier(self.dist)  # no rank starts before rank 0 has settled the log
         total = self.cfg.total_steps
         end = total if stop_after is None else min(total, stop_after)
-        bar = tqdm(total=total, initial=self.step, disable=not (progress and main), unit="step", dynamic_ncols=True)
-        t_start = time.perf_counter()
+        # tqdm's own estimate extrapolates the last steps' rate to the whole run, and the stages differ
+        # several-fold in speed: the bar shows :func:`remaining_seconds` instead (each stage's mean
+        # step time so far, the others at the mean of the stages seen)
+        bar = tqdm(total=total, initial=self.step, disable=not (progress and main), unit="step", dynamic_ncols=True,
+                   bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}, {rate_fmt}{postfix}]")
+        t_start = t_last = time.perf_counter()
         rate, steps_done = None, 0
+        stage_time: dict[int, list[float]] = {}
         with open(log_path if main else os.devnull, "a") as log:
             while self.step < end:
                 index, st, _ = self.stage_at(self.step)
@@ -587,8 +592,15 @@ class Trainer:
                 if main and (self.step % self.cfg.checkpoint_every == 0 or stage_end):
                     log.flush()
                     self.save_checkpoint()
+                now = time.perf_counter()
+                seen = stage_time.setdefault(index, [0.0, 0])
+                seen[0] += now - t_last
+                seen[1] += 1
+                t_last = now
                 bar.set_description(f"{st.name} {index + 1}/{len(self.cfg.stages)}")
                 post = {"loss": f"{r.loss:.4g}", "pts/s": f"{rate / 1000:.0f}k"}
+                left, stage_left = remaining_seconds([s.steps for s in self.cfg.stages], self.step, stage_time)
+                post["eta"] = f"{_clock(left)} (stage {_clock(stage_left)})"
                 if "val_near_mm" in row:
                     post["val"] = f"{row['val_near_mm']:.2f}mm"
                 bar.set_postfix(post, refresh=False)
@@ -598,6 +610,31 @@ class Trainer:
         return {"steps": self.step, "seconds": round(secs, 1), "points_per_second": round(rate or 0),
                 "steps_this_run": steps_done, "precision": "bf16" if self.model.autocast_dtype else "fp32",
                 "device": str(self.device), **self.validate()}
+
+
+def remaining_seconds(stage_steps: list[int], step: int, seen: dict[int, list[float]]) -> tuple[float, float]:
+    """Seconds left of the run and of the current stage, after ``step`` steps: each stage's steps
+    at its mean step time so far (``seen``: stage index -> [seconds, steps]); stages not started
+    yet at the mean step time of those seen."""
+    done = [(t / n) for t, n in seen.values() if n]
+    fallback = sum(done) / len(done) if done else 0.0
+    left = stage_left = 0.0
+    start = 0
+    for i, n in enumerate(stage_steps):
+        todo = min(n, max(0, start + n - step))
+        if todo:
+            t, c = seen.get(i, (0.0, 0))
+            secs = todo * (t / c if c else fallback)
+            left += secs
+            if start <= step < start + n:
+                stage_left = secs
+        start += n
+    return left, stage_left
+
+
+def _clock(seconds: float) -> str:
+    s = int(round(seconds))
+    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60:02d}:{s % 60:02d}"
 
 
 def _truncate_log(path: Path, step: int) -> None:
