@@ -19,7 +19,9 @@ def add_parser(sub) -> None:
     p.add_argument("--out", type=Path, metavar="PROFILE.ngif", help="the profile to write")
     p.add_argument("--config", default=None, metavar="FILE|PRESET",
                    help="JSON settings over the defaults, or a preset: ablation-nearest-weights, "
-                        "ablation-no-displacement (the paper's Table 2 ablations, same step budget)")
+                        "ablation-no-displacement (the paper's Table 2 ablations, same step budget), "
+                        "residual-skinning (f_w refines the nearest body vertex's weights: more accurate on the "
+                        "default subject, slower at run time), multi-subject")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE",
                    help="one setting over the file, e.g. --set model.sdf_net.width=256 --set stages.2.steps=8000")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint in the work folder")

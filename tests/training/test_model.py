@@ -384,7 +384,7 @@ def test_training_leaves_subnormal_numbers_alone(bank, tmp_path):
 def test_ablation_presets_keep_the_step_budget(bank, tmp_path):
     from training.train.config import PRESETS
     full = PRESETS["default"]()
-    for name in ("ablation-nearest-weights", "ablation-no-displacement"):
+    for name in ("ablation-nearest-weights", "ablation-no-displacement", "residual-skinning"):
         cfg = PRESETS[name]()
         assert cfg.total_steps == full.total_steps, name
         small = replace(cfg, model=replace(cfg.model, **{k: getattr(SMALL, k) for k in
@@ -394,6 +394,12 @@ def test_ablation_presets_keep_the_step_budget(bank, tmp_path):
         tr = Trainer(small, bank, None, tmp_path / name)
         tr.run(progress=False)
         nets = set(tr.model.networks())
+        if name == "residual-skinning":  # the full model, f_w on the body's weights, stage ii without the point term
+            assert {"weights", "deform"} <= nets and tr.model.cfg.skinning == "residual"
+            f = [st.steps for st in full.stages]
+            assert [st.steps for st in cfg.stages] == [f[0], 2 * f[1], f[2] - f[1], f[3]]
+            assert cfg.stages[1].loss.weights_points == 0 and cfg.stages[1].loss.weights_body > 0
+            continue
         assert "deform" not in nets and (("weights" in nets) == (name == "ablation-no-displacement"))
 
 

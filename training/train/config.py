@@ -217,6 +217,24 @@ def ablation_no_displacement(base: TrainConfig | None = None) -> TrainConfig:
     return replace(base, model=replace(base.model, displacement=False), stages=stages)
 
 
+def residual_skinning(base: TrainConfig | None = None) -> TrainConfig:
+    """The full model with f_w refining the nearest posed body vertex's weights
+    (``model.skinning=residual``): stage ii twice as long (taken from stage iii, so the budget equals
+    ``base``'s) and without the point-weight term, which would pull f_w back to the very weights it
+    corrects. On the default subject's held-out poses (README, "The paper's Table 2 ablations") it
+    scored 1.29 mm and IoU 0.9731 against the default's 1.56 mm and 0.9691, for a slower runtime
+    (each query also looks up its nearest body vertex)."""
+    from dataclasses import replace
+    base = base or TrainConfig()
+    stages = list(base.stages)
+    ii = next(i for i, s in enumerate(stages) if "weights" in s.train and "sdf" in s.train)
+    iii = next(i for i, s in enumerate(stages) if "deform" in s.train)
+    moved = min(stages[ii].steps, stages[iii].steps - 1)
+    stages[ii] = replace(stages[ii], steps=stages[ii].steps + moved, loss=replace(stages[ii].loss, weights_points=0.0))
+    stages[iii] = replace(stages[iii], steps=stages[iii].steps - moved)
+    return replace(base, model=replace(base.model, skinning="residual"), stages=tuple(stages))
+
+
 def multi_subject(base: TrainConfig | None = None, num_betas: int = 10) -> TrainConfig:
     """Sec. 3.4: one model for several body shapes. Betas join every sub-network's input and f_def-beta
     trains wherever f_CSDF trains with the whole field (the end-to-end stages), with the same budget."""
@@ -228,6 +246,7 @@ def multi_subject(base: TrainConfig | None = None, num_betas: int = 10) -> Train
 
 
 PRESETS = {"default": TrainConfig, "ablation-nearest-weights": ablation_nearest_weights,
-           "ablation-no-displacement": ablation_no_displacement, "multi-subject": multi_subject}
-"""Named configurations ``--config NAME`` takes: the default, and the paper's Table 2 ablations
-derived from it (so their step budgets follow the default's)."""
+           "ablation-no-displacement": ablation_no_displacement, "residual-skinning": residual_skinning,
+           "multi-subject": multi_subject}
+"""Named configurations ``--config NAME`` takes: the default, the paper's Table 2 ablations and the
+residual f_w derived from it (so their step budgets follow the default's)."""
