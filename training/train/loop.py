@@ -569,7 +569,7 @@ class Trainer:
         # several-fold in speed: the bar shows :func:`remaining_seconds` instead (each stage's mean
         # step time so far, the others at the mean of the stages seen)
         bar = tqdm(total=total, initial=self.step, disable=not (progress and main), unit="step", dynamic_ncols=True,
-                   bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}, {rate_fmt}{postfix}]")
+                   bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}, {rate_fmt}{postfix}]")
         t_start = t_last = time.perf_counter()
         rate, steps_done = None, 0
         stage_time: dict[int, list[float]] = {}
