@@ -2,28 +2,33 @@
 models the default subject on a walk frame it never trained on."""
 import json
 
+import pytest
+
 from app.cli import main
 from runtime.bundled import PROFILES
 from runtime.profile import load_profile
 
 
-def test_the_bundled_profile_says_how_it_was_made():
-    prof = load_profile(PROFILES["default"])
+@pytest.mark.parametrize("name", sorted(PROFILES))
+def test_the_bundled_profile_says_how_it_was_made(name):
+    prof = load_profile(name)
     meta = prof.meta
-    assert PROFILES["default"].stat().st_size < 5 * 2 ** 20  # a few MB at most
+    assert PROFILES[name].stat().st_size < 5 * 2 ** 20  # a few MB at most
     assert meta["command"].startswith("ngif train ") and meta["subject"]["name"] == "default"
+    assert (PROFILES[name].parent / f"{PROFILES[name].stem}.PROVENANCE.md").exists()
     assert all(c.startswith("ngif synth --subject default") for c in meta["data"]["made_by"].values())
     assert set(meta["data"]["made_by"]) == set(meta["data"]["folders"])
     ev = meta["evaluation"]
     assert ev["command"].startswith("ngif eval ") and ev["frames"] > 0 and ev["mean"]["p2s_mm"] > 0
 
 
-def test_the_bundled_profile_models_an_unseen_walk_frame(tmp_path, capsys):
+@pytest.mark.parametrize("name", sorted(PROFILES))
+def test_the_bundled_profile_models_an_unseen_walk_frame(name, tmp_path, capsys):
     data = tmp_path / "walk"
     assert main(["synth", "--subject", "default", "--motion", "default", "--start", "500", "--frames", "1",
                  "--workers", "1", "--out", str(data), "--json"]) == 0
     capsys.readouterr()
-    assert main(["eval", "--profile", "default", "--data", str(data), "--resolution", "128",
+    assert main(["eval", "--profile", name, "--data", str(data), "--resolution", "128",
                  "--samples", "20000", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["frames"] == 1 and res["skipped_trained_frames"] == 0
