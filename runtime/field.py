@@ -53,8 +53,9 @@ class FieldConfig:
     small calls of a frame; off saves CPU when idle)."""
     tree: str = "auto"
     """Profiles that take the nearest posed body vertex's weights (ablation (a), residual f_w): the
-    k-d tree that finds it, ``pykdtree`` (about 3x as fast here; its threads are OpenMP's), ``scipy``
-    (cKDTree) or ``auto`` (pykdtree when installed). Both give the same vertices."""
+    k-d tree that finds it, ``pykdtree`` (about 2x as fast as cKDTree on one thread here; one
+    thread per field worker, each on its share of the points), ``scipy`` (cKDTree) or ``auto``
+    (pykdtree when installed). Both give the same vertices."""
     flush_denormals: bool = True
     """Flush subnormal floats to zero in the graphs (onnxruntime's ``session.set_denormal_as_zero``):
     the softmax of f_w and the leaky slopes make them, and a CPU takes many cycles for each."""
