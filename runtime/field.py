@@ -156,9 +156,8 @@ class SubjectField:
         providers = [p for p in (cfg.providers or ("CUDAExecutionProvider", "CPUExecutionProvider")) if p in available]
         if not providers:
             raise ValueError(f"providers: none of {list(cfg.providers)} is available (onnxruntime has {available})")
-        from runtime.skin import TREE_KINDS
-        if cfg.tree not in TREE_KINDS:
-            raise ValueError(f"tree: expected one of {', '.join(TREE_KINDS)}, got {cfg.tree!r}")
+        from runtime.skin import check_tree_kind
+        check_tree_kind(cfg.tree, "tree")
         if cfg.workers < 0 or cfg.threads < 0:
             raise ValueError(f"workers, threads: expected 0 (automatic) or more, got {cfg.workers}, {cfg.threads}")
         cpu_workers = cfg.workers or cfg.threads or cpu_cores()

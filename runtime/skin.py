@@ -51,6 +51,18 @@ def have_pykdtree() -> bool:
     return _pykdtree() is not None
 
 
+def check_tree_kind(kind: str, field: str = "kind") -> None:
+    """Refuse a tree kind not in :data:`TREE_KINDS`, naming the setting ``field``."""
+    if kind not in TREE_KINDS:
+        raise ValueError(f"{field}: expected one of {', '.join(TREE_KINDS)}, got {kind!r}")
+
+
+def resolve_tree(kind: str) -> str:
+    """The tree ``kind`` means: ``auto`` is pykdtree when installed, else scipy."""
+    check_tree_kind(kind)
+    return ("pykdtree" if have_pykdtree() else "scipy") if kind == "auto" else kind
+
+
 class NearestVertex:
     """Exact nearest neighbours among fixed vertices (float64, as training finds them).
 
@@ -58,14 +70,13 @@ class NearestVertex:
     ``auto`` (pykdtree when installed). Queries release the GIL, so threads may share one tree."""
 
     def __init__(self, vertices: np.ndarray, kind: str = "auto") -> None:
-        if kind not in TREE_KINDS:
-            raise ValueError(f"kind: expected one of {', '.join(TREE_KINDS)}, got {kind!r}")
+        check_tree_kind(kind)
         v = np.ascontiguousarray(vertices, dtype=np.float64).reshape(-1, 3)
         if not len(v) or not np.isfinite(v).all():
             raise ValueError(f"vertices: expected finite (V, 3) values with V >= 1, got {v.shape}"
                              + ("" if not len(v) else " with non-finite values"))
         self.vertices = v
-        self.kind = ("pykdtree" if have_pykdtree() else "scipy") if kind == "auto" else kind
+        self.kind = resolve_tree(kind)
         if self.kind == "pykdtree":
             KDTree = _pykdtree()
             if KDTree is None:

@@ -19,6 +19,7 @@ def add_parser(sub) -> None:
     # Plain `ngif bench --profile P --motion FILE` is the runtime benchmark (issue 9's command line);
     # its options get their own dests so a subcommand's defaults cannot overwrite them.
     from app.verbs import bench_runtime
+    from runtime.skin import TREE_KINDS
     bench_runtime.add_arguments(p, dest_prefix="rt_")
     add_json_flag(p)
     p.set_defaults(func=lambda a: bench_runtime.run(a, prefix="rt_"))
@@ -69,7 +70,7 @@ def add_parser(sub) -> None:
     fl.add_argument("--threads", type=bounded(int, 0, 1024), default=0, help=FIELD_THREADS_HELP)
     fl.add_argument("--workers", type=int, default=0, help=FIELD_WORKERS_HELP)
     fl.add_argument("--repeat", type=int, default=3, help="timed calls; the best is reported")
-    fl.add_argument("--tree", choices=("auto", "pykdtree", "scipy"), default="auto",
+    fl.add_argument("--tree", choices=TREE_KINDS, default="auto",
                     help="profiles that take the nearest body vertex's weights: the k-d tree the SDF path finds it "
                          "with (default: %(default)s, pykdtree when installed); the lookup alone is also timed "
                          "with every tree installed")

@@ -24,6 +24,7 @@ from app.verbs.common import FIELD_THREADS_HELP, FIELD_WORKERS_HELP, UsageError,
 def add_arguments(p: argparse.ArgumentParser, dest_prefix: str = "") -> None:
     """The runtime benchmark's options (``dest_prefix`` keeps them apart from a subcommand's own)."""
     from runtime.grid import REUSE_MODES
+    from runtime.skin import TREE_KINDS
     from runtime.surface import NORMAL_SOURCES
     d = dest_prefix
     p.add_argument("--profile", dest=d + "profile", metavar="PROFILE", default="default",
@@ -68,7 +69,7 @@ def add_arguments(p: argparse.ArgumentParser, dest_prefix: str = "") -> None:
     p.add_argument("--workers", dest=d + "workers", metavar="N", type=bounded(int, 0, 1024), default=0, help=FIELD_WORKERS_HELP)
     p.add_argument("--chunk", dest=d + "chunk", metavar="N", type=bounded(int, 1, 1 << 24), default=None,
                    help="points per graph call (default: FieldConfig's)")
-    p.add_argument("--tree", dest=d + "tree", choices=("auto", "pykdtree", "scipy"), default="auto",
+    p.add_argument("--tree", dest=d + "tree", choices=TREE_KINDS, default="auto",
                    help="profiles that take the nearest body vertex's weights: the k-d tree that finds it "
                         "(default: %(default)s, pykdtree when installed)")
     p.add_argument("--cuda", dest=d + "cuda", action="store_true",
@@ -112,8 +113,8 @@ def _tree_used(prof, tree: str) -> str | None:
     """The k-d tree a profile's nearest-body-vertex lookup runs on (None: its graphs need none)."""
     if not (prof.takes_body_weights and prof.has_skin):
         return None
-    from runtime.skin import have_pykdtree
-    return ("pykdtree" if have_pykdtree() else "scipy") if tree == "auto" else tree
+    from runtime.skin import resolve_tree
+    return resolve_tree(tree)
 
 
 def _frames(n_frames: int, n: int) -> list[int]:
