@@ -80,3 +80,37 @@ def test_scan_with_a_hole_keeps_inside_outside_far_from_it(rng):
     far = (np.abs(r - 0.4) > 0.03) & (p[:, 2] < 0.2)  # away from the surface and from the hole
     S, _, _ = signed_distance(p[far], v, f)
     assert np.array_equal(S < 0, r[far] < 0.4)
+
+
+def test_spatial_order_is_a_local_permutation(rng):
+    from training.data.sampling import spatial_order
+    p = rng.uniform(-1, 1, size=(5000, 3))
+    o = spatial_order(p)
+    assert np.array_equal(np.sort(o), np.arange(len(p)))
+    step = lambda q: np.linalg.norm(np.diff(q, axis=0), axis=1).mean()  # noqa: E731
+    assert step(p[o]) < 0.25 * step(p)  # neighbours in the order are neighbours in space
+    assert len(spatial_order(np.zeros((0, 3)))) == 0
+    assert np.array_equal(spatial_order(np.ones((4, 3))), np.arange(4))  # no extent: kept in order
+    q = p[:6].copy()
+    q[2, 1] = np.nan
+    q[4, 0] = np.inf
+    assert list(spatial_order(q)[-2:]) == [2, 4]
+
+
+def test_in_spatial_order_answers_in_the_callers_order(rng):
+    """Every returned array comes back row for row; the answers equal the unordered query's."""
+    import igl
+    from training.data.sampling import in_spatial_order
+    p = rng.uniform(-1, 1, size=(300, 3))
+    seen = []
+
+    def query(q):
+        seen.append(q)
+        return q * 2.0, np.arange(len(q))
+    doubled, rank = in_spatial_order(query, p)
+    np.testing.assert_array_equal(doubled, p * 2.0)
+    assert not np.array_equal(seen[0], p)  # the query did see another order
+    np.testing.assert_array_equal(seen[0][rank], p)
+    v, f = icosphere(0.4, 3)
+    d = in_spatial_order(lambda q: igl.point_mesh_squared_distance(q, v, f)[0], p)
+    np.testing.assert_array_equal(d, igl.point_mesh_squared_distance(p, v, f)[0])

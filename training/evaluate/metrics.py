@@ -13,7 +13,7 @@ from typing import Callable
 
 import numpy as np
 
-from training.data.sampling import sample_surface
+from training.data.sampling import in_spatial_order, sample_surface
 
 
 @dataclass(frozen=True)
@@ -38,17 +38,16 @@ class MetricsConfig:
 def point_to_mesh(points: np.ndarray, v: np.ndarray, f: np.ndarray) -> np.ndarray:
     """(N,) distance of each point to the triangle mesh (exact, point-to-triangle)."""
     import igl
-    d2, _, _ = igl.point_mesh_squared_distance(np.ascontiguousarray(points, np.float64),
-                                               np.ascontiguousarray(v, np.float64), np.ascontiguousarray(f, np.int64))
+    v, f = np.ascontiguousarray(v, np.float64), np.ascontiguousarray(f, np.int64)
+    d2 = in_spatial_order(lambda p: igl.point_mesh_squared_distance(p, v, f)[0], points)
     return np.sqrt(np.maximum(d2, 0.0))
 
 
 def inside(points: np.ndarray, v: np.ndarray, f: np.ndarray) -> np.ndarray:
     """(N,) bool: inside the mesh by fast generalized winding number (robust to small holes)."""
     import igl
-    w = igl.fast_winding_number(np.ascontiguousarray(v, np.float64), np.ascontiguousarray(f, np.int64),
-                                np.ascontiguousarray(points, np.float64))
-    return w > 0.5
+    v, f = np.ascontiguousarray(v, np.float64), np.ascontiguousarray(f, np.int64)
+    return in_spatial_order(lambda p: igl.fast_winding_number(v, f, p), points) > 0.5
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:
