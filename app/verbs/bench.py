@@ -38,9 +38,11 @@ def add_parser(sub) -> None:
                         description="Time point sampling (surface, near-surface SDF, normals, body targets).")
     m.add_argument("dataset", nargs="?", type=Path, default=None,
                    help="scan folder (default: make --scans synthetic scans first)")
-    m.add_argument("--scans", type=bounded(int, 1, 100_000), default=4,
-                   help="synthetic scans to make when no dataset is given (default: %(default)s)")
-    m.add_argument("--points", type=int, default=20000, help="points per set (surface and each sigma)")
+    m.add_argument("--scans", type=bounded(int, 1, 100_000), default=None,
+                   help="synthetic scans to make when no dataset is given (default: 4), or at most this "
+                        "many of the dataset's, evenly spaced (default: all)")
+    m.add_argument("--points", type=bounded(int, 1, 10_000_000), default=20000,
+                   help="points per set (surface and each sigma; the uniform set keeps training's size)")
     m.add_argument("--workers", type=bounded(int, 1, 256), default=min(2, os.cpu_count() or 1),
                    help="processes (default: %(default)s)")
     add_json_flag(m)
@@ -121,6 +123,7 @@ def run_synth(args: argparse.Namespace) -> int:
 
 
 def run_sampling(args: argparse.Namespace) -> int:
+    import numpy as np
     from training.data.cache import build_cache
     from training.data.sampling import SamplingConfig
     from training.data.scans import open_dataset
@@ -128,13 +131,15 @@ def run_sampling(args: argparse.Namespace) -> int:
         root = args.dataset
         if root is None:
             root = Path(d) / "scans"
-            _make_scans(args.scans, root, 6.0, workers=args.workers)
+            _make_scans(args.scans or 4, root, 6.0, workers=args.workers)
         records = open_dataset(root)
+        if args.scans and len(records) > args.scans:
+            records = [records[i] for i in np.linspace(0, len(records) - 1, args.scans).round().astype(int)]
         cfg = SamplingConfig(surface=args.points, per_sigma=args.points)
         t = time.perf_counter()
         r = build_cache(records, Path(d) / "cache", cfg, workers=args.workers, progress=False)
         secs = time.perf_counter() - t
-    pts = len(records) * (cfg.surface + cfg.per_sigma * len(cfg.sigmas))
+    pts = len(records) * (cfg.surface + cfg.per_sigma * len(cfg.sigmas) + cfg.uniform)
     res = {"bench": "sampling", "scans": len(records), "points_per_scan": pts // len(records),
            "workers": args.workers, "seconds": round(secs, 3), "scans_per_second": round(len(records) / secs, 3),
            "points_per_second": int(pts / secs), "computed": r["computed"], **_machine()}
