@@ -44,14 +44,21 @@ class SamplingConfig:
     seed: int = 0
 
 
-def sample_surface(v: np.ndarray, f: np.ndarray, n: int, rng: np.random.Generator
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Area-uniform points (n, 3), their faces (n,), barycentric coordinates (n, 3)."""
+def face_probabilities(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """(F,) each face's share of the mesh's area (what :func:`sample_surface` draws faces by)."""
     tri = v[f]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     if area.sum() <= 0:
         raise ValueError("mesh has zero area")
-    face = rng.choice(len(f), size=n, p=area / area.sum())
+    return area / area.sum()
+
+
+def sample_surface(v: np.ndarray, f: np.ndarray, n: int, rng: np.random.Generator,
+                   face_p: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Area-uniform points (n, 3), their faces (n,), barycentric coordinates (n, 3).
+    ``face_p``: :func:`face_probabilities` of this mesh, when the caller draws from it several times."""
+    tri = v[f]
+    face = rng.choice(len(f), size=n, p=face_probabilities(v, f) if face_p is None else face_p)
     r1, r2 = rng.uniform(size=(2, n))
     s = np.sqrt(r1)
     bary = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
@@ -114,7 +121,8 @@ def sample_scan(v: np.ndarray, f: np.ndarray, pose: np.ndarray, betas: np.ndarra
     from scipy.spatial import cKDTree
     rng = np.random.default_rng([cfg.seed, seed])
     vn = vertex_normals(v, f)
-    pts, face, bary = sample_surface(v, f, cfg.surface, rng)
+    face_p = face_probabilities(v, f)
+    pts, face, bary = sample_surface(v, f, cfg.surface, rng, face_p)
     nrm = np.einsum("nk,nkc->nc", bary, vn[f[face]])
     nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
     pb = pose_body(body, pose, betas, trans)
@@ -131,7 +139,7 @@ def sample_scan(v: np.ndarray, f: np.ndarray, pose: np.ndarray, betas: np.ndarra
     # One distance query for all sigmas: the AABB tree and winding-number data are built once.
     near = []
     for sigma in cfg.sigmas:
-        base, _, _ = sample_surface(v, f, cfg.per_sigma, rng)
+        base, _, _ = sample_surface(v, f, cfg.per_sigma, rng, face_p)
         near.append(base + rng.normal(scale=sigma, size=base.shape))
     if cfg.uniform:
         lo, hi = v.min(0) - cfg.box_padding, v.max(0) + cfg.box_padding
