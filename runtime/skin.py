@@ -64,7 +64,8 @@ def resolve_tree(kind: str) -> str:
 
 
 class NearestVertex:
-    """Exact nearest neighbours among fixed vertices (float64, as training finds them).
+    """Exact nearest neighbours among fixed vertices (float64): training's sample cache finds its
+    blend-weight targets with it, and the runtime the weights those profiles take.
 
     ``kind``: ``pykdtree`` (one thread a query call), ``scipy`` (cKDTree, ``workers`` threads) or
     ``auto`` (pykdtree when installed). Queries release the GIL, so threads may share one tree."""

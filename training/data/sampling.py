@@ -24,6 +24,7 @@ import numpy as np
 
 from runtime.body import BodyModel, pose_body
 from runtime.mesh import barycentric, vertex_normals
+from runtime.skin import NearestVertex
 
 
 @dataclass(frozen=True)
@@ -118,7 +119,6 @@ def signed_distance(points: np.ndarray, v: np.ndarray, f: np.ndarray) -> tuple[n
 def sample_scan(v: np.ndarray, f: np.ndarray, pose: np.ndarray, betas: np.ndarray | None, trans: np.ndarray,
                 body: BodyModel, cfg: SamplingConfig = SamplingConfig(), seed: int = 0) -> dict[str, np.ndarray]:
     """All samples of one scan (see the module docstring for the arrays)."""
-    from scipy.spatial import cKDTree
     rng = np.random.default_rng([cfg.seed, seed])
     vn = vertex_normals(v, f)
     face_p = face_probabilities(v, f)
@@ -127,10 +127,11 @@ def sample_scan(v: np.ndarray, f: np.ndarray, pose: np.ndarray, betas: np.ndarra
     nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
     pb = pose_body(body, pose, betas, trans)
     bverts = pb.vertices[0]
-    tree = cKDTree(bverts)
+    # the runtime's lookup (scipy's tree here: its answers are the ones the caches were made with)
+    tree = NearestVertex(bverts, "scipy")
     out: dict[str, np.ndarray] = {
         "surface_points": pts.astype(np.float32), "surface_normals": nrm.astype(np.float32),
-        "surface_body_index": tree.query(pts, workers=-1)[1].astype(np.int32),
+        "surface_body_index": tree.query(pts, workers=-1).astype(np.int32),
         "sigmas": np.asarray(cfg.sigmas, dtype=np.float64),
         "body_vertices": bverts.astype(np.float32),
         "pose": np.asarray(pose, np.float64), "trans": np.asarray(trans, np.float64),
@@ -150,7 +151,7 @@ def sample_scan(v: np.ndarray, f: np.ndarray, pose: np.ndarray, betas: np.ndarra
         b = barycentric(C, v[f[I]])
         n = np.einsum("nk,nkc->nc", b, vn[f[I]])
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-        idx = tree.query(P, workers=-1)[1]
+        idx = tree.query(P, workers=-1)
         names = [f"near{k}" for k in range(len(cfg.sigmas))] + (["uniform"] if cfg.uniform else [])
         starts = np.cumsum([0] + [len(a) for a in near])
         for name, a, b in zip(names, starts[:-1], starts[1:]):
