@@ -10,11 +10,14 @@ BODIES: dict[str, Path] = {"default": ASSETS / "default_body.npz"}
 """Bundled SMPL-format bodies by name (see ``runtime/assets/default_body.PROVENANCE.md``)."""
 MOTIONS: dict[str, Path] = {"default": ASSETS / "cmu_12_01_walk.bvh", "cmu_12_01_walk": ASSETS / "cmu_12_01_walk.bvh"}
 """Bundled motions by name (see ``runtime/assets/cmu_12_01_walk.SOURCE.txt``)."""
-PROFILES: dict[str, Path] = {"default": ASSETS / "default_profile.ngif", "residual": ASSETS / "residual_profile.ngif"}
+PROFILES: dict[str, Path] = {"default": ASSETS / "default_profile.ngif", "residual": ASSETS / "residual_profile.ngif",
+                             "contact": ASSETS / "contact_profile.ngif"}
 """Bundled subject profiles by name, each trained by the command in its metadata: ``default`` is the
 default subject (the paper's model); ``residual`` the same subject with f_w refining the nearest
 body vertex's weights (``--config residual-skinning``): more accurate on held-out poses, slower at
-run time (see ``runtime/assets/residual_profile.PROVENANCE.md``)."""
+run time (see ``runtime/assets/residual_profile.PROVENANCE.md``); ``contact`` that with a second
+skinning where an arm touches the body or the clothes (``--config residual-contact``): the most
+accurate, and the slowest (``runtime/assets/contact_profile.PROVENANCE.md``)."""
 
 
 def resolve(registry: dict[str, Path], name_or_path: str | Path | None) -> Path:

@@ -187,6 +187,9 @@ class SubjectField:
         self.providers = self.sessions["sdf"].get_providers()
         self.frame: FrameConstants | None = None
         self.queries = 0
+        self.contact_queries = 0
+        """Points of contact evaluated a second time, with their second skinning (``model.contact_radius``)."""
+        self._count_lock = threading.Lock()
         self._pool: ThreadPoolExecutor | None = None
         self._pool_lock = threading.Lock()
 
@@ -233,36 +236,80 @@ class SubjectField:
         feeds = {k: v for k, v in self.frame.feeds().items() if k in takes}
         rows = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in (per_point or {}).items() if k in takes}
         # the nearest body vertex's weights: each piece finds its own on its worker's thread from the
-        # profile's body; a single caller (as beside a GPU) or a caller's ``weights_fn`` (which need
-        # not be thread-safe) finds them for the whole call
+        # profile's body (a single caller, as beside a GPU, with all the cores' threads); a caller's
+        # ``weights_fn`` (which need not be thread-safe) finds them for the whole call
         derive = [k for k in ("point_weights", "body_weights") if k in takes and k not in rows]
         bounds = split_points(len(pts), self.cfg.chunk, self.workers, self.cfg.min_split)
         parallel = len(bounds) >= 2 and self.workers >= 2
-        if derive and (not parallel or self.weights_fn is not None):
+        if derive and self.weights_fn is not None:
             w = np.ascontiguousarray(self.body_weights(pts), dtype=np.float32)
             rows.update({k: w for k in derive})
             derive = []
+        tree_workers = 1 if parallel else cpu_cores()
         names = list(outputs)
         sess = self.sessions[graph]
+        radius = self.profile.contact_radius if derive else 0.0
 
-        def piece(lo: int, hi: int) -> None:
-            chunk = pts[lo:hi]
-            f = {**feeds, "points": chunk, **{k: v[lo:hi] for k, v in rows.items()}}
-            if derive:
-                w = np.ascontiguousarray(self.body_weights(chunk, workers=1), dtype=np.float32)
-                f.update({k: w for k in derive})
+        def call(s, want: list[str], f: dict) -> list[np.ndarray]:
             try:
-                res = sess.run(names, f)
+                return s.run(want, f)
             except Exception as e:  # onnxruntime's errors (its own classes): a graph that loads but cannot run
                 if not (isinstance(e, RuntimeError) or type(e).__module__.startswith("onnxruntime")):
                     raise
                 raise ProfileError(f"{self.profile.path}: graphs.{graph}: fails to run ({str(e)[:200]})") from None
+
+        W = self.profile.skin_weights
+        per_row = {"points", *derive, *rows}
+
+        def rows_of(f: dict, sel: np.ndarray, graph_: str) -> dict:
+            """``f``'s per-point inputs at rows ``sel`` with ``graph_``'s constants."""
+            want = self.profile.inputs[graph_]
+            consts = {k: v for k, v in self.frame.feeds().items() if k in want}
+            return {**consts, **{k: v[sel] for k, v in f.items() if k in per_row and k in want}}
+
+        def piece(lo: int, hi: int) -> None:
+            chunk = pts[lo:hi]
+            f = {**feeds, "points": chunk, **{k: v[lo:hi] for k, v in rows.items()}}
+            sel = fa = None
+            if derive:
+                idx = self._skin.nearest(chunk, tree_workers)
+                f.update({k: W[idx] for k in derive})
+                if radius > 0:  # points in contact: a second skinning, the smaller signed distance kept
+                    sel, alt = self._skin.contact(chunk, idx, radius, tree_workers)
+                    fa = {k: W[alt] for k in derive}  # the second skinning, rows ``sel``
+                    with self._count_lock:
+                        self.contact_queries += len(sel)
+                    if len(sel) and "sdf" not in outputs:
+                        # a graph without the distance (the normal path): the SDF graph picks each
+                        # point's skinning, and the graph runs once with the winners
+                        all_rows = np.arange(len(sel))
+                        da = call(self.sessions["sdf"], ["sdf"], rows_of(f, sel, "sdf"))[0].reshape(-1)
+                        db = call(self.sessions["sdf"], ["sdf"], {**rows_of(f, sel, "sdf"),
+                                                                   **{k: v for k, v in fa.items()
+                                                                      if k in self.profile.inputs["sdf"]}})[0].reshape(-1)
+                        win = all_rows[db < da]
+                        for k in derive:
+                            f[k] = f[k].copy()
+                            f[k][sel[win]] = fa[k][win]
+                        sel = None
+                    elif not len(sel):
+                        sel = None
+            res = call(sess, names, f)
             for name, r in zip(names, res):
                 width = outputs[name]
                 if r.size != len(chunk) * width:
                     raise ProfileError(f"{self.profile.path}: graphs.{graph}: gave {name} of shape {r.shape} for "
                                        f"{len(chunk)} points (expected {len(chunk)} x {width})")
-                outs[name][lo:hi] = r.reshape(len(chunk), width)
+            res = [r.reshape(len(chunk), outputs[name]) for name, r in zip(names, res)]
+            if sel is not None:
+                second = {**rows_of(f, sel, graph), **fa}
+                alt_res = [r.reshape(len(sel), outputs[name]) for name, r in zip(names, call(sess, names, second))]
+                k = names.index("sdf")
+                better = alt_res[k][:, 0] < res[k][sel, 0]
+                for r, a in zip(res, alt_res):
+                    r[sel[better]] = a[better]
+            for name, r in zip(names, res):
+                outs[name][lo:hi] = r
 
         if not parallel:
             for lo, hi in bounds:

@@ -123,6 +123,13 @@ class Profile:
         return self.needs_point_weights or any("body_weights" in spec for spec in self.inputs.values())
 
     @property
+    def contact_radius(self) -> float:
+        """Metres (``model.contact_radius``): a point whose nearest body vertex is on an arm, and that
+        lies this close to a vertex off the arms, is skinned both ways and keeps the smaller signed
+        distance (``runtime.skin.FrameSkin.contact``); 0: one skinning, the nearest vertex's."""
+        return float((self.meta.get("model") or {}).get("contact_radius", 0.0))
+
+    @property
     def has_skin(self) -> bool:
         """The profile holds the body's vertices and weights, so the runtime finds those weights itself."""
         return self.skin_vertices is not None
@@ -264,6 +271,11 @@ def _check_header(path: Path, meta: dict) -> None:
     tp = meta.get("training_poses", [])
     if not isinstance(tp, list) or not all(isinstance(x, str) for x in tp):
         raise _fail(path, "training_poses: expected a list of pose identities (strings)")
+    model = meta.get("model", {})
+    r = model.get("contact_radius", 0.0) if isinstance(model, dict) else None
+    if isinstance(r, bool) or not isinstance(r, (int, float)) or not (0 <= r <= 0.5):
+        raise _fail(path, f"model.contact_radius: expected metres in [0, 0.5], got {r!r}"
+                    if isinstance(model, dict) else f"model: expected an object, got {type(model).__name__}")
     b = meta.get("bounds")
     if not isinstance(b, dict) or not isinstance(b.get("margin"), (int, float)) or not (0 < b["margin"] < 2):
         raise _fail(path, f"bounds.margin: expected metres in (0, 2), got {None if not isinstance(b, dict) else b.get('margin')!r}")

@@ -20,6 +20,15 @@ from runtime.profile import Profile, ProfileError
 
 
 TREE_KINDS = ("auto", "pykdtree", "scipy")
+
+ARM_JOINTS = tuple(range(16, 24))
+"""SMPL's shoulders, elbows, wrists and hands. A point near an arm and the rest of the body at once
+(a hand on a skirt, an arm against the side) belongs to either; see :meth:`FrameSkin.contact`."""
+
+
+def arm_vertices(weights: np.ndarray) -> np.ndarray:
+    """(V, 24) skinning weights -> (V,) bool: the vertices whose largest weight is an arm joint's."""
+    return np.isin(np.asarray(weights).argmax(1), ARM_JOINTS)
 _PYKDTREE = None
 _PYKDTREE_LOCK = threading.Lock()
 
@@ -103,6 +112,34 @@ class NearestVertex:
             idx[lost] = np.argmin((v * v).sum(1)[None] - 2 * pts[lost] @ v.T, axis=1)
         return idx
 
+    def within(self, points: np.ndarray, radius: float, workers: int = 1) -> np.ndarray:
+        """(N, 3) finite points -> (N,) index of the nearest vertex, -1 where none lies within ``radius``."""
+        pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        if not len(pts):
+            return np.zeros(0, dtype=np.int64)
+        if self.kind == "scipy":
+            idx = self._tree.query(pts, distance_upper_bound=float(radius),
+                                   workers=workers if len(pts) >= 2048 else 1)[1].astype(np.int64)
+        else:
+            idx = self._tree.query(pts, k=1, distance_upper_bound=float(radius))[1].astype(np.int64)
+        idx[(idx < 0) | (idx >= len(self.vertices))] = -1
+        return idx
+
+
+def contact_alternatives(points: np.ndarray, nearest: np.ndarray, arm: np.ndarray, others: "NearestVertex",
+                         others_index: np.ndarray, radius: float, workers: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """The second skinning of points in contact: of the points (N, 3) whose ``nearest`` (N,) body
+    vertex is an ``arm`` (V,) vertex, those within ``radius`` of a vertex off the arms (``others``,
+    a tree over those vertices, ``others_index`` their indices in the body). Returns their rows
+    (K,) and that vertex (K,). Training and the runtime take both skinnings for these points and
+    keep the smaller signed distance: the union of the arm and what it touches."""
+    rows = np.flatnonzero(arm[nearest])
+    if not len(rows) or radius <= 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    j = others.within(points[rows], radius, workers)
+    keep = j >= 0
+    return rows[keep], others_index[j[keep]]
+
 
 class FrameSkin:
     """One frame's posed body vertices; ``weights(points)`` -> (N, 24). The tree is built at the
@@ -119,6 +156,7 @@ class FrameSkin:
         self._transforms = np.asarray(transforms, dtype=np.float64).reshape(-1, 4, 4)
         self._betas = betas
         self._tree: NearestVertex | None = None
+        self._others: tuple[NearestVertex, np.ndarray, np.ndarray] | None = None
         self._tree_kind = tree
         self._lock = threading.Lock()
 
@@ -133,6 +171,26 @@ class FrameSkin:
             if self._tree is None:
                 self._tree = NearestVertex(self.vertices, self._tree_kind)
             return self._tree
+
+    def _get_others(self) -> tuple[NearestVertex, np.ndarray, np.ndarray]:
+        """(tree over the vertices off the arms, their body indices, the arm mask), built once a frame."""
+        with self._lock:
+            if self._others is None:
+                arm = arm_vertices(self.profile.skin_weights)
+                index = np.flatnonzero(~arm)
+                if not len(index):
+                    raise ProfileError(f"{self.profile.path}: body.npz: skin_weights: every vertex belongs to an "
+                                       "arm joint, so contact has no second skinning")
+                v = self._tree.vertices if self._tree is not None else self.vertices
+                self._others = (NearestVertex(v[index], self._tree_kind), index, arm)
+            return self._others
+
+    def contact(self, points: np.ndarray, nearest: np.ndarray, radius: float, workers: int = 1
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """Points in contact (:func:`contact_alternatives`): their rows and second body vertex."""
+        others, index, arm = self._get_others()
+        pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        return contact_alternatives(pts, np.asarray(nearest), arm, others, index, radius, workers)
 
     def nearest(self, points: np.ndarray, workers: int = 1) -> np.ndarray:
         """(N, 3) posed points -> (N,) index of the nearest posed body vertex (``workers`` threads)."""

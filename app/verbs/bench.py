@@ -49,11 +49,18 @@ def add_parser(sub) -> None:
     m.set_defaults(func=run_sampling)
     t = bsub.add_parser("train", help="training points per second, f32 and bf16, per stage",
                         description="Time optimisation steps (forward, backward, Adam) of every training stage on "
-                                    "stand-in samples, in float32 and bf16 autocast, with the default networks or "
-                                    "those of --config/--set.")
+                                    "stand-in samples (or a dataset's, --data), in float32 and bf16 autocast, with "
+                                    "the default networks or those of --config/--set.")
     t.add_argument("--config", default=None, help="JSON training settings or a preset (as ngif train --config)")
     t.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE",
                    help="one setting, as ngif train --set")
+    t.add_argument("--data", type=Path, action="append", default=None, metavar="DIR",
+                   help="time on this dataset's training samples (its sample cache, made where missing, as ngif "
+                        "train makes it); repeat for several. Default: stand-in samples around the bare body")
+    t.add_argument("--scans", type=bounded(int, 1, 10 ** 6), default=0,
+                   help="with --data: that many scans, evenly spaced (default: all)")
+    t.add_argument("--precision", choices=("both", "fp32", "bf16"), default="both",
+                   help="precisions timed (default: both)")
     t.add_argument("--steps", type=int, default=30, help="timed steps per stage and precision")
     t.add_argument("--threads", type=bounded(int, 0, 1024), default=0, help="torch threads (0: all cores)")
     add_json_flag(t)
@@ -154,10 +161,16 @@ def run_train(args: argparse.Namespace) -> int:
     from training.train.config import PRESETS, TrainConfig
     from training.train.loop import cpu_bf16_units
     cfg = load_config(TrainConfig, args.config, args.overrides, presets=PRESETS)
-    r = bench_training(cfg, steps=args.steps, threads=args.threads)
+    bank = None
+    if args.data:
+        from training.train.run import dataset_bank
+        bank = dataset_bank(args.data, cfg, scans=args.scans, progress=True)
+    precisions = ("fp32", "bf16") if args.precision == "both" else (args.precision,)
+    r = bench_training(cfg, steps=args.steps, threads=args.threads, bank=bank, precisions=precisions)
     units = cpu_bf16_units()
     res = {"bench": "train", **r, "amx": units == "amx_bf16", "bf16_units": units, **_machine()}
-    lines = [f"training throughput, batch of {r['batch_points']} points, {r['threads']} threads "
+    lines = [f"training throughput on {r['samples']} samples ({r['scans']} scans), batch of {r['batch_points']} points, "
+             f"{r['threads']} threads "
              f"(bf16 matrix instructions: {units or 'none, so precision=auto trains in fp32 on this CPU'}):"]
     for stage, v in r["stages"].items():
         lines.append(f"  {stage:10s} " + "  ".join(f"{p} {x['points_per_s']:>9,} points/s ({x['steps_per_s']:.1f} steps/s)"

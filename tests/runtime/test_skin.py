@@ -179,3 +179,52 @@ def test_a_tree_is_refused_bad_vertices_or_an_unknown_kind(default_body):
     prof = load_profile("default")
     with pytest.raises(ValueError, match="tree: expected one of auto, pykdtree, scipy, got 'octree'"):
         SubjectField(prof, FieldConfig(tree="octree"))
+
+
+def test_points_in_contact_keep_the_smaller_distance_of_their_two_skinnings(tmp_path, default_body, rng):
+    """``model.contact_radius``: the field skins a point whose nearest body vertex is on an arm, near a
+    vertex off the arms, both ways (brute force here) and keeps the torch model's smaller distance,
+    with that skinning's features; the normal path takes the same skinning."""
+    from runtime.skin import arm_vertices
+    model, prof = _export(tmp_path, replace(SMALL, skinning="residual", contact_radius=0.05), "contact.ngif")
+    assert prof.contact_radius == 0.05
+    fld = SubjectField(prof)
+    pose = rng.normal(scale=0.3, size=72)
+    fld.set_frame(pose)
+    v = pose_body(default_body, pose).vertices[0]
+    pts = (v[rng.integers(0, len(v), 6000)] + rng.normal(scale=0.03, size=(6000, 3))).astype(np.float32)
+    p64 = pts.astype(np.float64)
+    arm = arm_vertices(default_body.weights)
+    d = ((p64[:, None] - v[None]) ** 2).sum(-1)
+    first = d.argmin(1)
+    others = np.flatnonzero(~arm)
+    second = others[d[:, others].argmin(1)]
+    contact = arm[first] & (np.sqrt(d[np.arange(len(p64)), second]) < 0.05)
+    assert 50 < contact.sum() < len(pts) / 2
+    fr = fld.frame
+    t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32))  # noqa: E731
+    frames = Frames(t(fr.transforms)[None], t(fr.joints)[None], t(fr.rest_joints)[None], t(fr.pose).reshape(1, 24, 3))
+    W = default_body.weights
+    with torch.no_grad():
+        a = model(t(pts)[None], frames, prior=t(W[first])[None], bounded=True, with_normals=True)
+        b = model(t(pts)[None], frames, prior=t(W[second])[None], bounded=True, with_normals=True)
+    took = contact & (b["sdf"][0] < a["sdf"][0]).numpy()
+    assert took.sum() > 10
+    q0 = fld.contact_queries
+    s, feats = fld.sdf_features(pts)
+    assert fld.contact_queries - q0 == contact.sum()
+    np.testing.assert_allclose(s, np.where(took, b["sdf"][0], a["sdf"][0]), atol=2e-5)
+    np.testing.assert_allclose(feats[:, :24], np.where(took[:, None], b["weights"][0], a["weights"][0]), atol=2e-5)
+    n = fld.normals(pts)
+    want = np.where(took[:, None], b["normals"][0], a["normals"][0])
+    ok = np.abs(s) > 1e-4  # a near-tie between the two skinnings may go either way in float32
+    np.testing.assert_allclose(n[ok], want[ok], atol=2e-4)
+
+
+def test_a_bad_contact_radius_is_refused_naming_the_field(residual, tmp_path):
+    from tests.training.test_evaluate import _rewrite
+    _, prof = residual
+    for bad in (-0.1, float("nan"), "5cm", True):
+        path = _rewrite(prof.path, tmp_path / "bad.ngif", edit_json=lambda m: m.setdefault("model", {}).update(contact_radius=bad))
+        with pytest.raises(ProfileError, match=r"model.contact_radius: expected metres in \[0, 0.5\]"):
+            load_profile(path)

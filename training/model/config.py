@@ -37,6 +37,12 @@ class ModelConfig:
     prior_floor: float = 1e-3
     """``residual``: the prior's weights are floored at this before their log, so f_w can give a
     joint the nearest body vertex has no weight for some (a logit of log(1 / prior_floor) for even odds)."""
+    contact_radius: float = 0.0
+    """Metres; ``residual`` and ``nearest_body`` only. A point whose nearest posed body vertex is on an
+    arm (a shoulder, elbow, wrist or hand joint's) and that lies this close to a vertex off the arms
+    (a hand on the skirt, an arm against the side) is un-posed by both vertices' weights and keeps
+    the smaller signed distance: the union of the two parts, as SNARF keeps the best of its
+    correspondences. Training and the runtime do the same; 0: one skinning."""
     displacement: bool = True
     """Use f_def (Sec. 3.2); off is the second ablation of Table 2."""
     weights_net: MLPConfig = field(default_factory=lambda: MLPConfig(width=128, depth=3))

@@ -257,6 +257,11 @@ class NeuralGIF(nn.Module):
             raise ValueError(f"model.skinning: expected one of {', '.join(SKINNING_KINDS)}, got {cfg.skinning!r}")
         if not (0.0 < cfg.prior_floor < 1.0):
             raise ValueError(f"model.prior_floor: expected a number between 0 and 1, got {cfg.prior_floor!r}")
+        if not (0.0 <= cfg.contact_radius <= 0.5):
+            raise ValueError(f"model.contact_radius: expected metres in [0, 0.5], got {cfg.contact_radius!r}")
+        if cfg.contact_radius > 0 and cfg.skinning == "learned":
+            raise ValueError("model.contact_radius: needs skinning 'residual' or 'nearest_body' (the second skinning "
+                             "is a second body vertex's weights)")
         if cfg.theta_encoding not in THETA_ENCODINGS:
             raise ValueError(f"model.theta_encoding: expected one of {', '.join(THETA_ENCODINGS)}, "
                              f"got {cfg.theta_encoding!r}")
@@ -438,6 +443,44 @@ class NeuralGIF(nn.Module):
         if with_normals:
             out["normals"] = self.posed_normals(p_c, feat, T, frames)
         return out
+
+    def contact_forward(self, points: Tensor, frames: Frames, contact: Tensor | None,
+                        contact_weights: Tensor | None, **kwargs) -> dict[str, Tensor]:
+        """:meth:`forward` with the second skinning of the points in contact (``model.contact_radius``):
+        where ``contact`` (F, P) is set, the point is also run with ``contact_weights`` (F, P, 24) as
+        its body weights (``point_weights`` or ``prior``, as this model takes them; ``kwargs`` are
+        :meth:`forward`'s), and ``sdf`` and ``normals`` come from the skinning of smaller signed
+        distance; ``weights``, ``canonical`` and ``offset`` stay the first skinning's, and
+        ``contact_offset`` (K, 3) holds the second's offsets (for the regulariser). Both skinnings go
+        through the networks in one call (the contact points appended to each frame's)."""
+        if contact is None or contact_weights is None or not kwargs.get("with_sdf", True) or not bool(contact.any()):
+            return self(points, frames, **kwargs)
+        F, P = contact.shape
+        counts = contact.sum(1)
+        M = int(counts.max())
+        # each frame's contact points first (stable, so in their order), padded to the longest frame's count
+        order = torch.argsort((~contact).to(torch.int8), dim=1, stable=True)[:, :M]
+        valid = torch.arange(M, device=points.device)[None] < counts[:, None]
+
+        def take(t: Tensor) -> Tensor:
+            return t.gather(1, order[..., None].expand(-1, -1, t.shape[-1]))
+
+        kw = dict(kwargs)
+        for key in ("point_weights", "prior"):
+            if kw.get(key) is not None:
+                kw[key] = torch.cat([kw[key], take(contact_weights)], 1)
+        both = self(torch.cat([points, take(points)], 1), frames, **kw)
+        r = {k: v[:, :P] for k, v in both.items()}
+        rb = {k: v[:, P:] for k, v in both.items()}
+        sa = r["sdf"].gather(1, order)
+        second = valid & (rb["sdf"] < sa)
+        r["sdf"] = r["sdf"].scatter(1, order, torch.where(second, rb["sdf"], sa))
+        if "normals" in r:
+            na = take(r["normals"])
+            r["normals"] = r["normals"].scatter(1, order[..., None].expand_as(na),
+                                                torch.where(second[..., None], rb["normals"], na))
+        r["contact_offset"] = rb["offset"][valid]
+        return r
 
     def posed_normals(self, p_c: Tensor, feat: tuple[Tensor, Tensor | None], T: Tensor, frames: Frames) -> Tensor:
         """n* = normalise(R_blend f_norm(...)) (Eq. 5), R_blend the rotation part of sum_i w_i B_i;

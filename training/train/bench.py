@@ -40,14 +40,21 @@ def standin_bank(body: BodyModel, scans: int = 8, points: int = 4096, seed: int 
 
 
 def bench_training(cfg: TrainConfig, steps: int = 30, warmup: int = 5, precisions: tuple[str, ...] = ("fp32", "bf16"),
-                   threads: int = 0) -> dict:
-    """Points per second of every stage of ``cfg`` (forward + backward + Adam), per precision."""
+                   threads: int = 0, bank: SampleBank | None = None) -> dict:
+    """Points per second of every stage of ``cfg`` (forward + backward + Adam), per precision, on
+    ``bank`` (default: stand-in samples around the bare body)."""
     import tempfile
-    body = load_body_model()
-    bank = standin_bank(body)
+    samples = "dataset" if bank is not None else "stand-in"
+    if bank is None:
+        bank = standin_bank(load_body_model()).with_contact(cfg.model.contact_radius)
     b = cfg.batch
     res: dict = {"batch_points": b.frames * (b.surface + sum(b.near) + b.uniform + b.body),
-                 "threads": threads or torch.get_num_threads(), "stages": {}}
+                 "threads": threads or torch.get_num_threads(), "samples": samples, "scans": bank.num_scans,
+                 "stages": {}}
+    if cfg.model.contact_radius > 0 and bank.sets["surface"].contact_index is not None:
+        # of the bank's points (a batch draws more of them where the errors are: batch.focus)
+        res["contact_fraction"] = round(float(np.mean([float((ps.contact_index >= 0).float().mean())
+                                                       for ps in bank.sets.values()])), 4)
     for prec in precisions:
         for k, st in enumerate(cfg.stages):
             one = replace(cfg, stages=(replace(st, steps=warmup + steps),), precision=prec, threads=threads,

@@ -235,6 +235,19 @@ def residual_skinning(base: TrainConfig | None = None) -> TrainConfig:
     return replace(base, model=replace(base.model, skinning="residual"), stages=tuple(stages))
 
 
+def residual_contact(base: TrainConfig | None = None, radius: float = 0.10) -> TrainConfig:
+    """``residual-skinning`` with a second skinning where an arm touches the rest of the body or the
+    clothes (``model.contact_radius``, 10 cm): such a point keeps the smaller signed distance of the
+    arm's skinning and that of its nearest vertex off the arms, so the model need not bend one
+    canonical SDF around a hand held against the skirt. On the default subject's held-out poses
+    (README, "Contact skinning") 1.18 mm and IoU 0.9763 against the residual f_w's 1.28 mm and
+    0.9736; training takes about a third longer, and the runtime about 15 % (the points in contact
+    run the graphs twice)."""
+    from dataclasses import replace
+    cfg = residual_skinning(base)
+    return replace(cfg, model=replace(cfg.model, contact_radius=radius))
+
+
 def multi_subject(base: TrainConfig | None = None, num_betas: int = 10) -> TrainConfig:
     """Sec. 3.4: one model for several body shapes. Betas join every sub-network's input and f_def-beta
     trains wherever f_CSDF trains with the whole field (the end-to-end stages), with the same budget."""
@@ -247,6 +260,6 @@ def multi_subject(base: TrainConfig | None = None, num_betas: int = 10) -> Train
 
 PRESETS = {"default": TrainConfig, "ablation-nearest-weights": ablation_nearest_weights,
            "ablation-no-displacement": ablation_no_displacement, "residual-skinning": residual_skinning,
-           "multi-subject": multi_subject}
+           "residual-contact": residual_contact, "multi-subject": multi_subject}
 """Named configurations ``--config NAME`` takes: the default, the paper's Table 2 ablations and the
 residual f_w derived from it (so their step budgets follow the default's)."""

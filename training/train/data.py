@@ -6,7 +6,7 @@ are drawn with a seeded ``torch.Generator``, so a run (and a resumed run) is rep
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +58,11 @@ class Batch:
     """(F, P) weight of each point in the SDF loss (by the set it was drawn from); None: all 1."""
     target_weights: Tensor | None = None
     """(F, P, 24) what f_w is taught at the points (``PointWeightsConfig``); None: ``nearest_weights``."""
+    contact_weights: Tensor | None = None
+    """(F, P, 24) the second skinning of points in contact (the weights of their second body vertex),
+    where ``contact`` is set; None: no contact skinning."""
+    contact: Tensor | None = None
+    """(F, P) bool: the point has a second skinning, and its SDF is the smaller of the two."""
     scan_index: Tensor | None = None
     """(F,) int64 the bank's scans these are (for ``SampleBank.record_errors``)."""
     point_index: Tensor | None = None
@@ -90,10 +95,14 @@ class PointSet:
     """(S, P) int64 nearest posed body vertex."""
     target_weights: Tensor | None = None
     """(S, P, 24) float16 blend weights f_w is taught at each point; None: the nearest vertex's."""
+    contact_index: Tensor | None = None
+    """(S, P) int64 the second body vertex of points in contact (``model.contact_radius``), -1 for
+    the rest; None: no point has a second skinning."""
 
     def index(self, i: Tensor) -> "PointSet":
         t = None if self.target_weights is None else self.target_weights[i]
-        return PointSet(self.points[i], self.sdf[i], self.normals[i], self.body_index[i], t)
+        c = None if self.contact_index is None else self.contact_index[i]
+        return PointSet(self.points[i], self.sdf[i], self.normals[i], self.body_index[i], t, c)
 
 
 def diffused_weights(points: np.ndarray, body_vertices: np.ndarray, nearest: np.ndarray,
@@ -254,9 +263,35 @@ class SampleBank:
             w = diffused_weights(pts, self.body_vertices[s].numpy().astype(np.float64), idx, W, cfg).astype(np.float16)
             for n, part in zip(names, np.split(w, np.cumsum(sizes)[:-1])):
                 out[n][s] = torch.from_numpy(part)
-        sets = {n: PointSet(ps.points, ps.sdf, ps.normals, ps.body_index, out[n]) for n, ps in self.sets.items()}
-        return SampleBank(ids=self.ids, sequences=self.sequences, sets=sets, body_vertices=self.body_vertices,
-                          body_weights=self.body_weights, frames=self.frames, sigmas=self.sigmas, poses=self.poses)
+        sets = {n: replace(ps, target_weights=out[n]) for n, ps in self.sets.items()}
+        return replace(self, sets=sets)
+
+    def with_contact(self, radius: float, progress: bool = False) -> "SampleBank":
+        """This bank with each point's second skinning (``model.contact_radius``): for a point whose
+        nearest body vertex is on an arm, the nearest vertex off the arms within ``radius`` metres
+        (``runtime.skin.contact_alternatives``, what the runtime does each frame), -1 for the rest."""
+        if not radius > 0:
+            return self
+        from tqdm import tqdm
+
+        from runtime.skin import NearestVertex, arm_vertices, contact_alternatives
+        arm = arm_vertices(self.body_weights.numpy())
+        others = np.flatnonzero(~arm)
+        if not len(others):
+            raise SampleError("model.contact_radius: every body vertex belongs to an arm joint; no second skinning")
+        names = list(self.sets)
+        sizes = [self.sets[n].points.shape[1] for n in names]
+        out = {n: torch.full((self.num_scans, k), -1, dtype=torch.int64) for n, k in zip(names, sizes)}
+        for s in tqdm(range(self.num_scans), desc="contact", unit="scan", disable=not progress):
+            pts = np.concatenate([self.sets[n].points[s].numpy() for n in names]).astype(np.float64)
+            idx = np.concatenate([self.sets[n].body_index[s].numpy() for n in names])
+            tree = NearestVertex(self.body_vertices[s].numpy()[others], "scipy")
+            rows, alt = contact_alternatives(pts, idx, arm, tree, others, radius)
+            full = np.full(len(pts), -1, dtype=np.int64)
+            full[rows] = alt
+            for n, part in zip(names, np.split(full, np.cumsum(sizes)[:-1])):
+                out[n][s] = torch.from_numpy(part)
+        return replace(self, sets={n: replace(ps, contact_index=out[n]) for n, ps in self.sets.items()})
 
     def subset(self, idx: list[int]) -> "SampleBank":
         i = torch.as_tensor(idx, dtype=torch.int64)
@@ -279,7 +314,7 @@ class SampleBank:
 
     def _gather(self, scans: Tensor, counts: dict[str, int], gen: torch.Generator | None, first: bool = False,
                 focus: float = 0.0, floor: float = 0.0):
-        pts, sdf, nrm, idx, tw, ks, nfs = [], [], [], [], [], [], []
+        pts, sdf, nrm, idx, tw, ks, nfs, ci = [], [], [], [], [], [], [], []
         for name, n in counts.items():
             ps = self.sets[name]
             avail = ps.points.shape[1]
@@ -300,9 +335,18 @@ class SampleBank:
             nrm.append(ps.normals[s, k])
             idx.append(ps.body_index[s, k])
             tw.append(None if ps.target_weights is None else ps.target_weights[s, k])
+            ci.append(None if ps.contact_index is None else ps.contact_index[s, k])
         targets = None if any(t is None for t in tw) else torch.cat(tw, 1).float()
+        contact = None if any(c is None for c in ci) else torch.cat(ci, 1)
         return (torch.cat(pts, 1), torch.cat(sdf, 1), torch.cat(nrm, 1), torch.cat(idx, 1), targets, torch.cat(ks, 1),
-                tuple(nfs))
+                tuple(nfs), contact)
+
+    def _contact_fields(self, c: Tensor | None) -> dict:
+        """The Batch fields of the second skinning, from the gathered points' second body vertices ``c``."""
+        if c is None:
+            return {}
+        has = c >= 0
+        return {"contact": has, "contact_weights": self.body_weights[c.clamp_min(0)]}
 
     def _scans(self, cfg: BatchConfig, gen: torch.Generator, focus: bool) -> Tensor:
         """``cfg.frames`` scans, without repeats while there are enough; with ``focus`` and a scan
@@ -326,8 +370,8 @@ class SampleBank:
         scans drawn as hard examples (:meth:`start_focus` first)."""
         scans = self._scans(cfg, gen, focus)
         counts = self.counts(cfg)
-        pts, sdf, nrm, idx, targets, picked, nfs = self._gather(scans, counts, gen, focus=cfg.focus if focus else 0.0,
-                                                                floor=cfg.focus_floor)
+        pts, sdf, nrm, idx, targets, picked, nfs, contact = self._gather(
+            scans, counts, gen, focus=cfg.focus if focus else 0.0, floor=cfg.focus_floor)
         vb = torch.randint(self.body_vertices.shape[1], (len(scans), cfg.body), generator=gen)
         per_set = {"surface": cfg.surface_weight, "uniform": cfg.uniform_weight,
                    **{f"near{k}": w for k, w in enumerate(cfg.near_weights)}}
@@ -338,15 +382,17 @@ class SampleBank:
         return Batch(frames=self.frames.index(scans), points=pts, sdf=sdf, normals=nrm,
                      nearest_weights=self.body_weights[idx], body_points=self.body_vertices[scans[:, None], vb],
                      body_weights=self.body_weights[vb], sdf_weight=weight, target_weights=targets,
-                     scan_index=scans, point_index=picked, drawn=tuple(counts.items()), focused=nfs)
+                     scan_index=scans, point_index=picked, drawn=tuple(counts.items()), focused=nfs,
+                     **self._contact_fields(contact))
 
     def fixed(self, scans: list[int], counts: dict[str, int]) -> Batch:
         """A deterministic batch (the first points of each set): for validation."""
         s = torch.as_tensor(scans, dtype=torch.int64)
-        pts, sdf, nrm, idx, targets, _, _ = self._gather(s, counts, None, first=True)
+        pts, sdf, nrm, idx, targets, _, _, contact = self._gather(s, counts, None, first=True)
         empty = torch.zeros(len(scans), 0, 3)
         return Batch(frames=self.frames.index(s), points=pts, sdf=sdf, normals=nrm, nearest_weights=self.body_weights[idx],
-                     body_points=empty, body_weights=torch.zeros(len(scans), 0, 24), target_weights=targets)
+                     body_points=empty, body_weights=torch.zeros(len(scans), 0, 24), target_weights=targets,
+                     **self._contact_fields(contact))
 
 
 def split_sequences(sequences: list[str], held_out: tuple[str, ...], fraction: float, seed: int

@@ -408,9 +408,12 @@ class Trainer:
             out["weights_body"] = self.weights_distance(wb, b.body_weights)
         if needs_field:
             if L.sdf or L.offset or L.normal:
-                r = m(b.points, b.frames, point_weights=pw, prior=prior, with_sdf=bool(L.sdf), with_normals=bool(L.normal),
-                      displacement=st.displacement)
-                w = r["weights"]
+                kw = dict(point_weights=pw, prior=prior, with_sdf=bool(L.sdf), with_normals=bool(L.normal),
+                          displacement=st.displacement)
+                # with model.contact_radius, points in contact are skinned twice and keep the smaller distance
+                r = m.contact_forward(b.points, b.frames, b.contact, b.contact_weights, **kw) \
+                    if m.cfg.contact_radius > 0 else m(b.points, b.frames, **kw)
+                w = r["weights"]  # f_w's weights at the nearest-vertex skinning, what weights_points teaches
             else:
                 r, w = {}, m.blend_weights(b.points, b.frames, prior)
             if L.weights_points:
@@ -420,7 +423,10 @@ class Trainer:
                 self._sdf_error = err.detach()
                 out["sdf"] = err.mean() if b.sdf_weight is None else (err * b.sdf_weight).sum() / b.sdf_weight.sum()
             if L.offset:
-                out["offset"] = (r["offset"] ** 2).sum(-1).mean()
+                off = r["offset"].reshape(-1, 3)
+                if "contact_offset" in r:  # the second skinning's offsets are kept small too
+                    off = torch.cat([off, r["contact_offset"]])
+                out["offset"] = (off ** 2).sum(-1).mean()
                 if "shape_offset" in r:  # ||dp_beta||^2 as well: the shape offset stays small too
                     out["offset"] = out["offset"] + (r["shape_offset"] ** 2).sum(-1).mean()
             if L.normal:
@@ -486,7 +492,11 @@ class Trainer:
         for f in range(b.points.shape[0]):  # one scan at a time keeps memory flat
             fr = b.frames.index(torch.tensor([f], device=self.device))
             pw = None if pw_all is None else pw_all[f:f + 1]
-            r = m(b.points[f:f + 1], fr, point_weights=pw, prior=None if prior_all is None else prior_all[f:f + 1])
+            kw = dict(point_weights=pw, prior=None if prior_all is None else prior_all[f:f + 1])
+            if m.cfg.contact_radius > 0 and b.contact is not None:
+                r = m.contact_forward(b.points[f:f + 1], fr, b.contact[f:f + 1], b.contact_weights[f:f + 1], **kw)
+            else:
+                r = m(b.points[f:f + 1], fr, **kw)
             err = (r["sdf"] - b.sdf[f:f + 1]).abs()[0]
             surf = b.sdf[f] == 0
             for key, mask in (("surface", surf), ("near", ~surf)):

@@ -167,6 +167,28 @@ def _sample_shard(sets, cfg: TrainConfig, info, body, cache: Path | None, progre
     return scans, computed
 
 
+def dataset_bank(data: list[Path], cfg: TrainConfig, scans: int = 0, cache: Path | None = None,
+                 body_path: Path | None = None, progress: bool = False) -> SampleBank:
+    """The sample bank ``ngif train`` would train on (every scan's cache, sampled where missing;
+    ``scans`` > 0: that many, evenly spaced), with the f_w targets and second skinnings ``cfg`` asks
+    for: what ``ngif bench train --data`` times."""
+    body = load_body_model(body_path)
+    sets = open_datasets(data, body, None, 1.0)
+    files, seqs = [], []
+    for st in sets:
+        r = build_cache(st.records, cache_root(st.root, cache), cfg.sampling, body=body,
+                        workers=cfg.cache_workers, progress=progress)
+        files += r["files"]
+        seqs += st.sequences
+    if scans and scans < len(files):
+        keep = np.linspace(0, len(files) - 1, scans).round().astype(int)
+        files, seqs = [files[i] for i in keep], [seqs[i] for i in keep]
+    bank = SampleBank.load(files, seqs, body)
+    if any(st.loss.weights_points for st in cfg.stages) and cfg.model.skinning != "nearest_body":
+        bank = bank.with_point_weights(cfg.point_weights, progress=progress)
+    return bank.with_contact(cfg.model.contact_radius, progress=progress)
+
+
 def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | None = None, resume: bool = False,
                   cache: Path | None = None, body_path: Path | None = None, layout: str | None = None,
                   scale: float = 1.0, progress: bool = True, command: str = "") -> dict:
@@ -210,6 +232,8 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
     bank = SampleBank.load(files, seqs, body)
     if any(st.loss.weights_points for st in cfg.stages) and cfg.model.skinning != "nearest_body":
         bank = bank.with_point_weights(cfg.point_weights, progress=progress and main)
+    if cfg.model.contact_radius > 0:  # each point's second skinning, once for the whole run
+        bank = bank.with_contact(cfg.model.contact_radius, progress=progress and main)
     tr = [i for i, q in enumerate(seqs) if q in train_seqs]
     va = [i for i, q in enumerate(seqs) if q in val_seqs]
     train_bank, val_bank = bank.subset(tr), (bank.subset(va) if va else None)
