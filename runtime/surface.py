@@ -160,6 +160,7 @@ class SurfaceExtractor:
         fld, cfg = self.field, self.cfg
         spec = grid_for_frame(fld, cfg)
         field_ms, book_ms = [0.0], [0.0]  # graph calls; recording the normals' features (timed with the normals)
+        contact0 = getattr(fld, "contact_queries", 0)
         head = (cfg.predicted_normals and cfg.normal_source == "interpolated"
                 and getattr(fld.profile, "has_normal_head", False))
         log = NodeFeatures(spec, self._rows) if head else None
@@ -223,7 +224,7 @@ class SurfaceExtractor:
             timings={"field": field_ms[0], "grid": band_ms - field_ms[0] - book_ms[0], "mesh": mesh_ms,
                      "normals": normals_ms},
             counters={"queries": grid.queries, "normal_queries": len(mesh.vertices) if cfg.predicted_normals else 0,
-                      "normal_fallbacks": fallbacks,
+                      "normal_fallbacks": fallbacks, "contact_queries": getattr(fld, "contact_queries", 0) - contact0,
                       "vertices": len(mesh.vertices), "faces": len(mesh.faces), "reused": float(grid.reused),
                       "dense_nodes": n[0] * n[1] * n[2]})
 

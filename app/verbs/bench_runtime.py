@@ -423,6 +423,8 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
             "stage_ms": stages, "queries_per_frame": int(q.mean()), "queries_max": int(q.max()),
             "normal_queries_per_frame": int(np.mean([r["normal_queries"] for r in rows])),
             "normal_fallbacks_per_frame": round(float(np.mean([r.get("normal_fallbacks", 0) for r in rows])), 1),
+            # points run through a graph a second time, with their contact skinning (model.contact_radius)
+            "contact_queries_per_frame": int(np.mean([r.get("contact_queries", 0) for r in rows])),
             "query_fraction": round(float((q / dn).mean()), 5), "query_fraction_max": round(float((q / dn).max()), 5),
             "query_fraction_of_cube": round(float(q.mean() / (res + 1) ** 3), 5),
             "dense_nodes": int(dn.mean()), "reused_frames": int(sum(r["reused"] for r in rows)),

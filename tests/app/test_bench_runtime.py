@@ -30,6 +30,7 @@ def test_bench_runtime_json(capsys, tmp_path):
     assert png.stat().st_size > 1000
     # interpolated normals (the default) against the whole normal path, on the kept frame
     assert res["normal_source"] == "interpolated" and r["normal_fallbacks_per_frame"] == 0
+    assert r["contact_queries_per_frame"] == 0  # the default profile skins once
     assert 0 <= r["normals_vs_exact_deg"]["median"] < 2.0
     # the same benchmark as a subcommand
     assert main(["bench", "runtime", "--frames", "3", "--resolutions", "32", "--dense-frames", "0",

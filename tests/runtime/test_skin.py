@@ -228,3 +228,17 @@ def test_a_bad_contact_radius_is_refused_naming_the_field(residual, tmp_path):
         path = _rewrite(prof.path, tmp_path / "bad.ngif", edit_json=lambda m: m.setdefault("model", {}).update(contact_radius=bad))
         with pytest.raises(ProfileError, match=r"model.contact_radius: expected metres in \[0, 0.5\]"):
             load_profile(path)
+
+
+def test_the_bundled_contact_profile_counts_its_second_runs_per_frame(walk_seq):
+    """``--profile contact``: a walk frame (hands beside the skirt) runs some points twice, and the
+    frame's counters say how many; the residual profile runs none."""
+    from runtime.surface import SurfaceConfig, SurfaceExtractor
+    seen = {}
+    for name in ("contact", "residual"):
+        fld = SubjectField(load_profile(name))
+        fld.set_frame(walk_seq.poses[100], walk_seq.trans[100])
+        s = SurfaceExtractor(fld, SurfaceConfig(resolution=64)).extract()
+        assert s.counters["contact_queries"] == fld.contact_queries
+        seen[name] = (s.counters["contact_queries"], s.counters["queries"])
+    assert 0 < seen["contact"][0] < 0.5 * seen["contact"][1] and seen["residual"][0] == 0
