@@ -29,6 +29,8 @@ ARM_JOINTS = tuple(range(16, 24))
 def arm_vertices(weights: np.ndarray) -> np.ndarray:
     """(V, 24) skinning weights -> (V,) bool: the vertices whose largest weight is an arm joint's."""
     return np.isin(np.asarray(weights).argmax(1), ARM_JOINTS)
+
+
 _PYKDTREE = None
 _PYKDTREE_LOCK = threading.Lock()
 
