@@ -233,7 +233,8 @@ class SubjectField:
         pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
         outs = {k: np.empty((len(pts), w), dtype=np.float32) for k, w in outputs.items()}
         takes = self.profile.inputs[graph]
-        feeds = {k: v for k, v in self.frame.feeds().items() if k in takes}
+        frame_feeds = self.frame.feeds()
+        feeds = {k: v for k, v in frame_feeds.items() if k in takes}
         rows = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in (per_point or {}).items() if k in takes}
         # the nearest body vertex's weights: each piece finds its own on its worker's thread from the
         # profile's body (a single caller, as beside a GPU, with all the cores' threads); a caller's
@@ -264,8 +265,8 @@ class SubjectField:
         def rows_of(f: dict, sel: np.ndarray, graph_: str) -> dict:
             """``f``'s per-point inputs at rows ``sel`` with ``graph_``'s constants."""
             want = self.profile.inputs[graph_]
-            consts = {k: v for k, v in self.frame.feeds().items() if k in want}
-            return {**consts, **{k: v[sel] for k, v in f.items() if k in per_row and k in want}}
+            return {**{k: v for k, v in frame_feeds.items() if k in want},
+                    **{k: v[sel] for k, v in f.items() if k in per_row and k in want}}
 
         def piece(lo: int, hi: int) -> None:
             chunk = pts[lo:hi]
@@ -274,26 +275,26 @@ class SubjectField:
             if derive:
                 idx = self._skin.nearest(chunk, tree_workers)
                 f.update({k: W[idx] for k in derive})
-                if radius > 0:  # points in contact: a second skinning, the smaller signed distance kept
-                    sel, alt = self._skin.contact(chunk, idx, radius, tree_workers)
-                    fa = {k: W[alt] for k in derive}  # the second skinning, rows ``sel``
-                    with self._count_lock:
-                        self.contact_queries += len(sel)
-                    if len(sel) and "sdf" not in outputs:
-                        # a graph without the distance (the normal path): the SDF graph picks each
-                        # point's skinning, and the graph runs once with the winners
-                        all_rows = np.arange(len(sel))
-                        da = call(self.sessions["sdf"], ["sdf"], rows_of(f, sel, "sdf"))[0].reshape(-1)
-                        db = call(self.sessions["sdf"], ["sdf"], {**rows_of(f, sel, "sdf"),
-                                                                   **{k: v for k, v in fa.items()
-                                                                      if k in self.profile.inputs["sdf"]}})[0].reshape(-1)
-                        win = all_rows[db < da]
-                        for k in derive:
-                            f[k] = f[k].copy()
-                            f[k][sel[win]] = fa[k][win]
-                        sel = None
-                    elif not len(sel):
-                        sel = None
+            if radius > 0:  # points in contact: a second skinning, the smaller signed distance kept
+                sel, alt = self._skin.contact(chunk, idx, radius, tree_workers)
+                with self._count_lock:
+                    self.contact_queries += len(sel)
+                fa = {k: W[alt] for k in derive}  # the second skinning, rows ``sel``
+                if not len(sel):
+                    sel = None
+                elif "sdf" not in outputs:
+                    # a graph without the distance (the normal path): the SDF graph picks each
+                    # point's skinning, and the graph runs once with the winners
+                    first = rows_of(f, sel, "sdf")
+                    sdf_takes = self.profile.inputs["sdf"]
+                    da = call(self.sessions["sdf"], ["sdf"], first)[0].reshape(-1)
+                    db = call(self.sessions["sdf"], ["sdf"], {**first, **{k: v for k, v in fa.items()
+                                                                          if k in sdf_takes}})[0].reshape(-1)
+                    win = db < da
+                    for k in derive:
+                        f[k] = f[k].copy()
+                        f[k][sel[win]] = fa[k][win]
+                    sel = None
             res = call(sess, names, f)
             for name, r in zip(names, res):
                 width = outputs[name]

@@ -452,8 +452,10 @@ class NeuralGIF(nn.Module):
         :meth:`forward`'s), and ``sdf`` and ``normals`` come from the skinning of smaller signed
         distance; ``weights``, ``canonical`` and ``offset`` stay the first skinning's, and
         ``contact_offset`` (K, 3) holds the second's offsets (for the regulariser). Both skinnings go
-        through the networks in one call (the contact points appended to each frame's)."""
-        if contact is None or contact_weights is None or not kwargs.get("with_sdf", True) or not bool(contact.any()):
+        through the networks in one call (the contact points appended to each frame's). A model
+        without ``contact_radius``, or no contact given, is :meth:`forward` itself."""
+        if (not self.cfg.contact_radius > 0 or contact is None or contact_weights is None
+                or not kwargs.get("with_sdf", True) or not bool(contact.any())):
             return self(points, frames, **kwargs)
         F, P = contact.shape
         counts = contact.sum(1)

@@ -251,20 +251,12 @@ class SampleBank:
             raise SampleError(f"point_weights.kind: expected one of {', '.join(POINT_WEIGHT_KINDS)}, got {cfg.kind!r}")
         if cfg.kind == "nearest":
             return self
-        from tqdm import tqdm
         W = self.body_weights.numpy().astype(np.float64)
-        names = list(self.sets)
-        sizes = [self.sets[n].points.shape[1] for n in names]
-        out = {n: torch.empty((self.num_scans, k, W.shape[1]), dtype=torch.float16) for n, k in zip(names, sizes)}
-        for s in tqdm(range(self.num_scans), desc="f_w targets", unit="scan", disable=not progress):
-            # every set of a scan at once: one tree over its posed body
-            pts = np.concatenate([self.sets[n].points[s].numpy() for n in names])
-            idx = np.concatenate([self.sets[n].body_index[s].numpy() for n in names])
-            w = diffused_weights(pts, self.body_vertices[s].numpy().astype(np.float64), idx, W, cfg).astype(np.float16)
-            for n, part in zip(names, np.split(w, np.cumsum(sizes)[:-1])):
-                out[n][s] = torch.from_numpy(part)
-        sets = {n: replace(ps, target_weights=out[n]) for n, ps in self.sets.items()}
-        return replace(self, sets=sets)
+        # every set of a scan at once: one tree over its posed body
+        out = self._per_scan(lambda s, pts, idx: diffused_weights(pts, self.body_vertices[s].numpy().astype(np.float64),
+                                                                 idx, W, cfg).astype(np.float16),
+                             "f_w targets", progress)
+        return replace(self, sets={n: replace(ps, target_weights=out[n]) for n, ps in self.sets.items()})
 
     def with_contact(self, radius: float, progress: bool = False) -> "SampleBank":
         """This bank with each point's second skinning (``model.contact_radius``): for a point whose
@@ -272,26 +264,35 @@ class SampleBank:
         (``runtime.skin.contact_alternatives``, what the runtime does each frame), -1 for the rest."""
         if not radius > 0:
             return self
-        from tqdm import tqdm
-
         from runtime.skin import NearestVertex, arm_vertices, contact_alternatives
         arm = arm_vertices(self.body_weights.numpy())
         others = np.flatnonzero(~arm)
         if not len(others):
             raise SampleError("model.contact_radius: every body vertex belongs to an arm joint; no second skinning")
-        names = list(self.sets)
-        sizes = [self.sets[n].points.shape[1] for n in names]
-        out = {n: torch.full((self.num_scans, k), -1, dtype=torch.int64) for n, k in zip(names, sizes)}
-        for s in tqdm(range(self.num_scans), desc="contact", unit="scan", disable=not progress):
-            pts = np.concatenate([self.sets[n].points[s].numpy() for n in names]).astype(np.float64)
-            idx = np.concatenate([self.sets[n].body_index[s].numpy() for n in names])
+
+        def second(s: int, pts: np.ndarray, idx: np.ndarray) -> np.ndarray:
             tree = NearestVertex(self.body_vertices[s].numpy()[others], "scipy")
             rows, alt = contact_alternatives(pts, idx, arm, tree, others, radius)
             full = np.full(len(pts), -1, dtype=np.int64)
             full[rows] = alt
-            for n, part in zip(names, np.split(full, np.cumsum(sizes)[:-1])):
-                out[n][s] = torch.from_numpy(part)
+            return full
+
+        out = self._per_scan(second, "contact", progress)
         return replace(self, sets={n: replace(ps, contact_index=out[n]) for n, ps in self.sets.items()})
+
+    def _per_scan(self, fn, desc: str, progress: bool) -> dict[str, Tensor]:
+        """``fn(scan, points (N, 3), body_index (N,))`` -> (N, ...) array, on all of a scan's sets at
+        once, for every scan: set name -> (S, P, ...) tensor."""
+        from tqdm import tqdm
+        names = list(self.sets)
+        sizes = [self.sets[n].points.shape[1] for n in names]
+        parts: dict[str, list[Tensor]] = {n: [] for n in names}
+        for s in tqdm(range(self.num_scans), desc=desc, unit="scan", disable=not progress):
+            pts = np.concatenate([self.sets[n].points[s].numpy() for n in names])
+            idx = np.concatenate([self.sets[n].body_index[s].numpy() for n in names])
+            for n, part in zip(names, np.split(fn(s, pts, idx), np.cumsum(sizes)[:-1])):
+                parts[n].append(torch.from_numpy(np.ascontiguousarray(part)))
+        return {n: torch.stack(parts[n]) for n in names}
 
     def subset(self, idx: list[int]) -> "SampleBank":
         i = torch.as_tensor(idx, dtype=torch.int64)

@@ -411,8 +411,7 @@ class Trainer:
                 kw = dict(point_weights=pw, prior=prior, with_sdf=bool(L.sdf), with_normals=bool(L.normal),
                           displacement=st.displacement)
                 # with model.contact_radius, points in contact are skinned twice and keep the smaller distance
-                r = m.contact_forward(b.points, b.frames, b.contact, b.contact_weights, **kw) \
-                    if m.cfg.contact_radius > 0 else m(b.points, b.frames, **kw)
+                r = m.contact_forward(b.points, b.frames, b.contact, b.contact_weights, **kw)
                 w = r["weights"]  # f_w's weights at the nearest-vertex skinning, what weights_points teaches
             else:
                 r, w = {}, m.blend_weights(b.points, b.frames, prior)
@@ -492,11 +491,9 @@ class Trainer:
         for f in range(b.points.shape[0]):  # one scan at a time keeps memory flat
             fr = b.frames.index(torch.tensor([f], device=self.device))
             pw = None if pw_all is None else pw_all[f:f + 1]
-            kw = dict(point_weights=pw, prior=None if prior_all is None else prior_all[f:f + 1])
-            if m.cfg.contact_radius > 0 and b.contact is not None:
-                r = m.contact_forward(b.points[f:f + 1], fr, b.contact[f:f + 1], b.contact_weights[f:f + 1], **kw)
-            else:
-                r = m(b.points[f:f + 1], fr, **kw)
+            one = (lambda t: None if t is None else t[f:f + 1])  # noqa: E731  this scan's rows
+            r = m.contact_forward(b.points[f:f + 1], fr, one(b.contact), one(b.contact_weights), point_weights=pw,
+                                  prior=one(prior_all))
             err = (r["sdf"] - b.sdf[f:f + 1]).abs()[0]
             surf = b.sdf[f] == 0
             for key, mask in (("surface", surf), ("near", ~surf)):

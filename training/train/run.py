@@ -183,7 +183,12 @@ def dataset_bank(data: list[Path], cfg: TrainConfig, scans: int = 0, cache: Path
     if scans and scans < len(files):
         keep = np.linspace(0, len(files) - 1, scans).round().astype(int)
         files, seqs = [files[i] for i in keep], [seqs[i] for i in keep]
-    bank = SampleBank.load(files, seqs, body)
+    return prepared_bank(SampleBank.load(files, seqs, body), cfg, progress)
+
+
+def prepared_bank(bank: SampleBank, cfg: TrainConfig, progress: bool = False) -> SampleBank:
+    """``bank`` with what ``cfg`` trains on beside the cached samples, made once a run: f_w's point
+    targets (when a stage teaches them) and each point's second skinning (``model.contact_radius``)."""
     if any(st.loss.weights_points for st in cfg.stages) and cfg.model.skinning != "nearest_body":
         bank = bank.with_point_weights(cfg.point_weights, progress=progress)
     return bank.with_contact(cfg.model.contact_radius, progress=progress)
@@ -229,11 +234,7 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
         computed += r["computed"]
     cache_secs = time.perf_counter() - t_cache
 
-    bank = SampleBank.load(files, seqs, body)
-    if any(st.loss.weights_points for st in cfg.stages) and cfg.model.skinning != "nearest_body":
-        bank = bank.with_point_weights(cfg.point_weights, progress=progress and main)
-    if cfg.model.contact_radius > 0:  # each point's second skinning, once for the whole run
-        bank = bank.with_contact(cfg.model.contact_radius, progress=progress and main)
+    bank = prepared_bank(SampleBank.load(files, seqs, body), cfg, progress and main)
     tr = [i for i, q in enumerate(seqs) if q in train_seqs]
     va = [i for i, q in enumerate(seqs) if q in val_seqs]
     train_bank, val_bank = bank.subset(tr), (bank.subset(va) if va else None)
