@@ -53,8 +53,8 @@ def bench_training(cfg: TrainConfig, steps: int = 30, warmup: int = 5, precision
                  "stages": {}}
     if cfg.model.contact_radius > 0 and bank.sets["surface"].contact_index is not None:
         # of the bank's points (a batch draws more of them where the errors are: batch.focus)
-        res["contact_fraction"] = round(float(np.mean([float((ps.contact_index >= 0).float().mean())
-                                                       for ps in bank.sets.values()])), 4)
+        has = [ps.contact_index >= 0 for ps in bank.sets.values()]
+        res["contact_fraction"] = round(sum(int(h.sum()) for h in has) / sum(h.numel() for h in has), 4)
     for prec in precisions:
         for k, st in enumerate(cfg.stages):
             one = replace(cfg, stages=(replace(st, steps=warmup + steps),), precision=prec, threads=threads,
