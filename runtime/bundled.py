@@ -16,8 +16,9 @@ PROFILES: dict[str, Path] = {"default": ASSETS / "default_profile.ngif", "residu
 default subject (the paper's model); ``residual`` the same subject with f_w refining the nearest
 body vertex's weights (``--config residual-skinning``): more accurate on held-out poses, slower at
 run time (see ``runtime/assets/residual_profile.PROVENANCE.md``); ``contact`` that with a second
-skinning where an arm touches the body or the clothes (``--config residual-contact``): the most
-accurate, and the slowest (``runtime/assets/contact_profile.PROVENANCE.md``)."""
+skinning where an arm touches the body or the clothes (``--config residual-contact``), trained on
+twice the random poses: the most accurate (it meets issue 8's accuracy bars), and the slowest
+(``runtime/assets/contact_profile.PROVENANCE.md``)."""
 
 
 def resolve(registry: dict[str, Path], name_or_path: str | Path | None) -> Path:

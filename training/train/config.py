@@ -241,8 +241,9 @@ def residual_contact(base: TrainConfig | None = None, radius: float = 0.10) -> T
     arm's skinning and that of its nearest vertex off the arms, so the model need not bend one
     canonical SDF around a hand held against the skirt. On the default subject's held-out poses
     (README, "Contact skinning") 1.18 mm and IoU 0.9763 against the residual f_w's 1.28 mm and
-    0.9736; training takes about a third longer, and the runtime about 15 % (the points in contact
-    run the graphs twice)."""
+    0.9736 on the same data, and with twice the random poses (the bundled ``--profile contact``)
+    1.09 mm, IoU 0.9785, F-score 99.08 %; a step of the stages with the SDF term takes about a third
+    longer, and the runtime about 15 % (the points in contact run the graphs twice)."""
     from dataclasses import replace
     cfg = residual_skinning(base)
     return replace(cfg, model=replace(cfg.model, contact_radius=radius))
