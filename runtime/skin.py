@@ -31,6 +31,16 @@ def arm_vertices(weights: np.ndarray) -> np.ndarray:
     return np.isin(np.asarray(weights).argmax(1), ARM_JOINTS)
 
 
+def contact_vertices(weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(V, 24) skinning weights -> the arm mask (V,) and the indices of the vertices off the arms,
+    where points in contact find their second skinning; ValueError when every vertex is an arm's."""
+    arm = arm_vertices(weights)
+    others = np.flatnonzero(~arm)
+    if not len(others):
+        raise ValueError("every vertex belongs to an arm joint, so contact has no second skinning")
+    return arm, others
+
+
 _PYKDTREE = None
 _PYKDTREE_LOCK = threading.Lock()
 
@@ -178,11 +188,10 @@ class FrameSkin:
         """(tree over the vertices off the arms, their body indices, the arm mask), built once a frame."""
         with self._lock:
             if self._others is None:
-                arm = arm_vertices(self.profile.skin_weights)
-                index = np.flatnonzero(~arm)
-                if not len(index):
-                    raise ProfileError(f"{self.profile.path}: body.npz: skin_weights: every vertex belongs to an "
-                                       "arm joint, so contact has no second skinning")
+                try:
+                    arm, index = contact_vertices(self.profile.skin_weights)
+                except ValueError as e:
+                    raise ProfileError(f"{self.profile.path}: body.npz: skin_weights: {e}") from None
                 v = self._tree.vertices if self._tree is not None else self.vertices
                 self._others = (NearestVertex(v[index], self._tree_kind), index, arm)
             return self._others

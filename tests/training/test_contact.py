@@ -109,3 +109,15 @@ def test_contact_needs_a_body_prior_and_a_sane_radius():
     cfg = PRESETS["residual-contact"]()
     assert cfg.model.skinning == "residual" and cfg.model.contact_radius == 0.10
     assert cfg.stages == PRESETS["residual-skinning"]().stages
+
+
+def test_a_body_all_of_arms_has_no_second_skinning_and_says_so(contact_bank):
+    from runtime.skin import contact_vertices
+    from training.train.data import SampleError
+    arms = np.zeros((5, 24))
+    arms[:, ARM_JOINTS[0]] = 1.0
+    with pytest.raises(ValueError, match="every vertex belongs to an arm joint"):
+        contact_vertices(arms)
+    bank = replace(contact_bank, body_weights=torch.as_tensor(arms[np.zeros(contact_bank.body_weights.shape[0], int)]))
+    with pytest.raises(SampleError, match="model.contact_radius: body weights: every vertex belongs to an arm joint"):
+        bank.with_contact(RADIUS)

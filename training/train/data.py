@@ -264,11 +264,11 @@ class SampleBank:
         (``runtime.skin.contact_alternatives``, what the runtime does each frame), -1 for the rest."""
         if not radius > 0:
             return self
-        from runtime.skin import NearestVertex, arm_vertices, contact_alternatives
-        arm = arm_vertices(self.body_weights.numpy())
-        others = np.flatnonzero(~arm)
-        if not len(others):
-            raise SampleError("model.contact_radius: every body vertex belongs to an arm joint; no second skinning")
+        from runtime.skin import NearestVertex, contact_alternatives, contact_vertices
+        try:
+            arm, others = contact_vertices(self.body_weights.numpy())
+        except ValueError as e:
+            raise SampleError(f"model.contact_radius: body weights: {e}") from None
 
         def second(s: int, pts: np.ndarray, idx: np.ndarray) -> np.ndarray:
             tree = NearestVertex(self.body_vertices[s].numpy()[others], "scipy")
