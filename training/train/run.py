@@ -167,6 +167,20 @@ def _sample_shard(sets, cfg: TrainConfig, info, body, cache: Path | None, progre
     return scans, computed
 
 
+def cache_sets(sets: list[Dataset], cfg: TrainConfig, body: BodyModel, cache: Path | None, progress: bool,
+               shared: bool = False) -> tuple[list[Path], int]:
+    """Every scan's sample cache of ``sets``, made where missing: the files (in the sets' record
+    order) and how many were computed now; ``shared`` as :func:`build_cache` takes it."""
+    files: list[Path] = []
+    computed = 0
+    for st in sets:
+        r = build_cache(st.records, cache_root(st.root, cache), cfg.sampling, body=body,
+                        workers=cfg.cache_workers, progress=progress, shared=shared)
+        files += r["files"]
+        computed += r["computed"]
+    return files, computed
+
+
 def dataset_bank(data: list[Path], cfg: TrainConfig, scans: int = 0, cache: Path | None = None,
                  body_path: Path | None = None, progress: bool = False) -> SampleBank:
     """The sample bank ``ngif train`` would train on (every scan's cache, sampled where missing;
@@ -174,12 +188,8 @@ def dataset_bank(data: list[Path], cfg: TrainConfig, scans: int = 0, cache: Path
     for: what ``ngif bench train --data`` times."""
     body = load_body_model(body_path)
     sets = open_datasets(data, body, None, 1.0)
-    files, seqs = [], []
-    for st in sets:
-        r = build_cache(st.records, cache_root(st.root, cache), cfg.sampling, body=body,
-                        workers=cfg.cache_workers, progress=progress)
-        files += r["files"]
-        seqs += st.sequences
+    files = cache_sets(sets, cfg, body, cache, progress)[0]
+    seqs = [q for st in sets for q in st.sequences]
     if scans and scans < len(files):
         keep = np.linspace(0, len(files) - 1, scans).round().astype(int)
         files, seqs = [files[i] for i in keep], [seqs[i] for i in keep]
@@ -218,7 +228,6 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
     work.mkdir(parents=True, exist_ok=True)
     (work / "config.json").write_text(json.dumps(to_dict(cfg), indent=1))
 
-    files: list[Path] = []
     t_cache = time.perf_counter()
     computed = 0
     from training.train.distributed import barrier, init, shard
@@ -227,11 +236,8 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
     if dist.active:  # each process samples its share of the scans first; then every file is there
         computed += _sample_shard(sets, cfg, dist, body, cache, progress and main)[1]
         barrier(dist)
-    for s in sets:
-        r = build_cache(s.records, cache_root(s.root, cache), cfg.sampling, body=body,
-                        workers=cfg.cache_workers, progress=progress and main, shared=dist.active)
-        files += r["files"]
-        computed += r["computed"]
+    files, now = cache_sets(sets, cfg, body, cache, progress and main, shared=dist.active)
+    computed += now
     cache_secs = time.perf_counter() - t_cache
 
     bank = prepared_bank(SampleBank.load(files, seqs, body), cfg, progress and main)
