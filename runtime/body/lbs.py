@@ -94,11 +94,21 @@ def forward_kinematics(rot: np.ndarray, rest_joints: np.ndarray, parents: np.nda
     return G, A
 
 
-def skin_points(points: np.ndarray, weights: np.ndarray, transforms: np.ndarray) -> np.ndarray:
-    """Linear blend skinning. points (B, N, 3), weights (N, J) or (B, N, J), transforms (B, J, 4, 4)."""
+def skin_points(points: np.ndarray, weights: np.ndarray, transforms: np.ndarray, blas: bool = True) -> np.ndarray:
+    """Linear blend skinning. points (B, N, 3), weights (N, J) or (B, N, J), transforms (B, J, 4, 4).
+
+    ``blas=False``: numpy's own loop instead of a BLAS product, for callers on a worker thread beside
+    others (the runtime's field workers): OpenBLAS threads a product this large, and its threads
+    then spin for a while against the workers (a frame of the walk at 128 cells took ~1.6x as long
+    with the contact profile); its thread count cannot be lowered from a thread other than the main
+    one. Same values to rounding, ~2.7 ms for the body's 13,718 vertices here."""
     B, J = transforms.shape[:2]
+    A = transforms[:, :, :3, :].reshape(B, J, 12)
     # sum_i w_i B_i as one matrix product (the top three rows): 2.6x the einsum's speed here
-    T = np.matmul(weights, transforms[:, :, :3, :].reshape(B, J, 12))
+    if blas:
+        T = np.matmul(weights, A)
+    else:
+        T = np.einsum("nj,bjk->bnk" if np.ndim(weights) == 2 else "bnj,bjk->bnk", weights, A, optimize=False)
     T = T.reshape(*T.shape[:-1], 3, 4)
     return np.einsum("bnik,bnk->bni", T[..., :3], points) + T[..., 3]
 

@@ -92,3 +92,18 @@ def test_a_batch_sharing_one_shape_poses_as_each_pose_alone(default_body, rng):
             alone = pose_body(default_body, poses[k], betas, with_vertices=False)
             np.testing.assert_allclose(batch.joints[k], alone.joints[0], atol=1e-12)
             np.testing.assert_allclose(batch.rest_joints[k], alone.rest_joints[0], atol=1e-12)
+
+
+@pytest.mark.parametrize("batched_weights", [False, True])
+def test_skinning_without_blas_agrees_with_the_blas_product(rng, batched_weights):
+    """The runtime's per-frame posing (numpy's own loop, off BLAS's threads) and training's (one
+    BLAS product) pose alike, with per-point or per-batch weights."""
+    from runtime.body.lbs import skin_points
+    pts = rng.normal(size=(3, 40, 3))
+    T = rng.normal(size=(3, NUM_JOINTS, 4, 4))
+    W = rng.random((3, 40, NUM_JOINTS) if batched_weights else (40, NUM_JOINTS))
+    W /= W.sum(-1, keepdims=True)
+    ref = np.stack([np.einsum("nj,jab,nb->na", W[b] if batched_weights else W, T[b, :, :3, :],
+                              np.concatenate([pts[b], np.ones((40, 1))], 1)) for b in range(3)])
+    for blas in (True, False):
+        np.testing.assert_allclose(skin_points(pts, W, T, blas=blas), ref, atol=1e-12, rtol=0)
