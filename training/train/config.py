@@ -243,7 +243,8 @@ def residual_contact(base: TrainConfig | None = None, radius: float = 0.10) -> T
     (README, "Contact skinning") 1.18 mm and IoU 0.9763 against the residual f_w's 1.28 mm and
     0.9736 on the same data, and with twice the random poses (the bundled ``--profile contact``)
     1.09 mm, IoU 0.9785, F-score 99.08 %; a step of the stages with the SDF term takes about a third
-    longer, and the runtime about 15 % (the points in contact run the graphs twice)."""
+    longer, and a frame of the runtime about 20-25 % more than the default profile's (each point
+    looks up its nearest body vertex, and the points in contact run the graphs twice)."""
     from dataclasses import replace
     cfg = residual_skinning(base)
     return replace(cfg, model=replace(cfg.model, contact_radius=radius))
