@@ -118,6 +118,26 @@ def test_cache_is_resumable_and_invalidated_by_inputs(tmp_path, default_body, rn
                        workers=1, progress=False)["computed"] == 3
 
 
+def test_pool_workers_on_one_thread_sample_what_one_process_on_all_cores_samples(tmp_path, default_body, rng):
+    """build_cache's pool runs each process on one thread (sampling.one_thread: igl, scipy, BLAS);
+    the samples are those of a single process using every core, to the bit."""
+    from training.data.cache import build_cache
+    from training.data.sampling import SamplingConfig
+    for k in range(2):
+        pose = rng.normal(scale=0.15, size=72)
+        _write_body_scan(tmp_path / "scans" / f"{k:03d}.ply", default_body, pose, np.zeros(3))
+        np.savez(tmp_path / "scans" / f"{k:03d}.npz", pose=pose, trans=np.zeros(3), sequence=np.str_("s"), frame=k)
+    cfg = SamplingConfig(surface=600, per_sigma=3000, uniform=3000)
+    recs = open_dataset(tmp_path)
+    pooled = build_cache(recs, tmp_path / "pooled", cfg, workers=2, progress=False)["files"]
+    alone = build_cache(recs, tmp_path / "alone", cfg, workers=1, progress=False)["files"]
+    for a, b in zip(pooled, alone):
+        za, zb = np.load(a), np.load(b)
+        assert sorted(za.files) == sorted(zb.files)
+        for key in za.files:
+            np.testing.assert_array_equal(za[key], zb[key], err_msg=f"{a.name}: {key}")
+
+
 def test_cache_survives_a_killed_run(tmp_path, default_body, rng):
     """Kill a sampling run mid-way (SIGKILL); the next run computes only what is missing."""
     import signal

@@ -18,7 +18,7 @@ import numpy as np
 
 from runtime.body import BodyModel, load_body_model
 from runtime.fileio import read_npz, remove_partials, save_json, save_npz
-from training.data.sampling import SamplingConfig, sample_scan
+from training.data.sampling import SamplingConfig, one_thread, sample_scan
 from training.data.scans import DatasetError, ScanRecord, check_scan_alignment
 
 SAMPLER_VERSION = 1
@@ -90,7 +90,8 @@ def build_cache(records: list[ScanRecord], root: Path, cfg: SamplingConfig = Sam
     done = 0
     bar = tqdm(total=len(jobs), desc="sampling", unit="scan", disable=not progress)
     if workers > 1 and len(jobs) > 1:
-        with get_context("fork").Pool(min(workers, len(jobs))) as pool:
+        # one process per core, each on one thread (sampling.one_thread)
+        with get_context("fork").Pool(min(workers, len(jobs)), initializer=one_thread) as pool:
             for _ in pool.imap_unordered(_work, jobs):
                 done += 1
                 bar.update()

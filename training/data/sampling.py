@@ -27,6 +27,28 @@ from runtime.mesh import barycentric, vertex_normals
 from runtime.skin import NearestVertex
 
 
+_QUERY_WORKERS = -1
+"""Threads of scipy's tree queries in :func:`sample_scan` (-1: all cores); see :func:`one_thread`."""
+
+
+def one_thread() -> None:
+    """Run this process's sampling on one thread: igl's queries (``IGL_NUM_THREADS``, which igl
+    reads at its first call in the process), scipy's tree queries and numpy's BLAS (threadpoolctl,
+    when installed). For the pool of :func:`training.data.cache.build_cache`, one process per core:
+    with each process also spreading its queries over every core, and OpenBLAS's threads spinning
+    after the body's posing, two processes sampled 1.44-1.49 scans/s here against 1.87-1.95 on one
+    thread each. The samples are the same to the bit either way."""
+    global _QUERY_WORKERS
+    import os
+    os.environ["IGL_NUM_THREADS"] = "1"
+    _QUERY_WORKERS = 1
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # the BLAS keeps its threads: slower, the same samples
+        return
+    threadpool_limits(1)
+
+
 @dataclass(frozen=True)
 class SamplingConfig:
     """How many points, and how far from the surface."""
@@ -131,7 +153,7 @@ def sample_scan(v: np.ndarray, f: np.ndarray, pose: np.ndarray, betas: np.ndarra
     tree = NearestVertex(bverts, "scipy")
     out: dict[str, np.ndarray] = {
         "surface_points": pts.astype(np.float32), "surface_normals": nrm.astype(np.float32),
-        "surface_body_index": tree.query(pts, workers=-1).astype(np.int32),
+        "surface_body_index": tree.query(pts, workers=_QUERY_WORKERS).astype(np.int32),
         "sigmas": np.asarray(cfg.sigmas, dtype=np.float64),
         "body_vertices": bverts.astype(np.float32),
         "pose": np.asarray(pose, np.float64), "trans": np.asarray(trans, np.float64),
@@ -151,7 +173,7 @@ def sample_scan(v: np.ndarray, f: np.ndarray, pose: np.ndarray, betas: np.ndarra
         b = barycentric(C, v[f[I]])
         n = np.einsum("nk,nkc->nc", b, vn[f[I]])
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-        idx = tree.query(P, workers=-1)
+        idx = tree.query(P, workers=_QUERY_WORKERS)
         names = [f"near{k}" for k in range(len(cfg.sigmas))] + (["uniform"] if cfg.uniform else [])
         starts = np.cumsum([0] + [len(a) for a in near])
         for name, a, b in zip(names, starts[:-1], starts[1:]):
