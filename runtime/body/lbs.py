@@ -99,7 +99,7 @@ def skin_points(points: np.ndarray, weights: np.ndarray, transforms: np.ndarray,
 
     ``blas=False``: numpy's own loop instead of a BLAS product, for callers on a worker thread beside
     others (the runtime's field workers): OpenBLAS threads a product this large, and its threads
-    then spin for a while against the workers (a frame of the walk at 128 cells took ~1.6x as long
+    then spin for a while against the workers (a frame of the walk at 128 cells took ~1.5x as long
     with the contact profile); its thread count cannot be lowered from a thread other than the main
     one. Same values to rounding, ~2.7 ms for the body's 13,718 vertices here."""
     B, J = transforms.shape[:2]

@@ -35,9 +35,10 @@ def one_thread() -> None:
     """Run this process's sampling on one thread: igl's queries (``IGL_NUM_THREADS``, which igl
     reads at its first call in the process), scipy's tree queries and numpy's BLAS (threadpoolctl,
     when installed). For the pool of :func:`training.data.cache.build_cache`, one process per core:
-    with each process also spreading its queries over every core, and OpenBLAS's threads spinning
-    after the body's posing, two processes sampled 1.44-1.49 scans/s here against 1.87-1.95 on one
-    thread each. The samples are the same to the bit either way."""
+    each process had also spread its queries over every core against the other, and OpenBLAS's
+    threads spun after each posing of the body. About 10 % more scans a second here on average,
+    within this machine's noise run by run (README, "Training data"); the samples are the same to
+    the bit either way."""
     global _QUERY_WORKERS
     import os
     os.environ["IGL_NUM_THREADS"] = "1"
