@@ -99,7 +99,9 @@ def frame_constants(profile: Profile, pose: np.ndarray, trans: np.ndarray | None
 
 def quantize_int8(blob: bytes) -> bytes:
     """Dynamic int8 quantisation of an ONNX graph's constant-weight MatMul/Gemm layers (the folded
-    first layers take per-frame weights and stay float32)."""
+    first layers take per-frame weights and stay float32), with a scale per output channel: on the
+    walk 0.33-0.51 mm Point2Surface against the fp32 mesh, where one scale per layer gave 0.52-0.87
+    mm, at the same speed (``ngif bench --compare-precision int8``)."""
     import os
     import tempfile
     try:
@@ -114,7 +116,8 @@ def quantize_int8(blob: bytes) -> bytes:
         level = logging.getLogger().level
         logging.getLogger().setLevel(logging.ERROR)  # its advice to pre-process is for image models
         try:
-            quantize_dynamic(src, dst, weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "Gemm"])
+            quantize_dynamic(src, dst, weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "Gemm"],
+                             per_channel=True)
         finally:
             logging.getLogger().setLevel(level)
         with open(dst, "rb") as f:

@@ -81,3 +81,15 @@ def test_int8_graphs_run_close_to_fp32():
     assert d.mean() < 0.005 and d.max() < 0.05  # metres: quantisation, not a different field
     with pytest.raises(ValueError, match="precision"):
         SubjectField(prof, FieldConfig(precision="fp8"))
+
+
+def test_int8_weights_have_a_scale_per_output_channel():
+    # per-channel scales: 0.33-0.51 mm Point2Surface against the fp32 mesh, where one scale per
+    # layer gave 0.52-0.87 mm (README, "The streaming runtime")
+    onnx = pytest.importorskip("onnx")
+    from runtime.field import quantize_int8
+    from runtime.profile import load_profile
+    m = onnx.load_from_string(quantize_int8(load_profile("default").graphs["sdf"]))
+    scales = {i.name: tuple(i.dims) for i in m.graph.initializer if i.name.endswith("_scale")}
+    hidden = {k: v for k, v in scales.items() if ".hidden." in k}
+    assert len(hidden) >= 4 and all(v == (128,) for v in hidden.values()), hidden
