@@ -105,8 +105,14 @@ def _field(prof, precision: str, threads: int, cuda: bool, chunk: int | None = N
     from runtime.field import FieldConfig, SubjectField
     providers = ("CUDAExecutionProvider",) if cuda else ()
     extra = {"chunk": int(chunk)} if chunk else {}
-    return SubjectField(prof, FieldConfig(precision=precision, threads=threads, workers=workers, providers=providers,
-                                          tree=tree, **extra))
+    try:
+        return SubjectField(prof, FieldConfig(precision=precision, threads=threads, workers=workers,
+                                              providers=providers, tree=tree, **extra))
+    except ValueError as e:
+        if cuda and "providers" in str(e):
+            raise UsageError(f"--cuda: onnxruntime's CUDA execution provider is not available here ({e}); it "
+                             "needs the onnxruntime-gpu package and an NVIDIA GPU with its driver") from None
+        raise
 
 
 def _tree_used(prof, tree: str) -> str | None:

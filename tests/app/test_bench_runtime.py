@@ -93,3 +93,13 @@ def test_int8_weights_have_a_scale_per_output_channel():
     scales = {i.name: tuple(i.dims) for i in m.graph.initializer if i.name.endswith("_scale")}
     hidden = {k: v for k, v in scales.items() if ".hidden." in k}
     assert len(hidden) >= 4 and all(v == (128,) for v in hidden.values()), hidden
+
+
+def test_cuda_without_its_provider_is_a_clear_error(capsys):
+    import onnxruntime as ort
+    if "CUDAExecutionProvider" in ort.get_available_providers():
+        pytest.skip("this machine has the CUDA execution provider")
+    from app.cli import main
+    assert main(["bench", "--cuda", "--frames", "1", "--json"]) == 2
+    err = capsys.readouterr().err
+    assert "ngif bench: error: --cuda:" in err and "onnxruntime-gpu" in err and "Traceback" not in err
