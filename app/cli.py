@@ -33,11 +33,12 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from runtime.body.model import BodyModelError
     from runtime.body.smpl_pickle import SmplPickleError
     from runtime.poses.frame import PoseSourceError
+    from runtime.field import ProviderError
     from runtime.profile import ProfileError
     from app.verbs.common import UsageError
     from app.video import RecordError
     errors: list[type[BaseException]] = [UsageError, RecordError, BodyModelError, SmplPickleError, PoseSourceError,
-                                         ProfileError, FileNotFoundError]
+                                         ProfileError, ProviderError, FileNotFoundError]
     try:
         from training.config import ConfigError
         from training.data.meshio import MeshFileError

@@ -145,6 +145,31 @@ def split_points(n: int, chunk: int, workers: int, min_split: int) -> list[tuple
     return [(i, min(i + size, n)) for i in range(0, n, size)]
 
 
+class ProviderError(ValueError):
+    """None of the execution providers asked for is in this onnxruntime (the CLI reports it in one line)."""
+
+
+GPU_PROVIDER_HINT = {"CUDAExecutionProvider": "the onnxruntime-gpu package and an NVIDIA GPU with its driver",
+                     "TensorrtExecutionProvider": "the onnxruntime-gpu package, TensorRT and an NVIDIA GPU",
+                     "DmlExecutionProvider": "the onnxruntime-directml package on Windows",
+                     "CoreMLExecutionProvider": "onnxruntime on macOS"}
+"""What each accelerated provider needs installed, for the error when it is missing."""
+
+
+def available_providers(wanted: tuple[str, ...] = ()) -> list[str]:
+    """The providers of ``wanted`` that this onnxruntime has, in their order (empty ``wanted``: CUDA
+    when present, then the CPU). :class:`ProviderError`, naming what each missing one needs, when
+    none is there."""
+    import onnxruntime as ort
+    available = ort.get_available_providers()
+    providers = [p for p in (wanted or ("CUDAExecutionProvider", "CPUExecutionProvider")) if p in available]
+    if not providers:
+        needs = "; ".join(f"{p} needs {GPU_PROVIDER_HINT[p]}" for p in wanted if p in GPU_PROVIDER_HINT)
+        raise ProviderError(f"providers: none of {', '.join(wanted)} is available (onnxruntime {ort.__version__} "
+                            f"has {', '.join(available)})" + (f"; {needs}" if needs else ""))
+    return providers
+
+
 class SubjectField:
     """The profile's SDF and normal graphs (and its normal head), evaluated for one frame at a time."""
 
@@ -155,10 +180,7 @@ class SubjectField:
             profile.require_skin()
         if cfg.precision not in ("fp32", "int8"):
             raise ValueError(f"precision: expected 'fp32' or 'int8', got {cfg.precision!r}")
-        available = ort.get_available_providers()
-        providers = [p for p in (cfg.providers or ("CUDAExecutionProvider", "CPUExecutionProvider")) if p in available]
-        if not providers:
-            raise ValueError(f"providers: none of {list(cfg.providers)} is available (onnxruntime has {available})")
+        providers = available_providers(cfg.providers)
         from runtime.skin import check_tree_kind
         check_tree_kind(cfg.tree, "tree")
         if cfg.workers < 0 or cfg.threads < 0:

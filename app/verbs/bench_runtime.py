@@ -102,18 +102,14 @@ def run(args: argparse.Namespace, prefix: str = "") -> int:
 # -- the measurement ----------------------------------------------------------------------------
 
 def _field(prof, precision: str, threads: int, cuda: bool, chunk: int | None = None, workers: int = 0, tree: str = "auto"):
-    from runtime.field import FieldConfig, SubjectField
+    from runtime.field import FieldConfig, ProviderError, SubjectField
     providers = ("CUDAExecutionProvider",) if cuda else ()
-    if cuda:
-        import onnxruntime as ort
-        available = ort.get_available_providers()
-        if providers[0] not in available:
-            raise UsageError(f"--cuda: onnxruntime's CUDA execution provider is not available here (onnxruntime "
-                             f"{ort.__version__} has {', '.join(available)}); it needs the onnxruntime-gpu package "
-                             "and an NVIDIA GPU with its driver")
     extra = {"chunk": int(chunk)} if chunk else {}
-    return SubjectField(prof, FieldConfig(precision=precision, threads=threads, workers=workers, providers=providers,
-                                          tree=tree, **extra))
+    try:
+        return SubjectField(prof, FieldConfig(precision=precision, threads=threads, workers=workers,
+                                              providers=providers, tree=tree, **extra))
+    except ProviderError as e:  # only --cuda names a provider: say which flag asked for it
+        raise UsageError(f"--cuda: {e}") from None
 
 
 def _tree_used(prof, tree: str) -> str | None:

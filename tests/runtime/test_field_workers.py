@@ -116,6 +116,21 @@ def test_bad_worker_counts_are_refused():
         SubjectField(prof, FieldConfig(workers=-1))
 
 
+def test_a_missing_provider_is_refused_with_what_it_needs():
+    import onnxruntime as ort
+
+    from runtime.field import ProviderError
+    prof = load_profile("default")
+    with pytest.raises(ProviderError, match="NoSuchExecutionProvider is available"):
+        SubjectField(prof, FieldConfig(providers=("NoSuchExecutionProvider",)))
+    if "CUDAExecutionProvider" not in ort.get_available_providers():
+        with pytest.raises(ProviderError, match="onnxruntime-gpu"):
+            SubjectField(prof, FieldConfig(providers=("CUDAExecutionProvider",)))
+    # a provider that is missing beside one that is there: the one that is there
+    assert SubjectField(prof, FieldConfig(providers=("NoSuchExecutionProvider", "CPUExecutionProvider"))).providers[0] \
+        == "CPUExecutionProvider"
+
+
 def test_close_stops_the_workers_and_a_later_call_starts_them_again(frame):
     import threading
     prof, pose, trans, _ = frame
