@@ -127,8 +127,11 @@ def test_a_missing_provider_is_refused_with_what_it_needs():
         with pytest.raises(ProviderError, match="onnxruntime-gpu"):
             SubjectField(prof, FieldConfig(providers=("CUDAExecutionProvider",)))
     # a provider that is missing beside one that is there: the one that is there
-    assert SubjectField(prof, FieldConfig(providers=("NoSuchExecutionProvider", "CPUExecutionProvider"))).providers[0] \
-        == "CPUExecutionProvider"
+    f = SubjectField(prof, FieldConfig(providers=("NoSuchExecutionProvider", "CPUExecutionProvider")))
+    try:
+        assert f.providers[0] == "CPUExecutionProvider"
+    finally:
+        f.close()
 
 
 def test_close_stops_the_workers_and_a_later_call_starts_them_again(frame):
