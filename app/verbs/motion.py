@@ -13,17 +13,25 @@ def _motion_file(arg: str) -> Path:
 
 
 def add_bvh_arguments(p) -> None:
-    """How a BVH file is read: --joint-map, --up (here, and for ``ngif preview``/``ngif record``'s --motion)."""
-    from runtime.poses.retarget import UP_AXES
+    """How a BVH file is read: --joint-map, --up, --torso (here, and for ``ngif preview``/``ngif record``/``ngif
+    synth``'s --motion)."""
+    from runtime.poses.retarget import TORSO_MODES, UP_AXES
     p.add_argument("--joint-map", type=Path, default=None, metavar="JSON",
-                   help="for a BVH file: {BVH joint: SMPL joint} when the detected map is wrong or finds too little")
+                   help="for a BVH file: {BVH joint: SMPL joint} laid over the detected map, when it is wrong or "
+                        "finds too little: only the entries to change (null unmaps a BVH joint)")
     p.add_argument("--up", choices=UP_AXES, default="auto",
-                   help="for a BVH file: its up axis (default: auto, read from the skeleton's rest pose)")
+                   help="the file's up axis (default: auto: a BVH's from its skeleton's rest pose, an .npz's "
+                        "from its 'up' key, else Z as AMASS)")
+    p.add_argument("--torso", choices=TORSO_MODES, default="rest",
+                   help="for a BVH file: 'rest' turns SMPL's pelvis, spine, neck and collars by the rig's torso "
+                        "rotation from its rest pose, so a rig standing in its rest pose gives SMPL's own upright "
+                        "torso whatever its proportions; 'directions' matches the torso's bone directions like "
+                        "the limbs' (before 2026-12-23: a rig of other proportions leans) (default: %(default)s)")
 
 
 def bvh_options(args: argparse.Namespace) -> dict:
-    """The keyword arguments of ``runtime.poses.open_motion`` that --joint-map and --up give."""
-    return dict(joint_map=args.joint_map, up=args.up)
+    """The keyword arguments of ``runtime.poses.open_motion`` that --joint-map, --up and --torso give."""
+    return dict(joint_map=args.joint_map, up=args.up, torso=args.torso)
 
 
 def _source_options(p) -> None:
@@ -70,7 +78,7 @@ def _open(args, fps=None):
     from runtime.body import load_body_model
     from runtime.poses import open_motion
     body = load_body_model(args.body)
-    opts = bvh_options(args) if args.file.suffix.lower() == ".bvh" else {"joint_map": args.joint_map}
+    opts = bvh_options(args) if args.file.suffix.lower() == ".bvh" else {"joint_map": args.joint_map, "up": args.up}
     return body, open_motion(args.file, body=body, fps=fps, **opts)
 
 
@@ -79,14 +87,15 @@ def _open_bvh(args):
     from runtime.body import load_body_model
     from runtime.poses.bvh import load_bvh
     from runtime.poses.retarget import retarget_bvh
-    from runtime.poses.retarget_maps import load_joint_map
+    from runtime.poses.retarget_maps import patched_joint_map
     if not args.file.exists():
         from runtime.poses.frame import PoseSourceError
         raise PoseSourceError(f"{args.file}: no such file")
     body = load_body_model(args.body)
     motion = load_bvh(args.file)
-    jm = load_joint_map(args.joint_map, motion.names) if args.joint_map else None
-    return body, motion, retarget_bvh(motion, body, joint_map=jm, up=args.up)
+    conv, jm = patched_joint_map(args.joint_map, motion.names, str(args.file), motion.parents) if args.joint_map \
+        else (None, None)
+    return body, motion, retarget_bvh(motion, body, joint_map=jm, up=args.up, torso=args.torso, convention=conv)
 
 
 def _summary(seq) -> dict:
@@ -114,7 +123,7 @@ def run_inspect(args: argparse.Namespace) -> int:
     lines = [f"{info['file']}: {info['frames']} frames at {info['fps']:g} fps ({info['duration_s']:.2f} s)"]
     if "convention" in info:
         lines.append(f"  convention: {info['convention']} (detected from joint names)"
-                     if args.joint_map is None else f"  joint map: {args.joint_map}")
+                     if args.joint_map is None else f"  joint map: {args.joint_map} ({info['convention']})")
         lines.append("  joint map: " + ", ".join(f"{k}->{v}" for k, v in info["joint_map"].items()))
         lines.append(f"  SMPL joints missing (identity): {', '.join(info['missing_smpl_joints']) or 'none'}")
         lines.append(f"  BVH joints folded into their parent: {', '.join(info['folded_bvh_joints']) or 'none'}")
@@ -125,7 +134,8 @@ def run_inspect(args: argparse.Namespace) -> int:
         lines.append(f"  scale: {info['scale_m_per_unit']:.5f} m per file unit; limb direction error "
                      + ("n/a (no limbs mapped)" if err is None else f"{err:.2f} deg"))
     if "layout" in info:
-        lines.append(f"  layout: {info['layout']}  gender: {info.get('gender')}  up in file: {info['up_in_file']}")
+        lines.append(f"  layout: {info['layout']}  gender: {info.get('gender')}  up in file: {info['up_in_file']}"
+                     + (f" ({info['up_from']})" if info.get("up_from") else ""))
     emit(info, args.json, "\n".join(lines))
     return 0
 

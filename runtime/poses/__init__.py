@@ -14,23 +14,24 @@ from runtime.poses.frame import PoseFrame, PoseSequence, PoseSourceError
 
 
 def _read_bvh(path: Path, body: BodyModel | None, fps: float | None = None,
-              joint_map: str | Path | None = None, up: str = "auto") -> PoseSequence:
+              joint_map: str | Path | None = None, up: str = "auto", torso: str = "rest") -> PoseSequence:
     from runtime.poses.bvh import load_bvh
     from runtime.poses.retarget import retarget_bvh
-    from runtime.poses.retarget_maps import load_joint_map
+    from runtime.poses.retarget_maps import patched_joint_map
     motion = load_bvh(path)
-    jm = load_joint_map(joint_map, motion.names) if joint_map else None
-    seq = retarget_bvh(motion, body if body is not None else load_body_model(), joint_map=jm, up=up)
+    conv, jm = patched_joint_map(joint_map, motion.names, str(path), motion.parents) if joint_map else (None, None)
+    seq = retarget_bvh(motion, body if body is not None else load_body_model(), joint_map=jm, up=up, torso=torso,
+                       convention=conv)
     return seq.resample(fps) if fps else seq
 
 
 def _read_amass(path: Path, body: BodyModel | None, fps: float | None = None,
-                joint_map: str | Path | None = None, **_: object) -> PoseSequence:
+                joint_map: str | Path | None = None, up: str = "auto", **_: object) -> PoseSequence:
     from runtime.poses.amass import load_amass
     if joint_map is not None:  # it was ignored: the user would think it applied
         raise PoseSourceError(f"{path}: a joint map ({joint_map}) applies to BVH files only; an AMASS-style "
                               ".npz holds SMPL's own joints")
-    return load_amass(path, fps=fps, body=body)
+    return load_amass(path, fps=fps, body=body, up=up)
 
 
 FILE_READERS: dict[str, Callable[..., PoseSequence]] = {".bvh": _read_bvh, ".npz": _read_amass}

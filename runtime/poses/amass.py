@@ -54,11 +54,16 @@ def _pelvis(body: BodyModel | None, betas: np.ndarray | None) -> np.ndarray:
     return shape_body(body, betas)[1][0, 0]
 
 
-def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | None = None) -> PoseSequence:
+def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | None = None,
+               up: str = "auto") -> PoseSequence:
     """Read an AMASS-layout ``.npz`` into a Y-up PoseSequence, resampled to ``fps`` if given.
 
-    ``body`` gives the rest pelvis the world turn pivots about (default body when None).
+    ``body`` gives the rest pelvis the world turn pivots about (default body when None). ``up``:
+    the file's up axis, ``y`` or ``z``; ``auto`` reads its ``up`` key, else Z as AMASS (a Y-up SMPL
+    file of another tool, without the key, needs ``y``).
     """
+    if not isinstance(up, str) or up.lower() not in ("auto", "y", "z"):
+        raise PoseSourceError(f"{path}: up axis must be one of auto, y, z, got {up!r}")
     path = Path(path)
     # only the members the motion needs: AMASS's SMPL-X archives also hold metadata such as
     # markers_latent_vids, a pickled dict, which is never read (let alone unpickled)
@@ -105,23 +110,31 @@ def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | Non
     rate = float(rate[0])
     betas = _betas(data["betas"], N, path) if "betas" in data else None
     gender = str(one_value(meta["gender"], f"{path}: gender", PoseSourceError)) if "gender" in meta else None
-    up = str(one_value(data["up"], f"{path}: up", PoseSourceError)).lower() if "up" in data else "z"
+    up_from = "given"
+    if up.lower() != "auto":
+        up = up.lower()
+    elif "up" in data:
+        up, up_from = str(one_value(data["up"], f"{path}: up", PoseSourceError)).lower(), "file"
+    else:
+        up, up_from = "z", "no 'up' key: AMASS's"
 
     if up == "z":
         full, trans = rotate_world(full, trans, Z_UP_TO_Y_UP, _pelvis(body, betas))
     elif up != "y":
         raise PoseSourceError(f"{path}: up: expected 'y' or 'z', got {up!r}")
     seq = PoseSequence(poses=full, trans=trans, fps=rate, betas=betas, source=str(path),
-                       meta=dict(layout=layout, gender=gender, source_fps=rate, up_in_file=up))
+                       meta=dict(layout=layout, gender=gender, source_fps=rate, up_in_file=up, up_from=up_from))
     return seq.resample(fps) if fps else seq
 
 
 def save_amass(seq: PoseSequence, path: str | Path, body: BodyModel | None = None,
                joints: np.ndarray | None = None) -> None:
     """Write ``seq`` as an AMASS-style SMPL npz: ``poses`` (N, 72), ``trans`` (N, 3),
-    ``mocap_framerate``, Z-up like AMASS; ``joints`` (N, 24, 3), Y-up metres, if given."""
+    ``mocap_framerate``, Z-up like AMASS, and the source's ``gender`` (``neutral`` where it has
+    none: a BVH); ``joints`` (N, 24, 3), Y-up metres, if given."""
     poses, trans = rotate_world(seq.poses, seq.trans, Z_UP_TO_Y_UP.T, _pelvis(body, seq.betas))
-    out = dict(poses=poses, trans=trans, mocap_framerate=np.float64(seq.fps), gender=np.str_("neutral"),
+    gender = (seq.meta or {}).get("gender") or "neutral"
+    out = dict(poses=poses, trans=trans, mocap_framerate=np.float64(seq.fps), gender=np.str_(gender),
                up=np.str_("z"))
     if seq.betas is not None:
         out["betas"] = np.asarray(seq.betas)

@@ -13,6 +13,7 @@ import re
 import warnings
 from array import array
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -78,6 +79,24 @@ class BvhMotion:
     def num_frames(self) -> int:
         return int(self.frames.shape[0])
 
+    @cached_property
+    def root_absolute(self) -> tuple[bool, bool, bool]:
+        """Per axis, whether the root's position channel holds the root's position itself (its
+        OFFSET being the rest value of it: Blender, Axis Neuron and three.js read a file so) rather
+        than a displacement added to the OFFSET (the Biovision reading). The two readings differ only
+        where the OFFSET is not zero; there the file's own values decide, on the axis of the largest
+        OFFSET (the rest height of the hips, which a motion does not travel far from): a channel whose
+        median lies nearer the OFFSET than zero holds positions, and so do the file's other axes."""
+        root = self.joints[0]
+        cols = {"XYZ".index(c[0]): root.channel_start + k for k, c in enumerate(root.channels) if c.endswith("position")}
+        off = np.abs(np.asarray(root.offset, float))
+        if not cols or not self.num_frames or not off[list(cols)].max() > 0:
+            return False, False, False
+        a = max(cols, key=lambda i: off[i])
+        med = float(np.median(self.frames[:, cols[a]]))
+        absolute = abs(med - float(root.offset[a])) < abs(med)
+        return tuple(absolute and i in cols for i in range(3))  # type: ignore[return-value]
+
     def rest_positions(self) -> np.ndarray:
         """(J, 3) joint positions in the rest pose (all channels zero), file units."""
         pos = np.zeros((len(self.joints), 3))
@@ -119,9 +138,11 @@ class BvhMotion:
             rcols = [k for k, c in enumerate(j.channels) if c.endswith("rotation")]
             local = euler_to_matrix(ch[:, rcols], j.rotation_order) if rcols else np.broadcast_to(np.eye(3), (n, 3, 3))
             t = np.broadcast_to(j.offset, (n, 3)).copy()
+            absolute = self.root_absolute if j.parent < 0 else (False, False, False)
             for k, c in enumerate(j.channels):
                 if c.endswith("position"):
-                    t[:, "XYZ".index(c[0])] += ch[:, k]
+                    a = "XYZ".index(c[0])
+                    t[:, a] = ch[:, k] if absolute[a] else t[:, a] + ch[:, k]
             if j.parent < 0:
                 rot[:, slot[i]] = local
                 pos[:, slot[i]] = t

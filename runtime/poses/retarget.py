@@ -6,6 +6,14 @@ local rotations across. For every SMPL joint we take the world directions from i
 points SMPL's own rest-pose bones the same way: a least-squares fit (Kabsch) where a joint
 has several children, the smallest rotation plus the BVH joint's own twist where it has one,
 the BVH joint's orientation for leaves. Local rotations follow by walking down the tree.
+
+The limbs (hips to feet, shoulders to hands) are matched so: where a bone points is the pose,
+and an A-pose rest comes out with its arms down. The torso (pelvis, spine, neck, head and
+collars) is not: the directions between its joints are the rig's proportions (how far below
+the pelvis joint a rig puts its hips, how its spine curves), so matching them would pitch a
+T-pose rig's pelvis by 20 degrees and lean its back. There each SMPL joint turns by the BVH
+torso's own rotation from its rest pose (the same fits, aimed at the BVH's rest directions
+turned to SMPL's heading), so a rig standing in its rest pose gives SMPL's own rest torso.
 """
 from __future__ import annotations
 
@@ -23,6 +31,13 @@ from runtime.skeleton import JOINT_INDEX, JOINT_NAMES, NUM_JOINTS, PARENTS, Z_UP
 
 RETARGET_CHUNK = 4096
 """Frames retargeted at a time."""
+
+TORSO_JOINTS = ("pelvis", "spine1", "spine2", "spine3", "neck", "head", "left_collar", "right_collar")
+"""SMPL joints that follow the BVH torso's rotation from its rest pose (``torso="rest"``), not its
+bone directions."""
+TORSO_MODES = ("rest", "directions")
+"""``retarget_bvh``'s ``torso``: ``rest`` (the default since 2026-12-23) or ``directions`` (the torso
+matched by bone directions as the limbs are, as before: a rig of other proportions leans)."""
 
 CHECK_JOINTS = ("left_elbow", "right_elbow", "left_wrist", "right_wrist",
                 "left_knee", "right_knee", "left_ankle", "right_ankle")
@@ -110,13 +125,17 @@ def detect_up(motion: BvhMotion, bvh_of: dict[int, int]) -> tuple[str, str]:
 
 
 def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] | None = None,
-                 betas: np.ndarray | None = None, up: str = "auto", convention: str | None = None) -> PoseSequence:
+                 betas: np.ndarray | None = None, up: str = "auto", convention: str | None = None,
+                 torso: str = "rest") -> PoseSequence:
     """Retarget ``motion`` onto ``body`` (rest joints from ``betas``); returns a PoseSequence.
 
     ``joint_map`` {BVH joint: SMPL joint} overrides the detected convention. ``up`` is the
     file's up axis ("y" or "z"), or "auto" (:func:`detect_up`). Root translation is scaled from
-    file units to metres by the ratio of the body's leg length to the skeleton's.
+    file units to metres by the ratio of the body's leg length to the skeleton's. ``torso``:
+    one of :data:`TORSO_MODES` (the module's docstring).
     """
+    if torso not in TORSO_MODES:
+        raise PoseSourceError(f"{motion.source}: torso: expected one of {', '.join(TORSO_MODES)}, got {torso!r}")
     names = motion.names
     if joint_map is None:
         convention, joint_map = detect_convention(names, motion.source, motion.parents)
@@ -160,6 +179,9 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
     # Per SMPL joint, once: how its world rotation follows from the BVH ("fit" several child
     # directions, "aim" at one child plus the joint's own twist, "follow" a leaf's orientation,
     # "inherit" the parent's for an unmapped joint) and R0, BVH rest directions -> SMPL rest.
+    # A torso joint aims at the BVH's own rest directions turned to SMPL's heading, so its
+    # rotation is the BVH torso's from its rest pose (the module's docstring).
+    heading = _rest_heading(J, rest, bvh_of) if torso == "rest" else None
     plan: list[tuple] = []
     R0 = np.empty((NUM_JOINTS, 3, 3))
     for j in range(NUM_JOINTS):
@@ -171,6 +193,8 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
         b = bvh_of[j]
         kids = effective_children(j)
         u = _unit(np.stack([J[c] - J[j] for c in kids])) if kids else None
+        if kids and heading is not None and JOINT_NAMES[j] in TORSO_JOINTS:
+            u = _unit(np.stack([rest[bvh_of[c]] - rest[b] for c in kids])) @ heading.T
         if kids and len(kids) >= 2 and np.linalg.matrix_rank(u, tol=1e-3) >= 2:
             w = np.ones(len(kids)) / len(kids)
             v_rest = _unit(np.stack([rest[bvh_of[c]] - rest[b] for c in kids]))
@@ -178,7 +202,10 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
             plan.append(("fit", b, [bvh_of[c] for c in kids], u, w))
         elif kids:
             c = bvh_of[kids[0]]
-            R0[j] = rotation_between(rest[c] - rest[b], u[0])
+            # the smallest turn from the rig's rest bone to SMPL's, after the rig's heading (which
+            # the twist about a vertical spine bone would not see)
+            H0 = np.eye(3) if heading is None else heading
+            R0[j] = rotation_between(H0 @ (rest[c] - rest[b]), u[0]) @ H0
             plan.append(("aim", b, c, u[0]))
         else:
             R0[j] = R0[p] if p >= 0 else np.eye(3)
@@ -222,6 +249,24 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
                 bvh_joints=len(names))
     return PoseSequence(poses=poses, trans=trans, fps=motion.fps, betas=None if betas is None else np.asarray(betas),
                         source=motion.source, meta=meta)
+
+
+def _rest_heading(J: np.ndarray, rest: np.ndarray, bvh_of: dict[int, int]) -> np.ndarray:
+    """(3, 3) the turn about the vertical (Y) that takes the BVH rest pose's left-right axis (hip
+    to hip, else shoulder to shoulder, else collar to collar) to SMPL's: where the rig faces in
+    its rest pose. Identity when no such pair is mapped or the axis is near vertical."""
+    for a, b in (("left_hip", "right_hip"), ("left_shoulder", "right_shoulder"), ("left_collar", "right_collar")):
+        ia, ib = JOINT_INDEX[a], JOINT_INDEX[b]
+        if ia in bvh_of and ib in bvh_of:
+            src = (rest[bvh_of[ia]] - rest[bvh_of[ib]])[[0, 2]]
+            dst = (J[ia] - J[ib])[[0, 2]]
+            if np.linalg.norm(src) > 1e-3 * np.linalg.norm(rest[bvh_of[ia]] - rest[bvh_of[ib]]) and \
+                    np.linalg.norm(dst) > 0:
+                # the angle about +Y from src to dst in the (x, z) plane: x' = x cos + z sin, z' = -x sin + z cos
+                ang = np.arctan2(src[1], src[0]) - np.arctan2(dst[1], dst[0])
+                c, s = np.cos(ang), np.sin(ang)
+                return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+    return np.eye(3)
 
 
 def _leg_length(J: np.ndarray, rest: np.ndarray, bvh_of: dict[int, int], source: str,

@@ -18,12 +18,18 @@ from runtime.skeleton import JOINT_INDEX
 
 
 def _sided(pairs: dict[str, str]) -> dict[str, str]:
-    """Expand ``{"{S}Arm": "{s}_shoulder"}`` to both sides (S = Left/Right, s = left/right, L/R as {C})."""
+    """Expand ``{"{S}Arm": "{s}_shoulder"}`` to both sides (S = Left/Right, s = left/right, L/R as
+    {C}, l/r as {c})."""
     out: dict[str, str] = {}
     for k, v in pairs.items():
         for S, s, C in (("Left", "left", "L"), ("Right", "right", "R")):
-            out[k.format(S=S, C=C, s=s)] = v.format(s=s)
+            out[k.format(S=S, C=C, s=s, c=C.lower())] = v.format(s=s)
     return out
+
+
+_BIPED_LIMBS = {"{C} Thigh": "{s}_hip", "{C} Calf": "{s}_knee", "{C} Foot": "{s}_ankle", "{C} Toe0": "{s}_foot",
+                "{C} Clavicle": "{s}_collar", "{C} UpperArm": "{s}_shoulder", "{C} Forearm": "{s}_elbow",
+                "{C} Hand": "{s}_wrist", "{C} Finger2": "{s}_hand"}
 
 
 CONVENTIONS: dict[str, dict[str, str]] = {
@@ -80,12 +86,12 @@ CONVENTIONS: dict[str, dict[str, str]] = {
                   "{C}ShldrBend": "{s}_shoulder", "{C}ForeArm": "{s}_elbow", "{C}ForearmBend": "{s}_elbow",
                   "{C}Hand": "{s}_wrist", "{C}Mid1": "{s}_hand"}),
     },
-    # 3ds Max Biped ("Bip01 L Thigh"; the "Bip01 " prefix is stripped).
+    # 3ds Max Biped ("Bip01 L Thigh", "Bip001 L Thigh", "Bip001_L_Thigh"; the "Bip001 " prefix is
+    # stripped). The Biped's own root node ("Bip001") stands above the Pelvis and maps to nothing.
     "biped": {
         "Pelvis": "pelvis", "Spine": "spine1", "Spine1": "spine2", "Spine2": "spine3", "Neck": "neck", "Head": "head",
-        **_sided({"{C} Thigh": "{s}_hip", "{C} Calf": "{s}_knee", "{C} Foot": "{s}_ankle", "{C} Toe0": "{s}_foot",
-                  "{C} Clavicle": "{s}_collar", "{C} UpperArm": "{s}_shoulder", "{C} Forearm": "{s}_elbow",
-                  "{C} Hand": "{s}_wrist", "{C} Finger2": "{s}_hand"}),
+        **_sided(_BIPED_LIMBS),
+        **_sided({k.replace(" ", "_"): v for k, v in _BIPED_LIMBS.items()}),  # Bip01_L_Thigh, ValveBiped.Bip01_L_Thigh
     },
     # Bandai Namco's research motion sets and VRM/Unity-humanoid-like rigs (UpperLeg_L, ...).
     "bandai": {
@@ -106,10 +112,48 @@ CONVENTIONS: dict[str, dict[str, str]] = {
                   "{S}Shoulder": "{s}_shoulder", "{S}UpArm": "{s}_shoulder",
                   "{S}Elbow": "{s}_elbow", "{S}LowArm": "{s}_elbow", "{S}Wrist": "{s}_wrist"}),
     },
+    # CMU's own ASF bone names, as amc2bvh-style converters name the BVH joints (root, lfemur, ...).
+    # A BVH joint sits where its ASF bone starts: lfemur on the hip, ltibia on the knee, lfoot on
+    # the ankle, lhumerus on the shoulder. As in cmu_mb (the same skeleton renamed): lhipjoint, the
+    # bone from the root to the hip, folds into the pelvis; upperneck into the neck; lhand (Hahne's
+    # LeftFingerBase) and lthumb into the wrist; lfingers (LeftHandIndex1) is the hand.
+    "cmu_asf": {
+        "root": "pelvis", "lowerback": "spine1", "upperback": "spine2", "thorax": "spine3",
+        "lowerneck": "neck", "head": "head",
+        **_sided({"{c}femur": "{s}_hip", "{c}tibia": "{s}_knee", "{c}foot": "{s}_ankle", "{c}toes": "{s}_foot",
+                  "{c}clavicle": "{s}_collar", "{c}humerus": "{s}_shoulder", "{c}radius": "{s}_elbow",
+                  "{c}wrist": "{s}_wrist", "{c}fingers": "{s}_hand"}),
+    },
+    # VRoid / VRM models (J_Bip_C_Hips, J_Bip_L_UpperLeg, ...; the "J_Bip_" prefix is stripped), and
+    # the VRM / Unity Humanoid bone names themselves (hips, upperChest, leftUpperLeg, leftToes, ...).
+    "vrm": {
+        "C_Hips": "pelvis", "C_Spine": "spine1", "C_Chest": "spine2", "C_UpperChest": "spine3",
+        "C_Neck": "neck", "C_Head": "head",
+        **_sided({"{C}_UpperLeg": "{s}_hip", "{C}_LowerLeg": "{s}_knee", "{C}_Foot": "{s}_ankle",
+                  "{C}_ToeBase": "{s}_foot", "{C}_Shoulder": "{s}_collar", "{C}_UpperArm": "{s}_shoulder",
+                  "{C}_LowerArm": "{s}_elbow", "{C}_Hand": "{s}_wrist", "{C}_Middle1": "{s}_hand"}),
+        "Hips": "pelvis", "Spine": "spine1", "Chest": "spine2", "UpperChest": "spine3", "Neck": "neck", "Head": "head",
+        **_sided({"{S}UpperLeg": "{s}_hip", "{S}LowerLeg": "{s}_knee", "{S}Foot": "{s}_ankle", "{S}Toes": "{s}_foot",
+                  "{S}Shoulder": "{s}_collar", "{S}UpperArm": "{s}_shoulder", "{S}LowerArm": "{s}_elbow",
+                  "{S}Hand": "{s}_wrist", "{S}MiddleProximal": "{s}_hand"}),
+    },
+    # Microsoft Kinect v2 skeletons (SpineBase, HipLeft, ShoulderLeft, ...) and v1's HipCenter,
+    # Spine, ShoulderCenter. No collar: ShoulderLeft is the shoulder joint the upper arm turns
+    # about, hung from SpineShoulder (the top of the spine, where SMPL's collars start).
+    "kinect": {
+        "SpineBase": "pelvis", "SpineMid": "spine2", "SpineShoulder": "spine3", "Neck": "neck", "Head": "head",
+        "HipCenter": "pelvis", "Spine": "spine2", "ShoulderCenter": "spine3",
+        **_sided({"Hip{S}": "{s}_hip", "Knee{S}": "{s}_knee", "Ankle{S}": "{s}_ankle", "Foot{S}": "{s}_foot",
+                  "Shoulder{S}": "{s}_shoulder", "Elbow{S}": "{s}_elbow", "Wrist{S}": "{s}_wrist",
+                  "Hand{S}": "{s}_hand"}),
+    },
 }
-"""Convention name -> {BVH joint name: SMPL joint name}."""
+"""Convention name -> {BVH joint name: SMPL joint name}. Where two tables match a rig equally
+well the one listed first wins."""
 
-_PREFIX = re.compile(r"^(mixamorig\d*[:_]|[A-Za-z0-9_ ]+:|[mf]_avg_|bip0?1[ _])", re.IGNORECASE)
+_PREFIX = re.compile(r"^(mixamorig\d*[:_]|[A-Za-z0-9_ ]+:|[mf]_avg_|bip\d+[ _]|(j_)?bip_(?=[clr]_))", re.IGNORECASE)
+"""Rig prefixes cut before matching: Mixamo's, a namespace, SMPL exporters' m_avg_, 3ds Max
+Biped's Bip01 / Bip001 / Bip002 (space or underscore), VRoid's J_Bip_ (before C_ / L_ / R_)."""
 
 
 def without_namespace(names: list[str]) -> list[str]:
@@ -126,7 +170,7 @@ def without_namespace(names: list[str]) -> list[str]:
 
 
 def normalize_name(name: str) -> str:
-    """Strip a rig namespace (``mixamorig:``, ``Character1:``) and lower-case."""
+    """Strip a rig prefix (``mixamorig:``, ``Character1:``, ``Bip001 ``, ``J_Bip_``) and lower-case."""
     return _PREFIX.sub("", name.strip()).lower()
 
 
@@ -270,8 +314,31 @@ def _folded_trunk(matched: dict[str, str], names: list[str], parents: list[int] 
     return folded
 
 
-def load_joint_map(path: str | Path, names: list[str]) -> dict[str, str]:
-    """A user's JSON joint map {BVH joint: SMPL joint}; every entry is checked against both skeletons."""
+def patched_joint_map(path: str | Path, names: list[str], source: str = "<memory>",
+                      parents: np.ndarray | None = None) -> tuple[str, dict[str, str]]:
+    """(convention, map): the map detected from the joint names (:func:`detect_convention`) with a
+    user's JSON file laid over it (:func:`load_joint_map`): the file's entries win, a detected entry
+    whose BVH joint the file names, or whose SMPL joint the file maps from another BVH joint, goes,
+    and a BVH joint the file maps to null is dropped. So a file needs only what detection got wrong
+    or missed; one that maps every joint replaces detection."""
+    user = load_joint_map(path, names, require_pelvis=False)
+    try:
+        convention, detected = detect_convention(names, source, parents)
+    except PoseSourceError:
+        convention, detected = "", {}
+    taken = {v for v in user.values() if v is not None}
+    merged = {b: v for b, v in detected.items() if b not in user and v not in taken}
+    kept = bool(merged)
+    merged.update({b: v for b, v in user.items() if v is not None})
+    if "pelvis" not in merged.values():
+        raise PoseSourceError(f"{path}: no entry maps to 'pelvis', and detection found none ({source})")
+    return (f"{convention} + joint-map file" if kept and convention else "joint-map file"), merged
+
+
+def load_joint_map(path: str | Path, names: list[str], require_pelvis: bool = True) -> dict[str, str | None]:
+    """A user's JSON joint map {BVH joint: SMPL joint, or null to leave that joint unmapped}; every
+    entry is checked against both skeletons. ``require_pelvis``: the map must be complete enough to
+    stand alone (map the pelvis, no nulls)."""
     path = Path(path)
     try:
         raw = json.loads(path.read_bytes())
@@ -285,11 +352,14 @@ def load_joint_map(path: str | Path, names: list[str]) -> dict[str, str]:
     for k, v in raw.items():
         if k not in names:
             raise PoseSourceError(f"{path}: {k[:40]!r}: no such joint in the BVH (has {', '.join(names[:6])}, ...)")
+        if v is None and not require_pelvis:
+            out[k] = None
+            continue
         if not isinstance(v, str) or v not in JOINT_INDEX:
             raise PoseSourceError(f"{path}: {k!r}: {str(v)[:40]!r} is not an SMPL joint name")
         if v in out.values():
             raise PoseSourceError(f"{path}: {k!r}: SMPL joint {v!r} is already mapped")
         out[k] = v
-    if "pelvis" not in out.values():
+    if require_pelvis and "pelvis" not in out.values():
         raise PoseSourceError(f"{path}: no entry maps to 'pelvis'")
     return out

@@ -216,9 +216,10 @@ def test_size_and_option_errors(tmp_path, capsys):
     assert "no such file" in capsys.readouterr().err
     assert main(["record", "--frame", "99999", "--out", out, *SMALL_ARGS]) == 2
     assert "has frames 0 to" in capsys.readouterr().err
-    # How a BVH is read reaches the reader: a joint map that maps no legs cannot scale the walk.
+    # How a BVH is read reaches the reader: a joint map that unmaps the legs and the head (laid
+    # over the detected map) leaves nothing to scale the walk by.
     jm = tmp_path / "map.json"
-    jm.write_text('{"Hips": "pelvis", "Spine": "spine1"}')
+    jm.write_text('{"LeftUpLeg": null, "RightUpLeg": null, "Head": null}')
     assert main(["record", "--joint-map", str(jm), "--out", out, *SMALL_ARGS]) == 2
     assert "no leg (hip, knee and ankle) and no head among the joints mapped" in capsys.readouterr().err
     jm.unlink()

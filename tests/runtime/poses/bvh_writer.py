@@ -115,7 +115,18 @@ def write_bvh(path, joints, channels, frames, frame_time: float = 1 / 30, crlf: 
             lines.extend([f"{pad}{ind}End Site", pad + ind + "{", f"{pad}{ind}{ind}OFFSET 0 3.0 0", pad + ind + "}"])
         lines.append(pad + "}")
 
+    order: list[int] = []
+
+    def visit(k: int) -> None:
+        order.append(k)
+        for c in children.get(k, []):
+            visit(c)
+    visit(0)
     emit(0, 0)
+    # ``frames`` holds the channels in ``joints``' order; the file holds them in the hierarchy's
+    start = np.cumsum([0] + [len(c) for c in channels])
+    cols = np.concatenate([np.arange(start[k], start[k + 1]) for k in order]).astype(int)
+    frames = np.asarray(frames)[:, cols]
     lines += ["MOTION", f"Frames: {len(frames)}", f"Frame Time: {frame_time:.7f}"]
     lines += [" ".join(f"{v:.6f}" for v in row) for row in frames]
     text = ("\r\n" if crlf else "\n").join(lines) + "\n"

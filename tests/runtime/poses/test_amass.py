@@ -39,6 +39,9 @@ def test_smplh_layout(tmp_path, motion, default_body):
     assert np.all(seq.poses[:, 66:] == 0)  # SMPL's hands zero, never finger joints
     assert seq.meta["layout"] == "smplh" and seq.meta["gender"] == "female" and seq.fps == 120.0
     np.testing.assert_array_equal(seq.betas, m["betas"])
+    # written out again (ngif motion convert), the gender goes with the betas it belongs to
+    save_amass(seq, tmp_path / "again.npz", body=default_body)
+    assert load_amass(tmp_path / "again.npz", body=default_body).meta["gender"] == "female"
 
 
 def test_smplx_layout_with_split_arrays(tmp_path, motion, default_body):
@@ -89,6 +92,20 @@ def test_z_up_becomes_y_up(tmp_path, default_body):
     J = pose_body(default_body, seq.poses, trans=seq.trans, with_vertices=False).joints[0]
     head, pelvis = J[15], J[0]
     assert head[1] - pelvis[1] > 0.5 and abs(head[0] - pelvis[0]) < 1e-6
+
+
+def test_a_y_up_file_without_an_up_key_is_read_as_told(tmp_path, rng, default_body):
+    N = 3
+    poses, trans = rng.normal(scale=0.2, size=(N, 72)), rng.normal(size=(N, 3))
+    path = tmp_path / "yup.npz"
+    np.savez(path, poses=poses, trans=trans, mocap_framerate=30.0)
+    seq = open_motion(path, body=default_body, up="y")  # ngif motion/record/preview --up y
+    np.testing.assert_allclose(seq.poses, poses, atol=1e-12)
+    np.testing.assert_allclose(seq.trans, trans, atol=1e-12)
+    assert seq.meta["up_in_file"] == "y" and seq.meta["up_from"] == "given"
+    assert load_amass(path, body=default_body).meta["up_in_file"] == "z"  # AMASS's, as before
+    with pytest.raises(PoseSourceError, match="up axis"):
+        load_amass(path, body=default_body, up="x")
 
 
 def test_resample(walk_seq):

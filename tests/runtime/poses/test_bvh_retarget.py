@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from runtime.poses import open_motion
+from runtime.poses import PoseSourceError, open_motion
 from runtime.poses.bvh import load_bvh
 from runtime.poses.retarget import direction_errors, retarget_bvh
 from runtime.poses.retarget_maps import load_joint_map
@@ -53,7 +53,9 @@ def test_written_bvh_retargets_exactly(tmp_path, rng, default_body, conv, prefix
     assert seq.meta["convention"] == conv
     err = direction_errors(seq, motion, default_body, origin="pelvis")
     print(f"\n{conv} a_pose={a_pose}: mean angular error {err.mean():.4f} deg (max {err.max():.4f})")
-    assert err.mean() < 0.5 and err.max() < 2.0
+    # an unmapped joint that turns between two mapped ones folds into SMPL's, which sits elsewhere:
+    # not exact (0.3-0.5 degrees here), the others are
+    assert err.mean() < (1.0 if extra else 0.05) and err.max() < 2.0
     # cm -> m by leg length: the file is the body itself in centimetres.
     assert seq.meta["scale_m_per_unit"] == pytest.approx(0.01, rel=1e-3)
 
@@ -95,6 +97,31 @@ def test_user_joint_map(tmp_path, rng, default_body):
     bad.write_text(json.dumps({"bone_0": "pelvis", "bone_1": "left_hipp"}))
     with pytest.raises(ValueError, match="'left_hipp' is not an SMPL joint"):
         load_joint_map(bad, load_bvh(path).names)
+
+
+def test_a_user_joint_map_patches_the_detected_one(tmp_path, rng, default_body):
+    import json
+    joints, _ = build_skeleton(default_body, "mixamo", "mixamorig:")
+    channels, frames = random_motion(joints, rng, frames=4)
+    path = tmp_path / "mixamo.bvh"
+    write_bvh(path, joints, channels, frames)
+    detected = open_motion(path, body=default_body).meta["joint_map"]
+    fix = tmp_path / "fix.json"
+    fix.write_text(json.dumps({"mixamorig:LeftHand": None, "mixamorig:Spine2": "spine2", "mixamorig:Spine1": None}))
+    seq = open_motion(path, body=default_body, joint_map=fix)
+    jm = seq.meta["joint_map"]
+    assert seq.meta["convention"] == "mixamo + joint-map file"
+    assert "mixamorig:LeftHand" not in jm and "mixamorig:Spine1" not in jm and jm["mixamorig:Spine2"] == "spine2"
+    assert {"left_wrist", "spine3"} <= set(seq.meta["missing_smpl_joints"])
+    untouched = {b: v for b, v in detected.items() if b not in ("mixamorig:LeftHand", "mixamorig:Spine1", "mixamorig:Spine2")}
+    assert {b: jm[b] for b in untouched} == untouched  # the rest as detected
+    # where detection finds nothing, the file must stand alone
+    renamed = [(f"bone_{k}", p, o) for k, (n, p, o) in enumerate(joints)]
+    write_bvh(tmp_path / "bones.bvh", renamed, channels, frames)
+    part = tmp_path / "part.json"
+    part.write_text(json.dumps({"bone_1": "spine1"}))
+    with pytest.raises(PoseSourceError, match="no entry maps to 'pelvis'"):
+        open_motion(tmp_path / "bones.bvh", body=default_body, joint_map=part)
 
 
 def test_bvh_to_npz_to_frames_equals_bvh_to_frames(tmp_path, walk_seq, default_body):

@@ -1,0 +1,160 @@
+"""Joint names of rigs the tables name: 3ds Max Biped's Bip001, CMU's own ASF names, VRoid/VRM
+and Kinect. Each rig is written with the default body's proportions, read back, and its joint
+map checked name by name against where the joints sit."""
+import numpy as np
+import pytest
+
+from runtime.poses.bvh import load_bvh
+from runtime.poses.retarget import direction_errors, retarget_bvh
+from runtime.poses.retarget_maps import detect_convention
+from runtime.skeleton import JOINT_NAMES
+from tests.runtime.poses.bvh_writer import build_skeleton, random_motion, write_bvh
+
+_SIDES = (("left", "L", "l", "Left"), ("right", "R", "r", "Right"))
+
+
+def _sided(parts: dict[str, str]) -> dict[str, str]:
+    """{"hip": "{C} Thigh"} -> {"left_hip": "L Thigh", "right_hip": "R Thigh"}."""
+    return {f"{s}_{part}": fmt.format(C=C, c=c, S=S) for s, C, c, S in _SIDES for part, fmt in parts.items()}
+
+
+def _biped(pre: str, sep: str) -> dict[str, str]:
+    trunk = {"pelvis": "Pelvis", "spine1": "Spine", "spine2": "Spine1", "spine3": "Spine2", "neck": "Neck", "head": "Head"}
+    limbs = _sided({"hip": "{C} Thigh", "knee": "{C} Calf", "ankle": "{C} Foot", "foot": "{C} Toe0",
+                    "collar": "{C} Clavicle", "shoulder": "{C} UpperArm", "elbow": "{C} Forearm", "wrist": "{C} Hand",
+                    "hand": "{C} Finger2"})
+    return {k: f"{pre} {v}".replace(" ", sep) for k, v in {**trunk, **limbs}.items()}
+
+
+# CMU's ASF bones as amc2bvh-style converters name the BVH joints: a joint sits where its bone
+# starts, so lfemur stands on the hip and ltibia on the knee (lhipjoint, the bone from the root
+# to the hip, folds into the pelvis; upperneck into the neck; lhand and lthumb into the wrist).
+CMU_ASF = {"pelvis": "root", "spine1": "lowerback", "spine2": "upperback", "spine3": "thorax", "neck": "lowerneck",
+           "head": "head", **_sided({"hip": "{c}femur", "knee": "{c}tibia", "ankle": "{c}foot", "foot": "{c}toes",
+                                     "collar": "{c}clavicle", "shoulder": "{c}humerus", "elbow": "{c}radius",
+                                     "wrist": "{c}wrist", "hand": "{c}fingers"})}
+CMU_ASF_EXTRA = {"left_hip": "lhipjoint", "right_hip": "rhipjoint", "head": "upperneck",
+                 "left_hand": "lhand", "right_hand": "rhand"}
+
+VRM_JBIP = {"pelvis": "J_Bip_C_Hips", "spine1": "J_Bip_C_Spine", "spine2": "J_Bip_C_Chest",
+            "spine3": "J_Bip_C_UpperChest", "neck": "J_Bip_C_Neck", "head": "J_Bip_C_Head",
+            **_sided({"hip": "J_Bip_{C}_UpperLeg", "knee": "J_Bip_{C}_LowerLeg", "ankle": "J_Bip_{C}_Foot",
+                      "foot": "J_Bip_{C}_ToeBase", "collar": "J_Bip_{C}_Shoulder", "shoulder": "J_Bip_{C}_UpperArm",
+                      "elbow": "J_Bip_{C}_LowerArm", "wrist": "J_Bip_{C}_Hand", "hand": "J_Bip_{C}_Middle1"})}
+
+# VRM / Unity Humanoid bone names, as VRM exporters write them (lower camel case).
+VRM_HUMANOID = {"pelvis": "hips", "spine1": "spine", "spine2": "chest", "spine3": "upperChest", "neck": "neck",
+                "head": "head", **{f"{s}_{part}": f"{s}{name}" for s, *_ in _SIDES for part, name in (
+                    ("hip", "UpperLeg"), ("knee", "LowerLeg"), ("ankle", "Foot"), ("foot", "Toes"),
+                    ("collar", "Shoulder"), ("shoulder", "UpperArm"), ("elbow", "LowerArm"), ("wrist", "Hand"),
+                    ("hand", "MiddleProximal"))}}
+
+# Kinect v2: no collar (ShoulderLeft is the shoulder joint itself), one joint mid-back.
+KINECT = {"pelvis": "SpineBase", "spine2": "SpineMid", "spine3": "SpineShoulder", "neck": "Neck", "head": "Head",
+          **_sided({"hip": "Hip{S}", "knee": "Knee{S}", "ankle": "Ankle{S}", "foot": "Foot{S}",
+                    "shoulder": "Shoulder{S}", "elbow": "Elbow{S}", "wrist": "Wrist{S}", "hand": "Hand{S}"})}
+# Kinect v1: HipCenter, Spine, ShoulderCenter, no neck joint.
+KINECT_V1 = {"pelvis": "HipCenter", "spine2": "Spine", "spine3": "ShoulderCenter", "head": "Head",
+             **{k: v for k, v in KINECT.items() if k.startswith(("left", "right"))}}
+
+
+def _leaf(joints, parent_name: str, name: str, offset=(0.0, 0.0, 3.0)):
+    """A joint no SMPL joint stands for, hung below ``parent_name`` (a thumb, a hand tip, a nub)."""
+    parent = [n for n, _, _ in joints].index(parent_name)
+    return joints + [(name, parent, np.asarray(offset, float))]
+
+
+def _depth_first(joints):
+    """The joints in the order a BVH file lists them (write_bvh writes the hierarchy depth first
+    but the channel columns in list order: the two must agree)."""
+    kids: dict[int, list[int]] = {}
+    for k, (_, p, _) in enumerate(joints):
+        kids.setdefault(p, []).append(k)
+    order: list[int] = []
+    stack = list(reversed(kids[-1]))
+    while stack:
+        k = stack.pop()
+        order.append(k)
+        stack.extend(reversed(kids.get(k, [])))
+    new = {old: i for i, old in enumerate(order)}
+    return [(joints[k][0], -1 if joints[k][1] < 0 else new[joints[k][1]], joints[k][2]) for k in order]
+
+
+def _write(tmp_path, rng, body, names, extra=None, leaves=(), units=100.0, root=None, still=(), name="rig.bvh"):
+    """A BVH of the body's rest joints named ``names`` (SMPL joint -> BVH joint), with random
+    motion; ``leaves`` (parent, name) add unmapped end joints, ``root`` a node above the pelvis,
+    and the joints named in ``still`` keep their rest pose (as ASF bones with no DOF do)."""
+    joints, _ = build_skeleton(body, names, extra=extra, units=units)
+    if root is not None:
+        joints = [(root, -1, np.zeros(3))] + [(n, p + 1, o) for n, p, o in joints]
+    for parent, leaf in leaves:
+        joints = _leaf(joints, parent, leaf)
+    joints = _depth_first(joints)
+    channels, frames = random_motion(joints, rng, frames=12)
+    for k, (n, _, _) in enumerate(joints):
+        if n in still:
+            start = sum(map(len, channels[:k]))
+            frames[:, start:start + len(channels[k])] = 0
+    path = tmp_path / name
+    write_bvh(path, joints, channels, frames)
+    return load_bvh(path)
+
+
+def _check(motion, body, names, convention):
+    """The detected map is exactly ``names`` (SMPL joint -> BVH joint), and the SMPL body follows."""
+    conv, jm = detect_convention(motion.names, str(motion.source), motion.parents)
+    assert conv == convention
+    got = {smpl: bvh for bvh, smpl in jm.items()}
+    assert got == names, {k: (got.get(k), names.get(k)) for k in JOINT_NAMES if got.get(k) != names.get(k)}
+    seq = retarget_bvh(motion, body)
+    assert seq.meta["convention"] == convention
+    assert sorted(seq.meta["missing_smpl_joints"]) == sorted(set(JOINT_NAMES) - set(names))
+    err = direction_errors(seq, motion, body, origin="pelvis")
+    assert err.mean() < 0.5 and err.max() < 2.0, (err.mean(), err.max())
+
+
+@pytest.mark.parametrize("pre,sep", [("Bip001", " "), ("Bip001", "_"), ("Bip002", " "), ("Bip01", " "), ("Bip01", "_")])
+def test_biped_bip001_and_bip01(tmp_path, rng, default_body, pre, sep):
+    names = _biped(pre, sep)
+    leaves = [(f"{pre}{sep}Head", f"{pre}{sep}HeadNub")] + [(f"{pre}{sep}{C}{sep}Hand", f"{pre}{sep}{C}{sep}Finger0")
+                                                           for C in "LR"]
+    # Biped's own root node ("Bip001") stands above "Bip001 Pelvis" and maps to nothing
+    motion = _write(tmp_path, rng, default_body, names, leaves=leaves, root=pre)
+    _check(motion, default_body, names, "biped")
+
+
+def test_cmu_asf_names(tmp_path, rng, default_body):
+    motion = _write(tmp_path, rng, default_body, CMU_ASF, extra=CMU_ASF_EXTRA,
+                    leaves=[("lwrist", "lthumb"), ("rwrist", "rthumb")], units=100 / 2.54 / 0.45,
+                    still=("lhipjoint", "rhipjoint"))
+    _check(motion, default_body, CMU_ASF, "cmu_asf")
+    # where the joints sit: the hip joint is lfemur's (the thigh starts there), the knee ltibia's
+    rest = motion.rest_positions()
+    at = {n: rest[i] for i, n in enumerate(motion.names)}
+    assert np.linalg.norm(at["lfemur"] - at["root"]) > np.linalg.norm(at["lhipjoint"] - at["root"])
+    assert at["ltibia"][1] < at["lfemur"][1] - 20  # the knee well below the hip (file units ~ 0.0114 m)
+
+
+@pytest.mark.parametrize("names", [VRM_JBIP, VRM_HUMANOID], ids=["J_Bip", "humanoid"])
+def test_vrm_names(tmp_path, rng, default_body, names):
+    leaves = [(names["head"], "J_Adj_C_FaceEye" if names is VRM_JBIP else "leftEye")]
+    _check(_write(tmp_path, rng, default_body, names, leaves=leaves), default_body, names, "vrm")
+
+
+def test_vrm_with_a_root_and_secondary_bones(tmp_path, rng, default_body):
+    """VRoid exports hang J_Bip_C_Hips from a "Root" and add J_Sec_ (hair, skirt) bones: no shared prefix."""
+    motion = _write(tmp_path, rng, default_body, VRM_JBIP, leaves=[("J_Bip_C_Head", "J_Sec_Hair1_01")], root="Root")
+    _check(motion, default_body, VRM_JBIP, "vrm")
+
+
+def test_kinect_names(tmp_path, rng, default_body):
+    leaves = [(f"Hand{S}", f"HandTip{S}") for S in ("Left", "Right")] + [(f"Wrist{S}", f"Thumb{S}") for S in ("Left", "Right")]
+    _check(_write(tmp_path, rng, default_body, KINECT, leaves=leaves), default_body, KINECT, "kinect")
+
+
+@pytest.mark.parametrize("names", [CMU_ASF, VRM_JBIP, VRM_HUMANOID, KINECT, KINECT_V1, _biped("Bip001", " ")],
+                         ids=["cmu_asf", "vrm", "vrm_humanoid", "kinect", "kinect_v1", "bip001"])
+def test_detected_without_the_tree(names):
+    """Names alone (no parents, so no guessing from the tree) pick the same map."""
+    conv, jm = detect_convention(list(names.values()), "f.bvh")
+    assert {smpl: bvh for bvh, smpl in jm.items()} == names

@@ -1,0 +1,140 @@
+"""Rigs of other proportions than SMPL's: the torso follows the rig's rotation from its rest pose
+(a T-pose rig stands upright on SMPL, however its hips and spine are placed), and a root whose
+position channels hold its position (Blender, Axis Neuron) is not offset twice."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from runtime.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from runtime.poses.bvh import load_bvh
+from runtime.poses.retarget import TORSO_JOINTS, retarget_bvh
+from runtime.skeleton import JOINT_INDEX, PARENTS
+from tests.runtime.poses.bvh_writer import write_bvh
+
+# A Mixamo-proportioned T-pose in centimetres: the hips 6 cm below the pelvis joint (SMPL's are
+# about 9) and wide, a straight vertical spine (SMPL's curves), a high short collar.
+_SPEC = [("Hips", None, (0, 0, 0)), ("Spine", "Hips", (0, 10, 0)), ("Spine1", "Spine", (0, 12, 0)),
+         ("Spine2", "Spine1", (0, 14, 0)), ("Neck", "Spine2", (0, 16, 0)), ("Head", "Neck", (0, 10, 0))]
+for _S, _sg in (("Left", 1), ("Right", -1)):
+    _SPEC += [(f"{_S}Shoulder", "Spine2", (_sg * 6, 10, 0)), (f"{_S}Arm", f"{_S}Shoulder", (_sg * 12, 0, 0)),
+              (f"{_S}ForeArm", f"{_S}Arm", (_sg * 28, 0, 0)), (f"{_S}Hand", f"{_S}ForeArm", (_sg * 25, 0, 0)),
+              (f"{_S}UpLeg", "Hips", (_sg * 9, -6, 0)), (f"{_S}Leg", f"{_S}UpLeg", (0, -44, 0)),
+              (f"{_S}Foot", f"{_S}Leg", (0, -42, 0)), (f"{_S}ToeBase", f"{_S}Foot", (0, -6, 12))]
+TORSO_BVH = {"pelvis": "Hips", "spine1": "Spine", "spine2": "Spine1", "spine3": "Spine2", "neck": "Neck",
+             "head": "Head", "left_collar": "LeftShoulder", "right_collar": "RightShoulder"}
+
+
+def _rig(turn_deg: float = 0.0):
+    """(joints, channels) of the rig in depth-first order, its rest pose turned about Y by ``turn_deg``."""
+    kids: dict[str | None, list] = {}
+    for name, parent, off in _SPEC:
+        kids.setdefault(parent, []).append((name, off))
+    R = axis_angle_to_matrix(np.array([0.0, np.radians(turn_deg), 0.0]))
+    joints, index = [], {}
+
+    def visit(name, off, parent):
+        index[name] = len(joints)
+        joints.append(("mixamorig:" + name, -1 if parent is None else index[parent], R @ np.asarray(off, float)))
+        for c, o in kids.get(name, []):
+            visit(c, o, name)
+    visit("Hips", (0, 0, 0), None)
+    channels = [("Xposition Yposition Zposition " if p < 0 else "").split() + "Zrotation Xrotation Yrotation".split()
+                for _, p, _ in joints]
+    return joints, channels
+
+
+def _frames(joints, channels, rows: int, root_y: float = 100.0) -> np.ndarray:
+    f = np.zeros((rows, sum(len(c) for c in channels)))
+    f[:, 1] = root_y
+    return f
+
+
+def _column(joints, channels, name: str, channel: str) -> int:
+    start = 0
+    for (n, _, _), ch in zip(joints, channels):
+        if n == "mixamorig:" + name:
+            return start + ch.index(channel)
+        start += len(ch)
+    raise KeyError(name)
+
+
+def _globals(pose: np.ndarray) -> np.ndarray:
+    """(24, 3, 3) SMPL world rotations of a (72,) pose."""
+    R = axis_angle_to_matrix(pose.reshape(24, 3))
+    G = np.empty_like(R)
+    for j in range(24):
+        G[j] = R[j] if PARENTS[j] < 0 else G[PARENTS[j]] @ R[j]
+    return G
+
+
+def _angle(R: np.ndarray) -> float:
+    return float(np.degrees(np.linalg.norm(matrix_to_axis_angle(R))))
+
+
+def test_a_t_pose_rig_of_other_proportions_gives_smpls_own_torso(tmp_path, default_body):
+    joints, channels = _rig()
+    path = tmp_path / "mixamo_t.bvh"
+    write_bvh(path, joints, channels, _frames(joints, channels, 2))
+    motion = load_bvh(path)
+    rest = retarget_bvh(motion, default_body).poses[0].reshape(24, 3)
+    for name in TORSO_JOINTS:
+        assert np.degrees(np.linalg.norm(rest[JOINT_INDEX[name]])) < 0.5, name
+    for name in ("left_shoulder", "right_shoulder", "left_elbow", "right_elbow"):  # the arms stay level
+        assert np.degrees(np.linalg.norm(rest[JOINT_INDEX[name]])) < 12, name
+    # matching the torso's bone directions (as before) pitches this rig's pelvis and leans its back
+    old = retarget_bvh(motion, default_body, torso="directions").poses[0].reshape(24, 3)
+    assert np.degrees(np.linalg.norm(old[JOINT_INDEX["pelvis"]])) > 10
+
+
+def test_the_torso_turns_by_the_rigs_own_rotations(tmp_path, default_body, rng):
+    joints, channels = _rig()
+    n = 6
+    f = _frames(joints, channels, n)
+    for name in ("Hips", "Spine", "Spine1", "Spine2", "Neck", "Head", "LeftShoulder", "RightShoulder"):
+        for ch, amp in (("Xrotation", 30), ("Yrotation", 40), ("Zrotation", 20)):
+            f[1:, _column(joints, channels, name, ch)] = rng.uniform(-amp, amp, n - 1)
+    path = tmp_path / "mixamo_move.bvh"
+    write_bvh(path, joints, channels, f)
+    motion = load_bvh(path)
+    seq = retarget_bvh(motion, default_body)
+    names = [j[0] for j in joints]
+    rot, _ = motion.global_transforms(joints=[names.index("mixamorig:" + b) for b in TORSO_BVH.values()])
+    for t in range(n):
+        G = _globals(seq.poses[t])
+        for k, smpl in enumerate(TORSO_BVH):
+            # SMPL's joint turns exactly as the rig's does from its rest pose (both face +Z at rest)
+            assert _angle(G[JOINT_INDEX[smpl]].T @ rot[t, k]) < 0.5, (t, smpl)
+
+
+@pytest.mark.parametrize("turn", [90.0, 180.0])
+def test_a_rig_facing_another_way_at_rest_turns_smpl_without_twisting_its_spine(tmp_path, default_body, turn):
+    joints, channels = _rig(turn)
+    path = tmp_path / "turned.bvh"
+    write_bvh(path, joints, channels, _frames(joints, channels, 2))
+    pose = retarget_bvh(load_bvh(path), default_body).poses[0].reshape(24, 3)
+    assert _angle(axis_angle_to_matrix(pose[0]).T @ axis_angle_to_matrix(np.array([0, np.radians(turn), 0]))) < 0.5
+    for name in TORSO_JOINTS[1:]:
+        assert np.degrees(np.linalg.norm(pose[JOINT_INDEX[name]])) < 0.5, name
+
+
+def test_a_root_offset_is_not_counted_twice(tmp_path, default_body, rng):
+    """The root's position channels as positions (OFFSET = their rest value: Blender, Axis Neuron)
+    or as displacements from the OFFSET (Biovision): the same motion either way."""
+    joints, channels = _rig()
+    n = 8
+    P = np.stack([np.linspace(0, 40, n), 95 + 2 * np.sin(np.linspace(0, 4, n)), np.linspace(3, 80, n)], axis=1)
+    f = _frames(joints, channels, n)
+    f[:, 3:6] = rng.uniform(-20, 20, (n, 3))
+    out = {}
+    offset = np.array([0.0, 95.0, 3.0])
+    for kind, off, vals in (("zero", np.zeros(3), P), ("absolute", offset, P), ("relative", offset, P - offset)):
+        jj = [(joints[0][0], -1, off)] + joints[1:]
+        g = f.copy()
+        g[:, :3] = vals
+        path = tmp_path / f"{kind}.bvh"
+        write_bvh(path, jj, channels, g)
+        out[kind] = retarget_bvh(load_bvh(path), default_body)
+    for kind in ("absolute", "relative"):
+        np.testing.assert_allclose(out[kind].trans, out["zero"].trans, atol=1e-6)
+        np.testing.assert_allclose(out[kind].poses, out["zero"].poses, atol=1e-6)
