@@ -17,9 +17,15 @@ def add_parser(sub) -> None:
     p.add_argument("--motion", type=Path, action="append", default=None,
                    help="motion file (.bvh/.npz) or bundled motion name; repeat for several; default: the bundled CMU "
                         "walk, unless --random is given")
+    from app.verbs.motion import add_bvh_arguments
+    add_bvh_arguments(p)
     p.add_argument("--random", type=bounded(int, 0, 100_000), default=0, metavar="K",
                    help="K sequences of random poses within joint limits, interpolated: beside the --motion files, "
                         "or alone when no --motion is given (default: 0)")
+    p.add_argument("--spread", type=bounded(float, 0.0, 1.0), default=None,
+                   help="how far the random poses reach: the fraction of each joint's range (1: the full "
+                        "ranges, a hip flexed 90 degrees, a knee 120; default: what the bundled "
+                        "profiles were trained on: 0.6)")
     p.add_argument("--out", type=Path, help="output folder")
     p.add_argument("--frames", type=bounded(int, 1), default=None, help="at most N scans per sequence")
     p.add_argument("--every", type=bounded(int, 1), default=1, metavar="K", help="take every K-th frame")
@@ -51,6 +57,8 @@ def run(args: argparse.Namespace) -> int:
     except KeyError as e:
         raise UsageError(f"--subject: {e.args[0]}") from None
     from runtime.body import load_body_model
+    from app.verbs.motion import bvh_options
+    from runtime import bundled
     from runtime.poses import open_motion
     from runtime.poses.model_assets import DEFAULT_MOTION_PATH
     from training.data.poses import default_collection
@@ -60,10 +68,14 @@ def run(args: argparse.Namespace) -> int:
     sequences = {}
     motions = args.motion if args.motion else ([] if args.random else [DEFAULT_MOTION_PATH])
     for m in motions:
-        seq = open_motion(m, body=body)
+        m = bundled.resolve(bundled.MOTIONS, m)
+        seq = open_motion(m, body=body, **(bvh_options(args) if m.suffix.lower() == ".bvh" else {}))
         sequences[Path(seq.source).stem] = seq  # a bundled name ("default") goes by its file's name
+    if args.spread is not None and not args.random:
+        raise UsageError("--spread: only random poses have a spread; give --random K with it")
     if args.random:
-        col = default_collection(None, random_sequences=args.random, seed=args.seed)
+        col = default_collection(None, random_sequences=args.random, seed=args.seed,
+                                 spread=0.6 if args.spread is None else args.spread)
         sequences.update(col.sequences)
     from training.data.synth.run import plan_frames
     if not plan_frames(sequences, args.frames, args.every, args.start):

@@ -99,6 +99,8 @@ def test_every_verb_reports_a_broken_input_in_one_line(tmp_path, capsys):
     (["motion", "convert", "default", "--out", "{tmp}/x.npz", "--fps", "0"], "argument --fps"),
     (["synth", "--start", "99999", "--out", "{tmp}/s"], "ngif synth: error: --start 99999: past the end of every motion"),
     (["synth", "--uneven", "5", "--out", "{tmp}/s"], "argument --uneven"),
+    (["synth", "--spread", "0.9", "--out", "{tmp}/s"], "ngif synth: error: --spread: only random poses have a spread"),
+    (["synth", "--random", "2", "--spread", "1.5", "--out", "{tmp}/s"], "argument --spread"),
     (["eval", "--data", "{tmp}", "--out", "/proc/e.json"], "ngif eval: error: /proc/e.json: cannot write in /proc"),
     (["eval", "--data", "{tmp}", "--preview", "{tmp}/f/e.png", "--mesh-dir", "/proc/m"], "/proc/m/mesh.ply: cannot make the folder /proc/m"),
     (["bench", "--plot", "/proc/p.png"], "ngif bench: error: /proc/p.png: cannot write in /proc"),

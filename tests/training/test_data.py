@@ -31,6 +31,21 @@ def test_random_poses_respect_limits(rng):
     assert flex.min() >= lo - 6 and flex.max() <= hi + 6
 
 
+def test_the_spread_of_random_sequences_reaches_the_sequences():
+    from runtime.body.rotations import axis_angle_to_matrix
+    from runtime.skeleton import JOINT_INDEX
+    from training.data.poses import default_collection
+
+    def knee_flex(spread):
+        col = default_collection(None, random_sequences=6, seed=3, spread=spread)
+        assert all(q.meta["spread"] == spread for q in col.sequences.values())
+        p = np.concatenate([q.poses for q in col.sequences.values()]).reshape(-1, 24, 3)
+        R = axis_angle_to_matrix(p[:, JOINT_INDEX["left_knee"]])
+        return np.degrees(np.arctan2(R[:, 2, 1], R[:, 1, 1])).max()
+    # the knee's range is 0-120 degrees: 0.6 of it reaches 72 at most, the whole range further
+    assert knee_flex(0.6) <= 72 + 1 < knee_flex(1.0)
+
+
 def _write_body_scan(path, body, pose, trans, scale=1.0):
     from training.data.meshio import save_mesh
     v = pose_body(body, pose, trans=trans).vertices[0]

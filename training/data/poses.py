@@ -99,13 +99,14 @@ class PoseCollection:
 
 
 def default_collection(walk: PoseSequence | None = None, random_sequences: int = 4, seed: int = 0,
-                       fps: float = 30.0) -> PoseCollection:
-    """The bundled CMU walk plus ``random_sequences`` random sequences."""
+                       fps: float = 30.0, spread: float = 0.6) -> PoseCollection:
+    """The bundled CMU walk plus ``random_sequences`` random sequences (joint limits shrunk by
+    ``spread``, as :func:`random_poses`)."""
     rng = np.random.default_rng(seed)
     col = PoseCollection()
     if walk is not None:
         col.add("cmu_12_01_walk", walk)
     for i in range(random_sequences):
         name = f"random_{i:03d}"
-        col.add(name, random_sequence(name, rng, fps=fps))
+        col.add(name, random_sequence(name, rng, spread=spread, fps=fps))
     return col
