@@ -15,6 +15,8 @@ def add_parser(sub) -> None:
                        description="Stream a motion file (BVH or AMASS npz) as native-protocol poses, at its "
                                    "own frame rate, to tcp://HOST:PORT or udp://HOST:PORT.")
     p.add_argument("file", type=Path, metavar="FILE|NAME", help="motion file (.bvh or .npz), or a bundled motion by name")
+    from app.verbs.motion import add_bvh_arguments
+    add_bvh_arguments(p)
     p.add_argument("--to", default="tcp://127.0.0.1:9750", help="receiver address (default: %(default)s)")
     p.add_argument("--format", choices=("json", "msgpack"), default="json", help="message encoding")
     p.add_argument("--fps", type=bounded(float, 0, 1e6, above=True), default=None,
@@ -30,7 +32,8 @@ def run(args: argparse.Namespace) -> int:
     from runtime.poses import open_motion
     from runtime.poses.socket_source import encode_frame, parse_url
     proto, host, port = parse_url(args.to)
-    seq = open_motion(args.file, fps=args.fps)
+    from app.verbs.motion import bvh_options
+    seq = open_motion(args.file, fps=args.fps, **bvh_options(args))
     kind = socket.SOCK_STREAM if proto == "tcp" else socket.SOCK_DGRAM
     sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, kind)
     try:

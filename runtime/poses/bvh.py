@@ -22,6 +22,8 @@ from runtime.body.rotations import euler_to_matrix
 from runtime.poses.frame import PoseSourceError, PoseSourceWarning
 
 _VALID_CHANNELS = {"Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation", "Zrotation"}
+_CHANNEL_NAMES = {c.lower(): c for c in _VALID_CHANNELS}
+"""Channel names in any case (``zrotation``, ``ZROTATION``) -> the canonical spelling."""
 MAX_JOINTS = 1024
 """Joints a hierarchy may have (motion-capture rigs with fingers and faces have a few hundred)."""
 MAX_DEPTH = 256
@@ -181,7 +183,9 @@ class _Lines:
             toks = line.split()
             if toks:
                 return toks
-        raise PoseSourceError(f"{self.source}: unexpected end of file (truncated hierarchy?)")
+        if not self.text.strip():
+            raise PoseSourceError(f"{self.source}: empty file (expected a BVH hierarchy)")
+        raise PoseSourceError(f"{self.source}:{self.i}: unexpected end of file (truncated hierarchy?)")
 
     def expect(self, word: str) -> list[str]:
         toks = self.next_tokens()
@@ -212,6 +216,9 @@ def parse_bvh_text(text: str, source: str = "<memory>") -> BvhMotion:
 
     def parse_joint(toks: list[str], parent: int, depth: int) -> None:
         nonlocal n_channels
+        brace = len(toks) > 2 and toks[-1] == "{"  # "ROOT Hips {": the brace on the name's line
+        if brace:
+            toks = toks[:-1]
         if len(toks) < 2:
             raise L.error(f"{toks[0]} without a name")
         name = " ".join(toks[1:])
@@ -220,7 +227,8 @@ def parse_bvh_text(text: str, source: str = "<memory>") -> BvhMotion:
         if len(joints) >= MAX_JOINTS or depth > MAX_DEPTH:
             raise L.error(f"joint {name[:40]!r}: over {MAX_JOINTS} joints or {MAX_DEPTH} levels deep")
         seen.add(name)
-        L.expect("{")
+        if not brace:
+            L.expect("{")
         t = L.expect("OFFSET")
         offset = _floats(t[1:], L, f"OFFSET of {name}", 3)
         t = L.next_tokens()
@@ -233,9 +241,10 @@ def parse_bvh_text(text: str, source: str = "<memory>") -> BvhMotion:
             channels = tuple(t[2:])
             if len(channels) != count:
                 raise L.error(f"CHANNELS of {name}: says {count}, lists {len(channels)}")
-            bad = [c for c in channels if c not in _VALID_CHANNELS]
+            bad = [c for c in channels if c.lower() not in _CHANNEL_NAMES]
             if bad:
-                raise L.error(f"CHANNELS of {name}: unknown channel {bad[0]!r}")
+                raise L.error(f"CHANNELS of {name}: unknown channel {bad[0]!r} (expected X/Y/Z position or rotation)")
+            channels = tuple(_CHANNEL_NAMES[c.lower()] for c in channels)
             t = L.next_tokens()
         index = len(joints)
         joints.append(BvhJoint(name, parent, offset, channels, n_channels))
@@ -247,7 +256,8 @@ def parse_bvh_text(text: str, source: str = "<memory>") -> BvhMotion:
             if key == "JOINT":
                 parse_joint(t, index, depth + 1)
             elif key == "END":
-                L.expect("{")
+                if t[-1] != "{":  # "End Site {" on one line
+                    L.expect("{")
                 e = _floats(L.expect("OFFSET")[1:], L, f"End Site of {name}", 3)
                 L.expect("}")
                 joints[index] = BvhJoint(name, parent, offset, channels, joints[index].channel_start, e)

@@ -37,6 +37,21 @@ def test_small_file_tabs_and_crlf():
         assert pos[0, 1].tolist() == pytest.approx([0, 100, 0])
 
 
+def test_other_writers_spellings_read_the_same():
+    """Channel names in any case, and braces on the line of the joint they open."""
+    ref = parse_bvh_text(SMALL, "small.bvh")
+    variants = [SMALL.replace("Zrotation Xrotation Yrotation", "zrotation xrotation YROTATION"),
+                SMALL.replace("ROOT Hips\n{", "ROOT Hips {").replace("\tJOINT Chest\n\t{", "\tJOINT Chest {")
+                .replace("End Site\n\t\t{", "End Site {")]
+    for text in variants:
+        m = parse_bvh_text(text, "small.bvh")
+        assert m.names == ref.names and [j.channels for j in m.joints] == [j.channels for j in ref.joints]
+        assert m.joints[1].end_site is not None
+        assert (m.frames == ref.frames).all()
+    with pytest.raises(PoseSourceError, match="small.bvh: empty file"):
+        parse_bvh_text("", "small.bvh")
+
+
 def test_the_bundled_walk():
     m = load_bvh(DEFAULT_MOTION_PATH)
     assert len(m.joints) == 31 and m.num_frames == 524 and m.frames.shape[1] == 96
