@@ -69,7 +69,8 @@ def run(args: argparse.Namespace) -> int:
     motions = args.motion if args.motion else ([] if args.random else [DEFAULT_MOTION_PATH])
     for m in motions:
         m = bundled.resolve(bundled.MOTIONS, m)
-        seq = open_motion(m, body=body, **(bvh_options(args) if m.suffix.lower() == ".bvh" else {}))
+        seq = open_motion(m, body=body, **(bvh_options(args) if m.suffix.lower() == ".bvh"
+                                           else {"joint_map": args.joint_map, "up": args.up}))
         sequences[Path(seq.source).stem] = seq  # a bundled name ("default") goes by its file's name
     if args.spread is not None and not args.random:
         raise UsageError("--spread: only random poses have a spread; give --random K with it")
