@@ -30,7 +30,8 @@ def add_bvh_arguments(p) -> None:
 
 
 def bvh_options(args: argparse.Namespace) -> dict:
-    """The keyword arguments of ``runtime.poses.open_motion`` that --joint-map, --up and --torso give."""
+    """The keyword arguments of ``runtime.poses.open_motion`` that --joint-map, --up and --torso give (for
+    any motion file: the .npz reader refuses a joint map, reads --up and has no torso to retarget)."""
     return dict(joint_map=args.joint_map, up=args.up, torso=args.torso)
 
 
@@ -78,24 +79,20 @@ def _open(args, fps=None):
     from runtime.body import load_body_model
     from runtime.poses import open_motion
     body = load_body_model(args.body)
-    opts = bvh_options(args) if args.file.suffix.lower() == ".bvh" else {"joint_map": args.joint_map, "up": args.up}
-    return body, open_motion(args.file, body=body, fps=fps, **opts)
+    return body, open_motion(args.file, body=body, fps=fps, **bvh_options(args))
 
 
 def _open_bvh(args):
     """The parsed BVH as well as its retarget, parsing the file once."""
     from runtime.body import load_body_model
     from runtime.poses.bvh import load_bvh
-    from runtime.poses.retarget import retarget_bvh
-    from runtime.poses.retarget_maps import patched_joint_map
+    from runtime.poses.retarget import retarget_with_map_file
     if not args.file.exists():
         from runtime.poses.frame import PoseSourceError
         raise PoseSourceError(f"{args.file}: no such file")
     body = load_body_model(args.body)
     motion = load_bvh(args.file)
-    conv, jm = patched_joint_map(args.joint_map, motion.names, str(args.file), motion.parents) if args.joint_map \
-        else (None, None)
-    return body, motion, retarget_bvh(motion, body, joint_map=jm, up=args.up, torso=args.torso, convention=conv)
+    return body, motion, retarget_with_map_file(motion, body, args.joint_map, up=args.up, torso=args.torso)
 
 
 def _summary(seq) -> dict:

@@ -58,25 +58,22 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--subject: {e.args[0]}") from None
     from runtime.body import load_body_model
     from app.verbs.motion import bvh_options
-    from runtime import bundled
     from runtime.poses import open_motion
     from runtime.poses.model_assets import DEFAULT_MOTION_PATH
-    from training.data.poses import default_collection
+    from training.data.poses import DEFAULT_SPREAD, default_collection
     from training.data.synth.run import synthesize
     from training.data.synth.scanner import ScannerConfig
     body = load_body_model()
     sequences = {}
     motions = args.motion if args.motion else ([] if args.random else [DEFAULT_MOTION_PATH])
     for m in motions:
-        m = bundled.resolve(bundled.MOTIONS, m)
-        seq = open_motion(m, body=body, **(bvh_options(args) if m.suffix.lower() == ".bvh"
-                                           else {"joint_map": args.joint_map, "up": args.up}))
+        seq = open_motion(m, body=body, **bvh_options(args))
         sequences[Path(seq.source).stem] = seq  # a bundled name ("default") goes by its file's name
     if args.spread is not None and not args.random:
         raise UsageError("--spread: only random poses have a spread; give --random K with it")
     if args.random:
         col = default_collection(None, random_sequences=args.random, seed=args.seed,
-                                 spread=0.6 if args.spread is None else args.spread)
+                                 spread=DEFAULT_SPREAD if args.spread is None else args.spread)
         sequences.update(col.sequences)
     from training.data.synth.run import plan_frames
     if not plan_frames(sequences, args.frames, args.every, args.start):

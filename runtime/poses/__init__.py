@@ -16,12 +16,9 @@ from runtime.poses.frame import PoseFrame, PoseSequence, PoseSourceError
 def _read_bvh(path: Path, body: BodyModel | None, fps: float | None = None,
               joint_map: str | Path | None = None, up: str = "auto", torso: str = "rest") -> PoseSequence:
     from runtime.poses.bvh import load_bvh
-    from runtime.poses.retarget import retarget_bvh
-    from runtime.poses.retarget_maps import patched_joint_map
-    motion = load_bvh(path)
-    conv, jm = patched_joint_map(joint_map, motion.names, str(path), motion.parents) if joint_map else (None, None)
-    seq = retarget_bvh(motion, body if body is not None else load_body_model(), joint_map=jm, up=up, torso=torso,
-                       convention=conv)
+    from runtime.poses.retarget import retarget_with_map_file
+    seq = retarget_with_map_file(load_bvh(path), body if body is not None else load_body_model(), joint_map, up=up,
+                                 torso=torso)
     return seq.resample(fps) if fps else seq
 
 

@@ -10,6 +10,10 @@ from runtime.body.rotations import (axis_angle_to_quaternion, quaternion_multipl
                                     quaternion_to_axis_angle)
 from runtime.skeleton import NUM_JOINTS, POSE_DIM
 
+UP_AXES = ("auto", "y", "z")
+"""What a reader's ``up`` takes: the file's up axis, or "auto" to read it from the file (a BVH's
+skeleton, an .npz's ``up`` key)."""
+
 
 MAX_ANGLE = 1e3
 """Largest axis-angle component read (radians); beyond it a file holds garbage, not a pose."""

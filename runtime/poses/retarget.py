@@ -23,10 +23,10 @@ import numpy as np
 
 from runtime.body.lbs import pose_body, shape_body
 from runtime.body.model import BodyModel
-from runtime.body.rotations import matrix_to_axis_angle, rotation_between
+from runtime.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle, rotation_between
 from runtime.poses.bvh import BvhMotion
-from runtime.poses.frame import PoseSequence, PoseSourceError, PoseSourceWarning
-from runtime.poses.retarget_maps import detect_convention
+from runtime.poses.frame import UP_AXES, PoseSequence, PoseSourceError, PoseSourceWarning
+from runtime.poses.retarget_maps import detect_convention, patched_joint_map
 from runtime.skeleton import JOINT_INDEX, JOINT_NAMES, NUM_JOINTS, PARENTS, Z_UP_TO_Y_UP, children_of
 
 RETARGET_CHUNK = 4096
@@ -58,8 +58,6 @@ def _unit(x: np.ndarray) -> np.ndarray:
     return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
 
 
-UP_AXES = ("auto", "y", "z")
-"""What ``up`` takes: the file's up axis, or "auto" to read it from the skeleton."""
 
 
 def _vertical(points: np.ndarray, bvh_of: dict[int, int]) -> np.ndarray | None:
@@ -192,12 +190,13 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
             continue
         b = bvh_of[j]
         kids = effective_children(j)
-        u = _unit(np.stack([J[c] - J[j] for c in kids])) if kids else None
+        v_rest = _unit(np.stack([rest[bvh_of[c]] - rest[b] for c in kids])) if kids else None
         if kids and heading is not None and JOINT_NAMES[j] in TORSO_JOINTS:
-            u = _unit(np.stack([rest[bvh_of[c]] - rest[b] for c in kids])) @ heading.T
+            u = v_rest @ heading.T
+        else:
+            u = _unit(np.stack([J[c] - J[j] for c in kids])) if kids else None
         if kids and len(kids) >= 2 and np.linalg.matrix_rank(u, tol=1e-3) >= 2:
             w = np.ones(len(kids)) / len(kids)
-            v_rest = _unit(np.stack([rest[bvh_of[c]] - rest[b] for c in kids]))
             R0[j] = kabsch(v_rest, u[None], w)[0]
             plan.append(("fit", b, [bvh_of[c] for c in kids], u, w))
         elif kids:
@@ -251,6 +250,15 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
                         source=motion.source, meta=meta)
 
 
+def retarget_with_map_file(motion: BvhMotion, body: BodyModel, joint_map_file=None, up: str = "auto",
+                           torso: str = "rest") -> PoseSequence:
+    """:func:`retarget_bvh` with a user's JSON joint map (a path, or None) laid over the detected
+    map (:func:`runtime.poses.retarget_maps.patched_joint_map`): what ``--joint-map`` does."""
+    convention, joint_map = (patched_joint_map(joint_map_file, motion.names, motion.source, motion.parents)
+                             if joint_map_file else (None, None))
+    return retarget_bvh(motion, body, joint_map=joint_map, up=up, convention=convention, torso=torso)
+
+
 def _rest_heading(J: np.ndarray, rest: np.ndarray, bvh_of: dict[int, int]) -> np.ndarray:
     """(3, 3) the turn about the vertical (Y) that takes the BVH rest pose's left-right axis (hip
     to hip, else shoulder to shoulder, else collar to collar) to SMPL's: where the rig faces in
@@ -262,10 +270,9 @@ def _rest_heading(J: np.ndarray, rest: np.ndarray, bvh_of: dict[int, int]) -> np
             dst = (J[ia] - J[ib])[[0, 2]]
             if np.linalg.norm(src) > 1e-3 * np.linalg.norm(rest[bvh_of[ia]] - rest[bvh_of[ib]]) and \
                     np.linalg.norm(dst) > 0:
-                # the angle about +Y from src to dst in the (x, z) plane: x' = x cos + z sin, z' = -x sin + z cos
+                # a turn about +Y by a takes the (x, z) angle phi to phi - a
                 ang = np.arctan2(src[1], src[0]) - np.arctan2(dst[1], dst[0])
-                c, s = np.cos(ang), np.sin(ang)
-                return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+                return axis_angle_to_matrix(np.array([0.0, ang, 0.0]))
     return np.eye(3)
 
 

@@ -44,7 +44,12 @@ JOINT_LIMITS_DEG["left_elbow"] = ((0, 0), (-130, 0), (0, 0))
 JOINT_LIMITS_DEG["right_elbow"] = ((0, 0), (0, 130), (0, 0))
 
 
-def random_poses(n: int, rng: np.random.Generator, spread: float = 0.6) -> np.ndarray:
+DEFAULT_SPREAD = 0.6
+"""How far random poses reach by default: this fraction of each joint's range (what the bundled
+profiles were trained on)."""
+
+
+def random_poses(n: int, rng: np.random.Generator, spread: float = DEFAULT_SPREAD) -> np.ndarray:
     """(n, 72) axis-angle poses within the joint limits shrunk toward the rest pose by ``spread``
     (1: the full ranges), a random heading each."""
     lim = np.array([JOINT_LIMITS_DEG[name] for name in JOINT_NAMES])  # (24, 3, 2)
@@ -67,7 +72,7 @@ def interpolate_keyposes(keys: np.ndarray, steps: int) -> np.ndarray:
 
 
 def random_sequence(name: str, rng: np.random.Generator, keys: int = 5, steps: int = 12,
-                    spread: float = 0.6, fps: float = 30.0) -> PoseSequence:
+                    spread: float = DEFAULT_SPREAD, fps: float = 30.0) -> PoseSequence:
     """A smooth motion through ``keys`` random poses (standing in place, pelvis at rest height)."""
     poses = interpolate_keyposes(random_poses(keys, rng, spread), steps)
     return PoseSequence(poses=poses, trans=np.zeros((len(poses), 3)), fps=fps, source=name,
@@ -99,7 +104,7 @@ class PoseCollection:
 
 
 def default_collection(walk: PoseSequence | None = None, random_sequences: int = 4, seed: int = 0,
-                       fps: float = 30.0, spread: float = 0.6) -> PoseCollection:
+                       fps: float = 30.0, spread: float = DEFAULT_SPREAD) -> PoseCollection:
     """The bundled CMU walk plus ``random_sequences`` random sequences (joint limits shrunk by
     ``spread``, as :func:`random_poses`)."""
     rng = np.random.default_rng(seed)

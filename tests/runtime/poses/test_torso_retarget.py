@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from runtime.body.lbs import forward_kinematics
 from runtime.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from runtime.poses.bvh import load_bvh
 from runtime.poses.retarget import TORSO_JOINTS, retarget_bvh
@@ -61,11 +62,8 @@ def _column(joints, channels, name: str, channel: str) -> int:
 
 def _globals(pose: np.ndarray) -> np.ndarray:
     """(24, 3, 3) SMPL world rotations of a (72,) pose."""
-    R = axis_angle_to_matrix(pose.reshape(24, 3))
-    G = np.empty_like(R)
-    for j in range(24):
-        G[j] = R[j] if PARENTS[j] < 0 else G[PARENTS[j]] @ R[j]
-    return G
+    G, _ = forward_kinematics(axis_angle_to_matrix(pose.reshape(1, 24, 3)), np.zeros((1, 24, 3)), np.asarray(PARENTS))
+    return G[0, :, :3, :3]
 
 
 def _angle(R: np.ndarray) -> float:
