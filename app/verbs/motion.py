@@ -20,8 +20,9 @@ def add_bvh_arguments(p) -> None:
                    help="for a BVH file: {BVH joint: SMPL joint} laid over the detected map, when it is wrong or "
                         "finds too little: only the entries to change (null unmaps a BVH joint)")
     p.add_argument("--up", choices=UP_AXES, default="auto",
-                   help="the file's up axis (default: auto: a BVH's from its skeleton's rest pose, an .npz's "
-                        "from its 'up' key, else Z as AMASS)")
+                   help="the file's up axis; -y / -z for a skeleton that hangs head down along +Y / +Z (write "
+                        "--up=-y) (default: auto: a BVH's from its skeleton's rest pose, head down included, an "
+                        ".npz's from its 'up' key, else Z as AMASS)")
     p.add_argument("--torso", choices=TORSO_MODES, default="rest",
                    help="for a BVH file: 'rest' turns SMPL's pelvis, spine, neck and collars by the rig's torso "
                         "rotation from its rest pose, so a rig standing in its rest pose gives SMPL's own upright "

@@ -374,6 +374,21 @@ def load_bvh(path: str | Path) -> BvhMotion:
         raw = path.read_bytes()
     except OSError as e:
         raise PoseSourceError(f"{path}: cannot read ({e.strerror})") from None
-    # UTF-16 with its byte-order mark (Windows tools), else UTF-8 (its byte-order mark dropped)
-    encoding = "utf-16" if raw[:2] in (b"\xff\xfe", b"\xfe\xff") else "utf-8-sig"
-    return parse_bvh_text(raw.decode(encoding, errors="replace"), str(path))
+    return parse_bvh_text(decode_bvh_bytes(raw), str(path))
+
+
+def decode_bvh_bytes(raw: bytes) -> str:
+    """A BVH file's text: UTF-16 with its byte-order mark (Windows tools), else UTF-8 (its
+    byte-order mark dropped), else Windows-1252 / Latin-1, which older exporters write joint names
+    such as ``Genou_Gauche`` with accents in (every byte decodes, so a name keeps its letters
+    instead of turning into U+FFFD). Binary junk still fails in the parser, naming the line."""
+    if raw[:2] in (b"\xff\xfe", b"\xfe\xff"):
+        return raw.decode("utf-16", errors="replace")
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        pass
+    try:
+        return raw.decode("cp1252")
+    except UnicodeDecodeError:  # the five bytes cp1252 leaves undefined
+        return raw.decode("latin-1")

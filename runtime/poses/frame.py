@@ -8,11 +8,21 @@ import numpy as np
 
 from runtime.body.rotations import (axis_angle_to_quaternion, quaternion_multiply,
                                     quaternion_to_axis_angle)
-from runtime.skeleton import NUM_JOINTS, POSE_DIM
+from runtime.skeleton import NUM_JOINTS, POSE_DIM, Z_UP_TO_Y_UP
 
-UP_AXES = ("auto", "y", "z")
-"""What a reader's ``up`` takes: the file's up axis, or "auto" to read it from the file (a BVH's
-skeleton, an .npz's ``up`` key)."""
+UP_AXES = ("auto", "y", "z", "-y", "-z")
+"""What a reader's ``up`` takes: the file's up axis (``-y``: a skeleton that hangs head down along
++Y, as image-space converters write), or "auto" to read it from the file (a BVH's skeleton, an
+.npz's ``up`` key)."""
+TO_Y_UP = {"y": np.eye(3), "z": Z_UP_TO_Y_UP, "-y": np.diag([1.0, -1.0, -1.0]),
+           "-z": np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])}
+"""Each up axis -> the rotation (3, 3) that turns it to +Y (a turn about X: a file's left-right
+axis stays where it was, and the retarget's rest heading turns the rest about the vertical)."""
+
+
+def up_label(axis: str) -> str:
+    """``"y"`` -> ``"+Y"``, ``"-z"`` -> ``"-Z"``: an up axis as messages write it."""
+    return axis.upper() if axis.startswith("-") else "+" + axis.upper()
 
 
 MAX_ANGLE = 1e3

@@ -25,9 +25,9 @@ from runtime.body.lbs import pose_body, shape_body
 from runtime.body.model import BodyModel
 from runtime.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle, rotation_between
 from runtime.poses.bvh import BvhMotion
-from runtime.poses.frame import UP_AXES, PoseSequence, PoseSourceError, PoseSourceWarning
+from runtime.poses.frame import TO_Y_UP, UP_AXES, PoseSequence, PoseSourceError, PoseSourceWarning, up_label
 from runtime.poses.retarget_maps import detect_convention, patched_joint_map
-from runtime.skeleton import JOINT_INDEX, JOINT_NAMES, NUM_JOINTS, PARENTS, Z_UP_TO_Y_UP, children_of
+from runtime.skeleton import JOINT_INDEX, JOINT_NAMES, NUM_JOINTS, PARENTS, children_of
 
 RETARGET_CHUNK = 4096
 """Frames retargeted at a time."""
@@ -73,15 +73,21 @@ def _vertical(points: np.ndarray, bvh_of: dict[int, int]) -> np.ndarray | None:
     return points[..., top, :] - points[..., low, :].mean(-2)
 
 
+def _signed_axis(v: np.ndarray, at_least: float, head_down: bool) -> str | None:
+    """The axis ("y" or "z"; with ``head_down`` also "-y" or "-z") the unit vector ``v`` points
+    along, its component there at least ``at_least`` and the larger of the two; else None."""
+    k = 1 + int(abs(v[2]) > abs(v[1]) if head_down else v[2] > v[1])
+    if abs(v[k]) < at_least or (v[k] < 0 and not head_down):
+        return None
+    return ("-" if v[k] < 0 else "") + "xyz"[k]
+
+
 def rest_up(motion: BvhMotion, bvh_of: dict[int, int]) -> str | None:
-    """The axis ("y" or "z") the rest pose stands along, or None when it stands along neither."""
+    """The axis ("y", "z", or "-y" / "-z" for a rig that hangs head down) the rest pose stands
+    along, or None when it stands along none of them."""
     v = _vertical(motion.rest_positions(), bvh_of)
     if v is not None and np.linalg.norm(v) > 0:
-        v = v / np.linalg.norm(v)
-        if v[1] > 0.8:
-            return "y"
-        if v[2] > 0.8:
-            return "z"
+        return _signed_axis(v / np.linalg.norm(v), 0.8, head_down=True)
     return None
 
 
@@ -97,23 +103,21 @@ def motion_up(motion: BvhMotion, bvh_of: dict[int, int]) -> str | None:
         d = _vertical(full, bvh_of)
         if d is not None:
             d = np.median(d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12), axis=0)
-            if d[2] > max(d[1], 0.5):
-                return "z"
-            if d[1] > 0.5:
-                return "y"
+            return _signed_axis(d, 0.5, head_down=False)  # a motion head down all along is a handstand
     return None
 
 
 def detect_up(motion: BvhMotion, bvh_of: dict[int, int]) -> tuple[str, str]:
-    """The file's up axis ("y" or "z") and what told it: the rest pose when it stands along +Y or
-    +Z (nearly every rig), else the motion itself (the median feet-to-head direction over up to
-    200 frames), else "y". A motion that lies down all along (floor work) does not overrule a
+    """The file's up axis ("y", "z", "-y" or "-z") and what told it: the rest pose when it stands
+    along one of them (+Y or +Z for nearly every rig; -Y for converters that write image space),
+    else the motion itself (the median feet-to-head direction over up to 200 frames, +Y or +Z),
+    else "y". A motion that lies down all along (floor work) does not overrule a
     rest pose that stands; when the two disagree a warning names ``--up``."""
     r, m = rest_up(motion, bvh_of), motion_up(motion, bvh_of)
     if r is not None:
         if m is not None and m != r:
-            warnings.warn(f"{motion.source}: the rest pose stands along +{r.upper()} but the motion along "
-                          f"+{m.upper()} in most frames; read as {r.upper()}-up. If the body lies down, the file "
+            warnings.warn(f"{motion.source}: the rest pose stands along {up_label(r)} but the motion along "
+                          f"{up_label(m)} in most frames; read as {up_label(r)} up. If the body lies down, the file "
                           f"turns its skeleton upright in the motion: pass --up {m} (the rest pose keeps its own axis)",
                           PoseSourceWarning, stacklevel=3)
         return r, "rest pose"
@@ -128,13 +132,14 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
     """Retarget ``motion`` onto ``body`` (rest joints from ``betas``); returns a PoseSequence.
 
     ``joint_map`` {BVH joint: SMPL joint} overrides the detected convention. ``up`` is the
-    file's up axis ("y" or "z"), or "auto" (:func:`detect_up`). Root translation is scaled from
+    file's up axis (one of :data:`UP_AXES`: "y", "z", "-y", "-z"), or "auto" (:func:`detect_up`). Root translation is scaled from
     file units to metres by the ratio of the body's leg length to the skeleton's. ``torso``:
     one of :data:`TORSO_MODES` (the module's docstring).
     """
     if torso not in TORSO_MODES:
         raise PoseSourceError(f"{motion.source}: torso: expected one of {', '.join(TORSO_MODES)}, got {torso!r}")
     names = motion.names
+    map_given = joint_map is not None
     if joint_map is None:
         convention, joint_map = detect_convention(names, motion.source, motion.parents)
     else:
@@ -150,14 +155,14 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
         up_rest = up
     else:  # the motion's axis; a rest pose that clearly stands along the other keeps its own
         up_rest = rest_up(motion, bvh_of) or up.lower()
-    C = Z_UP_TO_Y_UP if up.lower() == "z" else np.eye(3)  # the motion's world -> Y-up
-    C_rest = Z_UP_TO_Y_UP if up_rest == "z" else np.eye(3)  # the rest pose's
+    C = TO_Y_UP[up.lower()]  # the motion's world -> Y-up
+    C_rest = TO_Y_UP[up_rest]  # the rest pose's
     rest = motion.rest_positions() @ C_rest.T
     _, J = shape_body(body, betas)
     J = J[0]
     N = motion.num_frames
 
-    leg = _leg_length(J, rest, bvh_of, motion.source, names)
+    leg = _leg_length(J, rest, bvh_of, motion.source, names, map_given)
     scale = leg[0] / leg[1]
     eps = 1e-4 * leg[1]
 
@@ -277,8 +282,10 @@ def _rest_heading(J: np.ndarray, rest: np.ndarray, bvh_of: dict[int, int]) -> np
 
 
 def _leg_length(J: np.ndarray, rest: np.ndarray, bvh_of: dict[int, int], source: str,
-                names: list[str]) -> tuple[float, float]:
-    """(body, skeleton) leg length hip->knee->ankle, averaged over the sides both have."""
+                names: list[str], map_given: bool = False) -> tuple[float, float]:
+    """(body, skeleton) leg length hip->knee->ankle, averaged over the sides both have. The error
+    when neither legs nor a head are mapped tells how to map them: a joint map file, or more
+    entries in the one given (``map_given``)."""
     body_len, bvh_len = [], []
     for side in ("left", "right"):
         chain = [JOINT_INDEX[f"{side}_{n}"] for n in ("hip", "knee", "ankle")]
@@ -290,8 +297,10 @@ def _leg_length(J: np.ndarray, rest: np.ndarray, bvh_of: dict[int, int], source:
         if h not in bvh_of:
             mapped = ", ".join(f"{names[i]}->{JOINT_NAMES[j]}" for j, i in sorted(bvh_of.items())) or "none"
             raise PoseSourceError(f"{source}: cannot scale the motion: no leg (hip, knee and ankle) and no head "
-                                  f"among the joints mapped to SMPL ({mapped[:300]}); write a joint map file "
-                                  "(--joint-map) naming them")
+                                  f"among the joints mapped to SMPL ({mapped[:300]}); "
+                                  + ("add entries to the joint map file naming them (BVH joint: 'left_hip', "
+                                     "'left_knee', 'left_ankle', ... or 'head')" if map_given else
+                                     "write a joint map file (--joint-map) naming them"))
         body_len, bvh_len = [np.linalg.norm(J[h] - J[0])], [np.linalg.norm(rest[bvh_of[h]] - rest[bvh_of[0]])]
     if min(bvh_len) <= 0:
         raise PoseSourceError(f"{source}: cannot scale the motion: zero-length legs (or pelvis-head) "
@@ -325,8 +334,7 @@ def direction_errors(seq: PoseSequence, motion: BvhMotion, body: BodyModel,
     for s in range(0, seq.num_frames, RETARGET_CHUNK):
         e = s + RETARGET_CHUNK
         _, pos = motion.global_transforms(motion.frames[s:e], joints=used)
-        if seq.meta.get("up") == "z":
-            pos = pos @ Z_UP_TO_Y_UP.T
+        pos = pos @ TO_Y_UP[seq.meta.get("up", "y")].T
         posed = pose_body(body, seq.poses[s:e], seq.betas, seq.trans[s:e], with_vertices=False).joints
         for k, (name, base) in enumerate(pairs):
             a = _unit(posed[:, JOINT_INDEX[name]] - posed[:, JOINT_INDEX[base]])

@@ -147,6 +147,16 @@ CONVENTIONS: dict[str, dict[str, str]] = {
                   "Shoulder{S}": "{s}_shoulder", "Elbow{S}": "{s}_elbow", "Wrist{S}": "{s}_wrist",
                   "Hand{S}": "{s}_hand"}),
     },
+    # Azure Kinect body tracking (k4abt: PELVIS, SPINE_NAVEL, SPINE_CHEST, CLAVICLE_LEFT, HIP_LEFT,
+    # ...; exporters write them as the SDK does or in camel case, SpineNavel, ClavicleLeft). HAND is
+    # the palm, HANDTIP, THUMB and the face's NOSE / EYE / EAR joints are no SMPL joint.
+    "azure_kinect": {
+        "PELVIS": "pelvis", "SPINE_NAVEL": "spine2", "SPINE_CHEST": "spine3", "NECK": "neck", "HEAD": "head",
+        "SpineNavel": "spine2", "SpineChest": "spine3",
+        **_sided({f"{part}{sep}{{S}}": f"{{s}}_{smpl}" for sep in ("_", "") for part, smpl in (
+            ("CLAVICLE", "collar"), ("SHOULDER", "shoulder"), ("ELBOW", "elbow"), ("WRIST", "wrist"),
+            ("HAND", "hand"), ("HIP", "hip"), ("KNEE", "knee"), ("ANKLE", "ankle"), ("FOOT", "foot"))}),
+    },
 }
 """Convention name -> {BVH joint name: SMPL joint name}. Where two tables match a rig equally
 well the one listed first wins."""

@@ -138,3 +138,21 @@ def test_malformed_npz_names_the_key(tmp_path, arrays, msg):
     with pytest.raises(PoseSourceError, match=msg) as e:
         open_motion(path)
     assert "bad.npz" in str(e.value)
+
+
+@pytest.mark.parametrize("axis", ["-y", "-z"])
+def test_a_head_down_file_stands_up(tmp_path, rng, default_body, axis):
+    """A Y-up motion turned into a world whose up is -Y or -Z (given by --up, or by the file's
+    ``up`` key) reads back as it was."""
+    from runtime.poses.frame import TO_Y_UP, rotate_world
+    N = 3
+    poses, trans = rng.normal(scale=0.2, size=(N, 72)), rng.normal(size=(N, 3))
+    J0 = shape_body(default_body, None)[1][0, 0]
+    fposes, ftrans = rotate_world(poses, trans, TO_Y_UP[axis].T, J0)
+    for key in (False, True):
+        path = tmp_path / f"down{key}.npz"
+        np.savez(path, poses=fposes, trans=ftrans, mocap_framerate=30.0, **({"up": np.str_(axis)} if key else {}))
+        seq = load_amass(path, body=default_body, up="auto" if key else axis)
+        assert seq.meta["up_in_file"] == axis
+        np.testing.assert_allclose(seq.poses, poses, atol=1e-9)
+        np.testing.assert_allclose(seq.trans, trans, atol=1e-9)

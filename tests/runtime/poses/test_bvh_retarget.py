@@ -141,35 +141,55 @@ def test_bvh_to_npz_to_frames_equals_bvh_to_frames(tmp_path, walk_seq, default_b
 
 
 def test_up_axis_is_read_from_the_skeleton(tmp_path, rng, default_body):
-    """A Z-up file (rest pose and root path along +Z) comes out standing, without --up."""
+    """A Z-up file (rest pose and root path along +Z), and one hanging head down along +Y or +Z
+    (image-space converters), come out standing, without --up."""
     from runtime.body import pose_body
-    from runtime.skeleton import JOINT_INDEX as JI, Z_UP_TO_Y_UP
+    from runtime.poses.frame import TO_Y_UP
+    from runtime.skeleton import JOINT_INDEX as JI
     joints, _ = build_skeleton(default_body, "mixamo", "mixamorig:")
     channels, frames = random_motion(joints, rng, frames=6, amp_deg=5.0)
     frames[:, 3:] = 0  # rest pose every frame, root moving
-    y_path, z_path = tmp_path / "y_up.bvh", tmp_path / "z_up.bvh"
-    write_bvh(y_path, joints, channels, frames)
-    to_z = Z_UP_TO_Y_UP.T  # (x, y, z) -> (x, -z, y)
-    z_joints = [(n, p, to_z @ off) for n, p, off in joints]
-    z_frames = frames.copy()
-    z_frames[:, :3] = frames[:, :3] @ to_z.T
-    write_bvh(z_path, z_joints, channels, z_frames)
     seqs = {}
-    for path, axis in ((y_path, "y"), (z_path, "z")):
+    for axis, M in TO_Y_UP.items():
+        path = tmp_path / f"up{axis}.bvh"
+        to_file = M.T  # Y-up -> the file's world
+        moved = frames.copy()
+        moved[:, :3] = frames[:, :3] @ to_file.T
+        write_bvh(path, [(n, p, to_file @ off) for n, p, off in joints], channels, moved)
         motion = load_bvh(path)
         seq = retarget_bvh(motion, default_body)
         assert (seq.meta["up"], seq.meta["up_from"]) == (axis, "rest pose")
         given = retarget_bvh(motion, default_body, up=axis)
         assert np.allclose(seq.poses, given.poses) and np.allclose(seq.trans, given.trans)
         seqs[axis] = seq
-    assert np.allclose(seqs["y"].trans, seqs["z"].trans, atol=1e-6)
-    J = pose_body(default_body, seqs["z"].poses[0], with_vertices=False).joints[0]
-    assert J[JI["head"], 1] - J[JI["pelvis"], 1] > 0.3  # standing: the head above the pelvis
-    wrong = retarget_bvh(load_bvh(z_path), default_body, up="y")
+    for axis in ("z", "-y", "-z"):
+        assert np.allclose(seqs["y"].trans, seqs[axis].trans, atol=1e-6)
+        assert np.allclose(seqs["y"].poses, seqs[axis].poses, atol=1e-6), axis
+        J = pose_body(default_body, seqs[axis].poses[0], with_vertices=False).joints[0]
+        assert J[JI["head"], 1] - J[JI["pelvis"], 1] > 0.3  # standing: the head above the pelvis
+        assert J[JI["left_hip"], 0] > J[JI["right_hip"], 0]  # SMPL's left on +X: not mirrored
+    wrong = retarget_bvh(load_bvh(tmp_path / "upz.bvh"), default_body, up="y")
     Jw = pose_body(default_body, wrong.poses[0], with_vertices=False).joints[0]
     assert abs(Jw[JI["head"], 1] - Jw[JI["pelvis"], 1]) < 0.1  # told the wrong axis: lying down
-    with pytest.raises(Exception, match="up axis must be one of auto, y, z"):
-        retarget_bvh(load_bvh(z_path), default_body, up="x")
+    with pytest.raises(Exception, match="up axis must be one of auto, y, z, -y, -z"):
+        retarget_bvh(load_bvh(tmp_path / "upz.bvh"), default_body, up="x")
+
+
+def test_a_head_down_rig_in_motion_follows_its_joints(tmp_path, rng, default_body):
+    """A Y-down rig (offsets and root path flipped) with its joints turning: the retarget follows
+    the file's own joint positions turned upright."""
+    from runtime.poses.frame import TO_Y_UP
+    from runtime.poses.retarget import direction_errors
+    joints, _ = build_skeleton(default_body, "mixamo", "mixamorig:")
+    joints = [(n, p, TO_Y_UP["-y"].T @ off) for n, p, off in joints]
+    channels, frames = random_motion(joints, rng, frames=8, amp_deg=30.0)
+    path = tmp_path / "ydown.bvh"
+    write_bvh(path, joints, channels, frames)
+    motion = load_bvh(path)
+    seq = retarget_bvh(motion, default_body)
+    assert seq.meta["up"] == "-y"
+    err = direction_errors(seq, motion, default_body, origin="limb")
+    assert err.max() < 1.0, err.max()
 
 
 def _rig(fmt: dict[str, str], spines: tuple[str, ...], sides: tuple[str, str]) -> dict[str, str]:

@@ -56,6 +56,23 @@ def test_a_rig_without_legs_or_head_names_what_it_mapped(walk_text, tmp_path):
     bad.write_text(_rename(walk_text, lambda n: legless.get(n, n)))
     with pytest.raises(PoseSourceError, match=r"odd.bvh: cannot scale the motion: .*Hips->pelvis.*--joint-map"):
         open_motion(bad)
+    # a joint map that maps no legs either: the hint is to add them to it, not to write one
+    jm = tmp_path / "map.json"
+    jm.write_text('{"Hips": "pelvis", "Spine": "spine2"}')
+    with pytest.raises(PoseSourceError, match=r"cannot scale the motion: .*add entries to the joint map file") as e:
+        open_motion(bad, joint_map=jm)
+    assert "write a joint map" not in str(e.value)
+
+
+def test_latin1_joint_names_keep_their_letters(walk_text, tmp_path, default_body, walk_seq):
+    """Older Windows exporters write joint names in Windows-1252: read them as written, so a joint
+    map can name them, and the motion reads as the walk does."""
+    path = tmp_path / "latin1.bvh"
+    path.write_bytes(_rename(walk_text, lambda n: {"LeftUpLeg": "CuisseGauche\u00e9"}.get(n, n)).encode("cp1252"))
+    assert "CuisseGauche\u00e9" in load_bvh(path).names
+    jm = tmp_path / "map.json"
+    jm.write_text('{"CuisseGauche\u00e9": "left_hip"}', encoding="utf-8")
+    _same_motion(open_motion(path, joint_map=jm), walk_seq, default_body)
 
 
 def test_finger_joints_do_not_outvote_the_spine(walk_text, tmp_path, default_body):

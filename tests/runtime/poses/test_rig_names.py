@@ -57,6 +57,13 @@ KINECT = {"pelvis": "SpineBase", "spine2": "SpineMid", "spine3": "SpineShoulder"
 KINECT_V1 = {"pelvis": "HipCenter", "spine2": "Spine", "spine3": "ShoulderCenter", "head": "Head",
              **{k: v for k, v in KINECT.items() if k.startswith(("left", "right"))}}
 
+# Azure Kinect body tracking, as the SDK names its joints and in camel case: a clavicle, the spine
+# at the navel and the chest.
+AZURE = {"pelvis": "PELVIS", "spine2": "SPINE_NAVEL", "spine3": "SPINE_CHEST", "neck": "NECK", "head": "HEAD",
+         **{f"{s}_{part}": f"{part.upper().replace('COLLAR', 'CLAVICLE')}_{S.upper()}" for s, _, _, S in _SIDES
+            for part in ("collar", "shoulder", "elbow", "wrist", "hand", "hip", "knee", "ankle", "foot")}}
+AZURE_CAMEL = {k: "".join(w.capitalize() for w in v.split("_")) for k, v in AZURE.items()}
+
 
 def _leaf(joints, parent_name: str, name: str, offset=(0.0, 0.0, 3.0)):
     """A joint no SMPL joint stands for, hung below ``parent_name`` (a thumb, a hand tip, a nub)."""
@@ -152,8 +159,18 @@ def test_kinect_names(tmp_path, rng, default_body):
     _check(_write(tmp_path, rng, default_body, KINECT, leaves=leaves), default_body, KINECT, "kinect")
 
 
-@pytest.mark.parametrize("names", [CMU_ASF, VRM_JBIP, VRM_HUMANOID, KINECT, KINECT_V1, _biped("Bip001", " ")],
-                         ids=["cmu_asf", "vrm", "vrm_humanoid", "kinect", "kinect_v1", "bip001"])
+@pytest.mark.parametrize("names", [AZURE, AZURE_CAMEL], ids=["SDK", "camel"])
+def test_azure_kinect_names(tmp_path, rng, default_body, names):
+    spell = (lambda n: n) if names is AZURE else (lambda n: "".join(w.capitalize() for w in n.split("_")))
+    leaves = ([(names[f"{s}_hand"], spell(f"HANDTIP_{s.upper()}")) for s in ("left", "right")]
+              + [(names[f"{s}_wrist"], spell(f"THUMB_{s.upper()}")) for s in ("left", "right")]
+              + [(names["head"], spell(n)) for n in ("NOSE", "EYE_LEFT", "EAR_RIGHT")])
+    _check(_write(tmp_path, rng, default_body, names, leaves=leaves), default_body, names, "azure_kinect")
+
+
+@pytest.mark.parametrize("names", [CMU_ASF, VRM_JBIP, VRM_HUMANOID, KINECT, KINECT_V1, _biped("Bip001", " "),
+                                   AZURE, AZURE_CAMEL],
+                         ids=["cmu_asf", "vrm", "vrm_humanoid", "kinect", "kinect_v1", "bip001", "azure", "azure_camel"])
 def test_detected_without_the_tree(names):
     """Names alone (no parents, so no guessing from the tree) pick the same map."""
     conv, jm = detect_convention(list(names.values()), "f.bvh")
