@@ -14,8 +14,9 @@ PROFILES: dict[str, Path] = {"default": ASSETS / "default_profile.ngif", "residu
                              "contact": ASSETS / "contact_profile.ngif"}
 """Bundled subject profiles by name, each trained by the command in its metadata: ``default`` is the
 default subject (the paper's model); ``residual`` the same subject with f_w refining the nearest
-body vertex's weights (``--config residual-skinning``): more accurate on held-out poses, slower at
-run time (see ``runtime/assets/residual_profile.PROVENANCE.md``); ``contact`` that with a second
+body vertex's weights (``--config residual-skinning``), also trained on poses over the joints' whole
+ranges: more accurate on held-out poses, the most on poses beyond the default's range (dance,
+sport), slower at run time (see ``runtime/assets/residual_profile.PROVENANCE.md``); ``contact`` that with a second
 skinning where an arm touches the body or the clothes (``--config residual-contact``), trained on
 twice the random poses: the most accurate (it meets issue 8's accuracy bars), and the slowest
 (``runtime/assets/contact_profile.PROVENANCE.md``)."""

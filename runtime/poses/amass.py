@@ -13,7 +13,8 @@ import numpy as np
 from runtime.body.lbs import shape_body
 from runtime.body.model import BodyModel, load_body_model
 from runtime.fileio import float_array, one_value, read_npz, save_npz
-from runtime.poses.frame import MAX_BETA, TO_Y_UP, UP_AXES, PoseSequence, PoseSourceError, check_pose_arrays, rotate_world
+from runtime.poses.frame import (MAX_BETA, TO_Y_UP, UP_AXES, PoseSequence, PoseSourceError, check_pose_arrays,
+                                 rotate_world)
 from runtime.skeleton import NUM_BODY_JOINTS, POSE_DIM, Z_UP_TO_Y_UP
 FPS_KEYS = ("mocap_framerate", "mocap_frame_rate", "fps")
 LAYOUTS = {72: "smpl", 156: "smplh", 165: "smplx"}
@@ -59,8 +60,8 @@ def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | Non
     """Read an AMASS-layout ``.npz`` into a Y-up PoseSequence, resampled to ``fps`` if given.
 
     ``body`` gives the rest pelvis the world turn pivots about (default body when None). ``up``:
-    the file's up axis (``y``, ``z``, ``-y``, ``-z``); ``auto`` reads its ``up`` key, else Z as AMASS (a Y-up SMPL
-    file of another tool, without the key, needs ``y``).
+    the file's up axis (``y``, ``z``, ``-y``, ``-z``); ``auto`` reads its ``up`` key, else Z as
+    AMASS (a Y-up SMPL file of another tool, without the key, needs ``y``).
     """
     if not isinstance(up, str) or up.lower() not in UP_AXES:
         raise PoseSourceError(f"{path}: up axis must be one of {', '.join(UP_AXES)}, got {up!r}")

@@ -132,9 +132,9 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
     """Retarget ``motion`` onto ``body`` (rest joints from ``betas``); returns a PoseSequence.
 
     ``joint_map`` {BVH joint: SMPL joint} overrides the detected convention. ``up`` is the
-    file's up axis (one of :data:`UP_AXES`: "y", "z", "-y", "-z"), or "auto" (:func:`detect_up`). Root translation is scaled from
-    file units to metres by the ratio of the body's leg length to the skeleton's. ``torso``:
-    one of :data:`TORSO_MODES` (the module's docstring).
+    file's up axis ("y", "z", "-y" or "-z"), or "auto" (:func:`detect_up`). Root translation is
+    scaled from file units to metres by the ratio of the body's leg length to the skeleton's.
+    ``torso``: one of :data:`TORSO_MODES` (the module's docstring).
     """
     if torso not in TORSO_MODES:
         raise PoseSourceError(f"{motion.source}: torso: expected one of {', '.join(TORSO_MODES)}, got {torso!r}")
