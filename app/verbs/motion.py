@@ -15,7 +15,8 @@ def _motion_file(arg: str) -> Path:
 def add_bvh_arguments(p) -> None:
     """How a BVH file is read: --joint-map, --up, --torso (here, and for ``ngif preview``/``ngif record``/``ngif
     synth``'s --motion)."""
-    from runtime.poses.retarget import TORSO_MODES, UP_AXES
+    from runtime.poses.frame import UP_AXES
+    from runtime.poses.retarget import TORSO_MODES
     p.add_argument("--joint-map", type=Path, default=None, metavar="JSON",
                    help="for a BVH file: {BVH joint: SMPL joint} laid over the detected map, when it is wrong or "
                         "finds too little: only the entries to change (null unmaps a BVH joint)")

@@ -13,7 +13,7 @@ import numpy as np
 from runtime.body.lbs import shape_body
 from runtime.body.model import BodyModel, load_body_model
 from runtime.fileio import float_array, one_value, read_npz, save_npz
-from runtime.poses.frame import (MAX_BETA, TO_Y_UP, UP_AXES, PoseSequence, PoseSourceError, check_pose_arrays,
+from runtime.poses.frame import (MAX_BETA, TO_Y_UP, PoseSequence, PoseSourceError, check_pose_arrays, check_up,
                                  rotate_world)
 from runtime.skeleton import NUM_BODY_JOINTS, POSE_DIM, Z_UP_TO_Y_UP
 FPS_KEYS = ("mocap_framerate", "mocap_frame_rate", "fps")
@@ -63,8 +63,7 @@ def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | Non
     the file's up axis (``y``, ``z``, ``-y``, ``-z``); ``auto`` reads its ``up`` key, else Z as
     AMASS (a Y-up SMPL file of another tool, without the key, needs ``y``).
     """
-    if not isinstance(up, str) or up.lower() not in UP_AXES:
-        raise PoseSourceError(f"{path}: up axis must be one of {', '.join(UP_AXES)}, got {up!r}")
+    up = check_up(up, str(path))
     path = Path(path)
     # only the members the motion needs: AMASS's SMPL-X archives also hold metadata such as
     # markers_latent_vids, a pickled dict, which is never read (let alone unpickled)
@@ -112,11 +111,9 @@ def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | Non
     betas = _betas(data["betas"], N, path) if "betas" in data else None
     gender = str(one_value(meta["gender"], f"{path}: gender", PoseSourceError)) if "gender" in meta else None
     up_from = "given"
-    if up.lower() != "auto":
-        up = up.lower()
-    elif "up" in data:
+    if up == "auto" and "up" in data:
         up, up_from = str(one_value(data["up"], f"{path}: up", PoseSourceError)).lower(), "file"
-    else:
+    elif up == "auto":
         up, up_from = "z", "no 'up' key: AMASS's"
 
     if up not in TO_Y_UP:

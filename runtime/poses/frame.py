@@ -10,14 +10,14 @@ from runtime.body.rotations import (axis_angle_to_quaternion, quaternion_multipl
                                     quaternion_to_axis_angle)
 from runtime.skeleton import NUM_JOINTS, POSE_DIM, Z_UP_TO_Y_UP
 
-UP_AXES = ("auto", "y", "z", "-y", "-z")
+TO_Y_UP = {"y": np.eye(3), "z": Z_UP_TO_Y_UP, "-y": Z_UP_TO_Y_UP @ Z_UP_TO_Y_UP, "-z": Z_UP_TO_Y_UP.T}
+"""Each up axis -> the rotation (3, 3) that turns it to +Y, each a turn about X (Z_UP_TO_Y_UP's
+-90 degrees twice for -Y, +90 for -Z): a file's left-right axis stays where it was, and the
+retarget's rest heading turns the rest about the vertical."""
+UP_AXES = ("auto", *TO_Y_UP)
 """What a reader's ``up`` takes: the file's up axis (``-y``: a skeleton that hangs head down along
 +Y, as image-space converters write), or "auto" to read it from the file (a BVH's skeleton, an
 .npz's ``up`` key)."""
-TO_Y_UP = {"y": np.eye(3), "z": Z_UP_TO_Y_UP, "-y": np.diag([1.0, -1.0, -1.0]),
-           "-z": np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])}
-"""Each up axis -> the rotation (3, 3) that turns it to +Y (a turn about X: a file's left-right
-axis stays where it was, and the retarget's rest heading turns the rest about the vertical)."""
 
 
 def up_label(axis: str) -> str:
@@ -44,6 +44,13 @@ class PoseSourceError(ValueError):
 
 class PoseSourceWarning(UserWarning):
     """A motion file was read, but not quite as it says (the message names the file and line)."""
+
+
+def check_up(up: object, source: str) -> str:
+    """``up`` lower-cased when it is one of :data:`UP_AXES`; else a PoseSourceError naming ``source``."""
+    if not isinstance(up, str) or up.lower() not in UP_AXES:
+        raise PoseSourceError(f"{source}: up axis must be one of {', '.join(UP_AXES)}, got {up!r}")
+    return up.lower()
 
 
 @dataclass(frozen=True)

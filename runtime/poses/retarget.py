@@ -25,7 +25,7 @@ from runtime.body.lbs import pose_body, shape_body
 from runtime.body.model import BodyModel
 from runtime.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle, rotation_between
 from runtime.poses.bvh import BvhMotion
-from runtime.poses.frame import TO_Y_UP, UP_AXES, PoseSequence, PoseSourceError, PoseSourceWarning, up_label
+from runtime.poses.frame import TO_Y_UP, PoseSequence, PoseSourceError, PoseSourceWarning, check_up, up_label
 from runtime.poses.retarget_maps import detect_convention, patched_joint_map
 from runtime.skeleton import JOINT_INDEX, JOINT_NAMES, NUM_JOINTS, PARENTS, children_of
 
@@ -56,8 +56,6 @@ def kabsch(u: np.ndarray, v: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 def _unit(x: np.ndarray) -> np.ndarray:
     return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
-
-
 
 
 def _vertical(points: np.ndarray, bvh_of: dict[int, int]) -> np.ndarray | None:
@@ -147,15 +145,14 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
     bvh_of = {JOINT_INDEX[s]: names.index(b) for b, s in joint_map.items()}
     if 0 not in bvh_of:
         raise PoseSourceError(f"{motion.source}: no BVH joint maps to SMPL's pelvis")
-    if not isinstance(up, str) or up.lower() not in UP_AXES:
-        raise PoseSourceError(f"{motion.source}: up axis must be one of {', '.join(UP_AXES)}, got {up!r}")
+    up = check_up(up, motion.source)
     up_from = "given"
-    if up.lower() == "auto":
+    if up == "auto":
         up, up_from = detect_up(motion, bvh_of)
         up_rest = up
     else:  # the motion's axis; a rest pose that clearly stands along the other keeps its own
-        up_rest = rest_up(motion, bvh_of) or up.lower()
-    C = TO_Y_UP[up.lower()]  # the motion's world -> Y-up
+        up_rest = rest_up(motion, bvh_of) or up
+    C = TO_Y_UP[up]  # the motion's world -> Y-up
     C_rest = TO_Y_UP[up_rest]  # the rest pose's
     rest = motion.rest_positions() @ C_rest.T
     _, J = shape_body(body, betas)
@@ -248,7 +245,7 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
     missing = [n for i, n in enumerate(JOINT_NAMES) if i not in bvh_of]
     folded = [n for n in names if n not in joint_map]
     meta = dict(convention=convention, joint_map=dict(joint_map), missing_smpl_joints=missing,
-                folded_bvh_joints=folded, scale_m_per_unit=float(scale), up=up.lower(), up_from=up_from,
+                folded_bvh_joints=folded, scale_m_per_unit=float(scale), up=up, up_from=up_from,
                 rest_up=up_rest,
                 bvh_joints=len(names))
     return PoseSequence(poses=poses, trans=trans, fps=motion.fps, betas=None if betas is None else np.asarray(betas),
