@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from runtime.field import SubjectField
+from runtime.skeleton import NUM_JOINTS
 from runtime.grid import REUSE_MODES, BandConfig, BandGrid, GridSpec, evaluate_band, reuse_level, track_surface
 from runtime.mesh import Mesh, extract_surface
 
@@ -35,6 +36,15 @@ class SurfaceConfig:
     interpolated like the vertex itself (a profile without a head, or a vertex whose nodes were not
     evaluated, gets "exact"); "exact" runs the whole normal path, f_w, f_def and f_norm, at every
     vertex (about 6x the work at the default sizes)."""
+    normal_weight_jump: float = 0.5
+    """With ``normal_source="interpolated"``: a vertex whose two nodes' blend weights differ by more
+    than this (L1 over the 24 joints) gets the whole normal path instead. Across such a jump the
+    interpolated weights are ones neither node has: a profile whose weights follow the nearest body
+    vertex (``--profile residual``, ``contact``) changes vertex from node to node where a hand hangs
+    by the skirt. On the walk at 128 cells (frames 0 and 44, against the whole path at every vertex)
+    it took the residual profile's 99th-percentile angle from 90.5° to 3.9° (mean 2.93° to 0.27°)
+    for 1,152 of 12.9k vertices a frame on the whole path, the default profile's from 8.45° to 6.42°
+    for 266 (at 48 cells, nodes 4 cm apart, 10 % of its vertices); ``inf`` turns it off."""
     reuse: bool = True
     """Start a frame from the previous frame's band, carried by the bones and grown where the surface
     reaches its edge, instead of from the coarsest level (:class:`SurfaceExtractor` only)."""
@@ -50,8 +60,9 @@ class SurfaceConfig:
     ``2**seed_level`` fine cells, carried by its bone) at the finest level alone, and takes a full
     pass when it finds under ``min_kept`` of the previous frame's crossed cells; a part that appears
     apart from the tracked surface (a new blob) waits for the next full pass (``full_every``): on
-    the walk at most 0.05 % of the dense mesh's area (the model's floaters near a hand), for 40 %
-    fewer queries than "band". "band" re-refines the carried band from level
+    the walk at most 0.05 % of the dense mesh's area with the default profile (the model's floaters
+    near a hand; 0.17 % at 256 cells with ``--profile residual``, whose floater there is larger),
+    for 40 % fewer queries than "band". "band" re-refines the carried band from level
     ``runtime.grid.reuse_level`` (the full pass's mesh, always)."""
     seed_level: int = 2
     """With ``reuse_mode="track"``: seeds per block of 2**seed_level fine cells (one per block)."""
@@ -66,6 +77,8 @@ class SurfaceConfig:
             raise ValueError(f"normal_source: expected one of {', '.join(NORMAL_SOURCES)}, got {self.normal_source!r}")
         if self.reuse_mode not in REUSE_MODES:
             raise ValueError(f"reuse_mode: expected one of {', '.join(REUSE_MODES)}, got {self.reuse_mode!r}")
+        if not self.normal_weight_jump > 0:
+            raise ValueError(f"normal_weight_jump: expected a positive L1 distance (inf: off), got {self.normal_weight_jump!r}")
 
 
 def subject_spacing(field: SubjectField, resolution: int) -> float:
@@ -204,7 +217,7 @@ class SurfaceExtractor:
             if log is None:
                 normals = fld.normals(mesh.vertices)
             else:
-                feats, found = log.at_vertices(mesh.vertices, grid.exact)
+                feats, found = log.at_vertices(mesh.vertices, grid.exact, cfg.normal_weight_jump)
                 normals = np.empty((len(found), 3), dtype=np.float32)
                 if found.any():
                     normals[found] = fld.head_normals(mesh.vertices[found], feats[found])
@@ -254,9 +267,11 @@ class NodeFeatures:
         self._count += len(i)
         self._feats.append(np.asarray(features, dtype=np.float32))
 
-    def at_vertices(self, vertices: np.ndarray, exact: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def at_vertices(self, vertices: np.ndarray, exact: np.ndarray, max_jump: float = np.inf
+                    ) -> tuple[np.ndarray, np.ndarray]:
         """(V, 3) vertices and the grid's ``exact`` nodes -> (V, F) features and (V,) whether both
-        nodes of the vertex's edge were evaluated this frame (rows where not are zero)."""
+        nodes of the vertex's edge were evaluated this frame and their blend weights (the first
+        ``NUM_JOINTS`` features) are within ``max_jump`` of each other in L1 (rows where not are zero)."""
         v = len(vertices)
         width = self._feats[0].shape[1] if self._feats else 0
         if not self._feats or not v:
@@ -284,6 +299,8 @@ class NodeFeatures:
         ra, rb = self.rows[ka], self.rows[kb]
         found &= (ra >= 0) & (ra < self._count) & (rb >= 0) & (rb < self._count)
         ra, rb = np.where(found, ra, 0), np.where(found, rb, 0)
+        if np.isfinite(max_jump):
+            found &= np.abs(feats[ra, :NUM_JOINTS] - feats[rb, :NUM_JOINTS]).sum(1) <= max_jump
         t = t.astype(np.float32)[:, None]
         out = (1.0 - t) * feats[ra] + t * feats[rb]
         out[~found] = 0.0

@@ -21,8 +21,10 @@ def add_parser(sub) -> None:
                    help="JSON settings over the defaults, or a preset: ablation-nearest-weights, "
                         "ablation-no-displacement (the paper's Table 2 ablations, same step budget), "
                         "residual-skinning (f_w refines the nearest body vertex's weights: more accurate on the "
-                        "default subject, slower at run time), residual-contact (the same, and a point where an "
+                        "default subject, above all on wide poses, slower at run time; the bundled residual "
+                        "profile's recipe), residual-contact (the same, and a point where an "
                         "arm touches the body or the clothes is skinned both ways and keeps the smaller distance), "
+                        "residual-no-displacement (residual-skinning without f_def: Table 2's (b) for it), "
                         "multi-subject")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE",
                    help="one setting over the file, e.g. --set model.sdf_net.width=256 --set stages.2.steps=8000")

@@ -29,7 +29,9 @@ def test_bench_runtime_json(capsys, tmp_path):
     assert res["live"]["frames"] >= 1 and res["frames"] == [0, 4, 8]  # 120 fps walk played at 30
     assert png.stat().st_size > 1000
     # interpolated normals (the default) against the whole normal path, on the kept frame
-    assert res["normal_source"] == "interpolated" and r["normal_fallbacks_per_frame"] == 0
+    # (a vertex whose nodes' blend weights jump takes the whole path: 2 % of the default profile's at
+    # 128 cells, 10 % at these coarse 48, where neighbouring nodes lie 4 cm apart)
+    assert res["normal_source"] == "interpolated" and r["normal_fallbacks_per_frame"] < 0.2 * r["vertices"]
     assert r["contact_queries_per_frame"] == 0  # the default profile skins once
     assert 0 <= r["normals_vs_exact_deg"]["median"] < 2.0
     # the same benchmark as a subcommand

@@ -306,6 +306,40 @@ def test_interpolated_normals_are_the_features_at_each_vertex(mode):
         SurfaceConfig(normal_source="gradient")
 
 
+class JumpingWeightsField(FeatureSphereField):
+    """The feature sphere whose 24 blend weights switch from joint 0 to joint 1 across the plane
+    x = 0 (as a nearest-body-vertex profile's do between a hand and the skirt), the point after them:
+    interpolated across the switch, the weights are ones neither node has."""
+
+    def sdf_features(self, p):
+        w = np.zeros((len(p), 24), np.float32)
+        w[np.arange(len(p)), (p[:, 0] > 0).astype(int)] = 1.0
+        return self.sdf(p), np.concatenate([w, p, np.ones((len(p), 1))], axis=1).astype(np.float32)
+
+    def head_normals(self, p, feats):
+        self.head_points += len(p)
+        self.head_weights = feats[:, :24]
+        return self.normals(feats[:, 24:27].astype(np.float64))
+
+
+def test_a_jump_in_the_blend_weights_takes_the_whole_normal_path():
+    """Vertices on an edge whose two nodes' weights differ by more than ``normal_weight_jump`` get
+    the whole normal path; the rest the head, and every weight vector the head sees is a node's own."""
+    from runtime.surface import SurfaceConfig, SurfaceExtractor
+    fld = JumpingWeightsField()
+    band = BandConfig(lipschitz=1.0, coarse_lipschitz=1.0)
+    off = SurfaceExtractor(fld, SurfaceConfig(resolution=64, levels=3, band=band, normal_weight_jump=np.inf)).extract()
+    assert off.counters["normal_fallbacks"] == 0
+    assert (np.abs(fld.head_weights - 0.5) < 0.49).any()  # without the check: blends of the two joints
+    on = SurfaceExtractor(fld, SurfaceConfig(resolution=64, levels=3, band=band)).extract()
+    v = on.mesh.vertices.astype(np.float64)
+    assert 0 < on.counters["normal_fallbacks"] < 0.1 * len(v), on.counters["normal_fallbacks"]
+    assert set(np.unique(fld.head_weights)) <= {0.0, 1.0}  # only vertices whose nodes agree reach the head
+    np.testing.assert_allclose(on.mesh.normals, fld.normals(v), atol=2e-5)
+    with pytest.raises(ValueError, match="normal_weight_jump: expected a positive"):
+        SurfaceConfig(normal_weight_jump=0.0)
+
+
 @pytest.mark.parametrize("centre", [(0.1, 0.0, -0.05), (0.35, -0.3, 0.2)], ids=["inside", "at-the-edge"])
 def test_band_mesh_on_the_crossed_box_is_the_whole_grids_mesh(centre):
     """extract_surface meshes a band grid on the box of its crossed cells: the same vertices, faces

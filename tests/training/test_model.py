@@ -384,7 +384,8 @@ def test_training_leaves_subnormal_numbers_alone(bank, tmp_path):
 def test_ablation_presets_keep_the_step_budget(bank, tmp_path):
     from training.train.config import PRESETS
     full = PRESETS["default"]()
-    for name in ("ablation-nearest-weights", "ablation-no-displacement", "residual-skinning"):
+    for name in ("ablation-nearest-weights", "ablation-no-displacement", "residual-skinning",
+                 "residual-no-displacement"):
         cfg = PRESETS[name]()
         assert cfg.total_steps == full.total_steps, name
         small = replace(cfg, model=replace(cfg.model, **{k: getattr(SMALL, k) for k in
@@ -400,7 +401,11 @@ def test_ablation_presets_keep_the_step_budget(bank, tmp_path):
             assert [st.steps for st in cfg.stages] == [f[0], 2 * f[1], f[2] - f[1], f[3]]
             assert cfg.stages[1].loss.weights_points == 0 and cfg.stages[1].loss.weights_body > 0
             continue
-        assert "deform" not in nets and (("weights" in nets) == (name == "ablation-no-displacement"))
+        assert "deform" not in nets and (("weights" in nets) == name.endswith("no-displacement"))
+        if name == "residual-no-displacement":  # (b) of the default profile's recipe: its f_w, its stages
+            assert tr.model.cfg.skinning == "residual" and not tr.model.cfg.displacement
+            assert [st.steps for st in cfg.stages] == [st.steps for st in PRESETS["residual-skinning"]().stages]
+            assert all("deform" not in st.train and st.loss.offset == 0 for st in cfg.stages)
 
 
 def test_bone_bound_holds_the_surface_and_clips_far_points(default_body, rng):

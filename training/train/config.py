@@ -235,6 +235,12 @@ def residual_skinning(base: TrainConfig | None = None) -> TrainConfig:
     return replace(base, model=replace(base.model, skinning="residual"), stages=tuple(stages))
 
 
+def residual_no_displacement(base: TrainConfig | None = None) -> TrainConfig:
+    """Table 2, second row, for the bundled default profile's recipe: ``residual-skinning`` (its f_w
+    refining the nearest body vertex's weights) without f_def, the same step budget."""
+    return ablation_no_displacement(residual_skinning(base))
+
+
 def residual_contact(base: TrainConfig | None = None, radius: float = 0.10) -> TrainConfig:
     """``residual-skinning`` with a second skinning where an arm touches the rest of the body or the
     clothes (``model.contact_radius``, 10 cm): such a point keeps the smaller signed distance of the
@@ -262,6 +268,9 @@ def multi_subject(base: TrainConfig | None = None, num_betas: int = 10) -> Train
 
 PRESETS = {"default": TrainConfig, "ablation-nearest-weights": ablation_nearest_weights,
            "ablation-no-displacement": ablation_no_displacement, "residual-skinning": residual_skinning,
-           "residual-contact": residual_contact, "multi-subject": multi_subject}
-"""Named configurations ``--config NAME`` takes: the default, the paper's Table 2 ablations and the
-residual f_w derived from it (so their step budgets follow the default's)."""
+           "residual-no-displacement": residual_no_displacement, "residual-contact": residual_contact,
+           "multi-subject": multi_subject}
+"""Named configurations ``--config NAME`` takes: the default (the paper's f_w), the paper's Table 2
+ablations and the residual f_w derived from it (so their step budgets follow the default's); the
+bundled default profile is ``residual-skinning``, its ablation (b) ``residual-no-displacement``
+(its (a) is ``ablation-nearest-weights``, which has no f_w to differ in)."""
