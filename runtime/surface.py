@@ -9,9 +9,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from runtime.field import SubjectField
-from runtime.skeleton import NUM_JOINTS
 from runtime.grid import REUSE_MODES, BandConfig, BandGrid, GridSpec, evaluate_band, reuse_level, track_surface
 from runtime.mesh import Mesh, extract_surface
+from runtime.skeleton import NUM_JOINTS
 
 
 NORMAL_SOURCES = ("interpolated", "exact")

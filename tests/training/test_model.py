@@ -402,7 +402,7 @@ def test_ablation_presets_keep_the_step_budget(bank, tmp_path):
             assert cfg.stages[1].loss.weights_points == 0 and cfg.stages[1].loss.weights_body > 0
             continue
         assert "deform" not in nets and (("weights" in nets) == name.endswith("no-displacement"))
-        if name == "residual-no-displacement":  # (b) of the default profile's recipe: its f_w, its stages
+        if name == "residual-no-displacement":  # (b) of the residual profile's recipe: its f_w, its stages
             assert tr.model.cfg.skinning == "residual" and not tr.model.cfg.displacement
             assert [st.steps for st in cfg.stages] == [st.steps for st in PRESETS["residual-skinning"]().stages]
             assert all("deform" not in st.train and st.loss.offset == 0 for st in cfg.stages)

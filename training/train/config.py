@@ -236,7 +236,7 @@ def residual_skinning(base: TrainConfig | None = None) -> TrainConfig:
 
 
 def residual_no_displacement(base: TrainConfig | None = None) -> TrainConfig:
-    """Table 2, second row, for the bundled default profile's recipe: ``residual-skinning`` (its f_w
+    """Table 2, second row, for the bundled residual profile's recipe: ``residual-skinning`` (its f_w
     refining the nearest body vertex's weights) without f_def, the same step budget."""
     return ablation_no_displacement(residual_skinning(base))
 
@@ -272,5 +272,5 @@ PRESETS = {"default": TrainConfig, "ablation-nearest-weights": ablation_nearest_
            "multi-subject": multi_subject}
 """Named configurations ``--config NAME`` takes: the default (the paper's f_w), the paper's Table 2
 ablations and the residual f_w derived from it (so their step budgets follow the default's); the
-bundled default profile is ``residual-skinning``, its ablation (b) ``residual-no-displacement``
+bundled residual profile is ``residual-skinning``, its ablation (b) ``residual-no-displacement``
 (its (a) is ``ablation-nearest-weights``, which has no f_w to differ in)."""
