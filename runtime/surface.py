@@ -298,11 +298,11 @@ class NodeFeatures:
         found = inside & ex[ka] & ex[kb]
         ra, rb = self.rows[ka], self.rows[kb]
         found &= (ra >= 0) & (ra < self._count) & (rb >= 0) & (rb < self._count)
-        ra, rb = np.where(found, ra, 0), np.where(found, rb, 0)
+        fa, fb = feats[np.where(found, ra, 0)], feats[np.where(found, rb, 0)]
         if np.isfinite(max_jump):
-            found &= np.abs(feats[ra, :NUM_JOINTS] - feats[rb, :NUM_JOINTS]).sum(1) <= max_jump
+            found &= np.abs(fa[:, :NUM_JOINTS] - fb[:, :NUM_JOINTS]).sum(1) <= max_jump
         t = t.astype(np.float32)[:, None]
-        out = (1.0 - t) * feats[ra] + t * feats[rb]
+        out = (1.0 - t) * fa + t * fb
         out[~found] = 0.0
         return out, found
 
