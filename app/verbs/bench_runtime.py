@@ -143,16 +143,42 @@ def _cell_area(mesh, spacing: float) -> tuple[np.ndarray, np.ndarray]:
     return area, (c[:, 0] << 42) | (c[:, 1] << 21) | c[:, 2]
 
 
-def compare_meshes(sparse, dense, spacing: float) -> dict[str, float]:
+def _enclosed(mesh, points: np.ndarray) -> np.ndarray | None:
+    """(N,) bool: ``points`` inside the closed surface ``mesh`` (generalised winding number over 0.5,
+    libigl's fast one); None where libigl (the ``train`` extra) is not installed."""
+    try:
+        import igl
+    except ImportError:
+        return None
+    if not len(points) or not len(mesh.faces):
+        return np.zeros(len(points), bool)
+    w = igl.fast_winding_number(np.ascontiguousarray(mesh.vertices, dtype=np.float64),
+                                np.ascontiguousarray(mesh.faces, dtype=np.int64),
+                                np.ascontiguousarray(points, dtype=np.float64))
+    return np.abs(w) > 0.5
+
+
+def compare_meshes(sparse, dense, spacing: float) -> dict[str, float | None]:
     """Area of the dense mesh in cells the sparse one has no triangles in (missing), and the reverse
-    (extra), as fractions of the dense mesh's area."""
+    (extra), as fractions of the dense mesh's area. ``hidden``: the part of ``missing`` enclosed by
+    the sparse mesh (its triangles' centroids inside it), surface inside the subject that no render
+    shows, such as a seam deep in the torso where the field jumps (None without libigl)."""
     a_s, c_s = _cell_area(sparse, spacing)
     a_d, c_d = _cell_area(dense, spacing)
     total = float(a_d.sum()) or 1.0
-    missing = float(a_d[~np.isin(c_d, c_s)].sum()) / total
+    lost = ~np.isin(c_d, c_s)
+    missing = float(a_d[lost].sum()) / total
     extra = float(a_s[~np.isin(c_s, c_d)].sum()) / total
-    return {"missing": missing, "extra": extra, "both": missing + extra,
+    hidden: float | None = 0.0
+    if lost.any():
+        inside = _enclosed(sparse, dense.vertices[dense.faces[lost]].astype(np.float64).mean(1))
+        hidden = None if inside is None else float(a_d[lost][inside].sum()) / total
+    return {"missing": missing, "extra": extra, "both": missing + extra, "hidden": hidden,
             "area_ratio": float(a_s.sum()) / total}
+
+
+def _round(v: float | None) -> float | None:
+    return None if v is None else round(v, 6)
 
 
 def _flops_per_point(meta: dict) -> dict[str, int]:
@@ -412,6 +438,8 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
         "flops_per_point": flops, "resolutions": {}}
     per_frame_rows = {}
     worst = 0.0
+    visible: float | None = None
+    hidden_unknown = False
     for res in res_list:
         rows, meshes = _timed_frames(fld, seq, idx, res, not no_reuse, set(dense_frames_), timed)
         per_frame_rows[res] = rows
@@ -455,14 +483,22 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
                               "queries": b["dense_queries"]}
             r_out["mise"] = {"frames": dense_frames_, "ms": [round(x) for x in b["mise_ms"]],
                              "queries": b["mise_queries"],
-                             "vs_dense": [{k: round(v, 6) for k, v in c.items()} for c in b["mise_vs_dense"]]}
+                             "vs_dense": [{k: _round(v) for k, v in c.items()} for c in b["mise_vs_dense"]]}
             r_out["sparse_ms_same_frames"] = [round(x) for x in sparse_ms]
             r_out["speedup_vs_dense"] = round(float(np.mean(b["dense_ms"]) / np.mean(sparse_ms)), 2)
             r_out["speedup_vs_mise"] = round(float(np.mean(b["mise_ms"]) / np.mean(sparse_ms)), 2)
-            r_out["vs_dense"] = [{k: round(v, 6) for k, v in c.items()} for c in b["sparse_vs_dense"]]
+            r_out["vs_dense"] = [{k: _round(v) for k, v in c.items()} for c in b["sparse_vs_dense"]]
             r_out["missing_area_fraction"] = round(max(c["missing"] for c in b["sparse_vs_dense"]), 6)
             r_out["extra_area_fraction"] = round(max(c["extra"] for c in b["sparse_vs_dense"]), 6)
             worst = max(worst, max(c["both"] for c in b["sparse_vs_dense"]))
+            if all(c["hidden"] is not None for c in b["sparse_vs_dense"]):
+                # what a render could show: the missing area less the part inside the sparse surface
+                r_out["missing_visible_area_fraction"] = round(
+                    max(c["missing"] - c["hidden"] for c in b["sparse_vs_dense"]), 6)
+                visible = max(visible if visible is not None else 0.0,
+                              max(c["both"] - c["hidden"] for c in b["sparse_vs_dense"]))
+            else:
+                hidden_unknown = True
         if cube_frames > 0:
             cf = dense_frames_[:cube_frames] if dense_frames_ else idx[:cube_frames]
             cube_ms = _cube_baseline(fld, seq, cf, res)
@@ -487,6 +523,8 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
             out[f"speedup_vs_mise_{res}"] = r_out["speedup_vs_mise"]
     # the worst frame over every resolution: (missing + extra) area against the dense mesh
     out["missing_area_fraction"] = round(worst, 6) if dense_frames_ else None
+    # the same less what lies inside the sparse surface (None without libigl or dense frames)
+    out["missing_visible_area_fraction"] = round(visible, 6) if dense_frames_ and not hidden_unknown else None
     out["peak_fraction"] = max(r["peak_fraction"] for r in out["resolutions"].values())
     if live_seconds > 0:
         out["live"] = {"resolution": res_list[0], **_live(fld, seq, res_list[0], not no_reuse, live_seconds, timed)}
@@ -538,7 +576,10 @@ def _summary(r: dict) -> str:
             line += (f"; {x['speedup_vs_dense']}x dense (same box)"
                      + (f", {x['speedup_vs_dense_cube']}x the official dense cube" if "speedup_vs_dense_cube" in x else "")
                      + f", {x['speedup_vs_mise']}x MISE; area vs dense: "
-                     f"{100 * x['missing_area_fraction']:.3f}% missing, {100 * x['extra_area_fraction']:.3f}% extra")
+                     f"{100 * x['missing_area_fraction']:.3f}% missing"
+                     + (f" ({100 * x['missing_visible_area_fraction']:.3f}% outside the sparse surface)"
+                        if "missing_visible_area_fraction" in x else "")
+                     + f", {100 * x['extra_area_fraction']:.3f}% extra")
         lines.append(line)
     if "live" in r:
         lv = r["live"]

@@ -25,6 +25,7 @@ def test_bench_runtime_json(capsys, tmp_path):
     full, tracked = r["full_pass_ms"], r["tracked_ms"]
     assert r["fps_cycle"] == pytest.approx(30000 / (full + 29 * tracked), rel=1e-2)
     assert res["missing_area_fraction"] <= 1e-3  # the sparse mesh is the dense one
+    assert 0 <= res["missing_visible_area_fraction"] <= res["missing_area_fraction"]
     assert 0 < res["peak_fraction"] < 1.5 and res["matmul_peak_gflops"] > 0
     assert res["live"]["frames"] >= 1 and res["frames"] == [0, 4, 8]  # 120 fps walk played at 30
     assert png.stat().st_size > 1000
@@ -61,11 +62,35 @@ def test_compare_meshes_measures_missing_and_extra_area():
     quads = [(i * 6 + j, i * 6 + j + 1, (i + 1) * 6 + j) for i in range(5) for j in range(5)]
     f = np.array(quads, np.int32)
     full = Mesh(v, f)
-    assert compare_meshes(full, full, 0.01) == {"missing": 0.0, "extra": 0.0, "both": 0.0, "area_ratio": 1.0}
+    assert compare_meshes(full, full, 0.01) == {"missing": 0.0, "extra": 0.0, "both": 0.0, "hidden": 0.0,
+                                                "area_ratio": 1.0}
     part = Mesh(v, f[5:])  # one row of five cells gone
     c = compare_meshes(part, full, 0.01)
     assert c["missing"] == pytest.approx(0.2) and c["extra"] == 0.0
     assert compare_meshes(full, part, 0.01)["extra"] == pytest.approx(0.25)
+    assert c["hidden"] == 0.0  # beside the sparse patch, not inside anything
+
+
+def test_compare_meshes_tells_hidden_missing_surface_from_visible():
+    """Missing surface inside the sparse mesh (a pocket deep in the body) counts as hidden; a piece
+    outside it (a floater) does not."""
+    trimesh = pytest.importorskip("trimesh")
+    pytest.importorskip("igl")
+
+    def sphere(r, c):
+        m = trimesh.creation.icosphere(subdivisions=3, radius=r)
+        return m.vertices + np.asarray(c), m.faces, float(m.area)
+
+    parts = [sphere(0.5, (0, 0, 0)), sphere(0.1, (0.1, 0, 0)), sphere(0.1, (1.0, 0, 0))]
+    v = np.concatenate([p[0] for p in parts]).astype(np.float32)
+    offsets = np.cumsum([0] + [len(p[0]) for p in parts])
+    f = np.concatenate([p[1] + o for p, o in zip(parts, offsets)]).astype(np.int32)
+    dense = Mesh(v, f)
+    outer = Mesh(parts[0][0].astype(np.float32), parts[0][1].astype(np.int32))
+    areas = [p[2] for p in parts]
+    c = compare_meshes(outer, dense, 0.02)
+    assert c["missing"] == pytest.approx((areas[1] + areas[2]) / sum(areas), rel=1e-3)
+    assert c["hidden"] == pytest.approx(areas[1] / sum(areas), rel=1e-3)
 
 
 def test_int8_graphs_run_close_to_fp32():

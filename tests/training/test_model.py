@@ -93,13 +93,18 @@ def test_each_stage_trains_exactly_its_networks(bank, shaped_bank, stage, multi,
         assert changed == (name in st.train), f"{st.name}: {name} {'did not change' if not changed else 'changed'}"
 
 
-def test_a_resumed_run_continues_the_same_loss_curve(bank, tmp_path):
+@pytest.mark.parametrize("held", [False, True], ids=["one parameter group", "f_w held in stage ii"])
+def test_a_resumed_run_continues_the_same_loss_curve(bank, tmp_path, held):
     cfg = small_config(steps=(4, 4, 4, 4))
+    if held:  # two parameter groups, killed after f_w's release at step 6 with its own learning rate
+        cfg = replace(cfg, stages=tuple(replace(s, hold=("weights",), hold_steps=2, hold_lr=0.3) if k == 1 else s
+                                        for k, s in enumerate(cfg.stages)), checkpoint_every=7)
     straight = Trainer(cfg, bank, None, tmp_path / "a")
     straight.run(progress=False)
     killed = Trainer(cfg, bank, None, tmp_path / "b")
-    killed.run(progress=False, stop_after=10)  # dies after step 10; the last checkpoint is at step 8
-    assert killed.step == 10
+    stop = 8 if held else 10  # the last checkpoint is at step 7 (in stage ii) / 8
+    killed.run(progress=False, stop_after=stop)
+    assert killed.step == stop
     resumed = Trainer(cfg, bank, None, tmp_path / "b")
     resumed.run(progress=False, resume=True)
     a, b = read_log(tmp_path / "a" / "log.jsonl"), read_log(tmp_path / "b" / "log.jsonl")
@@ -132,6 +137,17 @@ def test_a_checkpoint_resumes_only_on_the_schedule_it_was_trained_with(bank, tmp
     del saved["batch"]["uniform_weight"]
     meta["config"] = json.dumps(saved)
     save_file(tensors, str(ck), metadata=meta)
+    # ... but one from before StageConfig.hold held nothing: resumed with a hold, it is refused
+    # (the held networks would take another parameter group's Adam moments)
+    for st in saved["stages"]:
+        for k in ("hold", "hold_steps", "hold_lr"):
+            del st[k]
+    meta["config"] = json.dumps(saved)
+    save_file(tensors, str(ck), metadata=meta)
+    held = replace(cfg, stages=tuple(replace(s, hold=("weights",), hold_steps=1) if k == 1 else s
+                                     for k, s in enumerate(cfg.stages)))
+    with pytest.raises(TrainError, match=r"stages.1.hold: checkpoint \[\], this run \[\"weights\"\]"):
+        Trainer(held, bank, None, tmp_path).run(progress=False, resume=True)
     resumed = Trainer(replace(cfg, batch=replace(cfg.batch, uniform_weight=0.25)), bank, None, tmp_path)
     resumed.run(progress=False, resume=True)
     assert resumed.step == 12
@@ -496,3 +512,49 @@ def test_runtime_graph_is_the_models_function(default_body, rng, change):
         n_ref = FieldGraph(model, "normal")(*args)
     assert torch.allclose(sdf, RuntimeGraph(model, "sdf")(*args))
     assert torch.allclose(n_head, n_ref, atol=2e-5), float((n_head - n_ref).abs().max())
+
+
+def test_a_held_network_stays_frozen_for_its_steps_then_trains(bank, tmp_path):
+    """``hold``: stage ii keeps f_w frozen (no gradient, parameters unchanged) for its first
+    ``hold_steps`` steps while f_CSDF trains, then trains both."""
+    base = small_config(steps=(1, 6, 1, 1))
+    stages = list(base.stages)
+    stages[1] = replace(stages[1], hold=("weights",), hold_steps=3)
+    tr = Trainer(replace(base, stages=tuple(stages)), bank, None, tmp_path)
+    tr.train_step()  # stage i
+    nets = tr.model.networks()
+
+    def snapshot():
+        return {n: [p.detach().clone() for p in net.parameters()] for n, net in nets.items()}
+
+    def changed(a, b, name):
+        return any(not torch.equal(x, y) for x, y in zip(a[name], b[name]))
+
+    for k in range(6):
+        before = snapshot()
+        tr.train_step()
+        after = snapshot()
+        assert changed(before, after, "sdf"), f"stage ii step {k}: f_CSDF did not train"
+        assert changed(before, after, "weights") == (k >= 3), f"stage ii step {k}: f_w {'trained' if k < 3 else 'stayed'}"
+    # released at its fraction of the stage's learning rate (1 by default)
+    free, held = tr.optimizer.param_groups
+    assert held["lr"] == pytest.approx(free["lr"])
+    slow = replace(base, stages=(base.stages[0], replace(stages[1], hold_lr=0.25)) + base.stages[2:])
+    tr = Trainer(slow, bank, None, tmp_path / "slow")
+    for _ in range(6):
+        tr.train_step()
+    free, held = tr.optimizer.param_groups
+    assert held["params"] == list(tr.model.networks()["weights"].parameters())
+    assert held["lr"] == pytest.approx(0.25 * free["lr"]) and free["lr"] == pytest.approx(tr.lr_at(stages[1], 4))
+
+
+@pytest.mark.parametrize("hold, steps, message", [(("sdf",), 2, "stages.0 (skinning).hold: 'sdf' is not one"),
+                                                  (("weights",), 2, "holds every network"),
+                                                  (("weights",), -1, "hold_steps: must be >= 0"),
+                                                  (("weights",), "nan", "hold_lr: expected a positive fraction")])
+def test_a_bad_hold_is_refused_naming_the_field(bank, tmp_path, hold, steps, message):
+    base = small_config()
+    bad = {"hold_lr": float(steps), "hold_steps": 0} if isinstance(steps, str) else {"hold_steps": steps}
+    stages = (replace(base.stages[0], hold=hold, **bad),) + base.stages[1:]
+    with pytest.raises(TrainError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        Trainer(replace(base, stages=stages), bank, None, tmp_path)

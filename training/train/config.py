@@ -45,6 +45,15 @@ class StageConfig:
     loss: LossWeights = field(default_factory=LossWeights)
     normal_band: float = 0.01
     """delta of the normal loss: only points with |d| < delta (metres) supervise f_norm."""
+    hold: tuple[str, ...] = ()
+    """Networks of ``train`` held frozen for the stage's first ``hold_steps`` steps, while the
+    others settle: in stage ii a freshly initialised f_CSDF sends large, noisy gradients through
+    the un-posing into the pre-trained f_w, which on poses over the joints' whole ranges wrecked its
+    weights within a dozen steps (README, "Holding f_w while f_CSDF starts")."""
+    hold_steps: int = 0
+    """Steps at the stage's start during which ``hold`` stays frozen (0: none)."""
+    hold_lr: float = 1.0
+    """After ``hold_steps``, the ``hold`` networks train at this fraction of the stage's learning rate."""
 
 
 def default_stages() -> tuple[StageConfig, ...]:

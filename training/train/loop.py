@@ -102,6 +102,18 @@ def check_stages(cfg: TrainConfig, model: NeuralGIF) -> None:
                                  f"(skinning={model.cfg.skinning}, displacement={model.cfg.displacement})")
         if not st.train:
             raise TrainError(f"{where}.train: a stage must train at least one network")
+        if st.hold_steps < 0:
+            raise TrainError(f"{where}.hold_steps: must be >= 0")
+        if not (st.hold_lr > 0 and math.isfinite(st.hold_lr)):
+            raise TrainError(f"{where}.hold_lr: expected a positive fraction of the stage's learning rate, "
+                             f"got {st.hold_lr}")
+        for name in st.hold:
+            if name not in st.train:
+                raise TrainError(f"{where}.hold: {name!r} is not one of the networks this stage trains "
+                                 f"({', '.join(st.train)})")
+        if st.hold_steps and set(st.train) <= set(st.hold):
+            raise TrainError(f"{where}.hold: holds every network the stage trains, so its first "
+                             f"{st.hold_steps} steps would train nothing")
         L = st.loss
         if (L.weights_body or L.weights_points) and model.f_w is None:
             raise TrainError(f"{where}.loss: weight losses need f_w (skinning=learned or residual)")
@@ -280,6 +292,10 @@ def schedule_dict(cfg: dict) -> dict:
     return out
 
 
+STAGE_HOLD_DEFAULTS = {"hold": [], "hold_steps": 0, "hold_lr": 1.0}
+"""What a stage saved before ``StageConfig.hold`` existed did: hold nothing (as ``to_dict`` writes it)."""
+
+
 def check_schedule_resumable(path: Path, cfg: TrainConfig, meta: dict[str, str]) -> None:
     """Refuse to resume checkpoint ``path`` with another schedule than it was trained with (the
     batch, the stages' steps, learning rates and losses): the resumed run would not continue the
@@ -290,6 +306,9 @@ def check_schedule_resumable(path: Path, cfg: TrainConfig, meta: dict[str, str])
     if not saved.get("stages") and not saved.get("batch"):
         return  # records no schedule
     a, b = schedule_dict(saved), schedule_dict(to_dict(cfg))
+    for k in range(a["stages"]):  # a checkpoint from before ``hold`` held nothing
+        for name, default in STAGE_HOLD_DEFAULTS.items():
+            a.setdefault(f"stages.{k}.{name}", default)
     diff = sorted(k for k in a if k in b and a[k] != b[k] and k not in ("batch.focus", "batch.scan_focus"))
     if diff:
         said = "; ".join(f"{k}: checkpoint {json.dumps(a[k])}, this run {json.dumps(b[k])}" for k in diff[:6])
@@ -364,9 +383,21 @@ class Trainer:
         nets = self.model.networks()
         for name, net in nets.items():
             net.requires_grad_(name in st.train)
-        params = [p for name in st.train for p in nets[name].parameters()]
-        self.optimizer = torch.optim.Adam(params, lr=st.lr)
+        free = [p for name in st.train if name not in st.hold for p in nets[name].parameters()]
+        held = [p for name in st.train if name in st.hold for p in nets[name].parameters()]
+        groups = [g for g in ({"params": free, "scale": 1.0}, {"params": held, "scale": st.hold_lr}) if g["params"]]
+        self.optimizer = torch.optim.Adam(groups, lr=st.lr)
         self._opt_stage = index
+
+    def _hold(self, st: StageConfig, k: int) -> None:
+        """Freeze the stage's ``hold`` networks for its first ``hold_steps`` steps: their parameters
+        get no gradient, so Adam leaves them (and their moments) untouched until they are released."""
+        if not st.hold:
+            return
+        held = k < st.hold_steps
+        nets = self.model.networks()
+        for name in st.hold:
+            nets[name].requires_grad_(not held)
 
     _sdf_error: Tensor | None = None
     """The last step's (F, P) |SDF error| per point (what hard-example draws record)."""
@@ -454,7 +485,8 @@ class Trainer:
         if self._opt_stage != index:
             self._begin_stage(index, st)
         for g in self.optimizer.param_groups:
-            g["lr"] = self.lr_at(st, k)
+            g["lr"] = self.lr_at(st, k) * g["scale"]
+        self._hold(st, k)
         # hard-example draws, and their errors recorded
         focus = bool((self.cfg.batch.focus or self.cfg.batch.scan_focus) and st.loss.sdf)
         cpu_batch = self.train_bank.sample(self.batch_cfg, self.gen, focus=focus)
@@ -541,7 +573,7 @@ class Trainer:
         if opt_stage == index and opt_stage >= 0:
             self._begin_stage(index, st)
             sd = self.optimizer.state_dict()
-            for i in range(len(sd["param_groups"][0]["params"])):
+            for i in (i for g in sd["param_groups"] for i in g["params"]):
                 keys = [k for k in tensors if k.startswith(f"optim.{i}.")]
                 if keys:
                     sd["state"][i] = {k.split(".", 2)[2]: tensors[k].to(self.device) for k in keys}
