@@ -61,8 +61,9 @@ class SurfaceConfig:
     pass when it finds under ``min_kept`` of the previous frame's crossed cells; a part that appears
     apart from the tracked surface (a new blob) waits for the next full pass (``full_every``): on
     the walk at most 0.05 % of the dense mesh's area with the default profile (the model's floaters
-    near a hand; 0.17 % at 256 cells with ``--profile residual``, whose floater there is larger),
-    for 40 % fewer queries than "band". "band" re-refines the carried band from level
+    near a hand; 0.17 % at 256 cells with ``--profile residual``, almost all of it a pocket inside
+    the skirt that no render shows: ``ngif bench``'s ``missing_visible_area_fraction``), for 40 %
+    fewer queries than "band". "band" re-refines the carried band from level
     ``runtime.grid.reuse_level`` (the full pass's mesh, always)."""
     seed_level: int = 2
     """With ``reuse_mode="track"``: seeds per block of 2**seed_level fine cells (one per block)."""

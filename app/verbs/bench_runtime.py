@@ -144,18 +144,16 @@ def _cell_area(mesh, spacing: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _enclosed(mesh, points: np.ndarray) -> np.ndarray | None:
-    """(N,) bool: ``points`` inside the closed surface ``mesh`` (generalised winding number over 0.5,
-    libigl's fast one); None where libigl (the ``train`` extra) is not installed."""
+    """(N,) bool: ``points`` inside the closed surface ``mesh`` (the evaluation's winding-number test,
+    ``training.evaluate.metrics.inside``); None where libigl (the ``train`` extra) is not installed."""
     try:
-        import igl
+        import igl  # noqa: F401  (what the test runs on)
     except ImportError:
         return None
+    from training.evaluate.metrics import inside
     if not len(points) or not len(mesh.faces):
         return np.zeros(len(points), bool)
-    w = igl.fast_winding_number(np.ascontiguousarray(mesh.vertices, dtype=np.float64),
-                                np.ascontiguousarray(mesh.faces, dtype=np.int64),
-                                np.ascontiguousarray(points, dtype=np.float64))
-    return np.abs(w) > 0.5
+    return inside(points, mesh.vertices, mesh.faces)
 
 
 def compare_meshes(sparse, dense, spacing: float) -> dict[str, float | None]:
@@ -438,8 +436,7 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
         "flops_per_point": flops, "resolutions": {}}
     per_frame_rows = {}
     worst = 0.0
-    visible: float | None = None
-    hidden_unknown = False
+    visible: list[float | None] = []  # per resolution: worst (missing + extra - hidden), None if unknown
     for res in res_list:
         rows, meshes = _timed_frames(fld, seq, idx, res, not no_reuse, set(dense_frames_), timed)
         per_frame_rows[res] = rows
@@ -491,14 +488,11 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
             r_out["missing_area_fraction"] = round(max(c["missing"] for c in b["sparse_vs_dense"]), 6)
             r_out["extra_area_fraction"] = round(max(c["extra"] for c in b["sparse_vs_dense"]), 6)
             worst = max(worst, max(c["both"] for c in b["sparse_vs_dense"]))
-            if all(c["hidden"] is not None for c in b["sparse_vs_dense"]):
-                # what a render could show: the missing area less the part inside the sparse surface
+            known = all(c["hidden"] is not None for c in b["sparse_vs_dense"])
+            visible.append(max(c["both"] - c["hidden"] for c in b["sparse_vs_dense"]) if known else None)
+            if known:  # what a render could show: the missing area less the part inside the sparse surface
                 r_out["missing_visible_area_fraction"] = round(
                     max(c["missing"] - c["hidden"] for c in b["sparse_vs_dense"]), 6)
-                visible = max(visible if visible is not None else 0.0,
-                              max(c["both"] - c["hidden"] for c in b["sparse_vs_dense"]))
-            else:
-                hidden_unknown = True
         if cube_frames > 0:
             cf = dense_frames_[:cube_frames] if dense_frames_ else idx[:cube_frames]
             cube_ms = _cube_baseline(fld, seq, cf, res)
@@ -524,7 +518,7 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
     # the worst frame over every resolution: (missing + extra) area against the dense mesh
     out["missing_area_fraction"] = round(worst, 6) if dense_frames_ else None
     # the same less what lies inside the sparse surface (None without libigl or dense frames)
-    out["missing_visible_area_fraction"] = round(visible, 6) if dense_frames_ and not hidden_unknown else None
+    out["missing_visible_area_fraction"] = round(max(visible), 6) if visible and None not in visible else None
     out["peak_fraction"] = max(r["peak_fraction"] for r in out["resolutions"].values())
     if live_seconds > 0:
         out["live"] = {"resolution": res_list[0], **_live(fld, seq, res_list[0], not no_reuse, live_seconds, timed)}
