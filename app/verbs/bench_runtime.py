@@ -500,15 +500,15 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
             r_out["dense_cube"] = {"frames": cf, "ms": [round(x) for x in cube_ms], "nodes": (res + 1) ** 3}
             r_out["speedup_vs_dense_cube"] = round(float(np.mean(cube_ms) / np.mean(sparse_ms)), 2)
             out[f"speedup_vs_dense_cube_{res}"] = r_out["speedup_vs_dense_cube"]
-            if compare:
-                fq = _field(prof, compare, threads, cuda, chunk, workers, tree)
-                rows_q, meshes_q = _timed_frames(fq, seq, idx, res, not no_reuse, set(dense_frames_), timed)
-                r_out[compare] = {
-                    "fps": round(1000 * len(rows_q) / sum(r["total_ms"] for r in rows_q), 2),
-                    "p2s_mm_vs_fp32": [round(_p2s_mm(meshes_q[i][0], meshes[i][0]), 3) for i in dense_frames_],
-                    "p2s_mm_vs_dense_fp32": [round(_p2s_mm(meshes_q[i][0], b["dense_meshes"][i]), 3)
-                                             for i in dense_frames_]}
-                fq.close()
+        if compare:
+            fq = _field(prof, compare, threads, cuda, chunk, workers, tree)
+            rows_q, meshes_q = _timed_frames(fq, seq, idx, res, not no_reuse, set(dense_frames_), timed)
+            r_out[compare] = {
+                "fps": round(1000 * len(rows_q) / sum(r["total_ms"] for r in rows_q), 2),
+                "p2s_mm_vs_fp32": [round(_p2s_mm(meshes_q[i][0], meshes[i][0]), 3) for i in dense_frames_],
+                "p2s_mm_vs_dense_fp32": [round(_p2s_mm(meshes_q[i][0], b["dense_meshes"][i]), 3)
+                                         for i in dense_frames_]}
+            fq.close()
         out["resolutions"][str(res)] = r_out
         out[f"fps_{res}"] = r_out["fps"]
         out[f"query_fraction_{res}"] = r_out["query_fraction"]

@@ -41,6 +41,11 @@ def test_bench_runtime_json(capsys, tmp_path):
     res = json.loads(capsys.readouterr().out)
     assert res["fps_32"] > 0 and res["reuse_mode"] == "band" and res["resolutions"]["32"]["reused_frames"] >= 1
     assert res["normal_source"] == "exact" and "normals_vs_exact_deg" not in res["resolutions"]["32"]
+    # the precision comparison runs without the cube baseline too (it sat under the cube's branch)
+    assert main(["bench", "--frames", "2", "--resolutions", "32", "--dense-frames", "1", "--cube-frames", "0",
+                 "--live-seconds", "0", "--compare-precision", "int8", "--json"]) == 0
+    q = json.loads(capsys.readouterr().out)["resolutions"]["32"]["int8"]
+    assert q["fps"] > 0 and len(q["p2s_mm_vs_fp32"]) == 1 and 0 <= q["p2s_mm_vs_fp32"][0] < 3.0
 
 
 @pytest.mark.parametrize("argv,says", [
