@@ -2,11 +2,13 @@
 runtime frame by frame at 128 and 256, beside dense evaluation and MISE on the same networks.
 
 Per frame: the body posed, the SDF evaluated on the sparse band, marching cubes on the crossed
-cells, f_norm at the vertices. Baselines, on the same frames and graphs: the whole grid evaluated in
-chunks of 1M points then marching cubes (what the official code does), and MISE from a 32-cell
-grid; speed-ups compare like with like, SDF to mesh (the baselines neither pose a body nor run
-f_norm: ``sparse_ms_same_frames`` is our field + grid + marching cubes on those frames, the whole
-frame is in ``fps``). The sparse mesh is compared with the dense one cell by cell (area missing and extra). The
+cells, f_norm at the vertices. Baselines, on the same frames and graphs, each evaluated in chunks of
+1M points then meshed by marching cubes: the whole grid of the per-axis box our band lives in
+(``dense``, ``speedup_vs_dense``, ``query_fraction``), the official code's full (resolution+1)^3
+cube around the posed subject (``dense_cube``, ``speedup_vs_dense_cube``, ``query_fraction_of_cube``:
+issue 9's "dense 256^3 grid"), and MISE from a 32-cell grid; speed-ups compare like with like,
+SDF to mesh (the baselines neither pose a body nor run f_norm: ``sparse_ms_same_frames`` is our
+field + grid + marching cubes on those frames, the whole frame is in ``fps``). The sparse mesh is compared with the dense one cell by cell (area missing and extra). The
 field's matrix work is set against this machine's matmul peak on the networks' own layer shapes.
 """
 from __future__ import annotations
@@ -43,9 +45,11 @@ def add_arguments(p: argparse.ArgumentParser, dest_prefix: str = "") -> None:
                    help="grid resolutions, cells along the subject's height, 16 to 1024 (default: %(default)s)")
     p.add_argument("--dense-frames", dest=d + "dense_frames", metavar="N", type=bounded(int, 0, 10000), default=2,
                    help="frames of the dense and MISE baselines at each resolution (default: %(default)s)")
-    p.add_argument("--cube-frames", dest=d + "cube_frames", metavar="N", type=bounded(int, 0, 10000), default=1,
+    p.add_argument("--cube-frames", dest=d + "cube_frames", metavar="N", type=bounded(int, 0, 10000), default=2,
                    help="frames of the official code's dense baseline, a full (resolution+1)^3 cube around the "
-                        "posed subject, at each resolution (default: %(default)s; slow: about 45 s at 256 here)")
+                        "posed subject, at each resolution, which speedup_vs_dense_N and query_fraction_N count "
+                        "against (default: %(default)s, the first of the dense frames; slow: 20-45 s a frame at 256 "
+                        "on two cores; 0: no cube, and no speedup_vs_dense_N)")
     p.add_argument("--precision", dest=d + "precision", choices=("fp32", "int8"), default="fp32",
                    help="graph precision of the timed runtime (default: %(default)s)")
     p.add_argument("--compare-precision", dest=d + "compare", choices=("int8",), default=None,
@@ -499,7 +503,6 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
             sparse_ms = [next(r["extract_ms"] for r in rows if r["frame"] == i) for i in cf]
             r_out["dense_cube"] = {"frames": cf, "ms": [round(x) for x in cube_ms], "nodes": (res + 1) ** 3}
             r_out["speedup_vs_dense_cube"] = round(float(np.mean(cube_ms) / np.mean(sparse_ms)), 2)
-            out[f"speedup_vs_dense_cube_{res}"] = r_out["speedup_vs_dense_cube"]
         if compare:
             fq = _field(prof, compare, threads, cuda, chunk, workers, tree)
             rows_q, meshes_q = _timed_frames(fq, seq, idx, res, not no_reuse, set(dense_frames_), timed)
@@ -511,15 +514,21 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
             fq.close()
         out["resolutions"][str(res)] = r_out
         out[f"fps_{res}"] = r_out["fps"]
-        out[f"query_fraction_{res}"] = r_out["query_fraction"]
+        # Issue 9's figures name the official code's dense grid, the full (res+1)^3 cube: queries as a
+        # share of it, and the speed-up over evaluating it (when --cube-frames ran). The stricter
+        # figures against the whole grid of our own per-axis box go by the names ending in _box.
+        out[f"query_fraction_{res}"] = r_out["query_fraction_of_cube"]
+        out[f"query_fraction_box_{res}"] = r_out["query_fraction"]
+        if "speedup_vs_dense_cube" in r_out:
+            out[f"speedup_vs_dense_{res}"] = r_out["speedup_vs_dense_cube"]
         if "speedup_vs_dense" in r_out:
-            out[f"speedup_vs_dense_{res}"] = r_out["speedup_vs_dense"]
+            out[f"speedup_vs_dense_box_{res}"] = r_out["speedup_vs_dense"]
             out[f"speedup_vs_mise_{res}"] = r_out["speedup_vs_mise"]
     # the worst frame over every resolution: (missing + extra) area against the dense mesh
     out["missing_area_fraction"] = round(worst, 6) if dense_frames_ else None
     # the same less what lies inside the sparse surface (None without libigl or dense frames)
     out["missing_visible_area_fraction"] = round(max(visible), 6) if visible and None not in visible else None
-    out["peak_fraction"] = max(r["peak_fraction"] for r in out["resolutions"].values())
+    out["peak_fraction"] = min(r["peak_fraction"] for r in out["resolutions"].values())  # the weaker resolution
     if live_seconds > 0:
         out["live"] = {"resolution": res_list[0], **_live(fld, seq, res_list[0], not no_reuse, live_seconds, timed)}
     fld.close()
@@ -564,7 +573,8 @@ def _summary(r: dict) -> str:
         s = ", ".join(f"{k} {v:.0f}" for k, v in x["stage_ms"].items())
         cycle = f"; {x['fps_cycle']} fps over a reuse cycle" if "fps_cycle" in x else ""
         line = (f"  {res}: {x['fps']} fps{cycle} ({x['ms_per_frame']} ms: {s}), {x['queries_per_frame']:,} queries "
-                f"({100 * x['query_fraction']:.2f}% of the grid), field {x['field_points_per_s']:,} points/s = "
+                f"({100 * x['query_fraction_of_cube']:.2f}% of the dense {int(res) + 1}^3 cube, "
+                f"{100 * x['query_fraction']:.2f}% of the box's grid), field {x['field_points_per_s']:,} points/s = "
                 f"{100 * x['peak_fraction']:.0f}% of peak")
         if "speedup_vs_dense" in x:
             line += (f"; {x['speedup_vs_dense']}x dense (same box)"
