@@ -130,6 +130,13 @@ class Profile:
         return float((self.meta.get("model") or {}).get("contact_radius", 0.0))
 
     @property
+    def contact_margin(self) -> float:
+        """Metres (``model.contact_margin``): a point whose vertex off the arms is at most this much
+        farther than its nearest (arm) vertex is in contact too, at any depth
+        (``runtime.skin.contact_alternatives``); 0 (profiles before it): the radius alone."""
+        return float((self.meta.get("model") or {}).get("contact_margin", 0.0))
+
+    @property
     def has_skin(self) -> bool:
         """The profile holds the body's vertices and weights, so the runtime finds those weights itself."""
         return self.skin_vertices is not None
@@ -276,6 +283,9 @@ def _check_header(path: Path, meta: dict) -> None:
     if isinstance(r, bool) or not isinstance(r, (int, float)) or not (0 <= r <= 0.5):
         raise _fail(path, f"model.contact_radius: expected metres in [0, 0.5], got {r!r}"
                     if isinstance(model, dict) else f"model: expected an object, got {type(model).__name__}")
+    m = model.get("contact_margin", 0.0)
+    if isinstance(m, bool) or not isinstance(m, (int, float)) or not (0 <= m <= 0.5):
+        raise _fail(path, f"model.contact_margin: expected metres in [0, 0.5], got {m!r}")
     b = meta.get("bounds")
     if not isinstance(b, dict) or not isinstance(b.get("margin"), (int, float)) or not (0 < b["margin"] < 2):
         raise _fail(path, f"bounds.margin: expected metres in (0, 2), got {None if not isinstance(b, dict) else b.get('margin')!r}")

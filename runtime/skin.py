@@ -126,30 +126,53 @@ class NearestVertex:
 
     def within(self, points: np.ndarray, radius: float, workers: int = 1) -> np.ndarray:
         """(N, 3) finite points -> (N,) index of the nearest vertex, -1 where none lies within ``radius``."""
+        return self.within_distance(points, radius, workers)[0]
+
+    def within_distance(self, points: np.ndarray, radius: float, workers: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`within` and the distance to that vertex ((N,) float64, inf where none is within)."""
         pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
         if not len(pts):
-            return np.zeros(0, dtype=np.int64)
+            return np.zeros(0, dtype=np.int64), np.zeros(0)
         if self.kind == "scipy":
-            idx = self._tree.query(pts, distance_upper_bound=float(radius),
-                                   workers=workers if len(pts) >= 2048 else 1)[1].astype(np.int64)
+            dist, idx = self._tree.query(pts, distance_upper_bound=float(radius),
+                                         workers=workers if len(pts) >= 2048 else 1)
         else:
-            idx = self._tree.query(pts, k=1, distance_upper_bound=float(radius))[1].astype(np.int64)
-        idx[(idx < 0) | (idx >= len(self.vertices))] = -1
-        return idx
+            dist, idx = self._tree.query(pts, k=1, distance_upper_bound=float(radius))
+        idx = idx.astype(np.int64)
+        lost = (idx < 0) | (idx >= len(self.vertices))
+        idx[lost] = -1
+        dist = np.where(lost, np.inf, np.asarray(dist, dtype=np.float64))
+        return idx, dist
 
 
 def contact_alternatives(points: np.ndarray, nearest: np.ndarray, arm: np.ndarray, others: "NearestVertex",
-                         others_index: np.ndarray, radius: float, workers: int = 1) -> tuple[np.ndarray, np.ndarray]:
+                         others_index: np.ndarray, radius: float, workers: int = 1, margin: float = 0.0,
+                         vertices: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The second skinning of points in contact: of the points (N, 3) whose ``nearest`` (N,) body
     vertex is an ``arm`` (V,) vertex, those within ``radius`` of a vertex off the arms (``others``,
     a tree over those vertices, ``others_index`` their indices in the body). Returns their rows
     (K,) and that vertex (K,). Training and the runtime take both skinnings for these points and
-    keep the smaller signed distance: the union of the arm and what it touches."""
+    keep the smaller signed distance: the union of the arm and what it touches.
+
+    ``margin`` (metres, ``model.contact_margin``; needs the posed body ``vertices`` (V, 3)): a point
+    also counts whose vertex off the arms is at most ``margin`` farther than its nearest vertex, at
+    any depth. Without it a point deep inside the chest whose nearest vertex is on the arm beside it
+    and whose nearest torso vertex lies just beyond ``radius`` is skinned with the arm alone, lands
+    outside the canonical body and reads outside: a seam of the field inside the subject, where the
+    radius runs out (the bundled contact profile's, 10-11.5 cm inside the chest)."""
     rows = np.flatnonzero(arm[nearest])
     if not len(rows) or radius <= 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    j = others.within(points[rows], radius, workers)
-    keep = j >= 0
+    if not margin > 0:
+        j = others.within(points[rows], radius, workers)
+        keep = j >= 0
+        return rows[keep], others_index[j[keep]]
+    if vertices is None:
+        raise ValueError("margin: needs the posed body vertices, to measure each point's nearest distance")
+    near = np.linalg.norm(points[rows] - vertices[nearest[rows]], axis=1)
+    allowed = np.maximum(radius, near + margin)
+    j, dist = others.within_distance(points[rows], float(allowed.max()), workers)
+    keep = (j >= 0) & (dist <= allowed)
     return rows[keep], others_index[j[keep]]
 
 
@@ -198,12 +221,13 @@ class FrameSkin:
                 self._others = (NearestVertex(v[index], self._tree_kind), index, arm)
             return self._others
 
-    def contact(self, points: np.ndarray, nearest: np.ndarray, radius: float, workers: int = 1
-                ) -> tuple[np.ndarray, np.ndarray]:
+    def contact(self, points: np.ndarray, nearest: np.ndarray, radius: float, workers: int = 1,
+                margin: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """Points in contact (:func:`contact_alternatives`): their rows and second body vertex."""
         others, index, arm = self._get_others()
         pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
-        return contact_alternatives(pts, np.asarray(nearest), arm, others, index, radius, workers)
+        return contact_alternatives(pts, np.asarray(nearest), arm, others, index, radius, workers, margin,
+                                    self._get_tree().vertices if margin > 0 else None)
 
     def nearest(self, points: np.ndarray, workers: int = 1) -> np.ndarray:
         """(N, 3) posed points -> (N,) index of the nearest posed body vertex (``workers`` threads)."""

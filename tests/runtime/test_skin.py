@@ -181,13 +181,16 @@ def test_a_tree_is_refused_bad_vertices_or_an_unknown_kind(default_body):
         SubjectField(prof, FieldConfig(tree="octree"))
 
 
-def test_points_in_contact_keep_the_smaller_distance_of_their_two_skinnings(tmp_path, default_body, rng):
+@pytest.mark.parametrize("margin", [0.0, 0.03], ids=["radius", "radius+margin"])
+def test_points_in_contact_keep_the_smaller_distance_of_their_two_skinnings(tmp_path, default_body, rng, margin):
     """``model.contact_radius``: the field skins a point whose nearest body vertex is on an arm, near a
     vertex off the arms, both ways (brute force here) and keeps the torch model's smaller distance,
-    with that skinning's features; the normal path takes the same skinning."""
+    with that skinning's features; the normal path takes the same skinning. ``contact_margin``: also
+    where the vertex off the arms is at most the margin farther than the nearest one."""
     from runtime.skin import arm_vertices
-    model, prof = _export(tmp_path, replace(SMALL, skinning="residual", contact_radius=0.05), "contact.ngif")
-    assert prof.contact_radius == 0.05
+    model, prof = _export(tmp_path, replace(SMALL, skinning="residual", contact_radius=0.05, contact_margin=margin),
+                          "contact.ngif")
+    assert prof.contact_radius == 0.05 and prof.contact_margin == margin
     fld = SubjectField(prof)
     pose = rng.normal(scale=0.3, size=72)
     fld.set_frame(pose)
@@ -199,7 +202,8 @@ def test_points_in_contact_keep_the_smaller_distance_of_their_two_skinnings(tmp_
     first = d.argmin(1)
     others = np.flatnonzero(~arm)
     second = others[d[:, others].argmin(1)]
-    contact = arm[first] & (np.sqrt(d[np.arange(len(p64)), second]) < 0.05)
+    near = np.sqrt(d[np.arange(len(p64)), first])
+    contact = arm[first] & (np.sqrt(d[np.arange(len(p64)), second]) < np.maximum(0.05, near + margin))
     assert 50 < contact.sum() < len(pts) / 2
     fr = fld.frame
     t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32))  # noqa: E731
@@ -224,10 +228,47 @@ def test_points_in_contact_keep_the_smaller_distance_of_their_two_skinnings(tmp_
 def test_a_bad_contact_radius_is_refused_naming_the_field(residual, tmp_path):
     from tests.training.test_evaluate import _rewrite
     _, prof = residual
-    for bad in (-0.1, float("nan"), "5cm", True):
-        path = _rewrite(prof.path, tmp_path / "bad.ngif", edit_json=lambda m: m.setdefault("model", {}).update(contact_radius=bad))
-        with pytest.raises(ProfileError, match=r"model.contact_radius: expected metres in \[0, 0.5\]"):
-            load_profile(path)
+    for field in ("contact_radius", "contact_margin"):
+        for bad in (-0.1, float("nan"), "5cm", True):
+            path = _rewrite(prof.path, tmp_path / "bad.ngif",
+                            edit_json=lambda m: m.setdefault("model", {}).update({field: bad}))
+            with pytest.raises(ProfileError, match=rf"model.{field}: expected metres in \[0, 0.5\]"):
+                load_profile(path)
+    from training.model.networks import NeuralGIF
+    with pytest.raises(ValueError, match="model.contact_margin: needs model.contact_radius above 0"):
+        NeuralGIF(replace(SMALL, skinning="residual", contact_margin=0.05))
+
+
+def test_a_contact_margin_reaches_inside_the_chest_where_the_radius_ends(default_body, rng):
+    """``contact_alternatives`` with ``margin``: the points whose nearest vertex is on an arm and whose
+    nearest vertex off the arms lies within the radius, or at most ``margin`` farther than the nearest
+    vertex, brute force over points in and around the body; the margin adds points beyond the radius
+    inside the body (the bundled contact profile's seam, where the radius ends) and none far from
+    every vertex that is much nearer an arm."""
+    from runtime.skin import NearestVertex, contact_alternatives, contact_vertices
+    from training.evaluate.metrics import inside
+    pytest.importorskip("igl")
+    v = pose_body(default_body, np.zeros(72)).vertices[0].astype(np.float64)  # the T-pose, arms out
+    arm, others = contact_vertices(default_body.weights)
+    lo, hi = v.min(0) - 0.3, v.max(0) + 0.3
+    pts = lo + rng.random((20000, 3)) * (hi - lo)
+    d = np.sqrt(((pts[:, None] - v[None]) ** 2).sum(-1))
+    near = d.argmin(1)
+    d_near = d[np.arange(len(pts)), near]
+    d_off = d[:, others].min(1)
+    tree = NearestVertex(v[others])
+    r, m = 0.05, 0.03
+    got0 = set(contact_alternatives(pts, near, arm, tree, others, r)[0])
+    rows, alt = contact_alternatives(pts, near, arm, tree, others, r, margin=m, vertices=v)
+    assert got0 == set(np.flatnonzero(arm[near] & (d_off <= r)))
+    assert set(rows) == set(np.flatnonzero(arm[near] & (d_off <= np.maximum(r, d_near + m))))
+    np.testing.assert_allclose(np.linalg.norm(v[alt] - pts[rows], axis=1), d_off[rows])  # the nearest off the arms
+    added = np.array(sorted(set(rows) - got0))
+    assert (d_off[added] > r).all() and inside(pts[added], v, np.asarray(default_body.faces)).sum() >= 1
+    far = np.flatnonzero(arm[near] & (d_off > r) & (d_off - d_near > m))  # far out beside an arm
+    assert len(far) > 100 and not set(far) & set(rows)  # still one skinning
+    with pytest.raises(ValueError, match="margin: needs the posed body vertices"):
+        contact_alternatives(pts, near, arm, tree, others, r, margin=m)
 
 
 def test_the_bundled_contact_profile_counts_its_second_runs_per_frame(walk_seq):

@@ -258,7 +258,8 @@ def export_profile(model: NeuralGIF, out: str | Path, body: BodyModel, betas: np
         specs[g] = {"inputs": spec, "outputs": {k: list(v) for k, v in outs.items()}}
     full = {**meta, "graphs": specs, "body": body_reference(body), "export_check_max_abs_diff": errors}
     if model.cfg.contact_radius > 0:  # the runtime skins points in contact twice, as training did
-        full["model"] = {**(meta.get("model") or {}), "contact_radius": float(model.cfg.contact_radius)}
+        full["model"] = {**(meta.get("model") or {}), "contact_radius": float(model.cfg.contact_radius),
+                         "contact_margin": float(model.cfg.contact_margin)}
     path = write_profile(out, full, graphs, arrays)
     return {"profile": str(path), "bytes": path.stat().st_size, "graph_bytes": {g: len(b) for g, b in graphs.items()},
             "export_max_abs_diff": errors, "seconds": round(time.perf_counter() - t, 2)}

@@ -43,6 +43,12 @@ class ModelConfig:
     (a hand on the skirt, an arm against the side) is un-posed by both vertices' weights and keeps
     the smaller signed distance: the union of the two parts, as SNARF keeps the best of its
     correspondences. Training and the runtime do the same; 0: one skinning."""
+    contact_margin: float = 0.0
+    """Metres, with ``contact_radius``: a point whose nearest vertex is on an arm is in contact too
+    when its nearest vertex off the arms is at most this much farther than that one, however deep.
+    With the radius alone a point inside the chest, nearest to the arm beside it and just beyond
+    the radius from every torso vertex, is skinned with the arm only and reads outside: a seam in
+    the field inside the subject (``runtime.skin.contact_alternatives``); 0: the radius alone."""
     displacement: bool = True
     """Use f_def (Sec. 3.2); off is the second ablation of Table 2."""
     weights_net: MLPConfig = field(default_factory=lambda: MLPConfig(width=128, depth=3))
@@ -121,7 +127,7 @@ class ModelConfig:
     """f_def-beta's output is multiplied by this (metres)."""
 
 
-SAVED_BEFORE: dict[str, object] = {"full_pose": False, "theta_encoding": "axis_angle"}
+SAVED_BEFORE: dict[str, object] = {"full_pose": False, "theta_encoding": "axis_angle", "contact_margin": 0.0}
 """Model fields added after runs were first saved, with the value that reproduces those runs: a
 saved configuration without the field means this value, not today's default."""
 

@@ -259,6 +259,11 @@ class NeuralGIF(nn.Module):
             raise ValueError(f"model.prior_floor: expected a number between 0 and 1, got {cfg.prior_floor!r}")
         if not (0.0 <= cfg.contact_radius <= 0.5):
             raise ValueError(f"model.contact_radius: expected metres in [0, 0.5], got {cfg.contact_radius!r}")
+        if not (0.0 <= cfg.contact_margin <= 0.5):
+            raise ValueError(f"model.contact_margin: expected metres in [0, 0.5], got {cfg.contact_margin!r}")
+        if cfg.contact_margin > 0 and not cfg.contact_radius > 0:
+            raise ValueError("model.contact_margin: needs model.contact_radius above 0 (it widens the contact "
+                             "the radius defines)")
         if cfg.contact_radius > 0 and cfg.skinning == "learned":
             raise ValueError("model.contact_radius: needs skinning 'residual' or 'nearest_body' (the second skinning "
                              "is a second body vertex's weights)")

@@ -46,7 +46,7 @@ def bench_training(cfg: TrainConfig, steps: int = 30, warmup: int = 5, precision
     import tempfile
     samples = "dataset" if bank is not None else "stand-in"
     if bank is None:
-        bank = standin_bank(load_body_model()).with_contact(cfg.model.contact_radius)
+        bank = standin_bank(load_body_model()).with_contact(cfg.model.contact_radius, margin=cfg.model.contact_margin)
     b = cfg.batch
     res: dict = {"batch_points": b.frames * (b.surface + sum(b.near) + b.uniform + b.body),
                  "threads": threads or torch.get_num_threads(), "samples": samples, "scans": bank.num_scans,

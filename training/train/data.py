@@ -258,10 +258,11 @@ class SampleBank:
                              "f_w targets", progress)
         return replace(self, sets={n: replace(ps, target_weights=out[n]) for n, ps in self.sets.items()})
 
-    def with_contact(self, radius: float, progress: bool = False) -> "SampleBank":
+    def with_contact(self, radius: float, progress: bool = False, margin: float = 0.0) -> "SampleBank":
         """This bank with each point's second skinning (``model.contact_radius``): for a point whose
         nearest body vertex is on an arm, the nearest vertex off the arms within ``radius`` metres
-        (``runtime.skin.contact_alternatives``, what the runtime does each frame), -1 for the rest."""
+        (or ``margin`` farther than the nearest vertex, ``model.contact_margin``;
+        ``runtime.skin.contact_alternatives``, what the runtime does each frame), -1 for the rest."""
         if not radius > 0:
             return self
         from runtime.skin import NearestVertex, contact_alternatives, contact_vertices
@@ -271,8 +272,10 @@ class SampleBank:
             raise SampleError(f"model.contact_radius: body weights: {e}") from None
 
         def second(s: int, pts: np.ndarray, idx: np.ndarray) -> np.ndarray:
-            tree = NearestVertex(self.body_vertices[s].numpy()[others], "scipy")
-            rows, alt = contact_alternatives(pts, idx, arm, tree, others, radius)
+            verts = self.body_vertices[s].numpy().astype(np.float64)
+            tree = NearestVertex(verts[others], "scipy")
+            rows, alt = contact_alternatives(pts.astype(np.float64), idx, arm, tree, others, radius, margin=margin,
+                                             vertices=verts)
             full = np.full(len(pts), -1, dtype=np.int64)
             full[rows] = alt
             return full

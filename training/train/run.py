@@ -201,7 +201,7 @@ def prepared_bank(bank: SampleBank, cfg: TrainConfig, progress: bool = False) ->
     targets (when a stage teaches them) and each point's second skinning (``model.contact_radius``)."""
     if any(st.loss.weights_points for st in cfg.stages) and cfg.model.skinning != "nearest_body":
         bank = bank.with_point_weights(cfg.point_weights, progress=progress)
-    return bank.with_contact(cfg.model.contact_radius, progress=progress)
+    return bank.with_contact(cfg.model.contact_radius, progress=progress, margin=cfg.model.contact_margin)
 
 
 def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | None = None, resume: bool = False,
