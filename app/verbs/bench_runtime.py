@@ -8,8 +8,9 @@ cells, f_norm at the vertices. Baselines, on the same frames and graphs, each ev
 cube around the posed subject (``dense_cube``, ``speedup_vs_dense_cube``, ``query_fraction_of_cube``:
 issue 9's "dense 256^3 grid"), and MISE from a 32-cell grid; speed-ups compare like with like,
 SDF to mesh (the baselines neither pose a body nor run f_norm: ``sparse_ms_same_frames`` is our
-field + grid + marching cubes on those frames, the whole frame is in ``fps``). The sparse mesh is compared with the dense one cell by cell (area missing and extra). The
-field's matrix work is set against this machine's matmul peak on the networks' own layer shapes.
+field + grid + marching cubes on those frames, the whole frame is in ``fps``). The sparse mesh is
+compared with the dense one cell by cell (area missing and extra). The field's matrix work is set
+against this machine's matmul peak on the networks' own layer shapes.
 """
 from __future__ import annotations
 

@@ -20,7 +20,8 @@ def test_bench_runtime_json(capsys, tmp_path):
     r = res["resolutions"]["48"]
     # the figures are against the official code's full cube, the _box ones against our own box
     assert res["query_fraction_48"] == r["query_fraction_of_cube"] < r["query_fraction"] == res["query_fraction_box_48"]
-    assert res["speedup_vs_dense_48"] == r["speedup_vs_dense_cube"] and res["speedup_vs_dense_box_48"] == r["speedup_vs_dense"]
+    assert res["speedup_vs_dense_48"] == r["speedup_vs_dense_cube"]
+    assert res["speedup_vs_dense_box_48"] == r["speedup_vs_dense"]
     assert res["peak_fraction"] == min(x["peak_fraction"] for x in res["resolutions"].values())
     assert r["fps"] > 0 and 0 < r["query_fraction"] < 1 and r["queries_per_frame"] > 0
     assert set(r["stage_ms"]) == {"pose", "field", "grid", "mesh", "normals"}
