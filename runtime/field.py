@@ -299,12 +299,12 @@ class SubjectField:
             sel = fa = None
             if derive:
                 idx = self._skin.nearest(chunk, tree_workers)
-                f.update({k: W[idx] for k in derive})
+                f.update({k: np.take(W, idx, axis=0) for k in derive})
             if radius > 0:  # points in contact: a second skinning, the smaller signed distance kept
                 sel, alt = self._skin.contact(chunk, idx, radius, tree_workers, self.profile.contact_margin)
                 with self._count_lock:
                     self.contact_queries += len(sel)
-                fa = {k: W[alt] for k in derive}  # the second skinning, rows ``sel``
+                fa = {k: np.take(W, alt, axis=0) for k in derive}  # the second skinning, rows ``sel``
                 if not len(sel):
                     sel = None
                 elif "sdf" not in outputs:
