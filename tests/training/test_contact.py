@@ -121,3 +121,16 @@ def test_a_body_all_of_arms_has_no_second_skinning_and_says_so(contact_bank):
     bank = replace(contact_bank, body_weights=torch.as_tensor(arms[np.zeros(contact_bank.body_weights.shape[0], int)]))
     with pytest.raises(SampleError, match="model.contact_radius: body weights: every vertex belongs to an arm joint"):
         bank.with_contact(RADIUS)
+
+
+def test_the_bundled_contact_profile_is_the_preset_with_seed_1():
+    """`--config residual-contact --set seed=1` reproduces the bundled profile's whole training
+    configuration (its 5 cm contact margin included), as its PROVENANCE says."""
+    from dataclasses import replace
+
+    from runtime.profile import load_profile
+    from training.config import to_dict
+    meta = load_profile("contact").meta["train"]
+    want = to_dict(replace(PRESETS["residual-contact"](), seed=1))
+    assert meta["model"]["contact_radius"] == 0.1 and meta["model"]["contact_margin"] == 0.05
+    assert meta == want

@@ -48,7 +48,8 @@ class ModelConfig:
     when its nearest vertex off the arms is at most this much farther than that one, however deep.
     With the radius alone a point inside the chest, nearest to the arm beside it and just beyond
     the radius from every torso vertex, is skinned with the arm only and reads outside: a seam in
-    the field inside the subject (``runtime.skin.contact_alternatives``); 0: the radius alone."""
+    the field inside the subject (``runtime.skin.contact_alternatives``); 0: the radius alone (the
+    ``residual-contact`` preset sets 5 cm)."""
     displacement: bool = True
     """Use f_def (Sec. 3.2); off is the second ablation of Table 2."""
     weights_net: MLPConfig = field(default_factory=lambda: MLPConfig(width=128, depth=3))

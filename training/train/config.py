@@ -250,7 +250,7 @@ def residual_no_displacement(base: TrainConfig | None = None) -> TrainConfig:
     return ablation_no_displacement(residual_skinning(base))
 
 
-def residual_contact(base: TrainConfig | None = None, radius: float = 0.10) -> TrainConfig:
+def residual_contact(base: TrainConfig | None = None, radius: float = 0.10, margin: float = 0.05) -> TrainConfig:
     """``residual-skinning`` with a second skinning where an arm touches the rest of the body or the
     clothes (``model.contact_radius``, 10 cm): such a point keeps the smaller signed distance of the
     arm's skinning and that of its nearest vertex off the arms, so the model need not bend one
@@ -259,10 +259,15 @@ def residual_contact(base: TrainConfig | None = None, radius: float = 0.10) -> T
     0.9736 on the same data, and with twice the random poses (the bundled ``--profile contact``)
     1.09 mm, IoU 0.9785, F-score 99.08 %; a step of the stages with the SDF term takes about a third
     longer, and a frame of the runtime about 20-25 % more than the default profile's (each point
-    looks up its nearest body vertex, and the points in contact run the graphs twice)."""
+    looks up its nearest body vertex, and the points in contact run the graphs twice). ``margin``
+    (``model.contact_margin``, 5 cm since 2026-12-24) also puts in contact a point nearest an arm
+    whose vertex off the arms is at most that much farther, however deep: with the radius alone the
+    field had seams inside the chest where the radius ran out, and the sparse mesh missed 0.36 % of
+    the dense one's area at 256 cells; trained with it 0.0065 %, the held-out figures level (README,
+    "Contact skinning")."""
     from dataclasses import replace
     cfg = residual_skinning(base)
-    return replace(cfg, model=replace(cfg.model, contact_radius=radius))
+    return replace(cfg, model=replace(cfg.model, contact_radius=radius, contact_margin=margin))
 
 
 def multi_subject(base: TrainConfig | None = None, num_betas: int = 10) -> TrainConfig:
