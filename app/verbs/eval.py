@@ -28,6 +28,10 @@ def add_parser(sub) -> None:
     p.add_argument("--include-trained", action="store_true",
                    help="also evaluate frames the profile trained on (not for reporting)")
     p.add_argument("--body", type=Path, default=None, help="SMPL-format body (CAPE data, nearest-body profiles)")
+    p.add_argument("--body-bands", type=_bands, default=(0.01, 0.025), metavar="MM,MM|none",
+                   help="also split Point2Surface by how far the truth lies from the posed body: band edges "
+                        "in mm, increasing (default: 10,25, so 0-10, 10-25 and past 25 mm: where the clothes "
+                        "follow the body and where they leave it); none: no split")
     p.add_argument("--write-profile", action="store_true",
                    help="store the mean figures in the profile's metadata (evaluation)")
     p.add_argument("--out", type=Path, default=None, metavar="JSON", help="write the full report (every frame) here")
@@ -35,9 +39,22 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
+def _bands(text: str) -> tuple[float, ...]:
+    """``--body-bands``: ``10,25`` (mm) -> (0.01, 0.025) metres; ``none`` -> ()."""
+    if str(text).strip().lower() == "none":
+        return ()
+    try:
+        mm = [float(t) for t in str(text).split(",") if t.strip()]
+    except ValueError:
+        mm = []
+    if not mm or not all(np.isfinite(mm)) or any(b <= a for a, b in zip([0.0, *mm], mm)):
+        raise argparse.ArgumentTypeError(f"expected increasing positive millimetres like 10,25 (or none), got {text!r}")
+    return tuple(m / 1000 for m in mm)
+
+
 def run(args: argparse.Namespace) -> int:
     from runtime.surface import SurfaceConfig
-    from training.evaluate.metrics import MetricsConfig
+    from training.evaluate.metrics import MetricsConfig, body_band_keys
     from training.evaluate.run import HEADLINE, EvalConfig, evaluate
     from runtime.fileio import check_writable, save_json
     for path in (args.out, args.preview):  # before the evaluation, so a bad path loses none of it
@@ -46,7 +63,8 @@ def run(args: argparse.Namespace) -> int:
     if args.mesh_dir is not None:
         check_writable(args.mesh_dir / "mesh.ply", make_folder=True)
     cfg = EvalConfig(surface=SurfaceConfig(resolution=args.resolution),
-                     metrics=MetricsConfig(surface_samples=args.samples, iou_samples=args.samples),
+                     metrics=MetricsConfig(surface_samples=args.samples, iou_samples=args.samples,
+                                           body_bands=args.body_bands),
                      max_frames=args.frames, include_trained=args.include_trained,
                      preview_frames=4 if args.preview else 0)
     res = evaluate(args.profile, args.data, cfg, mesh_dir=args.mesh_dir, body_path=args.body, progress=not args.json)
@@ -74,6 +92,12 @@ def run(args: argparse.Namespace) -> int:
     for name, v in rows:
         lines.append(f"  {name:28s} {v['frames']:6d} {v['p2s_mm']:8.2f} {v['chamfer_mm']:8.2f} {v['iou']:7.4f} "
                      f"{v['iou_near']:8.4f} {100 * v['fscore']:6.2f}% {v.get('normal_error_deg', float('nan')):6.1f}°")
+    bands = [(f"{1000 * lo:g}-{1000 * hi:g} mm" if np.isfinite(hi) else f"past {1000 * lo:g} mm",
+              m[f"p2s_body_{name}_mm"], m[f"share_body_{name}"])
+             for lo, hi, name in body_band_keys(args.body_bands) if f"p2s_body_{name}_mm" in m]
+    if bands:
+        lines.append("  Point2Surface by the truth's distance from the body (share of the area): "
+                     + "; ".join(f"{label} {v:.2f} mm ({100 * sh:.0f} %)" for label, v, sh in bands))
     if "preview_png" in res:
         lines.append(f"  preview: {res['preview_png']}")
     emit(res, args.json, "\n".join(lines))

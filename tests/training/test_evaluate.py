@@ -175,3 +175,39 @@ def test_damaged_profiles_are_refused(good_profile, tmp_path):
             "joint_template": np.zeros((24, 3)), "joint_shapedirs": np.zeros((24, 3, 10))}))
     with pytest.raises(ProfileError, match="no such profile"):
         load_profile(tmp_path / "absent.ngif")
+
+
+def _icosphere(r, centre=(0.0, 0.0, 0.0), sub=4):
+    import trimesh
+    m = trimesh.creation.icosphere(subdivisions=sub, radius=r)
+    return np.asarray(m.vertices) + np.asarray(centre), np.asarray(m.faces)
+
+
+def test_point2surface_is_split_by_the_truths_distance_from_the_body():
+    """A "body" sphere; the truth is a layer 5 mm over it (within 1 cm of the body) and a ball far from
+    it (past 2.5 cm); the prediction is 3 mm off on the layer and exact on the ball."""
+    from training.evaluate.metrics import MetricsConfig, body_band_keys, frame_metrics
+    body = _icosphere(0.30)
+    near_v, near_f = _icosphere(0.305)
+    far_v, far_f = _icosphere(0.20, centre=(1.0, 0.0, 0.0))
+    truth = np.concatenate([near_v, far_v]), np.concatenate([near_f, far_f + len(near_v)])
+    pred_near, _ = _icosphere(0.308)
+    pred = np.concatenate([pred_near, far_v]), truth[1]
+    cfg = MetricsConfig(surface_samples=20000, iou_samples=2000, normal_samples=0)
+    m = frame_metrics(*truth, *pred, lambda p: np.linalg.norm(p, axis=1) - 0.308, cfg, body=body)
+    assert [k for _, _, k in body_band_keys(cfg.body_bands)] == ["0_10mm", "10_25mm", "25mm_up"]
+    assert m["p2s_body_0_10mm_mm"] == pytest.approx(3.0, abs=0.3)
+    assert m["p2s_body_25mm_up_mm"] < 0.05  # the same mesh
+    assert "p2s_body_10_25mm_mm" not in m  # no truth there
+    share = (0.305 ** 2) / (0.305 ** 2 + 0.20 ** 2)  # by area
+    assert m["share_body_0_10mm"] == pytest.approx(share, abs=0.02)
+    assert m["share_body_25mm_up"] == pytest.approx(1 - share, abs=0.02)
+    assert "p2s_body_0_10mm_mm" not in frame_metrics(*truth, *pred, lambda p: p[:, 0], cfg)  # no body, no split
+    with pytest.raises(ValueError, match="body_bands"):
+        body_band_keys((0.02, 0.01))
+
+
+def test_eval_refuses_bad_body_bands(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["eval", "--data", str(tmp_path), "--body-bands", "25,10"])
+    assert e.value.code == 2 and "--body-bands" in capsys.readouterr().err

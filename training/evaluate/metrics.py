@@ -32,6 +32,11 @@ class MetricsConfig:
     """F-score threshold, metres."""
     normal_samples: int = 10_000
     """Ground-truth surface points where the predicted normals (f_norm) are compared with the truth's."""
+    body_bands: tuple[float, ...] = (0.01, 0.025)
+    """Metres, increasing: Point2Surface is also given split by how far each truth point lies from
+    the posed body (0 to the first edge, between edges, past the last), with each band's share of
+    the truth's area: where the clothes follow the body and where they leave it (a skirt, an open
+    jacket), which the nearest body vertex's weights do not describe. Empty: no split."""
     seed: int = 0
 
 
@@ -55,10 +60,24 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.count_nonzero(a & b) / union) if union else 1.0
 
 
+def body_band_keys(bands: tuple[float, ...]) -> list[tuple[float, float, str]]:
+    """(low, high, name) of each band of :attr:`MetricsConfig.body_bands`, metres; the names are the
+    JSON keys' middles, ``0_10mm``, ``10_25mm``, ``25mm_up``."""
+    edges = [0.0, *bands]
+    if any(b <= a for a, b in zip(edges, edges[1:])):
+        raise ValueError(f"body_bands: expected increasing positive edges, got {list(bands)}")
+    mm = [f"{1000 * e:g}".replace(".", "p") for e in edges]
+    out = [(lo, hi, f"{a}_{b}mm") for lo, hi, a, b in zip(edges, edges[1:], mm, mm[1:])]
+    return out + [(edges[-1], np.inf, f"{mm[-1]}mm_up")] if bands else []
+
+
 def frame_metrics(gt_v: np.ndarray, gt_f: np.ndarray, pred_v: np.ndarray, pred_f: np.ndarray,
                   sdf: Callable[[np.ndarray], np.ndarray], cfg: MetricsConfig = MetricsConfig(),
-                  normals: Callable[[np.ndarray], np.ndarray] | None = None, frame: int = 0) -> dict[str, float]:
-    """Every metric of one frame; distances in mm. ``sdf`` is the predicted field (posed points -> (N,))."""
+                  normals: Callable[[np.ndarray], np.ndarray] | None = None, frame: int = 0,
+                  body: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, float]:
+    """Every metric of one frame; distances in mm. ``sdf`` is the predicted field (posed points -> (N,)).
+    ``body``: the posed body's (vertices, faces), for Point2Surface by band of distance from it
+    (``p2s_body_<band>_mm`` and ``share_body_<band>``; a band the truth has no point in is left out)."""
     rng = np.random.default_rng([cfg.seed, frame])
     out: dict[str, float] = {}
     gt_pts, gt_face, gt_bary = sample_surface(gt_v, gt_f, cfg.surface_samples, rng)
@@ -76,6 +95,13 @@ def frame_metrics(gt_v: np.ndarray, gt_f: np.ndarray, pred_v: np.ndarray, pred_f
     precision = float(np.mean(d_pred < cfg.fscore_tau))
     out["fscore"] = 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
     out["precision"], out["recall"] = precision, recall
+    if body is not None and cfg.body_bands:
+        d_body = point_to_mesh(gt_pts, *body)
+        for lo, hi, name in body_band_keys(cfg.body_bands):
+            m = (d_body >= lo) & (d_body < hi)
+            if m.any():
+                out[f"p2s_body_{name}_mm"] = 1000 * float(d_gt[m].mean())
+                out[f"share_body_{name}"] = float(m.mean())
 
     lo, hi = gt_v.min(0), gt_v.max(0)
     pad = cfg.box_padding * (hi - lo)

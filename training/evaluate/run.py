@@ -113,8 +113,10 @@ def evaluate(profile: Profile | str | Path, data: list[Path], cfg: EvalConfig = 
             truth = load_mesh(rec.gt)
         else:  # real scans have no clean surface: the scan itself is the truth
             truth = rec.load(body)
+        posed = (pose_body(body, rec.pose, rec.betas, rec.trans).vertices[0], body.faces) \
+            if cfg.metrics.body_bands else None
         m = frame_metrics(truth[0], truth[1], mesh.vertices, mesh.faces, fld.sdf, cfg.metrics,
-                          normals=fld.normals, frame=k)
+                          normals=fld.normals, frame=k, body=posed)
         m["truth_is_scan"] = float(rec.gt is None)
         seq = f"{prefix}/{rec.sequence}" if prefix else rec.sequence
         fr = FrameResult(id=f"{seq}:{rec.frame}", sequence=seq, metrics=m, seconds=time.perf_counter() - t0,
@@ -138,8 +140,9 @@ def evaluate(profile: Profile | str | Path, data: list[Path], cfg: EvalConfig = 
 def summarise(prof: Profile, frames: list[FrameResult], data: list[Path], cfg: EvalConfig, skipped: int,
               spacing: float) -> dict:
     def mean(rows: list[FrameResult]) -> dict[str, float]:
-        keys = [k for k in rows[0].metrics]
-        return {k: float(np.mean([r.metrics[k] for r in rows])) for k in keys}
+        """Each figure's mean over the frames that have it (a body band may be empty in a frame)."""
+        keys = list(dict.fromkeys(k for r in rows for k in r.metrics))
+        return {k: float(np.mean([r.metrics[k] for r in rows if k in r.metrics])) for k in keys}
     by_seq: dict[str, list[FrameResult]] = {}
     for f in frames:
         by_seq.setdefault(f.sequence, []).append(f)
