@@ -256,15 +256,16 @@ def residual_contact(base: TrainConfig | None = None, radius: float = 0.10, marg
     arm's skinning and that of its nearest vertex off the arms, so the model need not bend one
     canonical SDF around a hand held against the skirt. On the default subject's held-out poses
     (README, "Contact skinning") 1.18 mm and IoU 0.9763 against the residual f_w's 1.28 mm and
-    0.9736 on the same data, and with twice the random poses (the bundled ``--profile contact``)
-    1.09 mm, IoU 0.9785, F-score 99.08 %; a step of the stages with the SDF term takes about a third
-    longer, and a frame of the runtime about 20-25 % more than the default profile's (each point
-    looks up its nearest body vertex, and the points in contact run the graphs twice). ``margin``
+    0.9736 on the same data, and with twice the random poses and the margin below (the bundled
+    ``--profile contact``) 1.10 mm, IoU 0.9778, F-score 99.11 %; a step of the stages with the SDF
+    term takes about a third longer, and a frame of the runtime a third to a half more than the
+    default profile's (each point looks up its nearest body vertex, and the points in contact run
+    the graphs twice; README, "The model"). ``margin``
     (``model.contact_margin``, 5 cm since 2026-12-24) also puts in contact a point nearest an arm
     whose vertex off the arms is at most that much farther, however deep: with the radius alone the
     field had seams inside the chest where the radius ran out, and the sparse mesh missed 0.36 % of
     the dense one's area at 256 cells; trained with it 0.0065 %, the held-out figures level (README,
-    "Contact skinning")."""
+    "The contact seams inside the chest")."""
     from dataclasses import replace
     cfg = residual_skinning(base)
     return replace(cfg, model=replace(cfg.model, contact_radius=radius, contact_margin=margin))
