@@ -201,7 +201,7 @@ class FrameSkin:
         rest = self.profile.skin_rest_vertices(self._betas).astype(np.float64)
         # numpy's own loop, not a BLAS product: this runs on a field worker's thread, and a threaded
         # BLAS's threads spin after the product against the other workers (see skin_points)
-        return skin_points(rest[None], self.profile.skin_weights, self._transforms[None], blas=False)[0]
+        return skin_points(rest[None], self.profile.skin_weights64, self._transforms[None], blas=False)[0]
 
     def _get_tree(self):
         with self._lock:

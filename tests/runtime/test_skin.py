@@ -283,3 +283,19 @@ def test_the_bundled_contact_profile_counts_its_second_runs_per_frame(walk_seq):
         assert s.counters["contact_queries"] == fld.contact_queries
         seen[name] = (s.counters["contact_queries"], s.counters["queries"])
     assert 0 < seen["contact"][0] < 0.5 * seen["contact"][1] and seen["residual"][0] == 0
+
+
+def test_the_frame_body_is_posed_as_skin_points_poses_it(rng):
+    """FrameSkin poses the profile's body with float64 weights made once (twice as fast as float32
+    beside float64 transforms): the vertices must be those of skin_points on the stored weights, to
+    the bit, so the nearest vertex is the one training found."""
+    from runtime.body.lbs import skin_points
+    from runtime.field import frame_constants
+    from runtime.skin import FrameSkin
+    prof = load_profile("contact")
+    assert prof.skin_weights64.dtype == np.float64 and np.array_equal(prof.skin_weights64, prof.skin_weights)
+    assert prof.skin_weights64 is prof.skin_weights64  # made once
+    T = frame_constants(prof, rng.normal(scale=0.3, size=72)).transforms
+    want = skin_points(prof.skin_rest_vertices(None).astype(np.float64)[None], prof.skin_weights,
+                       np.asarray(T, np.float64)[None], blas=False)[0]
+    assert np.array_equal(FrameSkin(prof, T).vertices, want)
