@@ -320,16 +320,22 @@ class SubjectField:
                         f[k] = f[k].copy()
                         f[k][sel[win]] = fa[k][win]
                     sel = None
+            n = len(chunk)
+            if sel is not None:
+                # the second skinning's rows join the same call after the chunk's: one call of the
+                # size the chunks are cut to, not a small second one (a call costs ~0.5 ms however short)
+                second = {**rows_of(f, sel, graph), **fa}
+                f = {k: (np.concatenate([v, second[k]]) if k in per_row else v) for k, v in f.items()}
+            m = n + (0 if sel is None else len(sel))
             res = call(sess, names, f)
             for name, r in zip(names, res):
                 width = outputs[name]
-                if r.size != len(chunk) * width:
+                if r.size != m * width:
                     raise ProfileError(f"{self.profile.path}: graphs.{graph}: gave {name} of shape {r.shape} for "
-                                       f"{len(chunk)} points (expected {len(chunk)} x {width})")
-            res = [r.reshape(len(chunk), outputs[name]) for name, r in zip(names, res)]
+                                       f"{m} points (expected {m} x {width})")
+            res = [r.reshape(m, outputs[name]) for name, r in zip(names, res)]
             if sel is not None:
-                second = {**rows_of(f, sel, graph), **fa}
-                alt_res = [r.reshape(len(sel), outputs[name]) for name, r in zip(names, call(sess, names, second))]
+                alt_res, res = [r[n:] for r in res], [r[:n] for r in res]
                 k = names.index("sdf")
                 better = alt_res[k][:, 0] < res[k][sel, 0]
                 for r, a in zip(res, alt_res):
