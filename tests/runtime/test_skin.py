@@ -288,7 +288,7 @@ def test_the_bundled_contact_profile_counts_its_second_runs_per_frame(walk_seq):
 def test_the_frame_body_is_posed_as_skin_points_poses_it(rng):
     """FrameSkin poses the profile's body with float64 weights made once (twice as fast as float32
     beside float64 transforms): the vertices must be those of skin_points on the stored weights, to
-    the bit, so the nearest vertex is the one training found."""
+    the bit, so every point finds the nearest vertex it found before."""
     from runtime.body.lbs import skin_points
     from runtime.field import frame_constants
     from runtime.skin import FrameSkin
