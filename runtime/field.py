@@ -293,6 +293,11 @@ class SubjectField:
             return {**{k: v for k, v in frame_feeds.items() if k in want},
                     **{k: v[sel] for k, v in f.items() if k in per_row and k in want}}
 
+        def stacked(a: dict, b: dict) -> dict:
+            """One call's feeds for the rows of ``a`` then those of ``b`` (the same frame's constants):
+            a call costs ~0.5 ms however short, so a second skinning joins its first's call."""
+            return {k: (np.concatenate([v, b[k]]) if k in per_row else v) for k, v in a.items()}
+
         def piece(lo: int, hi: int) -> None:
             chunk = pts[lo:hi]
             f = {**feeds, "points": chunk, **{k: v[lo:hi] for k, v in rows.items()}}
@@ -312,20 +317,16 @@ class SubjectField:
                     # point's skinning, and the graph runs once with the winners
                     first = rows_of(f, sel, "sdf")
                     sdf_takes = self.profile.inputs["sdf"]
-                    da = call(self.sessions["sdf"], ["sdf"], first)[0].reshape(-1)
-                    db = call(self.sessions["sdf"], ["sdf"], {**first, **{k: v for k, v in fa.items()
-                                                                          if k in sdf_takes}})[0].reshape(-1)
-                    win = db < da
+                    d = call(self.sessions["sdf"], ["sdf"], stacked(first, {**first, **{
+                        k: v for k, v in fa.items() if k in sdf_takes}}))[0].reshape(-1)
+                    win = d[len(sel):] < d[:len(sel)]
                     for k in derive:
                         f[k] = f[k].copy()
                         f[k][sel[win]] = fa[k][win]
                     sel = None
             n = len(chunk)
-            if sel is not None:
-                # the second skinning's rows join the same call after the chunk's: one call of the
-                # size the chunks are cut to, not a small second one (a call costs ~0.5 ms however short)
-                second = {**rows_of(f, sel, graph), **fa}
-                f = {k: (np.concatenate([v, second[k]]) if k in per_row else v) for k, v in f.items()}
+            if sel is not None:  # the second skinning's rows after the chunk's, in the same call
+                f = stacked(f, {**rows_of(f, sel, graph), **fa})
             m = n + (0 if sel is None else len(sel))
             res = call(sess, names, f)
             for name, r in zip(names, res):

@@ -41,15 +41,17 @@ def add_parser(sub) -> None:
 
 def _bands(text: str) -> tuple[float, ...]:
     """``--body-bands``: ``10,25`` (mm) -> (0.01, 0.025) metres; ``none`` -> ()."""
+    from training.evaluate.metrics import body_band_keys
     if str(text).strip().lower() == "none":
         return ()
     try:
-        mm = [float(t) for t in str(text).split(",") if t.strip()]
+        bands = tuple(float(t) / 1000 for t in str(text).split(",") if t.strip())
+        if not bands:
+            raise ValueError("no edges")
+        body_band_keys(bands)  # the one check of the edges
     except ValueError:
-        mm = []
-    if not mm or not all(np.isfinite(mm)) or any(b <= a for a, b in zip([0.0, *mm], mm)):
-        raise argparse.ArgumentTypeError(f"expected increasing positive millimetres like 10,25 (or none), got {text!r}")
-    return tuple(m / 1000 for m in mm)
+        raise argparse.ArgumentTypeError(f"expected increasing positive millimetres like 10,25 (or none), got {text!r}") from None
+    return bands
 
 
 def run(args: argparse.Namespace) -> int:

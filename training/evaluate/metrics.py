@@ -64,8 +64,8 @@ def body_band_keys(bands: tuple[float, ...]) -> list[tuple[float, float, str]]:
     """(low, high, name) of each band of :attr:`MetricsConfig.body_bands`, metres; the names are the
     JSON keys' middles, ``0_10mm``, ``10_25mm``, ``25mm_up``."""
     edges = [0.0, *bands]
-    if any(b <= a for a, b in zip(edges, edges[1:])):
-        raise ValueError(f"body_bands: expected increasing positive edges, got {list(bands)}")
+    if not np.all(np.isfinite(edges)) or any(b <= a for a, b in zip(edges, edges[1:])):
+        raise ValueError(f"body_bands: expected increasing positive finite edges, got {list(bands)}")
     mm = [f"{1000 * e:g}".replace(".", "p") for e in edges]
     out = [(lo, hi, f"{a}_{b}mm") for lo, hi, a, b in zip(edges, edges[1:], mm, mm[1:])]
     return out + [(edges[-1], np.inf, f"{mm[-1]}mm_up")] if bands else []
