@@ -181,7 +181,9 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
     # "inherit" the parent's for an unmapped joint) and R0, BVH rest directions -> SMPL rest.
     # A torso joint aims at the BVH's own rest directions turned to SMPL's heading, so its
     # rotation is the BVH torso's from its rest pose (the module's docstring).
-    heading = _rest_heading(J, rest, bvh_of) if torso == "rest" else None
+    # where the rig faces in its rest pose: the limbs' smallest turns start from it in both modes
+    # (without it a rig facing -Z or +X got its legs and spine twisted by its heading)
+    heading = _rest_heading(J, rest, bvh_of)
     plan: list[tuple] = []
     R0 = np.empty((NUM_JOINTS, 3, 3))
     for j in range(NUM_JOINTS):
@@ -193,7 +195,7 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
         b = bvh_of[j]
         kids = effective_children(j)
         v_rest = _unit(np.stack([rest[bvh_of[c]] - rest[b] for c in kids])) if kids else None
-        if kids and heading is not None and JOINT_NAMES[j] in TORSO_JOINTS:
+        if kids and torso == "rest" and JOINT_NAMES[j] in TORSO_JOINTS:
             u = v_rest @ heading.T
         else:
             u = _unit(np.stack([J[c] - J[j] for c in kids])) if kids else None
@@ -205,8 +207,7 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
             c = bvh_of[kids[0]]
             # the smallest turn from the rig's rest bone to SMPL's, after the rig's heading (which
             # the twist about a vertical spine bone would not see)
-            H0 = np.eye(3) if heading is None else heading
-            R0[j] = rotation_between(H0 @ (rest[c] - rest[b]), u[0]) @ H0
+            R0[j] = rotation_between(heading @ (rest[c] - rest[b]), u[0]) @ heading
             plan.append(("aim", b, c, u[0]))
         else:
             R0[j] = R0[p] if p >= 0 else np.eye(3)

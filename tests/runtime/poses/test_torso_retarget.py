@@ -116,6 +116,36 @@ def test_a_rig_facing_another_way_at_rest_turns_smpl_without_twisting_its_spine(
         assert np.degrees(np.linalg.norm(pose[JOINT_INDEX[name]])) < 0.5, name
 
 
+@pytest.mark.parametrize("turn", [90.0, 180.0, -90.0])
+def test_torso_directions_retargets_a_turned_rig_as_the_same_rig_facing_z(tmp_path, default_body, turn):
+    """``--torso directions`` on a rig facing -Z or +X at rest, moving as the rig facing +Z does
+    turned with it: SMPL turns by the rig's heading at the pelvis, and every other joint's local
+    rotation is the one the rig facing +Z gives (its legs and spine were twisted by the heading
+    before: hips and spine1 at 179-180 degrees)."""
+    from scipy.spatial.transform import Rotation
+    moves = {"LeftArm": (-30, 20, 10), "RightUpLeg": (10, -45, 5), "Spine1": (5, 10, 20), "LeftLeg": (0, 60, 0)}
+    H = axis_angle_to_matrix(np.array([0.0, np.radians(turn), 0.0]))
+    seqs = []
+    for R in (np.eye(3), H):
+        joints, channels = _rig(float(np.degrees(Rotation.from_matrix(R).as_rotvec()[1])))
+        f = _frames(joints, channels, 4)
+        for k in range(1, 4):
+            for name, zxy in moves.items():
+                # the same joint rotation as the +Z rig's, in the turned rig's (world-aligned) joint frame
+                M = R @ Rotation.from_euler("ZXY", np.multiply(zxy, k / 3), degrees=True).as_matrix() @ R.T
+                z, x, y = Rotation.from_matrix(M).as_euler("ZXY", degrees=True)
+                for ch, v in (("Zrotation", z), ("Xrotation", x), ("Yrotation", y)):
+                    f[k, _column(joints, channels, name, ch)] = v
+        path = tmp_path / f"turned_{len(seqs)}.bvh"
+        write_bvh(path, joints, channels, f)
+        seqs.append(retarget_bvh(load_bvh(path), default_body, torso="directions").poses.reshape(-1, 24, 3))
+    ref, turned = seqs
+    for k in range(len(ref)):
+        assert _angle(axis_angle_to_matrix(turned[k, 0]).T @ H @ axis_angle_to_matrix(ref[k, 0])) < 0.5, k
+        for j in range(1, 24):
+            assert _angle(axis_angle_to_matrix(turned[k, j]).T @ axis_angle_to_matrix(ref[k, j])) < 0.5, (k, j)
+
+
 def test_a_root_offset_is_not_counted_twice(tmp_path, default_body, rng):
     """The root's position channels as positions (OFFSET = their rest value: Blender, Axis Neuron)
     or as displacements from the OFFSET (Biovision): the same motion either way."""
