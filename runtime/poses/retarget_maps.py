@@ -112,6 +112,22 @@ CONVENTIONS: dict[str, dict[str, str]] = {
                   "{S}Shoulder": "{s}_shoulder", "{S}UpArm": "{s}_shoulder",
                   "{S}Elbow": "{s}_elbow", "{S}LowArm": "{s}_elbow", "{S}Wrist": "{s}_wrist"}),
     },
+    # OptiTrack Motive's skeletons (Hip, Ab, Chest, LShoulder, LUArm, LFArm, LThigh, LShin, ...):
+    # LShoulder is the collar, LUArm the upper arm (SMPL's shoulder joint), LFArm the forearm.
+    "motive": {
+        "Hip": "pelvis", "Ab": "spine1", "Chest": "spine2", "Chest2": "spine3", "Neck": "neck", "Head": "head",
+        **_sided({"{C}Shoulder": "{s}_collar", "{C}UArm": "{s}_shoulder", "{C}FArm": "{s}_elbow", "{C}Hand": "{s}_wrist",
+                  "{C}Thigh": "{s}_hip", "{C}Shin": "{s}_knee", "{C}Foot": "{s}_ankle", "{C}Toe": "{s}_foot"}),
+    },
+    # Xsens MVN (Hips, Chest, Chest2, Chest3, Chest4, Neck, LeftCollar, LeftShoulder, LeftHip, ...):
+    # three spine joints of SMPL for its four (Chest4, where the collars hang, folds into spine3).
+    "xsens": {
+        "Hips": "pelvis", "Chest": "spine1", "Chest2": "spine2", "Chest3": "spine3", "Chest4": "spine3",
+        "Neck": "neck", "Head": "head",
+        **_sided({"{S}Hip": "{s}_hip", "{S}Knee": "{s}_knee", "{S}Ankle": "{s}_ankle", "{S}Toe": "{s}_foot",
+                  "{S}Collar": "{s}_collar", "{S}Shoulder": "{s}_shoulder", "{S}Elbow": "{s}_elbow",
+                  "{S}Wrist": "{s}_wrist"}),
+    },
     # CMU's own ASF bone names, as amc2bvh-style converters name the BVH joints (root, lfemur, ...).
     # A BVH joint sits where its ASF bone starts: lfemur on the hip, ltibia on the knee, lfoot on
     # the ankle, lhumerus on the shoulder. As in cmu_mb (the same skeleton renamed): lhipjoint, the
@@ -287,6 +303,15 @@ def detect_convention(names: list[str], source: str = "<memory>", parents: list[
     """Pick the convention matching most joint names; returns (name, {bvh name: smpl name}).
     With ``parents``, a rig no table covers well is mapped by :func:`fuzzy_map` ("names"),
     when that finds clearly more. Errors name ``source``."""
+    best, best_map = _best_map(names, parents)
+    if "pelvis" not in best_map.values():
+        raise PoseSourceError(f"{source}: no joint of this skeleton maps to SMPL's pelvis (joints: {names[:8]}...); "
+                              "write a joint map file (--joint-map) naming the root")
+    return best, best_map
+
+
+def _best_map(names: list[str], parents: list[int] | np.ndarray | None) -> tuple[str, dict[str, str]]:
+    """:func:`detect_convention`'s choice, which may lack the pelvis (a joint map file then names it)."""
     norm = {normalize_name(b): n for b, n in zip(without_namespace(names), names)}
     has_mixamo = any(n.lower().startswith("mixamorig") for n in names)
     best, best_score, best_map = "generic", -1, {}
@@ -302,18 +327,44 @@ def detect_convention(names: list[str], source: str = "<memory>", parents: list[
         guess = fuzzy_map(names, parents)
         if len(guess) >= len(best_map) + 3 and "pelvis" in guess.values():
             best, best_map = "names", guess
-    if "pelvis" not in best_map.values():
-        raise PoseSourceError(f"{source}: no joint of this skeleton maps to SMPL's pelvis (joints: {names[:8]}...); "
-                              "write a joint map file (--joint-map) naming the root")
+    if parents is not None and "pelvis" not in best_map.values():
+        root = _hips_ancestor(best_map, names, parents)
+        if root is not None:
+            best_map = {**best_map, root: "pelvis"}
     return best, best_map
 
 
+def _hips_ancestor(matched: dict[str, str], names: list[str], parents: list[int] | np.ndarray) -> str | None:
+    """The unmapped joint both hips and the first spine joint hang from (the nearest such), for a
+    rig whose pelvis has a name no table knows ("Root", "DEF-spine"): None unless the map has both
+    hips and spine1 and the joint is not mapped already."""
+    index = {n: i for i, n in enumerate(names)}
+    by_smpl = {v: b for b, v in matched.items()}
+    if not all(k in by_smpl for k in ("left_hip", "right_hip", "spine1")):
+        return None
+
+    def chain(name: str) -> list[int]:
+        out, i = [], int(parents[index[name]])
+        while i >= 0:
+            out.append(i)
+            i = int(parents[i])
+        return out
+    chains = [chain(by_smpl[k]) for k in ("left_hip", "right_hip", "spine1")]
+    common = [i for i in chains[0] if all(i in c for c in chains[1:])]
+    if not common or names[common[0]] in matched:
+        return None
+    return names[common[0]]
+
+
 def _folded_trunk(matched: dict[str, str], names: list[str], parents: list[int] | np.ndarray | None) -> int:
-    """How many of the joints between the root and the joint ``matched`` takes for the neck it
-    leaves unmapped (0 without ``parents`` or a neck). A spine joint folded into another bends the
-    whole upper body, worse than a hand joint missed, so it costs a table two matches: a rig named
-    like Mixamo's (Spine, Spine1, Spine2) whose hands have only an Index1 is not read as CMU's."""
-    neck = next((b for b, smpl in matched.items() if smpl == "neck"), None)
+    """How many of the joints between the root and the joint ``matched`` takes for the neck (for
+    the head, when it maps no neck) it leaves unmapped (0 without ``parents`` or either). A spine
+    joint folded into another bends the whole upper body, worse than a hand joint missed, so it
+    costs a table two matches: a rig named like Mixamo's (Spine, Spine1, Spine2) whose hands have
+    only an Index1 is not read as CMU's, and a table that knows no neck pays for the rig's neck it
+    folds (Xsens' Neck under cmu_3dsmax's names)."""
+    neck = next((b for b, smpl in matched.items() if smpl == "neck"), None) or \
+        next((b for b, smpl in matched.items() if smpl == "head"), None)
     if parents is None or neck is None:
         return 0
     index = {n: i for i, n in enumerate(names)}
@@ -332,10 +383,8 @@ def patched_joint_map(path: str | Path, names: list[str], source: str = "<memory
     and a BVH joint the file maps to null is dropped. So a file needs only what detection got wrong
     or missed; one that maps every joint replaces detection."""
     user = load_joint_map(path, names, require_pelvis=False)
-    try:
-        convention, detected = detect_convention(names, source, parents)
-    except PoseSourceError:
-        convention, detected = "", {}
+    # detection's map even without a pelvis: a file naming only the root keeps the rest of it
+    convention, detected = _best_map(names, parents)
     taken = {v for v in user.values() if v is not None}
     merged = {b: v for b, v in detected.items() if b not in user and v not in taken}
     kept = bool(merged)

@@ -122,6 +122,19 @@ def test_a_user_joint_map_patches_the_detected_one(tmp_path, rng, default_body):
     part.write_text(json.dumps({"bone_1": "spine1"}))
     with pytest.raises(PoseSourceError, match="no entry maps to 'pelvis'"):
         open_motion(tmp_path / "bones.bvh", body=default_body, joint_map=part)
+    # detection that finds all but the pelvis keeps what it found under a file naming only the root
+    # (a root named so no table and no tree rule knows it, and a spine no table names either)
+    odd = [("Base" if k == 0 else "Torso" if n == "mixamorig:Spine" else n, p, o) for k, (n, p, o) in enumerate(joints)]
+    write_bvh(tmp_path / "odd.bvh", odd, channels, frames)
+    with pytest.raises(PoseSourceError, match="pelvis"):
+        open_motion(tmp_path / "odd.bvh", body=default_body)
+    root = tmp_path / "root.json"
+    root.write_text(json.dumps({"Base": "pelvis"}))
+    seq = open_motion(tmp_path / "odd.bvh", body=default_body, joint_map=root)
+    jm = seq.meta["joint_map"]
+    assert jm["Base"] == "pelvis" and seq.meta["convention"] == "mixamo + joint-map file"
+    assert {b: v for b, v in jm.items() if b != "Base"} == {b: v for b, v in detected.items()
+                                                           if v not in ("pelvis", "spine1")}
 
 
 def test_bvh_to_npz_to_frames_equals_bvh_to_frames(tmp_path, walk_seq, default_body):

@@ -175,3 +175,34 @@ def test_detected_without_the_tree(names):
     """Names alone (no parents, so no guessing from the tree) pick the same map."""
     conv, jm = detect_convention(list(names.values()), "f.bvh")
     assert {smpl: bvh for bvh, smpl in jm.items()} == names
+
+
+# OptiTrack Motive: LShoulder is the collar, LUArm / LFArm the upper arm and forearm.
+MOTIVE = {"pelvis": "Hip", "spine1": "Ab", "spine2": "Chest", "neck": "Neck", "head": "Head",
+          **_sided({"collar": "{C}Shoulder", "shoulder": "{C}UArm", "elbow": "{C}FArm", "wrist": "{C}Hand",
+                    "hip": "{C}Thigh", "knee": "{C}Shin", "ankle": "{C}Foot", "foot": "{C}Toe"})}
+# Xsens MVN: four chest joints (the collars hang from Chest4, which folds into spine3).
+XSENS = {"pelvis": "Hips", "spine1": "Chest", "spine2": "Chest2", "spine3": "Chest3", "neck": "Neck", "head": "Head",
+         **_sided({"collar": "{S}Collar", "shoulder": "{S}Shoulder", "elbow": "{S}Elbow", "wrist": "{S}Wrist",
+                   "hip": "{S}Hip", "knee": "{S}Knee", "ankle": "{S}Ankle", "foot": "{S}Toe"})}
+
+
+def test_motive_names(tmp_path, rng, default_body):
+    _check(_write(tmp_path, rng, default_body, MOTIVE), default_body, MOTIVE, "motive")
+
+
+def test_xsens_names_keep_the_neck(tmp_path, rng, default_body):
+    """Xsens' Neck and LeftShoulder are SMPL's neck and shoulder (a table without a neck took the
+    rig before, its neck folded into the spine and the head 23 degrees off)."""
+    _check(_write(tmp_path, rng, default_body, XSENS, extra={"neck": "Chest4"}), default_body, XSENS, "xsens")
+
+
+def test_an_unknown_root_name_above_the_hips_and_spine_is_the_pelvis(tmp_path, rng, default_body):
+    """A Mixamo-named rig whose root is "Root" (no table names it): the joint both hips and the
+    spine hang from is SMPL's pelvis."""
+    names = {k: v for k, v in _sided({"hip": "{S}UpLeg", "knee": "{S}Leg", "ankle": "{S}Foot", "foot": "{S}ToeBase",
+                                      "collar": "{S}Shoulder", "shoulder": "{S}Arm", "elbow": "{S}ForeArm",
+                                      "wrist": "{S}Hand"}).items()}
+    names.update({"pelvis": "Root", "spine1": "Spine", "spine2": "Spine1", "spine3": "Spine2", "neck": "Neck",
+                  "head": "Head"})
+    _check(_write(tmp_path, rng, default_body, names), default_body, names, "mixamo")
