@@ -34,6 +34,8 @@ MIN_FRAME_TIME = 1e-6
 """Shortest Frame Time, seconds (a million frames per second)."""
 _TRANSFORM_BUDGET = 1 << 20
 """Joint-frames whose transforms are held at once by :meth:`BvhMotion.global_transforms`."""
+_FLOOR_TESTS = 4
+"""Joints with position channels whose reading (positions or displacements) the floor decides."""
 
 
 @dataclass(frozen=True)
@@ -82,22 +84,77 @@ class BvhMotion:
         return int(self.frames.shape[0])
 
     @cached_property
-    def root_absolute(self) -> tuple[bool, bool, bool]:
-        """Per axis, whether the root's position channel holds the root's position itself (its
-        OFFSET being the rest value of it: Blender, Axis Neuron and three.js read a file so) rather
-        than a displacement added to the OFFSET (the Biovision reading). The two readings differ only
-        where the OFFSET is not zero; there the file's own values decide, on the axis of the largest
-        OFFSET (the rest height of the hips, which a motion does not travel far from): a channel whose
-        median lies nearer the OFFSET than zero holds positions, and so do the file's other axes."""
-        root = self.joints[0]
-        cols = {"XYZ".index(c[0]): root.channel_start + k for k, c in enumerate(root.channels) if c.endswith("position")}
-        off = np.abs(np.asarray(root.offset, float))
-        if not cols or not self.num_frames or not off[list(cols)].max() > 0:
-            return False, False, False
-        a = max(cols, key=lambda i: off[i])
-        med = float(np.median(self.frames[:, cols[a]]))
-        absolute = abs(med - float(root.offset[a])) < abs(med)
-        return tuple(absolute and i in cols for i in range(3))  # type: ignore[return-value]
+    def position_absolute(self) -> dict[int, tuple[bool, bool, bool]]:
+        """Per joint with position channels, per axis, whether the channel holds the joint's
+        position itself (its OFFSET being the rest value of it: Blender, Axis Neuron and three.js
+        read a file so, Blender also on the joints below an extra root) rather than a displacement
+        added to the OFFSET (the Biovision reading). The two readings differ only where the OFFSET
+        is not zero; there the file decides, on the axis of the largest OFFSET (the rest height of
+        the hips):
+
+        - where the joint has legs below it in the rest pose (its lowest descendant at least half
+          that OFFSET back down), the reading that puts the lowest of its descendants nearer the
+          floor (0) over the motion, when one does clearly (a dancer lying on the floor for most of
+          a clip, whose hips' median height is nearer zero than their OFFSET);
+        - else, and where that is not clear, a channel whose median lies nearer the OFFSET than
+          zero holds positions.
+
+        Where a joint's channels hold positions, all its position axes do."""
+        out: dict[int, tuple[bool, bool, bool]] = {}
+        if not self.num_frames:
+            return out
+        rest = self.rest_positions()
+        below: dict[int, list[int]] = {}
+        for i, j in enumerate(self.joints):  # every joint's descendants, itself included
+            below[i] = [i]
+            k = j.parent
+            while k >= 0:
+                below[k].append(i)
+                k = self.joints[k].parent
+        sample = self.frames[np.unique(np.linspace(0, self.num_frames - 1, min(200, self.num_frames)).astype(int))]
+        legs = []
+        for i, j in enumerate(self.joints):  # the medians' readings first: what the floor test assumes of the rest
+            cols = {"XYZ".index(c[0]): j.channel_start + k for k, c in enumerate(j.channels) if c.endswith("position")}
+            off = np.asarray(j.offset, float)
+            if not cols or not np.abs(off[list(cols)]).max() > 0:
+                continue
+            a = max(cols, key=lambda x: abs(off[x]))
+            med = float(np.median(self.frames[:, cols[a]]))
+            out[i] = tuple(abs(med - float(off[a])) < abs(med) and x in cols for x in range(3))  # type: ignore[assignment]
+            drop = -np.sign(off[a]) * (rest[below[i], a] - rest[i, a]).min() if len(below[i]) > 1 else 0.0
+            if drop >= 0.5 * abs(off[a]):
+                legs.append((i, cols, off))
+        # legs: where is the floor under each reading? (the first few such joints: the hips and the
+        # roots above them, not every joint of a hostile file)
+        for i, cols, off in legs[:_FLOOR_TESTS]:
+            floor = self._floor_reading(sample, i, cols, off, below[i], out)
+            if floor is not None:
+                out[i] = tuple(floor and x in cols for x in range(3))  # type: ignore[assignment]
+        return out
+
+    def _floor_reading(self, sample: np.ndarray, i: int, cols: dict[int, int], off: np.ndarray, kids: list[int],
+                       decided: dict[int, tuple[bool, bool, bool]]) -> bool | None:
+        """Whether reading joint ``i``'s position channels as positions (True) or as displacements
+        (False) puts its lowest descendant clearly nearer the floor at 0 over ``sample``'s frames;
+        None when neither does. ``decided``: the readings of the other joints."""
+        order = sorted({k for k in range(len(self.joints)) if k <= max(kids)})
+        slot = {k: n for n, k in enumerate(order)}
+        rot, pos = self._chain(sample, order, slot, {**decided, i: (False, False, False)})
+        shift = np.zeros(3)
+        for x in cols:
+            shift[x] = off[x]  # what the positions reading takes away, in the parent's frame
+        p = self.joints[i].parent
+        s = shift[None] if p < 0 else np.einsum("nij,j->ni", rot[:, slot[p]], shift)
+        up = int(np.argmax(np.abs(s.mean(0))))
+        sign = np.sign(s.mean(0)[up])
+        low = sign * pos[:, [slot[k] for k in kids], up]
+        disp = float(np.median(low.min(1)))
+        absl = float(np.median((low - np.abs(s[:, up])[:, None]).min(1)))
+        size = abs(float(off[max(cols, key=lambda x: abs(off[x]))]))
+        near, far = sorted((abs(absl), abs(disp)))
+        if near < 0.25 * size and far > 0.5 * size:
+            return abs(absl) < abs(disp)
+        return None
 
     def rest_positions(self) -> np.ndarray:
         """(J, 3) joint positions in the rest pose (all channels zero), file units."""
@@ -130,8 +187,10 @@ class BvhMotion:
             out_pos[s:s + step] = pos[:, [slot[j] for j in wanted]]
         return out_rot, out_pos
 
-    def _chain(self, data: np.ndarray, order: list[int], slot: dict[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    def _chain(self, data: np.ndarray, order: list[int], slot: dict[int, int],
+               absolutes: dict[int, tuple[bool, bool, bool]] | None = None) -> tuple[np.ndarray, np.ndarray]:
         n = data.shape[0]
+        absolutes = self.position_absolute if absolutes is None else absolutes
         rot = np.empty((n, len(order), 3, 3))
         pos = np.empty((n, len(order), 3))
         for i in order:
@@ -140,7 +199,7 @@ class BvhMotion:
             rcols = [k for k, c in enumerate(j.channels) if c.endswith("rotation")]
             local = euler_to_matrix(ch[:, rcols], j.rotation_order) if rcols else np.broadcast_to(np.eye(3), (n, 3, 3))
             t = np.broadcast_to(j.offset, (n, 3)).copy()
-            absolute = self.root_absolute if j.parent < 0 else (False, False, False)
+            absolute = absolutes.get(i, (False, False, False))
             for k, c in enumerate(j.channels):
                 if c.endswith("position"):
                     a = "XYZ".index(c[0])

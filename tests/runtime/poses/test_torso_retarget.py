@@ -166,3 +166,67 @@ def test_a_root_offset_is_not_counted_twice(tmp_path, default_body, rng):
     for kind in ("absolute", "relative"):
         np.testing.assert_allclose(out[kind].trans, out["zero"].trans, atol=1e-6)
         np.testing.assert_allclose(out[kind].poses, out["zero"].poses, atol=1e-6)
+
+
+def _floor_work(n: int = 20) -> tuple[np.ndarray, np.ndarray]:
+    """(n, 3) hips positions and (n, 3) hips Z, X, Y rotations (degrees) of a dancer who stands for
+    the first quarter of the clip, then lies on their back with the hips 15 cm off the floor."""
+    k = n // 4
+    P = np.zeros((n, 3))
+    P[:, 1] = np.r_[np.full(k, 98.0), np.full(n - k, 15.0)]
+    P[:, 2] = np.linspace(0, 60, n)
+    R = np.zeros((n, 3))
+    R[k:, 1] = -90.0  # about X: lying on the back, the legs along the floor
+    return P, R
+
+
+@pytest.mark.parametrize("offset", [(0.0, 98.0, 0.0), (0.0, 95.0, 3.0)])
+def test_floor_work_reads_the_same_in_either_root_layout(tmp_path, default_body, offset):
+    """A clip that lies on the floor for most of its frames: its hips' median height is nearer zero
+    than their OFFSET, which read a Blender-layout file (positions) as displacements before and put
+    the lying body a metre above the floor. The lowest joints' nearness to the floor decides."""
+    joints, channels = _rig()
+    P, R = _floor_work()
+    f = _frames(joints, channels, len(P))
+    f[:, 3:6] = R
+    offset = np.asarray(offset)
+    out = {}
+    for kind, off, vals in (("zero", np.zeros(3), P), ("absolute", offset, P), ("relative", offset, P - offset)):
+        g = f.copy()
+        g[:, :3] = vals
+        path = tmp_path / f"{kind}.bvh"
+        write_bvh(path, [(joints[0][0], -1, off)] + joints[1:], channels, g)
+        out[kind] = retarget_bvh(load_bvh(path), default_body)
+    assert out["zero"].trans[-1, 1] < out["zero"].trans[0, 1] - 0.7  # lying: the pelvis 83 cm lower
+    for kind in ("absolute", "relative"):
+        np.testing.assert_allclose(out[kind].trans, out["zero"].trans, atol=1e-6)
+        np.testing.assert_allclose(out[kind].poses, out["zero"].poses, atol=1e-6)
+
+
+@pytest.mark.parametrize("motion", ["stand", "floor"])
+def test_position_channels_below_an_extra_root_are_read_as_the_root_s_are(tmp_path, default_body, rng, motion):
+    """A "Reference" root on the floor with the hips below it, their six channels holding the hips'
+    position relative to it (Blender without "root translation only"; OFFSET = their rest value) or
+    a displacement from the OFFSET: the hips stood at twice their height in the first reading."""
+    joints, channels = _rig()
+    n = 20
+    if motion == "floor":
+        P, R = _floor_work(n)
+    else:
+        P = np.stack([np.linspace(0, 40, n), 98 + 2 * np.sin(np.linspace(0, 4, n)), np.linspace(3, 80, n)], axis=1)
+        R = rng.uniform(-20, 20, (n, 3))
+    f = _frames(joints, channels, n)
+    f[:, 3:6] = R
+    offset = np.array([0.0, 98.0, 0.0])
+    out = {}
+    for kind, off, vals in (("zero", np.zeros(3), P), ("absolute", offset, P), ("relative", offset, P - offset)):
+        jj = [("Reference", -1, np.zeros(3)), (joints[0][0], 0, off)] + [(nm, p + 1, o) for nm, p, o in joints[1:]]
+        ch = [channels[0]] + channels  # the extra root's six channels stay zero
+        g = np.concatenate([np.zeros((n, len(channels[0]))), f], axis=1)
+        g[:, 6:9] = vals
+        path = tmp_path / f"{kind}.bvh"
+        write_bvh(path, jj, ch, g)
+        out[kind] = retarget_bvh(load_bvh(path), default_body)
+    for kind in ("absolute", "relative"):
+        np.testing.assert_allclose(out[kind].trans, out["zero"].trans, atol=1e-6)
+        np.testing.assert_allclose(out[kind].poses, out["zero"].poses, atol=1e-6)
