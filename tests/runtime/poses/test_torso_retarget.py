@@ -146,26 +146,45 @@ def test_torso_directions_retargets_a_turned_rig_as_the_same_rig_facing_z(tmp_pa
             assert _angle(axis_angle_to_matrix(turned[k, j]).T @ axis_angle_to_matrix(ref[k, j])) < 0.5, (k, j)
 
 
-def test_a_root_offset_is_not_counted_twice(tmp_path, default_body, rng):
-    """The root's position channels as positions (OFFSET = their rest value: Blender, Axis Neuron)
-    or as displacements from the OFFSET (Biovision): the same motion either way."""
+def _every_layout(tmp_path, body, P: np.ndarray, R: np.ndarray, offset, extra_root: bool = False) -> dict:
+    """The rig moving its hips to positions ``P`` (n, 3) with rotations ``R`` (n, 3: Z, X, Y degrees),
+    written three ways (OFFSET zero; OFFSET ``offset`` with the channels holding positions; the same
+    OFFSET with them holding displacements from it), each retargeted: {layout: PoseSequence}.
+    ``extra_root``: the hips hang from a "Reference" root on the floor whose six channels stay zero."""
     joints, channels = _rig()
-    n = 8
-    P = np.stack([np.linspace(0, 40, n), 95 + 2 * np.sin(np.linspace(0, 4, n)), np.linspace(3, 80, n)], axis=1)
-    f = _frames(joints, channels, n)
-    f[:, 3:6] = rng.uniform(-20, 20, (n, 3))
+    f = _frames(joints, channels, len(P))
+    f[:, 3:6] = R
+    offset = np.asarray(offset, float)
     out = {}
-    offset = np.array([0.0, 95.0, 3.0])
     for kind, off, vals in (("zero", np.zeros(3), P), ("absolute", offset, P), ("relative", offset, P - offset)):
-        jj = [(joints[0][0], -1, off)] + joints[1:]
         g = f.copy()
         g[:, :3] = vals
+        jj, ch = [(joints[0][0], -1, off)] + joints[1:], channels
+        if extra_root:
+            jj = [("Reference", -1, np.zeros(3)), (joints[0][0], 0, off)] + [(nm, p + 1, o) for nm, p, o in joints[1:]]
+            ch = [channels[0]] + channels
+            g = np.concatenate([np.zeros((len(P), len(channels[0]))), g], axis=1)
         path = tmp_path / f"{kind}.bvh"
-        write_bvh(path, jj, channels, g)
-        out[kind] = retarget_bvh(load_bvh(path), default_body)
+        write_bvh(path, jj, ch, g)
+        out[kind] = retarget_bvh(load_bvh(path), body)
+    return out
+
+
+def _assert_same(out: dict) -> None:
     for kind in ("absolute", "relative"):
         np.testing.assert_allclose(out[kind].trans, out["zero"].trans, atol=1e-6)
         np.testing.assert_allclose(out[kind].poses, out["zero"].poses, atol=1e-6)
+
+
+def _standing(n: int, rng) -> tuple[np.ndarray, np.ndarray]:
+    P = np.stack([np.linspace(0, 40, n), 95 + 2 * np.sin(np.linspace(0, 4, n)), np.linspace(3, 80, n)], axis=1)
+    return P, rng.uniform(-20, 20, (n, 3))
+
+
+def test_a_root_offset_is_not_counted_twice(tmp_path, default_body, rng):
+    """The root's position channels as positions (OFFSET = their rest value: Blender, Axis Neuron)
+    or as displacements from the OFFSET (Biovision): the same motion either way."""
+    _assert_same(_every_layout(tmp_path, default_body, *_standing(8, rng), (0.0, 95.0, 3.0)))
 
 
 def _floor_work(n: int = 20) -> tuple[np.ndarray, np.ndarray]:
@@ -185,22 +204,9 @@ def test_floor_work_reads_the_same_in_either_root_layout(tmp_path, default_body,
     """A clip that lies on the floor for most of its frames: its hips' median height is nearer zero
     than their OFFSET, which read a Blender-layout file (positions) as displacements before and put
     the lying body a metre above the floor. The lowest joints' nearness to the floor decides."""
-    joints, channels = _rig()
-    P, R = _floor_work()
-    f = _frames(joints, channels, len(P))
-    f[:, 3:6] = R
-    offset = np.asarray(offset)
-    out = {}
-    for kind, off, vals in (("zero", np.zeros(3), P), ("absolute", offset, P), ("relative", offset, P - offset)):
-        g = f.copy()
-        g[:, :3] = vals
-        path = tmp_path / f"{kind}.bvh"
-        write_bvh(path, [(joints[0][0], -1, off)] + joints[1:], channels, g)
-        out[kind] = retarget_bvh(load_bvh(path), default_body)
+    out = _every_layout(tmp_path, default_body, *_floor_work(), offset)
     assert out["zero"].trans[-1, 1] < out["zero"].trans[0, 1] - 0.7  # lying: the pelvis 83 cm lower
-    for kind in ("absolute", "relative"):
-        np.testing.assert_allclose(out[kind].trans, out["zero"].trans, atol=1e-6)
-        np.testing.assert_allclose(out[kind].poses, out["zero"].poses, atol=1e-6)
+    _assert_same(out)
 
 
 @pytest.mark.parametrize("motion", ["stand", "floor"])
@@ -208,25 +214,5 @@ def test_position_channels_below_an_extra_root_are_read_as_the_root_s_are(tmp_pa
     """A "Reference" root on the floor with the hips below it, their six channels holding the hips'
     position relative to it (Blender without "root translation only"; OFFSET = their rest value) or
     a displacement from the OFFSET: the hips stood at twice their height in the first reading."""
-    joints, channels = _rig()
-    n = 20
-    if motion == "floor":
-        P, R = _floor_work(n)
-    else:
-        P = np.stack([np.linspace(0, 40, n), 98 + 2 * np.sin(np.linspace(0, 4, n)), np.linspace(3, 80, n)], axis=1)
-        R = rng.uniform(-20, 20, (n, 3))
-    f = _frames(joints, channels, n)
-    f[:, 3:6] = R
-    offset = np.array([0.0, 98.0, 0.0])
-    out = {}
-    for kind, off, vals in (("zero", np.zeros(3), P), ("absolute", offset, P), ("relative", offset, P - offset)):
-        jj = [("Reference", -1, np.zeros(3)), (joints[0][0], 0, off)] + [(nm, p + 1, o) for nm, p, o in joints[1:]]
-        ch = [channels[0]] + channels  # the extra root's six channels stay zero
-        g = np.concatenate([np.zeros((n, len(channels[0]))), f], axis=1)
-        g[:, 6:9] = vals
-        path = tmp_path / f"{kind}.bvh"
-        write_bvh(path, jj, ch, g)
-        out[kind] = retarget_bvh(load_bvh(path), default_body)
-    for kind in ("absolute", "relative"):
-        np.testing.assert_allclose(out[kind].trans, out["zero"].trans, atol=1e-6)
-        np.testing.assert_allclose(out[kind].poses, out["zero"].poses, atol=1e-6)
+    P, R = _floor_work(20) if motion == "floor" else _standing(20, rng)
+    _assert_same(_every_layout(tmp_path, default_body, P, R, (0.0, 98.0, 0.0), extra_root=True))
