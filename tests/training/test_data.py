@@ -83,6 +83,70 @@ def test_clothseq_layout(tmp_path, default_body, rng):
         open_dataset(tmp_path)
 
 
+def test_clothseq_pairs_scans_by_their_frames(tmp_path, default_body, rng):
+    """ClothSeq's ``frames`` names each registration's scan: unpadded names (8.obj ... 11.obj, which
+    sort as 10, 11, 8, 9) and a scan without a registration (left out, with a warning) each get
+    their own parameters; without ``frames`` the scans take the registrations in natural order."""
+    (tmp_path / "scans").mkdir()
+    ids = [8, 9, 10, 11]
+    thetas = rng.normal(scale=0.2, size=(4, 72))
+    trans = rng.normal(scale=0.3, size=(4, 3))
+    for k, i in enumerate(ids):
+        _write_body_scan(tmp_path / "scans" / f"{i}.obj", default_body, thetas[k], trans[k])
+    _write_body_scan(tmp_path / "scans" / "12.obj", default_body, np.zeros(72), np.zeros(3))
+    order = [2, 0, 3, 1]  # the registrations in another order than the scans
+    np.savez(tmp_path / "smpl_registrations.npz", betas=np.zeros(10), thetas=thetas[order], trans=trans[order],
+             frames=np.array(ids)[order], vh=np.zeros((4, 5, 3)))
+    with pytest.warns(UserWarning, match="1 of 5 scans have no registration.*12.obj"):
+        recs = open_dataset(tmp_path)
+    assert [r.scan.name for r in recs] == ["8.obj", "9.obj", "10.obj", "11.obj"] and [r.frame for r in recs] == ids
+    for k, r in enumerate(recs):
+        np.testing.assert_allclose(r.pose, thetas[k])
+        check_scan_alignment(r, r.load()[0], default_body)
+    (tmp_path / "scans" / "12.obj").unlink()
+    np.savez(tmp_path / "smpl_registrations.npz", betas=np.zeros(10), thetas=thetas, trans=trans)  # no frames
+    recs = open_dataset(tmp_path)
+    assert [r.scan.name for r in recs] == ["8.obj", "9.obj", "10.obj", "11.obj"]
+    np.testing.assert_allclose(recs[2].pose, thetas[2])
+    np.savez(tmp_path / "smpl_registrations.npz", thetas=thetas, trans=trans, frames=np.array([1, 2, 3, 4]))
+    with pytest.raises(DatasetError, match="no scan in .* is named by its frames"):
+        open_dataset(tmp_path)
+
+
+def test_a_folder_of_clothseq_styles_or_a_cape_release_says_what_to_pass(tmp_path, default_body, rng):
+    for style in ("JacketPants", "ShrugsPants"):
+        (tmp_path / "cs" / style / "scans").mkdir(parents=True)
+        np.savez(tmp_path / "cs" / style / "smpl_registrations.npz", thetas=np.zeros((1, 72)), trans=np.zeros((1, 3)))
+    with pytest.raises(DatasetError, match=r"ClothSeq styles \(JacketPants, ShrugsPants\); a profile learns one"):
+        open_dataset(tmp_path / "cs")
+    (tmp_path / "cape" / "sequences" / "00032").mkdir(parents=True)
+    with pytest.raises(DatasetError, match=r"a CAPE release.*sequences/SUBJECT \(00032\)"):
+        open_dataset(tmp_path / "cape", body=default_body)
+
+
+def test_cape_subject_folder_of_one_outfit(tmp_path, default_body, rng):
+    """A subject's folder of CAPE sequences reads as its sequences (frame numbers from the file
+    names); sequences in two outfits are refused, since a profile learns one."""
+    subject = tmp_path / "00032"
+    poses = {}
+    for seq in ("longshort_ATUsquat", "longshort_hips"):
+        (subject / seq).mkdir(parents=True)
+        for n in (1, 2, 10):
+            pose = rng.normal(scale=0.2, size=72)
+            v = pose_body(default_body, pose).vertices[0]
+            np.savez(subject / seq / f"{seq}.{n:06d}.npz", v_posed=v, pose=pose, transl=np.zeros(3))
+            poses[seq, n] = pose
+    recs = open_dataset(subject, body=default_body)
+    assert [(r.sequence, r.frame) for r in recs] == [(q, n) for q in ("longshort_ATUsquat", "longshort_hips")
+                                                       for n in (1, 2, 10)]
+    for r in recs:
+        np.testing.assert_allclose(r.pose, poses[r.sequence, r.frame])
+    (subject / "shortlong_hips").mkdir()
+    np.savez(subject / "shortlong_hips" / "shortlong_hips.000001.npz", v_posed=v, pose=pose, transl=np.zeros(3))
+    with pytest.raises(DatasetError, match="CAPE sequences in 2 outfits .*longshort: 2.*shortlong: 1"):
+        open_dataset(subject, body=default_body)
+
+
 def test_cape_layout(tmp_path, default_body, rng):
     pose = rng.normal(scale=0.2, size=72)
     v = pose_body(default_body, pose, trans=[0.0, 0.0, 0.1]).vertices[0]
@@ -91,7 +155,7 @@ def test_cape_layout(tmp_path, default_body, rng):
     vv, ff = recs[0].load(default_body)
     assert ff is default_body.faces and check_scan_alignment(recs[0], vv, default_body) == pytest.approx(1, abs=1e-3)
     np.savez(tmp_path / "longshort_ATUsquat.000001.npz", v_posed=v[:100], pose=pose, transl=np.zeros(3))
-    with pytest.raises(DatasetError, match="needs the SMPL body with 100 vertices"):
+    with pytest.raises(DatasetError, match="needs the SMPL body with 100 vertices .*pass --body"):
         open_dataset(tmp_path, body=default_body)
 
 

@@ -6,9 +6,11 @@ Layouts read (``open_dataset`` tells them apart):
   ``pose`` (72; or ``poses``/``thetas``, or ``global_orient`` + ``body_pose``), ``betas``,
   ``trans`` (or ``transl``). ``ngif synth`` writes this layout (in ``scans/``, with ``gt/``).
 - ``clothseq``: ``scans/*.obj`` + ``smpl_registrations.npz`` (``betas``, ``thetas`` (N, 72),
-  ``trans`` (N, 3)), registrations in the sorted order of the scans.
+  ``trans`` (N, 3), ``frames`` naming each registration's scan; without ``frames`` the
+  registrations follow the scans in natural order).
 - ``cape``: per-frame ``*.npz`` with ``v_posed`` (the clothed mesh, SMPL topology), ``pose``,
-  ``transl``; the faces come from the SMPL body given, whose vertex count must match.
+  ``transl``, in a sequence folder or a subject's folder of sequences in one outfit (CAPE's
+  ``sequences/<subject>``); the faces come from the SMPL body given, whose vertex count must match.
 
 Scale mistakes (a scan in millimetres, a "1000x" ShrugsPants-style file) are caught by
 :func:`check_scan_alignment` before anything is trained on them.
@@ -16,6 +18,7 @@ Scale mistakes (a scan in millimetres, a "1000x" ShrugsPants-style file) are cau
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -142,58 +145,157 @@ def read_scan_folder(root: Path, scale: float = 1.0) -> list[ScanRecord]:
     return out
 
 
+def _natural_key(p: Path) -> tuple:
+    """Sort key that orders ``8.obj`` before ``10.obj`` (digit runs by value, the rest as text)."""
+    return tuple((0, int(t), "") if t.isdigit() else (1, 0, t) for t in re.split(r"(\d+)", p.stem) if t)
+
+
+def _trailing_number(stem: str) -> int | None:
+    m = re.search(r"(\d+)$", stem)
+    return int(m.group(1)) if m and len(m.group(1)) < 10 else None
+
+
+def _frame_ids(frames: np.ndarray, where: str) -> list[str | int]:
+    """ClothSeq's ``frames``: one id per registration, a number or a name (``'000123'``, ``'Jacket.000123'``)."""
+    if frames.dtype.kind not in "iuUS" or frames.ndim != 1:
+        raise DatasetError(f"{where}: expected (N,) frame numbers or names, got {frames.dtype} {frames.shape}")
+    out: list[str | int] = []
+    for f in frames.tolist():
+        f = f.decode("utf-8", "replace") if isinstance(f, bytes) else f
+        out.append(int(f) if isinstance(f, int) else str(f))
+    return out
+
+
 def read_clothseq(root: Path, scale: float = 1.0) -> list[ScanRecord]:
+    """A ClothSeq style folder: ``scans/*.obj`` and ``smpl_registrations.npz``. Each scan takes the
+    registration whose ``frames`` entry names it (its file stem, or the number it ends in); where
+    the file has no ``frames``, the registrations follow the scans in natural order (8, 9, 10, not
+    10, 8, 9). Scans without a registration are left out, and said so."""
     root = Path(root)
     reg = root / "smpl_registrations.npz"
-    scans = sorted((root / "scans").glob("*.obj"))
+    scans = sorted((root / "scans").glob("*.obj"), key=_natural_key)
     if not scans:
         raise DatasetError(f"{root}/scans: no .obj scans")
-    data = read_npz(reg, DatasetError)
+    data = read_npz(reg, DatasetError, keys=["thetas", "trans", "betas", "frames"])  # not vh (~0.5 GB)
     for key in ("thetas", "trans"):
         if key not in data:
             raise DatasetError(f"{reg}: missing {key!r}")
     thetas, trans = (float_array(data[k], f"{reg}: {k}", DatasetError, finite=False) for k in ("thetas", "trans"))
-    if thetas.ndim != 2 or thetas.shape[1] < 72 or len(thetas) != len(scans) or trans.shape != (len(scans), 3):
-        raise DatasetError(f"{reg}: thetas {thetas.shape} / trans {trans.shape} do not match {len(scans)} scans "
-                           "(expected (N, 72) and (N, 3))")
+    n = len(thetas)
+    if thetas.ndim != 2 or thetas.shape[1] < 72 or trans.shape != (n, 3):
+        raise DatasetError(f"{reg}: thetas {thetas.shape} / trans {trans.shape}: expected (N, 72) and (N, 3)")
     betas = float_array(data["betas"], f"{reg}: betas", DatasetError, max_abs=MAX_BETA) if "betas" in data else None
-    if betas is not None and betas.ndim == 2 and len(betas) != len(scans):
-        raise DatasetError(f"{reg}: betas {betas.shape}: expected one row per scan ({len(scans)}) or one vector")
+    if betas is not None and betas.ndim == 2 and len(betas) != n:
+        raise DatasetError(f"{reg}: betas {betas.shape}: expected one row per registration ({n}) or one vector")
+    if "frames" in data:
+        ids = _frame_ids(data["frames"], f"{reg}: frames")
+        if len(ids) != n:
+            raise DatasetError(f"{reg}: frames has {len(ids)} entries for {n} registrations")
+        row: dict[str | int, int] = {}
+        for k, i in enumerate(ids):
+            row.setdefault(i, k)
+            if isinstance(i, str) and (num := _trailing_number(i)) is not None:
+                row.setdefault(num, k)
+        pairs = []
+        for s in scans:
+            k = row.get(s.stem, row.get(_trailing_number(s.stem)) if _trailing_number(s.stem) is not None else None)
+            if k is not None:
+                pairs.append((s, k))
+        if not pairs:
+            raise DatasetError(f"{reg}: no scan in {root / 'scans'} is named by its frames "
+                               f"({', '.join(map(str, ids[:4]))}, ...; scans {', '.join(p.stem for p in scans[:4])}, ...)")
+        if len(pairs) < len(scans):
+            import warnings
+            missing = [s.name for s in scans if s not in {p for p, _ in pairs}]
+            warnings.warn(f"{root}: {len(missing)} of {len(scans)} scans have no registration in {reg.name} and are "
+                          f"left out ({', '.join(missing[:5])}{', ...' if len(missing) > 5 else ''})", stacklevel=2)
+    else:
+        if n != len(scans):
+            raise DatasetError(f"{reg}: thetas {thetas.shape} / trans {trans.shape} do not match {len(scans)} scans "
+                               "(expected one registration per scan, in the scans' order, or a 'frames' key naming them)")
+        pairs = list(zip(scans, range(n)))
     out = []
-    for k, s in enumerate(scans):
+    for j, (s, k) in enumerate(pairs):
         b = None if betas is None else (betas[k] if betas.ndim == 2 else betas)
-        out.append(_record_from_params(s, {"pose": thetas[k], "trans": trans[k], "betas": b,
-                                           "sequence": root.name, "frame": k}, f"{reg}[{k}]", k, scale))
+        num = _trailing_number(s.stem)
+        out.append(_record_from_params(s, {"pose": thetas[k], "trans": trans[k], "betas": b, "sequence": root.name,
+                                           "frame": j if num is None else num}, f"{reg}[{k}]", j, scale))
     return out
+
+
+def _cape_frames(folder: Path) -> list[Path]:
+    return sorted((f for f in folder.glob("*.npz") if not f.name.startswith(".")), key=_natural_key)
+
+
+def _cape_sequences(root: Path) -> list[Path]:
+    """The CAPE sequence folders ``root`` stands for: itself when it holds frames, else its
+    subfolders that do (a subject's folder of CAPE's ``sequences/``, all in one outfit). A release's
+    root, or a subject whose sequences are in several outfits (a profile learns one), is refused
+    with what to pass instead."""
+    if _cape_frames(root):
+        return [root]
+    if (root / "sequences").is_dir():
+        subjects = sorted(p.name for p in (root / "sequences").iterdir() if p.is_dir())
+        raise DatasetError(f"{root}: a CAPE release; a profile learns one subject in one outfit: pass "
+                           f"{root / 'sequences'}/SUBJECT ({', '.join(subjects[:6]) or 'none found'}) or its sequence "
+                           "folders of one outfit")
+    seqs = [p for p in sorted(root.iterdir(), key=_natural_key) if p.is_dir() and _cape_frames(p)]
+    if not seqs:
+        raise DatasetError(f"{root}: no CAPE frames (*.npz), here or in its subfolders")
+    outfits: dict[str, list[str]] = {}
+    for q in seqs:  # CAPE names a sequence OUTFIT_MOTION: longshort_ATUsquat, shortlong_hips
+        outfits.setdefault(q.name.split("_", 1)[0], []).append(q.name)
+    if len(outfits) > 1:
+        listing = "; ".join(f"{o}: {len(v)} ({v[0]}, ...)" for o, v in outfits.items())
+        raise DatasetError(f"{root}: CAPE sequences in {len(outfits)} outfits ({listing}); a profile learns one "
+                           f"outfit: pass its sequence folders, --data {root}/{next(iter(outfits.values()))[0]} ...")
+    return seqs
 
 
 def read_cape(root: Path, body: BodyModel, scale: float = 1.0) -> list[ScanRecord]:
+    """CAPE frames (``<sequence>.NNNNNN.npz``: ``v_posed``, ``pose``, ``transl``) of one sequence
+    folder, or of a subject's sequence folders in one outfit (:func:`_cape_sequences`). The faces
+    are the SMPL body's, so ``body`` must be SMPL's (6890 vertices); the frame number is the one in
+    the file name."""
     root = Path(root)
-    frames = sorted(root.glob("*.npz"))
     out = []
-    for k, f in enumerate(frames):
-        d = read_npz(f, DatasetError)
-        if "v_posed" not in d:
-            raise DatasetError(f"{f}: missing 'v_posed'")
-        shape = d["v_posed"].shape
-        if len(shape) != 2 or shape[1] != 3:
-            raise DatasetError(f"{f}: v_posed: expected (V, 3) vertices, got shape {shape}")
-        if shape[0] != body.num_vertices:
-            raise DatasetError(f"{f}: v_posed has shape {shape}; CAPE needs the SMPL body with "
-                               f"{shape[0]} vertices (the given one has {body.num_vertices})")
-        out.append(_record_from_params(f, {**d, "sequence": root.name, "frame": k}, str(f), k, scale))
-    if not out:
-        raise DatasetError(f"{root}: no CAPE frames (*.npz)")
+    for folder in _cape_sequences(root):
+        for k, f in enumerate(_cape_frames(folder)):
+            d = read_npz(f, DatasetError, keys=["v_posed", "pose", "transl", "trans", "betas"])
+            if "v_posed" not in d:
+                raise DatasetError(f"{f}: missing 'v_posed'")
+            shape = d["v_posed"].shape
+            if len(shape) != 2 or shape[1] != 3:
+                raise DatasetError(f"{f}: v_posed: expected (V, 3) vertices, got shape {shape}")
+            if shape[0] != body.num_vertices:
+                raise DatasetError(f"{f}: v_posed has shape {shape}; CAPE needs the SMPL body with {shape[0]} vertices "
+                                   f"(the given one has {body.num_vertices}): pass --body with SMPL's model file "
+                                   "(the subject's gender; .pkl or .npz)")
+            num = _trailing_number(f.stem)
+            out.append(_record_from_params(f, {**d, "sequence": folder.name, "frame": k if num is None else num},
+                                           str(f), k, scale))
     return out
+
+
+def _clothseq_styles(root: Path) -> list[str]:
+    return sorted(p.name for p in root.iterdir() if p.is_dir() and (p / "smpl_registrations.npz").exists())
 
 
 def detect_layout(root: Path) -> str:
     root = Path(root)
     if (root / "smpl_registrations.npz").exists():
         return "clothseq"
-    npz = sorted(root.glob("*.npz"))
-    if npz and not any(root.glob("*.ply")) and not any(root.glob("*.obj")):
-        if "v_posed" in read_npz(npz[0], DatasetError, keys=["v_posed"]):
+    if not any(root.glob("*.ply")) and not any(root.glob("*.obj")) and not (root / "scans").is_dir():
+        if styles := _clothseq_styles(root):
+            raise DatasetError(f"{root}: ClothSeq styles ({', '.join(styles)}); a profile learns one: "
+                               f"pass --data {root / styles[0]}")
+        npz = _cape_frames(root)
+        if npz:
+            if "v_posed" in read_npz(npz[0], DatasetError, keys=["v_posed"]):
+                return "cape"
+        elif (root / "sequences").is_dir() or any(
+                p.is_dir() and (q := _cape_frames(p)) and "v_posed" in read_npz(q[0], DatasetError, keys=["v_posed"])
+                for p in root.iterdir()):
             return "cape"
     return "folder"
 
