@@ -111,6 +111,17 @@ def test_clothseq_pairs_scans_by_their_frames(tmp_path, default_body, rng):
     np.savez(tmp_path / "smpl_registrations.npz", thetas=thetas, trans=trans, frames=np.array([1, 2, 3, 4]))
     with pytest.raises(DatasetError, match="no scan in .* is named by its frames"):
         open_dataset(tmp_path)
+    # frames as names or as whole floats pair alike; frames pickled as objects are left out (natural order)
+    for frames in (np.array(["8", "9", "10", "11"]), np.array([8.0, 9.0, 10.0, 11.0]),
+                   np.array(["8", "9", "10", "11"], dtype=object)):
+        np.savez(tmp_path / "smpl_registrations.npz", thetas=thetas, trans=trans, frames=frames)
+        np.testing.assert_allclose([r.pose for r in open_dataset(tmp_path)], thetas)
+    # one registration named by two scans is refused, not given to both
+    (tmp_path / "scans" / "8.obj").rename(tmp_path / "scans" / "a_8.obj")
+    (tmp_path / "scans" / "9.obj").rename(tmp_path / "scans" / "b_8.obj")
+    np.savez(tmp_path / "smpl_registrations.npz", thetas=thetas, trans=trans, frames=np.array(ids))
+    with pytest.raises(DatasetError, match=r"frames\[0\] \(8\) names two scans, a_8.obj and b_8.obj"):
+        open_dataset(tmp_path)
 
 
 def test_a_folder_of_clothseq_styles_or_a_cape_release_says_what_to_pass(tmp_path, default_body, rng):

@@ -157,12 +157,14 @@ def _trailing_number(stem: str) -> int | None:
 
 def _frame_ids(frames: np.ndarray, where: str) -> list[str | int]:
     """ClothSeq's ``frames``: one id per registration, a number or a name (``'000123'``, ``'Jacket.000123'``)."""
-    if frames.dtype.kind not in "iuUS" or frames.ndim != 1:
+    if frames.ndim != 1 or frames.dtype.kind not in "iufUS" or (
+            frames.dtype.kind == "f" and not (np.isfinite(frames).all() and (frames == np.round(frames)).all()
+                                              and (np.abs(frames) < 2 ** 31).all())):
         raise DatasetError(f"{where}: expected (N,) frame numbers or names, got {frames.dtype} {frames.shape}")
     out: list[str | int] = []
     for f in frames.tolist():
         f = f.decode("utf-8", "replace") if isinstance(f, bytes) else f
-        out.append(int(f) if isinstance(f, int) else str(f))
+        out.append(int(f) if isinstance(f, (int, float)) else str(f))
     return out
 
 
@@ -176,7 +178,8 @@ def read_clothseq(root: Path, scale: float = 1.0) -> list[ScanRecord]:
     scans = sorted((root / "scans").glob("*.obj"), key=_natural_key)
     if not scans:
         raise DatasetError(f"{root}/scans: no .obj scans")
-    data = read_npz(reg, DatasetError, keys=["thetas", "trans", "betas", "frames"])  # not vh (~0.5 GB)
+    # not vh (~0.5 GB); frames pickled as objects are left out (the scans' order then pairs them)
+    data = read_npz(reg, DatasetError, keys=["thetas", "trans", "betas", "frames"], skip_objects=["frames"])
     for key in ("thetas", "trans"):
         if key not in data:
             raise DatasetError(f"{reg}: missing {key!r}")
@@ -201,6 +204,11 @@ def read_clothseq(root: Path, scale: float = 1.0) -> list[ScanRecord]:
             k = row.get(s.stem, row.get(_trailing_number(s.stem)) if _trailing_number(s.stem) is not None else None)
             if k is not None:
                 pairs.append((s, k))
+        claimed: dict[int, str] = {}
+        for sc, k in pairs:
+            if k in claimed:
+                raise DatasetError(f"{reg}: frames[{k}] ({ids[k]!r}) names two scans, {claimed[k]} and {sc.name}")
+            claimed[k] = sc.name
         if not pairs:
             raise DatasetError(f"{reg}: no scan in {root / 'scans'} is named by its frames "
                                f"({', '.join(map(str, ids[:4]))}, ...; scans {', '.join(p.stem for p in scans[:4])}, ...)")
@@ -214,12 +222,14 @@ def read_clothseq(root: Path, scale: float = 1.0) -> list[ScanRecord]:
             raise DatasetError(f"{reg}: thetas {thetas.shape} / trans {trans.shape} do not match {len(scans)} scans "
                                "(expected one registration per scan, in the scans' order, or a 'frames' key naming them)")
         pairs = list(zip(scans, range(n)))
+    nums = [_trailing_number(s.stem) for s, _ in pairs]
+    if None in nums or len(set(nums)) < len(nums):  # frame numbers from the names only where they tell scans apart
+        nums = list(range(len(pairs)))
     out = []
-    for j, (s, k) in enumerate(pairs):
+    for j, ((s, k), num) in enumerate(zip(pairs, nums)):
         b = None if betas is None else (betas[k] if betas.ndim == 2 else betas)
-        num = _trailing_number(s.stem)
         out.append(_record_from_params(s, {"pose": thetas[k], "trans": trans[k], "betas": b, "sequence": root.name,
-                                           "frame": j if num is None else num}, f"{reg}[{k}]", j, scale))
+                                           "frame": num}, f"{reg}[{k}]", j, scale))
     return out
 
 
@@ -260,7 +270,11 @@ def read_cape(root: Path, body: BodyModel, scale: float = 1.0) -> list[ScanRecor
     root = Path(root)
     out = []
     for folder in _cape_sequences(root):
-        for k, f in enumerate(_cape_frames(folder)):
+        frames = _cape_frames(folder)
+        nums = [_trailing_number(f.stem) for f in frames]
+        if None in nums or len(set(nums)) < len(nums):
+            nums = list(range(len(frames)))
+        for k, (f, num) in enumerate(zip(frames, nums)):
             d = read_npz(f, DatasetError, keys=["v_posed", "pose", "transl", "trans", "betas"])
             if "v_posed" not in d:
                 raise DatasetError(f"{f}: missing 'v_posed'")
@@ -271,9 +285,7 @@ def read_cape(root: Path, body: BodyModel, scale: float = 1.0) -> list[ScanRecor
                 raise DatasetError(f"{f}: v_posed has shape {shape}; CAPE needs the SMPL body with {shape[0]} vertices "
                                    f"(the given one has {body.num_vertices}): pass --body with SMPL's model file "
                                    "(the subject's gender; .pkl or .npz)")
-            num = _trailing_number(f.stem)
-            out.append(_record_from_params(f, {**d, "sequence": folder.name, "frame": k if num is None else num},
-                                           str(f), k, scale))
+            out.append(_record_from_params(f, {**d, "sequence": folder.name, "frame": num}, str(f), k, scale))
     return out
 
 
