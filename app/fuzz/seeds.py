@@ -114,7 +114,7 @@ def smpl_pickle_bytes(arrays: dict) -> bytes:
                                "indptr": np.concatenate([[0], np.cumsum(nz.sum(0))]).astype(np.int32),
                                "_shape": J.shape, "maxprint": 50})
             elif k in ("v_template", "shapedirs", "posedirs", "weights"):
-                data[k] = Ch({"x": np.asarray(v), "_cache": {}})
+                data[k] = Ch({"x": np.asarray(v), "_cache": {}, "_dirty_vars": set()})  # as chumpy pickles it
             else:
                 data[k] = v
         return pickle.dumps(data, protocol=2)

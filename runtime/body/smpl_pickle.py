@@ -148,12 +148,23 @@ def _numpy_reconstruct():
 _np_reconstruct, _scalar = _numpy_reconstruct()
 
 
+class _NdarrayName:
+    """What the file gets for ``numpy.ndarray``: the subtype argument of ``_reconstruct``, never a
+    constructor (``ndarray(shape)`` would allocate whatever shape the file states)."""
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        raise UnsafePickleError("refusing to call numpy.ndarray directly (an array is _reconstruct + its state)")
+
+
+_NDARRAY = _NdarrayName()
+
+
 def _reconstruct(subtype: Any, shape: Any, dtype: Any) -> np.ndarray:
     # numpy pickles an array as an empty (0,) shell filled by __setstate__; a shell of any other
     # shape would be allocated here, before the data says anything.
-    if subtype is not np.ndarray or not isinstance(shape, tuple) or math.prod(shape) > 1:
+    if subtype is not _NDARRAY or not isinstance(shape, tuple) or math.prod(shape) > 1:
         raise UnsafePickleError(f"refusing numpy _reconstruct of {subtype!r} with shape {str(shape)[:40]}")
-    return _np_reconstruct(subtype, shape, dtype)
+    return _np_reconstruct(np.ndarray, shape, dtype)
 
 
 def _latin1_encode(text: str, encoding: str = "latin1") -> bytes:
@@ -163,13 +174,32 @@ def _latin1_encode(text: str, encoding: str = "latin1") -> bytes:
     return text.encode("latin1")
 
 
+def _frombuffer(buf: Any, dtype: Any, shape: Any, order: Any) -> np.ndarray:
+    # Protocol 5 (Python 3.14's default, and pickle.HIGHEST_PROTOCOL before it) pickles an array
+    # as numpy.core.numeric._frombuffer(its bytes, dtype, shape, order): the bytes are in the file.
+    if isinstance(buf, pickle.PickleBuffer):
+        buf = bytes(buf.raw())
+    if not isinstance(buf, (bytes, bytearray)) or not isinstance(dtype, np.dtype) or dtype.hasobject \
+            or not isinstance(shape, tuple) or not all(isinstance(n, int) and n >= 0 for n in shape) \
+            or order not in ("C", "F") or math.prod(shape) * dtype.itemsize != len(buf):
+        raise UnsafePickleError(f"refusing numpy _frombuffer of {type(buf).__name__} as {dtype!r} {str(shape)[:40]}")
+    return np.frombuffer(buf, dtype=dtype).reshape(shape, order=order).copy()
+
+
 _ALLOWED: dict[tuple[str, str], Any] = {
+    # chumpy's pickled state holds a set (_dirty_vars): rebuilt from values already read, no code run
+    ("__builtin__", "set"): set,
+    ("builtins", "set"): set,
+    ("__builtin__", "frozenset"): frozenset,
+    ("builtins", "frozenset"): frozenset,
+    ("numpy.core.numeric", "_frombuffer"): _frombuffer,
+    ("numpy._core.numeric", "_frombuffer"): _frombuffer,
     ("copy_reg", "_reconstructor"): _safe_reconstructor,
     ("copyreg", "_reconstructor"): _safe_reconstructor,
     ("__builtin__", "object"): object,
     ("builtins", "object"): object,
     ("_codecs", "encode"): _latin1_encode,
-    ("numpy", "ndarray"): np.ndarray,
+    ("numpy", "ndarray"): _NDARRAY,
     ("numpy", "dtype"): np.dtype,
     ("numpy.core.multiarray", "_reconstruct"): _reconstruct,
     ("numpy._core.multiarray", "_reconstruct"): _reconstruct,

@@ -26,7 +26,8 @@ def install_fake_chumpy():
 
         def __reduce_ex__(self, proto):
             import copyreg
-            return copyreg._reconstructor, (Ch, object, None), {"x": self.x, "_cache": {}}
+            # chumpy's own __getstate__ keeps _dirty_vars, a set: the official files carry it
+            return copyreg._reconstructor, (Ch, object, None), {"x": self.x, "_cache": {}, "_dirty_vars": set()}
 
     Ch.__module__ = "chumpy.ch"
     Ch.__qualname__ = "Ch"

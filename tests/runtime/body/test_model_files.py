@@ -23,6 +23,39 @@ def test_smpl_pickle_with_chumpy_and_sparse_loads(tmp_path, rng):
     assert m.has_posedirs and m.num_betas == 4
 
 
+def test_smpl_pickle_states_hold_chumpys_set(tmp_path, rng):
+    """chumpy pickles a Ch with its _dirty_vars set (Python 2 writes __builtin__.set): the
+    official SMPL files were refused for it before."""
+    path = tmp_path / "basicModel_f_lbs_10_207_0_v1.0.0.pkl"
+    write_smpl_pickle(path, tiny_smpl_arrays(rng))
+    assert b"__builtin__\nset" in path.read_bytes()
+    assert load_body_model(path).has_posedirs
+
+
+@pytest.mark.parametrize("protocol", [2, 4, 5])
+def test_a_chumpy_free_pickle_at_any_protocol_loads(tmp_path, rng, protocol):
+    """smplx's tools/clean_ch.py writes plain arrays with pickle.dump's default protocol, 5 from
+    Python 3.14 on (numpy's arrays then go through numpy.core.numeric._frombuffer)."""
+    a = tiny_smpl_arrays(rng)
+    path = tmp_path / "clean.pkl"
+    path.write_bytes(pickle.dumps({**a, "bs_style": "lbs"}, protocol=protocol))
+    m = load_body_model(path)
+    np.testing.assert_array_equal(m.v_template, a["v_template"])
+    assert m.has_posedirs
+    np.testing.assert_array_equal(m.posedirs.reshape(a["posedirs"].shape), a["posedirs"])
+
+
+def test_a_pickle_calling_ndarray_itself_is_refused_before_allocating(tmp_path):
+    """numpy.ndarray may be named (it is _reconstruct's subtype), never called: ndarray((2**36,))
+    would allocate what the file says."""
+    # protocol 2: GLOBAL numpy.ndarray, the long 2**36, a 1-tuple, REDUCE
+    raw = b"\x80\x02cnumpy\nndarray\nq\x00\x8a\x05\x00\x00\x00\x00\x10\x85q\x01Rq\x02."
+    path = tmp_path / "huge.pkl"
+    path.write_bytes(raw)
+    with pytest.raises(UnsafePickleError, match="refusing to call numpy.ndarray directly"):
+        load_smpl_pickle(path)
+
+
 class _Evil:
     def __reduce__(self):
         return (os.system, ("echo pwned > /dev/null",))
