@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from runtime.poses.frame import PoseFrame
+from runtime.poses.frame import MAX_ANGLE, MAX_BETA, MAX_DISTANCE, PoseFrame
 from runtime.skeleton import POSE_DIM
 
 MAX_BETAS = 300
@@ -66,7 +66,7 @@ def _is_number(x: Any) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool)
 
 
-def _numbers(value: Any, name: str, n: int | None, max_n: int | None = None) -> np.ndarray:
+def _numbers(value: Any, name: str, n: int | None, max_n: int | None = None, max_abs: float = math.inf) -> np.ndarray:
     if not isinstance(value, (list, tuple)):
         raise MessageError("malformed", f"{name}: expected a list of numbers")
     if n is not None and len(value) != n:
@@ -81,6 +81,8 @@ def _numbers(value: Any, name: str, n: int | None, max_n: int | None = None) -> 
         raise MessageError("non_finite", f"{name}: a number beyond float range") from None
     if not np.all(np.isfinite(a)):
         raise MessageError("non_finite", f"{name}: NaN/inf")
+    if a.size and np.abs(a).max() > max_abs:  # as files are read: beyond it is garbage, not a pose
+        raise MessageError("malformed", f"{name}: a value of magnitude {np.abs(a).max():.3g}, over {max_abs:g}")
     return a
 
 
@@ -93,9 +95,9 @@ def frame_from_message(msg: Any, now: float) -> PoseFrame:
         raise MessageError("malformed", f"expected an object, got {type(msg).__name__}")
     if "pose" not in msg:
         raise MessageError("malformed", "missing 'pose'")
-    pose = _numbers(msg["pose"], "pose", POSE_DIM)
-    trans = _numbers(msg.get("trans", [0.0, 0.0, 0.0]), "trans", 3)
-    betas = _numbers(msg["betas"], "betas", None, MAX_BETAS) if msg.get("betas") is not None else None
+    pose = _numbers(msg["pose"], "pose", POSE_DIM, max_abs=MAX_ANGLE)
+    trans = _numbers(msg.get("trans", [0.0, 0.0, 0.0]), "trans", 3, max_abs=MAX_DISTANCE)
+    betas = _numbers(msg["betas"], "betas", None, MAX_BETAS, max_abs=MAX_BETA) if msg.get("betas") is not None else None
     t = msg.get("t", now)
     if not _is_number(t):
         raise MessageError("malformed", "t: expected a number (seconds)")

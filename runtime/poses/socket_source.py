@@ -33,7 +33,11 @@ class SocketConfig:
     max_message: int = 64 * 1024
     """Largest accepted message in bytes; longer lines/datagrams are dropped."""
     max_peers: int = 8
-    """TCP connections served at once; more are refused."""
+    """TCP connections served at once. A new one beyond them takes the place of the peer that has
+    sent no pose for longest, when that is over ``idle_evict`` seconds (a sender that stopped, or a
+    peer that trickles bytes without a whole message); else it is refused."""
+    idle_evict: float = 2.0
+    """Seconds without a pose after which a TCP peer gives its place to a new connection."""
     queue: int = 4096
     """Poses kept for ``drain()`` before the oldest are dropped."""
 
@@ -71,12 +75,14 @@ def _is_msgpack_start(b: int) -> bool:
     return 0x80 <= b <= 0x8F or b in (0xDE, 0xDF)  # a msgpack map
 
 
-def _deliver(box: PoseMailbox, peer: str, decode) -> None:
-    """Decode one message and offer its pose, or count why it was dropped (naming the peer)."""
+def _deliver(box: PoseMailbox, peer: str, decode) -> bool:
+    """Decode one message and offer its pose, or count why it was dropped (naming the peer);
+    True when a pose was taken."""
     try:
-        box.offer(frame_from_message(decode(), monotonic()), peer)
+        return box.offer(frame_from_message(decode(), monotonic()), peer)
     except MessageError as e:
         box.reject(e.kind, f"{peer}: {e}")
+        return False
 
 
 def handle_datagram(data: bytes, peer: str, cfg: SocketConfig, box: PoseMailbox) -> None:
@@ -98,6 +104,8 @@ class TcpStream:
         self.mode: str | None = None
         self.skipping = False  # inside an oversized line: discard up to the next newline
         self.unpacker = None
+        self.last_pose = monotonic()
+        """When this peer's last pose was taken (its connection time before the first)."""
 
     def feed(self, data: bytes) -> bool:
         """Consume bytes; False when the connection should be closed."""
@@ -127,8 +135,8 @@ class TcpStream:
                 continue
             if nl >= 0:
                 line, self.buf = bytes(self.buf), bytearray()
-                if line.strip():
-                    _deliver(self.box, self.peer, lambda: _decode_json(line))
+                if line.strip() and _deliver(self.box, self.peer, lambda: _decode_json(line)):
+                    self.last_pose = monotonic()
         return True
 
     def _feed_msgpack(self, data: bytes) -> bool:
@@ -148,7 +156,8 @@ class TcpStream:
                 self.box.reject("malformed", f"{self.peer}: bad msgpack stream ({e.__class__.__name__}); "
                                              "peer dropped")
                 return False
-            _deliver(self.box, self.peer, lambda: obj)
+            if _deliver(self.box, self.peer, lambda: obj):
+                self.last_pose = monotonic()
 
 
 class SocketPoseSource(LiveSource):
@@ -218,9 +227,18 @@ class SocketPoseSource(LiveSource):
         except BlockingIOError:
             return
         if len(self._peers) >= self.cfg.max_peers:
-            self.box.reject("refused_peers", f"{_peer_name(addr)}: too many peers")
-            conn.close()
-            return
+            idle = min(self._peers, key=lambda c: self._peers[c].last_pose)  # the longest without a pose
+            stream = self._peers[idle]
+            if monotonic() - stream.last_pose > self.cfg.idle_evict:
+                self.box.reject("refused_peers", f"{stream.peer}: no pose for over {self.cfg.idle_evict:g} s; "
+                                                 f"its place goes to {_peer_name(addr)}")
+                sel.unregister(idle)
+                self._peers.pop(idle)
+                idle.close()
+            else:
+                self.box.reject("refused_peers", f"{_peer_name(addr)}: too many peers")
+                conn.close()
+                return
         conn.setblocking(False)
         self._peers[conn] = TcpStream(self.cfg, self.box, _peer_name(addr))
         sel.register(conn, selectors.EVENT_READ)

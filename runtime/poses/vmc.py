@@ -2,7 +2,11 @@
 
 ``/VMC/Ext/Root/Pos name px py pz qx qy qz qw`` places the avatar root; ``/VMC/Ext/Bone/Pos
 name px py pz qx qy qz qw`` gives each Unity HumanBodyBones bone's local position and rotation;
-``/VMC/Ext/T time`` ends a frame. Rotations are Unity's (left-handed, Y up, avatar facing +Z)
+``/VMC/Ext/T time`` is the sender's clock (the spec's check that the link works, sent by some
+tools on a status period, by others first in each bundle), so it frames nothing: each datagram
+that moved a bone gives a pose, the bones it did not name keeping their last values (as the
+reference receiver applies them), stamped with the datagram's own T when it has one, else with
+the receiver's clock. Rotations are Unity's (left-handed, Y up, avatar facing +Z)
 local rotations of a normalised humanoid (identity in its T-pose, as VRM models are); we mirror
 X to get our right-handed frame, in which the body also faces +Z.
 
@@ -12,6 +16,7 @@ threads and no memory beyond the bounded queue.
 """
 from __future__ import annotations
 
+import math
 import socketserver
 import struct
 import threading
@@ -21,7 +26,7 @@ import numpy as np
 
 from runtime.body.rotations import quaternion_multiply, quaternion_to_axis_angle, quaternion_to_matrix
 from runtime.fileio import why
-from runtime.poses.frame import PoseFrame, PoseSourceError
+from runtime.poses.frame import MAX_DISTANCE, PoseFrame, PoseSourceError
 from runtime.poses.live import LiveSource, PoseMailbox, monotonic
 from runtime.skeleton import JOINT_INDEX, NUM_JOINTS
 
@@ -73,6 +78,9 @@ def osc_shape_problem(data: bytes) -> str:
     while stack:
         d, depth = stack.pop()
         if d.startswith(b"/"):
+            bad = _unknown_type_tag(d)
+            if bad:
+                return f"a message with the type tag {bad!r}, which OSC 1.0 and 1.1 do not have"
             continue
         if not d.startswith(b"#bundle\x00") or len(d) < 16:
             return "an element is neither a message nor a bundle"
@@ -86,6 +94,24 @@ def osc_shape_problem(data: bytes) -> str:
             stack.append((d[pos + 4:pos + 4 + size], depth + 1))
             pos += 4 + size
     return ""
+
+
+_TYPE_TAGS = frozenset("ihfdsbrmtTFN[]")
+"""OSC type tags python-osc reads; it logs a warning for any other (once per message, so a
+flooding peer would fill the log) and gives up on the rest of the message."""
+
+
+def _unknown_type_tag(message: bytes) -> str:
+    """The first type tag of an OSC message that python-osc does not read ("" when none)."""
+    end = message.find(b"\x00")
+    if end < 0:
+        return ""  # no address terminator: python-osc's parser refuses it with its own error
+    start = (end // 4 + 1) * 4
+    if message[start:start + 1] != b",":
+        return ""
+    stop = message.find(b"\x00", start)
+    tags = message[start + 1:stop if stop >= 0 else len(message)].decode("latin-1")
+    return next((c for c in tags if c not in _TYPE_TAGS), "")
 
 
 class VmcReceiver:
@@ -104,8 +130,7 @@ class VmcReceiver:
         self._root_p = np.zeros(3)
         self._hips_p = np.zeros(3)
         self._dirty = False
-        self._handlers = {"/VMC/Ext/Root/Pos": self._on_root, "/VMC/Ext/Bone/Pos": self._on_bone,
-                          "/VMC/Ext/T": self._on_time}
+        self._handlers = {"/VMC/Ext/Root/Pos": self._on_root, "/VMC/Ext/Bone/Pos": self._on_bone}
         """OSC address -> handler(peer, address, args); other addresses (blend shapes, ...) are ignored."""
 
     def handle_datagram(self, data: bytes, peer: str) -> None:
@@ -120,22 +145,36 @@ class VmcReceiver:
         except Exception as e:  # python-osc's parser meets damaged bytes (ParseError and others)
             self.box.reject("malformed", f"{peer}: not an OSC packet ({why(e)})")
             return
+        t = None
         for timed in packet.messages:
-            handler = self._handlers.get(timed.message.address)
+            address = timed.message.address
+            if address == "/VMC/Ext/T":
+                v = list(timed.message.params)[:1]
+                if v and isinstance(v[0], (int, float)) and not isinstance(v[0], bool) and math.isfinite(v[0]):
+                    t = float(v[0])
+                continue
+            handler = self._handlers.get(address)
             if handler is not None:
-                handler(peer, timed.message.address, list(timed.message.params))
+                handler(peer, address, list(timed.message.params))
+        self._publish(peer, monotonic() if t is None else t)
 
     @staticmethod
     def _floats(args, n: int) -> np.ndarray | None:
+        """The first ``n`` arguments of a Root/Bone message (px py pz qx qy qz qw) as numbers:
+        finite, the position within MAX_DISTANCE metres and the quaternion's components within
+        +-1e6 (OSC doubles reach 1e308, which would overflow the pose); else None."""
         if len(args) < n or not all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in args[:n]):
             return None
         a = np.asarray(args[:n], dtype=np.float64)
-        return a if np.all(np.isfinite(a)) else None
+        if not np.all(np.isfinite(a)) or np.abs(a[:3]).max() > MAX_DISTANCE or np.abs(a[3:]).max(initial=0) > 1e6:
+            return None
+        return a
 
     def _on_root(self, peer: str, address: str, args: list) -> None:
         v = self._floats(args[1:], 7) if args and isinstance(args[0], str) else None
         if v is None:
-            self.box.reject("malformed", f"{peer}: {address}: expected name px py pz qx qy qz qw (finite)")
+            self.box.reject("malformed", f"{peer}: {address}: expected name px py pz qx qy qz qw (finite, "
+                                         f"|p| <= {MAX_DISTANCE:g} m)")
             return
         with self._lock:
             self._root_p = unity_to_ours_pos(v[:3])
@@ -145,7 +184,8 @@ class VmcReceiver:
     def _on_bone(self, peer: str, address: str, args: list) -> None:
         v = self._floats(args[1:], 7) if args and isinstance(args[0], str) else None
         if v is None:
-            self.box.reject("malformed", f"{peer}: {address}: expected name px py pz qx qy qz qw (finite)")
+            self.box.reject("malformed", f"{peer}: {address}: expected name px py pz qx qy qz qw (finite, "
+                                         f"|p| <= {MAX_DISTANCE:g} m)")
             return
         name = HUMAN_BODY_BONES_TO_SMPL.get(args[0])
         if name is None:
@@ -160,9 +200,8 @@ class VmcReceiver:
                 self._hips_p = unity_to_ours_pos(v[:3])
             self._dirty = True
 
-    def _on_time(self, peer: str, address: str, args: list) -> None:
-        t = self._floats(args, 1)
-        t = float(t[0]) if t is not None else monotonic()
+    def _publish(self, peer: str, t: float) -> None:
+        """The pose as it stands, stamped ``t``, when a bone or the root moved since the last one."""
         with self._lock:
             if not self._dirty:
                 return

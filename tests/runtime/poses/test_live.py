@@ -136,11 +136,12 @@ def test_vmc_bones_round_trip():
         client.send_message("/VMC/Ext/Bone/Pos", ["LeftEye", 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])  # ignored
         client.send_message("/VMC/Ext/Bone/Pos", ["Spine", "bad"])  # malformed
         client.send_message("/VMC/Ext/Root/Pos", ["root", 1.0, 0.0, 2.0, 0.0, 0.0, 0.0, 1.0])
-        client.send_message("/VMC/Ext/T", [12.5])
-        _wait_until(lambda: src.latest() is not None)
+        client.send_message("/VMC/Ext/T", [12.5])  # a datagram of its own: the sender's clock, no pose
+        # each datagram that moved a bone (or the root) gives the pose as it stands: 7 bones, the root
+        _wait_until(lambda: src.stats()["delivered"] >= 8)
         f = src.latest()
         st = src.stats()
-    assert f is not None and f.t == 12.5 and st["malformed"] == 1
+    assert f is not None and st["delivered"] == 8 and st["malformed"] == 1
     M = np.diag([-1.0, 1.0, 1.0])  # Unity's left-handed X mirrored
     for bone, q in sent.items():
         x, y, z, w = q
@@ -211,14 +212,47 @@ def test_vmc_flood_uses_one_thread_and_keeps_serving():
             if i % 500 == 0:
                 most = max(most, threading.active_count())
 
+        from app.fuzz.seeds import vmc_bundle
+        last = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+
         def newest_arrives() -> bool:  # UDP: the kernel drops what a full buffer cannot take, so resend
-            client.send_message("/VMC/Ext/Bone/Pos", ["Hips", 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0])
-            client.send_message("/VMC/Ext/T", [1e6])
+            last.sendto(vmc_bundle(t=1e6), src.address)  # one datagram: its bones, stamped with its T
             return _wait_until(lambda: (f := src.latest()) is not None and f.t == 1e6, timeout=0.2)
 
         assert _wait_until(newest_arrives, timeout=20)
         assert src.stats()["delivered"] > 1000
+        last.close()
     assert most == threads
+
+
+@pytest.mark.parametrize("framing", ["no T", "T first", "T last"])
+def test_vmc_poses_need_no_t_and_take_their_own_bundles_bones(framing):
+    """/VMC/Ext/T is the sender's clock, not the end of a frame: Virtual Motion Capture may send it
+    on a status period or not at all (no pose ever came before), SlimeVR first in its bundle (each
+    pose came one frame late). Every bundle gives its own bones, stamped with its T when it has one."""
+    pytest.importorskip("pythonosc")
+    from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
+    from pythonosc.osc_message_builder import build_msg
+    from runtime.poses.vmc import VmcConfig, VmcPoseSource
+
+    def bundle(k: int) -> bytes:
+        b = OscBundleBuilder(IMMEDIATELY)
+        t = [build_msg("/VMC/Ext/T", [100.0 + k])] if framing != "no T" else []
+        bones = [build_msg("/VMC/Ext/Bone/Pos", ["Hips", 0.0, 0.9 + 0.01 * k, 0.0, 0.0, 0.0, 0.0, 1.0])]
+        for m in (t + bones if framing == "T first" else bones + t):
+            b.add_content(m)
+        return b.build().dgram
+
+    with VmcPoseSource(VmcConfig(port=0), pelvis_rest=np.zeros(3)) as src, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        got = []
+        for k in range(5):
+            s.sendto(bundle(k), src.address)
+            assert _wait_until(lambda: len(got) > k or bool(got.extend(src.drain())) and len(got) > k), (framing, k)
+    for k, f in enumerate(got):
+        assert f.trans[1] == pytest.approx(0.9 + 0.01 * k, abs=1e-6)  # this bundle's hips, not the last one's
+        if framing != "no T":
+            assert f.t == 100.0 + k
 
 
 def _fuzz_corpus(target, n, seed):
@@ -315,3 +349,73 @@ def test_a_live_url_scheme_is_read_in_any_case():
         src.close()
     with pytest.raises(PoseSourceError, match="expected tcp://HOST:PORT, udp://HOST:PORT or vmc://HOST:PORT"):
         open_live("osc://127.0.0.1:9000")
+
+
+def test_finite_but_huge_values_are_refused_like_a_files_and_good_poses_follow():
+    """1e300 is finite: it passed the NaN check and killed the frame loop (a grid of negative size).
+    Live messages are held to the limits files are read with."""
+    big = [b'{"pose": [0' + b', 0' * 71 + b'], "trans": [1e300, 0, 0]}\n',
+           b'{"pose": [1e200' + b', 0' * 71 + b']}\n',
+           b'{"pose": [0' + b', 0' * 71 + b'], "betas": [1e9]}\n']
+    with SocketPoseSource(SocketConfig("tcp://127.0.0.1:0")) as src:
+        _stream_tcp(src.address, big + [encode_frame(PoseFrame(_pose(3), np.array([1.0, 0.9, 2.0]), t=1.0))])
+        assert _wait_for(src, len(big) + 1)
+        st = src.stats()
+        assert src.latest().trans[0] == 1.0
+    assert st["malformed"] == 3 and st["delivered"] == 1 and "betas: a value of magnitude 1e+09, over 1000" in st["last_error"]
+
+
+def test_vmc_huge_positions_and_quaternions_are_refused():
+    """OSC doubles reach 1e308: finite, and beyond any pose."""
+    pytest.importorskip("pythonosc")
+    from pythonosc.osc_message_builder import OscMessageBuilder
+    from runtime.poses.vmc import VmcConfig, VmcPoseSource
+
+    def message(address, name, values):
+        b = OscMessageBuilder(address)
+        b.add_arg(name)
+        for v in values:
+            b.add_arg(float(v), "d")  # 64-bit, as some senders write them
+        return b.build().dgram
+    with VmcPoseSource(VmcConfig(port=0), pelvis_rest=np.zeros(3)) as src, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        for m in (message("/VMC/Ext/Root/Pos", "root", [1e300, 0, 0, 0, 0, 0, 1]),
+                  message("/VMC/Ext/Bone/Pos", "Hips", [0, 0.9, 0, 1e300, 0, 0, 1]),
+                  message("/VMC/Ext/Bone/Pos", "Hips", [0, 0.9, 0, 0, 0, 0, 1])):
+            s.sendto(m, src.address)
+        assert _wait_until(lambda: src.stats()["received"] >= 3)
+        st = src.stats()
+        f = src.latest()
+    assert st["malformed"] == 2 and st["delivered"] == 1 and np.allclose(f.trans, [0.0, 0.9, 0.0])
+
+
+def test_idle_tcp_peers_give_their_places_to_new_senders():
+    """max_peers connections that send nothing (or trickle bytes) locked every real sender out."""
+    cfg = SocketConfig("tcp://127.0.0.1:0", max_peers=3, idle_evict=0.3)
+    with SocketPoseSource(cfg) as src:
+        idle = [socket.create_connection(src.address) for _ in range(3)]
+        idle[0].sendall(b'{"pose": [0')  # a slow loris: bytes, never a whole message
+        time.sleep(0.1)
+        early = socket.create_connection(src.address)  # the idle peers are too young to give way
+        assert _wait_until(lambda: src.stats()["refused_peers"] >= 1)
+        early.close()
+        time.sleep(0.4)
+        with socket.create_connection(src.address) as c:
+            c.sendall(encode_frame(PoseFrame(_pose(9), np.zeros(3), t=1.0)))
+            assert _wait_until(lambda: src.latest() is not None)
+        st = src.stats()
+        for s in idle:
+            s.close()
+    assert round(src.latest().pose[5] * 1e3) == 9 and "no pose for over 0.3 s" in st["last_error"]
+
+
+def test_a_vmc_message_of_unknown_type_tags_is_malformed_and_logs_nothing(caplog):
+    """python-osc logged a warning for each message with a type tag it does not read."""
+    from runtime.poses.vmc import VmcReceiver
+    r = VmcReceiver(np.zeros(3))
+    msg = b"/VMC/Ext/Bone/Pos\x00\x00\x00,sQ\x00Hips\x00\x00\x00\x00"
+    with caplog.at_level("WARNING"):
+        for _ in range(50):
+            r.handle_datagram(msg, "peer:1")
+    st = r.box.snapshot()
+    assert st["malformed"] == 50 and "type tag 'Q'" in st["last_error"] and not caplog.records
