@@ -24,11 +24,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.body.rotations import quaternion_multiply, quaternion_to_axis_angle, quaternion_to_matrix
+from runtime.body.rotations import (matrix_to_axis_angle, quaternion_multiply, quaternion_to_axis_angle,
+                                    quaternion_to_matrix)
 from runtime.fileio import why
 from runtime.poses.frame import MAX_DISTANCE, PoseFrame, PoseSourceError
 from runtime.poses.live import LiveSource, PoseMailbox, monotonic
-from runtime.skeleton import JOINT_INDEX, NUM_JOINTS
+from runtime.skeleton import JOINT_INDEX, NUM_JOINTS, PARENTS
 
 DEFAULT_VMC_PORT = 39539
 
@@ -114,16 +115,45 @@ def _unknown_type_tag(message: bytes) -> str:
     return next((c for c in tags if c not in _TYPE_TAGS), "")
 
 
+UNITY_T_POSE_BONES: dict[str, tuple[str, tuple[float, float, float]]] = {
+    **{f"{s}_{j}": (f"{s}_{c}", (0.0, -1.0, 0.0)) for s in ("left", "right")
+       for j, c in (("hip", "knee"), ("knee", "ankle"))},
+    **{f"{s}_{j}": (f"{s}_{c}", (x, 0.0, 0.0)) for s, x in (("left", 1.0), ("right", -1.0))
+       for j, c in (("collar", "shoulder"), ("shoulder", "elbow"), ("elbow", "wrist"), ("wrist", "hand"))},
+}
+"""SMPL joint -> (its child, the direction of that bone in Unity's humanoid T-pose, ours): legs
+straight down, arms and collars straight out to the side (left on +X once mirrored)."""
+
+
+def rest_corrections(rest_joints: np.ndarray) -> np.ndarray:
+    """(24, 3, 3) per SMPL joint, the turn that takes the body's rest bone onto Unity's T-pose bone
+    (:data:`UNITY_T_POSE_BONES`; identity elsewhere). VMC's rotations are relative to that T-pose,
+    whose legs are straight, and a body whose rest knees bend 9 degrees would keep the bend in
+    every pose: world rotation G (Unity's) times this correction points the body's bone where the
+    sender's points."""
+    from runtime.body.rotations import rotation_between
+    J = np.asarray(rest_joints, dtype=np.float64).reshape(NUM_JOINTS, 3)
+    C = np.tile(np.eye(3), (NUM_JOINTS, 1, 1))
+    for name, (child, d) in UNITY_T_POSE_BONES.items():
+        bone = J[JOINT_INDEX[child]] - J[JOINT_INDEX[name]]
+        if np.linalg.norm(bone) > 1e-9:
+            C[JOINT_INDEX[name]] = rotation_between(bone / np.linalg.norm(bone), np.asarray(d))
+    return C
+
+
 class VmcReceiver:
     """VMC datagrams in, poses out (into ``box``): the protocol without the socket.
 
     ``pelvis_rest`` (3,) is the body's rest pelvis joint, used to turn the hips' world position
-    into SMPL's root translation.
+    into SMPL's root translation; ``rest_joints`` (24, 3) the body's rest joints, whose limbs'
+    rest directions are matched to Unity's T-pose (:func:`rest_corrections`; None: the rotations
+    are taken as they are, as if the body's rest were that T-pose).
     """
 
-    def __init__(self, pelvis_rest: np.ndarray, queue: int = 4096) -> None:
+    def __init__(self, pelvis_rest: np.ndarray, queue: int = 4096, rest_joints: np.ndarray | None = None) -> None:
         self.box = PoseMailbox(capacity=queue)
         self.pelvis_rest = np.asarray(pelvis_rest, dtype=np.float64)
+        self._correct = None if rest_joints is None else rest_corrections(rest_joints)
         self._lock = threading.Lock()
         self._local = np.tile([1.0, 0, 0, 0], (NUM_JOINTS, 1))  # (24, 4) local quats, ours
         self._root_q = np.array([1.0, 0, 0, 0])
@@ -210,8 +240,24 @@ class VmcReceiver:
             root_q, root_p, hips_p = self._root_q, self._root_p, self._hips_p
         local[0] = quaternion_multiply(root_q, local[0])
         pelvis_world = root_p + quaternion_to_matrix(root_q) @ hips_p
-        pose = quaternion_to_axis_angle(local).reshape(-1)
+        if self._correct is None:
+            pose = quaternion_to_axis_angle(local).reshape(-1)
+        else:
+            pose = self._corrected(quaternion_to_matrix(local))
         self.box.offer(PoseFrame(pose=pose, trans=pelvis_world - self.pelvis_rest, t=t), peer)
+
+
+    def _corrected(self, local: np.ndarray) -> np.ndarray:
+        """(24, 3, 3) the sender's local rotations -> (72,) SMPL pose whose bones point as the
+        sender's do: world G_j = G_parent L_j, the body's world G_j C_j, back to local."""
+        G = np.empty_like(local)
+        for j in range(NUM_JOINTS):
+            G[j] = local[j] if PARENTS[j] < 0 else G[PARENTS[j]] @ local[j]
+        Gs = G @ self._correct
+        out = Gs.copy()
+        par = np.asarray(PARENTS[1:])
+        out[1:] = np.swapaxes(Gs[par], -1, -2) @ Gs[1:]
+        return matrix_to_axis_angle(out).reshape(-1)
 
 
 class _UdpServer(socketserver.UDPServer):
@@ -227,16 +273,19 @@ class _Datagram(socketserver.BaseRequestHandler):
 class VmcPoseSource(LiveSource):
     """Receives VMC over UDP on one background thread; ``latest()`` never blocks.
 
-    ``pelvis_rest`` (3,) is the body's rest pelvis joint (default body when None). An exception
+    ``pelvis_rest`` (3,) is the body's rest pelvis joint and ``rest_joints`` (24, 3) all its rest
+    joints (both the default body's when ``pelvis_rest`` is None; :class:`VmcReceiver`). An exception
     in handling a datagram would be a bug of ours: socketserver prints its traceback and serves on.
     """
 
-    def __init__(self, cfg: VmcConfig = VmcConfig(), pelvis_rest: np.ndarray | None = None) -> None:
+    def __init__(self, cfg: VmcConfig = VmcConfig(), pelvis_rest: np.ndarray | None = None,
+                 rest_joints: np.ndarray | None = None) -> None:
         self.cfg = cfg
         if pelvis_rest is None:
             from runtime.body import load_body_model, shape_body
-            pelvis_rest = shape_body(load_body_model(), None)[1][0, 0]
-        self.receiver = VmcReceiver(pelvis_rest, cfg.queue)
+            J = shape_body(load_body_model(), None)[1][0]
+            pelvis_rest, rest_joints = J[0], J if rest_joints is None else rest_joints
+        self.receiver = VmcReceiver(pelvis_rest, cfg.queue, rest_joints)
         self.box = self.receiver.box
         try:
             self.server = _UdpServer((cfg.host, cfg.port), _Datagram)

@@ -419,3 +419,43 @@ def test_a_vmc_message_of_unknown_type_tags_is_malformed_and_logs_nothing(caplog
             r.handle_datagram(msg, "peer:1")
     st = r.box.snapshot()
     assert st["malformed"] == 50 and "type tag 'Q'" in st["last_error"] and not caplog.records
+
+
+def test_vmc_rotations_are_taken_from_unitys_t_pose_onto_the_bodys_rest(default_body):
+    """VMC's rotations are relative to Unity's humanoid T-pose (straight legs, arms out); the
+    default body's rest bends its knees about 9 degrees. A sender in T-pose gives straight legs and
+    level arms, and a knee bent 90 degrees bends 90 (it was 81.6)."""
+    from runtime.body import pose_body, shape_body
+    from runtime.body.rotations import axis_angle_to_matrix, matrix_to_quaternion
+    from runtime.poses.vmc import HUMAN_BODY_BONES_TO_SMPL, VmcReceiver
+    from runtime.skeleton import JOINT_INDEX as JI
+    J = shape_body(default_body, None)[1][0]
+    r = VmcReceiver(J[0], rest_joints=J)
+
+    def send(bent_knee: float) -> np.ndarray:
+        from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
+        from pythonosc.osc_message_builder import build_msg
+        b = OscBundleBuilder(IMMEDIATELY)
+        for bone in HUMAN_BODY_BONES_TO_SMPL:
+            q = np.array([0.0, 0.0, 0.0, 1.0])  # Unity x, y, z, w
+            if bone == "RightLowerLeg":
+                w, x, y, z = matrix_to_quaternion(axis_angle_to_matrix(np.array([np.radians(bent_knee), 0, 0])))
+                q = np.array([x, y, z, w])
+            b.add_content(build_msg("/VMC/Ext/Bone/Pos", [bone, 0.0, 0.9 if bone == "Hips" else 0.0, 0.0, *map(float, q)]))
+        r.handle_datagram(b.build().dgram, "peer:1")
+        f = r.box.latest()
+        return pose_body(default_body, f.pose[None], trans=f.trans[None], with_vertices=False).joints[0]
+
+    def unit(v):
+        return v / np.linalg.norm(v)
+
+    P = send(0.0)
+    for s, x in (("left", 1.0), ("right", -1.0)):
+        for a, b in (("hip", "knee"), ("knee", "ankle")):
+            assert np.degrees(np.arccos(unit(P[JI[f"{s}_{b}"]] - P[JI[f"{s}_{a}"]]) @ [0, -1, 0])) < 0.5, (s, a)
+        for a, b in (("shoulder", "elbow"), ("elbow", "wrist")):
+            assert np.degrees(np.arccos(unit(P[JI[f"{s}_{b}"]] - P[JI[f"{s}_{a}"]]) @ [x, 0, 0])) < 0.5, (s, a)
+    P = send(90.0)
+    thigh, shin = (unit(P[JI[b]] - P[JI[a]]) for a, b in (("right_hip", "right_knee"), ("right_knee", "right_ankle")))
+    assert np.degrees(np.arccos(thigh @ shin)) == pytest.approx(90.0, abs=0.5)
+    assert np.degrees(np.arccos(unit(P[JI["left_ankle"]] - P[JI["left_knee"]]) @ [0, -1, 0])) < 0.5
