@@ -81,7 +81,7 @@ def osc_shape_problem(data: bytes) -> str:
         if d.startswith(b"/"):
             bad = _unknown_type_tag(d)
             if bad:
-                return f"a message with the type tag {bad!r}, which OSC 1.0 and 1.1 do not have"
+                return f"a message with the type tag {bad!r}, which python-osc does not read"
             continue
         if not d.startswith(b"#bundle\x00") or len(d) < 16:
             return "an element is neither a message nor a bundle"
