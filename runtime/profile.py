@@ -21,6 +21,8 @@ manifest and in the ONNX files themselves) and the body arrays, and names what i
 """
 from __future__ import annotations
 
+import math
+
 import functools
 import io
 import json
@@ -278,7 +280,7 @@ def _check_header(path: Path, meta: dict) -> None:
     if meta.get("format") != PROFILE_FORMAT:
         raise _fail(path, f"format: expected {PROFILE_FORMAT!r}, got {meta.get('format')!r}")
     v = meta.get("version")
-    if not isinstance(v, int):
+    if isinstance(v, bool) or not isinstance(v, int):  # JSON true is no version 1
         raise _fail(path, f"version: expected an integer, got {v!r}")
     if v > PROFILE_VERSION:
         raise _fail(path, f"version: {v} is newer than this ngif reads ({PROFILE_VERSION}); update ngif")
@@ -296,8 +298,16 @@ def _check_header(path: Path, meta: dict) -> None:
     if isinstance(m, bool) or not isinstance(m, (int, float)) or not (0 <= m <= 0.5):
         raise _fail(path, f"model.contact_margin: expected metres in [0, 0.5], got {m!r}")
     b = meta.get("bounds")
-    if not isinstance(b, dict) or not isinstance(b.get("margin"), (int, float)) or not (0 < b["margin"] < 2):
+    if not isinstance(b, dict) or isinstance(b.get("margin"), bool) or not isinstance(b.get("margin"), (int, float)) \
+            or not (0 < b["margin"] < 2):
         raise _fail(path, f"bounds.margin: expected metres in (0, 2), got {None if not isinstance(b, dict) else b.get('margin')!r}")
+    r = b.get("bone_radii")
+    if r is not None and (not isinstance(r, list) or len(r) != 24 or not all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x >= 0 for x in r)):
+        raise _fail(path, "bounds.bone_radii: expected 24 radii in metres (finite, 0 or more)")
+    if not isinstance(meta.get("body", {}), dict):
+        raise _fail(path, f"body: expected an object (the body's name, hash and vertex count), got "
+                          f"{type(meta.get('body')).__name__}")
 
 
 def _allowed_outputs(g: str) -> list[dict[str, tuple[Any, ...]]]:

@@ -111,11 +111,23 @@ def from_dict(cls: type, data: dict[str, Any], where: str = "config") -> Any:
         cur = getattr(defaults, f.name)
         val = data[f.name]
         tp = hints[f.name]
-        # A partial object merges into the default object of that field.
+        # A partial object merges into the default object of that field, and each object of a list
+        # into the default list's object at its place (a config's "stages": [{"steps": 20}, ...]
+        # keeps each stage's networks and losses, as --set stages.0.steps=20 does).
         if dataclasses.is_dataclass(cur) and isinstance(val, dict):
-            val = {**to_dict(cur), **val}
+            val = _merged(to_dict(cur), val)
+        elif isinstance(cur, (list, tuple)) and isinstance(val, list):
+            val = [_merged(to_dict(cur[i]), v) if i < len(cur) and dataclasses.is_dataclass(cur[i])
+                   and isinstance(v, dict) else v for i, v in enumerate(val)]
         kwargs[f.name] = _coerce(val, tp, f"{where}.{f.name}")
     return dataclasses.replace(defaults, **kwargs)
+
+
+def _merged(default: Any, given: Any) -> Any:
+    """``given`` laid over ``default``, objects merged key by key at every depth."""
+    if isinstance(default, dict) and isinstance(given, dict):
+        return {**default, **{k: _merged(default.get(k), v) if k in default else v for k, v in given.items()}}
+    return given
 
 
 def _parse_value(text: str) -> Any:

@@ -162,6 +162,22 @@ def test_a_bad_normal_head_is_refused_naming_the_field(tmp_path, edit, message):
         load_profile(bad)
 
 
+@pytest.mark.parametrize("edit, message", [
+    (lambda m: m["bounds"].update(margin=True), r"bounds.margin: expected metres in \(0, 2\), got True"),
+    (lambda m: m.update(version=True), "version: expected an integer, got True"),
+    (lambda m: m["bounds"].update(bone_radii="abc"), "bounds.bone_radii: expected 24 radii"),
+    (lambda m: m["bounds"].update(bone_radii=[0.1] * 5), "bounds.bone_radii: expected 24 radii"),
+    (lambda m: m.update(body="x"), "body: expected an object"),
+])
+def test_a_profile_header_of_the_wrong_kinds_is_refused(tmp_path, edit, message):
+    """JSON true passed as a 1 m margin (the evaluation's figures moved with it) and as version 1;
+    bone radii and a body reference of the wrong kind crashed ``ngif export --like``."""
+    from runtime.profile import resolve_profile_path
+    bad = _rewrite(resolve_profile_path("default"), tmp_path / "bad.ngif", edit_json=edit)
+    with pytest.raises(ProfileError, match=message):
+        load_profile(bad)
+
+
 def test_damaged_profiles_are_refused(good_profile, tmp_path):
     raw = good_profile.read_bytes()
     (tmp_path / "cut.ngif").write_bytes(raw[: len(raw) // 2])

@@ -76,6 +76,9 @@ def test_resuming_with_another_model_names_the_fields_and_keeps_the_run(tiny_dat
     assert (tmp_path / "p.train" / "config.json").read_text() == saved
     assert main(["export", "--run", str(tmp_path / "p.train"), "--like", str(out), "--out", str(tmp_path / "again.ngif")]) == 0
     assert load_profile(tmp_path / "again.ngif").meta["model"]["full_pose"] is False
+    # --like takes the profile this run made: another's metadata (its poses, figures) is refused
+    assert main(["export", "--run", str(tmp_path / "p.train"), "--like", "default", "--out", str(tmp_path / "x.ngif")]) == 2
+    assert "--like takes the profile this run made" in capsys.readouterr().err and not (tmp_path / "x.ngif").exists()
 
 
 def test_a_failed_export_keeps_the_training_and_says_how_to_export(tiny_data, tmp_path, capsys, monkeypatch):
@@ -130,6 +133,41 @@ def test_a_refused_run_leaves_no_work_folder(tmp_path, capsys):
                  "--set", "model.theta_encoding=quaternion"]) == 2
     assert "model.theta_encoding: expected one of axis_angle, rotation_matrix, got 'quaternion'" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["empty"]
+
+
+@pytest.mark.parametrize("setting,message", [
+    ("checkpoint_every=0", "checkpoint_every: expected an integer 1 or more, got 0"),
+    ("threads=-3", "threads: expected an integer from 0 to 4096, got -3"),
+    ("stages.0.lr=NaN", "stages.0 (skinning): lr and lr_end must be finite"),
+    ("seed=-1", "seed: expected an integer from 0 to 4294967295, got -1"),
+    ("sampling.surface=0", "sampling.surface: expected an integer 1 or more, got 0"),
+    ("model.sdf_net.depth=0", "model.sdf_net: width and depth must be 1 or more"),
+    ("batch.frames=0", "batch.frames: expected an integer 1 or more, got 0"),
+    ("precision=fp64", "precision: expected fp32, bf16 or auto, got 'fp64'"),
+    ("stages.0.steps=-5", "stages.0 (skinning).steps: must be >= 0"),
+    ("batch.near=[1]", "batch.near / batch.near_weights: one per sampling sigma (2), got 1 and 2"),
+])
+def test_every_setting_is_refused_before_the_data_is_opened(tmp_path, capsys, setting, message):
+    """These failed after the sample cache was built (minutes on real data, leaving a work folder)
+    or as tracebacks deep in torch (a division by zero, an optimiser refusing NaN); batch.frames=0
+    trained 80 steps of loss 0 and wrote a profile."""
+    out = tmp_path / "p.ngif"
+    assert main(["train", "--data", str(tmp_path / "missing"), "--out", str(out), "--set", setting]) == 2
+    assert message in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
+
+
+def test_a_config_files_stage_list_merges_into_the_default_stages(tmp_path):
+    """{"stages": [{"steps": 20}, ...]} made four bare stages (training f_CSDF alone, every loss
+    weight 0), where --set stages.0.steps=20 kept each stage's networks and losses."""
+    from training.config import load_config
+    from training.train.config import PRESETS, TrainConfig
+    f = tmp_path / "c.json"
+    f.write_text(json.dumps({"stages": [{"steps": 20}, {"steps": 21, "loss": {"sdf": 2.0}}, {}, {"lr": 1e-4}]}))
+    got = load_config(TrainConfig, f, presets=PRESETS)
+    want = load_config(TrainConfig, None, ["stages.0.steps=20", "stages.1.steps=21", "stages.1.loss.sdf=2.0",
+                                           "stages.3.lr=1e-4"])
+    assert got == want and got.stages[0].train == ("weights",) and got.stages[1].loss.weights_body == 0.02
 
 
 def test_a_profile_records_the_commands_that_made_its_data(tmp_path):

@@ -313,6 +313,16 @@ def load_run_model(run: str | Path, bone_radii: Any = None) -> NeuralGIF:
     return model.eval()
 
 
+def from_dict_model(d: dict) -> Any:
+    """A profile's recorded model settings as a ModelConfig (unknown or mistyped ones: ExportError)."""
+    from training.config import ConfigError, from_dict
+    from training.model.config import ModelConfig
+    try:
+        return from_dict(ModelConfig, d, "model")
+    except ConfigError as e:
+        raise ExportError(str(e)) from None
+
+
 def reexport_profile(run: str | Path, like: str | Path, out: str | Path, command: str = "",
                      body_path: str | Path | None = None) -> dict[str, Any]:
     """Export the run ``run`` again, keeping every piece of metadata of its profile ``like`` (bounds,
@@ -328,6 +338,15 @@ def reexport_profile(run: str | Path, like: str | Path, out: str | Path, command
         raise ExportError(f"{like} was trained on the body {was.get('source', '?')} ({was.get('vertices', '?')} "
                           f"vertices), not {now['source']} ({now['vertices']}): pass that body (--body)")
     model = load_run_model(run, prof.meta.get("bounds", {}).get("bone_radii"))
+    # the profile this run made, not another one's metadata (its training poses, figures, commands)
+    from training.config import flat_dict, to_dict
+    from training.model.config import saved_model_dict
+    if isinstance(prof.meta.get("model"), dict):
+        ran, made = flat_dict(to_dict(model.cfg)), flat_dict(to_dict(from_dict_model(saved_model_dict(prof.meta["model"]))))
+        diff = next((k for k in sorted(set(ran) | set(made)) if ran.get(k) != made.get(k)), None)
+        if diff is not None:
+            raise ExportError(f"{like}: its model.{diff} is {made.get(diff)!r}, the run {run}'s is {ran.get(diff)!r}: "
+                              "--like takes the profile this run made")
     meta = {k: v for k, v in prof.meta.items() if k not in ("format", "version", "graphs", "body",
                                                             "export_check_max_abs_diff")}
     meta["exports"] = [*prof.meta.get("exports", []), {"command": command, "from": str(run),

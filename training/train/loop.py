@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import dataclasses
 import math
 import os
 import time
@@ -134,13 +135,82 @@ def check_point_weights(cfg: TrainConfig) -> None:
             raise TrainError(f"point_weights.{name}: expected 1 or more, got {getattr(pw, name)!r}")
 
 
-def check_model(cfg: TrainConfig) -> None:
-    """The model settings as the model itself checks them (kinds, encodings, ranges), refused as a
-    TrainError before any sampling instead of when the trainer builds the networks."""
+def check_model(cfg: TrainConfig) -> NeuralGIF:
+    """The model settings as the model itself checks them (kinds, encodings, ranges), and each
+    network's width, depth and skips, refused as a TrainError before any sampling instead of when
+    the trainer builds (or first runs) the networks. Returns the model it built."""
+    for name, net in ((n, getattr(cfg.model, n)) for n in ("weights_net", "deform_net", "sdf_net", "normal_net",
+                                                            "modulation_net", "shape_net")):
+        if not (isinstance(net.width, int) and net.width >= 1 and isinstance(net.depth, int) and net.depth >= 1):
+            raise TrainError(f"model.{name}: width and depth must be 1 or more, got width={net.width!r}, "
+                             f"depth={net.depth!r}")
+        if any(not (0 < k < net.depth) for k in net.skips):
+            raise TrainError(f"model.{name}.skips: expected hidden layers 1..{net.depth - 1}, got {list(net.skips)}")
     try:
-        NeuralGIF(cfg.model)
+        return NeuralGIF(cfg.model)
     except ValueError as e:
         raise TrainError(str(e)) from None
+
+
+def _positive_int(value, where: str, least: int = 1, most: int | None = None) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < least or (most is not None and value > most):
+        span = f"{least} or more" if most is None else f"from {least} to {most}"
+        raise TrainError(f"{where}: expected an integer {span}, got {value!r}")
+
+
+def check_config(cfg: TrainConfig) -> None:
+    """Every setting a run could only fail on later (after the sample cache is built, or as a
+    traceback deep in torch): refused up front, naming the setting."""
+    model = check_model(cfg)
+    check_stages(cfg, model)
+    check_point_weights(cfg)
+    check_focus(cfg)
+    if cfg.weights_loss not in ("kl", "l1"):
+        raise TrainError(f"weights_loss: expected kl or l1, got {cfg.weights_loss!r}")
+    if cfg.precision not in ("fp32", "bf16", "auto"):
+        raise TrainError(f"precision: expected fp32, bf16 or auto, got {cfg.precision!r}")
+    _positive_int(cfg.seed, "seed", 0, 2 ** 32 - 1)
+    _positive_int(cfg.threads, "threads", 0, 4096)
+    _positive_int(cfg.checkpoint_every, "checkpoint_every")
+    _positive_int(cfg.cache_workers, "cache_workers", 1, 256)
+    for k, st in enumerate(cfg.stages):
+        where = f"stages.{k} ({st.name})"
+        if not (math.isfinite(st.lr) and st.lr > 0 and math.isfinite(st.lr_end) and st.lr_end >= 0):
+            raise TrainError(f"{where}: lr and lr_end must be finite, lr above 0 and lr_end 0 or more, got "
+                             f"lr={st.lr!r}, lr_end={st.lr_end!r}")
+        if not (math.isfinite(st.normal_band) and st.normal_band > 0):
+            raise TrainError(f"{where}.normal_band: expected a positive distance in metres, got {st.normal_band!r}")
+        for name, w in dataclasses.asdict(st.loss).items():
+            if not (math.isfinite(w) and w >= 0):
+                raise TrainError(f"{where}.loss.{name}: expected a weight of 0 or more, got {w!r}")
+    b = cfg.batch
+    _positive_int(b.frames, "batch.frames")
+    for name in ("surface", "uniform", "body"):
+        _positive_int(getattr(b, name), f"batch.{name}", 0)
+    for k, n in enumerate(b.near):
+        _positive_int(n, f"batch.near.{k}", 0)
+    if not (b.surface or sum(b.near) or b.uniform):
+        raise TrainError("batch: surface, near and uniform are all 0, so a step has no point to learn from")
+    if len(b.near) != len(cfg.sampling.sigmas) or len(b.near_weights) != len(b.near):
+        raise TrainError(f"batch.near / batch.near_weights: one per sampling sigma ({len(cfg.sampling.sigmas)}), got "
+                         f"{len(b.near)} and {len(b.near_weights)}")
+    for name, w in (("surface_weight", b.surface_weight), ("uniform_weight", b.uniform_weight),
+                    *((f"near_weights.{k}", w) for k, w in enumerate(b.near_weights))):
+        if not (math.isfinite(w) and w >= 0):
+            raise TrainError(f"batch.{name}: expected a weight of 0 or more, got {w!r}")
+    sm = cfg.sampling
+    _positive_int(sm.surface, "sampling.surface")
+    _positive_int(sm.per_sigma, "sampling.per_sigma", 1 if sm.sigmas else 0)
+    _positive_int(sm.uniform, "sampling.uniform", 0)
+    _positive_int(sm.seed, "sampling.seed", 0, 2 ** 32 - 1)
+    if not all(math.isfinite(x) and x > 0 for x in sm.sigmas) or not (math.isfinite(sm.box_padding) and sm.box_padding >= 0):
+        raise TrainError(f"sampling: sigmas must be positive and box_padding 0 or more (metres), got "
+                         f"{list(sm.sigmas)} and {sm.box_padding!r}")
+    v = cfg.validation
+    _positive_int(v.every, "validation.every", 0)
+    _positive_int(v.points, "validation.points")
+    if not (0.0 <= v.fraction < 1.0):
+        raise TrainError(f"validation.fraction: expected a fraction from 0 to under 1, got {v.fraction!r}")
 
 
 def check_focus(cfg: TrainConfig) -> None:

@@ -23,7 +23,7 @@ from training.export.profile import ExportError, export_profile, pose_identity
 from training.model.networks import fit_bone_radii
 from training.train.config import TrainConfig
 from training.train.data import SampleBank, split_sequences
-from training.train.loop import (CHECKPOINT, Trainer, TrainError, check_model, check_point_weights, check_resumable,
+from training.train.loop import (CHECKPOINT, Trainer, TrainError, check_config, check_resumable,
                                  pick_device)
 
 CACHE_DIRNAME = ".ngif-cache"
@@ -211,8 +211,7 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
     t0 = time.perf_counter()
     out = Path(out)
     work = Path(work) if work is not None else out.with_name(out.stem + ".train")
-    check_point_weights(cfg)  # before the sampling, not after it
-    check_model(cfg)
+    check_config(cfg)  # before the sampling and the work folder, not after them
     check_writable(out, make_folder=True)  # before the training, not when the profile is written
     if resume and (work / CHECKPOINT).exists():  # before config.json is rewritten with this run's settings
         check_resumable(work / CHECKPOINT, cfg)
