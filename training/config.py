@@ -174,6 +174,8 @@ def _index(k: str, seq: list, path: str) -> int:
         i = int(k)
     except ValueError:
         raise ConfigError(f"--set {path}: {k!r} is not a list index") from None
+    if not seq:
+        raise ConfigError(f"--set {path}: the list is empty; set it whole, e.g. --set {path.rsplit('.', 1)[0]}='[...]'")
     if not 0 <= i < len(seq):
         raise ConfigError(f"--set {path}: index {i} outside 0..{len(seq) - 1}")
     return i

@@ -299,3 +299,21 @@ def test_the_progress_estimate_takes_each_stage_at_its_own_speed():
     assert remaining_seconds(stages, 15, {0: [10.0, 10], 1: [15.0, 5]}) == (15 * 3 + 30 * 2, 45.0)
     assert remaining_seconds(stages, 60, {0: [10.0, 10], 1: [60.0, 20], 2: [30.0, 30]}) == (0.0, 0.0)
     assert (_clock(59.4), _clock(61), _clock(3725)) == ("00:59", "01:01", "1:02:05")
+
+
+def test_resuming_with_another_seed_or_sampling_is_refused(tiny_data, tmp_path, capsys):
+    """Another seed draws other batches, and other sampling settings other samples (rewriting the
+    cache): neither continues the checkpoint's loss curve, and both were accepted."""
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps(TINY))
+    out = tmp_path / "p.ngif"
+    args = ["train", "--data", str(tiny_data), "--out", str(out), "--config", str(cfg),
+            *[x for k in range(4) for x in ("--set", f"stages.{k}.steps=2")]]
+    assert main(args) == 0
+    capsys.readouterr()
+    for setting, said in (("seed=5", "seed: checkpoint 0, this run 5"),
+                          ("sampling.box_padding=0.3", "sampling.box_padding: checkpoint")):
+        assert main(args + ["--resume", "--set", setting]) == 2
+        err = capsys.readouterr().err
+        assert said in err and "--set " + setting.split("=")[0] + "=" in err
+    assert main(args + ["--resume"]) == 0

@@ -1,7 +1,8 @@
 """Training configuration: the staged schedule of Sec. 3.5, losses (Eq. 7-8), batches, validation.
 
-Three ready-made variants sit beside the default as JSON files in ``training/configs/``: the
-paper's Table 2 ablations (nearest-body weights; no displacement) trained with the same budget.
+Ready-made variants are the presets of :data:`PRESETS` (``--config NAME``): the paper's Table 2
+ablations (nearest-body weights; no displacement) trained with the same budget, the residual f_w,
+contact skinning and the multi-subject model.
 """
 from __future__ import annotations
 

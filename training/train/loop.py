@@ -353,12 +353,18 @@ def check_resumable(path: Path, cfg: TrainConfig, meta: dict[str, str] | None = 
 
 def schedule_dict(cfg: dict) -> dict:
     """The parts of a saved training configuration (``to_dict``) that decide which batches the steps
-    see and how far each stage goes: ``batch.*`` and ``stages.K.*``, flattened as ``--set`` takes them."""
+    see and how far each stage goes: ``batch.*``, ``stages.K.*``, ``sampling.*`` and ``seed``,
+    flattened as ``--set`` takes them."""
     out = {f"batch.{k}": v for k, v in flat_dict(cfg.get("batch") or {}).items()}
     for k, st in enumerate(cfg.get("stages") or ()):
         if isinstance(st, dict):
             out.update({f"stages.{k}.{name}": v for name, v in flat_dict(st).items()})
     out["stages"] = len(cfg.get("stages") or ())
+    # the samples the draws come from and the draws' seed: another one is another loss curve (and
+    # another sampling rewrites the cache)
+    out.update({f"sampling.{k}": v for k, v in flat_dict(cfg.get("sampling") or {}).items()})
+    if "seed" in cfg:
+        out["seed"] = cfg["seed"]
     return out
 
 

@@ -8,6 +8,7 @@ profile, with the loss curve beside it.
 from __future__ import annotations
 
 import json
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -215,6 +216,8 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
     check_writable(out, make_folder=True)  # before the training, not when the profile is written
     if resume and (work / CHECKPOINT).exists():  # before config.json is rewritten with this run's settings
         check_resumable(work / CHECKPOINT, cfg)
+    elif resume and progress:
+        print(f"ngif train: --resume: no checkpoint in {work}; starting afresh", file=sys.stderr)
     body = load_body_model(body_path)
     _warn_pose_correctives(cfg, body)
     sets = open_datasets(data, body, layout, scale)
