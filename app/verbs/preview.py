@@ -40,7 +40,7 @@ def add_parser(sub) -> None:
                         "source's betas when it has them, else the profile's")
     p.add_argument("--seconds", type=bounded(float, 0, 1e7), default=None, help="close by itself after this long (scripts, tests)")
     p.add_argument("--out-dir", type=Path, default=Path("."), help="where screenshots and recordings go")
-    p.add_argument("--max-fps", type=float, default=30.0,
+    p.add_argument("--max-fps", type=bounded(float, 0, 1000), default=30.0,
                    help="redraws per second at most (0: redraw every refresh, even when nothing changed)")
     p.add_argument("--json", action="store_true",
                    help="at the end, the run's rates as JSON: redraws and draw time (render), meshes per second, "
@@ -126,6 +126,7 @@ def open_preview(prof, source, label: str, cfg, betas=None):
 
 
 def run(args: argparse.Namespace) -> int:
+    from runtime.fileio import check_writable
     from runtime.profile import load_profile
     from app.window.preview import PreviewConfig
     from app.record import RecordError, parse_size
@@ -137,6 +138,10 @@ def run(args: argparse.Namespace) -> int:
     betas = parse_betas(args.betas)
     if betas is not None and not prof.takes_betas:
         raise UsageError(f"--betas: {prof.path} is a single-subject profile (its shape is fixed)")
+    try:  # screenshots and recordings go there: refused now, not when P is pressed
+        check_writable(args.out_dir / "ngif-preview.png", make_folder=True)
+    except OSError as e:
+        raise UsageError(f"--out-dir: {e.filename}: {e.strerror}") from None
     source, label = open_source(args, args.speed)
     cfg = PreviewConfig(size=size, resolution=args.resolution, skeleton=args.skeleton, screenshot_dir=args.out_dir,
                         max_fps=args.max_fps)

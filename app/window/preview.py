@@ -138,13 +138,20 @@ class PreviewApp:
         self._hud: tuple[float, np.ndarray] | None = None
         self._draw_times: list[float] = []
         self._recorder = None
-        self._dirty, self._last_draw = True, 0.0
+        self._dirty, self._last_draw, self._last_draw_s = True, 0.0, 0.0
+        self._record_t0, self._recorded = 0.0, 0
         self._run_draws, self._run_draw_s = 0, 0.0  # redraws made by run(), and their time
         self.always_redraw = False  # redraw at every refresh (``ngif preview --max-fps 0``: the render's own rate)
         self.betas_holder = None  # the body shape keys B/Z/X change (multi-subject profiles: enable_betas)
         self.beta_index = 0
-        if not glfw.init():
-            raise RuntimeError("glfw could not initialise (no display? set DISPLAY, or use ngif record)")
+        import warnings
+        with warnings.catch_warnings(record=True) as said:  # glfw warns of its errors: said once, in our line
+            warnings.simplefilter("always")
+            ok = glfw.init()
+        if not ok:
+            why = next((str(w.message).strip() for w in said), "")
+            raise RuntimeError("glfw could not initialise (no display? set DISPLAY, or use ngif record)"
+                               + (f": {why[:160]}" if why else ""))
         try:
             glfw.window_hint(glfw.CONTEXT_VERSION_MAJOR, 3)
             glfw.window_hint(glfw.CONTEXT_VERSION_MINOR, 3)
@@ -293,18 +300,31 @@ class PreviewApp:
     def action_quit(self) -> None:
         self.glfw.set_window_should_close(self.window, True)
 
-    def action_screenshot(self) -> Path:
+    RECORD_FPS = 30
+    """Frames per second of a recording (R): each redraw covers the video frames its time on screen
+    does, so a window redrawing 10 times a second records at the speed it played."""
+
+    def action_screenshot(self) -> Path | None:
         from PIL import Image
-        path = self._out_path("png")
-        Image.fromarray(self.read_pixels()).save(path)
+        try:
+            path = self._out_path("png")
+            Image.fromarray(self.read_pixels()).save(path)
+        except OSError as e:  # a folder that went away, a full disk: said in the HUD, the preview goes on
+            self._say(f"screenshot failed: {e.strerror or e}")
+            return None
         self._say(f"saved {path}")
         return path
 
     def action_record(self) -> None:
         if self._recorder is None:
             from app.record import VideoWriter
-            path = self._out_path("mp4")
-            self._recorder = VideoWriter(path, fps=30, preset="veryfast")
+            try:
+                path = self._out_path("mp4")
+                self._recorder = VideoWriter(path, fps=self.RECORD_FPS, preset="veryfast")
+            except OSError as e:
+                self._say(f"recording failed: {e.strerror or e}")
+                return
+            self._record_t0, self._recorded = time.monotonic(), 0
             self._say(f"recording {path}")
         else:
             rec, self._recorder = self._recorder, None
@@ -485,9 +505,14 @@ class PreviewApp:
             if size is not None and (img.shape[1], img.shape[0]) != size:  # the window was resized
                 from PIL import Image
                 img = np.asarray(Image.fromarray(img).resize(size))
-            self._recorder.append(img)
+            # as many video frames as the time since the recording began has room for (at least one)
+            due = max(1, int((time.monotonic() - self._record_t0) * self.RECORD_FPS) + 1 - self._recorded)
+            for _ in range(due):
+                self._recorder.append(img)
+            self._recorded += due
         g.swap_buffers(self.window)
         self._draw_times = [*self._draw_times[-59:], now]
+        self._last_draw_s = time.monotonic() - now  # the draw itself, before the frame-rate wait
         if self.cfg.max_fps > 0:
             rest = 1.0 / self.cfg.max_fps - (time.monotonic() - now)
             if rest > 0:
@@ -500,12 +525,12 @@ class PreviewApp:
         self._run_draws, self._run_draw_s = 0, 0.0
         try:
             while True:
-                d0, t = self._last_draw, time.perf_counter()
+                d0 = self._last_draw
                 if not self.step():
                     break
                 if self._last_draw != d0:
                     self._run_draws += 1
-                    self._run_draw_s += time.perf_counter() - t
+                    self._run_draw_s += self._last_draw_s
                 if seconds is not None and time.monotonic() - t0 >= seconds:
                     break
             st = self.stats(time.monotonic() - t0)

@@ -151,6 +151,39 @@ def test_screenshot_and_recording_keys(xvfb, producer_factory, tmp_path):
     assert n >= 6
 
 
+def test_a_recording_plays_at_the_speed_it_was_shown(xvfb, producer_factory, tmp_path):
+    """A window redrawing 10 times a second wrote 10 frames a second into a 30 fps video: it
+    played 3x fast. Each redraw now covers the video frames its time on screen does."""
+    from runtime.stream import SequencePlayer
+    player = SequencePlayer(open_motion(DEFAULT_MOTION_PATH), loop=True).start()
+    app = _app(player, producer_factory, screenshot_dir=tmp_path)
+    try:
+        _until(app, lambda: app._last_result is not None)
+        app.press("R")
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 1.5:
+            app._dirty = True
+            app.step()
+            time.sleep(0.1)  # about 10 redraws a second
+        app.press("R")
+        shown = time.monotonic() - t0
+    finally:
+        app.close()
+    import imageio.v2 as iio2
+    r = iio2.get_reader(str(next(tmp_path.glob("*.mp4"))))
+    n = sum(1 for _ in r)
+    r.close()
+    assert abs(n / 30 - shown) < 0.25, (n, shown)
+
+
+def test_a_bad_out_dir_is_refused_before_the_window_opens(tmp_path, capsys):
+    """P with --out-dir under a file closed the whole preview."""
+    from app.cli import main
+    (tmp_path / "afile").write_text("")
+    assert main(["preview", "--out-dir", str(tmp_path / "afile" / "shots"), "--seconds", "1"]) == 2
+    assert "--out-dir" in capsys.readouterr().err
+
+
 def test_lost_source_and_clean_close_with_a_peer_connected(xvfb, producer_factory):
     from runtime.poses.socket_source import SocketConfig, SocketPoseSource
     src = SocketPoseSource(SocketConfig("tcp://127.0.0.1:0")).start()
