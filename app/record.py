@@ -129,6 +129,14 @@ def azimuths(n_video: int, start_deg: float = 0.0, turntable: bool = False, turn
     return start_deg + (360.0 * turns * k / max(n_video, 1) if turntable else 0.0 * k)
 
 
+def facing_deg(pose: np.ndarray) -> float:
+    """Degrees about +Y from +Z (the rest body's front) to where the pelvis of SMPL pose ``pose``
+    (72,) faces: the camera azimuth that sees its front. 0 when the pelvis faces straight up or down."""
+    from runtime.body.rotations import axis_angle_to_matrix
+    f = axis_angle_to_matrix(np.asarray(pose, dtype=np.float64).reshape(-1)[:3]) @ np.array([0.0, 0.0, 1.0])
+    return float(np.degrees(np.arctan2(f[0], f[2]))) if np.hypot(f[0], f[2]) > 1e-6 else 0.0
+
+
 def view_azimuth(view: str | float) -> float:
     """A named view (``front``, ``left``, ``back``, ``right``, ``side``) or degrees."""
     from app.render.camera import VIEWS
@@ -212,6 +220,8 @@ class RecordedFrame:
     motion_index: int
     """The motion frame shown."""
     azimuth_deg: float
+    """The camera's azimuth, degrees about +Y from +Z (the world's; the subject's front is at the
+    result's ``subject_facing_deg``)."""
     camera: Any
     """The :class:`app.render.camera.Camera` it was rendered with."""
     image: np.ndarray
@@ -332,7 +342,10 @@ def record(*, profile: str | Path = "default", motion: str | Path | None = "defa
         seconds = 6.0 if frame is not None else seq.duration / speed
     n = max(1, int(round(seconds * fps)))
     mot = motion_indices(n, fps, seq.fps, seq.num_frames, speed, frame)
-    az = azimuths(n, start_az, turntable, turns)
+    # azimuth 0 is the subject's front: where its pelvis faces in the first frame recorded (a rig
+    # facing -Z or +X showed its back or its side to the "front" camera)
+    facing = facing_deg(seq.poses[int(mot[0])])
+    az = azimuths(n, start_az + facing, turntable, turns)
     from app.render.renderer import STAGE
     scene_options = {**STAGE, **(scene_options or {})}  # the app's look unless told otherwise
     field = SubjectField(prof, FieldConfig(threads=threads))
@@ -455,6 +468,7 @@ def record(*, profile: str | Path = "default", motion: str | Path | None = "defa
         "turntable": bool(turntable),
         "turns": float(turns) if turntable else 0.0,
         "view_deg": start_az,
+        "subject_facing_deg": round(facing, 3),
         "elevation_deg": float(elevation),
         "camera": "follow" if follow else "fixed",
         "meshes": meshes,

@@ -54,7 +54,8 @@ def add_parser(sub) -> None:
     p.add_argument("--turns", type=bounded(float, -1000, 1000), default=1.0,
                    help="turns of the turntable over the video; negative: clockwise (default: %(default)s)")
     p.add_argument("--view", default="front",
-                   help="camera azimuth: front, left, back, right, side or degrees; the start of the turntable "
+                   help="camera azimuth from the subject's front (where its pelvis faces in the first frame "
+                        "recorded): front, left, back, right, side or degrees; the start of the turntable "
                         "(default: %(default)s)")
     p.add_argument("--elevation", type=float, default=8.0, help="camera elevation, degrees (default: %(default)s)")
     p.add_argument("--fixed-camera", action="store_true",

@@ -114,8 +114,8 @@ def test_subject_in_frame_in_every_frame(walk, renderer):
 def test_silhouette_changes_as_the_camera_turns(spin, renderer):
     res, d, frames = spin
     assert res["meshes"] == 1 and res["frames"] == 16  # one mesh, seen from 16 azimuths
-    az = [f.azimuth_deg for f in frames]
-    assert az[0] == 0 and az[4] == 90 and az[8] == 180
+    az = [f.azimuth_deg - res["subject_facing_deg"] for f in frames]  # from the subject's front
+    assert az[0] == pytest.approx(0, abs=0.01) and az[4] == pytest.approx(90, abs=0.01) and az[8] == pytest.approx(180, abs=0.01)
     masks = [silhouette(renderer, f.image, f.camera, f.mesh) for f in frames]
     for k in range(4):  # a quarter turn apart: front against side, side against back...
         assert iou(masks[k], masks[k + 4]) < 0.7, (k, iou(masks[k], masks[k + 4]))
@@ -346,3 +346,28 @@ def test_zoom_brings_the_camera_closer(tmp_path):
     assert sizes[1] == pytest.approx(sizes[0] / 1.5, rel=0.15)
     with pytest.raises(RecordError, match="zoom"):
         record(out=None, png_dir=tmp_path / "bad", frame=0, seconds=0.1, zoom=10, progress=False)
+
+
+@pytest.mark.parametrize("turn_deg", [90.0, 180.0])
+def test_the_front_view_faces_the_subject_whatever_way_it_faces(tmp_path, renderer, turn_deg):
+    """Azimuth 0 is the subject's front: a motion whose pelvis faces +X or -Z from its first frame
+    was filmed from +Z, showing its side or its back."""
+    from app.record import record
+    from runtime.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+    from runtime.poses import open_motion
+    from runtime.poses.amass import save_amass
+    from runtime.poses.model_assets import DEFAULT_MOTION_PATH
+    seq = open_motion(DEFAULT_MOTION_PATH)
+    poses = seq.poses[HELD:HELD + 2].copy()
+    turn = axis_angle_to_matrix(np.array([0.0, np.radians(turn_deg), 0.0]))
+    base = np.degrees(np.arctan2(*(axis_angle_to_matrix(poses[0, :3]) @ [0, 0, 1])[[0, 2]]))
+    poses[:, :3] = matrix_to_axis_angle(turn @ axis_angle_to_matrix(poses[:, :3]))
+    from dataclasses import replace
+    path = tmp_path / "turned.npz"
+    save_amass(replace(seq, poses=poses, trans=seq.trans[HELD:HELD + 2]), path)
+    frames = []
+    record(out=tmp_path / "t.mp4", motion=str(path), seconds=0.125, renderer=renderer, on_frame=_collect(frames), **SMALL)
+    eye = frames[0].camera.eye - frames[0].camera.target
+    facing = np.radians(base + turn_deg)
+    cos = (eye[0] * np.sin(facing) + eye[2] * np.cos(facing)) / np.hypot(eye[0], eye[2])
+    assert cos > 0.99, (turn_deg, eye)
