@@ -318,11 +318,12 @@ class PreviewApp:
     def action_record(self) -> None:
         if self._recorder is None:
             from app.record import VideoWriter
+            from app.video import RecordError
             try:
                 path = self._out_path("mp4")
                 self._recorder = VideoWriter(path, fps=self.RECORD_FPS, preset="veryfast")
-            except OSError as e:
-                self._say(f"recording failed: {e.strerror or e}")
+            except (OSError, RecordError) as e:
+                self._say(f"recording failed: {getattr(e, 'strerror', None) or e}")
                 return
             self._record_t0, self._recorded = time.monotonic(), 0
             self._say(f"recording {path}")
@@ -505,8 +506,9 @@ class PreviewApp:
             if size is not None and (img.shape[1], img.shape[0]) != size:  # the window was resized
                 from PIL import Image
                 img = np.asarray(Image.fromarray(img).resize(size))
-            # as many video frames as the time since the recording began has room for (at least one)
-            due = max(1, int((time.monotonic() - self._record_t0) * self.RECORD_FPS) + 1 - self._recorded)
+            # as many video frames as the time since the recording began has room for: repeated when
+            # the window redraws slower than the video's rate, none when faster (the first always)
+            due = max(0, int((time.monotonic() - self._record_t0) * self.RECORD_FPS) + 1 - self._recorded)
             for _ in range(due):
                 self._recorder.append(img)
             self._recorded += due
