@@ -135,8 +135,10 @@ def test_screenshot_and_recording_keys(xvfb, producer_factory, tmp_path):
         _until(app, lambda: app._last_result is not None)
         png = app.action_screenshot()
         app.press("R")
+        t0 = time.monotonic()
         for _ in range(6):
             _draw(app)
+        shown = time.monotonic() - t0
         app.press("R")
     finally:
         app.close()
@@ -148,7 +150,7 @@ def test_screenshot_and_recording_keys(xvfb, producer_factory, tmp_path):
     r = iio2.get_reader(str(mp4[0]))
     n = sum(1 for _ in r)
     r.close()
-    assert n >= 6
+    assert 1 <= n <= shown * 30 + 2  # the redraws' time on screen at 30 fps, not one frame per redraw
 
 
 def test_a_recording_plays_at_the_speed_it_was_shown(xvfb, producer_factory, tmp_path):
