@@ -50,6 +50,9 @@ def parse_url(url: str, schemes: tuple[str, ...] = ("tcp", "udp"), default_port:
     try:
         port = u.port if u.port is not None else default_port
     except ValueError:  # a port out of range or not a number
+        digits = u.netloc.rpartition(":")[2]
+        if u.scheme in schemes and digits.isdigit():
+            raise PoseSourceError(f"{url}: port {int(digits)}: expected 0 to 65535") from None
         port = None
     if u.scheme not in schemes or port is None:
         raise PoseSourceError(f"{url}: expected {expected}")

@@ -349,6 +349,8 @@ def test_a_live_url_scheme_is_read_in_any_case():
         src.close()
     with pytest.raises(PoseSourceError, match="expected tcp://HOST:PORT, udp://HOST:PORT or vmc://HOST:PORT"):
         open_live("osc://127.0.0.1:9000")
+    with pytest.raises(PoseSourceError, match="port 99999: expected 0 to 65535"):  # it was 'expected tcp://...'
+        open_live("tcp://127.0.0.1:99999")
 
 
 def test_finite_but_huge_values_are_refused_like_a_files_and_good_poses_follow():
