@@ -38,14 +38,14 @@ def add_parser(sub) -> None:
     p.add_argument("--force", action="store_true", help="overwrite the video and replace the frames in --png-dir/--mesh-dir")
     p.add_argument("--seconds", type=bounded(float, 0, 86400, above=True), default=None,
                    help="length of the video (default: the motion once through at --speed; 6 s with --frame)")
-    p.add_argument("--fps", type=float, default=30.0, help="video frame rate (default: %(default)s)")
-    p.add_argument("--speed", type=float, default=1.0, help="motion playback speed factor (default: %(default)s)")
+    p.add_argument("--fps", type=bounded(float, 0, 240, above=True), default=30.0, help="video frame rate (default: %(default)s)")
+    p.add_argument("--speed", type=bounded(float, 0, 1000, above=True), default=1.0, help="motion playback speed factor (default: %(default)s)")
     p.add_argument("--frame", type=int, default=None, metavar="N", help="hold motion frame N instead of playing")
     p.add_argument("--size", type=_size, default=(1280, 720), metavar="WxH",
                    help="frame size in pixels, even for the video (default: 1280x720)")
-    p.add_argument("--resolution", type=int, default=256,
+    p.add_argument("--resolution", type=bounded(int, 16, 1024), default=256,
                    help="grid cells along the subject's height (default: %(default)s)")
-    p.add_argument("--zoom", type=float, default=1.0,
+    p.add_argument("--zoom", type=bounded(float, 0.2, 5), default=1.0,
                    help="closer (>1) or farther (<1) than the framing of the posed bounds, which include the "
                         "garment margin around the joints (default: %(default)s)")
     p.add_argument("--betas", default=None, metavar="B0,B1,...",
@@ -57,7 +57,7 @@ def add_parser(sub) -> None:
                    help="camera azimuth from the subject's front (where its pelvis faces in the first frame "
                         "recorded): front, left, back, right, side or degrees; the start of the turntable "
                         "(default: %(default)s)")
-    p.add_argument("--elevation", type=float, default=8.0, help="camera elevation, degrees (default: %(default)s)")
+    p.add_argument("--elevation", type=bounded(float, -89, 89), default=8.0, help="camera elevation, degrees (default: %(default)s)")
     p.add_argument("--fixed-camera", action="store_true",
                    help="keep the camera's axis fixed in the world (framing the whole path of a walk) instead of "
                         "following the pelvis")
@@ -65,7 +65,7 @@ def add_parser(sub) -> None:
     p.add_argument("--mesh-dir", type=Path, default=None, metavar="DIR",
                    help="also write every frame's mesh as DIR/frame_NNNNNN.ply (binary, per-vertex predicted normals), "
                         "a numbered sequence that Blender and MeshLab import")
-    p.add_argument("--crf", type=int, default=18, help="x264 quality, 0-51, lower is better (default: %(default)s)")
+    p.add_argument("--crf", type=bounded(int, 0, 51), default=18, help="x264 quality, 0-51, lower is better (default: %(default)s)")
     p.add_argument("--preset", default="medium", choices=X264_PRESETS, metavar="PRESET",
                    help="x264 preset, faster to smaller: " + ", ".join(X264_PRESETS) + " (default: %(default)s)")
     p.add_argument("--threads", type=bounded(int, 0, 1024), default=0, help=FIELD_THREADS_HELP)

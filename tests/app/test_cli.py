@@ -74,8 +74,8 @@ def _broken_inputs(tmp_path):
         (["body", "inspect", str(tmp_path / "cut.pkl")], "cut.pkl: not a readable SMPL pickle"),
         (["body", "inspect", str(tmp_path / "bad.npz")], "bad.npz: not a readable .npz"),
         (["send", str(over), "--to", "tcp://127.0.0.1:9"], "over.bvh: truncated"),
-        (["send", "default", "--to", "udp://127.0.0.1:99999"], "udp://127.0.0.1:99999: expected"),
-        (["motion", "listen", "vmc://127.0.0.1:70000", "--seconds", "0"], "vmc://127.0.0.1:70000: expected"),
+        (["send", "default", "--to", "udp://127.0.0.1:99999"], "udp://127.0.0.1:99999: port 99999: expected 0 to 65535"),
+        (["motion", "listen", "vmc://127.0.0.1:70000", "--seconds", "0"], "vmc://127.0.0.1:70000: port 70000: expected 0 to 65535"),
         (["synth", "--motion", str(over), "--out", str(tmp_path / "syn")], "over.bvh: truncated"),
         (["bench", "sampling", str(tmp_path / "ds"), "--workers", "1"], "000.ply: the header promises 99999999 vertex"),
     ]
