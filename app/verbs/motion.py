@@ -55,9 +55,11 @@ def add_parser(sub) -> None:
     _source_options(ip)
     add_json_flag(ip)
     ip.set_defaults(func=run_inspect)
-    cp = msub.add_parser("convert", help="to an AMASS-style SMPL npz (poses (N,72), trans, mocap_framerate)",
-                         description="Convert to an AMASS-style SMPL npz: poses (N, 72), trans (N, 3), "
-                                     "mocap_framerate, Z-up like AMASS. Without --fps every source frame is kept.")
+    cp = msub.add_parser("convert", help="to an AMASS npz (poses (N,156) SMPL+H, betas, trans, mocap_framerate)",
+                         description="Convert to AMASS's own npz layout, which AMASS's tools read: poses (N, 156) "
+                                     "SMPL+H (the fingers zero), betas (16,), dmpls, trans (N, 3), mocap_framerate, "
+                                     "gender, Z up; beside them poses_smpl (N, 72), the SMPL pose whole (SMPL's two "
+                                     "hand joints too), which ngif reads back. Without --fps every source frame is kept.")
     _source_options(cp)
     cp.add_argument("--out", type=Path, required=True, help="output .npz")
     cp.add_argument("--force", action="store_true", help="overwrite --out if it exists")

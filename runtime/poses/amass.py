@@ -6,6 +6,7 @@ way in and back on the way out, so files we write are read by AMASS tools as AMA
 """
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +22,7 @@ LAYOUTS = {72: "smpl", 156: "smplh", 165: "smplx"}
 """Width of ``poses`` -> layout name."""
 
 
-MOTION_KEYS = ("poses", "root_orient", "pose_body", "trans", "betas", "up", *FPS_KEYS)
+MOTION_KEYS = ("poses", "poses_smpl", "root_orient", "pose_body", "trans", "betas", "num_betas", "up", *FPS_KEYS)
 """The members ``load_amass`` reads (and checks); any others are never opened."""
 
 
@@ -92,6 +93,11 @@ def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | Non
     if layout is None:
         raise PoseSourceError(f"{path}: missing 'poses' (or 'root_orient' + 'pose_body'); arrays: "
                               f"{', '.join(npz_names(path)) or 'none'}")
+    if "poses_smpl" in data:  # ours (ngif motion convert): the SMPL pose whole, SMPL's hand joints too
+        exact = floats("poses_smpl")
+        if exact.shape != (body_pose.shape[0], POSE_DIM):
+            raise PoseSourceError(f"{path}: poses_smpl: expected ({body_pose.shape[0]}, {POSE_DIM}), got {exact.shape}")
+        body_pose = exact
     N = body_pose.shape[0]
     full = np.zeros((N, POSE_DIM))
     full[:, :body_pose.shape[1]] = body_pose
@@ -109,6 +115,11 @@ def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | Non
         raise PoseSourceError(f"{path}: {rate_key}: expected one number, got shape {data[rate_key].shape}")
     rate = float(rate[0])
     betas = _betas(data["betas"], N, path) if "betas" in data else None
+    if betas is not None and "num_betas" in data:  # how many of the (16) betas the shape has; 0: none given
+        k = one_value(data["num_betas"], f"{path}: num_betas", PoseSourceError)
+        if isinstance(k, bool) or not isinstance(k, (int, float)) or not math.isfinite(k) or k != int(k) or k < 0:
+            raise PoseSourceError(f"{path}: num_betas: expected a count of betas (0 or more), got {k!r}")
+        betas = betas[:int(k)] if k else None  # more than the file holds: all of them
     gender = str(one_value(meta["gender"], f"{path}: gender", PoseSourceError)) if "gender" in meta else None
     up_from = "given"
     if up == "auto" and "up" in data:
@@ -125,17 +136,31 @@ def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | Non
     return seq.resample(fps) if fps else seq
 
 
+AMASS_BETAS = 16
+"""Betas an AMASS file holds (SMPL+H's shape space); ours are padded with zeros, ``num_betas`` saying how many."""
+AMASS_DMPLS = 8
+
+
 def save_amass(seq: PoseSequence, path: str | Path, body: BodyModel | None = None,
                joints: np.ndarray | None = None) -> None:
-    """Write ``seq`` as an AMASS-style SMPL npz: ``poses`` (N, 72), ``trans`` (N, 3),
-    ``mocap_framerate``, Z-up like AMASS, and the source's ``gender`` (``neutral`` where it has
-    none: a BVH); ``joints`` (N, 24, 3), Y-up metres, if given."""
+    """Write ``seq`` in AMASS's own layout, so AMASS's tools read it: ``poses`` (N, 156) SMPL+H (the
+    22 body joints, the fingers zero), ``betas`` (16,), ``dmpls`` (N, 8) zero, ``trans`` (N, 3),
+    ``mocap_framerate``, ``gender`` (the source's, ``neutral`` where it has none: a BVH), Z up.
+    Beside them, for our reader: ``poses_smpl`` (N, 72), the SMPL pose whole (SMPL's hand joints
+    22-23, which SMPL+H has fingers in place of), ``num_betas`` (how many of the betas are the
+    shape; 0: none given), ``up`` and, if given, ``joints`` (N, 24, 3), Y-up metres."""
     poses, trans = rotate_world(seq.poses, seq.trans, Z_UP_TO_Y_UP.T, _pelvis(body, seq.betas))
-    gender = (seq.meta or {}).get("gender") or "neutral"
-    out = dict(poses=poses, trans=trans, mocap_framerate=np.float64(seq.fps), gender=np.str_(gender),
-               up=np.str_("z"))
+    N = poses.shape[0]
+    smplh = np.zeros((N, 156))
+    smplh[:, :3 * NUM_BODY_JOINTS] = poses[:, :3 * NUM_BODY_JOINTS]
+    b = np.zeros(max(AMASS_BETAS, 0 if seq.betas is None else len(seq.betas)))
     if seq.betas is not None:
-        out["betas"] = np.asarray(seq.betas)
+        b[:len(seq.betas)] = seq.betas
+    gender = (seq.meta or {}).get("gender") or "neutral"
+    out = dict(poses=smplh, poses_smpl=poses, trans=trans, betas=b,
+               num_betas=np.int64(0 if seq.betas is None else len(seq.betas)),
+               dmpls=np.zeros((N, AMASS_DMPLS)), mocap_framerate=np.float64(seq.fps), gender=np.str_(gender),
+               up=np.str_("z"))
     if joints is not None:
         out["joints"] = np.asarray(joints, dtype=np.float32)
     save_npz(path, **out)

@@ -156,3 +156,24 @@ def test_a_head_down_file_stands_up(tmp_path, rng, default_body, axis):
         assert seq.meta["up_in_file"] == axis
         np.testing.assert_allclose(seq.poses, poses, atol=1e-9)
         np.testing.assert_allclose(seq.trans, trans, atol=1e-9)
+
+
+def test_a_written_file_is_read_by_amass_tools_as_amass(tmp_path, walk_seq, default_body):
+    """AMASS's readers take poses (N, 156) SMPL+H, betas[:16] and dmpls: they failed on the (N, 72)
+    file with no betas written before. Read as they do (poses[:, :66], Z up), the body's joints are
+    the source's but for SMPL's two hand joints, which SMPL+H has fingers in place of; our reader
+    gets the SMPL pose whole from poses_smpl, and a shape of 10 betas back as 10."""
+    from dataclasses import replace
+    path = tmp_path / "walk.npz"
+    save_amass(walk_seq, path, body=default_body)
+    z = np.load(path)
+    assert z["poses"].shape == (walk_seq.num_frames, 156) and z["betas"].shape == (16,)
+    assert z["dmpls"].shape == (walk_seq.num_frames, 8) and str(z["gender"]) == "neutral"
+    pose, trans = _expected_y_up(z["poses"][::50, :66], z["trans"][::50], default_body, None)
+    theirs = pose_body(default_body, pose, trans=trans, with_vertices=False).joints
+    ours = pose_body(default_body, walk_seq.poses[::50], trans=walk_seq.trans[::50], with_vertices=False).joints
+    np.testing.assert_allclose(theirs[:, :22], ours[:, :22], atol=1e-9)
+    np.testing.assert_allclose(load_amass(path, body=default_body).poses, walk_seq.poses, atol=1e-10)
+    betas = np.linspace(-1, 1, 10)
+    save_amass(replace(walk_seq, betas=betas), path, body=default_body)
+    np.testing.assert_allclose(load_amass(path, body=default_body).betas, betas)

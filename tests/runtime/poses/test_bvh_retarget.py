@@ -149,8 +149,13 @@ def test_bvh_to_npz_to_frames_equals_bvh_to_frames(tmp_path, walk_seq, default_b
         np.testing.assert_allclose(a.trans, b.trans, atol=1e-9)
         assert a.t == pytest.approx(b.t)
     z = np.load(out)
-    assert z["poses"].shape == (524, 72) and z["joints"].shape == (524, 24, 3)
+    # AMASS's own layout, as its tools read it (SMPL+H poses, 16 betas, dmpls), and the SMPL pose whole
+    assert z["poses"].shape == (524, 156) and z["betas"].shape == (16,) and z["dmpls"].shape == (524, 8)
+    assert z["poses_smpl"].shape == (524, 72) and z["joints"].shape == (524, 24, 3) and int(z["num_betas"]) == 0
+    np.testing.assert_array_equal(z["poses"][:, :66], z["poses_smpl"][:, :66])
+    assert not z["poses"][:, 66:].any()  # the fingers
     assert z["mocap_framerate"] == pytest.approx(walk_seq.fps)
+    assert back.betas is None  # the 16 zero betas are no shape the source had
 
 
 def test_up_axis_is_read_from_the_skeleton(tmp_path, rng, default_body):
