@@ -126,3 +126,26 @@ def test_synth_list_and_unknown_subject(capsys):
     assert main(["synth", "--subject", "nobody", "--out", "x"]) == 2
     err = capsys.readouterr().err
     assert "ngif synth: error: --subject: no subject 'nobody'" in err and "known: default" in err
+
+
+def test_a_truth_the_coarse_pass_cut_open_is_made_again_closed():
+    """An SDF that overstates the distance sixfold (as garments in an extreme pose can, more
+    mildly) let the coarse-to-fine pass skip cells the surface crosses: the truth mesh had a slit
+    (a deep squat of the key-pose motion: 78 open edges). It is extracted again with a wider
+    margin until closed, and the surface is the exact SDF's."""
+    from types import SimpleNamespace
+    import training.data.synth.scanner as sc
+
+    def fake(k):
+        def sdf(p):
+            p = np.asarray(p, float)
+            ball = np.linalg.norm(p - [0, 1.0, 0], axis=1) - 0.3
+            plate = np.maximum(np.abs(p[:, 1] - 1.0) - 0.004, np.linalg.norm(p[:, [0, 2]], axis=1) - 0.5)
+            return k * np.minimum(ball, plate)
+        return SimpleNamespace(sdf=sdf, bounds=lambda: (np.array([-0.6, 0.6, -0.6]), np.array([0.6, 1.4, 0.6])),
+                               owner=SimpleNamespace(hole_mask=np.zeros(1, bool)), vertices=np.zeros((1, 3)))
+    cfg = sc.ScannerConfig(uneven=0.0, noise=0.0, holes=False)
+    exact, loose = sc.scan(fake(1.0), cfg), sc.scan(fake(6.0), cfg)
+    assert sc.open_edges(exact.clean.faces) == 0 and sc.open_edges(loose.clean.faces) == 0
+    assert len(loose.clean.vertices) == len(exact.clean.vertices)
+    assert sc.open_edges(np.array([[0, 1, 2]])) == 3 and sc.open_edges(np.array([[0, 1, 2], [0, 2, 1]])) == 0

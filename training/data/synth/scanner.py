@@ -45,6 +45,16 @@ def _warp(u: np.ndarray, amp: float, phase: np.ndarray) -> np.ndarray:
     return u + amp / k * np.sin(k * u + phase)
 
 
+def open_edges(faces: np.ndarray) -> int:
+    """How many edges of the triangles ``faces`` (F, 3) belong to one triangle only (0: closed)."""
+    f = np.asarray(faces, dtype=np.int64)
+    if not len(f):
+        return 0
+    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(e[:, 0] * (int(f.max()) + 1) + e[:, 1], return_counts=True)
+    return int((counts == 1).sum())
+
+
 def scan(posed: PosedSubject, cfg: ScannerConfig = ScannerConfig(), frame: int = 0) -> ScanResult:
     """Extract the surface of ``posed`` and degrade it like a scanner would."""
     rng = np.random.default_rng([cfg.seed, frame])
@@ -53,8 +63,17 @@ def scan(posed: PosedSubject, cfg: ScannerConfig = ScannerConfig(), frame: int =
     lo, hi = posed.bounds()
     spec = GridSpec.around(lo, hi, cfg.resolution, levels=3, pad=0.03)
     f = (lambda p: posed.sdf(_warp(p, amp, phase))) if amp > 0 else posed.sdf
-    grid = evaluate_sparse(f, spec, margin=0.75 * (1 + amp))
-    m = extract_surface(grid)
+    # The subject's SDF bounds the distance only loosely where garments fold (an extreme pose), and
+    # the coarse-to-fine pass can then skip a cell the surface crosses, leaving a slit in the truth:
+    # a mesh with open edges is made again with twice the margin (twice at most).
+    margin, queries = 0.75 * (1 + amp), 0
+    for attempt in range(3):
+        grid = evaluate_sparse(f, spec, margin=margin)
+        queries += grid.queries
+        m = extract_surface(grid)
+        if not open_edges(m.faces) or attempt == 2:
+            break
+        margin *= 2
     verts = _warp(m.vertices.astype(np.float64), amp, phase) if amp > 0 else m.vertices.astype(np.float64)
     faces = m.faces.astype(np.int64)
     clean = Mesh(verts.astype(np.float32), faces.astype(np.int32), vertex_normals(verts, faces).astype(np.float32))
@@ -72,4 +91,4 @@ def scan(posed: PosedSubject, cfg: ScannerConfig = ScannerConfig(), frame: int =
     remap[used] = np.arange(len(used))
     sv, sf = v[used], remap[f_keep]
     scanned = Mesh(sv.astype(np.float32), sf.astype(np.int32), vertex_normals(sv, sf).astype(np.float32))
-    return ScanResult(clean=clean, scan=scanned, queries=grid.queries)
+    return ScanResult(clean=clean, scan=scanned, queries=queries)
