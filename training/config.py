@@ -102,7 +102,7 @@ def from_dict(cls: type, data: dict[str, Any], where: str = "config") -> Any:
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
     if unknown:
-        raise ConfigError(f"{where}: unknown field {unknown[0]!r} (known: {', '.join(sorted(names))})")
+        raise ConfigError(f"{where.rstrip(':')}: unknown field {unknown[0]!r} (known: {', '.join(sorted(names))})")
     defaults = cls()
     kwargs = {}
     for f in dataclasses.fields(cls):
@@ -119,8 +119,19 @@ def from_dict(cls: type, data: dict[str, Any], where: str = "config") -> Any:
         elif isinstance(cur, (list, tuple)) and isinstance(val, list):
             val = [_merged(to_dict(cur[i]), v) if i < len(cur) and dataclasses.is_dataclass(cur[i])
                    and isinstance(v, dict) else v for i, v in enumerate(val)]
-        kwargs[f.name] = _coerce(val, tp, f"{where}.{f.name}")
+        kwargs[f.name] = _coerce(val, tp, _child(where, f.name))
     return dataclasses.replace(defaults, **kwargs)
+
+
+def _child(where: str, name: str) -> str:
+    """The label of field ``name`` under ``where``: ``--set model.sdf_net`` (the flag, then the
+    field's path as --set writes it), ``cfg.json: model.sdf_net`` (a file or preset, whose label
+    :func:`load_config` ends with a colon), ``model.sdf_net.width`` below them."""
+    if where == "--set":
+        return f"--set {name}"
+    if where.endswith(":"):
+        return f"{where} {name}"
+    return f"{where}.{name}"
 
 
 def _merged(default: Any, given: Any) -> Any:
@@ -201,7 +212,7 @@ def load_config(cls: type, file: str | Path | None = None, overrides: list[str] 
         if not isinstance(data, dict):
             raise ConfigError(f"{path}: expected a JSON object")
         where = str(path)
-    defaults = from_dict(cls, data, where) if data else cls()
+    defaults = from_dict(cls, data, where + ":") if data else cls()
     if overrides:
         data = apply_overrides(to_dict(defaults), overrides, defaults)
         return from_dict(cls, data, "--set")

@@ -109,7 +109,7 @@ def test_config_errors_name_the_field(tiny_data, tmp_path, capsys):
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"batch": {"frames": "many"}}))
     assert main(["train", "--data", str(tiny_data), "--out", out, "--config", str(bad)]) == 2
-    assert "bad.json.batch.frames: expected an integer" in capsys.readouterr().err
+    assert "bad.json: batch.frames: expected an integer" in capsys.readouterr().err
     assert main(["train", "--data", str(tiny_data), "--out", out, "--set",
                  "validation.sequences=[\"nope\"]", "--config", str(tmp_path / "missing.json")]) == 2
     assert "missing.json: cannot read" in capsys.readouterr().err
@@ -317,3 +317,15 @@ def test_resuming_with_another_seed_or_sampling_is_refused(tiny_data, tmp_path, 
         err = capsys.readouterr().err
         assert said in err and "--set " + setting.split("=")[0] + "=" in err
     assert main(args + ["--resume"]) == 0
+
+
+def test_setting_errors_name_the_setting_as_set_writes_it(tmp_path):
+    """They read --set.model.sdf_net.width and cfg.json.model.sdf_net.width."""
+    from training.config import ConfigError, load_config
+    from training.train.config import TrainConfig
+    with pytest.raises(ConfigError, match=r"^--set model.sdf_net.width: expected an integer, got 'abc'$"):
+        load_config(TrainConfig, None, ["model.sdf_net.width=abc"])
+    f = tmp_path / "cfg.json"
+    f.write_text(json.dumps({"model": {"sdf_net": {"width": "wide"}}}))
+    with pytest.raises(ConfigError, match=r"cfg.json: model.sdf_net.width: expected an integer, got 'wide'$"):
+        load_config(TrainConfig, f)

@@ -303,7 +303,7 @@ def load_run_model(run: str | Path, bone_radii: Any = None) -> NeuralGIF:
                 model = saved_model_dict(saved["model"])
             if model is not None:
                 saved["model"] = model
-        cfg = from_dict(TrainConfig, saved, str(run / "config.json"))
+        cfg = from_dict(TrainConfig, saved, str(run / "config.json") + ":")
     except (OSError, json.JSONDecodeError, UnicodeDecodeError, ConfigError) as e:
         raise TrainError(f"{run}: unreadable run ({e})") from None
     model = NeuralGIF(cfg.model)
