@@ -267,6 +267,11 @@ def float_array(value: Any, where: str, error: type[Exception], ndim: int | None
     return a
 
 
+def is_number(x: Any) -> bool:
+    """A Python int or float and not a bool (JSON ``true`` is no number; nor is a string)."""
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
 def one_value(value: Any, where: str, error: type[Exception]) -> Any:
     """The one element of a one-element array, list or scalar as a Python value (bytes decoded)."""
     try:

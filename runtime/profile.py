@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from runtime import bundled
-from runtime.fileio import EXPANSION_FLOOR, MAX_EXPANSION, ZIP_ERRORS, atomic_write, read_npz, why
+from runtime.fileio import EXPANSION_FLOOR, MAX_EXPANSION, ZIP_ERRORS, atomic_write, is_number, read_npz, why
 from runtime.skeleton import NUM_JOINTS, PARENTS, POSE_DIM
 
 PROFILE_FORMAT = "ngif-profile"
@@ -291,19 +291,18 @@ def _check_header(path: Path, meta: dict) -> None:
         raise _fail(path, "training_poses: expected a list of pose identities (strings)")
     model = meta.get("model", {})
     r = model.get("contact_radius", 0.0) if isinstance(model, dict) else None
-    if isinstance(r, bool) or not isinstance(r, (int, float)) or not (0 <= r <= 0.5):
+    if not is_number(r) or not (0 <= r <= 0.5):
         raise _fail(path, f"model.contact_radius: expected metres in [0, 0.5], got {r!r}"
                     if isinstance(model, dict) else f"model: expected an object, got {type(model).__name__}")
     m = model.get("contact_margin", 0.0)
-    if isinstance(m, bool) or not isinstance(m, (int, float)) or not (0 <= m <= 0.5):
+    if not is_number(m) or not (0 <= m <= 0.5):
         raise _fail(path, f"model.contact_margin: expected metres in [0, 0.5], got {m!r}")
     b = meta.get("bounds")
-    if not isinstance(b, dict) or isinstance(b.get("margin"), bool) or not isinstance(b.get("margin"), (int, float)) \
-            or not (0 < b["margin"] < 2):
+    if not isinstance(b, dict) or not is_number(b.get("margin")) or not (0 < b["margin"] < 2):
         raise _fail(path, f"bounds.margin: expected metres in (0, 2), got {None if not isinstance(b, dict) else b.get('margin')!r}")
     r = b.get("bone_radii")
     if r is not None and (not isinstance(r, list) or len(r) != 24 or not all(
-            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x >= 0 for x in r)):
+            is_number(x) and math.isfinite(x) and x >= 0 for x in r)):
         raise _fail(path, "bounds.bone_radii: expected 24 radii in metres (finite, 0 or more)")
     if not isinstance(meta.get("body", {}), dict):
         raise _fail(path, f"body: expected an object (the body's name, hash and vertex count), got "

@@ -13,7 +13,7 @@ import numpy as np
 
 from runtime.body.lbs import shape_body
 from runtime.body.model import BodyModel, load_body_model
-from runtime.fileio import float_array, one_value, read_npz, save_npz
+from runtime.fileio import float_array, is_number, one_value, read_npz, save_npz
 from runtime.poses.frame import (MAX_BETA, TO_Y_UP, PoseSequence, PoseSourceError, check_pose_arrays, check_up,
                                  rotate_world)
 from runtime.skeleton import NUM_BODY_JOINTS, POSE_DIM, Z_UP_TO_Y_UP
@@ -117,7 +117,7 @@ def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | Non
     betas = _betas(data["betas"], N, path) if "betas" in data else None
     if betas is not None and "num_betas" in data:  # how many of the (16) betas the shape has; 0: none given
         k = one_value(data["num_betas"], f"{path}: num_betas", PoseSourceError)
-        if isinstance(k, bool) or not isinstance(k, (int, float)) or not math.isfinite(k) or k != int(k) or k < 0:
+        if not is_number(k) or not math.isfinite(k) or k != int(k) or k < 0:
             raise PoseSourceError(f"{path}: num_betas: expected a count of betas (0 or more), got {k!r}")
         betas = betas[:int(k)] if k else None  # more than the file holds: all of them
     gender = str(one_value(meta["gender"], f"{path}: gender", PoseSourceError)) if "gender" in meta else None

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from runtime.fileio import is_number
 from runtime.poses.frame import MAX_ANGLE, MAX_BETA, MAX_DISTANCE, PoseFrame
 from runtime.skeleton import POSE_DIM
 
@@ -62,10 +63,6 @@ class MessageError(ValueError):
         self.kind = kind
 
 
-def _is_number(x: Any) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool)
-
-
 def _numbers(value: Any, name: str, n: int | None, max_n: int | None = None, max_abs: float = math.inf) -> np.ndarray:
     if not isinstance(value, (list, tuple)):
         raise MessageError("malformed", f"{name}: expected a list of numbers")
@@ -73,7 +70,7 @@ def _numbers(value: Any, name: str, n: int | None, max_n: int | None = None, max
         raise MessageError("malformed", f"{name}: expected {n} numbers, got {len(value)}")
     if max_n is not None and len(value) > max_n:
         raise MessageError("malformed", f"{name}: more than {max_n} numbers")
-    if not all(_is_number(x) for x in value):
+    if not all(is_number(x) for x in value):
         raise MessageError("malformed", f"{name}: non-numeric entry")
     try:
         a = np.asarray(value, dtype=np.float64)
@@ -99,7 +96,7 @@ def frame_from_message(msg: Any, now: float) -> PoseFrame:
     trans = _numbers(msg.get("trans", [0.0, 0.0, 0.0]), "trans", 3, max_abs=MAX_DISTANCE)
     betas = _numbers(msg["betas"], "betas", None, MAX_BETAS, max_abs=MAX_BETA) if msg.get("betas") is not None else None
     t = msg.get("t", now)
-    if not _is_number(t):
+    if not is_number(t):
         raise MessageError("malformed", "t: expected a number (seconds)")
     try:
         t = float(t)

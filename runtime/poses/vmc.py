@@ -26,7 +26,7 @@ import numpy as np
 
 from runtime.body.rotations import (matrix_to_axis_angle, quaternion_multiply, quaternion_to_axis_angle,
                                     quaternion_to_matrix)
-from runtime.fileio import why
+from runtime.fileio import is_number, why
 from runtime.poses.frame import MAX_DISTANCE, PoseFrame, PoseSourceError
 from runtime.poses.live import LiveSource, PoseMailbox, monotonic
 from runtime.skeleton import JOINT_INDEX, NUM_JOINTS, PARENTS
@@ -180,7 +180,7 @@ class VmcReceiver:
             address = timed.message.address
             if address == "/VMC/Ext/T":
                 v = list(timed.message.params)[:1]
-                if v and isinstance(v[0], (int, float)) and not isinstance(v[0], bool) and math.isfinite(v[0]):
+                if v and is_number(v[0]) and math.isfinite(v[0]):
                     t = float(v[0])
                 continue
             handler = self._handlers.get(address)
@@ -193,7 +193,7 @@ class VmcReceiver:
         """The first ``n`` arguments of a Root/Bone message (px py pz qx qy qz qw) as numbers:
         finite, the position within MAX_DISTANCE metres and the quaternion's components within
         +-1e6 (OSC doubles reach 1e308, which would overflow the pose); else None."""
-        if len(args) < n or not all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in args[:n]):
+        if len(args) < n or not all(is_number(a) for a in args[:n]):
             return None
         a = np.asarray(args[:n], dtype=np.float64)
         if not np.all(np.isfinite(a)) or np.abs(a[:3]).max() > MAX_DISTANCE or np.abs(a[3:]).max(initial=0) > 1e6:

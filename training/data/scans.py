@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.body import BodyModel, pose_body
-from runtime.fileio import float_array, one_value, read_npz, why
+from runtime.fileio import float_array, is_number, one_value, read_npz, why
 from runtime.poses.frame import MAX_ANGLE, MAX_BETA, MAX_DISTANCE
 from training.data.meshio import load_mesh
 
@@ -100,7 +100,7 @@ def _frame_number(params: dict, default: int, where: str) -> int:
     if "frame" not in params:
         return default
     x = one_value(params["frame"], f"{where}: frame", DatasetError)
-    if isinstance(x, bool) or not isinstance(x, (int, float)) or not abs(x) < 2 ** 31 or x != int(x):
+    if not is_number(x) or not abs(x) < 2 ** 31 or x != int(x):
         raise DatasetError(f"{where}: frame: expected an integer, got {str(x)[:40]!r}")
     return int(x)
 
