@@ -94,6 +94,15 @@ def forward_kinematics(rot: np.ndarray, rest_joints: np.ndarray, parents: np.nda
     return G, A
 
 
+def local_rotations(world: np.ndarray, parents: np.ndarray) -> np.ndarray:
+    """(..., J, 3, 3) world rotations of the joints -> their local rotations (relative to the
+    parent's; the root's its world rotation): the inverse of :func:`forward_kinematics`'s chain."""
+    par = np.asarray(parents)
+    local = np.array(world, dtype=np.float64, copy=True)
+    local[..., 1:, :, :] = np.swapaxes(world[..., par[1:], :, :], -1, -2) @ world[..., 1:, :, :]
+    return local
+
+
 def skin_points(points: np.ndarray, weights: np.ndarray, transforms: np.ndarray, blas: bool = True) -> np.ndarray:
     """Linear blend skinning. points (B, N, 3), weights (N, J) or (B, N, J), transforms (B, J, 4, 4).
 

@@ -21,7 +21,7 @@ import warnings
 
 import numpy as np
 
-from runtime.body.lbs import pose_body, shape_body
+from runtime.body.lbs import local_rotations, pose_body, shape_body
 from runtime.body.model import BodyModel
 from runtime.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle, rotation_between
 from runtime.poses.bvh import BvhMotion
@@ -217,7 +217,6 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
     col = {b: k for k, b in enumerate(used)}
     poses = np.empty((N, NUM_JOINTS * 3))
     trans = np.empty((N, 3))
-    par = np.asarray(PARENTS[1:])
     for s in range(0, N, RETARGET_CHUNK):  # bounded temporaries, however long the file
         rot, pos = motion.global_transforms(motion.frames[s:s + RETARGET_CHUNK], joints=used)
         # a joint's global rotation takes its rest frame to the motion's world
@@ -238,10 +237,7 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
                 G[:, j] = rotation_between(np.einsum("nij,j->ni", H, u0), v) @ H
             else:
                 G[:, j] = rot[:, col[step[1]]] @ R0[j].T
-        local = np.empty_like(G)
-        local[:, 0] = G[:, 0]
-        local[:, 1:] = np.swapaxes(G[:, par], -1, -2) @ G[:, 1:]
-        poses[s:s + n] = matrix_to_axis_angle(local).reshape(n, NUM_JOINTS * 3)
+        poses[s:s + n] = matrix_to_axis_angle(local_rotations(G, PARENTS)).reshape(n, NUM_JOINTS * 3)
         trans[s:s + n] = scale * pos[:, col[bvh_of[0]]] - J[0]
     missing = [n for i, n in enumerate(JOINT_NAMES) if i not in bvh_of]
     folded = [n for n in names if n not in joint_map]

@@ -250,14 +250,10 @@ class VmcReceiver:
     def _corrected(self, local: np.ndarray) -> np.ndarray:
         """(24, 3, 3) the sender's local rotations -> (72,) SMPL pose whose bones point as the
         sender's do: world G_j = G_parent L_j, the body's world G_j C_j, back to local."""
-        G = np.empty_like(local)
-        for j in range(NUM_JOINTS):
-            G[j] = local[j] if PARENTS[j] < 0 else G[PARENTS[j]] @ local[j]
-        Gs = G @ self._correct
-        out = Gs.copy()
-        par = np.asarray(PARENTS[1:])
-        out[1:] = np.swapaxes(Gs[par], -1, -2) @ Gs[1:]
-        return matrix_to_axis_angle(out).reshape(-1)
+        from runtime.body.lbs import forward_kinematics, local_rotations
+        parents = np.asarray(PARENTS)
+        G = forward_kinematics(local[None], np.zeros((1, NUM_JOINTS, 3)), parents)[0][0, :, :3, :3]
+        return matrix_to_axis_angle(local_rotations(G @ self._correct, parents)).reshape(-1)
 
 
 class _UdpServer(socketserver.UDPServer):
