@@ -155,6 +155,12 @@ def _trailing_number(stem: str) -> int | None:
     return int(m.group(1)) if m and len(m.group(1)) < 10 else None
 
 
+def _frame_numbers(files: list[Path]) -> list[int]:
+    """Each file's frame: the number its name ends in, where those tell the files apart; else its place."""
+    nums = [_trailing_number(f.stem) for f in files]
+    return list(range(len(files))) if None in nums or len(set(nums)) < len(nums) else nums
+
+
 def _frame_ids(frames: np.ndarray, where: str) -> list[str | int]:
     """ClothSeq's ``frames``: one id per registration, a number or a name (``'000123'``, ``'Jacket.000123'``)."""
     if frames.ndim != 1 or frames.dtype.kind not in "iufUS" or (
@@ -222,9 +228,7 @@ def read_clothseq(root: Path, scale: float = 1.0) -> list[ScanRecord]:
             raise DatasetError(f"{reg}: thetas {thetas.shape} / trans {trans.shape} do not match {len(scans)} scans "
                                "(expected one registration per scan, in the scans' order, or a 'frames' key naming them)")
         pairs = list(zip(scans, range(n)))
-    nums = [_trailing_number(s.stem) for s, _ in pairs]
-    if None in nums or len(set(nums)) < len(nums):  # frame numbers from the names only where they tell scans apart
-        nums = list(range(len(pairs)))
+    nums = _frame_numbers([s for s, _ in pairs])
     out = []
     for j, ((s, k), num) in enumerate(zip(pairs, nums)):
         b = None if betas is None else (betas[k] if betas.ndim == 2 else betas)
@@ -271,10 +275,7 @@ def read_cape(root: Path, body: BodyModel, scale: float = 1.0) -> list[ScanRecor
     out = []
     for folder in _cape_sequences(root):
         frames = _cape_frames(folder)
-        nums = [_trailing_number(f.stem) for f in frames]
-        if None in nums or len(set(nums)) < len(nums):
-            nums = list(range(len(frames)))
-        for k, (f, num) in enumerate(zip(frames, nums)):
+        for k, (f, num) in enumerate(zip(frames, _frame_numbers(frames))):
             d = read_npz(f, DatasetError, keys=["v_posed", "pose", "transl", "trans", "betas"])
             if "v_posed" not in d:
                 raise DatasetError(f"{f}: missing 'v_posed'")
