@@ -41,6 +41,13 @@ def flat_dict(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
+def differing_fields(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
+    """The flattened paths (``sdf_net.width``) where two saved configurations differ, sorted; a
+    field only one of them has differs too."""
+    fa, fb = flat_dict(a), flat_dict(b)
+    return sorted(k for k in set(fa) | set(fb) if fa.get(k) != fb.get(k))
+
+
 def _hints(cls: type) -> dict[str, Any]:
     return typing.get_type_hints(cls)
 

@@ -339,14 +339,15 @@ def reexport_profile(run: str | Path, like: str | Path, out: str | Path, command
                           f"vertices), not {now['source']} ({now['vertices']}): pass that body (--body)")
     model = load_run_model(run, prof.meta.get("bounds", {}).get("bone_radii"))
     # the profile this run made, not another one's metadata (its training poses, figures, commands)
-    from training.config import flat_dict, to_dict
+    from training.config import differing_fields, flat_dict, to_dict
     from training.model.config import saved_model_dict
     if isinstance(prof.meta.get("model"), dict):
-        ran, made = flat_dict(to_dict(model.cfg)), flat_dict(to_dict(from_dict_model(saved_model_dict(prof.meta["model"]))))
-        diff = next((k for k in sorted(set(ran) | set(made)) if ran.get(k) != made.get(k)), None)
-        if diff is not None:
-            raise ExportError(f"{like}: its model.{diff} is {made.get(diff)!r}, the run {run}'s is {ran.get(diff)!r}: "
-                              "--like takes the profile this run made")
+        ran, made = to_dict(model.cfg), to_dict(from_dict_model(saved_model_dict(prof.meta["model"])))
+        diff = differing_fields(ran, made)
+        if diff:
+            k = diff[0]
+            raise ExportError(f"{like}: its model.{k} is {flat_dict(made).get(k)!r}, the run {run}'s is "
+                              f"{flat_dict(ran).get(k)!r}: --like takes the profile this run made")
     meta = {k: v for k, v in prof.meta.items() if k not in ("format", "version", "graphs", "body",
                                                             "export_check_max_abs_diff")}
     meta["exports"] = [*prof.meta.get("exports", []), {"command": command, "from": str(run),

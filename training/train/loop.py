@@ -22,7 +22,7 @@ import torch
 from torch import Tensor
 
 from runtime.fileio import atomic_write
-from training.config import flat_dict, to_dict
+from training.config import differing_fields, flat_dict, to_dict
 from training.model.config import saved_model_dict
 from training.model.networks import NETWORKS, NeuralGIF
 from training.train.config import POINT_WEIGHT_KINDS, StageConfig, TrainConfig
@@ -341,7 +341,7 @@ def check_resumable(path: Path, cfg: TrainConfig, meta: dict[str, str] | None = 
         check_schedule_resumable(path, cfg, meta)
         return
     a, b = flat_dict(saved), flat_dict(to_dict(cfg.model))
-    diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+    diff = differing_fields(saved, to_dict(cfg.model))
     if diff:
         said = "; ".join(f"model.{k}: checkpoint {json.dumps(a.get(k))}, this run {json.dumps(b.get(k))}"
                          for k in diff[:6])
@@ -402,6 +402,7 @@ class Trainer:
 
     def __init__(self, cfg: TrainConfig, train: SampleBank, val: SampleBank | None, work: Path,
                  device: torch.device | None = None, dist: DistInfo | None = None) -> None:
+        check_config(cfg)  # (before the seed is set: the check builds a model of its own)
         self.cfg, self.train_bank, self.val_bank = cfg, train, val
         self.dist = dist or DistInfo()
         # Each process draws its share of the global batch (cfg.batch.frames scans) from its own shard.
@@ -418,11 +419,6 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         self.model = NeuralGIF(cfg.model).to(self.device)
         self.model.autocast_dtype = pick_precision(cfg.precision, self.device)
-        check_stages(cfg, self.model)
-        if cfg.weights_loss not in ("kl", "l1"):
-            raise TrainError(f"weights_loss: expected kl or l1, got {cfg.weights_loss!r}")
-        check_point_weights(cfg)
-        check_focus(cfg)
         if cfg.batch.focus or cfg.batch.scan_focus:
             train.start_focus(cfg.batch.focus_init, points=bool(cfg.batch.focus), scans=bool(cfg.batch.scan_focus))
         self.gen = torch.Generator().manual_seed(cfg.seed + RANK_SEED * self.dist.rank)
