@@ -41,6 +41,11 @@ def add_parser(sub) -> None:
     m.add_argument("--scans", type=bounded(int, 1, 100_000), default=None,
                    help="synthetic scans to make when no dataset is given (default: 4), or at most this "
                         "many of the dataset's, evenly spaced (default: all)")
+    m.add_argument("--body", type=Path, default=None, help="SMPL-format body of the scans, as ngif train takes it")
+    m.add_argument("--layout", choices=("folder", "clothseq", "cape"), default=None,
+                   help="dataset layout, as ngif train takes it (default: detected)")
+    m.add_argument("--scale", type=bounded(float, 0, above=True), default=1.0,
+                   help="multiply scan vertices by this, as ngif train does (e.g. 0.001 for mm)")
     m.add_argument("--points", type=bounded(int, 1, 10_000_000), default=20000,
                    help="points per set (surface and each sigma; the uniform set keeps training's size)")
     m.add_argument("--workers", type=bounded(int, 1, 256), default=min(2, os.cpu_count() or 1),
@@ -133,18 +138,20 @@ def run_sampling(args: argparse.Namespace) -> int:
     import numpy as np
     from training.data.cache import build_cache
     from training.data.sampling import SamplingConfig
+    from runtime.body import load_body_model
     from training.data.scans import open_dataset
+    body = load_body_model(args.body)
     with tempfile.TemporaryDirectory() as d:
         root = args.dataset
         if root is None:
             root = Path(d) / "scans"
             _make_scans(args.scans or 4, root, 6.0, workers=args.workers)
-        records = open_dataset(root)
+        records = open_dataset(root, body, args.layout, args.scale)
         if args.scans and len(records) > args.scans:
             records = [records[i] for i in np.linspace(0, len(records) - 1, args.scans).round().astype(int)]
         cfg = SamplingConfig(surface=args.points, per_sigma=args.points)
         t = time.perf_counter()
-        r = build_cache(records, Path(d) / "cache", cfg, workers=args.workers, progress=False)
+        r = build_cache(records, Path(d) / "cache", cfg, body=body, workers=args.workers, progress=False)
         secs = time.perf_counter() - t
     pts = len(records) * (cfg.surface + cfg.per_sigma * len(cfg.sigmas) + cfg.uniform)
     res = {"bench": "sampling", "scans": len(records), "points_per_scan": pts // len(records),

@@ -28,6 +28,10 @@ def add_parser(sub) -> None:
     p.add_argument("--include-trained", action="store_true",
                    help="also evaluate frames the profile trained on (not for reporting)")
     p.add_argument("--body", type=Path, default=None, help="SMPL-format body (CAPE data, nearest-body profiles)")
+    p.add_argument("--layout", choices=("folder", "clothseq", "cape"), default=None,
+                   help="dataset layout, as ngif train takes it (default: detected)")
+    p.add_argument("--scale", type=bounded(float, 0, above=True), default=1.0,
+                   help="multiply scan vertices by this, as ngif train does (e.g. 0.001 for mm)")
     p.add_argument("--body-bands", type=_bands, default=(0.01, 0.025), metavar="MM,MM|none",
                    help="also split Point2Surface by how far the truth lies from the posed body: band edges "
                         "in mm, increasing (default: 10,25, so 0-10, 10-25 and past 25 mm: where the clothes "
@@ -69,7 +73,8 @@ def run(args: argparse.Namespace) -> int:
                                            body_bands=args.body_bands),
                      max_frames=args.frames, include_trained=args.include_trained,
                      preview_frames=4 if args.preview else 0)
-    res = evaluate(args.profile, args.data, cfg, mesh_dir=args.mesh_dir, body_path=args.body, progress=not args.json)
+    res = evaluate(args.profile, args.data, cfg, mesh_dir=args.mesh_dir, body_path=args.body, progress=not args.json,
+                   layout=args.layout, scale=args.scale)
     preview = res.pop("preview")
     res["command"] = args.command_line
     if args.preview:

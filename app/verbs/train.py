@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from app.verbs.common import UsageError, add_json_flag, emit
+from app.verbs.common import UsageError, add_json_flag, bounded, emit
 
 
 def add_parser(sub) -> None:
@@ -36,7 +36,8 @@ def add_parser(sub) -> None:
     p.add_argument("--body", type=Path, default=None, help="SMPL-format body of the scans (default: the default body)")
     p.add_argument("--layout", choices=("folder", "clothseq", "cape"), default=None,
                    help="dataset layout (default: detected)")
-    p.add_argument("--scale", type=float, default=1.0, help="multiply scan vertices by this (e.g. 0.001 for mm)")
+    p.add_argument("--scale", type=bounded(float, 0, above=True), default=1.0,
+                   help="multiply scan vertices by this (e.g. 0.001 for mm)")
     p.add_argument("--shard", default=None, metavar="K/N",
                    help="only build the sample cache, for shard K of N (0-based; every N-th scan from K), and exit: "
                         "split a large collection's sampling over processes and machines; each shard resumes")

@@ -18,8 +18,9 @@ import numpy as np
 
 from runtime.body import BodyModel, load_body_model
 from runtime.fileio import read_npz, remove_partials, save_json, save_npz
-from training.data.sampling import SamplingConfig, one_thread, sample_scan
-from training.data.scans import DatasetError, ScanRecord, check_scan_alignment
+from training.data.meshio import MeshFileError
+from training.data.sampling import SamplingConfig, SurfaceError, one_thread, sample_scan
+from training.data.scans import DatasetError, ScanRecord, check_scan_alignment, check_scan_scale, warn_guessed
 
 SAMPLER_VERSION = 1
 
@@ -60,8 +61,14 @@ def _work(args) -> tuple[str, str]:
     rec, cfg, body_path, key, out, seed = args
     body = load_body_model(body_path)
     v, f = rec.load(body)
-    check_scan_alignment(rec, v, body)
-    arrays = sample_scan(v, f, rec.pose, rec.betas, rec.trans, body, cfg, seed=seed)
+    check_scan_scale(rec, v, body)  # before the sampling; whether the scan covers its body, within it
+
+    def covers(index: np.ndarray, body_sdf: np.ndarray) -> None:
+        check_scan_alignment(rec, v, body, body_sdf=body_sdf, body_index=index)
+    try:
+        arrays = sample_scan(v, f, rec.pose, rec.betas, rec.trans, body, cfg, seed=seed, check=covers)
+    except SurfaceError as e:
+        raise MeshFileError(f"{rec.scan}: {e}") from None
     save_npz(out, key=np.str_(key), **arrays)
     return str(out), "computed"
 
@@ -104,4 +111,5 @@ def build_cache(records: list[ScanRecord], root: Path, cfg: SamplingConfig = Sam
     manifest = {"sampler_version": SAMPLER_VERSION, "config": asdict(cfg), "body": str(body_path or "default"),
                 "files": [p.name for p in files]}
     save_json(root / "manifest.json", manifest)
+    warn_guessed(records)
     return {"computed": done, "up_to_date": fresh, "files": files}

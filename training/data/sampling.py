@@ -15,9 +15,14 @@ Stored arrays (float32 unless said), per scan:
     body_vertices (Vb, 3): the SMPL-format body posed like the scan (its weights are the body's)
     pose (72,), betas (B,), trans (3,) float64
 `*_body_index` is the nearest posed body vertex: its skinning weights are the blend-weight target.
+
+Normal targets point outward whichever way the scan's faces wind (a mesh wound inward has them
+turned); a scan whose faces wind both ways (double-sided, half flipped), where the signs would be
+wrong, is refused (:func:`check_winding`).
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -68,13 +73,53 @@ class SamplingConfig:
     seed: int = 0
 
 
+class SurfaceError(ValueError):
+    """A scan's surface cannot be sampled (no area, faces wound both ways); the caller names the file."""
+
+
+COVERAGE_POINTS = 2048
+"""Body vertices (spread over its vertex list) whose distance to the scan the coverage check reads: a
+share of the area known to about 1 %, for 4 % more points in the distance query (all 13,718 of the
+default body: 27 %)."""
+
+MIN_WINDING_AGREEMENT = 0.95
+"""Least share of the samples whose inside/outside (winding number) agrees with the side of the
+closest face's normal they lie on; 0.997 or more for ``ngif synth``'s scans with their holes, 0.5
+for a double-sided or half-flipped mesh, 0.92 with only the head's faces flipped. At most ``1 -``
+it, the faces wind inward throughout (the normal targets are turned to point out)."""
+
+
 def face_probabilities(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     """(F,) each face's share of the mesh's area (what :func:`sample_surface` draws faces by)."""
     tri = v[f]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    if area.sum() <= 0:
-        raise ValueError("mesh has zero area")
+    if not area.sum() > 0:
+        raise SurfaceError("mesh has zero area (every face is degenerate)")
     return area / area.sum()
+
+
+def check_winding(points: np.ndarray, sdf: np.ndarray, closest: np.ndarray, normals: np.ndarray,
+                  bary: np.ndarray) -> bool:
+    """Whether the faces wind inward (True: turn the normals) or outward (False), from the points
+    (N, 3), their signed distances (N,) (by winding number, whose sign does not depend on the
+    winding's direction), closest points (N, 3), the normals (N, 3) there and the closest points'
+    barycentric coordinates (N, 3): outside a consistently wound mesh a point lies on its closest
+    face's front. Raises :class:`SurfaceError` where the faces wind both ways. Only points whose
+    closest point is inside a face and 1 mm to 5 cm away count: at an edge (a hole's rim) or far,
+    the normal is no guide; nearer, no side is sure."""
+    side = np.einsum("nc,nc->n", points - closest, normals) > 0
+    use = (np.abs(sdf) > 1e-3) & (np.abs(sdf) < 0.05) & (bary > 1e-4).all(axis=1)
+    if use.sum() < 100:  # too few to tell
+        return False
+    agree = float(np.mean(side[use] == (sdf[use] > 0)))
+    if agree >= MIN_WINDING_AGREEMENT:
+        return False
+    if agree <= 1 - MIN_WINDING_AGREEMENT:
+        return True
+    raise SurfaceError(f"its faces wind both ways (double-sided, or partly flipped): for {1 - agree:.0%} of the "
+                       "samples the normals point the wrong way, and the inside/outside signs are wrong there; "
+                       "orient the faces consistently (e.g. MeshLab's Re-Orient all faces coherently, or "
+                       "trimesh's fix_normals), removing duplicated back faces")
 
 
 def sample_surface(v: np.ndarray, f: np.ndarray, n: int, rng: np.random.Generator,
@@ -140,8 +185,13 @@ def signed_distance(points: np.ndarray, v: np.ndarray, f: np.ndarray) -> tuple[n
 
 
 def sample_scan(v: np.ndarray, f: np.ndarray, pose: np.ndarray, betas: np.ndarray | None, trans: np.ndarray,
-                body: BodyModel, cfg: SamplingConfig = SamplingConfig(), seed: int = 0) -> dict[str, np.ndarray]:
-    """All samples of one scan (see the module docstring for the arrays)."""
+                body: BodyModel, cfg: SamplingConfig = SamplingConfig(), seed: int = 0,
+                check: Callable[[np.ndarray, np.ndarray], None] | None = None) -> dict[str, np.ndarray]:
+    """All samples of one scan (see the module docstring for the arrays).
+
+    ``check``: called with (K,) indices of posed body vertices (``COVERAGE_POINTS`` of them) and their
+    (K,) signed distances to the scan, found in the samples' one distance query
+    (:func:`training.data.scans.check_scan_alignment` takes them); it raises to refuse the scan. Raises :class:`SurfaceError` for a surface it cannot sample."""
     rng = np.random.default_rng([cfg.seed, seed])
     vn = vertex_normals(v, f)
     face_p = face_probabilities(v, f)
@@ -168,12 +218,23 @@ def sample_scan(v: np.ndarray, f: np.ndarray, pose: np.ndarray, betas: np.ndarra
     if cfg.uniform:
         lo, hi = v.min(0) - cfg.box_padding, v.max(0) + cfg.box_padding
         near.append(rng.uniform(lo, hi, size=(cfg.uniform, 3)))
-    if near:
-        P = np.concatenate(near)
+    if near or check is not None:
+        # some of the body's vertices ride along in the one query (each point's answer is its own)
+        sub = np.unique(np.linspace(0, len(bverts) - 1, min(len(bverts), COVERAGE_POINTS)).astype(np.int64)) \
+            if check is not None else np.zeros(0, np.int64)
+        nb = len(sub)
+        P = np.concatenate(near + [bverts[sub]])
         S, I, C = signed_distance(P, v, f)
+        if nb:
+            body_sdf, P, S, I, C = S[len(P) - nb:], P[:len(P) - nb], S[:len(P) - nb], I[:len(P) - nb], C[:len(P) - nb]
         b = barycentric(C, v[f[I]])
         n = np.einsum("nk,nkc->nc", b, vn[f[I]])
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        if check_winding(P, S, C, n, b):  # wound inward: the normal targets point out all the same
+            n = -n
+            out["surface_normals"] = -out["surface_normals"]
+        if nb:
+            check(sub, body_sdf)
         idx = tree.query(P, workers=_QUERY_WORKERS)
         names = [f"near{k}" for k in range(len(cfg.sigmas))] + (["uniform"] if cfg.uniform else [])
         starts = np.cumsum([0] + [len(a) for a in near])

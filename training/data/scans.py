@@ -26,7 +26,7 @@ import numpy as np
 
 from runtime.body import BodyModel, pose_body
 from runtime.fileio import float_array, is_number, one_value, read_npz, why
-from runtime.poses.frame import MAX_ANGLE, MAX_BETA, MAX_DISTANCE
+from runtime.poses.frame import MAX_ANGLE, MAX_BETA, MAX_DISTANCE, PoseSourceWarning
 from training.data.meshio import load_mesh
 
 MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl")
@@ -34,6 +34,10 @@ MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl")
 
 class DatasetError(ValueError):
     """A dataset is malformed; the message names the file and what was expected."""
+
+
+class DatasetWarning(PoseSourceWarning):
+    """Something in a dataset was guessed (a missing ``trans`` taken as zero); printed in one line."""
 
 
 @dataclass(frozen=True)
@@ -51,6 +55,8 @@ class ScanRecord:
     """Clean ground-truth mesh (synthetic data)."""
     scale: float = 1.0
     """Multiplies the scan's vertices on load (fix for scans not in metres)."""
+    missing: tuple[str, ...] = ()
+    """Parameters the file lacked and were guessed: ``trans`` (taken as zero), ``betas`` (the mean shape)."""
 
     def load(self, body: BodyModel | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(V, 3) vertices in metres and (F, 3) faces."""
@@ -105,41 +111,93 @@ def _frame_number(params: dict, default: int, where: str) -> int:
     return int(x)
 
 
-def _record_from_params(scan: Path, params: dict, where: str, k: int, scale: float) -> ScanRecord:
-    pose = _vec(params, ("pose", "poses", "thetas", "fullpose"), None, where, MAX_ANGLE)
-    if pose is None and params.get("global_orient") is not None and params.get("body_pose") is not None:
-        pose = np.concatenate([_vec(params, ("global_orient",), 3, where, MAX_ANGLE),
-                               _vec(params, ("body_pose",), None, where, MAX_ANGLE)])
-    if pose is None:
+_POSE_JOINTS = {24: "SMPL", 52: "SMPL-H", 55: "SMPL-X"}
+"""Joints of a full pose; SMPL-H and SMPL-X share SMPL's first 22 (the body), SMPL's hands are zeroed."""
+_BODY_POSE_JOINTS = {23: "SMPL", 21: "SMPL-H/SMPL-X"}
+"""Joints of a ``body_pose`` (the full pose without the root)."""
+
+
+def _joint_rotations(params: dict, key: str, where: str, joints: dict[int, str]) -> np.ndarray:
+    """``params[key]`` as (J, 3) axis-angle, J one of ``joints``: from (J*3,), (J, 3) or (J, 3, 3)
+    rotation matrices, each with or without a leading axis of 1; any other shape is refused."""
+    a = float_array(params[key], f"{where}: {key}", DatasetError, max_abs=MAX_ANGLE)
+    shape = a.shape
+    expect = ", ".join(f"{3 * j} ({n})" for j, n in joints.items())
+    if key == "global_orient" and a.shape == (3, 3):  # one rotation matrix
+        a = a[None]
+    if a.ndim >= 2 and a.shape[0] == 1 and not (a.ndim == 3 and a.shape[1:] == (3, 3)):  # (1, 72), (1, 24, 3)
+        a = a[0]
+    if a.ndim == 2 and a.shape[0] > 1 and a.shape[1] in {3 * j for j in joints}:
+        raise DatasetError(f"{where}: {key}: shape {shape} holds {a.shape[0]} poses (a sequence?); expected one "
+                           f"pose per scan: {expect} values")
+    if a.ndim == 3 and a.shape[1:] == (3, 3):
+        if a.shape[0] not in joints or not (np.allclose(a @ a.transpose(0, 2, 1), np.eye(3), atol=1e-3)
+                                             and np.all(np.linalg.det(a) > 0)):
+            raise DatasetError(f"{where}: {key}: shape {shape}: expected (J, 3, 3) rotation matrices, J one of "
+                               f"{', '.join(map(str, joints))}")
+        from runtime.body.rotations import matrix_to_axis_angle
+        return matrix_to_axis_angle(a)
+    if a.ndim == 2 and a.shape[1] == 3 and a.shape[0] in joints:
+        return a
+    if a.ndim == 1 and a.size % 3 == 0 and a.size // 3 in joints:
+        return a.reshape(-1, 3)
+    hint = " (a body_pose without global_orient? give both)" if a.size == 69 and key != "body_pose" else ""
+    raise DatasetError(f"{where}: {key}: shape {shape}: expected {expect} axis-angle values, or (J, 3, 3) "
+                       f"rotation matrices, J one of {', '.join(map(str, joints))}{hint}")
+
+
+def _pose72(params: dict, where: str) -> np.ndarray:
+    """The (72,) SMPL pose of a parameter file (see :func:`_joint_rotations` for the shapes read)."""
+    key = next((k for k in ("pose", "poses", "thetas", "fullpose") if params.get(k) is not None), None)
+    if key is not None:
+        j = _joint_rotations(params, key, where, _POSE_JOINTS)
+    elif params.get("global_orient") is not None and params.get("body_pose") is not None:
+        j = np.concatenate([_joint_rotations(params, "global_orient", where, {1: "root"}),
+                            _joint_rotations(params, "body_pose", where, _BODY_POSE_JOINTS)])
+    else:
         raise DatasetError(f"{where}: missing 'pose' (or 'poses'/'thetas', or 'global_orient' + 'body_pose')")
-    if pose.size == 69:  # body_pose without the hands
-        pose = np.concatenate([pose, np.zeros(3)])
-    if pose.size < 72:
-        raise DatasetError(f"{where}: pose: expected 72 values, got {pose.size}")
-    full = pose[:72].copy()
-    if pose.size > 72:  # SMPL+H / SMPL-X: take the 22 body joints, zero SMPL's hands
-        full[66:] = 0.0
+    n = 24 if len(j) == 24 else 22  # SMPL-H/X: the body's joints; SMPL's hands stay zero
+    full = np.zeros((24, 3))
+    full[:n] = j[:n]
+    return full.reshape(72)
+
+
+def _record_from_params(scan: Path, params: dict, where: str, k: int, scale: float) -> ScanRecord:
+    if "Rh" in params or "Th" in params:  # EasyMocap rotates and shifts after posing: not SMPL's global_orient
+        raise DatasetError(f"{where}: EasyMocap parameters (Rh/Th): convert them to SMPL's global_orient, "
+                           "body_pose, transl and betas")
+    full = _pose72(params, where)
     trans = _vec(params, ("trans", "transl"), 3, where, MAX_DISTANCE)
     betas = _vec(params, ("betas",), None, where, MAX_BETA)
     seq = str(one_value(params["sequence"], f"{where}: sequence", DatasetError)) if "sequence" in params \
         else scan.parent.name
     frame = _frame_number(params, k, where)
+    missing = tuple(n for n, x in (("trans", trans), ("betas", betas)) if x is None)
     return ScanRecord(scan=scan, pose=full, trans=np.zeros(3) if trans is None else trans, betas=betas,
-                      sequence=seq, frame=frame, scale=scale)
+                      sequence=seq, frame=frame, scale=scale, missing=missing)
 
 
 def read_scan_folder(root: Path, scale: float = 1.0) -> list[ScanRecord]:
+    """Scans and their same-stem parameters, in natural order (``take_8`` before ``take_10``); a
+    frame is the number the parameters give, else the one its name ends in (else its place)."""
     root = Path(root)
     base = root / "scans" if (root / "scans").is_dir() else root
-    meshes = sorted(p for p in base.iterdir() if p.suffix.lower() in MESH_SUFFIXES and not p.name.startswith("."))
+    meshes = sorted((p for p in base.iterdir() if p.suffix.lower() in MESH_SUFFIXES and not p.name.startswith(".")),
+                    key=lambda p: (_natural_key(p), p.name))
     if not meshes:
         raise DatasetError(f"{base}: no scans ({', '.join(MESH_SUFFIXES)})")
+    stems: dict[str, Path] = {}
+    for m in meshes:
+        if m.stem in stems:
+            raise DatasetError(f"{base}: {stems[m.stem].name} and {m.name} are two scans with the same parameters "
+                               f"({m.stem}.*): keep one of them")
+        stems[m.stem] = m
     out = []
-    for k, m in enumerate(meshes):
+    for m, num in zip(meshes, _frame_numbers(meshes)):
         params = next((m.with_suffix(s) for s in (".npz", ".json", ".pkl") if m.with_suffix(s).exists()), None)
         if params is None:
             raise DatasetError(f"{m}: no SMPL parameters beside it (expected {m.stem}.npz, .json or .pkl)")
-        rec = _record_from_params(m, _read_params(params), str(params), k, scale)
+        rec = _record_from_params(m, _read_params(params), str(params), num, scale)
         gt = root / "gt" / m.name
         out.append(rec if not gt.exists() else ScanRecord(**{**rec.__dict__, "gt": gt}))
     return out
@@ -315,40 +373,159 @@ def detect_layout(root: Path) -> str:
 
 def open_dataset(root: Path, body: BodyModel | None = None, layout: str | None = None,
                  scale: float = 1.0) -> list[ScanRecord]:
+    if not (isinstance(scale, (int, float)) and np.isfinite(scale) and scale > 0):
+        raise DatasetError(f"{root}: scale {scale!r}: expected a positive number (0.001 for millimetres); "
+                           "a negative one would mirror the scans")
     layout = layout or detect_layout(root)
     if layout == "folder":
-        return read_scan_folder(root, scale)
-    if layout == "clothseq":
-        return read_clothseq(root, scale)
-    if layout == "cape":
+        recs = read_scan_folder(root, scale)
+    elif layout == "clothseq":
+        recs = read_clothseq(root, scale)
+    elif layout == "cape":
         if body is None:
             raise DatasetError(f"{root}: CAPE needs an SMPL body model with 6890 vertices (--body)")
-        return read_cape(root, body, scale)
-    raise DatasetError(f"unknown layout {layout!r} (folder, clothseq, cape)")
+        recs = read_cape(root, body, scale)
+    else:
+        raise DatasetError(f"unknown layout {layout!r} (folder, clothseq, cape)")
+    return recs
+
+
+def dataset_names(roots: list[Path]) -> list[str]:
+    """A name per dataset folder for cache folders and sequence names: the folder's own, with a short
+    hash of its resolved path where another folder of ``roots`` has that name too (``s1/subj`` and
+    ``s2/subj``), so nothing of one is taken for the other's. The same folder twice is refused."""
+    import hashlib
+    paths = [Path(r).resolve() for r in roots]
+    for k, p in enumerate(paths):
+        if p in paths[:k]:
+            raise DatasetError(f"{roots[k]}: given twice as a dataset (as {roots[paths.index(p)]} before)")
+    names = [p.name or "root" for p in paths]
+    return [n if names.count(n) == 1 else f"{n}-{hashlib.sha256(str(p).encode()).hexdigest()[:8]}"
+            for n, p in zip(names, paths)]
+
+
+def warn_guessed(records: list[ScanRecord]) -> None:
+    """One warning for each parameter the records' files lack (``ScanRecord.missing``), naming their
+    folder: said once their scans are known to be usable (a refusal says it in its own line)."""
+    import os
+    import warnings
+    if not records:
+        return
+    root = os.path.commonpath([str(r.scan.parent) for r in records])
+    for name, guess in (("trans", "taken as zero"), ("betas", "the mean body shape is used")):
+        lack = [r.scan.name for r in records if name in r.missing]
+        if lack:
+            warnings.warn(f"{root}: {len(lack)} of {len(records)} scans' SMPL parameters have no {name} ({guess}): "
+                          f"{', '.join(lack[:3])}{', ...' if len(lack) > 3 else ''}", DatasetWarning, stacklevel=3)
 
 
 class ScanScaleError(DatasetError):
     """A scan is not in metres, or does not sit where its SMPL parameters put the body."""
 
 
-def check_scan_alignment(record: ScanRecord, vertices: np.ndarray, body: BodyModel) -> float:
-    """Compare the scan with the SMPL body its parameters pose; raise on a unit or placement mistake.
+COVERAGE_NEAR = 0.03
+"""Metres outside the scan a body point may lie and still count as covered (registration error, tight
+clothes, scanner noise)."""
+MIN_COVERAGE = 0.75
+"""Least share of the posed body's area inside the scan or within ``COVERAGE_NEAR`` of it. Aligned
+scans cover all of it (1.00 for ``ngif synth``'s, holes, skirts and dresses included: legs inside a
+skirt are inside it); 10 cm off, turned, mirrored or Z-up, 0.2-0.65."""
 
-    Returns the ratio of the scan's height to the posed body's.
-    """
-    pb = pose_body(body, record.pose, record.betas, record.trans, with_vertices=True)
-    bv = pb.vertices[0]
+# How a scan may have been exported wrongly, as the map from the right scan to the one read
+# (about their centres): tried on the body when the coverage check fails, to name the mistake.
+_MISTAKES = (
+    ("Z-up (SMPL is Y-up: export it Y-up, or rotate it -90 degrees about x)", np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]])),
+    ("Z-up (SMPL is Y-up: export it Y-up, or rotate it 90 degrees about x)", np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]])),
+    ("upside down (rotated 180 degrees about x)", np.diag([1, -1, -1])),
+    ("facing backwards (SMPL faces +Z; rotated 180 degrees about y)", np.diag([-1, 1, -1])),
+    ("mirrored left-right (x negated)", np.diag([-1, 1, 1])),
+)
+
+
+def body_coverage(body_vertices: np.ndarray, body_faces: np.ndarray, sdf: np.ndarray,
+                  near: float = COVERAGE_NEAR, index: np.ndarray | None = None) -> float:
+    """Share of the posed body's area (its vertices, each weighted by a third of its faces' area)
+    whose signed distance ``sdf`` (V,) to the scan is below ``near``: inside it, or close outside.
+    ``index``: the vertices ``sdf`` is for, when not all of them (an estimate from those)."""
+    tri = body_vertices[body_faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    w = np.bincount(body_faces.reshape(-1), np.repeat(area, 3), minlength=len(body_vertices))
+    if index is not None:
+        w = w[np.asarray(index)]
+    return float(w[np.asarray(sdf) < near].sum() / max(w.sum(), 1e-12))
+
+
+def _likely_mistake(record: ScanRecord, vertices: np.ndarray, bv: np.ndarray) -> str:
+    """What the scan's misalignment looks like: the body, centred on the scan and mapped each way a
+    scan is exported wrongly, scored by the share near a scan vertex (no winding: cheap)."""
+    from scipy.spatial import cKDTree
+    tree = cKDTree(vertices)
+    cs = 0.5 * (vertices.min(0) + vertices.max(0))
+    cb = 0.5 * (bv.min(0) + bv.max(0))
+
+    def near(p):
+        return float(np.mean(tree.query(p, distance_upper_bound=0.05)[0] < 0.05))
+    as_is = near(bv)
+    tries = [(near((bv - cb) @ R.T + cs), what) for what, R in (("", np.eye(3)),) + _MISTAKES]
+    best, what = max(tries, key=lambda t: t[0])
+    off = float(np.linalg.norm(cs - cb))
+    if best < max(as_is, tries[0][0]) + 0.15:  # no turn explains it better than a shift
+        if tries[0][0] > as_is + 0.15:
+            why_ = "its parameters have no trans" if "trans" in record.missing else "is trans (transl) this scan's?"
+            return f"the scan sits {off:.2f} m from where its parameters put the body ({why_})"
+        return "the scan and its body do not match (are the pose and trans this scan's?)"
+    return f"the scan looks {what}" + (f", its centre {off:.2f} m from the body's" if off > 0.1 else "")
+
+
+def _guessed(record: ScanRecord) -> str:
+    return (f"; its parameters have no {' or '.join(record.missing)} (trans taken as zero, betas as the mean shape)"
+            if record.missing else "")
+
+
+def check_scan_scale(record: ScanRecord, vertices: np.ndarray, body: BodyModel) -> float:
+    """The ratio of the scan's height to its posed SMPL body's; raises when it is not about 1 (a
+    unit mistake, named where it looks like one). Cheap: before any sampling."""
+    bv = pose_body(body, record.pose, record.betas, record.trans, with_vertices=True).vertices[0]
     ext_b = np.ptp(bv, axis=0).max()
     ext_s = np.ptp(vertices, axis=0).max()
     ratio = float(ext_s / max(ext_b, 1e-9))
     if not 0.6 < ratio < 1.6:
         unit = next((f" (looks like {name}: pass scale={1 / f:g})" for name, f in
                      (("millimetres", 1000), ("centimetres", 100), ("decimetres", 10), ("inches", 39.37))
-                     if 0.6 < ratio / f < 1.6), "")
+                     if 0.6 < ratio / f < 1.6), " (check its units: --scale)")
         raise ScanScaleError(f"{record.scan}: the scan is {ext_s:.3g} units across but its SMPL body is "
-                             f"{ext_b:.2f} m, {ratio:.3g}x{unit}; not training on it")
-    off = float(np.linalg.norm(vertices.mean(0) - bv.mean(0)))
-    if off > 0.3 * ext_b:
-        raise ScanScaleError(f"{record.scan}: the scan's centre is {off:.2f} m from its SMPL body's; "
-                             "check trans (or a Z-up scan?)")
+                             f"{ext_b:.2f} m, {ratio:.3g}x{unit}{_guessed(record)}; not using it")
+    return ratio
+
+
+def check_scan_alignment(record: ScanRecord, vertices: np.ndarray, body: BodyModel, faces: np.ndarray | None = None,
+                         body_sdf: np.ndarray | None = None, body_index: np.ndarray | None = None) -> float:
+    """Compare the scan with the SMPL body its parameters pose; raise on a unit or placement mistake.
+
+    The scan's height against the body's catches units (:func:`check_scan_scale`). With the scan's
+    ``faces`` (or ``body_sdf``, the body vertices' (Vb,) signed distances to the scan, or those of
+    the vertices ``body_index`` when given, which :func:`training.data.sampling.sample_scan` finds in
+    its own query), the scan must also cover
+    its body (:func:`body_coverage`): a shifted, turned, mirrored or Z-up scan does not. Without
+    either, only the centres are compared. Returns the ratio of the scan's height to the body's.
+    """
+    ratio = check_scan_scale(record, vertices, body)
+    bv = pose_body(body, record.pose, record.betas, record.trans, with_vertices=True).vertices[0]
+    guessed = _guessed(record)
+    if body_sdf is None and faces is not None:
+        from training.data.sampling import signed_distance
+        body_sdf = signed_distance(bv, vertices, faces)[0]
+    if body_sdf is None:
+        off = float(np.linalg.norm(vertices.mean(0) - bv.mean(0)))
+        if off > 0.3 * np.ptp(bv, axis=0).max():
+            raise ScanScaleError(f"{record.scan}: the scan's centre is {off:.2f} m from its SMPL body's; "
+                                 f"check trans (or a Z-up scan?){guessed}")
+        return ratio
+    share = body_coverage(bv, body.faces, body_sdf, index=body_index)
+    if share < MIN_COVERAGE:
+        hint = _likely_mistake(record, vertices, bv)
+        raise ScanScaleError(f"{record.scan}: only {share:.0%} of its SMPL body lies inside the scan or within "
+                             f"{COVERAGE_NEAR * 100:g} cm of it (expected {MIN_COVERAGE:.0%} or more): {hint}{guessed}. "
+                             "Check the units (--scale), the axes (SMPL: Y up, facing +Z) and that the pose and "
+                             "trans are this scan's; not using it")
     return ratio

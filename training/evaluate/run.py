@@ -19,7 +19,7 @@ from runtime.mesh import Mesh
 from runtime.profile import Profile, load_profile
 from runtime.surface import SurfaceConfig, frame_surface
 from training.data.meshio import load_mesh, save_mesh
-from training.data.scans import DatasetError, ScanRecord, open_dataset
+from training.data.scans import DatasetError, ScanRecord, check_scan_alignment, dataset_names, open_dataset, warn_guessed
 from training.evaluate.metrics import MetricsConfig, frame_metrics, point_to_mesh
 from training.export.profile import pose_identity
 
@@ -67,28 +67,35 @@ def _pick(records: list[ScanRecord], n: int) -> list[ScanRecord]:
 
 
 def evaluate(profile: Profile | str | Path, data: list[Path], cfg: EvalConfig = EvalConfig(),
-             mesh_dir: Path | None = None, body_path: Path | None = None, progress: bool = True) -> dict:
-    """Evaluate ``profile`` on every dataset in ``data``; returns per-frame and mean figures."""
+             mesh_dir: Path | None = None, body_path: Path | None = None, progress: bool = True,
+             layout: str | None = None, scale: float = 1.0) -> dict:
+    """Evaluate ``profile`` on every dataset in ``data`` (read as ``ngif train`` reads them: ``layout``,
+    ``scale``); returns per-frame and mean figures. Every scan evaluated is checked against its SMPL
+    body first, as for training (a millimetre or misplaced scan is refused before any figure)."""
     from tqdm import tqdm
     prof = profile if isinstance(profile, Profile) else load_profile(profile)
     body = load_body_model(body_path)
     trained = set(prof.meta.get("training_poses", []))
     todo: list[tuple[str, ScanRecord]] = []
     skipped_trained = 0
-    for root in data:
+    for root, name in zip(data, dataset_names(data)):
         root = Path(root)
         if not root.is_dir():
             raise DatasetError(f"{root}: " + ("a file, not a dataset folder" if root.exists() else "no such dataset folder"))
         keep = []
-        for r in open_dataset(root, body):
+        for r in open_dataset(root, body, layout, scale):
             if not cfg.include_trained and pose_identity(r.pose) in trained:
                 skipped_trained += 1
                 continue
             keep.append(r)
-        todo += [(root.name if len(data) > 1 else "", r) for r in _pick(keep, cfg.max_frames)]
+        todo += [(name if len(data) > 1 else "", r) for r in _pick(keep, cfg.max_frames)]
     if not todo:
         raise DatasetError(f"{', '.join(map(str, data))}: no frames to evaluate "
                            f"({skipped_trained} skipped: the profile trained on their poses)")
+    for _, rec in tqdm(todo, desc="checking scans", unit="scan", disable=not progress):
+        v, f = rec.load(body)
+        check_scan_alignment(rec, v, body, f)
+    warn_guessed([r for _, r in todo])
     keep_mesh = set(np.linspace(0, len(todo) - 1, min(cfg.preview_frames, len(todo))).round().astype(int).tolist()) \
         if cfg.preview_frames else set()
     fld = None

@@ -19,7 +19,7 @@ from runtime.body import BodyModel, load_body_model
 from runtime.fileio import check_writable
 from training.config import to_dict
 from training.data.cache import build_cache
-from training.data.scans import DatasetError, ScanRecord, open_dataset
+from training.data.scans import DatasetError, DatasetWarning, ScanRecord, dataset_names, open_dataset
 from training.export.profile import ExportError, export_profile, pose_identity
 from training.model.networks import fit_bone_radii
 from training.train.config import TrainConfig
@@ -37,26 +37,31 @@ class Dataset:
     root: Path
     records: list[ScanRecord]
     sequences: list[str]
+    name: str = ""
+    """The folder's name among the others (:func:`training.data.scans.dataset_names`): its cache folder
+    under ``--cache``."""
 
 
 def open_datasets(roots: list[Path], body: BodyModel, layout: str | None = None, scale: float = 1.0) -> list[Dataset]:
-    """Every folder's records; sequences become ``folder/sequence`` when there are several folders."""
+    """Every folder's records; sequences become ``name/sequence`` when there are several folders
+    (``name`` made unique where two folders share one)."""
     out = []
-    names = [Path(r).resolve().name for r in roots]
+    names = dataset_names(roots)
     for root, name in zip(roots, names):
         root = Path(root)
         if not root.is_dir():
             raise DatasetError(f"{root}: " + ("a file, not a dataset folder" if root.exists() else "no such dataset folder"))
         recs = open_dataset(root, body, layout, scale)
         seqs = [f"{name}/{r.sequence}" if len(roots) > 1 else r.sequence for r in recs]
-        out.append(Dataset(root, recs, seqs))
+        out.append(Dataset(root, recs, seqs, name))
     return out
 
 
-def cache_root(data: Path, override: Path | None) -> Path:
-    """Where a dataset's samples are cached: ``override/<folder>``, else ``<folder>/.ngif-cache``."""
+def cache_root(data: Path, override: Path | None, name: str | None = None) -> Path:
+    """Where a dataset's samples are cached: ``override/<name>`` (``name``: the folder's, made unique
+    among the run's datasets by :func:`open_datasets`), else ``<folder>/.ngif-cache``."""
     if override is not None:
-        return Path(override) / Path(data).resolve().name
+        return Path(override) / (name or Path(data).resolve().name)
     return Path(data) / CACHE_DIRNAME
 
 
@@ -162,7 +167,7 @@ def _sample_shard(sets, cfg: TrainConfig, info, body, cache: Path | None, progre
     scans = computed = 0
     for s in sets:
         recs = [s.records[i] for i in shard(len(s.records), info)]
-        computed += build_cache(recs, cache_root(s.root, cache), cfg.sampling, body=body,
+        computed += build_cache(recs, cache_root(s.root, cache, s.name), cfg.sampling, body=body,
                                 workers=cfg.cache_workers, progress=progress, shared=True)["computed"]
         scans += len(recs)
     return scans, computed
@@ -175,7 +180,7 @@ def cache_sets(sets: list[Dataset], cfg: TrainConfig, body: BodyModel, cache: Pa
     files: list[Path] = []
     computed = 0
     for st in sets:
-        r = build_cache(st.records, cache_root(st.root, cache), cfg.sampling, body=body,
+        r = build_cache(st.records, cache_root(st.root, cache, st.name), cfg.sampling, body=body,
                         workers=cfg.cache_workers, progress=progress, shared=shared)
         files += r["files"]
         computed += r["computed"]
@@ -226,6 +231,12 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
     betas = common_betas(records) if not cfg.model.num_betas else mean_betas(records)
     seqs = [q for s in sets for q in s.sequences]
     train_seqs, val_seqs = split_sequences(seqs, cfg.validation.sequences, cfg.validation.fraction, cfg.seed)
+    if not val_seqs and len(train_seqs) == 1 and cfg.validation.fraction > 0:
+        import warnings
+        warnings.warn(f"all {len(records)} scans are in one sequence ({train_seqs[0]}): nothing is held out for "
+                      "validation. To hold out data, give each take its own 'sequence' in its parameter files, or "
+                      "pass each take as its own --data folder (then --set validation.sequences=NAME picks one)",
+                      DatasetWarning, stacklevel=2)
     # the work folder once the data is known to be trainable: a refused run leaves nothing behind
     work.mkdir(parents=True, exist_ok=True)
     (work / "config.json").write_text(json.dumps(to_dict(cfg), indent=1))

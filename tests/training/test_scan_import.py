@@ -1,0 +1,352 @@
+"""Importing real scan datasets: alignment with the SMPL body, parameter shapes, mesh files as tools
+write them, winding, dataset names in the cache, frame numbers."""
+import json
+import struct
+import warnings
+
+import numpy as np
+import pytest
+
+from runtime.body import pose_body
+from training.data.meshio import MeshFileError, load_mesh, save_mesh
+from training.data.scans import DatasetError, ScanScaleError, check_scan_alignment, open_dataset, read_scan_folder
+
+# a unit cube: its quads outward, and as triangles
+CUBE_V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float)
+CUBE_Q = np.array([[0, 3, 2, 1], [4, 5, 6, 7], [0, 1, 5, 4], [2, 3, 7, 6], [1, 2, 6, 5], [0, 4, 7, 3]])
+CUBE_T = np.concatenate([CUBE_Q[:, [0, 1, 2]], CUBE_Q[:, [0, 2, 3]]])
+
+
+def _volume(v, f):
+    t = v[f]
+    return float(np.einsum("ij,ij->i", t[:, 0], np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])).sum() / 6)
+
+
+def _scan(root, name, body, pose, trans=(0.0, 0.0, 0.0), vertices=None, **params):
+    """A body-shaped scan ``name``.ply with its parameters (``trans`` and ``betas`` unless given None)."""
+    v = pose_body(body, pose, trans=np.asarray(trans or np.zeros(3))).vertices[0] if vertices is None else vertices
+    save_mesh(root / f"{name}.ply", v, body.faces)
+    p = {"pose": pose, "trans": None if trans is None else np.asarray(trans), "betas": np.zeros(10), **params}
+    np.savez(root / f"{name}.npz", **{k: x for k, x in p.items() if x is not None})
+    return v
+
+
+@pytest.fixture
+def posed(default_body, rng):
+    pose = rng.normal(scale=0.25, size=72)
+    pose[:3] = 0.0
+    return pose, pose_body(default_body, pose).vertices[0]
+
+
+# -- 1. the scan must cover its body ---------------------------------------------------------------
+
+def _turn(v, R):
+    c = v.mean(0)
+    return (v - c) @ np.asarray(R, float).T + c
+
+
+@pytest.mark.parametrize("mistake, message", [
+    (lambda v: v + [0.2, 0, 0], "sits 0.2. m from where its parameters put the body"),
+    (lambda v: v + [0, 0.45, 0], "sits 0.4. m from where its parameters put the body"),
+    (lambda v: _turn(v, [[1, 0, 0], [0, 0, -1], [0, 1, 0]]), "looks Z-up"),
+    (lambda v: v @ np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]]).T, "looks Z-up"),
+    (lambda v: _turn(v, np.diag([1, -1, -1])), "looks upside down"),
+    (lambda v: _turn(v, np.diag([-1, 1, -1])), "facing backwards"),
+])
+def test_a_misplaced_or_turned_scan_is_refused_saying_how(tmp_path, default_body, posed, mistake, message):
+    pose, v = posed
+    f = default_body.faces
+    rec = read_scan_folder(_dataset(tmp_path, default_body, pose))[0]
+    assert check_scan_alignment(rec, v, default_body, f) == pytest.approx(1, abs=1e-3)
+    with pytest.raises(ScanScaleError, match=rf"s.ply: only \d+% of its SMPL body lies inside .*{message}.*--scale"):
+        check_scan_alignment(rec, mistake(v), default_body, f)
+
+
+def _dataset(root, body, pose):
+    _scan(root, "s", body, pose)
+    return root
+
+
+def test_loose_clothing_covers_its_body(tmp_path, default_body, posed):
+    """Clothes 8 cm off the body everywhere (the legs in a skirt): the body is inside, far from the surface."""
+    from runtime.mesh import vertex_normals
+    pose, v = posed
+    rec = read_scan_folder(_dataset(tmp_path, default_body, pose))[0]
+    loose = v + 0.08 * vertex_normals(v, default_body.faces)
+    check_scan_alignment(rec, loose, default_body, default_body.faces)
+
+
+def test_a_z_up_dataset_is_refused_by_the_cache_before_training(tmp_path, default_body, posed):
+    from training.data.cache import build_cache
+    from training.data.sampling import SamplingConfig
+    pose, v = posed
+    (tmp_path / "d").mkdir()
+    _scan(tmp_path / "d", "000", default_body, pose, vertices=v @ np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]]).T)
+    with pytest.raises(ScanScaleError, match="000.ply: .*looks Z-up"):
+        build_cache(open_dataset(tmp_path / "d"), tmp_path / "c", SamplingConfig(surface=300, per_sigma=300),
+                    workers=1, progress=False)
+
+
+def test_missing_trans_warns_once_and_the_refusal_says_so(tmp_path, default_body, posed):
+    from training.data.cache import build_cache
+    from training.data.sampling import SamplingConfig
+    from training.data.scans import DatasetWarning
+    pose, v = posed
+    for k in range(3):
+        _scan(tmp_path, f"{k}", default_body, pose, trans=None)
+    recs = open_dataset(tmp_path)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        build_cache(recs, tmp_path / "c", SamplingConfig(surface=200, per_sigma=200, uniform=200), workers=1,
+                    progress=False)
+    said = [str(w.message) for w in caught if issubclass(w.category, DatasetWarning)]
+    assert len(said) == 1 and "3 of 3 scans' SMPL parameters have no trans (taken as zero)" in said[0]
+    with pytest.raises(ScanScaleError, match="only .* its parameters have no trans"):
+        check_scan_alignment(recs[0], v + [0.3, 0, 0], default_body, default_body.faces)
+
+
+def test_a_scale_of_zero_or_below_is_refused(tmp_path, default_body, posed, capsys):
+    from app.cli import main
+    _dataset(tmp_path, default_body, posed[0])
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(DatasetError, match="scale .*: expected a positive number"):
+            open_dataset(tmp_path, scale=bad)
+    with pytest.raises(SystemExit):
+        main(["train", "--data", str(tmp_path), "--out", str(tmp_path / "p.ngif"), "--scale", "-1"])
+    assert "argument --scale: expected a number above 0" in capsys.readouterr().err
+
+
+# -- 2. datasets of the same name ------------------------------------------------------------------
+
+def test_two_folders_of_one_name_get_their_own_cache_and_sequences(tmp_path, default_body, rng):
+    from training.train.run import cache_root, open_datasets
+    roots = []
+    for top in ("s1", "s2"):
+        (tmp_path / top / "subj").mkdir(parents=True)
+        _scan(tmp_path / top / "subj", "000000", default_body, rng.normal(scale=0.1, size=72),
+              sequence=np.str_("walk"), frame=0)
+        roots.append(tmp_path / top / "subj")
+    a, b = open_datasets(roots, default_body)
+    assert a.sequences != b.sequences and a.sequences[0].startswith("subj-") and a.sequences[0].endswith("/walk")
+    assert cache_root(a.root, tmp_path / "C", a.name) != cache_root(b.root, tmp_path / "C", b.name)
+    # one folder, or folders of other names: the cache keeps its old place
+    (one,) = open_datasets(roots[:1], default_body)
+    assert cache_root(one.root, tmp_path / "C", one.name) == tmp_path / "C" / "subj" and one.sequences == ["walk"]
+    with pytest.raises(DatasetError, match="given twice"):
+        open_datasets([roots[0], roots[0]], default_body)
+
+
+# -- 3. pose arrays of other shapes ----------------------------------------------------------------
+
+def _pose_of(tmp_path, **params):
+    (tmp_path / "m.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    np.savez(tmp_path / "m.npz", trans=np.zeros(3), betas=np.zeros(10), **params)
+    return read_scan_folder(tmp_path)[0].pose
+
+
+def test_pose_arrays_of_every_shape_tools_write(tmp_path, rng):
+    from runtime.body.rotations import axis_angle_to_matrix
+    pose = rng.normal(scale=0.3, size=72)
+    for kw in ({"pose": pose}, {"poses": pose[None]}, {"pose": pose.reshape(24, 3)}, {"thetas": pose.reshape(1, 24, 3)},
+               {"poses": axis_angle_to_matrix(pose.reshape(24, 3))},
+               {"global_orient": pose[:3], "body_pose": pose[3:]},
+               {"global_orient": axis_angle_to_matrix(pose[:3]), "body_pose": axis_angle_to_matrix(pose[3:].reshape(23, 3))}):
+        np.testing.assert_allclose(_pose_of(tmp_path, **kw), pose, atol=1e-9, err_msg=str(list(kw)))
+    smplx = np.concatenate([pose[:66], np.zeros(6)])  # SMPL-X's 21 body joints: SMPL's hands are zero
+    np.testing.assert_allclose(_pose_of(tmp_path, global_orient=pose[:3], body_pose=pose[3:66]), smplx)
+    np.testing.assert_allclose(_pose_of(tmp_path, poses=np.concatenate([pose[:66], np.ones(99)])), smplx)
+
+
+@pytest.mark.parametrize("params, message", [
+    ({"poses": np.zeros((5, 72))}, r"poses: shape \(5, 72\) holds 5 poses"),
+    ({"pose": np.zeros(69)}, r"pose: shape \(69,\): expected 72 .*body_pose without global_orient"),
+    ({"pose": np.zeros(100)}, r"pose: shape \(100,\): expected 72"),
+    ({"pose": np.full((24, 3, 3), 0.5)}, r"pose: shape \(24, 3, 3\): expected \(J, 3, 3\) rotation matrices"),
+    ({"global_orient": np.zeros(3), "body_pose": np.zeros(60)}, r"body_pose: shape \(60,\): expected 69"),
+])
+def test_other_pose_shapes_are_refused_naming_the_field_and_shape(tmp_path, params, message):
+    with pytest.raises(DatasetError, match=r"m.npz: " + message):
+        _pose_of(tmp_path, **params)
+
+
+# -- 4. winding ------------------------------------------------------------------------------------
+
+def _sphere():
+    import trimesh
+    s = trimesh.creation.icosphere(4, 0.5)
+    return np.asarray(s.vertices, float), np.asarray(s.faces)
+
+
+def test_normal_targets_point_out_whichever_way_the_faces_wind(default_body):
+    from training.data.sampling import SamplingConfig, sample_scan
+    v, f = _sphere()
+    cfg = SamplingConfig(surface=1000, per_sigma=1000, uniform=500)
+    for faces in (f, f[:, ::-1]):
+        out = sample_scan(v, faces, np.zeros(72), None, np.zeros(3), default_body, cfg)
+        p = out["near0_points"]
+        assert np.mean(np.sum(out["near0_normals"] * p / np.linalg.norm(p, axis=1)[:, None], 1)) > 0.99
+        assert np.mean(np.sum(out["surface_normals"] * out["surface_points"] / 0.5, 1)) > 0.99
+        assert np.mean((out["near1_sdf"] < 0) == (np.linalg.norm(out["near1_points"], axis=1) < 0.5)) > 0.97
+
+
+def test_faces_wound_both_ways_are_refused_naming_the_file(tmp_path, default_body):
+    from training.data.cache import _work
+    from training.data.sampling import SamplingConfig, SurfaceError, sample_scan
+    v, f = _sphere()
+    alternate = f.copy()
+    alternate[::2] = alternate[::2, ::-1]
+    half = f.copy()
+    half[v[f].mean(1)[:, 0] > 0] = half[v[f].mean(1)[:, 0] > 0][:, ::-1]
+    cfg = SamplingConfig(surface=500, per_sigma=1000, uniform=500)
+    for vv, ff in ((v, alternate), (v, half), (np.concatenate([v, v]), np.concatenate([f, f[:, ::-1] + len(v)]))):
+        with pytest.raises(SurfaceError, match="faces wind both ways"):
+            sample_scan(vv, ff, np.zeros(72), None, np.zeros(3), default_body, cfg)
+    # through the cache: one line naming the file (a body-shaped scan, half of it wound inward)
+    pose = np.zeros(72)
+    bv = pose_body(default_body, pose).vertices[0]
+    bf = default_body.faces.copy()
+    left = bv[bf].mean(1)[:, 0] > 0
+    bf[left] = bf[left][:, ::-1]
+    save_mesh(tmp_path / "h.ply", bv, bf)
+    np.savez(tmp_path / "h.npz", pose=pose, trans=np.zeros(3), betas=np.zeros(10))
+    (rec,) = open_dataset(tmp_path)
+    with pytest.raises(MeshFileError, match="h.ply: its faces wind both ways"):
+        _work((rec, cfg, None, "k", tmp_path / "out.npz", 0))
+    assert not (tmp_path / "out.npz").exists()
+
+
+# -- 5-10. mesh files as tools write them -----------------------------------------------------------
+
+def _ply_ascii(faces, vertices=CUBE_V):
+    head = ["ply", "format ascii 1.0", f"element vertex {len(vertices)}", "property float x", "property float y",
+            "property float z", f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header"]
+    rows = [" ".join(map(repr, map(float, p))) for p in vertices] + [" ".join(map(str, [len(q), *q])) for q in faces]
+    return ("\n".join(head + rows) + "\n").encode()
+
+
+def _ply_binary(faces, vertices=CUBE_V, comment=b""):
+    head = (b"ply\nformat binary_little_endian 1.0\n" + comment + f"element vertex {len(vertices)}\n".encode()
+            + b"property float x\nproperty float y\nproperty float z\n" + f"element face {len(faces)}\n".encode()
+            + b"property list uchar int vertex_indices\nend_header\n")
+    data = b"".join(struct.pack("<3f", *p) for p in vertices)
+    data += b"".join(struct.pack(f"<B{len(q)}i", len(q), *map(int, q)) for q in faces)
+    return head + data
+
+
+def test_a_truncated_ascii_ply_is_refused(tmp_path):
+    import trimesh
+    s = trimesh.creation.icosphere(3, 0.5)
+    raw = _ply_ascii(s.faces, s.vertices)
+    for cut in (0.8, 0.99):
+        (tmp_path / "cut.ply").write_bytes(raw[:int(len(raw) * cut)])
+        with pytest.raises(MeshFileError, match=r"cut.ply: the header promises .*1280 face .* truncated"):
+            load_mesh(tmp_path / "cut.ply")
+    (tmp_path / "whole.ply").write_bytes(raw.rstrip(b"\n"))  # the last line without its newline is whole
+    assert load_mesh(tmp_path / "whole.ply")[1].shape == (1280, 3)
+
+
+def test_binary_plys_trimesh_refuses_are_read(tmp_path):
+    mixed = list(CUBE_Q[:3]) + list(CUBE_T[3:6]) + list(CUBE_T[9:12])  # 3 quads and 6 triangles
+    cases = {"mixed.ply": _ply_binary(mixed), "trailing.ply": _ply_binary(CUBE_T) + b"\n",
+             "latin1.ply": _ply_binary(CUBE_T, comment="comment Scann\xe9 par Jos\xe9\n".encode("latin-1"))}
+    for name, raw in cases.items():
+        (tmp_path / name).write_bytes(raw)
+        v, f = load_mesh(tmp_path / name)
+        assert len(f) == 12 and _volume(v, f) == pytest.approx(1.0), name
+    (tmp_path / "short.ply").write_bytes(_ply_binary(mixed)[:-10])
+    with pytest.raises(MeshFileError, match="short.ply: face: element 8 of 9 runs past the file's end"):
+        load_mesh(tmp_path / "short.ply")
+
+
+def test_text_meshes_with_a_bom_or_tabs(tmp_path):
+    obj = "".join(f"v {x} {y} {z}\n" for x, y, z in CUBE_V) + "".join(
+        "f " + " ".join(str(i + 1) for i in q) + "\n" for q in CUBE_Q)
+    (tmp_path / "bom.obj").write_bytes(b"\xef\xbb\xbf" + obj.encode())
+    (tmp_path / "tabs.obj").write_text(obj.replace(" ", "\t"))
+    (tmp_path / "bom.ply").write_bytes(b"\xef\xbb\xbf" + _ply_ascii(CUBE_T))
+    for name in ("bom.obj", "tabs.obj", "bom.ply"):
+        v, f = load_mesh(tmp_path / name)
+        assert len(v) == 8 and len(f) == 12 and _volume(v, f) == pytest.approx(1.0), name
+
+
+def test_unreferenced_vertices_are_dropped(tmp_path):
+    """Left by deleting faces (a turntable) without removing their vertices: they would widen the
+    sampling box and the scale check, and a NaN among them would refuse the mesh."""
+    stray = np.array([[9.0, 9.0, 9.0], [np.nan, 0.0, 0.0]])
+    (tmp_path / "m.ply").write_bytes(_ply_ascii(CUBE_T + 1, np.concatenate([stray[:1], CUBE_V, stray[1:]])))
+    (tmp_path / "m.obj").write_text("".join(f"v {x} {y} {z}\n" for x, y, z in np.concatenate([CUBE_V, stray]))
+                                    + "".join("f " + " ".join(str(i + 1) for i in q) + "\n" for q in CUBE_T))
+    for name in ("m.ply", "m.obj"):
+        v, f = load_mesh(tmp_path / name)
+        assert np.array_equal(v, CUBE_V) and np.array_equal(f, CUBE_T), name
+    save_mesh(tmp_path / "ok.ply", CUBE_V, CUBE_T)  # a mesh without any: the same arrays as ever
+    v, f = load_mesh(tmp_path / "ok.ply")
+    assert np.array_equal(v, CUBE_V.astype(np.float32)) and np.array_equal(f, CUBE_T)
+
+
+def test_a_mesh_of_zero_area_is_refused_naming_the_file(tmp_path, default_body):
+    from training.data.sampling import SurfaceError, face_probabilities
+    (tmp_path / "flat.obj").write_text("v 0 0 0\nv 1 0 0\nv 2 0 0\nf 1 2 3\nf 1 3 2\n")
+    with pytest.raises(MeshFileError, match="flat.obj: all 2 triangles have zero area"):
+        load_mesh(tmp_path / "flat.obj")
+    with pytest.raises(SurfaceError, match="zero area"):
+        face_probabilities(CUBE_V, np.array([[0, 1, 1]]))
+
+
+# -- 11, 12. folders ---------------------------------------------------------------------------------
+
+def test_a_folders_frames_follow_the_numbers_in_the_names(tmp_path, default_body, rng):
+    for name in ("take_8", "take_9", "take_10"):
+        _scan(tmp_path, name, default_body, rng.normal(scale=0.1, size=72))
+    recs = open_dataset(tmp_path)
+    assert [(r.scan.stem, r.frame) for r in recs] == [("take_8", 8), ("take_9", 9), ("take_10", 10)]
+
+
+def test_one_scan_in_two_formats_is_refused(tmp_path, default_body, rng):
+    _scan(tmp_path, "a", default_body, rng.normal(scale=0.1, size=72))
+    (tmp_path / "a.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    with pytest.raises(DatasetError, match="a.obj and a.ply are two scans with the same parameters"):
+        open_dataset(tmp_path)
+
+
+# -- eval and bench take the dataset options train takes -------------------------------------------
+
+def test_eval_reads_and_checks_the_data_as_train_does(tmp_path, default_body, rng, capsys):
+    from app.cli import main
+    from tests.training.test_evaluate import sphere_profile
+    prof = sphere_profile(tmp_path / "s.ngif", default_body)
+    pose = rng.normal(scale=0.2, size=72)
+    (tmp_path / "mm").mkdir()
+    v = pose_body(default_body, pose).vertices[0]
+    _scan(tmp_path / "mm", "s", default_body, pose, vertices=1000 * v)
+    args = ["eval", "--profile", str(prof), "--data", str(tmp_path / "mm"), "--resolution", "32", "--samples", "2000",
+            "--body-bands", "none", "--json"]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "s.ply: the scan is " in err and "looks like millimetres" in err
+    assert main(args + ["--scale", "0.001"]) == 0
+    assert json.loads(capsys.readouterr().out)["frames"] == 1
+
+
+def test_bench_sampling_takes_the_dataset_options(tmp_path, default_body, rng, capsys):
+    from app.cli import main
+    pose = rng.normal(scale=0.2, size=72)
+    _scan(tmp_path, "s", default_body, pose, vertices=1000 * pose_body(default_body, pose).vertices[0])
+    args = ["bench", "sampling", str(tmp_path), "--points", "200", "--workers", "1", "--json"]
+    assert main(args) == 2 and "looks like millimetres" in capsys.readouterr().err
+    assert main(args + ["--scale", "0.001", "--body", str(default_body.source)]) == 0
+
+
+def test_one_sequence_trains_with_a_warning_that_nothing_is_held_out(tmp_path, default_body, rng, monkeypatch):
+    import training.train.run as run
+    from training.data.scans import DatasetWarning
+    from training.train.config import TrainConfig
+    for k in range(2):
+        _scan(tmp_path, f"{k}", default_body, rng.normal(scale=0.1, size=72))
+
+    def stop(*a, **k):
+        raise RuntimeError("stop here")
+    monkeypatch.setattr(run, "cache_sets", stop)
+    with pytest.warns(DatasetWarning, match="all 2 scans are in one sequence .*nothing is held out.*--data"), \
+            pytest.raises(RuntimeError, match="stop here"):
+        run.train_profile([tmp_path], tmp_path / "p.ngif", TrainConfig(device="cpu"), progress=False)
