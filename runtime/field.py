@@ -74,9 +74,20 @@ class FrameConstants:
     pose: np.ndarray
     """(72,) axis-angle."""
     betas: np.ndarray | None = None
+    origin: np.ndarray | None = None
+    """(3,) float64: the world point the graphs' inputs are taken relative to (the posed pelvis), so a
+    subject far from the world's 0 keeps float32's precision (the networks see only positions
+    relative to the joints and the pelvis, so the answers do not change)."""
+    local_transforms: np.ndarray | None = None
+    """(24, 4, 4) ``transforms`` with their translations relative to ``origin``."""
+    local_joints: np.ndarray | None = None
+    """(24, 3) ``joints`` relative to ``origin``."""
 
     def feeds(self) -> dict[str, np.ndarray]:
-        d = {"transforms": self.transforms, "joints": self.joints, "rest_joints": self.rest_joints, "pose": self.pose}
+        """The graphs' per-frame inputs (positions relative to ``origin``)."""
+        local = self.local_transforms is not None
+        d = {"transforms": self.local_transforms if local else self.transforms,
+             "joints": self.local_joints if local else self.joints, "rest_joints": self.rest_joints, "pose": self.pose}
         if self.betas is not None:
             d["betas"] = self.betas
         return d
@@ -94,7 +105,11 @@ def frame_constants(profile: Profile, pose: np.ndarray, trans: np.ndarray | None
     b = None
     if profile.takes_betas:
         b = f32(profile.betas if betas is None else profile.full_betas(betas))
-    return FrameConstants(transforms=f32(A[0]), joints=f32(joints[0]), rest_joints=f32(rest), pose=f32(pose), betas=b)
+    origin = np.asarray(joints[0, 0], dtype=np.float64).copy()
+    local = np.array(A[0], dtype=np.float64)
+    local[:, :3, 3] -= origin
+    return FrameConstants(transforms=f32(A[0]), joints=f32(joints[0]), rest_joints=f32(rest), pose=f32(pose), betas=b,
+                          origin=origin, local_transforms=f32(local), local_joints=f32(joints[0] - origin))
 
 
 def quantize_int8(blob: bytes) -> bytes:
@@ -231,7 +246,7 @@ class SubjectField:
         skin = None
         if self.profile.takes_body_weights and self.weights_fn is None:
             from runtime.skin import FrameSkin
-            skin = FrameSkin(self.profile, frame.transforms, None if betas is None else np.array(betas, dtype=np.float64),
+            skin = FrameSkin(self.profile, frame.local_transforms, None if betas is None else np.array(betas, dtype=np.float64),
                              tree=self.cfg.tree)
         self._skin, self.frame = skin, frame  # the body first: a frame is never paired with another's body
         return frame
@@ -247,7 +262,16 @@ class SubjectField:
             return np.asarray(self.weights_fn(points), dtype=np.float32).reshape(len(points), -1)
         if self._skin is None:
             raise RuntimeError("set_frame() first")
-        return self._skin.weights(points, cpu_cores() if workers is None else workers)
+        return self._skin.weights(self._local(points), cpu_cores() if workers is None else workers)
+
+    def _local(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) world points -> float32, relative to the frame's origin (what the graphs and this
+        frame's body take)."""
+        o = self.frame.origin
+        p = np.asarray(points).reshape(-1, 3)
+        if o is None:
+            return np.ascontiguousarray(p, dtype=np.float32)
+        return np.ascontiguousarray(p.astype(np.float64, copy=False) - o, dtype=np.float32)
 
     def _run(self, graph: str, points: np.ndarray, outputs: dict[str, int],
              per_point: dict[str, np.ndarray] | None = None) -> list[np.ndarray]:
@@ -255,7 +279,7 @@ class SubjectField:
         ``per_point``: further inputs with a row per point."""
         if self.frame is None:
             raise RuntimeError("set_frame() first")
-        pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
+        pts = self._local(points)
         outs = {k: np.empty((len(pts), w), dtype=np.float32) for k, w in outputs.items()}
         takes = self.profile.inputs[graph]
         frame_feeds = self.frame.feeds()
@@ -267,8 +291,8 @@ class SubjectField:
         derive = [k for k in ("point_weights", "body_weights") if k in takes and k not in rows]
         bounds = split_points(len(pts), self.cfg.chunk, self.workers, self.cfg.min_split)
         parallel = len(bounds) >= 2 and self.workers >= 2
-        if derive and self.weights_fn is not None:
-            w = np.ascontiguousarray(self.body_weights(pts), dtype=np.float32)
+        if derive and self.weights_fn is not None:  # the caller's function takes world points
+            w = np.ascontiguousarray(self.body_weights(points), dtype=np.float32)
             rows.update({k: w for k in derive})
             derive = []
         tree_workers = 1 if parallel else cpu_cores()

@@ -110,6 +110,26 @@ def test_blend_weights_from_outside_are_computed_once_per_call_for_all_workers(f
     f.close()
 
 
+@pytest.mark.parametrize("name", ["default", "contact"])
+def test_a_subject_far_from_the_worlds_origin_gets_the_same_field(frame, name):
+    """The graphs see positions relative to the posed pelvis: 90 km away (float32 steps of 8 mm
+    there), the field and its nearest-body-vertex weights are those at the origin."""
+    _, pose, trans, rng = frame
+    prof = load_profile(name)
+    near, far = SubjectField(prof, FieldConfig(workers=1)), SubjectField(prof, FieldConfig(workers=1))
+    shift = np.array([9e4, 0.0, -9e4])
+    near.set_frame(pose, trans)
+    far.set_frame(pose, trans + shift)
+    lo, hi = near.posed_bounds()
+    pts = lo + rng.random((4000, 3)) * (hi - lo)  # float64, as the grid makes them
+    np.testing.assert_allclose(far.sdf(pts + shift), near.sdf(pts), atol=2e-5)
+    np.testing.assert_allclose(far.normals(pts[:500] + shift), near.normals(pts[:500]), atol=1e-4)
+    if prof.takes_body_weights:
+        np.testing.assert_array_equal(far.body_weights(pts + shift), near.body_weights(pts))
+    near.close()
+    far.close()
+
+
 def test_bad_worker_counts_are_refused():
     prof = load_profile("default")
     with pytest.raises(ValueError, match="workers"):

@@ -69,7 +69,9 @@ def test_the_profile_holds_the_body_and_the_runtime_finds_the_weights_training_u
     for k in range(2):
         pose, trans = rng.normal(scale=0.3, size=72), rng.normal(scale=0.3, size=3)
         fld.set_frame(pose, trans)
-        np.testing.assert_allclose(fld._skin.vertices, pose_body(default_body, pose, trans=trans).vertices[0], atol=1e-6)
+        # the body is posed relative to the frame's origin (the posed pelvis), as the graphs' inputs are
+        np.testing.assert_allclose(fld._skin.vertices + fld.frame.origin, pose_body(default_body, pose, trans=trans).vertices[0],
+                                   atol=1e-6)
         pts = fld.frame.joints[rng.integers(0, 24, 3000)] + rng.normal(scale=0.08, size=(3000, 3))
         prior = _brute_nearest_weights(default_body, pose, trans, pts.astype(np.float32).astype(np.float64))
         np.testing.assert_array_equal(fld.body_weights(pts), prior.astype(np.float32))
