@@ -477,9 +477,12 @@ def _sign_codes(v: np.ndarray) -> np.ndarray:
     return np.packbits(v <= 0, axis=1, bitorder="little")[:, 0]
 
 
-def _track(ev: _Evaluator, vals: np.ndarray, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _track(ev: _Evaluator, vals: np.ndarray, cells: np.ndarray, known: np.ndarray | None = None
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Finest level: the cells among ``cells`` whose corner signs differ, their corners evaluated,
-    then the surface followed through faces with a sign change until no new cell turns up."""
+    then the surface followed through faces with a sign change until no new cell turns up.
+    ``known``: flat base nodes of cells already found crossed (not followed again, and part of the
+    result)."""
     shp = vals.shape
     st = _strides(shp)
     exact = ev.exact
@@ -490,6 +493,10 @@ def _track(ev: _Evaluator, vals: np.ndarray, cells: np.ndarray) -> tuple[np.ndar
 
     crossed_all = []
     cand = _unique(cells @ st, vals.size)
+    if known is not None and len(known):
+        seen[known] = True
+        crossed_all.append(known)
+        cand = cand[~seen[cand]]
     first = True
     while len(cand):
         corners = cand[:, None] + coff[None]  # (K, 8)
@@ -624,6 +631,100 @@ def track_surface(f: SdfFn, spec: GridSpec, seeds: np.ndarray, cfg: BandConfig =
     values, exact, crossed = _track(ev, vals, np.stack(np.unravel_index(start, shp), -1))
     return BandGrid(values=values, exact=exact, crossed=crossed, spec=spec, queries=sum(ev.level_queries),
                     level_queries=ev.level_queries, reused=True)
+
+
+def probe_surface(f: SdfFn, grid: BandGrid, rng: np.random.Generator, every: int = 16,
+                  reach: tuple[float, float] = (1.5, 6.0), stretch: float = 1.5, near: float = 2.0,
+                  min_probes: int = 256, chunk: int = 1 << 16) -> tuple[np.ndarray, int]:
+    """Look for surface near ``grid``'s that ``grid`` does not hold (a part that appeared apart from
+    the tracked surface): points ``reach`` cells (drawn evenly between the two) off random crossed
+    cells, along their normals either way, one per ``every`` crossed cells (``min_probes`` at
+    least), evaluated; a point where ``f`` is within ``near`` cells of zero, and no crossed cell lies
+    within ``stretch`` x |f| (plus a cell) of it, has surface nearer than any the grid holds, if the
+    field understates distances by at most ``stretch``. A learned field also dips towards zero where
+    it makes no surface yet (the precursors of its floaters), which these points find too: the
+    caller watches them. Returns the (M, 3) cells holding such points and the points evaluated."""
+    crossed = grid.crossed
+    k = len(crossed)
+    if k == 0:
+        return np.zeros((0, 3), np.int64), 0
+    spec = grid.spec
+    h = spec.spacing
+    n = min(k, max(min_probes, k // max(every, 1)))
+    pick = crossed[rng.integers(0, k, n)]
+    v = grid.values
+    cv = np.stack([v[pick[:, 0] + o[0], pick[:, 1] + o[1], pick[:, 2] + o[2]] for o in _CORNER_OFFS], 1)
+    cv = cv.astype(np.float64)
+    up = _CORNER_OFFS == 1
+    u = np.stack([cv[:, up[:, a]].mean(1) - cv[:, ~up[:, a]].mean(1) for a in range(3)], 1)
+    u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-12)
+    u *= np.where(rng.random(n) < 0.5, -1.0, 1.0)[:, None]  # outside and inside
+    u += 0.3 * rng.normal(size=(n, 3))  # and a little aside
+    u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-12)
+    r = rng.uniform(reach[0], reach[1], n)
+    p = spec.lo + (pick + 0.5) * h + u * (r * h)[:, None]
+    inside = np.all((p >= spec.lo) & (p < spec.hi), axis=1)
+    p, r = p[inside], r[inside]
+    d = np.empty(len(p), dtype=np.float32)
+    for i in range(0, len(p), chunk):
+        d[i:i + chunk] = f(p[i:i + chunk])
+    rad = stretch * np.abs(d.astype(np.float64)) / h + 1.0  # cells: where the field puts the surface
+    cand = (np.abs(d) < near * h) & (rad < r)
+    if not cand.any():
+        return np.zeros((0, 3), np.int64), len(p)
+    from scipy.spatial import cKDTree
+    pc, rad = p[cand], rad[cand]
+    dist, _ = cKDTree(crossed, balanced_tree=False, compact_nodes=False).query((pc - spec.lo) / h - 0.5)
+    explained = dist <= rad  # a crossed cell (its index is its centre, in cells) is as near as the field says
+    return np.floor((pc[~explained] - spec.lo) / h).astype(np.int64), len(p)
+
+
+def box_cells(centres: np.ndarray, radius: int) -> np.ndarray:
+    """(K, 3) cells -> the cells within about ``radius`` of them: a box of (2 radius)^3 cells around
+    each block of ``radius`` cells that holds one (at least one cell of margin on every side)."""
+    radius = max(int(radius), 1)
+    b = _unique_rows3(np.floor_divide(np.asarray(centres, dtype=np.int64), radius))
+    ax = np.arange(-radius, radius)
+    offs = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), -1).reshape(-1, 3)
+    return ((b * radius + radius // 2)[:, None, :] + offs[None]).reshape(-1, 3)
+
+
+def _unique_rows3(c: np.ndarray) -> np.ndarray:
+    if len(c) < 2:
+        return c.reshape(-1, 3)
+    return np.unique(c, axis=0)
+
+
+def extend_surface(f: SdfFn, grid: BandGrid, cells: np.ndarray, cfg: BandConfig = BandConfig()) -> BandGrid:
+    """``grid`` with the surface found in ``cells`` (K, 3 fine cells) added: their corners evaluated
+    where they are not yet, and every crossing among them that ``grid`` does not hold followed until
+    it closes (``grid``'s value arrays are updated in place)."""
+    spec = grid.spec
+    shp = tuple(int(k) for k in spec.shape)
+    st = _strides(shp)
+    cells = np.asarray(cells, dtype=np.int64).reshape(-1, 3)
+    cells = cells[np.all((cells >= 0) & (cells < np.array(shp) - 1), axis=1)]
+    if not len(cells):
+        return grid
+    ev = _Evaluator(f, spec, cfg)
+    ev.level_queries = [0] * (spec.levels + 1)
+    ev.exact = grid.exact
+    vf, ef = grid.values.reshape(-1), grid.exact.reshape(-1)
+    size = grid.values.size
+    known = grid.crossed @ st
+    flat = _unique(cells @ st, size)
+    flat = flat[~np.isin(flat, known, assume_unique=True)]
+    corners = flat[:, None] + (_CORNER_OFFS @ st)[None]
+    _evaluate_missing(ev, vf, ef, corners.reshape(-1), shp, 0)
+    hit = flat[_mixed(vf[corners])]
+    crossed = grid.crossed
+    if len(hit):
+        _, _, crossed = _track(ev, grid.values, np.stack(np.unravel_index(hit, shp), -1), known=known)
+    spent = sum(ev.level_queries)
+    lq = list(grid.level_queries) or [0]
+    lq[-1] += spent  # the finest level
+    return BandGrid(values=grid.values, exact=grid.exact, crossed=crossed, spec=spec,
+                    queries=grid.queries + spent, level_queries=lq, reused=grid.reused)
 
 
 def evaluate_mise(f: SdfFn, spec: GridSpec, chunk: int = 1 << 20) -> SparseGrid:

@@ -9,7 +9,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from runtime.field import SubjectField
-from runtime.grid import REUSE_MODES, BandConfig, BandGrid, GridSpec, evaluate_band, reuse_level, track_surface
+from runtime.grid import (REUSE_MODES, BandConfig, BandGrid, GridSpec, box_cells, evaluate_band, extend_surface,
+                          probe_surface, reuse_level, track_surface)
 from runtime.mesh import Mesh, extract_surface
 from runtime.skeleton import NUM_JOINTS
 
@@ -59,11 +60,12 @@ class SurfaceConfig:
     """With ``reuse``: "track" follows the surface from seeds (one previous crossed cell per block of
     ``2**seed_level`` fine cells, carried by its bone) at the finest level alone, and takes a full
     pass when it finds under ``min_kept`` of the previous frame's crossed cells; a part that appears
-    apart from the tracked surface (a new blob) waits for the next full pass (``full_every``): on
-    the walk at most 0.05 % of the dense mesh's area with the default profile (the model's floaters
-    near a hand; 0.17 % at 256 cells with ``--profile residual``, almost all of it a pocket inside
-    the skirt that no render shows: ``ngif bench``'s ``missing_visible_area_fraction``), for 40 %
-    fewer queries than "band". "band" re-refines the carried band from level
+    apart from the tracked surface (a new blob) is found by the probes (``probe_every``) when it
+    forms near the surface, and else waits for the next full pass (``full_every``): on the walk at
+    most 0.05 % of the dense mesh's area with the default profile (the model's floaters near a hand;
+    0.17 % at 256 cells with ``--profile residual``, almost all of it a pocket inside the skirt that
+    no render shows: ``ngif bench``'s ``missing_visible_area_fraction``), for 40 % fewer queries
+    than "band". "band" re-refines the carried band from level
     ``runtime.grid.reuse_level`` (the full pass's mesh, always)."""
     seed_level: int = 2
     """With ``reuse_mode="track"``: seeds per block of 2**seed_level fine cells (one per block)."""
@@ -73,11 +75,32 @@ class SurfaceConfig:
     its seeds lies within one seed block of the surface it found (the surface shrank: arms coming
     down beside the body, a first frame in T-pose)."""
 
+    probe_every: int = 32
+    """With ``reuse``: one probe per this many of a frame's crossed cells, looking for surface near
+    the frame's that it does not hold (``runtime.grid.probe_surface``: a part that appeared apart from
+    the tracked surface, or where the field dips towards zero without crossing yet, as a learned
+    field does where its floaters form); the cells the probes find are searched at once, and watched
+    (carried by the bones, searched again) for ``watch_frames`` frames while the field there stays
+    near zero. 0: no probes (a new part waits for the next full pass). On the key-pose motion of
+    ``scripts/keypose_motion.py`` at 256 cells it took the worst frame's missing area from 0.175 % of
+    the dense mesh (a floater of the default profile forming by the face) to 0.006 %, for 1-1.5 %
+    more queries (README, "Probes for surface that appears")."""
+    probe_period: int = 2
+    """With ``probe_every``: probe one frame in this many (the watched cells are searched every frame):
+    the probes' search for the crossed cell nearest each point that needs it is a third of their cost
+    (7 ms a frame at 256 cells)."""
+    watch_frames: int = 10
+    """With ``probe_every``: frames a probed cell stays watched (searched in a box of 4 cells around
+    it) while the field there stays within two cells of zero."""
+
     def __post_init__(self) -> None:
         if self.normal_source not in NORMAL_SOURCES:
             raise ValueError(f"normal_source: expected one of {', '.join(NORMAL_SOURCES)}, got {self.normal_source!r}")
         if self.reuse_mode not in REUSE_MODES:
             raise ValueError(f"reuse_mode: expected one of {', '.join(REUSE_MODES)}, got {self.reuse_mode!r}")
+        if self.probe_every < 0 or self.watch_frames < 0 or self.probe_period < 1:
+            raise ValueError(f"probe_every, watch_frames, probe_period: expected counts >= 0, >= 0, >= 1, got "
+                             f"{self.probe_every!r}, {self.watch_frames!r}, {self.probe_period!r}")
         if not self.normal_weight_jump > 0:
             raise ValueError(f"normal_weight_jump: expected a positive L1 distance (inf: off), got {self.normal_weight_jump!r}")
 
@@ -127,10 +150,16 @@ class SurfaceExtractor:
         self._prev: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # world cells, joints, rotations
         self._rows: np.ndarray | None = None  # NodeFeatures' node -> row buffer, kept between frames
         self._since_full = 0
+        self._watch = np.zeros((0, 3), np.int64)  # watched cells (world, the previous frame's)
+        self._watch_age = np.zeros(0, np.int64)
+        self._count = 0  # frames extracted: the probes' draws
+        if self.reuse and cfg.probe_every:
+            import scipy.spatial  # noqa: F401  (the probes' k-d tree: 0.4 s to import, now rather than in a frame)
 
     def reset(self) -> None:
         """Forget the previous frame (the next one takes a full pass)."""
         self._prev = None
+        self._watch, self._watch_age = self._watch[:0], self._watch_age[:0]
 
     def _carry(self, cells_w: np.ndarray, s: int, spec: GridSpec, max_motion: float | None = None
                ) -> np.ndarray | None:
@@ -169,6 +198,41 @@ class SurfaceExtractor:
         # The carried band is only a start: evaluate_band grows it wherever the surface reaches its edge.
         return None if c is None else _dilate(c, spec, lv, 1)
 
+    def _probe(self, grid: BandGrid, watched: np.ndarray | None, sdf, sdf_off_lattice
+               ) -> tuple[BandGrid, int, int]:
+        """Search the watched cells (carried to this frame) and the cells this frame's probes find;
+        keep watching the cells where the field stays near zero. Returns the grid, the probes'
+        evaluations and the crossed cells added."""
+        cfg, spec = self.cfg, grid.spec
+        n0, h = len(grid.crossed), spec.spacing
+        box = 2  # cells around a watched one searched
+        if watched is not None and len(watched):
+            grid = extend_surface(sdf, grid, box_cells(watched, box), cfg.band)
+        found, probes = np.zeros((0, 3), np.int64), 0
+        if self._count % cfg.probe_period == 0:
+            found, probes = probe_surface(sdf_off_lattice, grid, np.random.default_rng(self._count), every=cfg.probe_every)
+            grid.queries += probes
+        self._count += 1
+        if len(found):
+            grid = extend_surface(sdf, grid, box_cells(found, box), cfg.band)
+        keep = np.zeros(0, dtype=bool)
+        if watched is not None and len(watched):
+            c = watched
+            ok = np.all((c >= 0) & (c < np.array(spec.shape) - 1), axis=1)
+            c = np.where(ok[:, None], c, 0)
+            near = np.full(len(c), np.inf, dtype=np.float32)
+            for o in ((0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, 0, 1), (0, 1, 1), (1, 1, 1)):
+                i, j, k = c[:, 0] + o[0], c[:, 1] + o[1], c[:, 2] + o[2]
+                near = np.minimum(near, np.where(grid.exact[i, j, k], np.abs(grid.values[i, j, k]), np.inf))
+            keep = ok & (near < 2.0 * h) & (self._watch_age + 1 < cfg.watch_frames)
+            watched = watched[keep]
+        else:
+            watched = np.zeros((0, 3), np.int64)
+        self._watch = np.concatenate([watched, found])[-_WATCH_MAX:]
+        self._watch_age = np.concatenate([self._watch_age[keep] + 1 if len(keep) else np.zeros(0, np.int64),
+                                          np.zeros(len(found), np.int64)])[-_WATCH_MAX:]
+        return grid, probes, len(grid.crossed) - n0
+
     def extract(self) -> FrameSurface:
         """The surface of the frame the field is set to."""
         fld, cfg = self.field, self.cfg
@@ -191,7 +255,16 @@ class SurfaceExtractor:
                 book_ms[0] += (time.perf_counter() - t1) * 1e3
             return out
 
+        def sdf_off_lattice(p: np.ndarray) -> np.ndarray:  # probes: points that are not grid nodes
+            t = time.perf_counter()
+            out = fld.sdf(p)
+            field_ms[0] += (time.perf_counter() - t) * 1e3
+            return out
+
         start = seeds = None
+        watched = None
+        if self.reuse and cfg.probe_every and self._prev is not None and len(self._watch):
+            watched = self._carry(self._watch, 1, spec)
         if self.reuse and self._prev is not None and self._since_full < cfg.full_every:
             if cfg.reuse_mode == "track":
                 seeds = self._seeds(spec)
@@ -207,6 +280,9 @@ class SurfaceExtractor:
         if grid is None:
             grid = evaluate_band(sdf, spec, cfg.band, start=start)
             grid.queries += spent
+        probe_queries = probe_cells = 0
+        if self.reuse and cfg.probe_every:
+            grid, probe_queries, probe_cells = self._probe(grid, watched, sdf, sdf_off_lattice)
         band_ms = (time.perf_counter() - t0) * 1e3
         self._since_full = self._since_full + 1 if grid.reused else 0
         t1 = time.perf_counter()
@@ -232,13 +308,15 @@ class SurfaceExtractor:
             fr = fld.frame
             self._prev = (grid.crossed + origin, fr.joints.astype(np.float64).copy(),
                           fr.transforms[:, :3, :3].astype(np.float64).copy())
+            self._watch = self._watch + origin  # _probe left them in this spec's cells
         n = spec.shape
         return FrameSurface(
             mesh=mesh, grid=grid,
             timings={"field": field_ms[0], "grid": band_ms - field_ms[0] - book_ms[0], "mesh": mesh_ms,
                      "normals": normals_ms},
             counters={"queries": grid.queries, "normal_queries": len(mesh.vertices) if cfg.predicted_normals else 0,
-                      "normal_fallbacks": fallbacks, "contact_queries": getattr(fld, "contact_queries", 0) - contact0,
+                      "normal_fallbacks": fallbacks, "probe_queries": probe_queries, "probe_cells": probe_cells,
+                      "contact_queries": getattr(fld, "contact_queries", 0) - contact0,
                       "vertices": len(mesh.vertices), "faces": len(mesh.faces), "reused": float(grid.reused),
                       "dense_nodes": n[0] * n[1] * n[2]})
 
@@ -309,6 +387,10 @@ class NodeFeatures:
         fa += d  # (1 - t) fa + t fb
         fa[~found] = 0.0
         return fa, found
+
+
+_WATCH_MAX = 512
+"""Cells watched at most (the newest kept)."""
 
 
 def _near_share(seeds: np.ndarray, crossed: np.ndarray, block: int) -> float:

@@ -63,9 +63,13 @@ def add_arguments(p: argparse.ArgumentParser, dest_prefix: str = "") -> None:
     p.add_argument("--no-reuse", dest=d + "no_reuse", action="store_true",
                    help="a full coarse-to-fine pass every frame (no temporal reuse)")
     p.add_argument("--reuse-mode", dest=d + "reuse_mode", choices=REUSE_MODES, default="track",
-                   help="temporal reuse: track the surface from seeds (the runtime's default: a new blob waits for "
-                        "the next full pass) or re-refine the carried band (the full pass's mesh, more queries). "
+                   help="temporal reuse: track the surface from seeds (the runtime's default: a new blob is found by "
+                        "the probes, see --probe-every, or waits for the next full pass) or re-refine the carried band "
+                        "(the full pass's mesh, more queries). "
                         "Default: %(default)s")
+    p.add_argument("--probe-every", dest=d + "probe_every", metavar="N", type=bounded(int, 0, 1 << 20), default=None,
+                   help="with tracking: one probe per N crossed cells a frame, looking for surface apart from the "
+                        "tracked one (0: none, a new part waits for the next full pass; default: SurfaceConfig's)")
     p.add_argument("--normal-source", dest=d + "normal_source", choices=NORMAL_SOURCES, default="interpolated",
                    help="f_norm at the vertices on the SDF pass's blend weights and offsets interpolated along each "
                         "vertex's edge (the runtime's default; the angle to the exact path is reported), or the whole "
@@ -98,7 +102,7 @@ def run(args: argparse.Namespace, prefix: str = "") -> int:
     a = {k[len(prefix):]: v for k, v in vars(args).items() if k.startswith(prefix)} if prefix else vars(args)
     res = bench_runtime(**{k: a[k] for k in ("profile", "motion", "frames", "rate", "start", "resolutions", "dense_frames", "cube_frames",
                                                "precision", "compare", "no_reuse", "lipschitz", "coarse_lipschitz", "threads", "workers", "chunk", "cuda", "reuse_mode",
-                                               "normal_source", "live_seconds", "plot", "tree")})
+                                               "normal_source", "live_seconds", "plot", "tree", "probe_every")})
     res["command"] = getattr(args, "command_line", "")
     emit(res, args.json, _summary(res))
     return 0
@@ -137,15 +141,26 @@ def _playback_frames(n_frames: int, n: int, every: int, start: int) -> list[int]
     return [int((start + k * every) % n_frames) for k in range(max(1, n))]
 
 
-def _cell_area(mesh, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+def _cell_area(mesh, spacing: float, origin: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Triangle areas and the grid cell each came from (its centroid's cell on the world lattice of
-    ``spacing``, which every grid here is aligned to), as one int64 key per triangle."""
+    ``spacing``, which every grid here is aligned to), as one int64 key per triangle: 21 bits an
+    axis, counted from the cell ``origin`` (3,) (the compared meshes' lowest; the world's 0 is not:
+    a subject 16 km from it at 128 cells would overflow the keys)."""
     if len(mesh.faces) == 0:
         return np.zeros(0), np.zeros(0, np.int64)
     t = mesh.vertices[mesh.faces].astype(np.float64)
     area = 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
-    c = np.floor(t.mean(1) / spacing).astype(np.int64) + (1 << 20)
+    c = np.floor(t.mean(1) / spacing).astype(np.int64)
+    c -= c.min(0) if origin is None else np.asarray(origin, dtype=np.int64)
+    if c.min() < 0 or c.max() >= 1 << 21:
+        raise ValueError(f"meshes {c.max()} cells across: more than the keys hold (2**21)")
     return area, (c[:, 0] << 42) | (c[:, 1] << 21) | c[:, 2]
+
+
+def _lowest_cell(meshes, spacing: float) -> np.ndarray:
+    """(3,) the lowest cell any of ``meshes``' triangle centroids lies in."""
+    lows = [np.floor(m.vertices[m.faces].astype(np.float64).mean(1) / spacing).min(0) for m in meshes if len(m.faces)]
+    return np.min(lows, axis=0).astype(np.int64) if lows else np.zeros(3, np.int64)
 
 
 def _enclosed(mesh, points: np.ndarray) -> np.ndarray | None:
@@ -166,8 +181,9 @@ def compare_meshes(sparse, dense, spacing: float) -> dict[str, float | None]:
     (extra), as fractions of the dense mesh's area. ``hidden``: the part of ``missing`` enclosed by
     the sparse mesh (its triangles' centroids inside it), surface inside the subject that no render
     shows, such as a seam deep in the torso where the field jumps (None without libigl)."""
-    a_s, c_s = _cell_area(sparse, spacing)
-    a_d, c_d = _cell_area(dense, spacing)
+    o = _lowest_cell((sparse, dense), spacing)
+    a_s, c_s = _cell_area(sparse, spacing, o)
+    a_d, c_d = _cell_area(dense, spacing, o)
     total = float(a_d.sum()) or 1.0
     lost = ~np.isin(c_d, c_s)
     missing = float(a_d[lost].sum()) / total
@@ -392,7 +408,8 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
                   compare: str | None = None, no_reuse: bool = False, lipschitz: float | None = None,
                   coarse_lipschitz: float | None = None, threads: int = 0, chunk: int | None = None, workers: int = 0,
                   cuda: bool = False, reuse_mode: str = "track", normal_source: str = "interpolated",
-                  live_seconds: float = 4.0, plot: Path | None = None, tree: str = "auto") -> dict[str, Any]:
+                  live_seconds: float = 4.0, plot: Path | None = None, tree: str = "auto",
+                  probe_every: int | None = None) -> dict[str, Any]:
     import os
     import platform
     from runtime.poses import open_motion
@@ -426,14 +443,15 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
         band = _replace(band, coarse_lipschitz=float(coarse_lipschitz))
     from runtime.surface import SurfaceConfig
     # checks the modes before anything slow
-    timed = SurfaceConfig(band=band, reuse_mode=reuse_mode, normal_source=normal_source)
+    timed = SurfaceConfig(band=band, reuse_mode=reuse_mode, normal_source=normal_source,
+                          **({} if probe_every is None else {"probe_every": int(probe_every)}))
     flops = _flops_per_point(prof.meta)
     widths = [int((prof.meta.get("model") or {}).get("sdf_net", {}).get("width", 128))]
     peak = matmul_peak(widths[0], threads=threads)
     out: dict[str, Any] = {
         "bench": "runtime", "profile": str(prof.path), "motion": str(seq.source), "motion_frames": seq.num_frames,
         "band": {"lipschitz": band.lipschitz, "coarse_lipschitz": band.coarse_lipschitz},
-        "reuse_mode": reuse_mode, "normal_source": normal_source if prof.has_normal_head else "exact",
+        "reuse_mode": reuse_mode, "probe_every": timed.probe_every, "normal_source": normal_source if prof.has_normal_head else "exact",
         "frames": idx, "every": every, "playback_fps": round(seq.fps / every, 2), "precision": precision, "reuse": not no_reuse, "providers": list(fld.providers), "workers": fld.workers,
         "nearest_vertex_tree": _tree_used(prof, tree),
         "cpu_count": os.cpu_count(), "machine": platform.machine(),
@@ -458,6 +476,9 @@ def bench_runtime(profile: str = "default", motion: Path | None = None, frames: 
             "normal_fallbacks_per_frame": round(float(np.mean([r.get("normal_fallbacks", 0) for r in rows])), 1),
             # points run through a graph a second time, with their contact skinning (model.contact_radius)
             "contact_queries_per_frame": int(np.mean([r.get("contact_queries", 0) for r in rows])),
+            # points probed for surface apart from the tracked one, and the crossed cells they added
+            "probe_queries_per_frame": int(np.mean([r.get("probe_queries", 0) for r in rows])),
+            "probe_cells": int(sum(r.get("probe_cells", 0) for r in rows)),
             "query_fraction": round(float((q / dn).mean()), 5), "query_fraction_max": round(float((q / dn).max()), 5),
             "query_fraction_of_cube": round(float(q.mean() / (res + 1) ** 3), 5),
             "dense_nodes": int(dn.mean()), "reused_frames": int(sum(r["reused"] for r in rows)),

@@ -81,6 +81,16 @@ def test_compare_meshes_measures_missing_and_extra_area():
     assert c["hidden"] == 0.0  # beside the sparse patch, not inside anything
 
 
+@pytest.mark.parametrize("offset", [-9e4, -2e4, 2e4, 9e4])
+def test_compare_meshes_anywhere_in_the_world(offset):
+    g = np.stack(np.meshgrid(np.arange(6), np.arange(6), indexing="ij"), -1).reshape(-1, 2) * 0.01 + 0.003
+    v = np.concatenate([g, np.full((len(g), 1), 0.0043)], 1)
+    f = np.array([(i * 6 + j, i * 6 + j + 1, (i + 1) * 6 + j) for i in range(5) for j in range(5)], np.int32)
+    v = v + np.round(np.array([offset, 0.0, offset]) / 0.01) * 0.01  # whole cells (float64 vertices)
+    c = compare_meshes(Mesh(v, f[5:]), Mesh(v, f), 0.01)  # 16 km from the world's 0 the keys overflowed: 0 %
+    assert c["missing"] == pytest.approx(0.2) and c["extra"] == 0.0
+
+
 def test_compare_meshes_tells_hidden_missing_surface_from_visible():
     """Missing surface inside the sparse mesh (a pocket deep in the body) counts as hidden; a piece
     outside it (a floater) does not."""

@@ -214,25 +214,32 @@ class TwoSpheresField(MovingSphereField):
         return d.astype(np.float32)
 
 
-def test_tracking_follows_every_part_and_full_passes_find_new_ones():
+@pytest.mark.parametrize("probe_every", [0, 32])
+def test_tracking_follows_every_part_and_full_passes_find_new_ones(probe_every):
     from runtime.grid import track_surface
     from runtime.surface import SurfaceConfig, SurfaceExtractor, grid_for_frame
     fld = TwoSpheresField(appear=12)
     cfg = SurfaceConfig(resolution=64, levels=3, band=BandConfig(lipschitz=1.0, coarse_lipschitz=1.0),
-                        predicted_normals=False, full_every=10, min_kept=0.5, reuse_mode="track")
+                        predicted_normals=False, full_every=10, min_kept=0.5, reuse_mode="track",
+                        probe_every=probe_every, probe_period=1)
     ex = SurfaceExtractor(fld, cfg)
-    kinds = []
+    kinds, found, whole = [], [], []
     for k in range(25):
         fld.step(k)
         s = ex.extract()
         kinds.append(s.grid.reused)
+        found.append(s.counters["probe_cells"])
         dense = crossed_cells(evaluate_dense(fld.sdf, grid_for_frame(fld, cfg)))
         got = set(map(tuple, s.grid.crossed))
-        if 12 <= k < 22:  # the new small sphere: missed until the full pass (frame 22)
-            assert got < dense, f"frame {k}"
-        else:
-            assert got == dense, f"frame {k}"
+        assert got <= dense, f"frame {k}"
+        whole.append(got == dense)
     assert kinds == [False] + [True] * 10 + [False] + [True] * 10 + [False] + [True] * 2
+    assert all(whole[:12])
+    # the new small sphere (5 cells off the first): without probes, missed until the full pass
+    # (frame 22); the probes find it within a few frames, and it is tracked from then on
+    first = whole.index(True, 12)
+    assert first == 22 if not probe_every else (12 < first <= 15 and all(whole[first:])), whole
+    assert sum(found[:12]) == 0 and (sum(found[12:22]) > 0) == bool(probe_every)  # nothing on the exact spheres
     # Seeds that miss the surface walk to it; seeds far from any surface find nothing.
     fld.appear = None
     spec = grid_for_frame(fld, cfg)
@@ -240,6 +247,59 @@ def test_tracking_follows_every_part_and_full_passes_find_new_ones():
     some = np.array(sorted(dense)[::50]) + [3, -2, 2]  # off the surface by a few cells
     assert set(map(tuple, track_surface(fld.sdf, spec, some).crossed)) == dense
     assert len(track_surface(fld.sdf, spec, np.array([[0, 0, 0]])).crossed) == 0
+
+
+def test_probes_find_surface_apart_from_the_grid_and_nothing_on_an_exact_field():
+    from runtime.grid import box_cells, extend_surface, probe_surface, track_surface
+    spec = spec_for(spacing=0.02, levels=3)
+    big = lambda p: sphere(p, c=(0.0, 0.0, 0.0), r=0.25)  # noqa: E731
+
+    def both(p):  # and a small sphere 3 cells off the big one, which no seed on the big one reaches
+        return np.minimum(big(p), np.linalg.norm(p - [0.0, 0.0, 0.25 + 0.06 + 0.04], axis=1) - 0.04)
+
+    on_big = np.array(sorted(crossed_cells(evaluate_dense(big, spec))))
+    want = crossed_cells(evaluate_dense(both, spec))
+    g = track_surface(both, spec, on_big[::40])
+    assert set(map(tuple, g.crossed)) < want  # tracking alone misses it
+    found, probes = probe_surface(both, g, np.random.default_rng(0), every=1)
+    assert probes > 0 and len(found)
+    assert np.all(np.linalg.norm(spec.lo + (found + 0.5) * spec.spacing - [0, 0, 0.35], axis=1) < 0.15)
+    q0 = g.queries
+    g = extend_surface(both, g, box_cells(found, 2))
+    assert set(map(tuple, g.crossed)) == want and g.queries > q0
+    # an exact distance has no point nearer zero than the surface it holds: nothing found
+    g = track_surface(big, spec, on_big[::40])
+    assert len(probe_surface(big, g, np.random.default_rng(0), every=1)[0]) == 0
+    assert extend_surface(big, g, np.zeros((0, 3), np.int64)) is g
+
+
+@pytest.mark.parametrize("probe_every", [0, 32])
+def test_a_hollow_opening_under_the_surface_is_found_by_the_probes(probe_every):
+    from runtime.surface import SurfaceConfig, SurfaceExtractor, grid_for_frame
+    fld = MovingSphereField(radius=0.3)
+    cfg = SurfaceConfig(resolution=64, levels=3, band=BandConfig(lipschitz=1.0, coarse_lipschitz=1.0),
+                        predicted_normals=False, full_every=1000, reuse_mode="track", probe_every=probe_every)
+    ex = SurfaceExtractor(fld, cfg)
+    plain = fld.sdf
+    missed = []
+    for k in range(16):
+        fld.set(0.01 * k, 0.0)
+        r = max(0.0, 0.008 * (k - 4))  # from frame 5 a void grows 4 cells under the surface
+        c = fld.centre + [0.0, 0.3 - 0.12, 0.0]
+        fld.sdf = (lambda p, r=r, c=c: np.maximum(plain(p), (r - np.linalg.norm(p - c, axis=1)).astype(np.float32))
+                   if r > 0 else plain(p))
+        s = ex.extract()
+        assert s.grid.reused == (k > 0)
+        dense = crossed_cells(evaluate_dense(fld.sdf, grid_for_frame(fld, cfg)))
+        got = set(map(tuple, s.grid.crossed))
+        assert got <= dense
+        missed.append(len(dense - got))
+    assert missed[:5] == [0] * 5
+    if probe_every:
+        first = next(k for k in range(5, 16) if missed[k] == 0)
+        assert first <= 10 and not any(missed[first:]), missed  # found within a few frames, then tracked
+    else:
+        assert all(m > 0 for m in missed[5:]), missed  # tracking alone never finds it
 
 
 def test_tracking_falls_back_to_a_full_pass_when_a_part_is_lost():
