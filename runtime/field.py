@@ -99,6 +99,10 @@ def frame_constants(profile: Profile, pose: np.ndarray, trans: np.ndarray | None
     pose = np.asarray(pose, dtype=np.float64).reshape(-1)
     if pose.shape != (POSE_DIM,):
         raise ValueError(f"pose: expected {POSE_DIM} values, got {pose.shape}")
+    if betas is not None and not profile.takes_betas and not np.allclose(profile.full_betas(betas), profile.betas):
+        # its networks learned one body: another skeleton under them makes no surface worth showing
+        raise ValueError(f"betas: {profile.path} is a single-subject profile (its body shape is fixed); "
+                         "pass betas=None")
     rest = profile.rest_joints_for(betas)
     joints, A = pose_joints(rest, pose, trans, profile.parents)
     f32 = lambda a: np.ascontiguousarray(a, dtype=np.float32)  # noqa: E731

@@ -130,6 +130,17 @@ def test_a_subject_far_from_the_worlds_origin_gets_the_same_field(frame, name):
     far.close()
 
 
+def test_a_single_subject_profile_refuses_other_body_shapes(frame):
+    _, pose, trans, _ = frame
+    prof = load_profile("default")
+    assert not prof.takes_betas
+    f = SubjectField(prof, FieldConfig(workers=1))
+    f.set_frame(pose, trans, prof.betas)  # its own shape is fine
+    with pytest.raises(ValueError, match="betas: .*single-subject profile"):
+        f.set_frame(pose, trans, np.full(10, 3.0))  # once a silently reshaped skeleton: 56 faces at +10
+    f.close()
+
+
 def test_bad_worker_counts_are_refused():
     prof = load_profile("default")
     with pytest.raises(ValueError, match="workers"):
