@@ -172,6 +172,8 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
             if c in bvh_of and np.linalg.norm(rest[bvh_of[c]] - rest[bvh_of[j]]) > eps \
                     and np.linalg.norm(J[c] - J[j]) > 1e-6:
                 out.append(c)
+            elif c in bvh_of and JOINT_NAMES[j] in ("left_collar", "right_collar"):
+                continue  # a collar of no length: see the plan below
             else:
                 stack.extend(children_of(c))
         return out
@@ -194,6 +196,14 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
             continue
         b = bvh_of[j]
         kids = effective_children(j)
+        if not kids and JOINT_NAMES[j] in ("left_collar", "right_collar") and p >= 0:
+            # The rig's collar has no length (it sits on the shoulder), so its rotation moves nothing
+            # there: SMPL's collar stays with its parent and the upper arm aims the arm. (Aimed at the
+            # elbow instead, it took the upper arm's rotation: raising the arm 60 degrees lifted
+            # SMPL's shoulder 14 cm.)
+            plan.append(("inherit",))
+            R0[j] = R0[p]
+            continue
         v_rest = _unit(np.stack([rest[bvh_of[c]] - rest[b] for c in kids])) if kids else None
         if kids and torso == "rest" and JOINT_NAMES[j] in TORSO_JOINTS:
             u = v_rest @ heading.T

@@ -128,6 +128,26 @@ CONVENTIONS: dict[str, dict[str, str]] = {
                   "{S}Collar": "{s}_collar", "{S}Shoulder": "{s}_shoulder", "{S}Elbow": "{s}_elbow",
                   "{S}Wrist": "{s}_wrist"}),
     },
+    # Xsens MVN's segment names (its FBX/MVNX names, which some BVH exports keep): Pelvis, L5, L3,
+    # T12, T8, Neck, Head, LeftShoulder (the collar), LeftUpperArm, LeftForeArm, LeftHand,
+    # LeftUpperLeg, LeftLowerLeg, LeftFoot, LeftToe; four lumbar/thoracic segments for SMPL's three
+    # spine joints (L3 folds into L5's).
+    "xsens_segments": {
+        "Pelvis": "pelvis", "L5": "spine1", "T12": "spine2", "T8": "spine3", "Neck": "neck", "Head": "head",
+        **_sided({"{S}Shoulder": "{s}_collar", "{S}UpperArm": "{s}_shoulder", "{S}ForeArm": "{s}_elbow",
+                  "{S}Hand": "{s}_wrist", "{S}UpperLeg": "{s}_hip", "{S}LowerLeg": "{s}_knee", "{S}Foot": "{s}_ankle",
+                  "{S}Toe": "{s}_foot"}),
+    },
+    # Blender's Rigify (the metarig, or its deform bones with the DEF- prefix cut): the spine is one
+    # chain numbered from the hips (spine) through the chest (spine.003) and the neck (.004, .005)
+    # to the head (.006); sides are .L / .R.
+    "rigify": {
+        "spine": "pelvis", "spine.001": "spine1", "spine.002": "spine2", "spine.003": "spine3",
+        "spine.004": "neck", "spine.006": "head",
+        **_sided({"thigh.{C}": "{s}_hip", "shin.{C}": "{s}_knee", "foot.{C}": "{s}_ankle", "toe.{C}": "{s}_foot",
+                  "shoulder.{C}": "{s}_collar", "upper_arm.{C}": "{s}_shoulder", "forearm.{C}": "{s}_elbow",
+                  "hand.{C}": "{s}_wrist"}),
+    },
     # CMU's own ASF bone names, as amc2bvh-style converters name the BVH joints (root, lfemur, ...).
     # A BVH joint sits where its ASF bone starts: lfemur on the hip, ltibia on the knee, lfoot on
     # the ankle, lhumerus on the shoulder. As in cmu_mb (the same skeleton renamed): lhipjoint, the
@@ -177,9 +197,11 @@ CONVENTIONS: dict[str, dict[str, str]] = {
 """Convention name -> {BVH joint name: SMPL joint name}. Where two tables match a rig equally
 well the one listed first wins."""
 
-_PREFIX = re.compile(r"^(mixamorig\d*[:_]|[A-Za-z0-9_ ]+:|[mf]_avg_|bip\d+[ _]|(j_)?bip_(?=[clr]_))", re.IGNORECASE)
+_PREFIX = re.compile(r"^(mixamorig\d*[:_]|[A-Za-z0-9_ ]+:|[mf]_avg_|bip\d+[ _]|(j_)?bip_(?=[clr]_)|(def|org)-)",
+                     re.IGNORECASE)
 """Rig prefixes cut before matching: Mixamo's, a namespace, SMPL exporters' m_avg_, 3ds Max
-Biped's Bip01 / Bip001 / Bip002 (space or underscore), VRoid's J_Bip_ (before C_ / L_ / R_)."""
+Biped's Bip01 / Bip001 / Bip002 (space or underscore), VRoid's J_Bip_ (before C_ / L_ / R_),
+Rigify's DEF- / ORG-."""
 
 
 def without_namespace(names: list[str]) -> list[str]:
@@ -193,6 +215,26 @@ def without_namespace(names: list[str]) -> list[str]:
     if cut <= 1 or any(len(n.strip()) <= cut for n in names):
         return list(names)
     return [n.strip()[cut:] for n in names]
+
+
+_NO_SUFFIX = {"l", "r", "left", "right", "end", "nub", "site", "twist", "roll"}
+
+
+def _without_suffix(names: list[str]) -> list[str]:
+    """The names with a suffix most of them share cut off: DeepMotion's ``l_upleg_JNT``,
+    ``hips_JNT``, ... (its ``root`` has none) -> ``l_upleg``, ``hips``; a word of two letters or more
+    after the last ``_``, ``-`` or ``.``, on at least half of four or more joints, never a side (``.L``)
+    or a number (``.001``)."""
+    if len(names) < 4:
+        return list(names)
+    tails = [re.split(r"[_.-]", n.strip())[-1] if re.search(r"[_.-]", n.strip()) else "" for n in names]
+    words = [t for t in tails if len(t) >= 2 and t.isalpha() and t.lower() not in _NO_SUFFIX]
+    if not words:
+        return list(names)
+    top = max(set(words), key=words.count)
+    if words.count(top) * 2 < len(names):
+        return list(names)
+    return [n.strip()[:-len(top) - 1] if t == top and len(n.strip()) > len(top) + 1 else n for n, t in zip(names, tails)]
 
 
 def normalize_name(name: str) -> str:
@@ -263,7 +305,7 @@ def fuzzy_map(names: list[str], parents: list[int] | np.ndarray) -> dict[str, st
             yield i
 
     part: dict[int, str] = {}
-    for i, n in enumerate(without_namespace(names)):
+    for i, n in enumerate(_without_suffix(without_namespace(names))):
         base = _PREFIX.sub("", n.strip())
         side, rest = _side_and_part(base)
         if not rest or _SKIP.intersection(_words(base)):
@@ -288,9 +330,13 @@ def fuzzy_map(names: list[str], parents: list[int] | np.ndarray) -> dict[str, st
             picks["spine2"] = spines[k // 2]
         for smpl, i in picks.items():
             part[i] = smpl
-    if "pelvis" not in part.values() and names:  # the root stands for the pelvis
+    if "pelvis" not in part.values() and names:
+        # the joint both hips and the spine hang from (DeepMotion's hips_JNT under a floor-level
+        # root), else the root
+        named = {names[i]: w for i, w in part.items()}
+        anc = _hips_ancestor(named, names, parents)
         roots = [i for i, p in enumerate(parents) if p < 0]
-        part.setdefault(roots[0], "pelvis")
+        part.setdefault(names.index(anc) if anc is not None else roots[0], "pelvis")
     out: dict[str, str] = {}
     for i in sorted(part, key=lambda i: depth[i]):
         if part[i] in JOINT_INDEX and part[i] not in out.values():
@@ -325,7 +371,7 @@ def _best_map(names: list[str], parents: list[int] | np.ndarray | None) -> tuple
             best, best_score, best_map = conv, score, matched
     if parents is not None and len(best_map) < 20 and not has_mixamo:
         guess = fuzzy_map(names, parents)
-        if len(guess) >= len(best_map) + 3 and "pelvis" in guess.values():
+        if len(guess) >= len(best_map) + 3 and ("pelvis" in guess.values() or "pelvis" not in best_map.values()):
             best, best_map = "names", guess
     if parents is not None and "pelvis" not in best_map.values():
         root = _hips_ancestor(best_map, names, parents)

@@ -273,3 +273,27 @@ def test_any_joint_names_map_a_pelvis_or_say_why():
         assert "pelvis" in jm.values() and set(jm) <= set(names)
         assert len(set(jm.values())) == len(jm)  # one BVH joint per SMPL joint
     check()
+
+
+def test_a_collar_of_no_length_stays_with_the_chest(tmp_path, rng, default_body):
+    """A rig whose collar sits on its shoulder (LeftShoulder at LeftArm's place) turns nothing there,
+    so SMPL's collar must not turn either: aimed at the elbow, it took the upper arm's rotation
+    (raising the arm 60 degrees lifted SMPL's shoulder 14 cm) and put the shoulder line 32 degrees
+    off on average."""
+    from runtime.skeleton import JOINT_INDEX
+    joints, _ = build_skeleton(default_body, "mixamo")
+    names = [n for n, _, _ in joints]
+    for side in ("Left", "Right"):
+        c, a = names.index(f"{side}Shoulder"), names.index(f"{side}Arm")
+        joints[c] = (joints[c][0], joints[c][1], joints[c][2] + joints[a][2])
+        joints[a] = (joints[a][0], joints[a][1], np.zeros(3))
+    channels, frames = random_motion(joints, rng, frames=20)
+    path = tmp_path / "zero_collar.bvh"
+    write_bvh(path, joints, channels, frames)
+    motion = load_bvh(path)
+    seq = retarget_bvh(motion, default_body)
+    pose = seq.poses.reshape(-1, 24, 3)
+    for side in ("left", "right"):
+        assert np.degrees(np.linalg.norm(pose[:, JOINT_INDEX[f"{side}_collar"]], axis=1)).max() < 1e-6
+    err = direction_errors(seq, motion, default_body, origin="pelvis")
+    assert err.mean() < 1.0 and err.max() < 5.0, (err.mean(), err.max())

@@ -206,3 +206,41 @@ def test_an_unknown_root_name_above_the_hips_and_spine_is_the_pelvis(tmp_path, r
     names.update({"pelvis": "Root", "spine1": "Spine", "spine2": "Spine1", "spine3": "Spine2", "neck": "Neck",
                   "head": "Head"})
     _check(_write(tmp_path, rng, default_body, names), default_body, names, "mixamo")
+
+
+# DeepMotion Animate 3D: every joint but the floor-level root ends in _JNT (cut as a shared suffix),
+# and the pelvis is hips_JNT, which both hips and the spine hang from, not the root.
+DEEPMOTION = {"pelvis": "hips_JNT", "spine1": "spine_JNT", "spine2": "spine1_JNT", "spine3": "spine2_JNT",
+              "neck": "neck_JNT", "head": "head_JNT",
+              **_sided({"hip": "{c}_upleg_JNT", "knee": "{c}_leg_JNT", "ankle": "{c}_foot_JNT", "foot": "{c}_toebase_JNT",
+                        "collar": "{c}_shoulder_JNT", "shoulder": "{c}_arm_JNT", "elbow": "{c}_forearm_JNT",
+                        "wrist": "{c}_hand_JNT"})}
+# Blender's Rigify metarig (its deform bones have DEF- before these names): one spine chain
+# numbered from the hips, spine.005 the upper neck.
+RIGIFY = {"pelvis": "spine", "spine1": "spine.001", "spine2": "spine.002", "spine3": "spine.003", "neck": "spine.004",
+          "head": "spine.006",
+          **_sided({"hip": "thigh.{C}", "knee": "shin.{C}", "ankle": "foot.{C}", "foot": "toe.{C}",
+                    "collar": "shoulder.{C}", "shoulder": "upper_arm.{C}", "elbow": "forearm.{C}", "wrist": "hand.{C}"})}
+# Xsens MVN's segment names; L3 folds into L5 (SMPL has three spine joints for its four).
+MVN_SEGMENTS = {"pelvis": "Pelvis", "spine1": "L5", "spine2": "T12", "spine3": "T8", "neck": "Neck", "head": "Head",
+                **_sided({"hip": "{S}UpperLeg", "knee": "{S}LowerLeg", "ankle": "{S}Foot", "foot": "{S}Toe",
+                          "collar": "{S}Shoulder", "shoulder": "{S}UpperArm", "elbow": "{S}ForeArm", "wrist": "{S}Hand"})}
+
+
+def test_deepmotion_names_with_their_suffix_and_floor_root(tmp_path, rng, default_body):
+    """Refused before ("no leg": the _JNT suffix hid every knee and arm), and the floor-level root
+    taken for the pelvis sank the body a metre."""
+    _check(_write(tmp_path, rng, default_body, DEEPMOTION, root="root"), default_body, DEEPMOTION, "names")
+
+
+@pytest.mark.parametrize("prefix", ["", "DEF-"])
+def test_rigify_names(tmp_path, rng, default_body, prefix):
+    """Refused before: every spine.NNN counted as spine, leaving no pelvis, neck or head."""
+    names = {k: prefix + v for k, v in RIGIFY.items()}
+    _check(_write(tmp_path, rng, default_body, names, extra={"head": prefix + "spine.005"}), default_body, names, "rigify")
+
+
+def test_xsens_segment_names(tmp_path, rng, default_body):
+    """Before, L5/L3/T12/T8 were no spine joint to the name fallback: SMPL's spine stayed straight."""
+    _check(_write(tmp_path, rng, default_body, MVN_SEGMENTS, extra={"spine2": "L3"}), default_body, MVN_SEGMENTS,
+           "xsens_segments")
