@@ -519,10 +519,13 @@ class FrameLoop:
             d: dict[str, Any] = {"frames": self._frames, "skipped": self._skipped, "running": self.running,
                                  "error": None if self._error is None else f"{type(self._error).__name__}: "
                                                                           f"{self._error}"}
-        d["fps"] = _rate([r.published_at for r in recent], len(recent) - 1)
+        # While the loop runs the rates are over the window up to now, so they fall when the source
+        # stops (they stayed at their last value before: 31 meshes/s ten seconds into silence).
+        now = monotonic() if d["running"] else None
+        d["fps"] = _rate([r.published_at for r in recent], len(recent) - 1, now)
         # poses per second the source delivered: arrival numbers over the arrival times of the taken ones
         d["source_fps"] = _rate([r.published_at - r.latency_ms * 1e-3 for r in recent],
-                                max(0, recent[-1].arrival - recent[0].arrival) if len(recent) >= 2 else 0)
+                                max(0, recent[-1].arrival - recent[0].arrival) if len(recent) >= 2 else 0, now)
         d["latency_ms"] = _summary([r.latency_ms for r in recent])
         d["compute_ms"] = _summary([r.compute_ms for r in recent])
         keys = [k for k in STAGES if any(k in r.timings for r in recent)]
@@ -546,11 +549,14 @@ def _summary(values: list[float]) -> dict[str, float] | None:
     return {"mean": float(a.mean()), "p50": float(p50), "p95": float(p95), "max": float(a.max())}
 
 
-def _rate(times: list[float], events: int) -> float | None:
-    """``events`` per second over the span of ``times`` (None without a span)."""
-    if len(times) < 2 or times[-1] <= times[0]:
+def _rate(times: list[float], events: int, now: float | None = None) -> float | None:
+    """``events`` per second over the span of ``times``, to ``now`` when given (None without a span)."""
+    if len(times) < 2:
         return None
-    return float(events / (times[-1] - times[0]))
+    end = times[-1] if now is None else max(times[-1], now)
+    if end <= times[0]:
+        return None
+    return float(events / (end - times[0]))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -166,8 +166,7 @@ def open_live(url: str):
     """A started live source for ``url`` (tcp://, udp:// native protocol; vmc:// VMC over UDP)."""
     from runtime.poses.frame import PoseSourceError
     from runtime.poses.socket_source import SocketConfig, SocketPoseSource, parse_url
-    from urllib.parse import urlparse
-    scheme = urlparse(url).scheme.lower()  # as parse_url reads it: TCP:// is tcp://
+    scheme = url.partition("://")[0].lower() if "://" in url else ""  # as parse_url reads it: TCP:// is tcp://
     if scheme not in ("tcp", "udp", "vmc"):
         raise PoseSourceError(f"{url}: expected tcp://HOST:PORT, udp://HOST:PORT or vmc://HOST:PORT")
     if scheme == "vmc":
@@ -177,11 +176,20 @@ def open_live(url: str):
     return SocketPoseSource(SocketConfig(url)).start()
 
 
+def listening_at(src, url: str) -> str:
+    """``url`` with the address ``src`` is bound to (the port the system picked for port 0)."""
+    addr = getattr(src, "address", None)
+    if not (isinstance(addr, tuple) and len(addr) >= 2):
+        return url
+    host = f"[{addr[0]}]" if ":" in str(addr[0]) else addr[0]
+    return f"{url.partition('://')[0].lower()}://{host}:{addr[1]}"
+
+
 def run_listen(args: argparse.Namespace) -> int:
     import sys
     import time
     src = open_live(args.url)
-    print(f"listening on {args.url} (Ctrl-C to stop)", file=sys.stderr)
+    print(f"listening on {listening_at(src, args.url)} (Ctrl-C to stop)", file=sys.stderr)
     t0 = last = time.monotonic()
     count = 0
     try:
@@ -194,7 +202,7 @@ def run_listen(args: argparse.Namespace) -> int:
                 pose = "none yet" if f is None else f"t={f.t:.3f} trans=({f.trans[0]:.2f}, {f.trans[1]:.2f}, {f.trans[2]:.2f})"
                 print(f"{count / (now - last):6.1f} poses/s  newest {pose}  dropped {st['dropped']} "
                       f"(malformed {st['malformed']}, NaN {st['non_finite']}, oversized {st['oversized']}, "
-                      f"stale {st['stale']})", flush=True)
+                      f"stale {st['stale']}, overflow {st['overflow']})", flush=True)
                 count, last = 0, now
     except KeyboardInterrupt:
         pass

@@ -51,12 +51,14 @@ def add_parser(sub) -> None:
 def open_source(args: argparse.Namespace, speed: float = 1.0):
     """(source, label, parents of the retargeted body) for --motion/--listen/--vmc (the walk by default)."""
     if args.listen:
-        from app.verbs.motion import open_live
-        return open_live(args.listen), args.listen
+        from app.verbs.motion import listening_at, open_live
+        src = open_live(args.listen)
+        return src, listening_at(src, args.listen)
     if args.vmc is not None:
-        from app.verbs.motion import open_live
+        from app.verbs.motion import listening_at, open_live
         url = "vmc://127.0.0.1" + ("" if args.vmc < 0 else f":{args.vmc}")
-        return open_live(url), url
+        src = open_live(url)
+        return src, listening_at(src, url)
     from runtime import bundled
     from runtime.poses import open_motion
     from runtime.stream import SequencePlayer

@@ -35,11 +35,24 @@ def run(args: argparse.Namespace) -> int:
     from app.verbs.motion import bvh_options
     seq = open_motion(args.file, fps=args.fps, **bvh_options(args))
     kind = socket.SOCK_STREAM if proto == "tcp" else socket.SOCK_DGRAM
-    sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, kind)
-    try:
-        sock.connect((host, port))
+    sock, err = None, None
+    try:  # every address the host has, IPv6 or IPv4 (localhost may be ::1 first)
+        infos = socket.getaddrinfo(host, port, type=kind)
     except OSError as e:
-        print(f"ngif send: error: cannot connect to {args.to} ({e.strerror})", file=sys.stderr)
+        infos, err = [], e
+    for family, type_, proto_, _, addr in infos:
+        s = socket.socket(family, type_, proto_)
+        try:
+            s.connect(addr)
+        except OSError as e:
+            s.close()
+            err = e
+            continue
+        sock = s
+        break
+    if sock is None:
+        print(f"ngif send: error: cannot connect to {args.to} ({getattr(err, 'strerror', None) or err})",
+              file=sys.stderr)
         return 2
     sent, t0, loop_offset = 0, time.monotonic(), 0.0
     try:

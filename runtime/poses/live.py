@@ -39,7 +39,11 @@ class LiveStats:
     stale: int = 0
     """Older than the newest pose already delivered (out of order)."""
     overflow: int = 0
-    """Dropped because the consumer did not drain fast enough."""
+    """Dropped because the consumer did not drain fast enough, or (UDP, on Linux) by the system when
+    the socket's receive buffer was full."""
+    restarts: int = 0
+    """Poses more than ``PoseMailbox.restart_after`` seconds older than the newest, taken as the
+    sender's clock starting again (a restarted sender, a looping file), not dropped as stale."""
     refused_peers: int = 0
     """Connections turned away (too many at once)."""
     internal_errors: int = 0
@@ -143,6 +147,13 @@ class PoseMailbox:
             setattr(self.stats, kind, getattr(self.stats, kind) + 1)
             self.stats.last_error = why
 
+    def reject_many(self, kind: str, n: int, why: str) -> None:
+        """``n`` messages dropped at once for ``kind`` (datagrams the system dropped, counted late)."""
+        with self._lock:
+            self.stats.received += n
+            setattr(self.stats, kind, getattr(self.stats, kind) + n)
+            self.stats.last_error = why
+
     def internal_error(self, where: str) -> None:
         """A bug of ours while handling a message: print its traceback the first time, count it, go on."""
         with self._lock:
@@ -162,6 +173,7 @@ class PoseMailbox:
                 self.stats.stale += 1
                 self.stats.last_error = f"{peer}: t={frame.t:g} is older than the newest pose ({self._latest_t:g})"
                 return False
+            self.stats.restarts += frame.t < self._latest_t
             self._latest, self._latest_t = frame, frame.t
             self._accepted += 1
             self._arrival = Arrival(frame, self._accepted, monotonic())

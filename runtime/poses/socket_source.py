@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import selectors
 import socket
+import sys
 import threading
 from dataclasses import dataclass
 from urllib.parse import urlparse
@@ -22,6 +23,8 @@ from runtime.poses.frame import PoseFrame, PoseSourceError
 from runtime.poses.live import LiveSource, MessageError, PoseMailbox, frame_from_message, monotonic
 
 DEFAULT_PORT = 9750
+UDP_RECEIVE_BUFFER = 4 << 20
+"""Bytes asked of the kernel for a UDP socket's receive buffer (it caps the ask at net.core.rmem_max)."""
 
 
 @dataclass(frozen=True)
@@ -46,7 +49,10 @@ def parse_url(url: str, schemes: tuple[str, ...] = ("tcp", "udp"), default_port:
               ) -> tuple[str, str, int]:
     """(scheme, host, port) of ``SCHEME://HOST:PORT``; errors name the URL."""
     expected = " or ".join(f"{s}://HOST:PORT" for s in schemes)
-    u = urlparse(url)
+    try:
+        u = urlparse(url)
+    except ValueError:  # "Invalid IPv6 URL": a bracket left open
+        raise PoseSourceError(f"{url}: expected {expected} (an IPv6 host in brackets: [::1])") from None
     try:
         port = u.port if u.port is not None else default_port
     except ValueError:  # a port out of range or not a number
@@ -75,7 +81,11 @@ def _decode_msgpack(raw: bytes):
 
 
 def _is_msgpack_start(b: int) -> bool:
-    return 0x80 <= b <= 0x8F or b in (0xDE, 0xDF)  # a msgpack map
+    """Whether a message whose first byte (after whitespace) is ``b`` is msgpack: JSON text starts
+    with printable ASCII (``{``, or garbage) or a UTF-8 byte-order mark (0xEF); msgpack's maps,
+    arrays and the rest of its non-ASCII types start at 0x80 and up (a stream whose first message
+    is an array, not a map, is still a msgpack stream)."""
+    return b >= 0x80 and b != 0xEF
 
 
 def _deliver(box: PoseMailbox, peer: str, decode) -> bool:
@@ -107,6 +117,8 @@ class TcpStream:
         self.mode: str | None = None
         self.skipping = False  # inside an oversized line: discard up to the next newline
         self.unpacker = None
+        self.fed = 0  # bytes given to the unpacker
+        self.done = 0  # where its last whole message ended
         self.last_pose = monotonic()
         """When this peer's last pose was taken (its connection time before the first)."""
 
@@ -119,8 +131,21 @@ class TcpStream:
             self.mode = "msgpack" if _is_msgpack_start(stripped[0]) else "json"
             if self.mode == "msgpack":
                 import msgpack
-                self.unpacker = msgpack.Unpacker(raw=False, max_buffer_size=self.cfg.max_message)
+                # a message at the limit, and the next piece fed behind it (see _feed_msgpack)
+                self.unpacker = msgpack.Unpacker(raw=False, max_buffer_size=2 * self.cfg.max_message + 16)
+                data = stripped  # whitespace before a msgpack stream is no message (0x20 is the integer 32)
         return self._feed_msgpack(data) if self.mode == "msgpack" else self._feed_json(data)
+
+    def close(self) -> None:
+        """The peer went away: what it left unfinished is counted (a last JSON line without its
+        newline is a whole message, and taken)."""
+        if self.mode == "json" and self.buf.strip() and not self.skipping:
+            line, self.buf = bytes(self.buf), bytearray()
+            _deliver(self.box, self.peer, lambda: _decode_json(line))
+        elif self.mode == "msgpack" and self.unpacker is not None and self.fed > self.done:
+            self.box.reject("malformed", f"{self.peer}: a msgpack message cut off when the peer disconnected "
+                                         f"({self.fed - self.done} bytes)")
+            self.done = self.fed
 
     def _feed_json(self, data: bytes) -> bool:
         while data:
@@ -143,24 +168,40 @@ class TcpStream:
         return True
 
     def _feed_msgpack(self, data: bytes) -> bool:
+        """Feed the stream in pieces of at most ``max_message`` bytes, taking the whole messages after
+        each: only a message that is itself over the limit overflows the unpacker (before, a
+        message pending when 64 KiB more arrived did, and the peer was dropped as "oversized").
+        A msgpack stream has no message boundaries to skip to, so such a message, or a corrupt
+        stream, ends the connection."""
         import msgpack
-        try:
-            self.unpacker.feed(data)
-        except msgpack.BufferFull:
-            self.box.reject("oversized", f"{self.peer}: msgpack message over {self.cfg.max_message} bytes; "
-                                         "peer dropped")
-            return False
-        while True:
+        view, step = memoryview(data), self.cfg.max_message
+        for i in range(0, len(view), step):
+            piece = view[i:i + step]
             try:
-                obj = next(self.unpacker)
-            except StopIteration:
-                return True
-            except Exception as e:  # a corrupt stream cannot be resynchronised
-                self.box.reject("malformed", f"{self.peer}: bad msgpack stream ({e.__class__.__name__}); "
-                                             "peer dropped")
+                self.unpacker.feed(piece)
+            except msgpack.BufferFull:  # cannot happen with the pending check below; kept as a guard
+                self.box.reject("oversized", f"{self.peer}: msgpack message over {step} bytes; peer dropped")
                 return False
-            if _deliver(self.box, self.peer, lambda: obj):
-                self.last_pose = monotonic()
+            self.fed += len(piece)
+            while True:
+                try:
+                    obj = next(self.unpacker)
+                except StopIteration:
+                    break
+                except Exception as e:  # a corrupt stream cannot be resynchronised
+                    self.box.reject("malformed", f"{self.peer}: bad msgpack stream ({e.__class__.__name__}); "
+                                                 "peer dropped")
+                    return False
+                # (the unpacker's tell() is exact only after a whole message: it counts a partial one's bytes)
+                size, self.done = self.unpacker.tell() - self.done, self.unpacker.tell()
+                if size > step:  # whole, so the stream goes on after it
+                    self.box.reject("oversized", f"{self.peer}: msgpack message of {size} bytes, over {step}")
+                elif _deliver(self.box, self.peer, lambda: obj):
+                    self.last_pose = monotonic()
+            if self.fed - self.done > step:  # the message under way is over the limit already
+                self.box.reject("oversized", f"{self.peer}: msgpack message over {step} bytes; peer dropped")
+                return False
+        return True
 
 
 class SocketPoseSource(LiveSource):
@@ -177,7 +218,22 @@ class SocketPoseSource(LiveSource):
         self.box = PoseMailbox(capacity=cfg.queue)
         kind = socket.SOCK_STREAM if self.proto == "tcp" else socket.SOCK_DGRAM
         self.sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, kind)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self._kernel_dropped = 0
+        self._rxq_ovfl = None
+        if self.proto == "tcp":  # a TCP port in TIME_WAIT rebinds; on UDP it would let two listeners share a port
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        else:
+            try:  # room for a burst (the kernel caps it at its rmem_max)
+                self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RECEIVE_BUFFER)
+            except OSError:
+                pass
+            opt = getattr(socket, "SO_RXQ_OVFL", 40 if sys.platform.startswith("linux") else None)
+            try:  # Linux counts the datagrams it dropped for a full buffer; each recvmsg carries the count
+                if opt is not None:
+                    self.sock.setsockopt(socket.SOL_SOCKET, opt, 1)
+                    self._rxq_ovfl = opt
+            except OSError:
+                pass
         try:
             self.sock.bind((host, port))
         except OSError as e:
@@ -253,17 +309,29 @@ class SocketPoseSource(LiveSource):
             return
         except OSError:
             data = b""
-        if not data or not self._peers[conn].feed(data):
+        stream = self._peers[conn]
+        if not data or not stream.feed(data):
+            if not data:
+                stream.close()
             sel.unregister(conn)
             self._peers.pop(conn, None)
             conn.close()
 
     def _read_datagrams(self, size: int) -> None:
+        anc = socket.CMSG_SPACE(4) if self._rxq_ovfl is not None else 0
         for _ in range(256):  # bounded work per wake-up so close() stays responsive under a flood
             try:
-                data, addr = self.sock.recvfrom(size)
+                data, ancdata, _, addr = self.sock.recvmsg(size, anc)
             except (BlockingIOError, InterruptedError):
                 return
+            for level, kind, cdata in ancdata:
+                if level == socket.SOL_SOCKET and kind == self._rxq_ovfl and len(cdata) >= 4:
+                    total = int.from_bytes(cdata[:4], sys.byteorder)
+                    if total > self._kernel_dropped:
+                        self.box.reject_many("overflow", total - self._kernel_dropped,
+                                             f"{self.cfg.url}: {total - self._kernel_dropped} datagrams dropped by "
+                                             "the system (its receive buffer was full)")
+                        self._kernel_dropped = total
             handle_datagram(data, _peer_name(addr), self.cfg, self.box)
 
 

@@ -421,3 +421,18 @@ def test_run_sequence_makes_every_frame_in_order():
 def test_frame_loop_config_is_frozen():
     with pytest.raises(Exception):
         FrameLoopConfig().poll_s = 1.0  # type: ignore[misc]
+
+
+def test_the_rates_fall_when_the_source_stops():
+    """They were over the last results' own span, so ten seconds into silence the HUD still said
+    31 meshes/s; while the loop runs they are over the window up to now."""
+    src = ManualSource()
+    with FrameLoop(src, sleeping_produce(0)) as loop:
+        for i in range(1, 21):
+            src.offer(i)
+            loop.wait_result(2.0, after=i - 2)
+            time.sleep(0.01)
+        busy = loop.stats()["fps"]
+        time.sleep(0.6)  # the source stops
+        quiet = loop.stats()["fps"]
+    assert busy > 20 and quiet < busy / 2, (busy, quiet)

@@ -461,3 +461,75 @@ def test_vmc_rotations_are_taken_from_unitys_t_pose_onto_the_bodys_rest(default_
     thigh, shin = (unit(P[JI[b]] - P[JI[a]]) for a, b in (("right_hip", "right_knee"), ("right_knee", "right_ankle")))
     assert np.degrees(np.arccos(thigh @ shin)) == pytest.approx(90.0, abs=0.5)
     assert np.degrees(np.arccos(unit(P[JI["left_ankle"]] - P[JI["left_knee"]]) @ [0, -1, 0])) < 0.5
+
+
+def test_a_msgpack_stream_in_bursts_and_one_oversized_message_keep_the_peer():
+    """Before, a message pending when 64 KiB more arrived overflowed the unpacker: the peer was
+    dropped as "oversized" after 245 of 524 poses (ngif send --speed 0). A whole message over the
+    limit is now skipped and the stream goes on; one still arriving past the limit ends the peer."""
+    import msgpack
+    with SocketPoseSource(SocketConfig("tcp://127.0.0.1:0")) as src:
+        good = [encode_frame(PoseFrame(_pose(i), np.zeros(3), t=float(i)), "msgpack") for i in range(600)]
+        big = msgpack.packb({"pose": [0.0] * 72, "t": 600.5, "pad": "x" * 70_000})
+        last = encode_frame(PoseFrame(_pose(601), np.zeros(3), t=601.0), "msgpack")
+        _stream_tcp(src.address, [b"".join(good), big[:30_000], big[30_000:], last])
+        assert _wait_for(src, 602)
+        st = src.stats()
+        assert st["delivered"] == 601 and st["oversized"] == 1, st
+        assert round(src.latest().pose[5] * 1e3) == 601
+    with SocketPoseSource(SocketConfig("tcp://127.0.0.1:0")) as src:
+        with socket.create_connection(src.address) as c:
+            c.sendall(good[0] + big[:68_000])  # still arriving, over the limit already
+            assert _wait_until(lambda: src.stats()["oversized"] == 1)
+            assert _wait_until(lambda: c.recv(1) == b"")  # the peer was let go
+        assert src.stats()["delivered"] == 1
+
+
+def test_a_msgpack_stream_whose_first_message_is_no_map_or_follows_a_space():
+    """The first byte chose the format: an array first made the connection JSON, and every later
+    msgpack pose was lost as "not JSON"; a space before the stream was read as the integer 32."""
+    import msgpack
+    for lead in (msgpack.packb([1, 2, 3]), b" \r\n"):
+        with SocketPoseSource(SocketConfig("tcp://127.0.0.1:0")) as src:
+            msgs = [encode_frame(PoseFrame(_pose(i), np.zeros(3), t=float(i)), "msgpack") for i in range(10)]
+            _stream_tcp(src.address, [lead + msgs[0]] + msgs[1:])
+            assert _wait_until(lambda: src.stats()["delivered"] == 10)
+            assert src.stats()["malformed"] == (1 if lead.strip() else 0), src.stats()
+
+
+def test_what_a_peer_leaves_unfinished_is_counted():
+    """A last JSON line without its newline is a whole pose; a msgpack message cut off is malformed
+    (both were dropped uncounted)."""
+    with SocketPoseSource(SocketConfig("tcp://127.0.0.1:0")) as src:
+        _stream_tcp(src.address, [encode_frame(PoseFrame(_pose(7), np.zeros(3), t=1.0)).rstrip(b"\n")])
+        assert _wait_until(lambda: src.stats()["delivered"] == 1)
+        _stream_tcp(src.address, [encode_frame(PoseFrame(_pose(8), np.zeros(3), t=2.0), "msgpack")[:300]])
+        assert _wait_until(lambda: src.stats()["malformed"] == 1)
+        assert "cut off" in src.stats()["last_error"]
+
+
+def test_a_udp_port_in_use_is_refused_and_a_burst_fits_the_buffer():
+    with SocketPoseSource(SocketConfig("udp://127.0.0.1:0")) as src:
+        with pytest.raises(PoseSourceError, match="cannot listen"):  # SO_REUSEADDR let two UDP listeners share it
+            SocketPoseSource(SocketConfig(f"udp://127.0.0.1:{src.address[1]}"))
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        for i in range(500):  # as fast as the loop goes, 700 bytes each
+            s.sendto(encode_frame(PoseFrame(_pose(i), np.zeros(3), t=float(i)), "msgpack"), src.address)
+        s.close()
+        assert _wait_until(lambda: src.stats()["received"] >= 500)
+        st = src.stats()
+        assert st["delivered"] + st["overflow"] == 500  # whatever the system dropped is counted
+
+
+def test_a_malformed_ipv6_address_is_a_clear_error():
+    with pytest.raises(PoseSourceError, match=r"tcp://\[::1:9: expected tcp://HOST:PORT"):
+        SocketPoseSource(SocketConfig("tcp://[::1:9"))
+
+
+def test_a_pose_far_older_than_the_newest_restarts_the_stream_and_is_counted():
+    from runtime.poses.live import PoseMailbox
+    box = PoseMailbox()
+    for t in (10.0, 9.5, 8.9, 9.0):
+        box.offer(PoseFrame(_pose(0), np.zeros(3), t=t))
+    st = box.snapshot()
+    assert st["stale"] == 1 and st["restarts"] == 1 and box.latest().t == 9.0
