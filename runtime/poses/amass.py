@@ -14,7 +14,7 @@ import numpy as np
 from runtime.body.lbs import shape_body
 from runtime.body.model import BodyModel, load_body_model
 from runtime.fileio import float_array, is_number, one_value, read_npz, save_npz
-from runtime.poses.frame import (MAX_BETA, TO_Y_UP, PoseSequence, PoseSourceError, check_pose_arrays, check_up,
+from runtime.poses.frame import (PoseSourceWarning, MAX_BETA, TO_Y_UP, PoseSequence, PoseSourceError, check_pose_arrays, check_up,
                                  rotate_world)
 from runtime.skeleton import NUM_BODY_JOINTS, POSE_DIM, Z_UP_TO_Y_UP
 FPS_KEYS = ("mocap_framerate", "mocap_frame_rate", "fps")
@@ -109,7 +109,10 @@ def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | Non
 
     rate_key = next((k for k in FPS_KEYS if k in data), None)
     if rate_key is None:
-        raise PoseSourceError(f"{path}: no frame rate (expected one of {', '.join(FPS_KEYS)})")
+        raise PoseSourceError(f"{path}: no frame rate (expected one of {', '.join(FPS_KEYS)}; add the source's, e.g. "
+                              f"in Python: d = dict(np.load(f)); d['mocap_framerate'] = 30.0; np.savez(f, **d))")
+    if np.asarray(data[rate_key]).dtype == bool:
+        raise PoseSourceError(f"{path}: {rate_key}: expected frames a second, got a boolean")
     rate = floats(rate_key).reshape(-1)
     if rate.size != 1:
         raise PoseSourceError(f"{path}: {rate_key}: expected one number, got shape {data[rate_key].shape}")
@@ -126,6 +129,7 @@ def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | Non
         up, up_from = str(one_value(data["up"], f"{path}: up", PoseSourceError)).lower(), "file"
     elif up == "auto":
         up, up_from = "z", "no 'up' key: AMASS's"
+        _warn_if_not_amass(path, layout, full, trans)
 
     if up not in TO_Y_UP:
         raise PoseSourceError(f"{path}: up: expected one of {', '.join(TO_Y_UP)}, got {up!r}")
@@ -134,6 +138,28 @@ def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | Non
     seq = PoseSequence(poses=full, trans=trans, fps=rate, betas=betas, source=str(path),
                        meta=dict(layout=layout, gender=gender, source_fps=rate, up_in_file=up, up_from=up_from))
     return seq.resample(fps) if fps else seq
+
+
+def _warn_if_not_amass(path: Path, layout: str, poses: np.ndarray, trans: np.ndarray) -> None:
+    """Read as AMASS's (Z up, metres), say so where the file looks like another tool's: plain SMPL
+    poses (AMASS publishes SMPL+H and SMPL-X) whose body stands along the file's Y (AIST++, camera
+    frames), or translations no capture volume holds (AIST++'s smpl_trans is in centimetres)."""
+    import warnings
+    if layout == "smpl" and len(poses):
+        from runtime.body.rotations import axis_angle_to_matrix
+        k = np.linspace(0, len(poses) - 1, min(len(poses), 64)).astype(int)
+        up = np.median(axis_angle_to_matrix(poses[k, :3])[:, :, 1], axis=0)  # the body's own up, in the file
+        up /= max(float(np.linalg.norm(up)), 1e-12)
+        if abs(up[1]) > 0.8 and abs(up[2]) < 0.5:
+            sign = "" if up[1] > 0 else "=-"
+            warnings.warn(f"{path}: read as AMASS's Z-up (no 'up' key), but the body stands along the file's "
+                          f"{'+' if up[1] > 0 else '-'}Y: pass --up{sign or ' '}y if it lies down", PoseSourceWarning,
+                          stacklevel=4)
+    reach = float(np.abs(trans).max()) if len(trans) else 0.0
+    if reach > 50.0:
+        warnings.warn(f"{path}: translations reach {reach:.3g} m, more than a capture volume: not metres? "
+                      "(AIST++'s smpl_trans is in centimetres: divide it by smpl_scaling)", PoseSourceWarning,
+                      stacklevel=4)
 
 
 AMASS_BETAS = 16
@@ -153,12 +179,20 @@ def save_amass(seq: PoseSequence, path: str | Path, body: BodyModel | None = Non
     N = poses.shape[0]
     smplh = np.zeros((N, 156))
     smplh[:, :3 * NUM_BODY_JOINTS] = poses[:, :3 * NUM_BODY_JOINTS]
-    b = np.zeros(max(AMASS_BETAS, 0 if seq.betas is None else len(seq.betas)))
-    if seq.betas is not None:
-        b[:len(seq.betas)] = seq.betas
+    betas, extra = seq.betas, {}
+    if betas is not None and (seq.meta or {}).get("layout") == "smplx":
+        # SMPL-X's shape space is not SMPL+H's: AMASS's tools would pose an SMPL+H body with them
+        import warnings
+        warnings.warn(f"{path}: the source's betas are SMPL-X's, which SMPL+H does not share: written as "
+                      "betas_smplx, with the mean shape in betas", PoseSourceWarning, stacklevel=2)
+        extra["betas_smplx"] = np.asarray(betas, dtype=np.float64)
+        betas = None
+    b = np.zeros(max(AMASS_BETAS, 0 if betas is None else len(betas)))
+    if betas is not None:
+        b[:len(betas)] = betas
     gender = (seq.meta or {}).get("gender") or "neutral"
-    out = dict(poses=smplh, poses_smpl=poses, trans=trans, betas=b,
-               num_betas=np.int64(0 if seq.betas is None else len(seq.betas)),
+    out = dict(poses=smplh, poses_smpl=poses, trans=trans, betas=b, **extra,
+               num_betas=np.int64(0 if betas is None else len(betas)),
                dmpls=np.zeros((N, AMASS_DMPLS)), mocap_framerate=np.float64(seq.fps), gender=np.str_(gender),
                up=np.str_("z"))
     if joints is not None:

@@ -177,3 +177,50 @@ def test_a_written_file_is_read_by_amass_tools_as_amass(tmp_path, walk_seq, defa
     betas = np.linspace(-1, 1, 10)
     save_amass(replace(walk_seq, betas=betas), path, body=default_body)
     np.testing.assert_allclose(load_amass(path, body=default_body).betas, betas)
+
+
+def test_a_plain_smpl_file_of_another_tool_is_read_as_amass_with_a_warning(tmp_path, rng, default_body):
+    """AIST++-like (N, 72) poses standing along the file's Y, translations in centimetres: read as
+    AMASS's Z-up metres as documented, but said (it came out lying down 83 m away, silently)."""
+    from runtime.poses.frame import PoseSourceWarning
+    poses = rng.normal(scale=0.05, size=(20, 72))  # the root's turn small: the body stands along +Y
+    path = tmp_path / "aist.npz"
+    np.savez(path, poses=poses, trans=np.tile([0.0, 90.0, 8000.0], (20, 1)), fps=60.0)
+    with pytest.warns(PoseSourceWarning) as w:
+        seq = load_amass(path, body=default_body)
+    said = " ".join(str(x.message) for x in w)
+    assert "--up y" in said and "not metres" in said and seq.meta["up_in_file"] == "z"
+    # AMASS's own layout, a body standing along Z: nothing to say
+    up_z = poses.copy()
+    up_z[:, :3] = matrix_to_axis_angle(Z_UP_TO_Y_UP.T @ axis_angle_to_matrix(poses[:, :3]))
+    smplh = np.zeros((20, 156))
+    smplh[:, :66] = up_z[:, :66]
+    np.savez(tmp_path / "amass.npz", poses=smplh, trans=rng.normal(size=(20, 3)), mocap_framerate=120.0)
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        load_amass(tmp_path / "amass.npz", body=default_body)
+        np.savez(tmp_path / "plain_z.npz", poses=up_z, trans=np.zeros((20, 3)), fps=30.0)
+        load_amass(tmp_path / "plain_z.npz", body=default_body)
+
+
+def test_a_frame_rate_missing_or_boolean_says_what_to_do(tmp_path):
+    np.savez(tmp_path / "a.npz", poses=np.zeros((3, 72)), trans=np.zeros((3, 3)))
+    with pytest.raises(PoseSourceError, match=r"a.npz: no frame rate .*mocap_framerate'\] = 30"):
+        open_motion(tmp_path / "a.npz")
+    np.savez(tmp_path / "b.npz", poses=np.zeros((3, 72)), trans=np.zeros((3, 3)), mocap_framerate=np.array(True))
+    with pytest.raises(PoseSourceError, match="b.npz: mocap_framerate: expected frames a second, got a boolean"):
+        open_motion(tmp_path / "b.npz")  # read as 1 fps before
+
+
+def test_converting_smplx_keeps_its_betas_apart_from_smplhs(tmp_path, motion, default_body):
+    from runtime.poses.frame import PoseSourceWarning
+    N = 5
+    root, body = np.zeros((N, 3)), np.zeros((N, 63))
+    np.savez(tmp_path / "x.npz", poses=np.zeros((N, 165)), root_orient=root, pose_body=body, trans=np.zeros((N, 3)),
+             betas=np.linspace(-1, 1, 300), mocap_frame_rate=60.0)
+    seq = load_amass(tmp_path / "x.npz", body=default_body)
+    with pytest.warns(PoseSourceWarning, match="SMPL-X's"):
+        save_amass(seq, tmp_path / "out.npz", body=default_body)
+    out = np.load(tmp_path / "out.npz")
+    assert not out["betas"].any() and out["betas_smplx"].shape == (300,) and int(out["num_betas"]) == 0
