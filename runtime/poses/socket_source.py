@@ -318,10 +318,14 @@ class SocketPoseSource(LiveSource):
             conn.close()
 
     def _read_datagrams(self, size: int) -> None:
-        anc = socket.CMSG_SPACE(4) if self._rxq_ovfl is not None else 0
+        counted = self._rxq_ovfl is not None and hasattr(self.sock, "recvmsg")  # no recvmsg on Windows
+        anc = socket.CMSG_SPACE(4) if counted else 0
         for _ in range(256):  # bounded work per wake-up so close() stays responsive under a flood
             try:
-                data, ancdata, _, addr = self.sock.recvmsg(size, anc)
+                if counted:
+                    data, ancdata, _, addr = self.sock.recvmsg(size, anc)
+                else:
+                    (data, addr), ancdata = self.sock.recvfrom(size), []
             except (BlockingIOError, InterruptedError):
                 return
             for level, kind, cdata in ancdata:
