@@ -67,6 +67,22 @@ def _dataset(root, body, pose):
     return root
 
 
+def test_a_scan_whose_arms_are_posed_otherwise_is_refused_by_its_arm(tmp_path, default_body):
+    """An A-pose scan fitted in a T-pose: 86 % of the whole body covered passed; an arm 31 %."""
+    from runtime.skeleton import JOINT_INDEX
+    t_pose = np.zeros(72)
+    a_pose = t_pose.copy()
+    a_pose[3 * JOINT_INDEX["left_shoulder"] + 2] = -np.deg2rad(45)
+    a_pose[3 * JOINT_INDEX["right_shoulder"] + 2] = np.deg2rad(45)
+    v = pose_body(default_body, a_pose).vertices[0]
+    rec = read_scan_folder(_dataset(tmp_path, default_body, t_pose))[0]
+    with pytest.raises(ScanScaleError, match=r"s.ply: only \d+% of its SMPL body's (left|right) arm lies inside"):
+        check_scan_alignment(rec, v, default_body, default_body.faces)
+    (tmp_path / "a").mkdir()
+    a_fit = read_scan_folder(_dataset(tmp_path / "a", default_body, a_pose))[0]
+    check_scan_alignment(a_fit, v, default_body, default_body.faces)  # fitted as it stands: fine
+
+
 def test_loose_clothing_covers_its_body(tmp_path, default_body, posed):
     """Clothes 8 cm off the body everywhere (the legs in a skirt): the body is inside, far from the surface."""
     from runtime.mesh import vertex_normals
@@ -198,9 +214,28 @@ def test_faces_wound_both_ways_are_refused_naming_the_file(tmp_path, default_bod
     half = f.copy()
     half[v[f].mean(1)[:, 0] > 0] = half[v[f].mean(1)[:, 0] > 0][:, ::-1]
     cfg = SamplingConfig(surface=500, per_sigma=1000, uniform=500)
-    for vv, ff in ((v, alternate), (v, half), (np.concatenate([v, v]), np.concatenate([f, f[:, ::-1] + len(v)]))):
+    for vv, ff in ((v, alternate), (v, half)):
         with pytest.raises(SurfaceError, match="faces wind both ways"):
             sample_scan(vv, ff, np.zeros(72), None, np.zeros(3), default_body, cfg)
+    # double-sided, each face also reversed (on its own vertices, or on the same ones): the winding
+    # number is 0 everywhere, which read as wound inward (normals turned, every sign "outside")
+    for vv, ff in ((np.concatenate([v, v]), np.concatenate([f, f[:, ::-1] + len(v)])),
+                   (v, np.concatenate([f, f[:, ::-1]]))):
+        with pytest.raises(SurfaceError, match="nothing is inside it: 0% .*double-sided|duplicated back faces"):
+            sample_scan(vv, ff, np.zeros(72), None, np.zeros(3), default_body, cfg)
+    # A double-sided scan whose vertex normals cancel to zero (a tight-clothed one did) and whose
+    # winding number is 0 everywhere: every sample outside, none on a face's front; it read as wound
+    # inward throughout (normals turned, 45 % of the signs wrong)
+    from training.data.sampling import check_winding
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(2000, 3))
+    c = p * 0.99
+    with pytest.raises(SurfaceError, match="nothing is inside it: 0%"):
+        check_winding(p, np.full(2000, 0.01), c, np.zeros((2000, 3)), np.full((2000, 3), 1 / 3))
+    u = p / np.linalg.norm(p, axis=1, keepdims=True)  # a closed sphere wound inward: half the samples in
+    out = np.arange(2000) % 2 == 0
+    assert check_winding(np.where(out[:, None], 1.01, 0.99) * u, np.where(out, 0.01, -0.01), u, -u,
+                         np.full((2000, 3), 1 / 3))
     # through the cache: one line naming the file (a body-shaped scan, half of it wound inward)
     pose = np.zeros(72)
     bv = pose_body(default_body, pose).vertices[0]

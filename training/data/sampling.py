@@ -82,6 +82,11 @@ COVERAGE_POINTS = 2048
 share of the area known to about 1 %, for 4 % more points in the distance query (all 13,718 of the
 default body: 27 %)."""
 
+MIN_INSIDE_SHARE = 0.15
+"""Least share of the samples near a scan's surface (1 mm to 5 cm) that lie inside it: about half for
+a closed scan, holes and all; a double-sided mesh has none (the helper's tight-clothed one passed as
+wound inward, 45 % of its signs wrong)."""
+
 MIN_WINDING_AGREEMENT = 0.95
 """Least share of the samples whose inside/outside (winding number) agrees with the side of the
 closest face's normal they lie on; 0.997 or more for ``ngif synth``'s scans with their holes, 0.5
@@ -112,14 +117,20 @@ def check_winding(points: np.ndarray, sdf: np.ndarray, closest: np.ndarray, norm
     if use.sum() < 100:  # too few to tell
         return False
     agree = float(np.mean(side[use] == (sdf[use] > 0)))
-    if agree >= MIN_WINDING_AGREEMENT:
-        return False
-    if agree <= 1 - MIN_WINDING_AGREEMENT:
-        return True
-    raise SurfaceError(f"its faces wind both ways (double-sided, or partly flipped): for {1 - agree:.0%} of the "
-                       "samples the normals point the wrong way, and the inside/outside signs are wrong there; "
-                       "orient the faces consistently (e.g. MeshLab's Re-Orient all faces coherently, or "
-                       "trimesh's fix_normals), removing duplicated back faces")
+    if agree >= MIN_WINDING_AGREEMENT or agree <= 1 - MIN_WINDING_AGREEMENT:
+        inside = float(np.mean(sdf[use] < 0))
+        if inside < MIN_INSIDE_SHARE:
+            # a double-sided mesh (every face and its reverse: the winding number 0 everywhere) reads as
+            # wound inward throughout, with nothing inside it
+            raise SurfaceError(f"nothing is inside it: {inside:.0%} of the samples near its surface are inside (a "
+                               "closed scan has about half); a double-sided mesh (each face also reversed) or an "
+                               "open sheet? Remove the duplicated back faces, or close the scan")
+        return agree <= 1 - MIN_WINDING_AGREEMENT
+    raise SurfaceError(f"its faces wind both ways, or it holds surfaces inside one another or open sheets: for "
+                       f"{1 - agree:.0%} of the samples the nearest face's normal and the inside/outside sign disagree. "
+                       "Orient the faces consistently (MeshLab's Re-Orient all faces coherently, trimesh's fix_normals), "
+                       "remove duplicated back faces and inner surfaces (a body inside the clothes, layers), and "
+                       "crop a floor under the feet")
 
 
 def sample_surface(v: np.ndarray, f: np.ndarray, n: int, rng: np.random.Generator,

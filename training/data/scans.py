@@ -443,16 +443,30 @@ _MISTAKES = (
 
 
 def body_coverage(body_vertices: np.ndarray, body_faces: np.ndarray, sdf: np.ndarray,
-                  near: float = COVERAGE_NEAR, index: np.ndarray | None = None) -> float:
+                  near: float = COVERAGE_NEAR, index: np.ndarray | None = None,
+                  part: np.ndarray | None = None) -> float:
     """Share of the posed body's area (its vertices, each weighted by a third of its faces' area)
     whose signed distance ``sdf`` (V,) to the scan is below ``near``: inside it, or close outside.
-    ``index``: the vertices ``sdf`` is for, when not all of them (an estimate from those)."""
+    ``index``: the vertices ``sdf`` is for, when not all of them (an estimate from those); ``part``:
+    (V,) bool over all the vertices, the share of that part of the body alone."""
     tri = body_vertices[body_faces]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     w = np.bincount(body_faces.reshape(-1), np.repeat(area, 3), minlength=len(body_vertices))
+    if part is not None:
+        w = w * part
     if index is not None:
         w = w[np.asarray(index)]
     return float(w[np.asarray(sdf) < near].sum() / max(w.sum(), 1e-12))
+
+
+LIMBS = {"left arm": (16, 18, 20, 22), "right arm": (17, 19, 21, 23), "left leg": (1, 4, 7, 10),
+         "right leg": (2, 5, 8, 11)}
+"""SMPL joints whose body vertices (by their largest skinning weight) make each limb."""
+MIN_LIMB_COVERAGE = 0.4
+"""Least share of each limb's area the scan must cover: a fit whose shoulders are off by 45 degrees
+(an A-pose scan fitted in a T-pose) covers 0.86 of the body but 0.31 of an arm (30 degrees: 0.39);
+a whole-body turn of 10 degrees leaves an arm 0.50, and a scan without hands, feet or 25 % of its
+area in holes passes. The head is not held to it (a scan may lack it)."""
 
 
 def _likely_mistake(record: ScanRecord, vertices: np.ndarray, bv: np.ndarray) -> str:
@@ -528,4 +542,13 @@ def check_scan_alignment(record: ScanRecord, vertices: np.ndarray, body: BodyMod
                              f"{COVERAGE_NEAR * 100:g} cm of it (expected {MIN_COVERAGE:.0%} or more): {hint}{guessed}. "
                              "Check the units (--scale), the axes (SMPL: Y up, facing +Z) and that the pose and "
                              "trans are this scan's; not using it")
+    owner = np.asarray(body.weights).argmax(1)
+    for name, joints in LIMBS.items():
+        part = np.isin(owner, joints)
+        limb = body_coverage(bv, body.faces, body_sdf, index=body_index, part=part)
+        if part.any() and limb < MIN_LIMB_COVERAGE:
+            raise ScanScaleError(f"{record.scan}: only {limb:.0%} of its SMPL body's {name} lies inside the scan or "
+                                 f"within {COVERAGE_NEAR * 100:g} cm of it (expected {MIN_LIMB_COVERAGE:.0%} or more; "
+                                 f"{share:.0%} of the whole body): is the pose this scan's (an A-pose scan fitted "
+                                 f"in a T-pose?){guessed}; not using it")
     return ratio
