@@ -266,6 +266,7 @@ _PARTS: tuple[tuple[str, str], ...] = (  # (pattern on the side-less, separator-
     (r"(up(per)?arm|armup(per)?|shldr|^arm$)", "shoulder"),
     (r"^shoulder$", "shoulder?"),  # the collar where an arm joint hangs below it, else the shoulder
     (r"(middle|mid)(finger)?(1|01|a)?$", "hand"),
+    (r"^finger3proximal$", "hand"),  # Rokoko's newer rig: Finger1 the thumb ... Finger3 the middle finger
     (r"^(hand|wrist)$", "wrist"),
 )
 _TRUNK: tuple[tuple[str, str], ...] = (
@@ -377,7 +378,33 @@ def _best_map(names: list[str], parents: list[int] | np.ndarray | None) -> tuple
         root = _hips_ancestor(best_map, names, parents)
         if root is not None:
             best_map = {**best_map, root: "pelvis"}
+    if parents is not None:
+        best_map = _spread_long_spine(best_map, names, parents)
     return best, best_map
+
+
+def _spread_long_spine(matched: dict[str, str], names: list[str], parents) -> dict[str, str]:
+    """A table's three spine joints moved over a rig's longer spine (HumanIK's Spine..Spine9): where
+    three or more joints between spine1 and the neck are left unmapped, spine1, spine2 and spine3
+    take the chain's first, middle and last joints, as the name fallback spreads them. Folded, the
+    seven upper joints' bend was lost to the spine (a 40-degree bend came out 10.7 degrees on it)
+    and piled up at the neck."""
+    by_smpl = {v: b for b, v in matched.items()}
+    if not all(k in by_smpl for k in ("spine1", "neck")):
+        return matched
+    index = {n: i for i, n in enumerate(names)}
+    chain, i = [], int(parents[index[by_smpl["neck"]]])
+    while i >= 0 and names[i] != by_smpl["spine1"]:
+        chain.append(i)
+        i = int(parents[i])
+    if i < 0:  # spine1 is no ancestor of the neck
+        return matched
+    chain = [i] + chain[::-1]  # spine1 up to the joint below the neck
+    if sum(names[j] not in matched for j in chain) < 3:
+        return matched
+    out = {b: v for b, v in matched.items() if v not in ("spine1", "spine2", "spine3")}
+    out.update({names[chain[0]]: "spine1", names[chain[len(chain) // 2]]: "spine2", names[chain[-1]]: "spine3"})
+    return out
 
 
 def _hips_ancestor(matched: dict[str, str], names: list[str], parents: list[int] | np.ndarray) -> str | None:

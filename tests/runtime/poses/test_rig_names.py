@@ -244,3 +244,29 @@ def test_xsens_segment_names(tmp_path, rng, default_body):
     """Before, L5/L3/T12/T8 were no spine joint to the name fallback: SMPL's spine stayed straight."""
     _check(_write(tmp_path, rng, default_body, MVN_SEGMENTS, extra={"spine2": "L3"}), default_body, MVN_SEGMENTS,
            "xsens_segments")
+
+
+def test_a_long_spine_spreads_smpls_three_spine_joints_over_it():
+    """HumanIK's Spine..Spine9 under Mixamo's names: the table took Spine, Spine1, Spine2 and folded
+    the seven above (a 40-degree bend came out 10.7 degrees on SMPL's spine, the rest at the neck);
+    they are spread first, middle, last. A rig with one joint folded (Xsens' Chest4) keeps its map."""
+    spine = ["Hips"] + ["Spine"] + [f"Spine{k}" for k in range(1, 10)] + ["Neck", "Head"]
+    names, parents = list(spine), [-1] + list(range(len(spine) - 1))
+    top = names.index("Spine9")
+    for side in ("Left", "Right"):
+        base = len(names)
+        names += [f"{side}Shoulder", f"{side}Arm", f"{side}ForeArm", f"{side}Hand"]
+        parents += [top, base, base + 1, base + 2]
+        base = len(names)
+        names += [f"{side}UpLeg", f"{side}Leg", f"{side}Foot", f"{side}ToeBase"]
+        parents += [0, base, base + 1, base + 2]
+    conv, jm = detect_convention(names, "humanik.bvh", parents)
+    got = {smpl: bvh for bvh, smpl in jm.items()}
+    assert conv == "mixamo" and (got["spine1"], got["spine2"], got["spine3"]) == ("Spine", "Spine5", "Spine9")
+    assert got["neck"] == "Neck" and got["left_collar"] == "LeftShoulder"
+
+
+def test_rokokos_middle_finger_is_smpls_hand():
+    from runtime.poses.retarget_maps import fuzzy_map
+    names = ["Hips", "LeftHand", "LeftFinger1Proximal", "LeftFinger3Metacarpal", "LeftFinger3Proximal"]
+    assert fuzzy_map(names, [-1, 0, 1, 1, 3])["LeftFinger3Proximal"] == "left_hand"
