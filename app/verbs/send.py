@@ -22,10 +22,36 @@ def add_parser(sub) -> None:
     p.add_argument("--fps", type=bounded(float, 0, 1e6, above=True), default=None,
                    help="resample before sending (default: the file's own rate)")
     p.add_argument("--speed", type=bounded(float, 0, 1000), default=1.0, help="playback speed factor (0 = as fast as possible)")
-    p.add_argument("--loop", action="store_true", help="start over at the end, until interrupted")
+    p.add_argument("--loop", action="store_true",
+                   help="start over at the end, until interrupted; a receiver that goes away (a preview restarting) "
+                        "is waited for, and the motion goes on when it is back")
     p.add_argument("--frames", type=bounded(int, 1), default=None, help="send at most this many frames (default: all)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=run)
+
+
+def _connect(host: str, port: int, kind: int) -> tuple[socket.socket | None, OSError | None]:
+    """A socket connected to the first of the host's addresses (IPv6 or IPv4: localhost may be ::1
+    first) that takes it, or (None, the last error)."""
+    try:
+        infos = socket.getaddrinfo(host, port, type=kind)
+    except OSError as e:
+        return None, e
+    err = None
+    for family, type_, proto_, _, addr in infos:
+        s = socket.socket(family, type_, proto_)
+        try:
+            s.connect(addr)
+        except OSError as e:
+            s.close()
+            err = e
+            continue
+        return s, None
+    return None, err
+
+
+GONE = (BrokenPipeError, ConnectionResetError, ConnectionRefusedError)
+"""What a send raises when the receiver went away (TCP closed; UDP: the port answered that nobody listens)."""
 
 
 def run(args: argparse.Namespace) -> int:
@@ -35,26 +61,12 @@ def run(args: argparse.Namespace) -> int:
     from app.verbs.motion import bvh_options
     seq = open_motion(args.file, fps=args.fps, **bvh_options(args))
     kind = socket.SOCK_STREAM if proto == "tcp" else socket.SOCK_DGRAM
-    sock, err = None, None
-    try:  # every address the host has, IPv6 or IPv4 (localhost may be ::1 first)
-        infos = socket.getaddrinfo(host, port, type=kind)
-    except OSError as e:
-        infos, err = [], e
-    for family, type_, proto_, _, addr in infos:
-        s = socket.socket(family, type_, proto_)
-        try:
-            s.connect(addr)
-        except OSError as e:
-            s.close()
-            err = e
-            continue
-        sock = s
-        break
+    sock, err = _connect(host, port, kind)
     if sock is None:
         print(f"ngif send: error: cannot connect to {args.to} ({getattr(err, 'strerror', None) or err})",
               file=sys.stderr)
         return 2
-    sent, t0, loop_offset = 0, time.monotonic(), 0.0
+    sent, t0, loop_offset, waits = 0, time.monotonic(), 0.0, 0
     try:
         while True:
             for frame in seq.frames():
@@ -67,7 +79,28 @@ def run(args: argparse.Namespace) -> int:
                         time.sleep(delay)
                 msg = encode_frame(type(frame)(pose=frame.pose, trans=frame.trans, t=t, betas=frame.betas),
                                    args.format)
-                sock.sendall(msg) if proto == "tcp" else sock.send(msg)
+                while True:
+                    try:
+                        sock.sendall(msg) if proto == "tcp" else sock.send(msg)
+                        break
+                    except GONE:
+                        if not args.loop:
+                            raise
+                    # --loop: the receiver went away (a preview restarting); wait for it, then go on
+                    # from this frame at its own pace (not in a burst to catch up)
+                    if not waits and not args.quiet:
+                        print(f"\nngif send: the receiver at {args.to} went away after {sent} frames; waiting for "
+                              "it (--loop)", file=sys.stderr, flush=True)
+                    waits += 1
+                    sock.close()
+                    time.sleep(0.5)
+                    sock = None
+                    while sock is None:
+                        sock, _ = _connect(host, port, kind)
+                        if sock is None:
+                            time.sleep(0.5)
+                    if args.speed > 0:
+                        t0 = time.monotonic() - t / args.speed
                 sent += 1
                 if not args.quiet and sent % max(1, int(seq.fps)) == 0:
                     print(f"\rsent {sent} frames ({t:.1f} s)", end="", file=sys.stderr, flush=True)
@@ -81,7 +114,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"\nngif send: receiver at {args.to} closed the connection after {sent} frames", file=sys.stderr)
         return 1
     finally:
-        sock.close()
+        if sock is not None:
+            sock.close()
 
 
 def _done(sent: int, args) -> int:

@@ -533,3 +533,28 @@ def test_a_pose_far_older_than_the_newest_restarts_the_stream_and_is_counted():
         box.offer(PoseFrame(_pose(0), np.zeros(3), t=t))
     st = box.snapshot()
     assert st["stale"] == 1 and st["restarts"] == 1 and box.latest().t == 9.0
+
+
+@pytest.mark.parametrize("proto", ["tcp", "udp"])
+def test_ngif_send_loop_waits_for_a_receiver_that_restarts(proto):
+    """With --loop a receiver going away (a preview restarting) ended the sender at once (UDP at the
+    first "port unreachable"); it is waited for, and the motion goes on when it is back."""
+    import threading
+    from app.cli import main
+    from runtime.poses.model_assets import DEFAULT_MOTION_PATH
+    first = SocketPoseSource(SocketConfig(f"{proto}://127.0.0.1:0")).start()
+    port = first.address[1]
+    rc = []
+    t = threading.Thread(target=lambda: rc.append(main(["send", str(DEFAULT_MOTION_PATH), "--to",
+                                                        f"{proto}://127.0.0.1:{port}", "--loop", "--speed", "4",
+                                                        "--frames", "700", "--quiet"])))
+    t.start()
+    try:
+        assert _wait_until(lambda: first.stats()["delivered"] >= 30)
+    finally:
+        first.close()
+    time.sleep(1.0)  # nobody there: the sender waits
+    with SocketPoseSource(SocketConfig(f"{proto}://127.0.0.1:{port}")) as again:
+        assert _wait_until(lambda: again.stats()["delivered"] >= 30, timeout=20)
+        t.join(timeout=60)
+    assert rc == [0]
