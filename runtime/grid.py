@@ -585,6 +585,16 @@ REUSE_MODES = ("track", "band")
 with ``start`` (``runtime.surface.SurfaceConfig.reuse_mode``)."""
 
 
+def _corner_gradient(cv: np.ndarray) -> np.ndarray:
+    """(K, 8) corner values of cells -> (K, 3) their gradient, per cell spacing (upper face minus lower
+    face, averaged over each face's four corners)."""
+    return np.stack([cv[:, _CORNER_UP[:, a]].mean(1) - cv[:, ~_CORNER_UP[:, a]].mean(1) for a in range(3)], 1)
+
+
+_CORNER_UP = _CORNER_OFFS == 1
+"""(8, 3): the corners on each axis' upper face."""
+
+
 def track_surface(f: SdfFn, spec: GridSpec, seeds: np.ndarray, cfg: BandConfig = BandConfig(),
                   steps: int = 3, max_step: float = 4.0) -> BandGrid:
     """Temporal reuse by surface tracking at the finest level alone: the corners of ``seeds`` (K, 3)
@@ -605,7 +615,6 @@ def track_surface(f: SdfFn, spec: GridSpec, seeds: np.ndarray, cfg: BandConfig =
     st = _strides(shp)
     ncell = n - 1
     coff = _CORNER_OFFS @ st
-    up = _CORNER_OFFS == 1  # (8, 3): the corners on each axis' upper face
     cells = np.asarray(seeds, dtype=np.int64).reshape(-1, 3)
     found = []
     for step in range(steps + 1):
@@ -621,7 +630,7 @@ def track_surface(f: SdfFn, spec: GridSpec, seeds: np.ndarray, cfg: BandConfig =
         if step == steps:
             break
         c = cv[~hit].astype(np.float64)
-        g = np.stack([c[:, up[:, a]].mean(1) - c[:, ~up[:, a]].mean(1) for a in range(3)], 1)  # per cell
+        g = _corner_gradient(c)
         gg = (g * g).sum(1)
         ok = gg > 1e-20
         move = np.clip(-c.mean(1)[ok, None] * g[ok] / gg[ok, None], -max_step, max_step)
@@ -654,9 +663,7 @@ def probe_surface(f: SdfFn, grid: BandGrid, rng: np.random.Generator, every: int
     pick = crossed[rng.integers(0, k, n)]
     v = grid.values
     cv = np.stack([v[pick[:, 0] + o[0], pick[:, 1] + o[1], pick[:, 2] + o[2]] for o in _CORNER_OFFS], 1)
-    cv = cv.astype(np.float64)
-    up = _CORNER_OFFS == 1
-    u = np.stack([cv[:, up[:, a]].mean(1) - cv[:, ~up[:, a]].mean(1) for a in range(3)], 1)
+    u = _corner_gradient(cv.astype(np.float64))
     u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-12)
     u *= np.where(rng.random(n) < 0.5, -1.0, 1.0)[:, None]  # outside and inside
     u += 0.3 * rng.normal(size=(n, 3))  # and a little aside
@@ -683,16 +690,33 @@ def box_cells(centres: np.ndarray, radius: int) -> np.ndarray:
     """(K, 3) cells -> the cells within about ``radius`` of them: a box of (2 radius)^3 cells around
     each block of ``radius`` cells that holds one (at least one cell of margin on every side)."""
     radius = max(int(radius), 1)
-    b = _unique_rows3(np.floor_divide(np.asarray(centres, dtype=np.int64), radius))
+    b = _unique_rows(np.floor_divide(np.asarray(centres, dtype=np.int64), radius))
     ax = np.arange(-radius, radius)
     offs = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), -1).reshape(-1, 3)
     return ((b * radius + radius // 2)[:, None, :] + offs[None]).reshape(-1, 3)
 
 
-def _unique_rows3(c: np.ndarray) -> np.ndarray:
-    if len(c) < 2:
-        return c.reshape(-1, 3)
-    return np.unique(c, axis=0)
+def _row_keys(c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(K, 3) integers (K > 0) -> one int64 key per row, ordered like the rows lexically, and the
+    (lo, extent) that decode it."""
+    lo = c.min(0)
+    ext = c.max(0) - lo + 1
+    return ((c[:, 0] - lo[0]) * ext[1] + (c[:, 1] - lo[1])) * ext[2] + (c[:, 2] - lo[2]), lo, ext
+
+
+def _unique_rows(c: np.ndarray) -> np.ndarray:
+    """Unique rows of (K, 3) integers, sorted; by their keys (np.unique(axis=0) sorts rows
+    lexically in Python-level passes: 50 ms for 100k rows here)."""
+    if not len(c):
+        return c.reshape(0, 3)
+    key, lo, ext = _row_keys(c)
+    u = np.unique(key)
+    out = np.empty((len(u), 3), dtype=c.dtype)
+    out[:, 2] = u % ext[2]
+    u = u // ext[2]
+    out[:, 1] = u % ext[1]
+    out[:, 0] = u // ext[1]
+    return out + lo
 
 
 def extend_surface(f: SdfFn, grid: BandGrid, cells: np.ndarray, cfg: BandConfig = BandConfig()) -> BandGrid:

@@ -9,8 +9,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from runtime.field import SubjectField
-from runtime.grid import (REUSE_MODES, BandConfig, BandGrid, GridSpec, box_cells, evaluate_band, extend_surface,
-                          probe_surface, reuse_level, track_surface)
+from runtime.grid import (_CORNER_OFFS, REUSE_MODES, BandConfig, BandGrid, GridSpec, _row_keys, _unique_rows, box_cells,
+                          evaluate_band, extend_surface, probe_surface, reuse_level, track_surface)
 from runtime.mesh import Mesh, extract_surface
 from runtime.skeleton import NUM_JOINTS
 
@@ -221,7 +221,7 @@ class SurfaceExtractor:
             ok = np.all((c >= 0) & (c < np.array(spec.shape) - 1), axis=1)
             c = np.where(ok[:, None], c, 0)
             near = np.full(len(c), np.inf, dtype=np.float32)
-            for o in ((0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, 0, 1), (0, 1, 1), (1, 1, 1)):
+            for o in _CORNER_OFFS:  # the cell's corners
                 i, j, k = c[:, 0] + o[0], c[:, 1] + o[1], c[:, 2] + o[2]
                 near = np.minimum(near, np.where(grid.exact[i, j, k], np.abs(grid.values[i, j, k]), np.inf))
             keep = ok & (near < 2.0 * h) & (self._watch_age + 1 < cfg.watch_frames)
@@ -409,29 +409,6 @@ def _near_share(seeds: np.ndarray, crossed: np.ndarray, block: int) -> float:
 
 _NEIGHBOURS = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
 """The 27 offsets of a block and its neighbours."""
-
-
-def _row_keys(c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(K, 3) integers (K > 0) -> one int64 key per row, ordered like the rows lexically, and the
-    (lo, extent) that decode it."""
-    lo = c.min(0)
-    ext = c.max(0) - lo + 1
-    return ((c[:, 0] - lo[0]) * ext[1] + (c[:, 1] - lo[1])) * ext[2] + (c[:, 2] - lo[2]), lo, ext
-
-
-def _unique_rows(c: np.ndarray) -> np.ndarray:
-    """Unique rows of (K, 3) integers, sorted; by their keys (np.unique(axis=0) sorts rows
-    lexically in Python-level passes: 50 ms for 100k rows here)."""
-    if not len(c):
-        return c.reshape(0, 3)
-    key, lo, ext = _row_keys(c)
-    u = np.unique(key)
-    out = np.empty((len(u), 3), dtype=c.dtype)
-    out[:, 2] = u % ext[2]
-    u = u // ext[2]
-    out[:, 1] = u % ext[1]
-    out[:, 0] = u // ext[1]
-    return out + lo
 
 
 def _nearest_bone(x: np.ndarray, joints: np.ndarray, parents: np.ndarray) -> np.ndarray:

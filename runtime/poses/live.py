@@ -142,15 +142,13 @@ class PoseMailbox:
         self._event = threading.Event()
 
     def reject(self, kind: str, why: str) -> None:
-        with self._lock:
-            self.stats.received += kind != "refused_peers"
-            setattr(self.stats, kind, getattr(self.stats, kind) + 1)
-            self.stats.last_error = why
+        self.reject_many(kind, 1, why)
 
     def reject_many(self, kind: str, n: int, why: str) -> None:
-        """``n`` messages dropped at once for ``kind`` (datagrams the system dropped, counted late)."""
+        """``n`` messages dropped at once for ``kind`` (datagrams the system dropped, counted late); a
+        refused peer is no message received."""
         with self._lock:
-            self.stats.received += n
+            self.stats.received += n if kind != "refused_peers" else 0
             setattr(self.stats, kind, getattr(self.stats, kind) + n)
             self.stats.last_error = why
 
