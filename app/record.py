@@ -113,13 +113,16 @@ def parse_size(text: str | Sequence[int], even: bool = True) -> tuple[int, int]:
 
 
 def motion_indices(n_video: int, fps: float, motion_fps: float, motion_frames: int, speed: float = 1.0,
-                   hold: int | None = None) -> np.ndarray:
+                   hold: int | None = None, start: int = 0) -> np.ndarray:
     """The motion frame of each video frame: video frame k at time k / fps plays motion frame
-    round(k / fps * speed * motion_fps), looping over the motion; every one is ``hold`` when given."""
+    start + round(k / fps * speed * motion_fps), looping over frames start to the last; every one
+    is ``hold`` when given."""
     if hold is not None:
         return np.full(n_video, int(hold), dtype=np.int64)
+    if not 0 <= start < motion_frames:
+        raise ValueError(f"start frame {start}: the motion has frames 0 to {motion_frames - 1}")
     t = np.arange(n_video, dtype=np.float64) / fps * speed
-    return np.rint(t * motion_fps + 1e-9).astype(np.int64) % int(motion_frames)
+    return start + np.rint(t * motion_fps + 1e-9).astype(np.int64) % (int(motion_frames) - start)
 
 
 def azimuths(n_video: int, start_deg: float = 0.0, turntable: bool = False, turns: float = 1.0) -> np.ndarray:
@@ -266,7 +269,7 @@ def record(*, profile: str | Path = "default", motion: str | Path | None = "defa
            png_dir: str | Path | None = None, mesh_dir: str | Path | None = None, force: bool = False,
            crf: int = 18, preset: str = "medium", threads: int = 0, renderer=None,
            scene_options: dict[str, Any] | None = None, progress: bool = True, betas: Sequence[float] | None = None,
-           zoom: float = 1.0, motion_options: dict[str, Any] | None = None,
+           zoom: float = 1.0, motion_options: dict[str, Any] | None = None, keep_calibration: bool = False,
            on_frame: Callable[[RecordedFrame], None] | None = None, command: str = "") -> dict[str, Any]:
     """Record ``profile`` playing ``motion`` (or holding its frame ``frame``) for ``seconds`` of video
     at ``fps``: an H.264 video at ``out``, PNGs in ``png_dir``, one PLY (with the predicted normals)
@@ -277,7 +280,10 @@ def record(*, profile: str | Path = "default", motion: str | Path | None = "defa
     of every frame recorded; ``turntable`` orbits it ``turns`` times about the vertical axis through
     the subject (``follow``: the pelvis, else the centre of all the bounds), from azimuth ``view``, at
     ``elevation`` degrees; otherwise it stays at ``view``. ``motion_options``: how the motion file
-    is read (``joint_map``, ``up`` for a BVH; see :func:`runtime.poses.open_motion`).
+    is read (``joint_map``, ``up`` for a BVH; see :func:`runtime.poses.open_motion`). A motion that
+    opens with a calibration pose (the rig's T-pose for a frame, then a jump into the motion:
+    :func:`runtime.poses.frame.calibration_frames`) is played from the frame after it, unless
+    ``keep_calibration``; a held ``frame`` is any frame of the file.
 
     ``renderer``: a :class:`app.render.renderer.Renderer` to draw with (default: a headless one, made
     and released here); ``scene_options``: further ``Scene`` fields for every frame; ``on_frame``: called
@@ -290,6 +296,7 @@ def record(*, profile: str | Path = "default", motion: str | Path | None = "defa
     from runtime import bundled
     from runtime.field import FieldConfig, SubjectField
     from runtime.poses import open_motion
+    from runtime.poses.frame import calibration_frames
     from runtime.profile import load_profile
     from runtime.stream import run_sequence, surface_producer
     from runtime.surface import SurfaceConfig, SurfaceExtractor
@@ -338,10 +345,11 @@ def record(*, profile: str | Path = "default", motion: str | Path | None = "defa
     seq = open_motion(bundled.resolve(bundled.MOTIONS, motion), **(motion_options or {}))
     if frame is not None and not 0 <= int(frame) < seq.num_frames:
         raise RecordError(f"frame {frame}: {seq.source} has frames 0 to {seq.num_frames - 1}")
+    skipped = 0 if frame is not None or keep_calibration else calibration_frames(seq)
     if seconds is None:
-        seconds = 6.0 if frame is not None else seq.duration / speed
+        seconds = 6.0 if frame is not None else (seq.num_frames - skipped) / seq.fps / speed
     n = max(1, int(round(seconds * fps)))
-    mot = motion_indices(n, fps, seq.fps, seq.num_frames, speed, frame)
+    mot = motion_indices(n, fps, seq.fps, seq.num_frames, speed, frame, start=skipped)
     # azimuth 0 is the subject's front: where its pelvis faces in the first frame recorded (a rig
     # facing -Z or +X showed its back or its side to the "front" camera)
     facing = facing_deg(seq.poses[int(mot[0])])
@@ -464,6 +472,7 @@ def record(*, profile: str | Path = "default", motion: str | Path | None = "defa
         "motion_fps": float(seq.fps),
         "motion_frames": seq.num_frames,
         "hold_frame": None if frame is None else int(frame),
+        "calibration_frames_skipped": skipped,
         "speed": float(speed),
         "turntable": bool(turntable),
         "turns": float(turns) if turntable else 0.0,
@@ -494,7 +503,9 @@ def summary_text(res: dict[str, Any]) -> str:
     what = ("turntable" + (f" x{res['turns']:g}" if res["turns"] not in (1.0, -1.0) else "")) if res["turntable"] \
         else f"fixed view {res['view_deg']:g} deg"
     pose = f"holding frame {res['hold_frame']}" if res["hold_frame"] is not None else \
-        f"{res['motion_frames']} frames at {res['motion_fps']:g} fps" + (f", speed {res['speed']:g}" if res["speed"] != 1 else "")
+        f"{res['motion_frames']} frames at {res['motion_fps']:g} fps" + (f", speed {res['speed']:g}" if res["speed"] != 1 else "") \
+        + (f", from frame {res['calibration_frames_skipped']} (the calibration pose before it skipped: "
+           "--keep-calibration plays it)" if res.get("calibration_frames_skipped") else "")
     outs = [p for p in (res["out"], res["png_dir"], res["mesh_dir"]) if p]
     head = (f"{'PARTIAL ' if res['partial'] else ''}{res['frames']} frames {w}x{h} at {res['fps']:g} fps "
             f"({res['seconds']:.2f} s of video"

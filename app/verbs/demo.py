@@ -61,7 +61,8 @@ def _window(args: argparse.Namespace) -> int:
     from runtime.poses.model_assets import DEFAULT_MOTION_PATH
     from runtime.profile import load_profile
     from runtime.stream import SequencePlayer
-    player = SequencePlayer(open_motion(DEFAULT_MOTION_PATH), loop=True).start()
+    from app.verbs.motion import playable
+    player = SequencePlayer(playable(open_motion(DEFAULT_MOTION_PATH), quiet=True), loop=True).start()
     app = open_preview(load_profile("default"), player, "CMU walk", PreviewConfig(resolution=args.resolution))
     print("ngif demo: the live preview (H: keys, Esc: quit)", file=sys.stderr)
     app.run()

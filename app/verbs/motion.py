@@ -31,6 +31,29 @@ def add_bvh_arguments(p) -> None:
                         "the limbs' (before 2026-12-23: a rig of other proportions leans) (default: %(default)s)")
 
 
+def add_playback_arguments(p) -> None:
+    """How a motion file is played (``ngif preview``, ``ngif record``, ``ngif send``)."""
+    p.add_argument("--keep-calibration", action="store_true",
+                   help="play the calibration pose a motion file may open with (the rig's T-pose held for a frame "
+                        "or a few, then a jump into the motion, as the bundled CMU walk's frame 0), which is skipped "
+                        "by default: it shows as a pop at the start and on every loop")
+
+
+def playable(seq, keep: bool = False, verb: str = "ngif", quiet: bool = False):
+    """``seq`` without the calibration frames it opens with (:func:`runtime.poses.frame.calibration_frames`)
+    unless ``keep``, saying so on stderr; the frames after it keep their times from the new start."""
+    from runtime.poses.frame import calibration_frames
+    k = 0 if keep else calibration_frames(seq)
+    if not k:
+        return seq
+    if not quiet:
+        import sys
+        which = "frame 0" if k == 1 else f"frames 0-{k - 1}"
+        print(f"{verb}: {Path(seq.source).name}: skipping {which}, a calibration pose before the motion "
+              "(--keep-calibration plays it)", file=sys.stderr)
+    return seq.slice(k)
+
+
 def bvh_options(args: argparse.Namespace) -> dict:
     """The keyword arguments of ``runtime.poses.open_motion`` that --joint-map, --up and --torso give (for
     any motion file: the .npz reader refuses a joint map, reads --up and has no torso to retarget)."""
@@ -121,7 +144,13 @@ def run_inspect(args: argparse.Namespace) -> int:
         from runtime.poses.retarget import direction_errors
         errs = direction_errors(seq, motion, body, origin="limb")
         info["retarget_limb_direction_error_deg"] = round(float(errs.mean()), 3) if errs.size else None
+    from runtime.poses.frame import calibration_frames
+    info["calibration_frames"] = calibration_frames(seq)
     lines = [f"{info['file']}: {info['frames']} frames at {info['fps']:g} fps ({info['duration_s']:.2f} s)"]
+    if info["calibration_frames"]:
+        k = info["calibration_frames"]
+        lines.append(f"  calibration pose: {'frame 0' if k == 1 else f'frames 0-{k - 1}'} (the players start at "
+                     f"frame {k}; --keep-calibration plays it)")
     if "convention" in info:
         lines.append(f"  convention: {info['convention']} (detected from joint names)"
                      if args.joint_map is None else f"  joint map: {args.joint_map} ({info['convention']})")

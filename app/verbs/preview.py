@@ -18,8 +18,9 @@ def add_source_arguments(p: argparse.ArgumentParser) -> None:
                           "`ngif send` speaks it)")
     src.add_argument("--vmc", nargs="?", const=-1, type=int, default=None, metavar="PORT",
                      help="a VMC (Virtual Motion Capture) stream over UDP (default port 39539)")
-    from app.verbs.motion import add_bvh_arguments
+    from app.verbs.motion import add_bvh_arguments, add_playback_arguments
     add_bvh_arguments(p)
+    add_playback_arguments(p)
 
 
 def add_parser(sub) -> None:
@@ -63,8 +64,8 @@ def open_source(args: argparse.Namespace, speed: float = 1.0):
     from runtime.poses import open_motion
     from runtime.stream import SequencePlayer
     path = bundled.resolve(bundled.MOTIONS, args.motion or "default")
-    from app.verbs.motion import bvh_options
-    seq = open_motion(path, **bvh_options(args))
+    from app.verbs.motion import bvh_options, playable
+    seq = playable(open_motion(path, **bvh_options(args)), getattr(args, "keep_calibration", False), "ngif preview")
     return SequencePlayer(seq, speed=speed, loop=True).start(), Path(path).name
 
 

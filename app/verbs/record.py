@@ -31,8 +31,9 @@ def add_parser(sub) -> None:
     p.add_argument("--profile", default="default", help="profile file or bundled name (default: %(default)s)")
     p.add_argument("--motion", default="default", metavar="FILE|NAME",
                    help="BVH or AMASS .npz motion, or a bundled motion by name (default: %(default)s, the CMU walk)")
-    from app.verbs.motion import add_bvh_arguments
+    from app.verbs.motion import add_bvh_arguments, add_playback_arguments
     add_bvh_arguments(p)
+    add_playback_arguments(p)
     p.add_argument("--out", type=Path, default=None, metavar="VIDEO",
                    help="the video (.mp4, .mov, .m4v or .mkv); may be left out with --png-dir or --mesh-dir")
     p.add_argument("--force", action="store_true", help="overwrite the video and replace the frames in --png-dir/--mesh-dir")
@@ -89,7 +90,8 @@ def run(args: argparse.Namespace) -> int:
                      speed=args.speed, png_dir=args.png_dir, mesh_dir=args.mesh_dir, force=args.force,
                      crf=args.crf, preset=args.preset, threads=args.threads,
                      progress=not (args.json or args.quiet), command=getattr(args, "command_line", ""),
-                     betas=betas, zoom=args.zoom, motion_options=bvh_options(args))
+                     betas=betas, zoom=args.zoom, motion_options=bvh_options(args),
+                     keep_calibration=args.keep_calibration)
     except RecordError as e:  # an option the recording cannot take: one line, exit 2 like the other user errors
         print(f"ngif record: error: {e}", file=sys.stderr)
         return 2

@@ -15,8 +15,9 @@ def add_parser(sub) -> None:
                        description="Stream a motion file (BVH or AMASS npz) as native-protocol poses, at its "
                                    "own frame rate, to tcp://HOST:PORT or udp://HOST:PORT.")
     p.add_argument("file", type=Path, metavar="FILE|NAME", help="motion file (.bvh or .npz), or a bundled motion by name")
-    from app.verbs.motion import add_bvh_arguments
+    from app.verbs.motion import add_bvh_arguments, add_playback_arguments
     add_bvh_arguments(p)
+    add_playback_arguments(p)
     p.add_argument("--to", default="tcp://127.0.0.1:9750", help="receiver address (default: %(default)s)")
     p.add_argument("--format", choices=("json", "msgpack"), default="json", help="message encoding")
     p.add_argument("--fps", type=bounded(float, 0, 1e6, above=True), default=None,
@@ -58,8 +59,9 @@ def run(args: argparse.Namespace) -> int:
     from runtime.poses import open_motion
     from runtime.poses.socket_source import encode_frame, parse_url
     proto, host, port = parse_url(args.to)
-    from app.verbs.motion import bvh_options
-    seq = open_motion(args.file, fps=args.fps, **bvh_options(args))
+    from app.verbs.motion import bvh_options, playable
+    seq = playable(open_motion(args.file, fps=args.fps, **bvh_options(args)), args.keep_calibration, "ngif send",
+                   quiet=args.quiet)
     kind = socket.SOCK_STREAM if proto == "tcp" else socket.SOCK_DGRAM
     sock, err = _connect(host, port, kind)
     if sock is None:

@@ -150,6 +150,51 @@ class PoseSequence:
         return replace(self, poses=poses, trans=trans, fps=float(fps))
 
 
+CALIBRATION_JUMP_DEG = 30.0
+"""A leading calibration pose ends in a jump of at least this many degrees at some joint in one frame..."""
+CALIBRATION_JUMP_RATIO = 4.0
+"""...and at least this many times the 99th percentile of the motion's own frame-to-frame changes
+over the second after it."""
+CALIBRATION_MAX_SECONDS = 0.25
+"""The calibration pose is held for at most this long at the start (a motion that holds a pose
+longer and then jumps is left as it is)."""
+CALIBRATION_STILL_DEG = 1.0
+"""The frames of a calibration pose held for several frames differ by less than this."""
+
+
+def joint_steps_deg(poses: np.ndarray) -> np.ndarray:
+    """(N, 72) axis-angle -> (N - 1,) the largest rotation (degrees) any joint, the root included,
+    turns by from each frame to the next (the geodesic angle of R_k^T R_k+1)."""
+    q = axis_angle_to_quaternion(np.asarray(poses, dtype=np.float64).reshape(len(poses), NUM_JOINTS, 3))
+    dot = np.abs(np.sum(q[1:] * q[:-1], axis=-1)).clip(0.0, 1.0)
+    return np.degrees(2.0 * np.arccos(dot)).max(-1) if len(poses) > 1 else np.zeros(0)
+
+
+def calibration_frames(seq: "PoseSequence") -> int:
+    """How many leading frames of ``seq`` are a calibration pose that the motion leaves in one jump:
+    many capture files open with the rig's T-pose for a frame (the bundled CMU walk: 83 degrees at
+    the shoulders from frame 0 to 1, where the walk's own frames change by 8 at the 99th percentile),
+    which a player shows as a pop at the start and on every loop. Counted when the pose is held
+    still for at most :data:`CALIBRATION_MAX_SECONDS` and then some joint turns by at least
+    :data:`CALIBRATION_JUMP_DEG` in one frame, :data:`CALIBRATION_JUMP_RATIO` times the motion's
+    own 99th-percentile change over the second that follows; 0 otherwise (a motion that starts
+    moving smoothly out of a T-pose keeps it). The readers keep every frame (frame numbers stay the
+    file's); the players skip these unless told to keep them."""
+    n = seq.num_frames
+    after = max(10, int(round(seq.fps)))  # the second after the jump, at least 10 frames
+    longest = max(1, int(CALIBRATION_MAX_SECONDS * seq.fps))
+    if n < 2 + after:
+        return 0
+    steps = joint_steps_deg(seq.poses[:longest + 1 + after])
+    for k in range(min(longest, len(steps) - after)):
+        own = np.percentile(steps[k + 1:k + 1 + after], 99)
+        if steps[k] >= max(CALIBRATION_JUMP_DEG, CALIBRATION_JUMP_RATIO * own):
+            return k + 1
+        if steps[k] >= CALIBRATION_STILL_DEG:  # moving, and not in a jump: no calibration pose
+            return 0
+    return 0
+
+
 def slerp(q0: np.ndarray, q1: np.ndarray, a: np.ndarray) -> np.ndarray:
     """Spherical interpolation of (..., 4) unit quaternions, shortest path; ``a`` broadcasts."""
     dot = np.sum(q0 * q1, axis=-1, keepdims=True)

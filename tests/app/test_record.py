@@ -90,9 +90,12 @@ def test_turntable_has_the_frames_and_size(walk):
     assert res["frames"] == 16 and res["size"] == [160, 120] and res["seconds"] == 2.0
     assert res["out"] == str(d / "walk.mp4") and not res["partial"] and not res["interrupted"]
     assert leftovers(d) == []
-    # the motion plays at its own rate: video frame k shows motion frame k / 8 s * 120 fps
+    # the motion plays at its own rate: video frame k shows motion frame k / 8 s * 120 fps, from the
+    # frame after the walk's calibration T-pose
     shown = [f.motion_index for f in frames]
-    assert shown == motion_indices(16, 8.0, res["motion_fps"], res["motion_frames"]).tolist() == list(range(0, 240, 15))
+    assert res["calibration_frames_skipped"] == 1
+    assert shown == motion_indices(16, 8.0, res["motion_fps"], res["motion_frames"], start=1).tolist() \
+        == list(range(1, 241, 15))
     assert res["meshes"] == 16 and res["empty_meshes"] == 0
     for k in ("field", "grid", "mesh", "normals", "render", "encode", "write", "frame"):
         assert res["stages_ms"][k] > 0, k

@@ -169,8 +169,16 @@ def test_ngif_send_streams_a_motion_file(walk_seq):
         assert main(["send", str(DEFAULT_MOTION_PATH), "--to", url, "--speed", "0", "--frames", "100", "--quiet"]) == 0
         assert _wait_for(src, 100)
         got = src.drain()
-    assert len(got) == 100
-    np.testing.assert_allclose(np.stack([f.pose for f in got]), walk_seq.poses[:100], atol=1e-12)
+    # every frame of the file with --keep-calibration; without, from the frame after the walk's T-pose
+    with SocketPoseSource(SocketConfig("tcp://127.0.0.1:0")) as src:
+        url = "tcp://%s:%d" % src.address
+        assert main(["send", str(DEFAULT_MOTION_PATH), "--to", url, "--speed", "0", "--frames", "100", "--quiet",
+                     "--keep-calibration"]) == 0
+        assert _wait_for(src, 100)
+        kept = src.drain()
+    assert len(got) == len(kept) == 100
+    np.testing.assert_allclose(np.stack([f.pose for f in got]), walk_seq.poses[1:101], atol=1e-12)
+    np.testing.assert_allclose(np.stack([f.pose for f in kept]), walk_seq.poses[:100], atol=1e-12)
     np.testing.assert_allclose([f.t for f in got], np.arange(100) / walk_seq.fps, atol=1e-9)
 
 
