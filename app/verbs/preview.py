@@ -41,6 +41,10 @@ def add_parser(sub) -> None:
                         "source's betas when it has them, else the profile's")
     p.add_argument("--seconds", type=bounded(float, 0, 1e7), default=None, help="close by itself after this long (scripts, tests)")
     p.add_argument("--out-dir", type=Path, default=Path("."), help="where screenshots and recordings go")
+    p.add_argument("--hud", choices=("auto", "full", "compact", "off"), default="auto",
+                   help="the figures panel: full, compact (the mesh rate and the source), off, or auto: full in a "
+                        "window 1100 pixels wide or more, compact in a smaller one (key I cycles them; default: "
+                        "%(default)s)")
     p.add_argument("--max-fps", type=bounded(float, 0, 1000), default=30.0,
                    help="redraws per second at most (0: redraw every refresh, even when nothing changed)")
     p.add_argument("--json", action="store_true",
@@ -147,6 +151,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--out-dir: {e.filename}: {e.strerror}") from None
     source, label = open_source(args, args.speed)
     cfg = PreviewConfig(size=size, resolution=args.resolution, skeleton=args.skeleton, screenshot_dir=args.out_dir,
+                        hud=args.hud,
                         max_fps=args.max_fps)
     try:
         app = open_preview(prof, source, label, cfg, betas)

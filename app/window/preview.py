@@ -45,6 +45,15 @@ class PreviewConfig:
     field, so drawing faster than meshes come buys nothing (0: no limit)."""
     idle_redraw: float = 0.5
     """Seconds between redraws when nothing changed (the HUD's figures)."""
+    hud: str = "auto"
+    """The figures panel: ``full``, ``compact`` (the rates and the source on two lines), ``off``, or
+    ``auto``: full in a window at least :data:`FULL_HUD_WIDTH` pixels wide, compact (a third as wide)
+    in a smaller one, where the full panel covered the subject's head (key I cycles them)."""
+
+
+HUD_MODES = ("full", "compact", "off")
+FULL_HUD_WIDTH = 1100
+"""Framebuffer width (pixels) from which ``hud="auto"`` shows the full panel."""
 
 
 @dataclass(frozen=True)
@@ -78,6 +87,7 @@ KEYS: tuple[Binding, ...] = (
     Binding("C", ("C",), "reset the camera", "reset_camera"),
     Binding("P", ("P",), "screenshot (PNG)", "screenshot"),
     Binding("R", ("R",), "start / stop recording (mp4)", "record"),
+    Binding("I", ("I",), "figures: full / compact / hidden (compact in a small window)", "hud"),
     Binding("H / F1", ("H", "F1"), "this help", "help"),
     Binding("Esc / Q", ("ESCAPE", "Q"), "quit", "quit"),
 )
@@ -126,6 +136,11 @@ class PreviewApp:
         self.show_skeleton = cfg.skeleton
         self.follow = cfg.follow
         self.show_help = False
+        if cfg.hud not in (*HUD_MODES, "auto"):
+            raise ValueError(f"hud {cfg.hud!r}: expected auto, {', '.join(HUD_MODES)}")
+        self.hud_mode: str | None = None if cfg.hud == "auto" else cfg.hud
+        """The panel's mode, None while it follows the window's width (``hud="auto"``)."""
+        self._hud_width = 0
         self.closed = False
         self.messages: list[tuple[float, str]] = []
         self._make_producer = make_producer
@@ -135,7 +150,7 @@ class PreviewApp:
         self._drag: tuple[str, float, float] | None = None
         self._last_result = None
         self._geo_normals: tuple[int, np.ndarray] | None = None
-        self._hud: tuple[float, np.ndarray] | None = None
+        self._hud: tuple[float, np.ndarray, str] | None = None  # (when, panel, its mode)
         self._draw_times: list[float] = []
         self._recorder = None
         self._dirty, self._last_draw, self._last_draw_s = True, 0.0, 0.0
@@ -265,6 +280,17 @@ class PreviewApp:
 
     def action_help(self) -> None:
         self.show_help = not self.show_help
+        self._hud = None
+
+    @property
+    def hud_shown(self) -> str:
+        """The panel's mode now: ``hud_mode``, or for ``auto`` full or compact by the window's width."""
+        if self.hud_mode is not None:
+            return self.hud_mode
+        return "full" if self._hud_width >= FULL_HUD_WIDTH else "compact"
+
+    def action_hud(self) -> None:
+        self.hud_mode = HUD_MODES[(HUD_MODES.index(self.hud_shown) + 1) % len(HUD_MODES)]
         self._hud = None
 
     # -- body shape (multi-subject profiles) ------------------------------------------------------
@@ -416,9 +442,18 @@ class PreviewApp:
             o.target = o.target + 0.2 * (centre - o.target)  # smoothed, so the view does not jitter
 
     def _hud_image(self, now: float) -> np.ndarray:
-        if self._hud is not None and now - self._hud[0] < 0.25:
+        mode = self.hud_shown
+        if self._hud is not None and now - self._hud[0] < 0.25 and self._hud[2] == mode:
             return self._hud[1]
         st = self.loop.stats()
+        if mode != "full":  # the mesh rate, the source and the keys that say more; what was just done
+            status = self._source_status(st, short=True)
+            lines = [f"meshes {st.get('fps') or 0:4.1f}/s  grid {self.resolution}",
+                     status if len(status) <= 30 else status[:29] + "…", "H: help  I: figures"]
+            lines += [m for t, m in self.messages if now - t < 3.0]
+            img = text_panel(lines, size=12)
+            self._hud = (now, img, mode)
+            return img
         lines = [f"render {self._render_fps():5.1f} fps   meshes {st.get('fps') or 0:5.1f}/s   grid {self.resolution}"]
         r = self._last_result
         if r is not None:
@@ -432,19 +467,21 @@ class PreviewApp:
             lines.append("betas " + " ".join(("[%+.1f]" if k == self.beta_index else "%+.1f") % v for k, v in enumerate(b)))
         lines.append(("normals: f_norm" if self.predicted else "normals: geometric")
                      + ("   wireframe" if self.wire else "") + ("   recording" if self._recorder else "")
-                     + "   H: help")
+                     + "   H: help   I: fewer figures")
         lines += [m for t, m in self.messages if now - t < 3.0]
         img = text_panel(lines)
-        self._hud = (now, img)
+        self._hud = (now, img, mode)
         return img
 
-    def _source_status(self, st: dict[str, Any]) -> str:
+    def _source_status(self, st: dict[str, Any], short: bool = False) -> str:
+        """The source's line of the panel; ``short``: without the file's name (the compact panel)."""
         src = st.get("source") or {}
         p = self._player()
         if p is not None:
             idx = p.index if p.index is not None else 0
             state = "playing" if p.playing else ("ended" if p.ended else "paused")
-            return f"{self.source_label or 'file'}: frame {idx}/{p.seq.num_frames} {state} x{p.speed:g}"
+            return ("" if short else f"{self.source_label or 'file'}: ") + \
+                f"frame {idx}/{p.seq.num_frames} {state} x{p.speed:g}"
         latest = self.source.latest_arrival() if hasattr(self.source, "latest_arrival") else None
         dropped = src.get("dropped", 0)
         if latest is None:
@@ -491,12 +528,15 @@ class PreviewApp:
         if w == 0 or h == 0:  # minimised
             return True
         sc = self._scene(self._last_result)
+        self._hud_width = w
         hud = self._hud_image(now)
-        sc.overlays.append(OverlayItem(hud, 10, 10))
+        if self.hud_shown != "off":
+            sc.overlays.append(OverlayItem(hud, 10, 10))
         if self.show_help:
             img = self._help_image()
             x = max(10, w - img.shape[1] - 10)
-            sc.overlays.append(OverlayItem(img, x, 10 if x > hud.shape[1] + 20 else hud.shape[0] + 20))
+            below = self.hud_shown != "off" and x <= hud.shape[1] + 20
+            sc.overlays.append(OverlayItem(img, x, hud.shape[0] + 20 if below else 10))
         with self.ctx:
             self.ctx.screen.use()
             self.renderer.draw(sc, self._orbit.camera(), (w, h))

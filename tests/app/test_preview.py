@@ -54,8 +54,8 @@ def _app(source, producer_factory, **kw):
     from app.window.preview import PreviewApp, PreviewConfig
     from runtime.profile import load_profile
     prof = load_profile("default")
-    cfg = PreviewConfig(size=(320, 240), resolution=kw.pop("resolution", 48), vsync=False, max_fps=0, follow=False,
-                        **kw)
+    cfg = PreviewConfig(size=kw.pop("size", (320, 240)), resolution=kw.pop("resolution", 48), vsync=False, max_fps=0,
+                        follow=False, **kw)
     app = PreviewApp(source, producer_factory, cfg, parents=prof.parents, source_label="test")
     app.rest_joints = prof.rest_joints
     return app
@@ -125,6 +125,41 @@ def test_window_draws_and_keys_change_what_it_shows(xvfb, producer_factory):
     finally:
         app.close()
     assert _ngif_threads() == []
+
+
+def test_the_figures_panel_is_compact_in_a_small_window_and_key_i_cycles_it(xvfb, producer_factory):
+    """In a small window the full panel covered the subject's head: auto shows two lines there,
+    the full panel from 1100 pixels on; I cycles full, compact, hidden."""
+    from runtime.stream import SequencePlayer
+    sizes = {}
+    for size in ((480, 270), (1100, 620)):
+        player = SequencePlayer(open_motion(DEFAULT_MOTION_PATH), loop=True).start()
+        app = _app(player, producer_factory, size=size)
+        try:
+            _until(app, lambda: app._last_result is not None)
+            app.press("SPACE")
+            _draw(app)
+            shown = app.hud_shown
+            sizes[shown] = app._hud[1].shape[:2]
+            assert shown == ("compact" if size[0] < 1100 else "full")
+            if size[0] < 1100:
+                h, w = sizes["compact"]
+                assert w <= size[0] / 2 - 20, "the compact panel keeps off the middle of the small window"
+                app.press("I")
+                assert app.hud_shown == "off"
+                img = app.read_pixels() if _draw(app) is not None else None
+                corner = img[14:h, 14:min(w, 120)].astype(int)
+                assert np.abs(corner - np.array([214, 217, 222])).max() < 30, "hidden: no panel in the corner"
+                app.press("I")
+                assert app.hud_shown == "full"
+                _draw(app)
+                full_h = app._hud[1].shape[0]
+                assert full_h > 1.5 * h, "full has the stage times, latency and the normals' line as well"
+                app.press("I")
+                assert app.hud_shown == "compact"
+        finally:
+            app.close()
+    assert sizes["full"][0] > sizes["compact"][0] and sizes["full"][1] > 2 * sizes["compact"][1]
 
 
 def test_screenshot_and_recording_keys(xvfb, producer_factory, tmp_path):
