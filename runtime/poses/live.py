@@ -94,8 +94,11 @@ def frame_from_message(msg: Any, now: float) -> PoseFrame:
     """
     if not isinstance(msg, dict):
         raise MessageError("malformed", f"expected an object, got {type(msg).__name__}")
+    if any(isinstance(k, bytes) for k in msg):  # msgpack keys packed as binary (Python bytes with use_bin_type)
+        msg = {k.decode("utf-8", "replace") if isinstance(k, bytes) else k: v for k, v in msg.items()}
     if "pose" not in msg:
-        raise MessageError("malformed", "missing 'pose'")
+        keys = ", ".join(repr(k)[:20] for k in list(msg)[:5]) + (", ..." if len(msg) > 5 else "")
+        raise MessageError("malformed", "missing 'pose'" + (f" (keys: {keys})" if msg else " (an empty object)"))
     pose = _numbers(msg["pose"], "pose", POSE_DIM, max_abs=MAX_ANGLE)
     trans = _numbers(msg.get("trans", [0.0, 0.0, 0.0]), "trans", 3, max_abs=MAX_DISTANCE)
     betas = _numbers(msg["betas"], "betas", None, MAX_BETAS, max_abs=MAX_BETA) if msg.get("betas") is not None else None

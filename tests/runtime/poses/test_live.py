@@ -78,6 +78,25 @@ def test_tcp_msgpack_and_latest():
         assert len(src.drain()) == 50 and src.stats()["malformed"] == 1
 
 
+def test_msgpack_maps_with_binary_keys_are_read():
+    """A sender packing Python bytes keys (msgpack's use_bin_type) sends {b"pose": ...}: read as
+    "pose"; a message without one names the keys it had."""
+    import msgpack
+
+    from runtime.poses.live import MessageError, frame_from_message
+    with SocketPoseSource(SocketConfig("tcp://127.0.0.1:0")) as src:
+        msgs = [msgpack.packb({b"pose": _pose(i).tolist(), b"trans": [0.0, 0.0, 0.0], b"t": float(i)}, use_bin_type=True)
+                for i in range(5)]
+        _stream_tcp(src.address, msgs)
+        assert _wait_for(src, 5)
+        got = src.drain()
+    assert [round(f.pose[5] * 1e3) for f in got] == list(range(5)) and [f.t for f in got] == [0.0, 1.0, 2.0, 3.0, 4.0]
+    with pytest.raises(MessageError, match=r"missing 'pose' \(keys: 'poses', 'trans'\)"):
+        frame_from_message({"poses": [0.0] * 72, "trans": [0, 0, 0]}, 0.0)
+    with pytest.raises(MessageError, match="an empty object"):
+        frame_from_message({}, 0.0)
+
+
 def test_udp_datagrams_and_stale_order():
     with SocketPoseSource(SocketConfig("udp://127.0.0.1:0", max_message=4096)) as src:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
