@@ -66,7 +66,7 @@ def add_parser(sub) -> None:
                    help="with --data: that many scans, evenly spaced (default: all)")
     t.add_argument("--precision", choices=("both", "fp32", "bf16"), default="both",
                    help="precisions timed (default: both)")
-    t.add_argument("--steps", type=int, default=30, help="timed steps per stage and precision")
+    t.add_argument("--steps", type=bounded(int, 1, 100000), default=30, help="timed steps per stage and precision")
     t.add_argument("--threads", type=bounded(int, 0, 1024), default=0, help="torch threads (0: all cores)")
     add_json_flag(t)
     t.set_defaults(func=run_train)

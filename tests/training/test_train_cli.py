@@ -58,6 +58,38 @@ def test_train_writes_a_profile_and_resumes(tiny_data, tmp_path, capsys):
     assert s2["steps"] == 8 and s2["steps_this_run"] == 0 and s2["cache_computed"] == 0
 
 
+def test_a_fresh_run_sets_the_previous_runs_checkpoint_and_log_aside(tiny_data, tmp_path, capsys):
+    """A fresh run over another run's work folder removed its log and kept its checkpoint: a
+    --resume after the fresh run was stopped continued the other run under a log with its steps
+    missing. Both are set aside together now, and the resume continues the fresh run."""
+    from training.train.loop import PREVIOUS_CHECKPOINT, PREVIOUS_LOG
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps(TINY))
+    out = tmp_path / "p.ngif"
+    work = tmp_path / "p.train"
+    args = ["train", "--data", str(tiny_data), "--out", str(out), "--config", str(cfg), "--json",
+            "--set", "stages.0.steps=2", "--set", "stages.1.steps=2", "--set", "stages.2.steps=2",
+            "--set", "stages.3.steps=2", "--set", "validation.sequences=[\"b\"]"]
+    assert main(args) == 0
+    first = (work / "log.jsonl").read_text()
+    first_ckpt = (work / "checkpoint.safetensors").read_bytes()
+    # a fresh run with another seed, stopped after 3 steps (its checkpoint at step 2)
+    from training.train import loop
+    real_run = loop.Trainer.run
+    loop.Trainer.run = lambda self, progress=True, resume=False, stop_after=None: real_run(self, progress, resume, 3)
+    try:
+        assert main(args + ["--set", "seed=5"]) in (0, 2)
+    finally:
+        loop.Trainer.run = real_run
+    capsys.readouterr()
+    assert (work / PREVIOUS_LOG).read_text() == first
+    assert (work / PREVIOUS_CHECKPOINT).read_bytes() == first_ckpt
+    assert main(args + ["--set", "seed=5", "--resume"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    rows = [json.loads(x) for x in (work / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == list(range(1, 9)) and s["steps_this_run"] == 6  # from step 2 on
+
+
 def test_resuming_with_another_model_names_the_fields_and_keeps_the_run(tiny_data, tmp_path, capsys):
     """A run trained without the whole pose, resumed with today's default: refused before the
     folder's config.json is touched, naming the field and the --set that resumes it; the folder
@@ -140,11 +172,20 @@ def test_a_refused_run_leaves_no_work_folder(tmp_path, capsys):
     ("threads=-3", "threads: expected an integer from 0 to 4096, got -3"),
     ("stages.0.lr=NaN", "stages.0 (skinning): lr and lr_end must be finite"),
     ("seed=-1", "seed: expected an integer from 0 to 4294967295, got -1"),
-    ("sampling.surface=0", "sampling.surface: expected an integer 1 or more, got 0"),
-    ("model.sdf_net.depth=0", "model.sdf_net: width and depth must be 1 or more"),
-    ("batch.frames=0", "batch.frames: expected an integer 1 or more, got 0"),
+    ("sampling.surface=0", "sampling.surface: expected an integer from 1 to 10000000, got 0"),
+    ("model.sdf_net.depth=0", "model.sdf_net: width must be 1 to 16384 and depth 1 to 64"),
+    ("batch.frames=0", "batch.frames: expected an integer from 1 to 4096, got 0"),
     ("precision=fp64", "precision: expected fp32, bf16 or auto, got 'fp64'"),
-    ("stages.0.steps=-5", "stages.0 (skinning).steps: must be >= 0"),
+    ("stages.0.steps=-5", "stages.0 (skinning).steps: expected an integer from 0 to 100000000, got -5"),
+    # sizes that failed as tracebacks from torch or numpy (at the first step, or in the sampling)
+    ("batch.frames=1000000000000", "batch.frames: expected an integer from 1 to 4096"),
+    ("batch.surface=1000000000000", "batch.surface: expected an integer from 0 to 1000000"),
+    ("batch.near=[1000000000000,1]", "batch.near.0: expected an integer from 0 to 1000000"),
+    ("model.sdf_net.width=1000000000", "model.sdf_net: width must be 1 to 16384"),
+    ("sampling.uniform=1000000000000", "sampling.uniform: expected an integer from 0 to 10000000"),
+    ("sampling.box_padding=1e300", "box_padding 0 or more, both at most 10 metres"),
+    # no step at all: an untrained profile, said to be "resumed to export only"
+    ("stages=[]", "stages: no step to train"),
     ("batch.near=[1]", "batch.near / batch.near_weights: one per sampling sigma (2), got 1 and 2"),
 ])
 def test_every_setting_is_refused_before_the_data_is_opened(tmp_path, capsys, setting, message):

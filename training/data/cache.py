@@ -110,6 +110,11 @@ def build_cache(records: list[ScanRecord], root: Path, cfg: SamplingConfig = Sam
     bar.close()
     manifest = {"sampler_version": SAMPLER_VERSION, "config": asdict(cfg), "body": str(body_path or "default"),
                 "files": [p.name for p in files]}
-    save_json(root / "manifest.json", manifest)
+    try:
+        old = json.loads((root / "manifest.json").read_text())
+    except (OSError, ValueError):
+        old = None
+    if old != json.loads(json.dumps(manifest)):  # (a record for people: nothing reads it; a complete cache may be read-only)
+        save_json(root / "manifest.json", manifest)
     warn_guessed(records)
     return {"computed": done, "up_to_date": fresh, "files": files}

@@ -31,6 +31,9 @@ from training.train.distributed import DistInfo, average_gradients, barrier, bro
 
 CHECKPOINT = "checkpoint.safetensors"
 LOG = "log.jsonl"
+PREVIOUS_CHECKPOINT, PREVIOUS_LOG = "previous.checkpoint.safetensors", "previous.log.jsonl"
+"""Where a fresh run (no --resume) sets aside the checkpoint and log of the run before it in the
+same work folder: kept, one generation, and never resumed by mistake."""
 CHECKPOINT_FORMAT = 1
 
 
@@ -93,8 +96,7 @@ def check_stages(cfg: TrainConfig, model: NeuralGIF) -> None:
     have = model.networks()
     for k, st in enumerate(cfg.stages):
         where = f"stages.{k} ({st.name})"
-        if st.steps < 0:
-            raise TrainError(f"{where}.steps: must be >= 0")
+        _positive_int(st.steps, f"{where}.steps", 0, MAX_STEPS)
         for name in st.train:
             if name not in NETWORKS:
                 raise TrainError(f"{where}.train: unknown network {name!r} (known: {', '.join(NETWORKS)})")
@@ -120,6 +122,9 @@ def check_stages(cfg: TrainConfig, model: NeuralGIF) -> None:
             raise TrainError(f"{where}.loss: weight losses need f_w (skinning=learned or residual)")
         if not any((L.sdf, L.weights_body, L.weights_points, L.offset, L.normal)):
             raise TrainError(f"{where}.loss: every loss weight is 0")
+    if not sum(st.steps for st in cfg.stages):
+        raise TrainError("stages: no step to train (every stage's steps are 0, or there is no stage): the profile "
+                         "would hold untrained networks")
 
 
 def check_point_weights(cfg: TrainConfig) -> None:
@@ -141,15 +146,26 @@ def check_model(cfg: TrainConfig) -> NeuralGIF:
     the trainer builds (or first runs) the networks. Returns the model it built."""
     for name, net in ((n, getattr(cfg.model, n)) for n in ("weights_net", "deform_net", "sdf_net", "normal_net",
                                                             "modulation_net", "shape_net")):
-        if not (isinstance(net.width, int) and net.width >= 1 and isinstance(net.depth, int) and net.depth >= 1):
-            raise TrainError(f"model.{name}: width and depth must be 1 or more, got width={net.width!r}, "
-                             f"depth={net.depth!r}")
+        if not (isinstance(net.width, int) and 1 <= net.width <= MAX_WIDTH and isinstance(net.depth, int)
+                and 1 <= net.depth <= MAX_DEPTH):
+            raise TrainError(f"model.{name}: width must be 1 to {MAX_WIDTH} and depth 1 to {MAX_DEPTH}, got "
+                             f"width={net.width!r}, depth={net.depth!r}")
         if any(not (0 < k < net.depth) for k in net.skips):
             raise TrainError(f"model.{name}.skips: expected hidden layers 1..{net.depth - 1}, got {list(net.skips)}")
     try:
         return NeuralGIF(cfg.model)
     except ValueError as e:
         raise TrainError(str(e)) from None
+
+
+MAX_WIDTH, MAX_DEPTH = 16384, 64
+"""The largest network a configuration may ask for (the official code's is 960 wide, 4 deep): past
+them a run fails building the model or at its first step, as a traceback from torch."""
+MAX_BATCH_FRAMES, MAX_BATCH_POINTS = 4096, 1_000_000
+"""A batch's scans and each kind of point per scan, at most (the defaults: 8 and 64-256)."""
+MAX_SAMPLES = 10_000_000
+"""Samples of one kind per scan in the cache, at most (the defaults: 10,000-20,000)."""
+MAX_STEPS = 100_000_000
 
 
 def _positive_int(value, where: str, least: int = 1, most: int | None = None) -> None:
@@ -184,11 +200,11 @@ def check_config(cfg: TrainConfig) -> None:
             if not (math.isfinite(w) and w >= 0):
                 raise TrainError(f"{where}.loss.{name}: expected a weight of 0 or more, got {w!r}")
     b = cfg.batch
-    _positive_int(b.frames, "batch.frames")
+    _positive_int(b.frames, "batch.frames", 1, MAX_BATCH_FRAMES)
     for name in ("surface", "uniform", "body"):
-        _positive_int(getattr(b, name), f"batch.{name}", 0)
+        _positive_int(getattr(b, name), f"batch.{name}", 0, MAX_BATCH_POINTS)
     for k, n in enumerate(b.near):
-        _positive_int(n, f"batch.near.{k}", 0)
+        _positive_int(n, f"batch.near.{k}", 0, MAX_BATCH_POINTS)
     if not (b.surface or sum(b.near) or b.uniform):
         raise TrainError("batch: surface, near and uniform are all 0, so a step has no point to learn from")
     if len(b.near) != len(cfg.sampling.sigmas) or len(b.near_weights) != len(b.near):
@@ -199,12 +215,13 @@ def check_config(cfg: TrainConfig) -> None:
         if not (math.isfinite(w) and w >= 0):
             raise TrainError(f"batch.{name}: expected a weight of 0 or more, got {w!r}")
     sm = cfg.sampling
-    _positive_int(sm.surface, "sampling.surface")
-    _positive_int(sm.per_sigma, "sampling.per_sigma", 1 if sm.sigmas else 0)
-    _positive_int(sm.uniform, "sampling.uniform", 0)
+    _positive_int(sm.surface, "sampling.surface", 1, MAX_SAMPLES)
+    _positive_int(sm.per_sigma, "sampling.per_sigma", 1 if sm.sigmas else 0, MAX_SAMPLES)
+    _positive_int(sm.uniform, "sampling.uniform", 0, MAX_SAMPLES)
     _positive_int(sm.seed, "sampling.seed", 0, 2 ** 32 - 1)
-    if not all(math.isfinite(x) and x > 0 for x in sm.sigmas) or not (math.isfinite(sm.box_padding) and sm.box_padding >= 0):
-        raise TrainError(f"sampling: sigmas must be positive and box_padding 0 or more (metres), got "
+    if not all(math.isfinite(x) and 0 < x <= 10 for x in sm.sigmas) or not (math.isfinite(sm.box_padding)
+                                                                           and 0 <= sm.box_padding <= 10):
+        raise TrainError(f"sampling: sigmas must be above 0 and box_padding 0 or more, both at most 10 metres, got "
                          f"{list(sm.sigmas)} and {sm.box_padding!r}")
     v = cfg.validation
     _positive_int(v.every, "validation.every", 0)
@@ -671,8 +688,12 @@ class Trainer:
             self.load_checkpoint()
             if main:
                 _truncate_log(log_path, self.step)
-        elif log_path.exists() and main:
-            log_path.unlink()
+        elif main:
+            # A fresh run in a work folder of another: its checkpoint and log are set aside together
+            # (PREVIOUS_*), so a later --resume continues this run, never the other under this log.
+            for name, aside in ((CHECKPOINT, PREVIOUS_CHECKPOINT), (LOG, PREVIOUS_LOG)):
+                if (self.work / name).exists():
+                    os.replace(self.work / name, self.work / aside)
         barrier(self.dist)  # no rank starts before rank 0 has settled the log
         total = self.cfg.total_steps
         end = total if stop_after is None else min(total, stop_after)
@@ -750,17 +771,22 @@ def _clock(seconds: float) -> str:
 
 def _truncate_log(path: Path, step: int) -> None:
     """Keep the log rows up to ``step`` (what the checkpoint holds); later rows will be redone."""
-    if not path.exists():
-        return
-    keep = []
-    for line in path.read_text().splitlines():
-        try:
-            if json.loads(line)["step"] <= step:
-                keep.append(line)
-        except (json.JSONDecodeError, KeyError, TypeError):
-            break  # a row cut by the kill: everything after it is redone
-    with atomic_write(path, "w") as f:
-        f.write("".join(line + "\n" for line in keep))
+    keep, last = [], 0
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                row_step = json.loads(line)["step"]
+                if row_step <= step:
+                    keep.append(line)
+                    last = max(last, int(row_step))
+            except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+                break  # a row cut by the kill: everything after it is redone
+        with atomic_write(path, "w") as f:
+            f.write("".join(line + "\n" for line in keep))
+    if last < step:
+        import sys
+        print(f"ngif train: {path}: the loss log reaches step {last} of the checkpoint's {step} (a log removed or "
+              f"cut by hand): the loss curve has a gap before step {step + 1}", file=sys.stderr)
 
 
 def read_log(path: Path) -> list[dict]:

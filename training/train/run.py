@@ -274,7 +274,8 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
         "train": to_dict(cfg),
         "skinning": cfg.model.skinning,
         "bounds": {"margin": round(garment_margin(train_bank), 4),
-                   "bone_radii": [round(float(r), 4) for r in trainer.model.bone_radii]},
+                   # exactly the float32 radii the graphs hold, so `ngif export` rebuilds the same SDF graph
+                   "bone_radii": [float(r) for r in trainer.model.bone_radii]},
         "data": {"folders": [str(d) for d in data], "made_by": dataset_commands(data), "train_sequences": train_seqs, "validation_sequences": val_seqs,
                  "train_scans": train_bank.num_scans, "validation_scans": len(va)},
         "training_poses": sorted({pose_identity(p) for p in train_bank.poses}),
