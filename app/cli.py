@@ -36,9 +36,11 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from runtime.field import ProviderError
     from runtime.profile import ProfileError
     from app.verbs.common import UsageError
-    from app.video import RecordError
+    from app.render import HeadlessGLError
+    from app.video import RecordError, VideoWriteError
     errors: list[type[BaseException]] = [UsageError, RecordError, BodyModelError, SmplPickleError, PoseSourceError,
-                                         ProfileError, ProviderError, FileNotFoundError]
+                                         ProfileError, ProviderError, FileNotFoundError, HeadlessGLError,
+                                         VideoWriteError]
     try:
         from training.config import ConfigError
         from training.data.meshio import MeshFileError
@@ -71,12 +73,36 @@ def _verb_name(args) -> str:
     return f"{args.verb} {sub}" if sub else args.verb
 
 
+def _stop_on_terminate() -> dict:
+    """SIGTERM and SIGHUP (``timeout``, a closed terminal, ``docker stop``) stop a verb as Ctrl-C
+    does: a recording keeps what it made, playable, instead of a hidden part file and no word."""
+    import signal
+    import threading
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+    pid = os.getpid()
+
+    def stop(signum, frame):
+        if os.getpid() != pid:  # a forked worker (the sampling pool): the signal's own default, at once
+            signal.signal(signum, signal.SIG_DFL)
+            os.kill(os.getpid(), signum)
+            return
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+    before = {}
+    for name in ("SIGTERM", "SIGHUP"):
+        sig = getattr(signal, name, None)
+        if sig is not None and signal.getsignal(sig) in (signal.SIG_DFL, None):
+            before[sig] = signal.signal(sig, stop)
+    return before
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     args.command_line = "ngif " + " ".join(argv)  # recorded in what the verbs write
     verb = _verb_name(args)
     _plain_warnings(verb)
+    handlers = _stop_on_terminate()
     try:
         return int(args.func(args) or 0)
     except _user_errors() as e:
@@ -90,12 +116,20 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     except OSError as e:  # a path the user gave that cannot be read or written
         if e.filename is None:
-            raise
+            import errno
+            if e.errno not in (errno.ENOSPC, errno.EDQUOT):
+                raise
+            print(f"ngif {verb}: error: {e.strerror}", file=sys.stderr)  # a full disk, wherever the write was
+            return 2
         why = e.strerror
         if isinstance(e, FileExistsError) and os.path.isfile(e.filename):  # a folder was to be made there
             why = "a file is in the way (a folder was wanted there)"
         print(f"ngif {verb}: error: {e.filename}: {why}", file=sys.stderr)
         return 2
+    finally:
+        import signal
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ summary the verb prints (:func:`summary_text`).
 from __future__ import annotations
 
 import math
+import re
 import sys
 import time
 from dataclasses import dataclass
@@ -61,14 +62,18 @@ def save_ply(path: str | Path, vertices: np.ndarray, faces: np.ndarray, normals:
     tri = np.empty(len(f), dtype=[("n", "u1"), ("i", "<i4", (3,))])
     tri["n"], tri["i"] = 3, f
     with atomic_write(path) as fh:
-        fh.write(("\n".join(header) + "\n").encode("ascii"))
+        # PLY headers are ASCII: a comment naming a file under /home/josé/ is escaped, not an error
+        fh.write(("\n".join(header) + "\n").encode("ascii", "backslashreplace"))
         fh.write(vert.tobytes())
         fh.write(tri.tobytes())
     return path
 
 
 def _frame_files(folder: Path, suffix: str) -> list[Path]:
-    return sorted(folder.glob(f"frame_*{suffix}")) if folder.is_dir() else []
+    """ngif's numbered frames in ``folder`` (frame_NNNNNN.png), not other files named frame_*."""
+    if not folder.is_dir():
+        return []
+    return sorted(p for p in folder.glob(f"frame_*{suffix}") if re.fullmatch(r"frame_\d{6,}" + re.escape(suffix), p.name))
 
 
 def _prepare_dir(folder: Path | None, suffix: str, force: bool, flag: str) -> None:
@@ -369,13 +374,18 @@ def record(*, profile: str | Path = "default", motion: str | Path | None = "defa
         else:
             runs.append((m, 1))
 
-    writer = VideoWriter(out_path, fps, force=force, crf=crf, preset=preset) if out_path is not None else None
-    _prepare_dir(png_dir, ".png", force, "--png-dir")
-    _prepare_dir(mesh_dir, ".ply", force, "--mesh-dir")
     own_renderer = renderer is None
-    if own_renderer:
+    if own_renderer:  # before anything is written: no OpenGL leaves no empty folder behind
         from app.render.renderer import Renderer
         renderer = Renderer()
+    try:
+        writer = VideoWriter(out_path, fps, force=force, crf=crf, preset=preset) if out_path is not None else None
+        _prepare_dir(png_dir, ".png", force, "--png-dir")
+        _prepare_dir(mesh_dir, ".ply", force, "--mesh-dir")
+    except BaseException:
+        if own_renderer:
+            renderer.release()
+        raise
     gl_name = _gl_name(renderer)
 
     surface_ms: dict[str, list[float]] = {k: [] for k in SURFACE_STAGES}

@@ -22,6 +22,10 @@ VIDEO_SUFFIXES = (".mp4", ".mov", ".m4v", ".mkv")
 """Containers ffmpeg picks from the output's name, all holding H.264."""
 
 
+class VideoWriteError(RuntimeError):
+    """ffmpeg could not write the video (a full disk, its folder removed): names the file."""
+
+
 class RecordError(ValueError):
     """A recording the options do not allow (a bad size, an output that exists without ``force``...)."""
 
@@ -66,7 +70,8 @@ class VideoWriter:
             raise RecordError(f"preset {preset!r}: expected one of {', '.join(X264_PRESETS)}")
         if self.final_path.exists() and not force:
             raise RecordError(f"{self.final_path} exists (--force to overwrite)")
-        check_writable(self.final_path, make_folder=True)  # now, not after the rendering
+        # now, not after the rendering; a symbolic link is written through (its target gets the video)
+        self.final_path = Path(check_writable(self.final_path, make_folder=True) or self.final_path)
         self.fps, self.crf, self.preset, self.codec, self.pixelformat = float(fps), int(crf), preset, codec, pixelformat
         self.temp_path = partial_path(self.final_path)
         self.frames = 0
@@ -91,7 +96,9 @@ class VideoWriter:
             raise RecordError(f"frame size {width}x{height}: width and height must be even for {self.pixelformat} "
                               f"(try {width + width % 2}x{height + height % 2})")
         self.final_path.parent.mkdir(parents=True, exist_ok=True)
-        rate = Fraction(self.fps).limit_denominator(1001)
+        rate = Fraction(self.fps).limit_denominator(1001)  # NTSC's 30000/1001 exactly
+        if abs(float(rate) - self.fps) > 1e-4 * self.fps:  # a slow rate (under 0.0005 fps it rounded to 0)
+            rate = Fraction(self.fps).limit_denominator(10 ** 6)
         cmd = [imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-hide_banner", "-loglevel", "error", "-nostats",
                "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{width}x{height}", "-r", str(rate), "-i", "-",
                "-an", "-c:v", self.codec, "-pix_fmt", self.pixelformat]
@@ -124,7 +131,7 @@ class VideoWriter:
         try:
             self._proc.stdin.write(np.ascontiguousarray(a).tobytes())
         except (BrokenPipeError, OSError) as e:
-            raise RuntimeError(f"ffmpeg stopped taking frames: {self._ffmpeg_log() or e}") from e
+            raise VideoWriteError(f"{self.final_path}: ffmpeg stopped taking frames: {self._ffmpeg_log() or e}") from e
         self.frames += 1
 
     # -- finishing -----------------------------------------------------------------------------
@@ -186,7 +193,7 @@ class VideoWriter:
             if rc != 0 or self.frames == 0:
                 _unlink(self.temp_path)
                 if self.frames and rc != 0:
-                    raise RuntimeError(f"ffmpeg failed (exit status {rc}) writing {self.final_path}: "
+                    raise VideoWriteError(f"ffmpeg failed (exit status {rc}) writing {self.final_path}: "
                                        f"{self._ffmpeg_log() or 'no message'}")
                 return None
             os.replace(self.temp_path, self.final_path)

@@ -72,10 +72,16 @@ def atomic_write(path: str | Path, mode: str = "wb") -> Iterator[IO[Any]]:
     except OSError as e:  # name the file asked for, not the hidden temporary
         raise type(e)(e.errno, e.strerror, str(path)) from None
     try:
-        with os.fdopen(fd, mode) as f:
-            yield f
-        os.chmod(tmp, _FILE_MODE)  # mkstemp makes it 0600; a finished file gets open()'s mode
-        os.replace(tmp, path)
+        try:
+            with os.fdopen(fd, mode) as f:
+                yield f
+            os.chmod(tmp, _FILE_MODE)  # mkstemp makes it 0600; a finished file gets open()'s mode
+            os.replace(tmp, path)
+        except OSError as e:
+            if e.filename is not None or e.errno is None:
+                raise
+            # a write that failed (a full disk): name the file asked for, not the hidden temporary
+            raise type(e)(e.errno, e.strerror, str(path)) from None
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise

@@ -56,7 +56,7 @@ def frame_box(lo: np.ndarray, hi: np.ndarray, view: str | float = "front", fov_d
     # Half extents of the box as seen from this azimuth: across, up, and along the view.
     across = abs(ext[0] * np.cos(az)) + abs(ext[2] * np.sin(az))
     depth = abs(ext[0] * np.sin(az)) + abs(ext[2] * np.cos(az))
-    up = ext[1] * np.cos(el) + depth * np.sin(el)
+    up = ext[1] * np.cos(el) + depth * abs(np.sin(el))  # from below as from above
     tv = np.tan(np.radians(fov_deg) / 2)
     dist = margin * max(up / tv, across / (tv * aspect)) + depth
     d = np.array([np.sin(az) * np.cos(el), np.sin(el), np.cos(az) * np.cos(el)])

@@ -90,7 +90,8 @@ def create_headless_context():
     try:
         return moderngl.create_standalone_context(require=330, backend="egl")
     except Exception as e:
-        raise RuntimeError(
+        from app.render import HeadlessGLError
+        raise HeadlessGLError(
             "no headless OpenGL: EGL context creation failed "
             f"({e}). On Debian/Ubuntu: apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1") from e
 

@@ -16,7 +16,7 @@ def add_source_arguments(p: argparse.ArgumentParser) -> None:
     src.add_argument("--listen", default=None, metavar="URL",
                      help="a live pose stream: tcp://HOST:PORT or udp://HOST:PORT (the native protocol; "
                           "`ngif send` speaks it)")
-    src.add_argument("--vmc", nargs="?", const=-1, type=int, default=None, metavar="PORT",
+    src.add_argument("--vmc", nargs="?", const=-1, type=bounded(int, 0, 65535), default=None, metavar="PORT",
                      help="a VMC (Virtual Motion Capture) stream over UDP (default port 39539)")
     from app.verbs.motion import add_bvh_arguments, add_playback_arguments
     add_bvh_arguments(p)

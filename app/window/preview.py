@@ -8,6 +8,7 @@ draws the help overlay.
 from __future__ import annotations
 
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,6 +18,7 @@ import numpy as np
 
 from app.render.camera import Camera
 from app.render.renderer import STAGE, MeshItem, OverlayItem, Renderer, Scene, SkeletonItem
+from app.video import VideoWriteError
 from app.window.hud import text_panel
 
 
@@ -355,7 +357,11 @@ class PreviewApp:
             self._say(f"recording {path}")
         else:
             rec, self._recorder = self._recorder, None
-            rec.close()
+            try:
+                rec.close()
+            except (OSError, VideoWriteError) as e:  # its folder removed, a full disk: said, the preview goes on
+                self._say(f"recording failed: {getattr(e, 'strerror', None) or e}")
+                return
             self._say(f"saved {rec.path} ({rec.frames} frames)")
 
     def _out_path(self, ext: str) -> Path:
@@ -549,9 +555,17 @@ class PreviewApp:
             # as many video frames as the time since the recording began has room for: repeated when
             # the window redraws slower than the video's rate, none when faster (the first always)
             due = max(0, int((time.monotonic() - self._record_t0) * self.RECORD_FPS) + 1 - self._recorded)
-            for _ in range(due):
-                self._recorder.append(img)
-            self._recorded += due
+            try:
+                for _ in range(due):
+                    self._recorder.append(img)
+                self._recorded += due
+            except (OSError, VideoWriteError) as e:  # the recording stops; the preview goes on
+                rec, self._recorder = self._recorder, None
+                try:
+                    rec.close(partial=True)
+                except (OSError, VideoWriteError):
+                    pass
+                self._say(f"recording stopped: {getattr(e, 'strerror', None) or e}")
         g.swap_buffers(self.window)
         self._draw_times = [*self._draw_times[-59:], now]
         self._last_draw_s = time.monotonic() - now  # the draw itself, before the frame-rate wait
@@ -608,8 +622,11 @@ class PreviewApp:
                 self.source.close()
             finally:
                 if self._recorder is not None:
-                    self._recorder.close()
-                    self._recorder = None
+                    rec, self._recorder = self._recorder, None
+                    try:
+                        rec.close()
+                    except (OSError, VideoWriteError) as e:
+                        print(f"ngif preview: the recording {rec.final_path} was not finished: {e}", file=sys.stderr)
                 self.renderer.release()
                 self.ctx.release()
                 self.glfw.destroy_window(self.window)
