@@ -20,7 +20,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from app.video import VIDEO_SUFFIXES, X264_PRESETS, RecordError, VideoWriter, _unlink, partial_path  # noqa: F401
-from runtime.fileio import atomic_write
+from runtime.fileio import atomic_write, check_writable
 from runtime.stream import STAGES as SURFACE_STAGES
 
 FRAME_STAGES = ("render", "encode", "write", "frame")
@@ -332,15 +332,19 @@ def record(*, profile: str | Path = "default", motion: str | Path | None = "defa
     if out_path is not None:
         if out_path.suffix.lower() not in VIDEO_SUFFIXES:
             raise RecordError(f"{out_path}: the video needs one of the suffixes {', '.join(VIDEO_SUFFIXES)}")
-        if out_path.exists() and not force:
-            raise RecordError(f"{out_path} exists (--force to overwrite)")
         if out_path.is_dir():
             raise RecordError(f"{out_path}: a folder, not a video file")
+        if out_path.exists() and not force:
+            raise RecordError(f"{out_path} exists (--force to overwrite)")
     for folder, suffix, flag in ((png_dir, ".png", "--png-dir"), (mesh_dir, ".ply", "--mesh-dir")):
         if folder is not None and folder.exists() and not folder.is_dir():
             raise RecordError(f"{flag} {folder}: not a folder")
         if folder is not None and _frame_files(folder, suffix) and not force:
             raise RecordError(f"{flag} {folder} already holds frame{suffix} files (--force to replace them)")
+    # every output writable now, before the profile, the motion and the framing (seconds on a long file)
+    for target in (out_path, png_dir and png_dir / frame_name(0, ".png"), mesh_dir and mesh_dir / frame_name(0, ".ply")):
+        if target is not None:
+            check_writable(target, make_folder=True)
 
     # -- the subject and the motion -------------------------------------------------------------
     prof = load_profile(profile)

@@ -52,7 +52,8 @@ class VideoWriter:
 
     The frames go to :func:`partial_path` while recording; :meth:`close` lets ffmpeg finish the file
     and renames it to ``path``. Leaving the ``with`` block by an exception (Ctrl-C included) closes it
-    the same way but marks it ``partial``: what was written is kept, playable. :meth:`discard` closes
+    the same way but marks it ``partial``: what was written is kept, playable (beside a file that
+    was at ``path``, as ``NAME.partial.SUFFIX``, instead of over it). :meth:`discard` closes
     and deletes it instead. ffmpeg runs in its own process group, so a Ctrl-C reaches Python only and
     ffmpeg still writes the file's index.
     """
@@ -74,6 +75,8 @@ class VideoWriter:
         self.final_path = Path(check_writable(self.final_path, make_folder=True) or self.final_path)
         self.fps, self.crf, self.preset, self.codec, self.pixelformat = float(fps), int(crf), preset, codec, pixelformat
         self.temp_path = partial_path(self.final_path)
+        self.replaces = self.final_path.exists()
+        """A file is there (``force``): a recording stopped short is kept beside it, not over it."""
         self.frames = 0
         """Frames handed to ffmpeg."""
         self.size: tuple[int, int] | None = None
@@ -196,9 +199,14 @@ class VideoWriter:
                     raise VideoWriteError(f"ffmpeg failed (exit status {rc}) writing {self.final_path}: "
                                        f"{self._ffmpeg_log() or 'no message'}")
                 return None
-            os.replace(self.temp_path, self.final_path)
-            self.path = self.final_path
             self.partial = self.partial or bool(partial)
+            # a recording stopped short does not replace a finished video that was there (--force):
+            # it is kept beside it, NAME.partial.SUFFIX
+            target = self.final_path
+            if self.partial and self.replaces:
+                target = self.final_path.with_name(f"{self.final_path.stem}.partial{self.final_path.suffix}")
+            os.replace(self.temp_path, target)
+            self.path = target
             return self.path
         finally:
             if self._log is not None:

@@ -231,6 +231,8 @@ class Renderer:
             raise ValueError(f"scene.style: expected 'sheet' or 'stage', got {scene.style!r}")
         target = ctx.fbo  # the framebuffer the caller bound (a window's, or ours)
         square = self._ground_square(scene) if stage and scene.meshes else None
+        if square is not None and float(camera.eye[1]) < square[3]:
+            square = None  # seen from under the ground (a negative elevation): it would hide the subject
         if square is not None:
             self._shadow_pass(scene, square)
             target.use()

@@ -41,14 +41,20 @@ def render_sheet(panels: list[Panel], tile: tuple[int, int] = (360, 480), cols: 
     return np.asarray(sheet)
 
 
+IMAGE_FORMATS = {".jpg": "JPEG", ".jpeg": "JPEG", ".webp": "WEBP"}
+"""Image suffixes written in their own format; any other is written as PNG."""
+
+
 def save_png(image: np.ndarray, path: str | Path) -> Path:
-    """Write (H, W, 3) uint8 ``image`` as a PNG, atomically."""
+    """Write (H, W, 3) uint8 ``image`` atomically: as a PNG, or a JPEG / WebP when ``path`` says so
+    (a preview named p.jpg held PNG bytes)."""
     from PIL import Image
     from runtime.fileio import atomic_write
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    fmt = IMAGE_FORMATS.get(path.suffix.lower(), "PNG")
     with atomic_write(path) as f:
-        Image.fromarray(image).save(f, format="PNG")
+        Image.fromarray(image).save(f, format=fmt, **({"quality": 92} if fmt != "PNG" else {}))
     return path
 
 

@@ -64,6 +64,8 @@ def add_parser(sub) -> None:
                         "train makes it); repeat for several. Default: stand-in samples around the bare body")
     t.add_argument("--scans", type=bounded(int, 1, 10 ** 6), default=0,
                    help="with --data: that many scans, evenly spaced (default: all)")
+    t.add_argument("--cache", type=Path, default=None,
+                   help="with --data: where the samples are cached, as ngif train --cache (default: DIR/.ngif-cache)")
     t.add_argument("--precision", choices=("both", "fp32", "bf16"), default="both",
                    help="precisions timed (default: both)")
     t.add_argument("--steps", type=bounded(int, 1, 100000), default=30, help="timed steps per stage and precision")
@@ -171,7 +173,7 @@ def run_train(args: argparse.Namespace) -> int:
     bank = None
     if args.data:
         from training.train.run import dataset_bank
-        bank = dataset_bank(args.data, cfg, scans=args.scans, progress=True)
+        bank = dataset_bank(args.data, cfg, scans=args.scans, cache=args.cache, progress=True)
     precisions = ("fp32", "bf16") if args.precision == "both" else (args.precision,)
     r = bench_training(cfg, steps=args.steps, threads=args.threads, bank=bank, precisions=precisions)
     units = cpu_bf16_units()

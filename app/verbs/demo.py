@@ -43,6 +43,8 @@ def run(args: argparse.Namespace) -> int:
     except RecordError as e:
         raise UsageError(f"--size: {e}") from None
     out = args.out
+    if out.is_dir():
+        raise UsageError(f"{out}: a folder, not a video file (--out elsewhere)")
     if out.exists() and not args.force:
         raise UsageError(f"{out} exists (--force to overwrite, or --out elsewhere)")
     res = record(profile="default", motion="default", out=out, seconds=args.seconds, fps=24.0, size=size,

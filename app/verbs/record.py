@@ -25,7 +25,8 @@ def add_parser(sub) -> None:
                     "motion at k / fps seconds, looping when the motion is shorter than the video. The camera is "
                     "framed once from the posed bounds of every frame recorded; --turntable orbits it about the "
                     "subject. The video is written under a hidden .NAME.part.mp4 and renamed when finished; "
-                    "Ctrl-C keeps what was recorded, playable (exit status 130).",
+                    "Ctrl-C (or SIGTERM) keeps what was recorded, playable (exit status 130), as NAME.partial.mp4 "
+                    "beside a finished video that --force was to replace.",
         epilog="example: ngif record --profile default --motion default --turntable --seconds 10 --fps 30 "
                "--size 1280x720 --resolution 256 --out walk.mp4")
     p.add_argument("--profile", default="default", help="profile file or bundled name (default: %(default)s)")

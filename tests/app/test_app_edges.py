@@ -104,3 +104,13 @@ def test_the_fixed_view_frames_the_subject_from_below_as_from_above():
     d_up = np.linalg.norm(np.asarray(up.eye) - np.asarray(up.target))
     d_down = np.linalg.norm(np.asarray(down.eye) - np.asarray(down.target))
     assert d_down == pytest.approx(d_up)
+
+
+def test_an_image_is_written_in_the_format_its_name_says(tmp_path):
+    from PIL import Image
+
+    from app.render.sheet import save_png
+    img = np.zeros((8, 8, 3), np.uint8)
+    for name, fmt in (("p.png", "PNG"), ("p.jpg", "JPEG"), ("p.JPEG", "JPEG"), ("p.webp", "WEBP"), ("p.img", "PNG")):
+        with Image.open(save_png(img, tmp_path / name)) as im:
+            assert im.format == fmt, name

@@ -313,6 +313,17 @@ def test_video_writer(tmp_path):
     w.append(rgb)
     w.discard()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["p.mp4", "w.mp4"]
+    # --force over a finished video, stopped short: kept beside it, the finished one left as it was
+    before = (tmp_path / "w.mp4").read_bytes()
+    with pytest.raises(KeyboardInterrupt):
+        with VideoWriter(tmp_path / "w.mp4", fps=10, force=True) as w:
+            w.append(rgb)
+            raise KeyboardInterrupt
+    assert w.partial and w.path == tmp_path / "w.partial.mp4" and len(read_video(w.path)[1]) == 1
+    assert (tmp_path / "w.mp4").read_bytes() == before
+    with VideoWriter(tmp_path / "w.mp4", fps=10, force=True) as w:  # finished: it replaces the file
+        w.append(rgb)
+    assert w.path == tmp_path / "w.mp4" and len(read_video(w.path)[1]) == 1
 
 
 def test_motion_time_loops_and_holds():

@@ -124,3 +124,18 @@ def test_stage_ground_has_a_contact_shadow_and_overlays_draw(renderer, default_b
     scene.overlays.append(OverlayItem(panel, x=5, y=7))
     out = renderer.render(scene, cam, size=(200, 200))
     assert (out[7:27, 5:35] == [255, 0, 0]).all() and not (out[30:40, 5:35] == [255, 0, 0]).all()
+
+
+def test_from_below_the_ground_is_not_drawn_over_the_subject(renderer, default_body):
+    """record --elevation -20 drew the opaque ground over the legs (at -45 only the shadow showed)."""
+    from app.render.camera import frame_box
+    scene = _stage_scene(default_body)
+    lo, hi = scene.bounds()
+    bg = np.array(scene.background) * 255
+    for el in (20.0, -20.0, -45.0):
+        img = renderer.render(scene, frame_box(lo, hi, 0.0, aspect=1.0, elevation_deg=el), size=(160, 160)).astype(float)
+        subject = np.abs(img - bg).max(axis=2) > 40
+        assert subject.mean() > 0.04, f"elevation {el}: the subject is seen ({subject.mean():.3f} of the frame)"
+        if el < 0:
+            rows = np.flatnonzero(subject.any(axis=1))
+            assert rows.max() - rows.min() > 0.6 * 160, f"elevation {el}: the whole height shows, legs included"

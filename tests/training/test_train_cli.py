@@ -84,10 +84,37 @@ def test_a_fresh_run_sets_the_previous_runs_checkpoint_and_log_aside(tiny_data, 
     capsys.readouterr()
     assert (work / PREVIOUS_LOG).read_text() == first
     assert (work / PREVIOUS_CHECKPOINT).read_bytes() == first_ckpt
+    from training.train.loop import read_checkpoint_meta
+    before = float(read_checkpoint_meta(work / "checkpoint.safetensors")["seconds"])  # the stopped piece's
     assert main(args + ["--set", "seed=5", "--resume"]) == 0
     s = json.loads(capsys.readouterr().out)
     rows = [json.loads(x) for x in (work / "log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == list(range(1, 9)) and s["steps_this_run"] == 6  # from step 2 on
+    # the profile's training time is the run's over both pieces, not the resumed piece's alone
+    t = load_profile(out).meta["training"]
+    assert t["seconds"] == s["seconds"] and abs(t["seconds"] - (before + s["seconds_this_run"])) <= 0.11
+
+
+def test_a_damaged_cache_file_is_sampled_again(tiny_data, tmp_path, capsys):
+    """A byte flipped inside a cached array (the freshness check reads only the file's key) stopped
+    every later run with "unreadable array"; the file is sampled again now, and the run goes on."""
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps(TINY))
+    cache = tmp_path / "cache"
+    args = ["train", "--data", str(tiny_data), "--config", str(cfg), "--cache", str(cache), "--json",
+            "--set", "stages.0.steps=1", "--set", "stages.1.steps=1", "--set", "stages.2.steps=1",
+            "--set", "stages.3.steps=1", "--set", "validation.sequences=[\"b\"]"]
+    assert main(args + ["--out", str(tmp_path / "a.ngif")]) == 0
+    capsys.readouterr()
+    f = sorted(cache.rglob("*.npz"))[2]
+    good = f.read_bytes()
+    raw = bytearray(good)
+    raw[len(raw) // 2] ^= 0xFF  # inside an array member, past the key
+    f.write_bytes(bytes(raw))
+    assert main(args + ["--out", str(tmp_path / "b.ngif")]) == 0
+    out, err = capsys.readouterr()
+    assert f"{f}: damaged" in err and "sampling it again" in err and json.loads(out)["cache_computed"] == 1
+    assert f.read_bytes() == good  # the same samples as before (seeded)
 
 
 def test_resuming_with_another_model_names_the_fields_and_keeps_the_run(tiny_data, tmp_path, capsys):
@@ -107,10 +134,21 @@ def test_resuming_with_another_model_names_the_fields_and_keeps_the_run(tiny_dat
     assert "model.full_pose: checkpoint false, this run true" in err and "--set model.full_pose=false" in err
     assert (tmp_path / "p.train" / "config.json").read_text() == saved
     assert main(["export", "--run", str(tmp_path / "p.train"), "--like", str(out), "--out", str(tmp_path / "again.ngif")]) == 0
-    assert load_profile(tmp_path / "again.ngif").meta["model"]["full_pose"] is False
+    again = load_profile(tmp_path / "again.ngif")
+    assert again.meta["model"]["full_pose"] is False
+    # the same graphs as training wrote: the profile keeps the bone radii exactly (rounded to 0.1 mm, a
+    # Constant of the SDF graph differed by up to 4.7e-5 m)
+    assert again.graphs["sdf"] == load_profile(out).graphs["sdf"]
     # --like takes the profile this run made: another's metadata (its poses, figures) is refused
     assert main(["export", "--run", str(tmp_path / "p.train"), "--like", "default", "--out", str(tmp_path / "x.ngif")]) == 2
     assert "--like takes the profile this run made" in capsys.readouterr().err and not (tmp_path / "x.ngif").exists()
+    # ... also one of the same networks from another run (another seed), or made at another step
+    other = tmp_path / "other.ngif"
+    assert main(["train", "--data", str(tiny_data), "--out", str(other), "--config", str(cfg), "--set", "seed=3",
+                 "--set", "model.full_pose=false", *[x for k in range(4) for x in ("--set", f"stages.{k}.steps=2")]]) == 0
+    capsys.readouterr()
+    assert main(["export", "--run", str(tmp_path / "p.train"), "--like", str(other), "--out", str(tmp_path / "y.ngif")]) == 2
+    assert "its seed is 3, the run" in capsys.readouterr().err and not (tmp_path / "y.ngif").exists()
 
 
 def test_a_failed_export_keeps_the_training_and_says_how_to_export(tiny_data, tmp_path, capsys, monkeypatch):
@@ -155,6 +193,10 @@ def test_a_refused_run_leaves_no_work_folder(tmp_path, capsys):
     for data in (tmp_path / "empty", tmp_path / "missing"):
         assert main(["train", "--data", str(data), "--out", str(out)]) == 2
         assert str(data) in capsys.readouterr().err
+    (tmp_path / "cachefile").write_text("x")
+    assert main(["train", "--data", str(tmp_path / "empty"), "--out", str(out), "--cache", str(tmp_path / "cachefile")]) == 2
+    assert "--cache " + str(tmp_path / "cachefile") + ": a file, not a folder" in capsys.readouterr().err
+    (tmp_path / "cachefile").unlink()
     assert main(["train", "--data", str(tmp_path / "empty"), "--out", "/proc/p.ngif"]) == 2  # before any sampling
     assert "/proc/p.ngif: cannot write in /proc" in capsys.readouterr().err
     # folders that --out names but that do not exist yet are made only once the data is trainable
@@ -353,7 +395,9 @@ def test_resuming_with_another_seed_or_sampling_is_refused(tiny_data, tmp_path, 
     assert main(args) == 0
     capsys.readouterr()
     for setting, said in (("seed=5", "seed: checkpoint 0, this run 5"),
-                          ("sampling.box_padding=0.3", "sampling.box_padding: checkpoint")):
+                          ("sampling.box_padding=0.3", "sampling.box_padding: checkpoint"),
+                          ("weights_loss=l1", 'weights_loss: checkpoint "kl", this run "l1"'),
+                          ("point_weights.kind=diffused", "point_weights.kind: checkpoint")):
         assert main(args + ["--resume", "--set", setting]) == 2
         err = capsys.readouterr().err
         assert said in err and "--set " + setting.split("=")[0] + "=" in err

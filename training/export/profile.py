@@ -12,6 +12,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import io
+import json
 import time
 from pathlib import Path
 from typing import Any
@@ -348,6 +349,23 @@ def reexport_profile(run: str | Path, like: str | Path, out: str | Path, command
             k = diff[0]
             raise ExportError(f"{like}: its model.{k} is {flat_dict(made).get(k)!r}, the run {run}'s is "
                               f"{flat_dict(ran).get(k)!r}: --like takes the profile this run made")
+    # ... and the same run: its schedule and seed, and the step it was exported at (another run of
+    # the same networks, or this one stopped early, would carry that profile's figures and poses)
+    from training.train.loop import CHECKPOINT, checkpoint_config, read_checkpoint_meta, schedule_dict
+    ck = read_checkpoint_meta(Path(run) / CHECKPOINT)
+    saved, train = checkpoint_config(ck), prof.meta.get("train")
+    if saved and isinstance(train, dict):
+        a, b = schedule_dict(saved), schedule_dict(train)
+        diff = sorted(k for k in a if k in b and a[k] != b[k])
+        if diff:
+            k = diff[0]
+            raise ExportError(f"{like}: its {k} is {json.dumps(b[k])}, the run {run}'s {json.dumps(a[k])}: "
+                              "--like takes the profile this run made")
+    steps = (prof.meta.get("training") or {}).get("steps")
+    if isinstance(steps, int) and str(steps) != ck.get("step"):
+        raise ExportError(f"{like} was made at step {steps}, the run {run}'s checkpoint is at step {ck.get('step')}: "
+                          "--like takes the profile this run made (a stopped run: finish it with ngif train "
+                          "... --resume, which exports it)")
     meta = {k: v for k, v in prof.meta.items() if k not in ("format", "version", "graphs", "body",
                                                             "export_check_max_abs_diff")}
     meta["exports"] = [*prof.meta.get("exports", []), {"command": command, "from": str(run),

@@ -215,22 +215,29 @@ class SampleBank:
         arrays: dict[str, list[np.ndarray]] = {}
         sigmas, names = None, None
         for path in files:
-            z = read_npz(path, SampleError)
-            if "sigmas" not in z:
-                raise SampleError(f"{path}: not a sample-cache file (no sigmas)")
-            s = tuple(float(x) for x in z["sigmas"])
-            here = ["surface"] + [f"near{k}" for k in range(len(s))] + (["uniform"] if "uniform_points" in z else [])
-            if sigmas is None:
-                sigmas, names = s, here
-            elif s != sigmas or here != names:
-                raise SampleError(f"{path}: sample sets {here} (sigmas {s}) differ from the other scans' "
-                                  f"{names} ({sigmas}); rebuild the cache with one setting")
-            keys = ["body_vertices", "pose", "betas", "trans", "surface_points", "surface_normals",
-                    "surface_body_index"] + [f"{n}_{a}" for n in here[1:] for a in ("points", "sdf", "normals", "body_index")]
-            for k in keys:
-                if k not in z:
-                    raise SampleError(f"{path}: {k}: missing (rebuild the sample cache)")
-                arrays.setdefault(k, []).append(z[k])
+            try:
+                z = read_npz(path, SampleError)
+                if "sigmas" not in z:
+                    raise SampleError(f"{path}: not a sample-cache file (no sigmas)")
+                s = tuple(float(x) for x in z["sigmas"])
+                here = ["surface"] + [f"near{k}" for k in range(len(s))] + (["uniform"] if "uniform_points" in z else [])
+                if sigmas is None:
+                    sigmas, names = s, here
+                elif s != sigmas or here != names:
+                    raise SampleError(f"{path}: sample sets {here} (sigmas {s}) differ from the other scans' "
+                                      f"{names} ({sigmas}); rebuild the cache with one setting")
+                keys = ["body_vertices", "pose", "betas", "trans", "surface_points", "surface_normals",
+                        "surface_body_index"] + [f"{n}_{a}" for n in here[1:] for a in ("points", "sdf", "normals", "body_index")]
+                got = {}
+                for k in keys:
+                    if k not in z:
+                        raise SampleError(f"{path}: {k}: missing (rebuild the sample cache)")
+                    got[k] = z[k]
+            except SampleError as e:
+                e.path = Path(path)  # the damaged file, for a caller that can sample it again
+                raise
+            for k, a in got.items():  # a file read whole or not at all
+                arrays.setdefault(k, []).append(a)
         n_betas = max(len(b) for b in arrays["betas"])
         betas = np.stack([np.pad(b, (0, n_betas - len(b))) for b in arrays["betas"]]) if n_betas else None
         poses = np.stack(arrays["pose"])

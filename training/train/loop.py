@@ -370,7 +370,8 @@ def check_resumable(path: Path, cfg: TrainConfig, meta: dict[str, str] | None = 
 
 def schedule_dict(cfg: dict) -> dict:
     """The parts of a saved training configuration (``to_dict``) that decide which batches the steps
-    see and how far each stage goes: ``batch.*``, ``stages.K.*``, ``sampling.*`` and ``seed``,
+    see and how far each stage goes: ``batch.*``, ``stages.K.*``, ``sampling.*``, ``point_weights.*``,
+    ``weights_loss`` and ``seed``,
     flattened as ``--set`` takes them."""
     out = {f"batch.{k}": v for k, v in flat_dict(cfg.get("batch") or {}).items()}
     for k, st in enumerate(cfg.get("stages") or ()):
@@ -380,8 +381,11 @@ def schedule_dict(cfg: dict) -> dict:
     # the samples the draws come from and the draws' seed: another one is another loss curve (and
     # another sampling rewrites the cache)
     out.update({f"sampling.{k}": v for k, v in flat_dict(cfg.get("sampling") or {}).items()})
-    if "seed" in cfg:
-        out["seed"] = cfg["seed"]
+    # what f_w is taught and by which distance: another is another loss curve too
+    out.update({f"point_weights.{k}": v for k, v in flat_dict(cfg.get("point_weights") or {}).items()})
+    for k in ("seed", "weights_loss"):
+        if k in cfg:
+            out[k] = cfg[k]
     return out
 
 
@@ -488,6 +492,10 @@ class Trainer:
         for name in st.hold:
             nets[name].requires_grad_(not held)
 
+    _seconds_before = 0.0
+    """Training seconds of the pieces before this one (a resumed run's, from its checkpoint)."""
+    _run_t0 = 0.0
+    """When this piece's steps began (``time.perf_counter``), for the checkpoint's running total."""
     _sdf_error: Tensor | None = None
     """The last step's (F, P) |SDF error| per point (what hard-example draws record)."""
 
@@ -638,6 +646,7 @@ class Trainer:
         for name, e in self._focus_tables.items():
             tensors[f"focus.{name}"] = e.contiguous()
         meta = {"format": str(CHECKPOINT_FORMAT), "step": str(self.step), "opt_stage": str(self._opt_stage),
+                "seconds": f"{self._seconds_before + (time.perf_counter() - self._run_t0 if self._run_t0 else 0.0):.1f}",
                 "world": str(self.dist.world), "config": json.dumps(to_dict(self.cfg), sort_keys=True)}
         if self._focus_tables:
             meta["focus_samples"] = self._focus_samples
@@ -657,6 +666,10 @@ class Trainer:
                               self._focus_samples if one_process and self._focus_tables else None)
         load_model_state(self.model, tensors, str(path))
         self.step = int(meta["step"])
+        try:
+            self._seconds_before = float(meta.get("seconds", 0.0))  # training time before this piece
+        except ValueError:
+            self._seconds_before = 0.0
         opt_stage = int(meta.get("opt_stage", -1))
         index, st, _ = self.stage_at(self.step)
         if opt_stage == index and opt_stage >= 0:
@@ -702,7 +715,7 @@ class Trainer:
         # step time so far, the others at the mean of the stages seen)
         bar = tqdm(total=total, initial=self.step, disable=not (progress and main), unit="step", dynamic_ncols=True,
                    bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}, {rate_fmt}{postfix}]")
-        t_start = t_last = time.perf_counter()
+        t_start = t_last = self._run_t0 = time.perf_counter()
         rate, steps_done = None, 0
         stage_time: dict[int, list[float]] = {}
         with open(log_path if main else os.devnull, "a") as log:
@@ -739,7 +752,10 @@ class Trainer:
                 bar.update()
         bar.close()
         secs = time.perf_counter() - t_start
-        return {"steps": self.step, "seconds": round(secs, 1), "points_per_second": round(rate or 0),
+        self._seconds_before += secs
+        # the whole run's training time over its pieces (a resume adds its own to the checkpoint's)
+        return {"steps": self.step, "seconds": round(self._seconds_before, 1), "seconds_this_run": round(secs, 1),
+                "points_per_second": round(rate or 0),
                 "steps_this_run": steps_done, "precision": "bf16" if self.model.autocast_dtype else "fp32",
                 "device": str(self.device), **self.validate()}
 

@@ -23,7 +23,7 @@ from training.data.scans import DatasetError, DatasetWarning, ScanRecord, datase
 from training.export.profile import ExportError, export_profile, pose_identity
 from training.model.networks import fit_bone_radii
 from training.train.config import TrainConfig
-from training.train.data import SampleBank, split_sequences
+from training.train.data import SampleBank, SampleError, split_sequences
 from training.train.loop import (CHECKPOINT, Trainer, TrainError, check_config, check_resumable,
                                  pick_device)
 
@@ -196,10 +196,35 @@ def dataset_bank(data: list[Path], cfg: TrainConfig, scans: int = 0, cache: Path
     sets = open_datasets(data, body, None, 1.0)
     files = cache_sets(sets, cfg, body, cache, progress)[0]
     seqs = [q for st in sets for q in st.sequences]
-    if scans and scans < len(files):
-        keep = np.linspace(0, len(files) - 1, scans).round().astype(int)
+    keep = np.linspace(0, len(files) - 1, scans).round().astype(int) if scans and scans < len(files) else None
+    if keep is not None:
         files, seqs = [files[i] for i in keep], [seqs[i] for i in keep]
-    return prepared_bank(SampleBank.load(files, seqs, body), cfg, progress)
+
+    def resample():
+        again = cache_sets(sets, cfg, body, cache, progress)[0]
+        return again if keep is None else [again[i] for i in keep]
+    return prepared_bank(load_cached_bank(files, seqs, body, resample), cfg, progress)
+
+
+def load_cached_bank(files: list[Path], seqs: list[str], body, resample=None) -> SampleBank:
+    """:meth:`SampleBank.load`, where a damaged cache file (a byte flipped in an array, a member cut:
+    the freshness check reads only its key) is removed and sampled again by ``resample()``, which
+    returns the files anew, instead of refused on every run; without ``resample`` (several processes
+    share the cache) the refusal says to delete it."""
+    seen: set[Path] = set()
+    while True:
+        try:
+            return SampleBank.load(files, seqs, body)
+        except SampleError as e:
+            bad = getattr(e, "path", None)
+            if bad is None:
+                raise
+            if resample is None or bad in seen or not bad.exists():
+                raise SampleError(f"{e}; delete {bad} and run again to sample it afresh") from None
+            seen.add(bad)
+            print(f"ngif train: {bad}: damaged ({e}); sampling it again", file=sys.stderr)
+            bad.unlink()
+            files = resample()
 
 
 def prepared_bank(bank: SampleBank, cfg: TrainConfig, progress: bool = False) -> SampleBank:
@@ -219,9 +244,11 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
     work = Path(work) if work is not None else out.with_name(out.stem + ".train")
     check_config(cfg)  # before the sampling and the work folder, not after them
     check_writable(out, make_folder=True)  # before the training, not when the profile is written
+    if cache is not None and Path(cache).exists() and not Path(cache).is_dir():
+        raise TrainError(f"--cache {cache}: a file, not a folder")  # before the work folder is made
     if resume and (work / CHECKPOINT).exists():  # before config.json is rewritten with this run's settings
         check_resumable(work / CHECKPOINT, cfg)
-    elif resume and progress:
+    elif resume:  # said with --json too (stderr): the run is not what was asked for
         print(f"ngif train: --resume: no checkpoint in {work}; starting afresh", file=sys.stderr)
     body = load_body_model(body_path)
     _warn_pose_correctives(cfg, body)
@@ -253,7 +280,14 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
     computed += now
     cache_secs = time.perf_counter() - t_cache
 
-    bank = prepared_bank(SampleBank.load(files, seqs, body), cfg, progress and main)
+    resampled = [0]
+
+    def resample():  # a damaged cache file, removed: sampled again (one process only)
+        again, now = cache_sets(sets, cfg, body, cache, progress and main)
+        resampled[0] += now
+        return again
+    bank = prepared_bank(load_cached_bank(files, seqs, body, None if dist.active else resample), cfg, progress and main)
+    computed += resampled[0]
     tr = [i for i, q in enumerate(seqs) if q in train_seqs]
     va = [i for i, q in enumerate(seqs) if q in val_seqs]
     train_bank, val_bank = bank.subset(tr), (bank.subset(va) if va else None)
