@@ -117,6 +117,26 @@ def test_a_damaged_cache_file_is_sampled_again(tiny_data, tmp_path, capsys):
     assert f.read_bytes() == good  # the same samples as before (seeded)
 
 
+def test_a_checkpoint_changed_on_disk_is_refused(tiny_data, tmp_path, capsys):
+    """One byte flipped in a checkpoint's tensors loaded silently (safetensors keeps no checksum):
+    the SHA-256 written in its metadata refuses it, for --resume and for ngif export."""
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps(TINY))
+    out = tmp_path / "p.ngif"
+    args = ["train", "--data", str(tiny_data), "--out", str(out), "--config", str(cfg),
+            *[x for k in range(4) for x in ("--set", f"stages.{k}.steps=2")]]
+    assert main(args) == 0
+    ck = tmp_path / "p.train" / "checkpoint.safetensors"
+    raw = bytearray(ck.read_bytes())
+    raw[-3] ^= 0x10  # in the last tensor's bytes, past the header
+    ck.write_bytes(bytes(raw))
+    capsys.readouterr()
+    assert main(args + ["--resume"]) == 2
+    assert "checkpoint.safetensors: damaged" in capsys.readouterr().err
+    assert main(["export", "--run", str(tmp_path / "p.train"), "--like", str(out), "--out", str(tmp_path / "x.ngif")]) == 2
+    assert "damaged" in capsys.readouterr().err and not (tmp_path / "x.ngif").exists()
+
+
 def test_resuming_with_another_model_names_the_fields_and_keeps_the_run(tiny_data, tmp_path, capsys):
     """A run trained without the whole pose, resumed with today's default: refused before the
     folder's config.json is touched, naming the field and the --set that resumes it; the folder

@@ -318,7 +318,22 @@ def read_checkpoint(path: Path) -> tuple[dict[str, str], dict[str, Tensor]]:
         tensors = load_file(str(path))
     except (OSError, SafetensorError) as e:
         raise TrainError(f"{path}: not a readable checkpoint ({e})") from None
+    if "sha256" in meta and meta["sha256"] != tensors_digest(tensors):  # (checkpoints before it have none)
+        raise TrainError(f"{path}: damaged (its tensors differ from the checksum written with them: a byte changed "
+                         "on disk); the run cannot resume from it: start afresh without --resume, or restore the "
+                         "file")
     return meta, tensors
+
+
+def tensors_digest(tensors: dict[str, Tensor]) -> str:
+    """SHA-256 over a checkpoint's tensors (names, dtypes, shapes and bytes, in name order): written
+    in its metadata, so a byte changed on disk is refused instead of resumed from silently."""
+    h = hashlib.sha256()
+    for k in sorted(tensors):
+        t = tensors[k].detach().cpu().contiguous()
+        h.update(f"{k}:{t.dtype}:{tuple(t.shape)};".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
 
 
 def load_model_state(model: NeuralGIF, tensors: dict[str, Tensor], where: str = "checkpoint") -> None:
@@ -650,6 +665,7 @@ class Trainer:
                 "world": str(self.dist.world), "config": json.dumps(to_dict(self.cfg), sort_keys=True)}
         if self._focus_tables:
             meta["focus_samples"] = self._focus_samples
+        meta["sha256"] = tensors_digest(tensors)
         path = self.work / CHECKPOINT
         with atomic_write(path) as f:
             f.write(save(tensors, metadata=meta))
