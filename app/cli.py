@@ -98,7 +98,10 @@ def _stop_on_terminate() -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)  # imports the verbs: a Ctrl-C here is no traceback either
+    except KeyboardInterrupt:
+        return 130
     args.command_line = "ngif " + " ".join(argv)  # recorded in what the verbs write
     verb = _verb_name(args)
     _plain_warnings(verb)

@@ -114,3 +114,12 @@ def test_an_image_is_written_in_the_format_its_name_says(tmp_path):
     for name, fmt in (("p.png", "PNG"), ("p.jpg", "JPEG"), ("p.JPEG", "JPEG"), ("p.webp", "WEBP"), ("p.img", "PNG")):
         with Image.open(save_png(img, tmp_path / name)) as im:
             assert im.format == fmt, name
+
+
+def test_ctrl_c_while_the_verbs_load_is_no_traceback(monkeypatch):
+    import app.cli as cli
+
+    def interrupted():
+        raise KeyboardInterrupt
+    monkeypatch.setattr(cli, "build_parser", interrupted)
+    assert cli.main(["record", "--help"]) == 130
