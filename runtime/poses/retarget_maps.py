@@ -300,11 +300,6 @@ def fuzzy_map(names: list[str], parents: list[int] | np.ndarray) -> dict[str, st
     for i, p in enumerate(parents):
         depth[i] = depth[p] + 1 if p >= 0 else 0
 
-    def ancestors(i: int):
-        while parents[i] >= 0:
-            i = parents[i]
-            yield i
-
     part: dict[int, str] = {}
     for i, n in enumerate(_without_suffix(without_namespace(names))):
         base = _PREFIX.sub("", n.strip())
@@ -319,7 +314,7 @@ def fuzzy_map(names: list[str], parents: list[int] | np.ndarray) -> dict[str, st
     for i, what in list(part.items()):  # "Shoulder": the collar if an upper arm hangs below it
         if what.endswith("shoulder?"):
             side = what.split("_")[0]
-            below = any(part.get(j) == f"{side}_shoulder" and i in ancestors(j) for j in part)
+            below = any(part.get(j) == f"{side}_shoulder" and i in _ancestors(parents, j) for j in part)
             part[i] = f"{side}_collar" if below else f"{side}_shoulder"
     spines = sorted((i for i, w in part.items() if w == "spine"), key=lambda i: depth[i])
     for i in spines:
@@ -392,14 +387,11 @@ def _spread_long_spine(matched: dict[str, str], names: list[str], parents) -> di
     by_smpl = {v: b for b, v in matched.items()}
     if not all(k in by_smpl for k in ("spine1", "neck")):
         return matched
-    index = {n: i for i, n in enumerate(names)}
-    chain, i = [], int(parents[index[by_smpl["neck"]]])
-    while i >= 0 and names[i] != by_smpl["spine1"]:
-        chain.append(i)
-        i = int(parents[i])
-    if i < 0:  # spine1 is no ancestor of the neck
+    up = _ancestors(parents, names.index(by_smpl["neck"]))
+    below = next((k for k, j in enumerate(up) if names[j] == by_smpl["spine1"]), None)
+    if below is None:  # spine1 is no ancestor of the neck
         return matched
-    chain = [i] + chain[::-1]  # spine1 up to the joint below the neck
+    chain = up[:below + 1][::-1]  # spine1 up to the joint below the neck
     if sum(names[j] not in matched for j in chain) < 3:
         return matched
     out = {b: v for b, v in matched.items() if v not in ("spine1", "spine2", "spine3")}
@@ -407,22 +399,23 @@ def _spread_long_spine(matched: dict[str, str], names: list[str], parents) -> di
     return out
 
 
+def _ancestors(parents: list[int] | np.ndarray, i: int) -> list[int]:
+    """The joints above joint ``i`` (indices), from its parent up to the root."""
+    out, i = [], int(parents[i])
+    while i >= 0:
+        out.append(i)
+        i = int(parents[i])
+    return out
+
+
 def _hips_ancestor(matched: dict[str, str], names: list[str], parents: list[int] | np.ndarray) -> str | None:
     """The unmapped joint both hips and the first spine joint hang from (the nearest such), for a
     rig whose pelvis has a name no table knows ("Root", "DEF-spine"): None unless the map has both
     hips and spine1 and the joint is not mapped already."""
-    index = {n: i for i, n in enumerate(names)}
     by_smpl = {v: b for b, v in matched.items()}
     if not all(k in by_smpl for k in ("left_hip", "right_hip", "spine1")):
         return None
-
-    def chain(name: str) -> list[int]:
-        out, i = [], int(parents[index[name]])
-        while i >= 0:
-            out.append(i)
-            i = int(parents[i])
-        return out
-    chains = [chain(by_smpl[k]) for k in ("left_hip", "right_hip", "spine1")]
+    chains = [_ancestors(parents, names.index(by_smpl[k])) for k in ("left_hip", "right_hip", "spine1")]
     common = [i for i in chains[0] if all(i in c for c in chains[1:])]
     if not common or names[common[0]] in matched:
         return None
@@ -440,12 +433,7 @@ def _folded_trunk(matched: dict[str, str], names: list[str], parents: list[int] 
         next((b for b, smpl in matched.items() if smpl == "head"), None)
     if parents is None or neck is None:
         return 0
-    index = {n: i for i, n in enumerate(names)}
-    folded, i = 0, int(parents[index[neck]])
-    while i >= 0:
-        folded += names[i] not in matched
-        i = int(parents[i])
-    return folded
+    return sum(names[i] not in matched for i in _ancestors(parents, names.index(neck)))
 
 
 def patched_joint_map(path: str | Path, names: list[str], source: str = "<memory>",
