@@ -33,12 +33,10 @@ frame (its mesh included when one was made for it)."""
 
 
 def save_png(path: str | Path, rgb: np.ndarray) -> Path:
-    """(H, W, 3) uint8 -> PNG at ``path``, atomically."""
-    from PIL import Image
-    path = Path(path)
-    with atomic_write(path) as f:  # a reader never sees half a file
-        Image.fromarray(np.ascontiguousarray(rgb)).save(f, format="PNG", compress_level=3)
-    return path
+    """(H, W, 3) uint8 -> PNG at ``path``, atomically (a reader never sees half a file), compressed
+    lightly: one frame of a sequence (:func:`app.render.sheet.save_png`, path first)."""
+    from app.render.sheet import save_png as save_image
+    return save_image(np.ascontiguousarray(rgb), path, compress_level=3)
 
 
 def save_ply(path: str | Path, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | None = None,

@@ -45,16 +45,17 @@ IMAGE_FORMATS = {".jpg": "JPEG", ".jpeg": "JPEG", ".webp": "WEBP"}
 """Image suffixes written in their own format; any other is written as PNG."""
 
 
-def save_png(image: np.ndarray, path: str | Path) -> Path:
-    """Write (H, W, 3) uint8 ``image`` atomically: as a PNG, or a JPEG / WebP when ``path`` says so
-    (a preview named p.jpg held PNG bytes)."""
+def save_png(image: np.ndarray, path: str | Path, compress_level: int = 6) -> Path:
+    """Write (H, W, 3) uint8 ``image`` atomically: as a PNG (zlib ``compress_level``), or a JPEG /
+    WebP when ``path`` says so (a preview named p.jpg held PNG bytes)."""
     from PIL import Image
     from runtime.fileio import atomic_write
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fmt = IMAGE_FORMATS.get(path.suffix.lower(), "PNG")
     with atomic_write(path) as f:
-        Image.fromarray(image).save(f, format=fmt, **({"quality": 92} if fmt != "PNG" else {}))
+        Image.fromarray(image).save(f, format=fmt, **({"quality": 92} if fmt != "PNG" else
+                                                      {"compress_level": compress_level}))
     return path
 
 
