@@ -242,3 +242,15 @@ def test_a_runtime_only_install_runs_the_benchmark_and_names_the_extra_elsewhere
     for argv in (["eval", "--data", "d"], ["train", "--data", "d", "--out", "p.ngif"]):
         r = run(*argv)
         assert r.returncode == 2 and "needs the train extra" in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_the_train_extra_modules_are_the_train_extra_of_pyproject():
+    """``app.cli.TRAIN_EXTRA_MODULES`` names the packages of ``pyproject.toml``'s train extra: a
+    package added there and not here would fail a runtime-only install with a traceback."""
+    import re
+
+    from app.cli import TRAIN_EXTRA_MODULES
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11 on
+    extra = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]["train"]
+    packages = {re.split(r"[<>=!~\[; ]", req, maxsplit=1)[0].lower() for req in extra}
+    assert set(TRAIN_EXTRA_MODULES.values()) == packages

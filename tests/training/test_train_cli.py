@@ -137,7 +137,7 @@ def test_a_checkpoint_changed_on_disk_is_refused(tiny_data, tmp_path, capsys):
     assert "damaged" in capsys.readouterr().err and not (tmp_path / "x.ngif").exists()
 
 
-def test_resuming_with_another_model_names_the_fields_and_keeps_the_run(tiny_data, tmp_path, capsys):
+def test_resuming_with_another_model_names_the_fields_and_keeps_the_run(tiny_data, tmp_path, capsys, monkeypatch):
     """A run trained without the whole pose, resumed with today's default: refused before the
     folder's config.json is touched, naming the field and the --set that resumes it; the folder
     still exports (``ngif export`` takes the model from the checkpoint)."""
@@ -167,6 +167,12 @@ def test_resuming_with_another_model_names_the_fields_and_keeps_the_run(tiny_dat
     assert main(["train", "--data", str(tiny_data), "--out", str(other), "--config", str(cfg), "--set", "seed=3",
                  "--set", "model.full_pose=false", *[x for k in range(4) for x in ("--set", f"stages.{k}.steps=2")]]) == 0
     capsys.readouterr()
+    # refused on the checkpoint's header, before its networks are read
+    from training.export import profile as export_profile
+
+    def unread(*a, **k):
+        raise AssertionError("the run's networks were loaded before its header was checked")
+    monkeypatch.setattr(export_profile, "load_run_model", unread)
     assert main(["export", "--run", str(tmp_path / "p.train"), "--like", str(other), "--out", str(tmp_path / "y.ngif")]) == 2
     assert "its seed is 3, the run" in capsys.readouterr().err and not (tmp_path / "y.ngif").exists()
 

@@ -280,6 +280,16 @@ def pose_identity(pose: np.ndarray) -> str:
     return hashlib.sha256(q.tobytes()).hexdigest()[:16]
 
 
+def check_run_folder(run: str | Path) -> Path:
+    """``run`` as a path, refused unless it holds a training work folder's config.json and checkpoint."""
+    from training.train.loop import CHECKPOINT, TrainError
+    run = Path(run)
+    for need in ("config.json", CHECKPOINT):
+        if not (run / need).is_file():
+            raise TrainError(f"{run}: not a training work folder (no {need})")
+    return run
+
+
 def load_run_model(run: str | Path, bone_radii: Any = None) -> NeuralGIF:
     """The model of a training run's work folder (its config.json and last checkpoint), in eval mode.
     ``bone_radii`` (24,) replaces the checkpoint's (they are fitted after training, kept in the profile)."""
@@ -289,10 +299,7 @@ def load_run_model(run: str | Path, bone_radii: Any = None) -> NeuralGIF:
     from training.model.config import saved_model_dict
     from training.train.config import TrainConfig
     from training.train.loop import CHECKPOINT, TrainError, checkpoint_model_config, load_model_state, read_checkpoint
-    run = Path(run)
-    for need in ("config.json", CHECKPOINT):
-        if not (run / need).is_file():
-            raise TrainError(f"{run}: not a training work folder (no {need})")
+    run = check_run_folder(run)
     meta, tensors = read_checkpoint(run / CHECKPOINT)
     try:
         saved = json.loads((run / "config.json").read_text())
@@ -338,21 +345,10 @@ def reexport_profile(run: str | Path, like: str | Path, out: str | Path, command
             was.get("vertices", now["vertices"]) != now["vertices"]:
         raise ExportError(f"{like} was trained on the body {was.get('source', '?')} ({was.get('vertices', '?')} "
                           f"vertices), not {now['source']} ({now['vertices']}): pass that body (--body)")
-    model = load_run_model(run, prof.meta.get("bounds", {}).get("bone_radii"))
-    # the profile this run made, not another one's metadata (its training poses, figures, commands)
-    from training.config import differing_fields, flat_dict, to_dict
-    from training.model.config import saved_model_dict
-    if isinstance(prof.meta.get("model"), dict):
-        ran, made = to_dict(model.cfg), to_dict(from_dict_model(saved_model_dict(prof.meta["model"])))
-        diff = differing_fields(ran, made)
-        if diff:
-            k = diff[0]
-            raise ExportError(f"{like}: its model.{k} is {flat_dict(made).get(k)!r}, the run {run}'s is "
-                              f"{flat_dict(ran).get(k)!r}: --like takes the profile this run made")
-    # ... and the same run: its schedule and seed, and the step it was exported at (another run of
+    # the same run: its schedule and seed, and the step it was exported at (another run of
     # the same networks, or this one stopped early, would carry that profile's figures and poses)
     from training.train.loop import CHECKPOINT, checkpoint_config, read_checkpoint_meta, schedule_dict
-    ck = read_checkpoint_meta(Path(run) / CHECKPOINT)
+    ck = read_checkpoint_meta(check_run_folder(run) / CHECKPOINT)
     saved, train = checkpoint_config(ck), prof.meta.get("train")
     if saved and isinstance(train, dict):
         a, b = schedule_dict(saved), schedule_dict(train)
@@ -366,6 +362,18 @@ def reexport_profile(run: str | Path, like: str | Path, out: str | Path, command
         raise ExportError(f"{like} was made at step {steps}, the run {run}'s checkpoint is at step {ck.get('step')}: "
                           "--like takes the profile this run made (a stopped run: finish it with ngif train "
                           "... --resume, which exports it)")
+    model = load_run_model(run, prof.meta.get("bounds", {}).get("bone_radii"))
+    # ... and its networks, loaded once the header agrees: the profile this run made, not another
+    # one's metadata (its training poses, figures, commands)
+    from training.config import differing_fields, flat_dict, to_dict
+    from training.model.config import saved_model_dict
+    if isinstance(prof.meta.get("model"), dict):
+        ran, made = to_dict(model.cfg), to_dict(from_dict_model(saved_model_dict(prof.meta["model"])))
+        diff = differing_fields(ran, made)
+        if diff:
+            k = diff[0]
+            raise ExportError(f"{like}: its model.{k} is {flat_dict(made).get(k)!r}, the run {run}'s is "
+                              f"{flat_dict(ran).get(k)!r}: --like takes the profile this run made")
     meta = {k: v for k, v in prof.meta.items() if k not in ("format", "version", "graphs", "body",
                                                             "export_check_max_abs_diff")}
     meta["exports"] = [*prof.meta.get("exports", []), {"command": command, "from": str(run),
