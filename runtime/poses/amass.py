@@ -1,4 +1,5 @@
-"""AMASS-style ``.npz`` motion files: SMPL+H (N, 156), plain SMPL (N, 72) and SMPL-X (N, 165).
+"""AMASS-style ``.npz`` motion files: SMPL+H (N, 156), plain SMPL (N, 72), SMPL-X (N, 165) and the
+body joints alone (N, 66).
 
 Body joints 0-21 come from the file; SMPL's hand joints 22-23 are set to zero (never
 ``poses[:, :72]``, which would take finger joints). AMASS is Z-up: we turn it to Y-up on the
@@ -18,12 +19,21 @@ from runtime.poses.frame import (PoseSourceWarning, MAX_BETA, TO_Y_UP, PoseSeque
                                  rotate_world)
 from runtime.skeleton import NUM_BODY_JOINTS, POSE_DIM, Z_UP_TO_Y_UP
 FPS_KEYS = ("mocap_framerate", "mocap_frame_rate", "fps")
-LAYOUTS = {72: "smpl", 156: "smplh", 165: "smplx"}
-"""Width of ``poses`` -> layout name."""
+LAYOUTS = {66: "body", 72: "smpl", 156: "smplh", 165: "smplx"}
+"""Width of ``poses`` -> layout name (``body``: the root and 21 body joints that SMPL, SMPL+H and
+SMPL-X share, without hands, as tools that drop the hands write them)."""
+SURFACE_MODELS = {"smpl": "smpl", "smplh": "smplh", "smpl+h": "smplh", "smplx": "smplx", "smpl-x": "smplx"}
+"""AMASS's ``surface_model_type`` -> layout name."""
 
 
-MOTION_KEYS = ("poses", "poses_smpl", "root_orient", "pose_body", "trans", "betas", "num_betas", "up", *FPS_KEYS)
+TRANS_KEYS = ("trans", "transl")
+"""The root translation: AMASS's name, and SMPL-X's (``transl``, as its tools and many fitters save it)."""
+MOTION_KEYS = ("poses", "poses_smpl", "root_orient", "pose_body", *TRANS_KEYS, "betas", "num_betas", "up", *FPS_KEYS,
+               "betas_smplx")
 """The members ``load_amass`` reads (and checks); any others are never opened."""
+METADATA_KEYS = ("gender", "surface_model_type", "pose_jaw", "pose_eye")
+"""Members read as metadata (left out when pickled): the subject's gender, and what tells an SMPL-X
+file whose poses are split (``root_orient`` + ``pose_body``) from an SMPL+H one."""
 
 
 def npz_names(path: Path) -> list[str]:
@@ -69,8 +79,8 @@ def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | Non
     # only the members the motion needs: AMASS's SMPL-X archives also hold metadata such as
     # markers_latent_vids, a pickled dict, which is never read (let alone unpickled)
     # a pickled gender (an object array) is never loaded: metadata only, left out
-    data = read_npz(path, PoseSourceError, keys=(*MOTION_KEYS, "gender"), skip_objects=("gender",))
-    meta = {"gender": data.pop("gender")} if "gender" in data else {}
+    data = read_npz(path, PoseSourceError, keys=(*MOTION_KEYS, *METADATA_KEYS), skip_objects=METADATA_KEYS)
+    meta = {k: data.pop(k) for k in METADATA_KEYS if k in data}
 
     def floats(key: str) -> np.ndarray:  # NaN/inf are checked below, with the frame they are at
         return float_array(data[key], f"{path}: {key}", PoseSourceError, finite=False)
@@ -78,8 +88,11 @@ def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | Non
     layout = None
     if "poses" in data:
         poses = floats("poses")
+        if poses.ndim == 3 and poses.shape[2] == 3 and 3 * poses.shape[1] in LAYOUTS:  # (N, joints, 3) axis-angle
+            poses = poses.reshape(len(poses), -1)
         if poses.ndim != 2 or poses.shape[1] not in LAYOUTS:
-            raise PoseSourceError(f"{path}: poses: expected (N, 72), (N, 156) or (N, 165), got {poses.shape}")
+            raise PoseSourceError(f"{path}: poses: expected axis-angle (N, 66), (N, 72), (N, 156) or (N, 165) "
+                                  f"(or (N, 22/24/52/55, 3)), got {poses.shape}")
         layout = LAYOUTS[poses.shape[1]]
         # Plain SMPL files have SMPL's own hand joints 22-23; the wider layouts have fingers there.
         body_pose = poses if layout == "smpl" else poses[:, :3 * NUM_BODY_JOINTS]
@@ -89,7 +102,7 @@ def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | Non
         if root.ndim != 2 or root.shape[1] != 3 or pb.shape != (root.shape[0], 63):
             raise PoseSourceError(f"{path}: root_orient/pose_body: expected (N, 3) and (N, 63), "
                                   f"got {root.shape} and {pb.shape}")
-        layout, body_pose = layout or "smplx", np.concatenate([root, pb], axis=1)
+        layout, body_pose = layout or _split_layout(path, meta), np.concatenate([root, pb], axis=1)
     if layout is None:
         raise PoseSourceError(f"{path}: missing 'poses' (or 'root_orient' + 'pose_body'); arrays: "
                               f"{', '.join(npz_names(path)) or 'none'}")
@@ -102,9 +115,11 @@ def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | Non
     full = np.zeros((N, POSE_DIM))
     full[:, :body_pose.shape[1]] = body_pose
 
-    if "trans" not in data:
-        raise PoseSourceError(f"{path}: missing 'trans'")
-    trans = floats("trans")
+    trans_key = next((k for k in TRANS_KEYS if k in data), None)
+    if trans_key is None:
+        raise PoseSourceError(f"{path}: missing 'trans' (the root's translation, (N, 3) metres); arrays: "
+                              f"{', '.join(npz_names(path)) or 'none'}")
+    trans = floats(trans_key)
     check_pose_arrays(full, trans, f"{path}")
 
     rate_key = next((k for k in FPS_KEYS if k in data), None)
@@ -124,28 +139,54 @@ def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | Non
             raise PoseSourceError(f"{path}: num_betas: expected a count of betas (0 or more), got {k!r}")
         betas = betas[:int(k)] if k else None  # more than the file holds: all of them
     gender = str(one_value(meta["gender"], f"{path}: gender", PoseSourceError)) if "gender" in meta else None
+    kept = {}
+    if "betas_smplx" in data:  # ours (ngif motion convert of an SMPL-X source): kept for the next convert
+        kept["betas_smplx"] = float_array(data["betas_smplx"], f"{path}: betas_smplx", PoseSourceError,
+                                          ndim=1, max_abs=MAX_BETA)
+    if layout == "smplx" and betas is not None:
+        # SMPL-X's shape space is not SMPL's: posing the SMPL-format body with them makes another shape
+        # (a profile that takes betas) and moves the pivot of the turn to Y up
+        if np.any(betas != 0):
+            import warnings
+            warnings.warn(f"{path}: its betas are SMPL-X's, which the SMPL-format body does not share: not "
+                          "applied (the body's own shape is used; ngif motion convert keeps them as betas_smplx)",
+                          PoseSourceWarning, stacklevel=3)
+        kept["betas_smplx"], betas = betas, None
     up_from = "given"
     if up == "auto" and "up" in data:
         up, up_from = str(one_value(data["up"], f"{path}: up", PoseSourceError)).lower(), "file"
     elif up == "auto":
         up, up_from = "z", "no 'up' key: AMASS's"
-        _warn_if_not_amass(path, layout, full, trans)
+        _warn_if_lying(path, full)
+    _warn_if_not_metres(path, trans)
 
     if up not in TO_Y_UP:
         raise PoseSourceError(f"{path}: up: expected one of {', '.join(TO_Y_UP)}, got {up!r}")
     if up != "y":
         full, trans = rotate_world(full, trans, TO_Y_UP[up], _pelvis(body, betas))
     seq = PoseSequence(poses=full, trans=trans, fps=rate, betas=betas, source=str(path),
-                       meta=dict(layout=layout, gender=gender, source_fps=rate, up_in_file=up, up_from=up_from))
+                       meta=dict(layout=layout, gender=gender, source_fps=rate, up_in_file=up, up_from=up_from, **kept))
     return seq.resample(fps) if fps else seq
 
 
-def _warn_if_not_amass(path: Path, layout: str, poses: np.ndarray, trans: np.ndarray) -> None:
-    """Read as AMASS's (Z up, metres), say so where the file looks like another tool's: plain SMPL
-    poses (AMASS publishes SMPL+H and SMPL-X) whose body stands along the file's Y (AIST++, camera
-    frames), or translations no capture volume holds (AIST++'s smpl_trans is in centimetres)."""
+def _split_layout(path: Path, meta: dict) -> str:
+    """The layout of a file whose pose is split (``root_orient`` + ``pose_body``) and that has no
+    ``poses`` to tell it by its width: its ``surface_model_type`` (AMASS's), else SMPL-X where it
+    has a jaw or eyes, else SMPL+H (AMASS's own SMPL+H data split so, as HuMoR's processing writes it)."""
+    if "surface_model_type" in meta:
+        kind = str(one_value(meta["surface_model_type"], f"{path}: surface_model_type", PoseSourceError)).lower()
+        if kind not in SURFACE_MODELS:
+            raise PoseSourceError(f"{path}: surface_model_type: expected one of smpl, smplh, smplx, got {kind!r}")
+        return SURFACE_MODELS[kind]
+    return "smplx" if "pose_jaw" in meta or "pose_eye" in meta else "smplh"
+
+
+def _warn_if_lying(path: Path, poses: np.ndarray) -> None:
+    """Read as AMASS's (Z up), say so where the body stands along the file's Y instead (AIST++, camera
+    frames, a Y-up tool's output saved under AMASS's names), whatever the layout: AMASS's own bodies
+    stand along Z."""
     import warnings
-    if layout == "smpl" and len(poses):
+    if len(poses):
         from runtime.body.rotations import axis_angle_to_matrix
         k = np.linspace(0, len(poses) - 1, min(len(poses), 64)).astype(int)
         up = np.median(axis_angle_to_matrix(poses[k, :3])[:, :, 1], axis=0)  # the body's own up, in the file
@@ -155,6 +196,12 @@ def _warn_if_not_amass(path: Path, layout: str, poses: np.ndarray, trans: np.nda
             warnings.warn(f"{path}: read as AMASS's Z-up (no 'up' key), but the body stands along the file's "
                           f"{'+' if up[1] > 0 else '-'}Y: pass --up{sign or ' '}y if it lies down", PoseSourceWarning,
                           stacklevel=4)
+
+
+def _warn_if_not_metres(path: Path, trans: np.ndarray) -> None:
+    """Say so where the translations reach farther than a capture volume holds (AIST++'s smpl_trans
+    is in centimetres), whatever the up axis."""
+    import warnings
     reach = float(np.abs(trans).max()) if len(trans) else 0.0
     if reach > 50.0:
         warnings.warn(f"{path}: translations reach {reach:.3g} m, more than a capture volume: not metres? "
@@ -180,13 +227,15 @@ def save_amass(seq: PoseSequence, path: str | Path, body: BodyModel | None = Non
     smplh = np.zeros((N, 156))
     smplh[:, :3 * NUM_BODY_JOINTS] = poses[:, :3 * NUM_BODY_JOINTS]
     betas, extra = seq.betas, {}
+    smplx = (seq.meta or {}).get("betas_smplx")
     if betas is not None and (seq.meta or {}).get("layout") == "smplx":
+        smplx, betas = betas, None
+    if smplx is not None:
         # SMPL-X's shape space is not SMPL+H's: AMASS's tools would pose an SMPL+H body with them
         import warnings
         warnings.warn(f"{path}: the source's betas are SMPL-X's, which SMPL+H does not share: written as "
                       "betas_smplx, with the mean shape in betas", PoseSourceWarning, stacklevel=2)
-        extra["betas_smplx"] = np.asarray(betas, dtype=np.float64)
-        betas = None
+        extra["betas_smplx"] = np.asarray(smplx, dtype=np.float64)
     b = np.zeros(max(AMASS_BETAS, 0 if betas is None else len(betas)))
     if betas is not None:
         b[:len(betas)] = betas

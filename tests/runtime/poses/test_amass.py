@@ -52,11 +52,60 @@ def test_smplx_layout_with_split_arrays(tmp_path, motion, default_body):
     np.savez(path, poses=poses, root_orient=m["body"][:, :3], pose_body=m["body"][:, 3:],
              pose_hand=m["fingers"], pose_jaw=np.zeros((N, 3)), trans=m["trans"], betas=m["betas"],
              gender=np.str_("male"), mocap_frame_rate=np.array(60.0), surface_model_type=np.str_("smplx"))
-    seq = load_amass(path, body=default_body)
-    pose, trans = _expected_y_up(m["body"], m["trans"], default_body, m["betas"])
+    from runtime.poses.frame import PoseSourceWarning
+    with pytest.warns(PoseSourceWarning, match="its betas are SMPL-X's"):
+        seq = load_amass(path, body=default_body)
+    # SMPL-X's betas are not the SMPL-format body's shape: not applied, kept apart (the turn to Y up
+    # pivots about the body's own pelvis)
+    pose, trans = _expected_y_up(m["body"], m["trans"], default_body, None)
     np.testing.assert_allclose(seq.poses, pose, atol=1e-10)
     np.testing.assert_allclose(seq.trans, trans, atol=1e-10)
     assert seq.meta["layout"] == "smplx" and seq.meta["gender"] == "male" and seq.fps == 60.0
+    assert seq.betas is None and np.array_equal(seq.meta["betas_smplx"], m["betas"])
+
+
+@pytest.mark.parametrize("extra, layout", [({}, "smplh"), ({"surface_model_type": np.str_("smplh")}, "smplh"),
+                                           ({"pose_jaw": np.zeros((25, 3))}, "smplx"),
+                                           ({"surface_model_type": np.str_("smplx")}, "smplx")])
+def test_split_arrays_without_poses_are_smplh_unless_the_file_says_smplx(tmp_path, motion, default_body, extra,
+                                                                        layout):
+    """AMASS's SMPL+H data split into root_orient + pose_body (HuMoR's processing writes it so, with
+    fps and no poses) was labelled SMPL-X, and ngif motion convert then moved its SMPL+H shape out of
+    betas. ``surface_model_type`` says which, else a jaw or eyes mean SMPL-X."""
+    import warnings
+    m = motion
+    np.savez(tmp_path / "split.npz", root_orient=m["body"][:, :3], pose_body=m["body"][:, 3:], trans=m["trans"],
+             betas=m["betas"], fps=30.0, **extra)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        seq = load_amass(tmp_path / "split.npz", body=default_body)
+    assert seq.meta["layout"] == layout
+    assert (seq.betas is None) == (layout == "smplx")
+    np.savez(tmp_path / "bad.npz", root_orient=m["body"][:, :3], pose_body=m["body"][:, 3:], trans=m["trans"],
+             fps=30.0, surface_model_type=np.str_("mano"))
+    with pytest.raises(PoseSourceError, match="bad.npz: surface_model_type: expected one of smpl, smplh, smplx, got 'mano'"):
+        load_amass(tmp_path / "bad.npz", body=default_body)
+
+
+def test_body_joints_alone_joint_arrays_and_transl_read(tmp_path, motion, default_body):
+    """(N, 66) the body joints without hands, (N, J, 3) axis-angle, and SMPL-X's ``transl``: read as
+    the same motion; a file without any translation lists its arrays."""
+    m = motion
+    want = load_amass(_save(tmp_path / "ref.npz", poses=np.concatenate([m["body"], m["fingers"]], axis=1),
+                            trans=m["trans"], fps=30.0), body=default_body)
+    for name, poses, tkey in (("body66", m["body"], "trans"), ("joints", m["body"].reshape(-1, 22, 3), "trans"),
+                              ("transl", m["body"], "transl")):
+        seq = load_amass(_save(tmp_path / f"{name}.npz", poses=poses, fps=30.0, **{tkey: m["trans"]}), body=default_body)
+        np.testing.assert_allclose(seq.poses, want.poses, atol=1e-12)
+        np.testing.assert_allclose(seq.trans, want.trans, atol=1e-12)
+    assert seq.meta["layout"] == "body"
+    with pytest.raises(PoseSourceError, match=r"none.npz: missing 'trans' .*arrays: fps, poses, smpl_trans"):
+        load_amass(_save(tmp_path / "none.npz", poses=m["body"], smpl_trans=m["trans"], fps=30.0), body=default_body)
+
+
+def _save(path, **arrays):
+    np.savez(path, **arrays)
+    return path
 
 
 def test_plain_smpl_layout_keeps_its_hands_and_fps_key(tmp_path, rng, default_body):
@@ -119,7 +168,7 @@ def test_resample(walk_seq):
 
 @pytest.mark.parametrize("arrays,msg", [
     (dict(trans=np.zeros((3, 3)), mocap_framerate=30.0), "missing 'poses'"),
-    (dict(poses=np.zeros((3, 70)), trans=np.zeros((3, 3)), mocap_framerate=30.0), r"poses: expected \(N, 72\)"),
+    (dict(poses=np.zeros((3, 70)), trans=np.zeros((3, 3)), mocap_framerate=30.0), r"poses: expected axis-angle \(N, 66\), \(N, 72\), .* got \(3, 70\)"),
     (dict(poses=np.zeros((3, 72)), mocap_framerate=30.0), "missing 'trans'"),
     (dict(poses=np.zeros((3, 72)), trans=np.zeros((4, 3)), mocap_framerate=30.0), r"trans: expected \(3, 3\)"),
     (dict(poses=np.zeros((3, 72)), trans=np.zeros((3, 3))), "no frame rate"),
@@ -190,6 +239,16 @@ def test_a_plain_smpl_file_of_another_tool_is_read_as_amass_with_a_warning(tmp_p
         seq = load_amass(path, body=default_body)
     said = " ".join(str(x.message) for x in w)
     assert "--up y" in said and "not metres" in said and seq.meta["up_in_file"] == "z"
+    # read with --up y as the warning says, the centimetres are still said (they were not)
+    with pytest.warns(PoseSourceWarning, match="not metres"):
+        load_amass(path, body=default_body, up="y")
+    # the wider layouts, a Y-up tool's output under AMASS's names: said too (they lay down silently)
+    for width in (156, 165):
+        wide = np.zeros((20, width))
+        wide[:, :66] = poses[:, :66]
+        np.savez(tmp_path / f"y{width}.npz", poses=wide, trans=np.zeros((20, 3)), fps=60.0)
+        with pytest.warns(PoseSourceWarning, match="stands along the file's \\+Y"):
+            load_amass(tmp_path / f"y{width}.npz", body=default_body)
     # AMASS's own layout, a body standing along Z: nothing to say
     up_z = poses.copy()
     up_z[:, :3] = matrix_to_axis_angle(Z_UP_TO_Y_UP.T @ axis_angle_to_matrix(poses[:, :3]))
@@ -219,8 +278,13 @@ def test_converting_smplx_keeps_its_betas_apart_from_smplhs(tmp_path, motion, de
     root, body = np.zeros((N, 3)), np.zeros((N, 63))
     np.savez(tmp_path / "x.npz", poses=np.zeros((N, 165)), root_orient=root, pose_body=body, trans=np.zeros((N, 3)),
              betas=np.linspace(-1, 1, 300), mocap_frame_rate=60.0)
-    seq = load_amass(tmp_path / "x.npz", body=default_body)
+    with pytest.warns(PoseSourceWarning, match="SMPL-X's"):
+        seq = load_amass(tmp_path / "x.npz", body=default_body)
     with pytest.warns(PoseSourceWarning, match="SMPL-X's"):
         save_amass(seq, tmp_path / "out.npz", body=default_body)
     out = np.load(tmp_path / "out.npz")
     assert not out["betas"].any() and out["betas_smplx"].shape == (300,) and int(out["num_betas"]) == 0
+    # converted again, the SMPL-X shape is still kept
+    with pytest.warns(PoseSourceWarning, match="SMPL-X's"):
+        save_amass(load_amass(tmp_path / "out.npz", body=default_body), tmp_path / "again.npz", body=default_body)
+    np.testing.assert_array_equal(np.load(tmp_path / "again.npz")["betas_smplx"], out["betas_smplx"])
