@@ -37,6 +37,7 @@ CONVENTIONS: dict[str, dict[str, str]] = {
     "cmu_mb": {
         "Hips": "pelvis", "LowerBack": "spine1", "Spine": "spine2", "Spine1": "spine3",
         "Neck": "neck", "Head": "head",
+        "Neck1": "head",  # where there is no Head (video2bvh's CMU skeleton ends at Neck1)
         **_sided({"{S}UpLeg": "{s}_hip", "{S}Leg": "{s}_knee", "{S}Foot": "{s}_ankle",
                   "{S}ToeBase": "{s}_foot", "{S}Shoulder": "{s}_collar", "{S}Arm": "{s}_shoulder",
                   "{S}ForeArm": "{s}_elbow", "{S}Hand": "{s}_wrist", "{S}HandIndex1": "{s}_hand"}),
@@ -44,6 +45,7 @@ CONVENTIONS: dict[str, dict[str, str]] = {
     # CMU in the 3dsMax-friendly conversion.
     "cmu_3dsmax": {
         "Hips": "pelvis", "lowerback": "spine1", "Chest": "spine2", "Chest2": "spine3",
+        "Chest1": "spine3",  # a video2bvh fork's Biped-style CMU skeleton (Chest, Chest1; a Neck below lowerneck)
         "lowerneck": "neck", "Head": "head",
         **_sided({"{S}Hip": "{s}_hip", "{S}Knee": "{s}_knee", "{S}Ankle": "{s}_ankle",
                   "{S}Toe": "{s}_foot", "{S}Collar": "{s}_collar", "{S}Shoulder": "{s}_shoulder",
@@ -209,6 +211,7 @@ CONVENTIONS: dict[str, dict[str, str]] = {
     "kinect": {
         "SpineBase": "pelvis", "SpineMid": "spine2", "SpineShoulder": "spine3", "Neck": "neck", "Head": "head",
         "HipCenter": "pelvis", "Spine": "spine2", "ShoulderCenter": "spine3",
+        "Hip": "pelvis",  # KinectBVH's writers (OpenNI and Kinect v2) name the root so
         **_sided({"Hip{S}": "{s}_hip", "Knee{S}": "{s}_knee", "Ankle{S}": "{s}_ankle", "Foot{S}": "{s}_foot",
                   "Shoulder{S}": "{s}_shoulder", "Elbow{S}": "{s}_elbow", "Wrist{S}": "{s}_wrist",
                   "Hand{S}": "{s}_hand"}),
@@ -223,15 +226,47 @@ CONVENTIONS: dict[str, dict[str, str]] = {
             ("CLAVICLE", "collar"), ("SHOULDER", "shoulder"), ("ELBOW", "elbow"), ("WRIST", "wrist"),
             ("HAND", "hand"), ("HIP", "hip"), ("KNEE", "knee"), ("ANKLE", "ankle"), ("FOOT", "foot"))}),
     },
+    # OpenSim models' bodies as OpenSim-to-BVH converters name the joints (Rajagopal 2015,
+    # gait2392, full-body models): a body's joint sits where it hangs from its parent, so femur_r
+    # is the hip and tibia_r the knee; talus_r the ankle, calcn_r (the subtalar joint) folds into
+    # it, toes_r the ball of the foot; the torso, one body from the lumbar joint up, is the spine
+    # (head and neck with it); humerus_r the shoulder, ulna_r the elbow (radius_r folds into it),
+    # hand_r the wrist.
+    "opensim": {
+        "pelvis": "pelvis", "torso": "spine1", "neck": "neck", "head": "head",
+        **_sided({"femur_{c}": "{s}_hip", "tibia_{c}": "{s}_knee", "talus_{c}": "{s}_ankle", "toes_{c}": "{s}_foot",
+                  "scapula_{c}": "{s}_collar", "humerus_{c}": "{s}_shoulder", "ulna_{c}": "{s}_elbow",
+                  "hand_{c}": "{s}_wrist"}),
+    },
+    # H-Anim (ISO/IEC 19774; X3D humanoids and their BVH exports): HumanoidRoot (2.0's
+    # humanoid_root), from which sacroiliac (the hips) and vl5 (the spine) hang, is the pelvis; the
+    # vertebrae vl5 / vt10 / vt1, the neck vc7 (LOA1's only neck joint vc4), skullbase the head;
+    # 2.0's talocrural and radiocarpal are 1.1's ankle and wrist.
+    "hanim": {
+        "HumanoidRoot": "pelvis", "humanoid_root": "pelvis", "vl5": "spine1", "vt10": "spine2", "vt1": "spine3",
+        "vc7": "neck", "vc4": "neck", "skullbase": "head",
+        **_sided({"{c}_hip": "{s}_hip", "{c}_knee": "{s}_knee", "{c}_ankle": "{s}_ankle",
+                  "{c}_talocrural": "{s}_ankle", "{c}_metatarsal": "{s}_foot", "{c}_sternoclavicular": "{s}_collar",
+                  "{c}_shoulder": "{s}_shoulder", "{c}_elbow": "{s}_elbow", "{c}_wrist": "{s}_wrist",
+                  "{c}_radiocarpal": "{s}_wrist", "{c}_middle1": "{s}_hand"}),
+    },
+    # Roblox's R15 avatar parts (LowerTorso under HumanoidRootPart, UpperTorso, LeftUpperLeg, ...):
+    # a part's joint is its Motor6D, where it hangs from its parent, so UpperTorso turns at the
+    # waist and Head at the neck.
+    "roblox_r15": {
+        "LowerTorso": "pelvis", "UpperTorso": "spine1", "Head": "neck",
+        **_sided({"{S}UpperLeg": "{s}_hip", "{S}LowerLeg": "{s}_knee", "{S}Foot": "{s}_ankle",
+                  "{S}UpperArm": "{s}_shoulder", "{S}LowerArm": "{s}_elbow", "{S}Hand": "{s}_wrist"}),
+    },
 }
 """Convention name -> {BVH joint name: SMPL joint name}. Where two tables match a rig equally
 well the one listed first wins."""
 
-_PREFIX = re.compile(r"^(mixamorig\d*[:_]|[A-Za-z0-9_ ]+:|[mf]_avg_|bip\d+[ _]|(j_)?bip_(?=[clr]_)|(def|org)-)",
+_PREFIX = re.compile(r"^(mixamorig\d*[:_]|[A-Za-z0-9_ ]+:|[mf]_avg_|bip\d+[ _]|(j_)?bip_(?=[clr]_)|(def|org)-|hanim_)",
                      re.IGNORECASE)
 """Rig prefixes cut before matching: Mixamo's, a namespace, SMPL exporters' m_avg_, 3ds Max
 Biped's Bip01 / Bip001 / Bip002 (space or underscore), VRoid's J_Bip_ (before C_ / L_ / R_),
-Rigify's DEF- / ORG-."""
+Rigify's DEF- / ORG-, X3D's hanim_ (hanim_l_hip)."""
 
 
 _PATH = re.compile(r"^.*[:|](?=.)")
@@ -242,6 +277,20 @@ _PATH = re.compile(r"^.*[:|](?=.)")
 def _cut_prefix(name: str) -> str:
     """``name`` without its namespaces and DAG path (:data:`_PATH`) and a rig prefix (:data:`_PREFIX`)."""
     return _PREFIX.sub("", _PATH.sub("", name.strip()))
+
+
+_COPY = re.compile(r"\.\d{3}$")
+
+
+def without_copy_suffix(names: list[str]) -> list[str]:
+    """The names with Blender's copy suffix cut where three quarters of four or more joints share it
+    (``mixamorig:Hips.001``, ``mixamorig:LeftUpLeg.001``: a rig renamed so as it was imported
+    beside another); Rigify's numbered spine (spine.001 ... spine.006 among 50 bones) stays."""
+    tails = [m.group(0) if (m := _COPY.search(n.strip())) else "" for n in names]
+    top = max(set(tails), key=tails.count) if tails else ""
+    if len(names) < 4 or not top or tails.count(top) * 4 < len(names) * 3:
+        return list(names)
+    return [n.strip()[:-len(top)] if t == top else n for n, t in zip(names, tails)]
 
 
 def without_namespace(names: list[str]) -> list[str]:
@@ -302,19 +351,20 @@ _PARTS: tuple[tuple[str, str], ...] = (  # (pattern on the side-less, separator-
     (r"(lo(w(er)?)?leg|leglo(w(er)?)?|shin|calf|knee|^leg$|^crus$|^legstretch$)", "knee"),  # MakeHuman's LoLeg, ARP's leg_stretch
     (r"(toe|ball)", "foot"),
     (r"(foot|ankle)", "ankle"),
-    (r"(clavicle|collar|scapula)", "collar"),
+    (r"(clavicle|collar|scapula|inshould)", "collar"),  # HMR-to-BVH's LInShould
     (r"(fore?arm|lo(w(er)?)?arm|armlo(w(er)?)?|elbow)", "elbow"),
     (r"(up(per)?arm|armup(per)?|shldr|^arm$|^armstretch$)", "shoulder"),  # Auto-Rig Pro's arm_stretch.l
-    (r"^shoulder$", "shoulder?"),  # the collar where an arm joint hangs below it, else the shoulder
+    (r"^should(er)?\d*$", "shoulder?"),  # the collar where an arm joint hangs below it, else the shoulder
+    # (ARKit's left_shoulder_1_joint, HMR-to-BVH's LShould)
     (r"(middle|mid)(finger)?(1|01|a|proximal)?$", "hand"),  # Unity's "Left Middle Proximal" too
     (r"^finger3proximal$", "hand"),  # Rokoko's newer rig: Finger1 the thumb ... Finger3 the middle finger
-    (r"^(hand|wrist)$", "wrist"),
+    (r"^(hand|wrist|handwrist)$", "wrist"),  # Meta's FullBody_LeftHandWrist
 )
 _TRUNK: tuple[tuple[str, str], ...] = (
     (r"^(hips?|pelvis)$", "pelvis"),
-    (r"(spine|abdomen|chest|torso|back|waist|belly|upperbody)", "spine"),  # MMD's "Upper body" too
+    (r"(spine|abdomen|chest|torso|back|waist|belly|upperbody|thorax)", "spine"),  # MMD's "Upper body", Human3.6M's Thorax
     (r"neck", "neck"),
-    (r"^head$", "head"),
+    (r"^(head|face)$", "head"),  # FreeMoCap's Blender armature names its head bone "face"
 )
 
 
@@ -349,7 +399,7 @@ def fuzzy_map(names: list[str], parents: list[int] | np.ndarray) -> dict[str, st
 
     part: dict[int, str] = {}
     plain = set(names)
-    for i, n in enumerate(_without_suffix(without_namespace(names))):
+    for i, n in enumerate(_without_suffix(without_namespace(without_copy_suffix(names)))):
         if names[i].startswith("__") and names[i].lstrip("_") in plain:
             continue  # MakeHuman's helper above each joint (__UpLeg_L over UpLeg_L): the joint is the one
         base = _cut_prefix(n)
@@ -409,7 +459,7 @@ def detect_convention(names: list[str], source: str = "<memory>", parents: list[
 
 def _best_map(names: list[str], parents: list[int] | np.ndarray | None) -> tuple[str, dict[str, str]]:
     """:func:`detect_convention`'s choice, which may lack the pelvis (a joint map file then names it)."""
-    norm = {normalize_name(b): n for b, n in zip(without_namespace(names), names)}
+    norm = {normalize_name(b): n for b, n in zip(without_namespace(without_copy_suffix(names)), names)}
     has_mixamo = any(n.lower().startswith("mixamorig") for n in names)
     best, best_score, best_map = "generic", -1, {}
     for conv, table in CONVENTIONS.items():
@@ -439,19 +489,26 @@ def _spread_long_spine(matched: dict[str, str], names: list[str], parents) -> di
     take the chain's first, middle and last joints, as the name fallback spreads them. Folded, the
     seven upper joints' bend was lost to the spine (a 40-degree bend came out 10.7 degrees on it)
     and piled up at the neck."""
-    by_smpl = {v: b for b, v in matched.items()}
-    if not all(k in by_smpl for k in ("spine1", "neck")):
-        return matched
-    up = _ancestors(parents, names.index(by_smpl["neck"]))
-    below = next((k for k, j in enumerate(up) if names[j] == by_smpl["spine1"]), None)
-    if below is None:  # spine1 is no ancestor of the neck
-        return matched
-    chain = up[:below + 1][::-1]  # spine1 up to the joint below the neck
-    if sum(names[j] not in matched for j in chain) < 3:
+    chain = _long_spine(matched, names, parents)
+    if chain is None:
         return matched
     out = {b: v for b, v in matched.items() if v not in ("spine1", "spine2", "spine3")}
     out.update({names[chain[0]]: "spine1", names[chain[len(chain) // 2]]: "spine2", names[chain[-1]]: "spine3"})
     return out
+
+
+def _long_spine(matched: dict[str, str], names: list[str], parents) -> list[int] | None:
+    """The joints from the one ``matched`` takes for spine1 up to the one below its neck (indices),
+    where three or more of them are unmapped (a spine longer than SMPL's); else None."""
+    by_smpl = {v: b for b, v in matched.items()}
+    if not all(k in by_smpl for k in ("spine1", "neck")):
+        return None
+    up = _ancestors(parents, names.index(by_smpl["neck"]))
+    below = next((k for k, j in enumerate(up) if names[j] == by_smpl["spine1"]), None)
+    if below is None:  # spine1 is no ancestor of the neck
+        return None
+    chain = up[:below + 1][::-1]  # spine1 up to the joint below the neck
+    return chain if sum(names[j] not in matched for j in chain) >= 3 else None
 
 
 def _ancestors(parents: list[int] | np.ndarray, i: int) -> list[int]:
@@ -488,7 +545,10 @@ def _folded_trunk(matched: dict[str, str], names: list[str], parents: list[int] 
         next((b for b, smpl in matched.items() if smpl == "head"), None)
     if parents is None or neck is None:
         return 0
-    return sum(names[i] not in matched for i in _ancestors(parents, names.index(neck)))
+    # a spine longer than SMPL's (HumanIK's Spine..Spine9, H-Anim's 17 vertebrae) is spread over
+    # SMPL's three (:func:`_spread_long_spine`), not folded: only the joints off it count
+    long = set(_long_spine(matched, names, parents) or ())
+    return sum(names[i] not in matched and i not in long for i in _ancestors(parents, names.index(neck)))
 
 
 def patched_joint_map(path: str | Path, names: list[str], source: str = "<memory>",

@@ -290,8 +290,10 @@ def test_makehuman_classic_names_with_their_helper_joints(tmp_path, rng, default
 
 
 def _sides_map(parts: dict[str, str], fmt: str) -> dict[str, str]:
-    """{SMPL part: name} -> both sides' {SMPL joint: BVH name}, ``fmt`` with {n} the name, {C} L/R, {c} l/r, {S} Left/Right."""
-    return {f"{s}_{part}": fmt.format(n=name, C=C, c=c, S=S) for s, C, c, S in _SIDES for part, name in parts.items()}
+    """{SMPL part: name} -> both sides' {SMPL joint: BVH name}, ``fmt`` with {n} the name, {C} L/R, {c} l/r, {S}
+    Left/Right, {lower} left/right."""
+    return {f"{s}_{part}": fmt.format(n=name, C=C, c=c, S=S, lower=s) for s, C, c, S in _SIDES
+            for part, name in parts.items()}
 
 
 # A side letter after the word with no separator ("ThighL": all 20 limb joints were dropped
@@ -370,3 +372,89 @@ UNITY_DISPLAY = {"pelvis": "Hips", "spine1": "Spine", "spine2": "Chest", "spine3
     (CHARACTER_CREATOR, "character_creator"), (UNITY_DISPLAY, "names")])
 def test_other_tools_rigs(tmp_path, rng, default_body, names, convention):
     _check(_write(tmp_path, rng, default_body, names), default_body, names, convention)
+
+
+# A third look through other tools' rigs (2026-12-25): OpenSim's bodies as OpenSim-to-BVH
+# converters name the joints, H-Anim's joints (1.1 and 2.0), KinectBVH's root "Hip", Roblox's R15
+# parts, Blender's copy suffix on every bone, and the name fallback's HMR-to-BVH (LShould,
+# LInShould), ARKit (left_shoulder_1_joint), Meta's FullBody_LeftHandWrist, Human3.6M's Thorax,
+# FreeMoCap's "face" head: refused ("no joint maps to SMPL's pelvis") or with those joints lost.
+OPENSIM = {"pelvis": "pelvis", "spine1": "torso",
+           **_sides_map({"hip": "femur", "knee": "tibia", "ankle": "talus", "foot": "toes", "shoulder": "humerus",
+                         "elbow": "ulna", "wrist": "hand"}, "{n}_{c}")}
+OPENSIM_EXTRA = {f"{s}_{part}": f"{name}_{c}" for s, _, c, _ in _SIDES
+                 for part, name in (("foot", "calcn"), ("wrist", "radius"))}
+HANIM = {"pelvis": "HumanoidRoot", "spine1": "vl5", "spine2": "vt10", "neck": "vc4", "head": "skullbase",
+         **_sides_map({"hip": "hip", "knee": "knee", "ankle": "ankle", "shoulder": "shoulder", "elbow": "elbow",
+                       "wrist": "wrist", "collar": "sternoclavicular"}, "{c}_{n}")}
+HANIM2 = {**{k: v.replace("ankle", "talocrural").replace("wrist", "radiocarpal") for k, v in HANIM.items()},
+          "pelvis": "humanoid_root"}
+KINECTBVH = {"pelvis": "Hip", "spine3": "ShoulderCenter", "neck": "Neck", "head": "Head",
+             **_sides_map({"hip": "Hip", "knee": "Knee", "ankle": "Ankle", "shoulder": "Shoulder", "elbow": "Elbow",
+                           "wrist": "Wrist"}, "{n}{S}")}
+ROBLOX = {"pelvis": "LowerTorso", "spine1": "UpperTorso", "neck": "Head",
+          **_sides_map({"hip": "UpperLeg", "knee": "LowerLeg", "ankle": "Foot", "shoulder": "UpperArm",
+                        "elbow": "LowerArm", "wrist": "Hand"}, "{S}{n}")}
+MIXAMO_COPY = {k: f"mixamorig:{v}.001" for k, v in {
+    "pelvis": "Hips", "spine1": "Spine", "spine2": "Spine1", "spine3": "Spine2", "neck": "Neck", "head": "Head",
+    **_sides_map({"hip": "UpLeg", "knee": "Leg", "ankle": "Foot", "foot": "ToeBase", "collar": "Shoulder",
+                  "shoulder": "Arm", "elbow": "ForeArm", "wrist": "Hand"}, "{S}{n}")}.items()}
+HMR = {"pelvis": "Root", "spine1": "Waist", "spine2": "Spine", "spine3": "Chest", "neck": "Neck",
+       **_sides_map({"hip": "Hip", "knee": "Knee", "ankle": "Foot", "collar": "InShould", "shoulder": "Should",
+                     "elbow": "Elbow"}, "{C}{n}")}
+ARKIT = {"pelvis": "hips_joint", "spine1": "spine_1_joint", "spine2": "spine_2_joint", "spine3": "spine_3_joint",
+         "neck": "neck_1_joint", "head": "head_joint",
+         **_sides_map({"hip": "upLeg", "knee": "leg", "ankle": "foot", "foot": "toes", "collar": "shoulder_1",
+                       "shoulder": "arm", "elbow": "forearm", "wrist": "hand"}, "{lower}_{n}_joint")}
+META = {"pelvis": "FullBody_Hips", "spine1": "FullBody_SpineLower", "spine2": "FullBody_SpineMiddle",
+        "spine3": "FullBody_Chest", "neck": "FullBody_Neck", "head": "FullBody_Head",
+        **_sides_map({"hip": "UpperLeg", "knee": "LowerLeg", "ankle": "FootAnkle", "foot": "FootBall",
+                      "collar": "Shoulder", "shoulder": "ArmUpper", "elbow": "ArmLower", "wrist": "HandWrist"},
+                     "FullBody_{S}{n}")}
+H36M = {"pelvis": "Hip", "spine1": "Spine", "spine3": "Thorax", "neck": "Neck",
+        **_sides_map({"hip": "Hip", "knee": "Knee", "ankle": "Ankle", "shoulder": "Shoulder", "elbow": "Elbow",
+                      "wrist": "Wrist"}, "{S}{n}")}
+CMU_VIDEO2BVH = {"pelvis": "Hips", "spine1": "LowerBack", "spine2": "Spine", "spine3": "Spine1", "neck": "Neck",
+                 "head": "Neck1", **_sides_map({"hip": "UpLeg", "knee": "Leg", "ankle": "Foot", "collar": "Shoulder",
+                                                "shoulder": "Arm", "elbow": "ForeArm", "wrist": "Hand"}, "{S}{n}")}
+FREEMOCAP = {"pelvis": "pelvis", "spine1": "spine", "spine3": "spine.001", "neck": "neck", "head": "face",
+             **_sides_map({"hip": "thigh", "knee": "shin", "ankle": "foot", "collar": "shoulder",
+                           "shoulder": "upper_arm", "elbow": "forearm", "wrist": "hand"}, "{n}.{C}")}
+
+
+@pytest.mark.parametrize("names,extra,convention", [
+    (OPENSIM, OPENSIM_EXTRA, "opensim"), (HANIM, {"left_hip": "sacroiliac"}, "hanim"), (HANIM2, {}, "hanim"),
+    (KINECTBVH, {}, "kinect"), (ROBLOX, {}, "roblox_r15"), (MIXAMO_COPY, {}, "mixamo"), (HMR, {}, "names"),
+    (ARKIT, {}, "names"), (META, {}, "names"), (H36M, {}, "names"), (CMU_VIDEO2BVH, {}, "cmu_mb"),
+    (FREEMOCAP, {}, "names")],
+    ids=["opensim", "hanim", "hanim2", "kinectbvh", "roblox", "mixamo_copy", "hmr", "arkit", "meta", "h36m",
+         "cmu_video2bvh", "freemocap"])
+def test_a_third_look_at_other_tools_rigs(tmp_path, rng, default_body, names, extra, convention):
+    motion = _write(tmp_path, rng, default_body, names, extra=extra, still=set(extra.values()))
+    _check(motion, default_body, names, convention)
+
+
+def test_hanims_seventeen_vertebrae_spread_over_smpls_spine():
+    """H-Anim's whole spine (vl5 ... vl1, vt12 ... vt1, vc7 ... vc1): the table's fold penalty for
+    the vertebrae it leaves unmapped made another table win and the fallback lose the head, collars
+    and feet; a spine longer than SMPL's is spread over spine1-3, not folded, so it costs nothing."""
+    spine = ["HumanoidRoot"] + [f"vl{k}" for k in range(5, 0, -1)] + [f"vt{k}" for k in range(12, 0, -1)] \
+        + [f"vc{k}" for k in range(7, 0, -1)] + ["skullbase"]
+    names, parents = list(spine), [-1] + list(range(len(spine) - 1))
+    top = names.index("vt1")
+    for c in "lr":
+        base = len(names)
+        names += [f"{c}_sternoclavicular", f"{c}_acromioclavicular", f"{c}_shoulder", f"{c}_elbow", f"{c}_wrist"]
+        parents += [top, base, base + 1, base + 2, base + 3]
+    names.append("sacroiliac")
+    parents.append(0)
+    for c in "lr":
+        base = len(names)
+        names += [f"{c}_hip", f"{c}_knee", f"{c}_ankle", f"{c}_subtalar", f"{c}_midtarsal", f"{c}_metatarsal"]
+        parents += [names.index("sacroiliac"), base, base + 1, base + 2, base + 3, base + 4]
+    conv, jm = detect_convention(names, "hanim.bvh", parents)
+    got = {smpl: bvh for bvh, smpl in jm.items()}
+    assert conv == "hanim"
+    assert (got["spine1"], got["spine3"], got["neck"], got["head"]) == ("vl5", "vt1", "vc7", "skullbase")
+    assert got["spine2"] in names[2:top]
+    assert (got["left_collar"], got["left_foot"], got["right_wrist"]) == ("l_sternoclavicular", "l_metatarsal", "r_wrist")
