@@ -234,6 +234,50 @@ def fixed_camera(lo_rel: np.ndarray, hi_rel: np.ndarray, centre_xz: np.ndarray, 
                      aspect=aspect, margin=margin, elevation_deg=elevation_deg)
 
 
+FLOOR_FRAMES = 300
+"""Motion frames (evenly spaced) posed to find a motion's floor (:func:`motion_floor`)."""
+FLOOR_PERCENTILE = 25.0
+"""The floor is this percentile of the body's lowest vertex over the motion's frames: where the feet
+stand, even if three frames in four are in the air."""
+CONTACT = 0.15
+"""Metres: a mesh this far above the floor or more shows its full gap (a jump); nearer, the ground
+comes up towards it (:func:`ground_under`), so the few centimetres a retargeted walk's feet rise
+and fall do not show as a gap."""
+
+
+def motion_floor(prof, seq, indices: np.ndarray) -> float | None:
+    """The height of the ground for a motion known ahead (a file): :data:`FLOOR_PERCENTILE` of the
+    lowest vertex of the subject's body (the profile's body in its shape) over the frames shown;
+    None where the profile's body is not the bundled one, which a profile does not carry (the ground
+    then stays under each frame's lowest vertex, as for a live source)."""
+    from runtime.body import load_body_model, pose_body
+    ref = prof.meta.get("body") or {}
+    if ref.get("source") != "default":
+        return None
+    body = load_body_model("default")
+    if ref.get("vertices", body.num_vertices) != body.num_vertices:
+        return None
+    uniq = np.unique(np.asarray(indices, dtype=int))
+    pick = uniq[np.unique(np.linspace(0, len(uniq) - 1, min(len(uniq), FLOOR_FRAMES)).round().astype(int))]
+    betas = prof.betas if body.num_betas and len(prof.betas) else None
+    lowest = np.concatenate([pose_body(body, seq.poses[k], betas, seq.trans[k]).vertices[..., 1].min(-1)
+                             for k in np.array_split(pick, max(1, len(pick) // 32))])
+    return float(np.percentile(lowest, FLOOR_PERCENTILE))
+
+
+def ground_under(floor: float | None, lowest: float) -> float | None:
+    """The ground's height under a mesh whose lowest vertex is at ``lowest``, for a motion whose
+    floor is ``floor`` (None: the renderer's own, under the mesh). Below the floor, under the mesh;
+    up to :data:`CONTACT` above it, the ground rises part of the way (all of it at the floor, none
+    at CONTACT), so feet that stand a little high still touch it and a jump leaves it."""
+    if floor is None:
+        return None
+    h = lowest - floor
+    if h <= 0:
+        return lowest
+    return floor + h * max(0.0, 1.0 - h / CONTACT)
+
+
 def framing(field, seq, indices: np.ndarray, follow: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One framing for the whole recording, from the posed bounds (joints plus the garment margin) of
     every motion frame in ``indices``: the box relative to the camera's vertical axis, and that axis
@@ -408,6 +452,9 @@ def record(*, profile: str | Path = "default", motion: str | Path | None = "defa
     facing = facing_deg(seq.poses[int(mot[0])])
     az = azimuths(n, start_az + facing, turntable, turns)
     from app.render.renderer import STAGE
+    # the ground where the body's soles stand over the motion (not under each frame's lowest
+    # vertex: a jump carried it up with the feet), unless told (:func:`ground_under`)
+    floor = None if "ground" in (scene_options or {}) else motion_floor(prof, seq, mot)
     scene_options = {**STAGE, **(scene_options or {})}  # the app's look unless told otherwise
     field = SubjectField(prof, FieldConfig(threads=threads))
     extractor = SurfaceExtractor(field, SurfaceConfig(resolution=int(resolution)))
@@ -468,7 +515,9 @@ def record(*, profile: str | Path = "default", motion: str | Path | None = "defa
                 t0 = time.perf_counter()
                 cam = make_camera(lo_rel, hi_rel, axis[m], float(az[k]), aspect, elevation_deg=elevation,
                                   margin=1.02 / zoom)
-                img = _frame_image(renderer, mesh, cam, (w, h), scene_options)
+                opts = scene_options if floor is None or not len(mesh.faces) else \
+                    {**scene_options, "ground": ground_under(floor, float(mesh.vertices[:, 1].min()))}
+                img = _frame_image(renderer, mesh, cam, (w, h), opts)
                 t1 = time.perf_counter()
                 if writer is not None:
                     writer.append(img)
@@ -542,6 +591,7 @@ def record(*, profile: str | Path = "default", motion: str | Path | None = "defa
         "motion_frames": seq.num_frames,
         "hold_frame": None if frame is None else int(frame),
         "calibration_frames_skipped": skipped,
+        "floor_m": None if floor is None else round(floor, 4),
         "speed": float(speed),
         "turntable": bool(turntable),
         "turns": float(turns) if turntable else 0.0,

@@ -127,6 +127,12 @@ def open_preview(prof, source, label: str, cfg, betas=None):
         source.close()
         raise
     app.rest_joints = prof.rest_joints
+    seq = getattr(source, "seq", None)
+    if seq is not None and not prof.takes_betas:  # a file: the ground where the body's soles are over it
+        import numpy as np
+
+        from app.record import motion_floor
+        app.ground = motion_floor(prof, seq, np.arange(seq.num_frames))
     if prof.takes_betas:
         app.enable_betas(holder, prof.betas)
     return app

@@ -159,6 +159,7 @@ class PreviewApp:
         self._record_t0, self._recorded = 0.0, 0
         self._run_draws, self._run_draw_s = 0, 0.0  # redraws made by run(), and their time
         self.always_redraw = False  # redraw at every refresh (``ngif preview --max-fps 0``: the render's own rate)
+        self.ground: float | None = None  # the ground's height for a file's motion; None: under each mesh
         self.betas_holder = None  # the body shape keys B/Z/X change (multi-subject profiles: enable_betas)
         self.beta_index = 0
         import warnings
@@ -417,6 +418,9 @@ class PreviewApp:
         sc = Scene(**STAGE, wireframe=self.wire)
         if result is not None and len(result.mesh.faces):
             m = result.mesh
+            if self.ground is not None:  # a file's motion: the ground stays where its feet stand
+                from app.record import ground_under
+                sc.ground = ground_under(self.ground, float(m.vertices[:, 1].min()))
             normals = m.normals
             if not self.predicted or normals is None:
                 if self._geo_normals is None or self._geo_normals[0] != result.index:

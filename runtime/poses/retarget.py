@@ -270,6 +270,11 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
         world_rotations(C @ rot @ C_rest.T, pos @ C.T, calibrate=True)
     poses = np.empty((N, NUM_JOINTS * 3))
     trans = np.empty((N, 3))
+    # SMPL's hips where the rig's are: a rig's root joint sits anywhere above them (CMU's Hips 10 cm,
+    # SMPL's pelvis 1.3 cm), and placing SMPL's pelvis on it floated the feet by the difference
+    hips = [JOINT_INDEX["left_hip"], JOINT_INDEX["right_hip"]]
+    placed_by = "hips" if all(h in bvh_of for h in hips) else "root"
+    hip_mid = (J[hips[0]] + J[hips[1]]) / 2 - J[0]
     for s in range(0, N, RETARGET_CHUNK):  # bounded temporaries, however long the file
         rot, pos = motion.global_transforms(motion.frames[s:s + RETARGET_CHUNK], joints=used)
         # a joint's global rotation takes its rest frame to the motion's world
@@ -277,12 +282,16 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
         n = rot.shape[0]
         G = world_rotations(rot, pos)
         poses[s:s + n] = matrix_to_axis_angle(local_rotations(G, PARENTS)).reshape(n, NUM_JOINTS * 3)
-        trans[s:s + n] = scale * pos[:, col[bvh_of[0]]] - J[0]
+        if placed_by == "hips":
+            mid = (pos[:, col[bvh_of[hips[0]]]] + pos[:, col[bvh_of[hips[1]]]]) / 2
+            trans[s:s + n] = scale * mid - J[0] - np.einsum("nij,j->ni", G[:, 0], hip_mid)
+        else:  # no hips to place by (an upper body): its root on SMPL's pelvis
+            trans[s:s + n] = scale * pos[:, col[bvh_of[0]]] - J[0]
     missing = [n for i, n in enumerate(JOINT_NAMES) if i not in bvh_of]
     folded = [n for n in names if n not in joint_map]
     meta = dict(convention=convention, joint_map=dict(joint_map), missing_smpl_joints=missing,
                 folded_bvh_joints=folded, scale_m_per_unit=float(scale), up=up, up_from=up_from,
-                rest_up=up_rest, rest_stands=stands, torso=torso_used,
+                rest_up=up_rest, rest_stands=stands, torso=torso_used, placed_by=placed_by,
                 bvh_joints=len(names))
     return PoseSequence(poses=poses, trans=trans, fps=motion.fps, betas=None if betas is None else np.asarray(betas),
                         source=motion.source, meta=meta)

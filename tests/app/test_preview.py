@@ -273,3 +273,28 @@ def test_preview_command_reports_its_rates(xvfb, capsys):
     assert st["size"] == [320, 240] and st["meshes"] >= 1 and st["draws_per_s"] > 0 and st["draw_ms_mean"] > 0
     assert set(st["stages_ms"]) >= {"field", "grid", "mesh", "normals"}
     assert _ngif_threads() == []
+
+
+def test_a_files_motion_keeps_the_ground_where_the_feet_stand(xvfb):
+    """For a file's motion the ground stays under the body's soles over the whole motion (it was
+    under each frame's lowest vertex, so a jump carried it up with the feet); a live source, whose
+    motion is not known ahead, keeps it under each mesh."""
+    from app.verbs.preview import open_preview
+    from app.window.preview import PreviewConfig
+    from runtime.profile import load_profile
+    from runtime.stream import SequencePlayer
+    seq = open_motion(DEFAULT_MOTION_PATH)
+    seq.trans[:, 1] += 0.5  # the whole walk half a metre up: the ground goes up with it
+    player = SequencePlayer(seq, loop=True).start()
+    app = open_preview(load_profile("default"), player, "walk", PreviewConfig(size=(320, 240), resolution=48))
+    try:
+        _until(app, lambda: app._last_result is not None)
+        lowest = float(app._last_result.mesh.vertices[:, 1].min())
+        assert app.ground is not None and 0.45 < app.ground < 0.53, app.ground
+        from app.record import ground_under
+        assert app._scene(app._last_result).ground == ground_under(app.ground, lowest)
+        app.ground = None
+        assert app._scene(app._last_result).ground is None  # the renderer's default: under the mesh
+    finally:
+        app.close()
+    assert _ngif_threads() == []

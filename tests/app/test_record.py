@@ -452,3 +452,52 @@ def test_the_front_view_faces_the_subject_whatever_way_it_faces(tmp_path, render
     facing = np.radians(base + turn_deg)
     cos = (eye[0] * np.sin(facing) + eye[2] * np.cos(facing)) / np.hypot(eye[0], eye[2])
     assert cos > 0.99, (turn_deg, eye)
+
+
+def test_a_jump_leaves_the_ground_which_stays_where_the_feet_stand(tmp_path, renderer, monkeypatch):
+    """The ground was drawn under each frame's lowest vertex, so a jump carried the ground up with
+    the feet. It now stays under the body's soles over the motion (lowered only where a frame's mesh
+    reaches below it), and the airborne frames show the gap."""
+    from dataclasses import replace
+
+    from app import record as rec
+    from runtime.poses import open_motion
+    from runtime.poses.amass import save_amass
+    from runtime.poses.model_assets import DEFAULT_MOTION_PATH
+    seq = open_motion(DEFAULT_MOTION_PATH)
+    trans = np.repeat(seq.trans[HELD:HELD + 1], 4, axis=0)
+    trans[2:, 1] += 0.3  # frames 2 and 3 up in the air
+    trans[1, 1] += 0.02  # frame 1 standing 2 cm high (a retarget's feet rise and fall a little)
+    path = tmp_path / "jump.npz"
+    save_amass(replace(seq, poses=np.repeat(seq.poses[HELD:HELD + 1], 4, axis=0), trans=trans, fps=8.0), path)
+    grounds, lows = [], []
+    draw = rec._frame_image
+
+    def spy(renderer_, mesh, camera, size, scene_options=None):
+        grounds.append(scene_options.get("ground"))
+        lows.append(float(mesh.vertices[:, 1].min()))
+        return draw(renderer_, mesh, camera, size, scene_options)
+    monkeypatch.setattr(rec, "_frame_image", spy)
+    res = rec.record(out=None, png_dir=tmp_path / "png", motion=str(path), seconds=0.5, renderer=renderer,
+                     keep_calibration=True, **SMALL)
+    assert res["frames"] == 4 and len(grounds) == 4 and res["floor_m"] == pytest.approx(grounds[3], abs=0.01)
+    assert all(g is not None and g <= lo + 1e-9 for g, lo in zip(grounds, lows))
+    assert abs(grounds[3] - grounds[0]) < 0.01  # the ground stays put: the jump leaves it
+    assert lows[0] - grounds[0] < 0.005 and 0.27 < lows[3] - grounds[3] < 0.33  # on it, then 30 cm above it
+    assert lows[1] - grounds[1] < 0.005  # 2 cm high, the ground comes most of the way up
+    # a ground given by the caller is kept
+    grounds.clear()
+    rec.record(out=None, png_dir=tmp_path / "png2", motion=str(path), seconds=0.25, renderer=renderer,
+               keep_calibration=True, scene_options={"ground": -1.0}, **SMALL)
+    assert grounds == [-1.0, -1.0]
+
+
+def test_the_ground_under_a_mesh_is_continuous_and_lets_a_jump_go():
+    from app.record import CONTACT, ground_under
+    assert ground_under(None, 0.3) is None
+    assert ground_under(0.0, -0.05) == -0.05  # below the floor: under the mesh
+    h = np.linspace(0.0, 0.5, 501)
+    g = np.array([ground_under(0.0, x) for x in h])
+    assert np.all(g <= h + 1e-12) and np.abs(np.diff(g)).max() < 0.002  # never above the mesh, no step
+    assert np.all(g[h >= CONTACT] == 0.0) and g[h < CONTACT / 10].max() > 0.0
+    assert (h - g)[h <= 0.03].max() < 0.007  # a few centimetres high: the gap hardly shows

@@ -300,3 +300,33 @@ def test_a_collar_of_no_length_stays_with_the_chest(tmp_path, rng, default_body)
         assert np.degrees(np.linalg.norm(pose[:, JOINT_INDEX[f"{side}_collar"]], axis=1)).max() < 1e-6
     err = direction_errors(seq, motion, default_body, origin="pelvis")
     assert err.mean() < 1.0 and err.max() < 5.0, (err.mean(), err.max())
+
+
+def test_smpls_hips_are_placed_on_the_rigs_hips_not_its_root(tmp_path, rng, default_body):
+    """A rig's root joint sits anywhere above its hips (CMU's Hips 10 cm, SMPL's pelvis 1.3 cm):
+    SMPL's pelvis was put on it, so the feet floated by the difference (the bundled walk's lowest
+    foot joint never came within 9.8 cm of the floor). SMPL's hips now go where the rig's are, and
+    with them its knees and ankles."""
+    from runtime.body import pose_body
+    from runtime.skeleton import JOINT_INDEX
+    joints, _ = build_skeleton(default_body, "mixamo")
+    # the root 10 cm above where SMPL has its pelvis: its children hang 10 cm lower from it
+    joints = [(n, p, o - np.array([0.0, 10.0, 0.0]) if p == 0 else o) for n, p, o in joints]
+    channels, frames = random_motion(joints, rng, root_height=105.0)
+    write_bvh(tmp_path / "high_root.bvh", joints, channels, frames)
+    motion = load_bvh(tmp_path / "high_root.bvh")
+    seq = retarget_bvh(motion, default_body)
+    legs = ["left_hip", "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle"]
+    bvh_of = {smpl: bvh for bvh, smpl in seq.meta["joint_map"].items()}
+    want = motion.global_transforms(joints=[motion.names.index(bvh_of[j]) for j in legs])[1] * 0.01
+    got = pose_body(default_body, seq.poses, trans=seq.trans, with_vertices=False).joints[:, [JOINT_INDEX[j] for j in legs]]
+    assert np.abs(got - want).max() < 2e-3, np.abs(got - want).max()
+    assert seq.meta["placed_by"] == "hips"
+
+
+def test_the_bundled_walk_keeps_its_feet_on_the_floor(walk_seq, default_body):
+    """The CMU walk's floor is its y = 0: SMPL's lowest vertex over the walk sits there (it was 4-11
+    cm above it, the root's height over the hips), within the difference between the two feet."""
+    from runtime.body import pose_body
+    lowest = pose_body(default_body, walk_seq.poses[::8], trans=walk_seq.trans[::8]).vertices[..., 1].min(-1)
+    assert -0.04 < np.median(lowest) < 0.02, np.median(lowest)
