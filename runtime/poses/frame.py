@@ -181,9 +181,11 @@ def calibration_frames(seq: "PoseSequence") -> int:
     moving smoothly out of a T-pose keeps it). The readers keep every frame (frame numbers stay the
     file's); the players skip these unless told to keep them."""
     n = seq.num_frames
-    after = max(10, int(round(seq.fps)))  # the second after the jump, at least 10 frames
+    # the second after the jump, at least 10 frames; in a clip shorter than that, what it has (a
+    # 75-frame clip at 120 fps kept its T-pose frame)
+    after = min(max(10, int(round(seq.fps))), n - 2)
     longest = max(1, int(CALIBRATION_MAX_SECONDS * seq.fps))
-    if n < 2 + after:
+    if after < 10:
         return 0
     steps = joint_steps_deg(seq.poses[:longest + 1 + after])
     for k in range(min(longest, len(steps) - after)):

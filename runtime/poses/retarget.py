@@ -26,7 +26,7 @@ from runtime.body.model import BodyModel
 from runtime.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle, rotation_between
 from runtime.poses.bvh import BvhMotion
 from runtime.poses.frame import TO_Y_UP, PoseSequence, PoseSourceError, PoseSourceWarning, check_up, up_label
-from runtime.poses.retarget_maps import detect_convention, patched_joint_map
+from runtime.poses.retarget_maps import detect_convention, patched_joint_map, tree_contradictions
 from runtime.skeleton import JOINT_INDEX, JOINT_NAMES, NUM_JOINTS, PARENTS, children_of
 
 RETARGET_CHUNK = 4096
@@ -145,6 +145,12 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
     bvh_of = {JOINT_INDEX[s]: names.index(b) for b, s in joint_map.items()}
     if 0 not in bvh_of:
         raise PoseSourceError(f"{motion.source}: no BVH joint maps to SMPL's pelvis")
+    wrong = tree_contradictions(names, motion.parents, joint_map)
+    if wrong:  # names that say one thing and a tree that says another: the limbs come out scrambled
+        said = ", ".join(f"{b} ({joint_map[b]}) hangs below {p} ({joint_map[p]})" for b, p in wrong[:4])
+        warnings.warn(f"{motion.source}: the joint names contradict the skeleton's tree: {said}"
+                      f"{' ...' if len(wrong) > 4 else ''}; the retarget will be wrong: write a joint map file "
+                      "(--joint-map) that follows the tree", PoseSourceWarning, stacklevel=2)
     up = check_up(up, motion.source)
     up_from = "given"
     if up == "auto":

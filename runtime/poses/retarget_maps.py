@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.poses.frame import PoseSourceError
-from runtime.skeleton import JOINT_INDEX
+from runtime.skeleton import JOINT_INDEX, JOINT_NAMES
 
 
 def _sided(pairs: dict[str, str]) -> dict[str, str]:
@@ -549,6 +549,34 @@ def _folded_trunk(matched: dict[str, str], names: list[str], parents: list[int] 
     # SMPL's three (:func:`_spread_long_spine`), not folded: only the joints off it count
     long = set(_long_spine(matched, names, parents) or ())
     return sum(names[i] not in matched and i not in long for i in _ancestors(parents, names.index(neck)))
+
+
+_LIMB_PARTS = ("hip", "knee", "ankle", "foot", "collar", "shoulder", "elbow", "wrist", "hand")
+
+
+def tree_contradictions(names: list[str], parents: list[int] | np.ndarray, joint_map: dict[str, str]
+                        ) -> list[tuple[str, str]]:
+    """(BVH joint, the mapped joint it hangs below) wherever the map contradicts the tree: a joint
+    whose nearest mapped ancestor is a limb joint SMPL does not have above it (a right ankle below
+    the left hip, the spine below a knee: names permuted by a converter). Trunk joints above a limb
+    are not judged (rigs hang thighs from the spine, collars from the neck: 3ds Max Biped)."""
+    from runtime.skeleton import PARENTS
+    parents = [int(p) for p in parents]
+    smpl_of = {names.index(b): JOINT_INDEX[s] for b, s in joint_map.items() if b in names and s in JOINT_INDEX}
+    out = []
+    for b, j in smpl_of.items():
+        p = parents[b]
+        while p >= 0 and p not in smpl_of:
+            p = parents[p]
+        if p < 0 or not any(JOINT_NAMES[smpl_of[p]].endswith("_" + part) for part in _LIMB_PARTS):
+            continue
+        above, k = set(), j
+        while PARENTS[k] >= 0:
+            k = PARENTS[k]
+            above.add(k)
+        if smpl_of[p] not in above:
+            out.append((names[b], names[p]))
+    return out
 
 
 def patched_joint_map(path: str | Path, names: list[str], source: str = "<memory>",

@@ -330,3 +330,30 @@ def test_the_bundled_walk_keeps_its_feet_on_the_floor(walk_seq, default_body):
     from runtime.body import pose_body
     lowest = pose_body(default_body, walk_seq.poses[::8], trans=walk_seq.trans[::8]).vertices[..., 1].min(-1)
     assert -0.04 < np.median(lowest) < 0.02, np.median(lowest)
+
+
+def test_joint_names_that_contradict_the_tree_are_said(tmp_path, rng, default_body):
+    """A converter that wrote SMPL's joint names in the wrong order (R_Hip below L_Knee, Spine1 below
+    R_Knee) was retargeted by its names in silence: limbs 34 degrees off. It is said, naming the
+    joints; a 3ds Max Biped's thighs below its spine are no contradiction."""
+    import warnings
+
+    from runtime.poses.frame import PoseSourceWarning
+    from runtime.poses.retarget_maps import tree_contradictions
+    joints, _ = build_skeleton(default_body, "smpl")
+    names = [n for n, _, _ in joints]
+    swap = {"R_Hip": "L_Knee", "L_Knee": "R_Hip"}
+    joints = [(swap.get(n, n), p, o) for n, p, o in joints]
+    channels, frames = random_motion(joints, rng, frames=6)
+    write_bvh(tmp_path / "scrambled.bvh", joints, channels, frames)
+    with pytest.warns(PoseSourceWarning, match=r"contradict the skeleton's tree: .*hangs below"):
+        retarget_bvh(load_bvh(tmp_path / "scrambled.bvh"), default_body)
+    # the same rig named right, and Biped's tree: nothing said
+    write_bvh(tmp_path / "right.bvh", [(n, p, o) for (_, p, o), n in zip(joints, names)], channels, frames)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", PoseSourceWarning)
+        retarget_bvh(load_bvh(tmp_path / "right.bvh"), default_body)
+    biped = ["Bip01 Pelvis", "Bip01 Spine", "Bip01 L Thigh", "Bip01 L Calf", "Bip01 Neck", "Bip01 L Clavicle"]
+    assert tree_contradictions(biped, [-1, 0, 1, 2, 1, 4], {"Bip01 Pelvis": "pelvis", "Bip01 Spine": "spine1",
+                                                            "Bip01 L Thigh": "left_hip", "Bip01 L Calf": "left_knee",
+                                                            "Bip01 Neck": "neck", "Bip01 L Clavicle": "left_collar"}) == []

@@ -102,3 +102,13 @@ def test_motion_inspect_names_the_calibration_pose(capsys):
     from app.cli import main
     assert main(["motion", "inspect", "default"]) == 0
     assert "calibration pose: frame 0 (the players start at frame 1" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("frames", [12, 75, 121])
+def test_a_clip_shorter_than_a_second_after_its_calibration_frame_is_still_told(walk_seq, frames):
+    """The walk cut to 75 or 121 frames (120 fps: less than a second after frame 0) kept its T-pose
+    frame, which then popped at every loop; the second after is what the clip has, 10 frames at least."""
+    from dataclasses import replace
+    short = replace(walk_seq, poses=walk_seq.poses[:frames], trans=walk_seq.trans[:frames])
+    assert calibration_frames(short) == 1
+    assert calibration_frames(replace(walk_seq, poses=walk_seq.poses[:11], trans=walk_seq.trans[:11])) == 0

@@ -326,7 +326,7 @@ def test_tcp_peers_sending_the_fuzz_corpus_never_cost_a_good_pose():
                     conn.close()
                     fuzzers[fmt] = None
             got.poll()
-        assert _wait_until(lambda: len(got.poll()) >= n)
+        assert _wait_until(lambda: len(got.poll()) >= n, timeout=30.0)  # (10 s ran out once with the machine loaded five times over)
         st = src.stats()
         good.close()
         for conn in fuzzers.values():
