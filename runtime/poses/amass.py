@@ -165,7 +165,8 @@ def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | Non
     if up != "y":
         full, trans = rotate_world(full, trans, TO_Y_UP[up], _pelvis(body, betas))
     seq = PoseSequence(poses=full, trans=trans, fps=rate, betas=betas, source=str(path),
-                       meta=dict(layout=layout, gender=gender, source_fps=rate, up_in_file=up, up_from=up_from, **kept))
+                       meta=dict(layout=layout, gender=gender, source_fps=rate, up_in_file=up, up_from=up_from,
+                                 **kept))
     return seq.resample(fps) if fps else seq
 
 

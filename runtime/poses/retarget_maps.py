@@ -362,7 +362,8 @@ _PARTS: tuple[tuple[str, str], ...] = (  # (pattern on the side-less, separator-
 )
 _TRUNK: tuple[tuple[str, str], ...] = (
     (r"^(hips?|pelvis)$", "pelvis"),
-    (r"(spine|abdomen|chest|torso|back|waist|belly|upperbody|thorax)", "spine"),  # MMD's "Upper body", Human3.6M's Thorax
+    # MMD's "Upper body", Human3.6M's Thorax too
+    (r"(spine|abdomen|chest|torso|back|waist|belly|upperbody|thorax)", "spine"),
     (r"neck", "neck"),
     (r"^(head|face)$", "head"),  # FreeMoCap's Blender armature names its head bone "face"
 )

@@ -83,7 +83,8 @@ def test_split_arrays_without_poses_are_smplh_unless_the_file_says_smplx(tmp_pat
     assert (seq.betas is None) == (layout == "smplx")
     np.savez(tmp_path / "bad.npz", root_orient=m["body"][:, :3], pose_body=m["body"][:, 3:], trans=m["trans"],
              fps=30.0, surface_model_type=np.str_("mano"))
-    with pytest.raises(PoseSourceError, match="bad.npz: surface_model_type: expected one of smpl, smplh, smplx, got 'mano'"):
+    with pytest.raises(PoseSourceError, match="bad.npz: surface_model_type: expected one of smpl, smplh, smplx, "
+                                              "got 'mano'"):
         load_amass(tmp_path / "bad.npz", body=default_body)
 
 
@@ -95,7 +96,8 @@ def test_body_joints_alone_joint_arrays_and_transl_read(tmp_path, motion, defaul
                             trans=m["trans"], fps=30.0), body=default_body)
     for name, poses, tkey in (("body66", m["body"], "trans"), ("joints", m["body"].reshape(-1, 22, 3), "trans"),
                               ("transl", m["body"], "transl")):
-        seq = load_amass(_save(tmp_path / f"{name}.npz", poses=poses, fps=30.0, **{tkey: m["trans"]}), body=default_body)
+        path = _save(tmp_path / f"{name}.npz", poses=poses, fps=30.0, **{tkey: m["trans"]})
+        seq = load_amass(path, body=default_body)
         np.testing.assert_allclose(seq.poses, want.poses, atol=1e-12)
         np.testing.assert_allclose(seq.trans, want.trans, atol=1e-12)
     assert seq.meta["layout"] == "body"
@@ -168,7 +170,8 @@ def test_resample(walk_seq):
 
 @pytest.mark.parametrize("arrays,msg", [
     (dict(trans=np.zeros((3, 3)), mocap_framerate=30.0), "missing 'poses'"),
-    (dict(poses=np.zeros((3, 70)), trans=np.zeros((3, 3)), mocap_framerate=30.0), r"poses: expected axis-angle \(N, 66\), \(N, 72\), .* got \(3, 70\)"),
+    (dict(poses=np.zeros((3, 70)), trans=np.zeros((3, 3)), mocap_framerate=30.0),
+     r"poses: expected axis-angle \(N, 66\), \(N, 72\), .* got \(3, 70\)"),
     (dict(poses=np.zeros((3, 72)), mocap_framerate=30.0), "missing 'trans'"),
     (dict(poses=np.zeros((3, 72)), trans=np.zeros((4, 3)), mocap_framerate=30.0), r"trans: expected \(3, 3\)"),
     (dict(poses=np.zeros((3, 72)), trans=np.zeros((3, 3))), "no frame rate"),

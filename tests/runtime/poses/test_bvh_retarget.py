@@ -319,7 +319,8 @@ def test_smpls_hips_are_placed_on_the_rigs_hips_not_its_root(tmp_path, rng, defa
     legs = ["left_hip", "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle"]
     bvh_of = {smpl: bvh for bvh, smpl in seq.meta["joint_map"].items()}
     want = motion.global_transforms(joints=[motion.names.index(bvh_of[j]) for j in legs])[1] * 0.01
-    got = pose_body(default_body, seq.poses, trans=seq.trans, with_vertices=False).joints[:, [JOINT_INDEX[j] for j in legs]]
+    posed = pose_body(default_body, seq.poses, trans=seq.trans, with_vertices=False)
+    got = posed.joints[:, [JOINT_INDEX[j] for j in legs]]
     assert np.abs(got - want).max() < 2e-3, np.abs(got - want).max()
     assert seq.meta["placed_by"] == "hips"
 
@@ -354,6 +355,6 @@ def test_joint_names_that_contradict_the_tree_are_said(tmp_path, rng, default_bo
         warnings.simplefilter("error", PoseSourceWarning)
         retarget_bvh(load_bvh(tmp_path / "right.bvh"), default_body)
     biped = ["Bip01 Pelvis", "Bip01 Spine", "Bip01 L Thigh", "Bip01 L Calf", "Bip01 Neck", "Bip01 L Clavicle"]
-    assert tree_contradictions(biped, [-1, 0, 1, 2, 1, 4], {"Bip01 Pelvis": "pelvis", "Bip01 Spine": "spine1",
-                                                            "Bip01 L Thigh": "left_hip", "Bip01 L Calf": "left_knee",
-                                                            "Bip01 Neck": "neck", "Bip01 L Clavicle": "left_collar"}) == []
+    biped_map = {"Bip01 Pelvis": "pelvis", "Bip01 Spine": "spine1", "Bip01 L Thigh": "left_hip",
+                 "Bip01 L Calf": "left_knee", "Bip01 Neck": "neck", "Bip01 L Clavicle": "left_collar"}
+    assert tree_contradictions(biped, [-1, 0, 1, 2, 1, 4], biped_map) == []

@@ -326,7 +326,8 @@ def test_tcp_peers_sending_the_fuzz_corpus_never_cost_a_good_pose():
                     conn.close()
                     fuzzers[fmt] = None
             got.poll()
-        assert _wait_until(lambda: len(got.poll()) >= n, timeout=30.0)  # (10 s ran out once with the machine loaded five times over)
+        # (10 s ran out once, the machine loaded five times over)
+        assert _wait_until(lambda: len(got.poll()) >= n, timeout=30.0)
         st = src.stats()
         good.close()
         for conn in fuzzers.values():

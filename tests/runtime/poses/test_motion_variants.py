@@ -216,6 +216,6 @@ def test_amass_archives_refused_by_name(tmp_path, extra, message):
 
 
 def test_one_shape_repeated_per_frame_is_one_shape(tmp_path):
-    seq = open_motion(_amass(tmp_path / "b.npz", betas=np.tile(np.arange(10.0) / 10, (10, 1)), poses=np.zeros((10, 156)),
-                             surface_model_type=np.array("smplh")))
+    seq = open_motion(_amass(tmp_path / "b.npz", betas=np.tile(np.arange(10.0) / 10, (10, 1)),
+                             poses=np.zeros((10, 156)), surface_model_type=np.array("smplh")))
     np.testing.assert_allclose(seq.betas, np.arange(10.0) / 10)

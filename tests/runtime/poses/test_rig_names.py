@@ -457,4 +457,5 @@ def test_hanims_seventeen_vertebrae_spread_over_smpls_spine():
     assert conv == "hanim"
     assert (got["spine1"], got["spine3"], got["neck"], got["head"]) == ("vl5", "vt1", "vc7", "skullbase")
     assert got["spine2"] in names[2:top]
-    assert (got["left_collar"], got["left_foot"], got["right_wrist"]) == ("l_sternoclavicular", "l_metatarsal", "r_wrist")
+    assert (got["left_collar"], got["left_foot"], got["right_wrist"]) == \
+        ("l_sternoclavicular", "l_metatarsal", "r_wrist")
