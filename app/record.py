@@ -234,22 +234,25 @@ def fixed_camera(lo_rel: np.ndarray, hi_rel: np.ndarray, centre_xz: np.ndarray, 
                      aspect=aspect, margin=margin, elevation_deg=elevation_deg)
 
 
-FLOOR_FRAMES = 300
+FLOOR_FRAMES = 1000
 """Motion frames (evenly spaced) posed to find a motion's floor (:func:`motion_floor`)."""
-FLOOR_PERCENTILE = 25.0
+FLOOR_PERCENTILE = 10.0
 """The floor is this percentile of the body's lowest vertex over the motion's frames: where the feet
-stand, even if three frames in four are in the air."""
+stand, even in a motion that is in the air nine frames in ten (a bounce, a trampoline; at the 25th
+percentile the floor of a continuous bounce hung 18 cm up and the ground stepped 20 cm between
+frames), and not a stray frame's foot through the floor."""
 CONTACT = 0.15
 """Metres: a mesh this far above the floor or more shows its full gap (a jump); nearer, the ground
 comes up towards it (:func:`ground_under`), so the few centimetres a retargeted walk's feet rise
 and fall do not show as a gap."""
 
 
-def motion_floor(prof, seq, indices: np.ndarray) -> float | None:
+def motion_floor(prof, seq, betas=None) -> float | None:
     """The height of the ground for a motion known ahead (a file): :data:`FLOOR_PERCENTILE` of the
-    lowest vertex of the subject's body (the profile's body in its shape) over the frames shown;
-    None where the profile's body is not the bundled one, which a profile does not carry (the ground
-    then stays under each frame's lowest vertex, as for a live source)."""
+    lowest vertex of the subject's body over the whole motion (every frame, not only those a
+    recording shows: a pose held in mid-air stays in mid-air), in the body shape shown (``betas``,
+    else the profile's); None where the profile's body is not the bundled one, which a profile does
+    not carry (the ground then stays under each frame's lowest vertex, as for a live source)."""
     from runtime.body import load_body_model, pose_body
     ref = prof.meta.get("body") or {}
     if ref.get("source") != "default":
@@ -257,10 +260,10 @@ def motion_floor(prof, seq, indices: np.ndarray) -> float | None:
     body = load_body_model("default")
     if ref.get("vertices", body.num_vertices) != body.num_vertices:
         return None
-    uniq = np.unique(np.asarray(indices, dtype=int))
-    pick = uniq[np.unique(np.linspace(0, len(uniq) - 1, min(len(uniq), FLOOR_FRAMES)).round().astype(int))]
-    betas = prof.betas if body.num_betas and len(prof.betas) else None
-    lowest = np.concatenate([pose_body(body, seq.poses[k], betas, seq.trans[k]).vertices[..., 1].min(-1)
+    shape = prof.betas if betas is None else np.asarray(betas, dtype=float)
+    shape = shape[:body.num_betas] if body.num_betas and len(shape) else None
+    pick = np.unique(np.linspace(0, seq.num_frames - 1, min(seq.num_frames, FLOOR_FRAMES)).round().astype(int))
+    lowest = np.concatenate([pose_body(body, seq.poses[k], shape, seq.trans[k]).vertices[..., 1].min(-1)
                              for k in np.array_split(pick, max(1, len(pick) // 32))])
     return float(np.percentile(lowest, FLOOR_PERCENTILE))
 
@@ -454,7 +457,8 @@ def record(*, profile: str | Path = "default", motion: str | Path | None = "defa
     from app.render.renderer import STAGE
     # the ground where the body's soles stand over the motion (not under each frame's lowest
     # vertex: a jump carried it up with the feet), unless told (:func:`ground_under`)
-    floor = None if "ground" in (scene_options or {}) else motion_floor(prof, seq, mot)
+    shown = betas if betas is not None else (seq.betas if prof.takes_betas else None)  # the shape the field poses
+    floor = None if "ground" in (scene_options or {}) else motion_floor(prof, seq, shown)
     scene_options = {**STAGE, **(scene_options or {})}  # the app's look unless told otherwise
     field = SubjectField(prof, FieldConfig(threads=threads))
     extractor = SurfaceExtractor(field, SurfaceConfig(resolution=int(resolution)))

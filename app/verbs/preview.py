@@ -128,11 +128,9 @@ def open_preview(prof, source, label: str, cfg, betas=None):
         raise
     app.rest_joints = prof.rest_joints
     seq = getattr(source, "seq", None)
-    if seq is not None and not prof.takes_betas:  # a file: the ground where the body's soles are over it
-        import numpy as np
-
+    if seq is not None and not prof.takes_betas:  # a file: the ground where the body's feet stand over it
         from app.record import motion_floor
-        app.ground = motion_floor(prof, seq, np.arange(seq.num_frames))
+        app.ground = motion_floor(prof, seq)
     if prof.takes_betas:
         app.enable_betas(holder, prof.betas)
     return app

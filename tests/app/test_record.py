@@ -483,8 +483,14 @@ def test_a_jump_leaves_the_ground_which_stays_where_the_feet_stand(tmp_path, ren
     assert res["frames"] == 4 and len(grounds) == 4 and res["floor_m"] == pytest.approx(grounds[3], abs=0.01)
     assert all(g is not None and g <= lo + 1e-9 for g, lo in zip(grounds, lows))
     assert abs(grounds[3] - grounds[0]) < 0.01  # the ground stays put: the jump leaves it
-    assert lows[0] - grounds[0] < 0.005 and 0.27 < lows[3] - grounds[3] < 0.33  # on it, then 30 cm above it
-    assert lows[1] - grounds[1] < 0.005  # 2 cm high, the ground comes most of the way up
+    assert lows[0] - grounds[0] < 0.01 and 0.27 < lows[3] - grounds[3] < 0.33  # on it, then 30 cm above it
+    assert lows[1] - grounds[1] < 0.01  # 2 cm high, the ground comes most of the way up
+    # a pose held in mid-air stays in mid-air: the floor is the whole motion's, not the frames shown
+    grounds.clear()
+    lows.clear()
+    rec.record(out=None, png_dir=tmp_path / "png1", motion=str(path), frame=3, seconds=0.25, renderer=renderer,
+               **SMALL)
+    assert all(0.27 < lo - g < 0.33 for g, lo in zip(grounds, lows)), (grounds, lows)
     # a ground given by the caller is kept
     grounds.clear()
     rec.record(out=None, png_dir=tmp_path / "png2", motion=str(path), seconds=0.25, renderer=renderer,
