@@ -33,7 +33,7 @@ def add_arguments(p: argparse.ArgumentParser, dest_prefix: str = "") -> None:
     p.add_argument("--profile", dest=d + "profile", metavar="PROFILE", default="default",
                    help="profile file or bundled name (default: %(default)s)")
     p.add_argument("--motion", dest=d + "motion", metavar="FILE", type=Path, default=None,
-                   help="BVH or AMASS motion (default: the bundled CMU walk)")
+                   help="BVH, AMASS .npz or AIST++ .pkl motion (default: the bundled CMU walk)")
     p.add_argument("--frames", dest=d + "frames", metavar="N", type=bounded(int, 1), default=12,
                    help="frames timed per resolution: consecutive frames of the motion played at --rate "
                         "(default: %(default)s)")

@@ -62,7 +62,7 @@ def bvh_options(args: argparse.Namespace) -> dict:
 
 def _source_options(p) -> None:
     p.add_argument("file", type=_motion_file, metavar="FILE|NAME",
-                   help="motion file: .bvh (any skeleton) or AMASS-style .npz, or a bundled motion by name "
+                   help="motion file: .bvh (any skeleton), AMASS-style .npz or an AIST++ .pkl, or a bundled motion by name "
                         "('default' is the bundled CMU walk)")
     add_bvh_arguments(p)
     p.add_argument("--body", default=None, metavar="FILE|NAME",

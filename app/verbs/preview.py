@@ -12,7 +12,7 @@ def add_source_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--profile", default="default", help="profile file or bundled name (default: %(default)s)")
     src = p.add_mutually_exclusive_group()
     src.add_argument("--motion", default=None, metavar="FILE|NAME",
-                     help="BVH or AMASS motion, played at its own rate and looped (default: the bundled walk)")
+                     help="BVH, AMASS .npz or AIST++ .pkl motion, played at its own rate and looped (default: the bundled walk)")
     src.add_argument("--listen", default=None, metavar="URL",
                      help="a live pose stream: tcp://HOST:PORT or udp://HOST:PORT (the native protocol; "
                           "`ngif send` speaks it)")

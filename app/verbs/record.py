@@ -31,7 +31,7 @@ def add_parser(sub) -> None:
                "--size 1280x720 --resolution 256 --out walk.mp4")
     p.add_argument("--profile", default="default", help="profile file or bundled name (default: %(default)s)")
     p.add_argument("--motion", default="default", metavar="FILE|NAME",
-                   help="BVH or AMASS .npz motion, or a bundled motion by name (default: %(default)s, the CMU walk)")
+                   help="BVH, AMASS .npz or AIST++ .pkl motion, or a bundled motion by name (default: %(default)s, the CMU walk)")
     from app.verbs.motion import add_bvh_arguments, add_playback_arguments
     add_bvh_arguments(p)
     add_playback_arguments(p)

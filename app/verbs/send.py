@@ -12,9 +12,9 @@ from app.verbs.common import bounded
 
 def add_parser(sub) -> None:
     p = sub.add_parser("send", help="stream a motion file over the native socket protocol, in real time",
-                       description="Stream a motion file (BVH or AMASS npz) as native-protocol poses, at its "
+                       description="Stream a motion file (BVH, AMASS npz or AIST++ pkl) as native-protocol poses, at its "
                                    "own frame rate, to tcp://HOST:PORT or udp://HOST:PORT.")
-    p.add_argument("file", type=Path, metavar="FILE|NAME", help="motion file (.bvh or .npz), or a bundled motion by name")
+    p.add_argument("file", type=Path, metavar="FILE|NAME", help="motion file (.bvh, .npz or .pkl), or a bundled motion by name")
     from app.verbs.motion import add_bvh_arguments, add_playback_arguments
     add_bvh_arguments(p)
     add_playback_arguments(p)

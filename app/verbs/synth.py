@@ -15,7 +15,7 @@ def add_parser(sub) -> None:
     p.add_argument("--list", action="store_true", help="list the subjects and exit")
     p.add_argument("--subject", default="default", help="subject name (see --list; default: %(default)s)")
     p.add_argument("--motion", type=Path, action="append", default=None,
-                   help="motion file (.bvh/.npz) or bundled motion name; repeat for several; default: the bundled CMU "
+                   help="motion file (.bvh/.npz/.pkl) or bundled motion name; repeat for several; default: the bundled CMU "
                         "walk, unless --random is given")
     from app.verbs.motion import add_bvh_arguments
     add_bvh_arguments(p)

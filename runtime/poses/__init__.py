@@ -31,7 +31,16 @@ def _read_amass(path: Path, body: BodyModel | None, fps: float | None = None,
     return load_amass(path, fps=fps, body=body, up=up)
 
 
-FILE_READERS: dict[str, Callable[..., PoseSequence]] = {".bvh": _read_bvh, ".npz": _read_amass}
+def _read_pickle(path: Path, body: BodyModel | None, fps: float | None = None,
+                 joint_map: str | Path | None = None, up: str = "auto", **_: object) -> PoseSequence:
+    from runtime.poses.amass import load_motion_pickle
+    if joint_map is not None:
+        raise PoseSourceError(f"{path}: a joint map ({joint_map}) applies to BVH files only; a motion pickle "
+                              "holds SMPL's own joints")
+    return load_motion_pickle(path, fps=fps, body=body, up=up)
+
+
+FILE_READERS: dict[str, Callable[..., PoseSequence]] = {".bvh": _read_bvh, ".npz": _read_amass, ".pkl": _read_pickle}
 """File extension -> reader(path, body, fps=None, **options)."""
 
 
@@ -41,7 +50,7 @@ def open_motion(path: str | Path, body: BodyModel | None = None, fps: float | No
     PoseSequence on ``body`` (default body if None)."""
     path = bundled.resolve(bundled.MOTIONS, path)
     if path.is_dir():
-        raise PoseSourceError(f"{path}: a folder, not a motion file (.bvh or .npz)")
+        raise PoseSourceError(f"{path}: a folder, not a motion file (.bvh, .npz or .pkl)")
     reader = FILE_READERS.get(path.suffix.lower())
     if reader is None:
         raise PoseSourceError(f"{path}: unknown motion format {path.suffix!r} "

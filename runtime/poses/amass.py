@@ -80,6 +80,57 @@ def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | Non
     # markers_latent_vids, a pickled dict, which is never read (let alone unpickled)
     # a pickled gender (an object array) is never loaded: metadata only, left out
     data = read_npz(path, PoseSourceError, keys=(*MOTION_KEYS, *METADATA_KEYS), skip_objects=METADATA_KEYS)
+    return sequence_from_arrays(data, path, fps=fps, body=body, up=up)
+
+
+AIST_FPS = 60.0
+"""AIST++'s motions are 60 frames a second (its files do not say)."""
+
+
+def load_motion_pickle(path: str | Path, fps: float | None = None, body: BodyModel | None = None,
+                       up: str = "auto") -> PoseSequence:
+    """Read a ``.pkl`` of SMPL motion into a Y-up PoseSequence: AIST++'s (``smpl_poses`` (N, 72),
+    ``smpl_trans`` (N, 3) in its units and ``smpl_scaling``, which divides them to metres; 60 fps),
+    or a dict with AMASS's names (``poses``, ``trans``, a frame rate). Unpickled by the restricted
+    unpickler of SMPL's model files (numpy arrays, numbers and strings only: a pickle that names
+    anything else is refused, nothing in it runs). Without an ``up`` key the up axis is the one the
+    body stands along over the motion (AIST++ is Y up), not AMASS's Z."""
+    from runtime.body.smpl_pickle import SmplPickleError, load_smpl_pickle
+    up = check_up(up, str(path))
+    path = Path(path)
+    try:
+        raw = load_smpl_pickle(path)
+    except SmplPickleError as e:
+        raise PoseSourceError(str(e).replace("not a readable SMPL pickle", "not a readable motion pickle")) from None
+    data = {k: v for k, v in raw.items() if k in (*MOTION_KEYS, *METADATA_KEYS)}
+    if "smpl_poses" in raw:  # AIST++
+        if "smpl_trans" not in raw:
+            raise PoseSourceError(f"{path}: AIST++'s smpl_poses without smpl_trans; keys: "
+                                  f"{', '.join(sorted(raw))[:200]}")
+        scale = float_array(raw.get("smpl_scaling", 1.0), f"{path}: smpl_scaling", PoseSourceError).reshape(-1)
+        if scale.size != 1 or not scale[0] > 0:
+            raise PoseSourceError(f"{path}: smpl_scaling: expected one positive number, got {scale[:4].tolist()}")
+        data["poses"] = raw["smpl_poses"]
+        trans = float_array(raw["smpl_trans"], f"{path}: smpl_trans", PoseSourceError, finite=False)
+        data["trans"] = trans / scale[0]
+        if not any(k in data for k in FPS_KEYS):
+            data["fps"] = AIST_FPS
+    elif "poses" not in data and not ("root_orient" in data and "pose_body" in data):
+        raise PoseSourceError(f"{path}: not a motion pickle: expected AIST++'s smpl_poses / smpl_trans or "
+                              f"AMASS's poses / trans; keys: {', '.join(map(str, sorted(raw)))[:200] or 'none'}")
+    for k in METADATA_KEYS:  # metadata as the .npz reader takes it: strings and arrays, not other objects
+        if k in data and not isinstance(data[k], (str, bytes, np.ndarray)):
+            del data[k]
+    return sequence_from_arrays({k: np.asarray(v) for k, v in data.items()}, path, fps=fps, body=body, up=up,
+                                default_up="body")
+
+
+def sequence_from_arrays(data: dict, path: Path, fps: float | None = None, body: BodyModel | None = None,
+                         up: str = "auto", default_up: str = "z") -> PoseSequence:
+    """The PoseSequence of a motion's arrays under AMASS's names (``data``, as read from the file),
+    turned to Y up. ``default_up``: the up axis of a file without an ``up`` key when ``up`` is
+    ``auto``: ``z`` (AMASS's, with a warning where the body stands otherwise) or ``body`` (the axis
+    the body stands along over the motion)."""
     meta = {k: data.pop(k) for k in METADATA_KEYS if k in data}
 
     def floats(key: str) -> np.ndarray:  # NaN/inf are checked below, with the frame they are at
@@ -155,6 +206,8 @@ def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | Non
     up_from = "given"
     if up == "auto" and "up" in data:
         up, up_from = str(one_value(data["up"], f"{path}: up", PoseSourceError)).lower(), "file"
+    elif up == "auto" and default_up == "body":
+        up, up_from = _body_up(path, full), "the body's own up over the motion"
     elif up == "auto":
         up, up_from = "z", "no 'up' key: AMASS's"
         _warn_if_lying(path, full)
@@ -182,16 +235,35 @@ def _split_layout(path: Path, meta: dict) -> str:
     return "smplx" if "pose_jaw" in meta or "pose_eye" in meta else "smplh"
 
 
+def _standing_axis(poses: np.ndarray) -> np.ndarray:
+    """(3,) the median over (up to 64 of) the frames of the direction the body's own up (+Y of its
+    root) points in the file, unit length."""
+    from runtime.body.rotations import axis_angle_to_matrix
+    k = np.linspace(0, len(poses) - 1, min(len(poses), 64)).astype(int)
+    up = np.median(axis_angle_to_matrix(poses[k, :3])[:, :, 1], axis=0)
+    return up / max(float(np.linalg.norm(up)), 1e-12)
+
+
+def _body_up(path: Path, poses: np.ndarray) -> str:
+    """The file axis (``y``, ``-y``, ``z``, ``-z``) the body stands along over the motion; Y where it
+    is no clear one (a motion lying on the floor), said."""
+    v = _standing_axis(poses) if len(poses) else np.array([0.0, 1.0, 0.0])
+    axis = 1 if abs(v[1]) >= abs(v[2]) else 2
+    if max(abs(v[1]), abs(v[2])) < 0.7:
+        import warnings
+        warnings.warn(f"{path}: no 'up' key and the body stands along no clear axis over the motion: read as "
+                      "Y up (pass --up z if it lies down)", PoseSourceWarning, stacklevel=4)
+        return "y"
+    return ("" if v[axis] > 0 else "-") + "yz"[axis - 1]
+
+
 def _warn_if_lying(path: Path, poses: np.ndarray) -> None:
     """Read as AMASS's (Z up), say so where the body stands along the file's Y instead (AIST++, camera
     frames, a Y-up tool's output saved under AMASS's names), whatever the layout: AMASS's own bodies
     stand along Z."""
     import warnings
     if len(poses):
-        from runtime.body.rotations import axis_angle_to_matrix
-        k = np.linspace(0, len(poses) - 1, min(len(poses), 64)).astype(int)
-        up = np.median(axis_angle_to_matrix(poses[k, :3])[:, :, 1], axis=0)  # the body's own up, in the file
-        up /= max(float(np.linalg.norm(up)), 1e-12)
+        up = _standing_axis(poses)  # the body's own up, in the file
         if abs(up[1]) > 0.8 and abs(up[2]) < 0.5:
             sign = "" if up[1] > 0 else "=-"
             warnings.warn(f"{path}: read as AMASS's Z-up (no 'up' key), but the body stands along the file's "

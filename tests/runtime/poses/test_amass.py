@@ -291,3 +291,58 @@ def test_converting_smplx_keeps_its_betas_apart_from_smplhs(tmp_path, motion, de
     with pytest.warns(PoseSourceWarning, match="SMPL-X's"):
         save_amass(load_amass(tmp_path / "out.npz", body=default_body), tmp_path / "again.npz", body=default_body)
     np.testing.assert_array_equal(np.load(tmp_path / "again.npz")["betas_smplx"], out["betas_smplx"])
+
+
+def _pickle(path, obj):
+    import pickle
+    path.write_bytes(pickle.dumps(obj, protocol=4))
+    return path
+
+
+def test_aist_plus_plus_and_amass_named_pickles_read(tmp_path, motion, default_body):
+    """AIST++'s dance motions are pickles (smpl_poses, smpl_trans in its units, smpl_scaling; 60 fps,
+    Y up, no key saying so): read through the restricted unpickler of SMPL's model files, the
+    translation in metres and the up axis the body stands along. A dict with AMASS's names reads as
+    the .npz does."""
+    m = motion
+    pose = np.zeros((m["N"], 72))
+    pose[:, 3:66] = m["body"][:, 3:]  # the root unturned: the body stands along the file's +Y
+    trans = np.cumsum(np.full((m["N"], 3), 0.01), axis=0)
+    path = _pickle(tmp_path / "gBR_sBM_cAll_d04_mBR0_ch01.pkl",
+                   {"smpl_loss": 1.5, "smpl_poses": pose.astype(np.float32), "smpl_scaling": np.array([93.6]),
+                    "smpl_trans": (trans * 93.6).astype(np.float32)})
+    seq = open_motion(path, body=default_body)
+    assert seq.fps == 60.0 and seq.meta["up_in_file"] == "y"
+    np.testing.assert_allclose(seq.poses, pose, atol=1e-6)
+    np.testing.assert_allclose(seq.trans, trans, atol=1e-5)
+    # AMASS's names in a pickle, Z up as AMASS (the body stands along Z): as the .npz reads
+    poses = np.concatenate([m["body"], m["fingers"]], axis=1)
+    poses[:, :3] = matrix_to_axis_angle(Z_UP_TO_Y_UP.T @ axis_angle_to_matrix(m["body"][:, :3] * 0.1))
+    np.savez(tmp_path / "a.npz", poses=poses, trans=m["trans"], mocap_framerate=120.0)
+    a = load_amass(tmp_path / "a.npz", body=default_body)
+    b = open_motion(_pickle(tmp_path / "a.pkl", {"poses": poses, "trans": m["trans"], "mocap_framerate": 120.0}),
+                    body=default_body)
+    assert b.meta["up_in_file"] == "z"
+    np.testing.assert_allclose(b.poses, a.poses, atol=1e-12)
+    np.testing.assert_allclose(b.trans, a.trans, atol=1e-12)
+
+
+def test_a_motion_pickle_that_is_no_motion_or_runs_code_is_refused(tmp_path, default_body):
+    import os
+    import pickle
+
+    class Evil:
+        def __reduce__(self):
+            return (os.system, ("touch " + str(tmp_path / "PWNED"),))
+    (tmp_path / "evil.pkl").write_bytes(pickle.dumps({"poses": Evil()}))
+    with pytest.raises(PoseSourceError, match=r"evil.pkl: .*refusing to load (posix|os|nt)\.system"):
+        open_motion(tmp_path / "evil.pkl", body=default_body)
+    assert not (tmp_path / "PWNED").exists()
+    with pytest.raises(PoseSourceError, match=r"shape.pkl: not a motion pickle: .*keys: betas, gender"):
+        open_motion(_pickle(tmp_path / "shape.pkl", {"betas": np.zeros(10), "gender": "female"}), body=default_body)
+    with pytest.raises(PoseSourceError, match=r"s.pkl: smpl_scaling: expected one positive number"):
+        open_motion(_pickle(tmp_path / "s.pkl", {"smpl_poses": np.zeros((3, 72)), "smpl_trans": np.zeros((3, 3)),
+                                                 "smpl_scaling": np.array([0.0])}), body=default_body)
+    (tmp_path / "cut.pkl").write_bytes(pickle.dumps({"poses": np.zeros((3, 72))})[:-9])
+    with pytest.raises(PoseSourceError, match=r"cut.pkl: not a readable motion pickle"):
+        open_motion(tmp_path / "cut.pkl", body=default_body)
