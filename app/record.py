@@ -254,6 +254,7 @@ def motion_floor(prof, seq, betas=None) -> float | None:
     else the profile's); None where the profile's body is not the bundled one, which a profile does
     not carry (the ground then stays under each frame's lowest vertex, as for a live source)."""
     from runtime.body import load_body_model, pose_body
+    from runtime.body.lbs import shape_body
     ref = prof.meta.get("body") or {}
     if ref.get("source") != "default":
         return None
@@ -263,8 +264,14 @@ def motion_floor(prof, seq, betas=None) -> float | None:
     shape = prof.betas if betas is None else np.asarray(betas, dtype=float)
     shape = shape[:body.num_betas] if body.num_betas and len(shape) else None
     pick = np.unique(np.linspace(0, seq.num_frames - 1, min(seq.num_frames, FLOOR_FRAMES)).round().astype(int))
-    lowest = np.concatenate([pose_body(body, seq.poses[k], shape, seq.trans[k]).vertices[..., 1].min(-1)
-                             for k in np.array_split(pick, max(1, len(pick) // 32))])
+    # the bones' transforms of every frame at once, then only the height of each skinned vertex:
+    # the second row of sum_i w_i B_i applied to the shaped rest vertices (no pose correctives:
+    # millimetres at the soles), a third of the time of posing the whole body (the walk's 524
+    # frames: 0.75-1.0 s, against 2.3-3.6, with the machine busy)
+    rows = pose_body(body, seq.poses[pick], shape, seq.trans[pick], with_vertices=False).transforms[:, :, 1, :]
+    rest = np.append(shape_body(body, shape)[0][0], np.ones((body.num_vertices, 1)), axis=1)  # (V, 4)
+    lowest = np.concatenate([np.einsum("bvk,vk->bv", np.matmul(body.weights, rows[k]), rest).min(-1)
+                             for k in np.array_split(np.arange(len(pick)), max(1, len(pick) // 64))])
     return float(np.percentile(lowest, FLOOR_PERCENTILE))
 
 
