@@ -389,6 +389,10 @@ class SubjectField:
                 wait(futures)  # nothing of this call runs on after it has failed
                 raise
         self.queries += len(pts)
+        if "sdf" in outs and not np.isfinite(outs["sdf"]).all():  # a broken or hostile graph: an empty mesh
+            bad = int((~np.isfinite(outs["sdf"])).sum())  # every frame (a blank video, exit 0) otherwise
+            raise ProfileError(f"{self.profile.path}: graphs.{graph}: gave NaN/inf signed distances at {bad} of "
+                               f"{len(pts)} points")
         return [outs[k] for k in names]
 
     def sdf(self, points: np.ndarray) -> np.ndarray:

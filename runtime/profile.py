@@ -342,6 +342,12 @@ def _check_graph_spec(path: Path, g: str, spec: dict) -> tuple[dict[str, tuple[A
     return inputs, dict(outs)
 
 
+BODY_BOUNDS = {"rest_joints": 10.0, "joint_template": 10.0, "betas": 10.0, "joint_shapedirs": 10.0,
+               "skin_vertices": 10.0, "skin_shapedirs": 10.0}
+"""Largest magnitude each body array may hold: a body's joints within 10 m of its origin (1e300 made
+the grid's cell counts overflow, a traceback), betas within +-10 as --betas takes them."""
+
+
 def _read_body(path: Path, raw: bytes) -> dict[str, np.ndarray]:
     arrays = read_npz(raw, ProfileError, name=f"{path}: body.npz")
     need = {"rest_joints": (NUM_JOINTS, 3), "parents": (NUM_JOINTS,), "betas": None,
@@ -357,6 +363,9 @@ def _read_body(path: Path, raw: bytes) -> dict[str, np.ndarray]:
             raise _fail(path, f"body.npz: {k}: not numeric ({a.dtype})")
         if not np.all(np.isfinite(a)):
             raise _fail(path, f"body.npz: {k}: NaN/inf")
+        if k in BODY_BOUNDS and a.size and np.abs(a).max() > BODY_BOUNDS[k]:
+            raise _fail(path, f"body.npz: {k}: values up to {np.abs(a).max():.3g}, expected within "
+                              f"+-{BODY_BOUNDS[k]:g}{' m' if k in ('rest_joints', 'joint_template') else ''}")
         out[k] = a.astype(np.int64 if k == "parents" else np.float64)
     if out["betas"].ndim != 1:
         raise _fail(path, f"body.npz: betas: expected (B,), got {out['betas'].shape}")
@@ -400,6 +409,8 @@ def _read_skin(path: Path, arrays: dict[str, np.ndarray], nb: int) -> dict[str, 
         b = np.ascontiguousarray(a, dtype=np.float32)
         if not np.all(np.isfinite(b)):  # after the cast: 1e300 in float64 is inf in float32
             raise _fail(path, f"body.npz: {k}: NaN/inf (as float32)")
+        if k in BODY_BOUNDS and np.abs(b).max() > BODY_BOUNDS[k]:
+            raise _fail(path, f"body.npz: {k}: values up to {np.abs(b).max():.3g}, expected within +-{BODY_BOUNDS[k]:g}")
         out[k] = b
     w = out["skin_weights"]
     if w.min() < 0 or np.abs(w.sum(1) - 1).max() > 1e-3:

@@ -221,8 +221,8 @@ class SMPLUnpickler(pickle.Unpickler):
         if module == "chumpy" or module.startswith("chumpy."):
             return type(name, (ChumpyStandIn,), {"qualname": f"{module}.{name}"})
         raise UnsafePickleError(
-            f"refusing to load {module}.{name}: an SMPL model file holds only numpy arrays, "
-            "scipy sparse matrices and chumpy objects")
+            f"refusing to load {module}.{name}: only numpy arrays, numbers, strings, lists, dicts, scipy "
+            "sparse matrices and chumpy objects are read from a pickle")
 
 
 def to_plain(value: Any, key: str, max_bytes: int = DENSE_FLOOR) -> Any:
@@ -264,7 +264,7 @@ def _prescan(raw: bytes) -> None:
             raise SmplPickleError(f"memo slot {arg} in a {len(raw)}-byte pickle")
 
 
-def load_smpl_pickle(path: str | Path) -> dict[str, Any]:
+def load_smpl_pickle(path: str | Path, what: str = "SMPL") -> dict[str, Any]:
     """Read an SMPL ``.pkl`` into a dict of plain numpy arrays (and strings), safely.
 
     Before unpickling, every opcode is read once (:func:`_prescan`), so a length or memo slot the
@@ -283,11 +283,12 @@ def load_smpl_pickle(path: str | Path) -> dict[str, Any]:
     except UnsafePickleError as e:
         raise UnsafePickleError(f"{path}: {e}") from None
     except SmplPickleError as e:
-        raise SmplPickleError(f"{path}: not a readable SMPL pickle ({e})") from None
+        raise SmplPickleError(f"{path}: not a readable {what} pickle ({e})") from None
     except Exception as e:  # truncated, not a pickle at all, bad state for a stand-in
-        raise SmplPickleError(f"{path}: not a readable SMPL pickle ({why(e)})") from None
+        raise SmplPickleError(f"{path}: not a readable {what} pickle ({why(e)})") from None
     if not isinstance(data, dict):
-        raise SmplPickleError(f"{path}: expected a dict of model arrays, got {type(data).__name__}")
+        raise SmplPickleError(f"{path}: expected a dict of {'model' if what == 'SMPL' else what} arrays, "
+                              f"got {type(data).__name__}")
     max_bytes = max(DENSE_FLOOR, 4 * len(raw))
     try:
         return {str(k): to_plain(v, str(k), max_bytes) for k, v in data.items()}

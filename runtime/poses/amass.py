@@ -92,16 +92,17 @@ def load_motion_pickle(path: str | Path, fps: float | None = None, body: BodyMod
     """Read a ``.pkl`` of SMPL motion into a Y-up PoseSequence: AIST++'s (``smpl_poses`` (N, 72),
     ``smpl_trans`` (N, 3) in its units and ``smpl_scaling``, which divides them to metres; 60 fps),
     or a dict with AMASS's names (``poses``, ``trans``, a frame rate). Unpickled by the restricted
-    unpickler of SMPL's model files (numpy arrays, numbers and strings only: a pickle that names
-    anything else is refused, nothing in it runs). Without an ``up`` key the up axis is the one the
-    body stands along over the motion (AIST++ is Y up), not AMASS's Z."""
+    unpickler of SMPL's model files (numpy arrays, numbers, strings, lists and dicts, and the
+    stand-ins SMPL's files need: a pickle that names anything else is refused, nothing in it runs).
+    Without an ``up`` key the up axis is the one the body stands along over the motion (AIST++ is
+    Y up), not AMASS's Z."""
     from runtime.body.smpl_pickle import SmplPickleError, load_smpl_pickle
     up = check_up(up, str(path))
     path = Path(path)
     try:
-        raw = load_smpl_pickle(path)
+        raw = load_smpl_pickle(path, what="motion")
     except SmplPickleError as e:
-        raise PoseSourceError(str(e).replace("not a readable SMPL pickle", "not a readable motion pickle")) from None
+        raise PoseSourceError(str(e)) from None
     data = {k: v for k, v in raw.items() if k in (*MOTION_KEYS, *METADATA_KEYS)}
     if "smpl_poses" in raw:  # AIST++
         if "smpl_trans" not in raw:
@@ -121,16 +122,23 @@ def load_motion_pickle(path: str | Path, fps: float | None = None, body: BodyMod
     for k in METADATA_KEYS:  # metadata as the .npz reader takes it: strings and arrays, not other objects
         if k in data and not isinstance(data[k], (str, bytes, np.ndarray)):
             del data[k]
-    return sequence_from_arrays({k: np.asarray(v) for k, v in data.items()}, path, fps=fps, body=body, up=up,
-                                default_up="body")
+    arrays = {}
+    for k, v in data.items():
+        try:
+            arrays[k] = np.asarray(v)
+        except (ValueError, TypeError) as e:  # a ragged list (two actors of different lengths)
+            raise PoseSourceError(f"{path}: {k}: not an array ({str(e)[:80]})") from None
+    return sequence_from_arrays(arrays, path, fps=fps, body=body, up=up, default_up="body", names=sorted(raw))
 
 
 def sequence_from_arrays(data: dict, path: Path, fps: float | None = None, body: BodyModel | None = None,
-                         up: str = "auto", default_up: str = "z") -> PoseSequence:
+                         up: str = "auto", default_up: str = "z", names: list[str] | None = None) -> PoseSequence:
     """The PoseSequence of a motion's arrays under AMASS's names (``data``, as read from the file),
     turned to Y up. ``default_up``: the up axis of a file without an ``up`` key when ``up`` is
     ``auto``: ``z`` (AMASS's, with a warning where the body stands otherwise) or ``body`` (the axis
-    the body stands along over the motion)."""
+    the body stands along over the motion). ``names``: the file's arrays, for messages (default: an
+    ``.npz``'s members)."""
+    listed = ", ".join(npz_names(path) if names is None else names) or "none"
     meta = {k: data.pop(k) for k in METADATA_KEYS if k in data}
 
     def floats(key: str) -> np.ndarray:  # NaN/inf are checked below, with the frame they are at
@@ -155,8 +163,7 @@ def sequence_from_arrays(data: dict, path: Path, fps: float | None = None, body:
                                   f"got {root.shape} and {pb.shape}")
         layout, body_pose = layout or _split_layout(path, meta), np.concatenate([root, pb], axis=1)
     if layout is None:
-        raise PoseSourceError(f"{path}: missing 'poses' (or 'root_orient' + 'pose_body'); arrays: "
-                              f"{', '.join(npz_names(path)) or 'none'}")
+        raise PoseSourceError(f"{path}: missing 'poses' (or 'root_orient' + 'pose_body'); arrays: {listed}")
     if "poses_smpl" in data:  # ours (ngif motion convert): the SMPL pose whole, SMPL's hand joints too
         exact = floats("poses_smpl")
         if exact.shape != (body_pose.shape[0], POSE_DIM):
@@ -168,15 +175,16 @@ def sequence_from_arrays(data: dict, path: Path, fps: float | None = None, body:
 
     trans_key = next((k for k in TRANS_KEYS if k in data), None)
     if trans_key is None:
-        raise PoseSourceError(f"{path}: missing 'trans' (the root's translation, (N, 3) metres); arrays: "
-                              f"{', '.join(npz_names(path)) or 'none'}")
+        raise PoseSourceError(f"{path}: missing 'trans' (the root's translation, (N, 3) metres); arrays: {listed}")
     trans = floats(trans_key)
     check_pose_arrays(full, trans, f"{path}")
 
     rate_key = next((k for k in FPS_KEYS if k in data), None)
     if rate_key is None:
+        how = ("d = pickle.load(open(f, 'rb')); d['fps'] = 30.0; pickle.dump(d, open(f, 'wb'))"
+               if path.suffix.lower() == ".pkl" else "d = dict(np.load(f)); d['mocap_framerate'] = 30.0; np.savez(f, **d)")
         raise PoseSourceError(f"{path}: no frame rate (expected one of {', '.join(FPS_KEYS)}; add the source's, e.g. "
-                              f"in Python: d = dict(np.load(f)); d['mocap_framerate'] = 30.0; np.savez(f, **d))")
+                              f"in Python: {how})")
     if np.asarray(data[rate_key]).dtype == bool:
         raise PoseSourceError(f"{path}: {rate_key}: expected frames a second, got a boolean")
     rate = floats(rate_key).reshape(-1)

@@ -180,16 +180,13 @@ def calibration_frames(seq: "PoseSequence") -> int:
     own 99th-percentile change over the second that follows; 0 otherwise (a motion that starts
     moving smoothly out of a T-pose keeps it). The readers keep every frame (frame numbers stay the
     file's); the players skip these unless told to keep them."""
-    n = seq.num_frames
     # the second after the jump, at least 10 frames; in a clip shorter than that, what it has (a
     # 75-frame clip at 120 fps kept its T-pose frame)
-    after = min(max(10, int(round(seq.fps))), n - 2)
+    after = max(10, int(round(seq.fps)))
     longest = max(1, int(CALIBRATION_MAX_SECONDS * seq.fps))
-    if after < 10:
-        return 0
     steps = joint_steps_deg(seq.poses[:longest + 1 + after])
-    for k in range(min(longest, len(steps) - after)):
-        own = np.percentile(steps[k + 1:k + 1 + after], 99)
+    for k in range(min(longest, len(steps) - 10)):
+        own = np.percentile(steps[k + 1:k + 1 + after], 99)  # up to the second after, 10 steps at least
         if steps[k] >= max(CALIBRATION_JUMP_DEG, CALIBRATION_JUMP_RATIO * own):
             return k + 1
         if steps[k] >= CALIBRATION_STILL_DEG:  # moving, and not in a jump: no calibration pose

@@ -146,9 +146,9 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
     if 0 not in bvh_of:
         raise PoseSourceError(f"{motion.source}: no BVH joint maps to SMPL's pelvis")
     wrong = tree_contradictions(names, motion.parents, joint_map)
-    if wrong:  # names that say one thing and a tree that says another: the limbs come out scrambled
+    if wrong:  # names (or a map file) that say one thing and a tree that says another: scrambled limbs
         said = ", ".join(f"{b} ({joint_map[b]}) hangs below {p} ({joint_map[p]})" for b, p in wrong[:4])
-        warnings.warn(f"{motion.source}: the joint names contradict the skeleton's tree: {said}"
+        warnings.warn(f"{motion.source}: the joint map contradicts the skeleton's tree: {said}"
                       f"{' ...' if len(wrong) > 4 else ''}; the retarget will be wrong: write a joint map file "
                       "(--joint-map) that follows the tree", PoseSourceWarning, stacklevel=2)
     up = check_up(up, motion.source)

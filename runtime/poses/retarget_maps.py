@@ -365,7 +365,8 @@ _TRUNK: tuple[tuple[str, str], ...] = (
     # MMD's "Upper body", Human3.6M's Thorax too
     (r"(spine|abdomen|chest|torso|back|waist|belly|upperbody|thorax)", "spine"),
     (r"neck", "neck"),
-    (r"^(head|face)$", "head"),  # FreeMoCap's Blender armature names its head bone "face"
+    (r"^head$", "head"),
+    (r"^face$", "head?"),  # FreeMoCap's Blender armature names its head bone "face": the head where none is
 )
 
 
@@ -417,6 +418,9 @@ def fuzzy_map(names: list[str], parents: list[int] | np.ndarray) -> dict[str, st
         if what.endswith("_knee") and hip not in part.values() \
                 and any(part.get(j) == what and i in _ancestors(parents, j) for j in part if j != i):
             part[i] = hip
+    if "head" in part.values():  # a face root beside (or below) a head is no head
+        part = {i: w for i, w in part.items() if w != "head?"}
+    part = {i: "head" if w == "head?" else w for i, w in part.items()}
     for i, what in list(part.items()):  # "Shoulder": the collar if an upper arm hangs below it
         if what.endswith("shoulder?"):
             side = what.split("_")[0]
@@ -557,10 +561,11 @@ _LIMB_PARTS = ("hip", "knee", "ankle", "foot", "collar", "shoulder", "elbow", "w
 
 def tree_contradictions(names: list[str], parents: list[int] | np.ndarray, joint_map: dict[str, str]
                         ) -> list[tuple[str, str]]:
-    """(BVH joint, the mapped joint it hangs below) wherever the map contradicts the tree: a joint
-    whose nearest mapped ancestor is a limb joint SMPL does not have above it (a right ankle below
-    the left hip, the spine below a knee: names permuted by a converter). Trunk joints above a limb
-    are not judged (rigs hang thighs from the spine, collars from the neck: 3ds Max Biped)."""
+    """(BVH joint, the mapped joint it hangs below) wherever the map contradicts the tree: SMPL's
+    pelvis below any mapped joint (a joint map naming the head the pelvis), or a joint whose nearest
+    mapped ancestor is a limb joint SMPL does not have above it (a right ankle below the left hip,
+    the spine below a knee: names permuted by a converter). Trunk joints above a limb are not judged
+    (rigs hang thighs from the spine, collars from the neck: 3ds Max Biped)."""
     from runtime.skeleton import PARENTS
     parents = [int(p) for p in parents]
     smpl_of = {names.index(b): JOINT_INDEX[s] for b, s in joint_map.items() if b in names and s in JOINT_INDEX}
@@ -569,6 +574,9 @@ def tree_contradictions(names: list[str], parents: list[int] | np.ndarray, joint
         p = parents[b]
         while p >= 0 and p not in smpl_of:
             p = parents[p]
+        if p >= 0 and PARENTS[j] < 0:  # the root below another joint
+            out.append((names[b], names[p]))
+            continue
         if p < 0 or not any(JOINT_NAMES[smpl_of[p]].endswith("_" + part) for part in _LIMB_PARTS):
             continue
         above, k = set(), j

@@ -113,6 +113,14 @@ def _with_body(src, dst, change):
     (lambda a: a.update(skin_weights=a["skin_weights"] * 2), "skin_weights: expected non-negative rows summing to 1"),
     (lambda a: a.update(skin_vertices=np.full_like(a["skin_vertices"], np.nan)), "skin_vertices: NaN/inf"),
     (lambda a: a.update(skin_shapedirs=np.zeros((5, 3, 10), np.float32)), r"skin_shapedirs: shape \(5, 3, 10\)"),
+    # finite but far too large: 1e300 rest joints made the grid's cell counts overflow (a traceback),
+    # 1e20 gave garbage frames and numpy's warnings
+    (lambda a: a.update(rest_joints=np.full((24, 3), 1e300)),
+     r"rest_joints: values up to 1e\+300, expected within \+-10 m"),
+    (lambda a: a.update(rest_joints=a["rest_joints"] * 1e19), r"rest_joints: values up to .*e\+1\d, expected within"),
+    (lambda a: a.update(betas=np.full_like(a["betas"], 1e300)), r"betas: values up to 1e\+300, expected within \+-10"),
+    (lambda a: a.update(skin_vertices=a["skin_vertices"] * 100),
+     r"skin_vertices: values up to .*, expected within \+-10"),
 ])
 def test_a_profile_with_a_bad_body_is_refused_naming_the_array(residual, tmp_path, change, message):
     _, prof = residual
@@ -301,3 +309,32 @@ def test_the_frame_body_is_posed_as_skin_points_poses_it(rng):
     want = skin_points(prof.skin_rest_vertices(None).astype(np.float64)[None], prof.skin_weights,
                        np.asarray(T, np.float64)[None], blas=False)[0]
     assert np.array_equal(FrameSkin(prof, T).vertices, want)
+
+
+def test_a_graph_that_gives_nan_distances_is_refused_not_meshed_empty(residual, tmp_path):
+    """A profile whose SDF graph gives NaN made an empty mesh every frame: a blank video and exit 0,
+    and ``ngif eval`` wrote Infinity into its JSON."""
+    import onnx
+    from onnx import helper, numpy_helper
+    _, prof = residual
+    model = onnx.load_from_string(prof.graphs["sdf"])
+    g = model.graph
+    out = next(o for o in g.output if o.name == "sdf")
+    g.initializer.append(numpy_helper.from_array(np.array(np.nan, np.float32), "nan_k"))
+    for node in g.node:  # the node that made the output now makes a value multiplied by NaN
+        node.output[:] = ["sdf_raw" if o == "sdf" else o for o in node.output]
+    g.node.append(helper.make_node("Mul", ["sdf_raw", "nan_k"], [out.name]))
+    with zipfile.ZipFile(prof.path) as z:
+        name = next(n for n in z.namelist() if n.endswith(".onnx") and "sdf" in n and "normal" not in n)
+    bad = tmp_path / "nan.ngif"
+    with zipfile.ZipFile(prof.path) as z:
+        items = {n: z.read(n) for n in z.namelist()}
+    items[name] = model.SerializeToString()
+    with zipfile.ZipFile(bad, "w") as z:
+        for n, b in items.items():
+            z.writestr(n, b)
+    fld = SubjectField(load_profile(bad))
+    fld.set_frame(np.zeros(72))
+    with pytest.raises(ProfileError, match=r"graphs.sdf: gave NaN/inf signed distances at 100 of 100 points"):
+        fld.sdf(np.zeros((100, 3), np.float32))
+    fld.close()

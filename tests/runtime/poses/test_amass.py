@@ -346,3 +346,15 @@ def test_a_motion_pickle_that_is_no_motion_or_runs_code_is_refused(tmp_path, def
     (tmp_path / "cut.pkl").write_bytes(pickle.dumps({"poses": np.zeros((3, 72))})[:-9])
     with pytest.raises(PoseSourceError, match=r"cut.pkl: not a readable motion pickle"):
         open_motion(tmp_path / "cut.pkl", body=default_body)
+    # two actors of different lengths in one list: a traceback before
+    ragged = {"poses": [np.zeros((3, 72)), np.zeros((5, 72))], "trans": np.zeros((3, 3)), "fps": 30.0}
+    with pytest.raises(PoseSourceError, match=r"ragged.pkl: poses: not an array"):
+        open_motion(_pickle(tmp_path / "ragged.pkl", ragged), body=default_body)
+    # what is missing is said with the pickle's own keys, and how to add a frame rate to a pickle
+    with pytest.raises(PoseSourceError, match=r"nt.pkl: missing 'trans' .*arrays: fps, poses"):
+        open_motion(_pickle(tmp_path / "nt.pkl", {"poses": np.zeros((3, 72)), "fps": 30.0}), body=default_body)
+    with pytest.raises(PoseSourceError, match=r"nf.pkl: no frame rate .*pickle.dump"):
+        open_motion(_pickle(tmp_path / "nf.pkl", {"poses": np.zeros((3, 72)), "trans": np.zeros((3, 3))}),
+                    body=default_body)
+    with pytest.raises(PoseSourceError, match=r"list.pkl: expected a dict of motion arrays, got list"):
+        open_motion(_pickle(tmp_path / "list.pkl", [np.zeros((3, 72))]), body=default_body)

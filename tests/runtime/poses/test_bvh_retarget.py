@@ -347,8 +347,13 @@ def test_joint_names_that_contradict_the_tree_are_said(tmp_path, rng, default_bo
     joints = [(swap.get(n, n), p, o) for n, p, o in joints]
     channels, frames = random_motion(joints, rng, frames=6)
     write_bvh(tmp_path / "scrambled.bvh", joints, channels, frames)
-    with pytest.warns(PoseSourceWarning, match=r"contradict the skeleton's tree: .*hangs below"):
+    with pytest.warns(PoseSourceWarning, match=r"contradicts the skeleton's tree: .*hangs below"):
         retarget_bvh(load_bvh(tmp_path / "scrambled.bvh"), default_body)
+    # a joint map that names the head the pelvis: SMPL's root below another joint
+    right = load_bvh(tmp_path / "scrambled.bvh")
+    with pytest.warns(PoseSourceWarning, match=r"Head \(pelvis\) hangs below Neck \(neck\)"):
+        retarget_bvh(right, default_body, joint_map={"Head": "pelvis", "Neck": "neck", "Pelvis": "head",
+                                                     "L_Hip": "left_hip", "L_Knee": "left_knee"})
     # the same rig named right, and Biped's tree: nothing said
     write_bvh(tmp_path / "right.bvh", [(n, p, o) for (_, p, o), n in zip(joints, names)], channels, frames)
     with warnings.catch_warnings():

@@ -112,3 +112,6 @@ def test_a_clip_shorter_than_a_second_after_its_calibration_frame_is_still_told(
     short = replace(walk_seq, poses=walk_seq.poses[:frames], trans=walk_seq.trans[:frames])
     assert calibration_frames(short) == 1
     assert calibration_frames(replace(walk_seq, poses=walk_seq.poses[:11], trans=walk_seq.trans[:11])) == 0
+    # the T-pose held for two frames: each frame's own window (the first fix judged only frame 0)
+    held = np.concatenate([walk_seq.poses[:1], walk_seq.poses[:frames]])
+    assert calibration_frames(replace(walk_seq, poses=held, trans=np.zeros((len(held), 3)))) == 2

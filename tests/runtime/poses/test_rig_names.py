@@ -459,3 +459,12 @@ def test_hanims_seventeen_vertebrae_spread_over_smpls_spine():
     assert got["spine2"] in names[2:top]
     assert (got["left_collar"], got["left_foot"], got["right_wrist"]) == \
         ("l_sternoclavicular", "l_metatarsal", "r_wrist")
+
+
+def test_a_face_root_beside_the_head_is_no_head():
+    """FreeMoCap calls its head bone "face"; a facial rig's Face beside Head (listed first) took the
+    head from it when "face" was a head word of its own."""
+    from runtime.poses.retarget_maps import fuzzy_map
+    names = ["Hips", "Spine", "Neck", "Face", "Head", "LeftUpLeg", "LeftLeg", "RightUpLeg", "RightLeg"]
+    got = fuzzy_map(names, [-1, 0, 1, 2, 2, 0, 5, 0, 7])
+    assert got.get("Head") == "head" and "Face" not in got
