@@ -418,10 +418,80 @@ def _read_skin(path: Path, arrays: dict[str, np.ndarray], nb: int) -> dict[str, 
     return out
 
 
+REFUSED_OPS = frozenset({"Loop", "If", "Scan", "SequenceMap"})
+"""ONNX operators a profile's graphs may not use: the exporter writes none of them, and a loop of
+10^12 iterations hung ``ngif record`` past SIGTERM (onnxruntime holds the main thread)."""
+
+
+def _varint(b: bytes, i: int) -> tuple[int, int]:
+    n = shift = 0
+    while True:
+        if i >= len(b) or shift > 63:
+            raise ValueError("a truncated or overlong varint")
+        n |= (b[i] & 0x7F) << shift
+        i += 1
+        if not b[i - 1] & 0x80:
+            return n, i
+        shift += 7
+
+
+def _fields(b: bytes):
+    """(field number, wire type, value) of a protobuf message: ints for varints, bytes for the rest."""
+    i = 0
+    while i < len(b):
+        key, i = _varint(b, i)
+        field, wire = key >> 3, key & 7
+        if wire == 0:
+            v, i = _varint(b, i)
+        elif wire == 2:
+            n, i = _varint(b, i)
+            v, i = b[i:i + n], i + n
+        elif wire in (1, 5):
+            v, i = b[i:i + (8 if wire == 1 else 4)], i + (8 if wire == 1 else 4)
+        else:
+            raise ValueError(f"wire type {wire}")
+        yield field, wire, v
+
+
+def onnx_operators(blob: bytes) -> tuple[set[str], bool]:
+    """(the operator types of an ONNX model's graph, whether anything runs outside it): read from the
+    protobuf itself (the runtime installs without the onnx package). ModelProto.graph is field 7,
+    ModelProto.functions 25; GraphProto.node 1; NodeProto.op_type 4, .domain 7, .attribute 5, whose
+    subgraphs are fields 6 and 11."""
+    ops, other = set(), False
+    for f, w, v in _fields(blob):
+        if f == 25 and w == 2:
+            other = True  # local functions: operators defined in the file
+        if f != 7 or w != 2:
+            continue
+        for nf, nw, node in _fields(v):
+            if nf != 1 or nw != 2:
+                continue
+            for kf, kw, kv in _fields(node):
+                if kf == 4 and kw == 2:
+                    ops.add(kv.decode("utf-8", "replace"))
+                elif kf == 7 and kw == 2 and kv not in (b"", b"ai.onnx"):
+                    other = True  # a custom domain's operator
+                elif kf == 5 and kw == 2 and any(af in (6, 11) for af, _, _ in _fields(kv)):
+                    other = True  # a subgraph in an attribute
+    return ops, other
+
+
 def _check_onnx(prof: Profile) -> None:
-    """The ONNX files themselves must take and give what the manifest says."""
+    """The ONNX files themselves must take and give what the manifest says, with no operator that
+    loops (:data:`REFUSED_OPS`), runs a subgraph or comes from outside ONNX's own set."""
     import onnxruntime as ort
     for g, blob in prof.graphs.items():
+        try:
+            ops, other = onnx_operators(blob)
+        except ValueError as e:
+            raise _fail(prof.path, f"graphs.{g}: not a readable ONNX model ({e})") from None
+        if ops & REFUSED_OPS:
+            raise _fail(prof.path, f"graphs.{g}: uses {sorted(ops & REFUSED_OPS)[0]}, which a profile may not "
+                                   f"(no exported graph loops or branches)")
+        if other:
+            raise _fail(prof.path, f"graphs.{g}: holds a subgraph, a local function or an operator outside ONNX's "
+                                   "own set, which a profile may not")
         try:
             sess = ort.InferenceSession(blob, providers=["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own exception types for a broken model

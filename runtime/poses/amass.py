@@ -198,6 +198,8 @@ def sequence_from_arrays(data: dict, path: Path, fps: float | None = None, body:
             raise PoseSourceError(f"{path}: num_betas: expected a count of betas (0 or more), got {k!r}")
         betas = betas[:int(k)] if k else None  # more than the file holds: all of them
     gender = str(one_value(meta["gender"], f"{path}: gender", PoseSourceError)) if "gender" in meta else None
+    if gender is not None:  # metadata printed and written back: no terminal escapes, no megabyte of it
+        gender = "".join(c for c in gender if c.isprintable())[:40]
     kept = {}
     if "betas_smplx" in data:  # ours (ngif motion convert of an SMPL-X source): kept for the next convert
         kept["betas_smplx"] = float_array(data["betas_smplx"], f"{path}: betas_smplx", PoseSourceError,

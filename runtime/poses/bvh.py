@@ -344,6 +344,10 @@ def parse_bvh_text(text: str, source: str = "<memory>") -> BvhMotion:
             if bad:
                 raise L.error(f"CHANNELS of {name}: unknown channel {bad[0]!r} (expected X/Y/Z position or rotation)")
             channels = tuple(_CHANNEL_NAMES[c.lower()] for c in channels)
+            twice = sorted({c for c in channels if channels.count(c) > 1})
+            if twice:  # "Xposition Xposition Xposition": the other two axes' values were lost in silence
+                raise L.error(f"CHANNELS of {name}: {twice[0]} listed {channels.count(twice[0])} times (each channel "
+                              "once)")
             t = L.next_tokens()
         index = len(joints)
         joints.append(BvhJoint(name, parent, offset, channels, n_channels))

@@ -338,3 +338,33 @@ def test_a_graph_that_gives_nan_distances_is_refused_not_meshed_empty(residual, 
     with pytest.raises(ProfileError, match=r"graphs.sdf: gave NaN/inf signed distances at 100 of 100 points"):
         fld.sdf(np.zeros((100, 3), np.float32))
     fld.close()
+
+
+def test_a_graph_that_loops_is_refused_when_the_profile_loads(residual, tmp_path):
+    """A Loop of 10^12 iterations in a profile's SDF graph hung ``ngif record`` past SIGTERM: no
+    exported graph loops or branches, so the profile is refused when it loads, naming the graph."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    from runtime.profile import onnx_operators
+    _, prof = residual
+    model = onnx.load_from_string(prof.graphs["sdf"])
+    body = helper.make_graph([helper.make_node("Identity", ["cond"], ["cond_out"])], "body",
+                             [helper.make_tensor_value_info("i", TensorProto.INT64, []),
+                              helper.make_tensor_value_info("cond", TensorProto.BOOL, [])],
+                             [helper.make_tensor_value_info("cond_out", TensorProto.BOOL, [])])
+    model.graph.initializer.extend([helper.make_tensor("trips", TensorProto.INT64, [], [10 ** 12]),
+                                    helper.make_tensor("yes", TensorProto.BOOL, [], [True])])
+    model.graph.node.append(helper.make_node("Loop", ["trips", "yes"], [], body=body))
+    blob = model.SerializeToString()
+    assert "Loop" in onnx_operators(blob)[0] and onnx_operators(prof.graphs["sdf"]) == (
+        {n.op_type for n in onnx.load_from_string(prof.graphs["sdf"]).graph.node}, False)
+    with zipfile.ZipFile(prof.path) as z:
+        items = {n: z.read(n) for n in z.namelist()}
+    name = next(n for n in items if n.endswith(".onnx") and "sdf" in n and "normal" not in n)
+    items[name] = blob
+    with zipfile.ZipFile(tmp_path / "loop.ngif", "w") as z:
+        for n, b in items.items():
+            z.writestr(n, b)
+    with pytest.raises(ProfileError, match=r"loop.ngif: graphs.sdf: uses Loop, which a profile may not"):
+        load_profile(tmp_path / "loop.ngif")

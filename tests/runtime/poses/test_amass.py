@@ -177,6 +177,9 @@ def test_resample(walk_seq):
     (dict(poses=np.zeros((3, 72)), trans=np.zeros((3, 3))), "no frame rate"),
     (dict(poses=np.full((3, 72), np.nan), trans=np.zeros((3, 3)), fps=30.0), "poses: NaN/inf at frame 0"),
     (dict(poses=np.full((3, 72), "x"), trans=np.zeros((3, 3)), fps=30.0), "poses: not numeric"),
+    # a date as the frame rate was read as 18262 frames a second
+    (dict(poses=np.zeros((3, 72)), trans=np.zeros((3, 3)), mocap_framerate=np.datetime64("2020-01-01")),
+     r"mocap_framerate: not numeric \(TypeError: datetime64\[D\] values\)"),
     (dict(poses=np.zeros((3, 72)), trans=np.zeros((3, 3)), fps=np.array([30.0, 60.0])), "fps: expected one number"),
     (dict(poses=np.zeros((3, 72)), trans=np.zeros((3, 3)), fps=30.0, gender=np.array(["a", "b"])),
      "gender: expected one value"),
@@ -358,3 +361,15 @@ def test_a_motion_pickle_that_is_no_motion_or_runs_code_is_refused(tmp_path, def
                     body=default_body)
     with pytest.raises(PoseSourceError, match=r"list.pkl: expected a dict of motion arrays, got list"):
         open_motion(_pickle(tmp_path / "list.pkl", [np.zeros((3, 72))]), body=default_body)
+
+
+def test_a_gender_is_printable_and_short(tmp_path, default_body):
+    """Metadata printed by ``motion inspect`` and written back by ``convert``: a newline, a terminal
+    escape and a megabyte of it were taken as they were."""
+    np.savez(tmp_path / "g.npz", poses=np.zeros((3, 72)), trans=np.zeros((3, 3)), fps=30.0,
+             gender=np.str_("male\n\x1b[31m" + "x" * 10 ** 6))
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        g = load_amass(tmp_path / "g.npz", body=default_body).meta["gender"]
+    assert g.startswith("male") and g.isprintable() and len(g) <= 40

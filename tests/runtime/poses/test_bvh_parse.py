@@ -64,6 +64,9 @@ def test_the_bundled_walk():
     (lambda t: t.replace("1 90 0 0 0 0 20 0 0", "1 90 0 0 zero 0 20 0 0"), "small.bvh:20: frame 1: not a number: 'zero'"),
     (lambda t: t.replace("CHANNELS 3 Xrotation", "CHANNELS 4 Xrotation"), "small.bvh:9: CHANNELS of Chest: says 4, lists 3"),
     (lambda t: t.replace("Zrotation Xrotation Yrotation", "Zrotation Xrotation Wrotation"), "unknown channel 'Wrotation'"),
+    # a channel twice: the values of the axis it hid were lost in silence
+    (lambda t: t.replace("CHANNELS 6 Xposition Yposition Zposition", "CHANNELS 6 Xposition Xposition Xposition", 1),
+     "CHANNELS of Hips: Xposition listed 3 times"),
     (lambda t: t.replace("OFFSET 0 10 0", "OFFSET 0 ten 0"), "small.bvh:8: OFFSET of Chest: not a number"),
     (lambda t: t.replace("Frame Time: 0.033333", "Frame Time: 0"), "Frame Time must be positive"),
     (lambda t: t.replace("HIERARCHY", "HIERARCHIE"), "small.bvh:1: expected 'HIERARCHY'"),
