@@ -138,7 +138,9 @@ def sequence_from_arrays(data: dict, path: Path, fps: float | None = None, body:
     ``auto``: ``z`` (AMASS's, with a warning where the body stands otherwise) or ``body`` (the axis
     the body stands along over the motion). ``names``: the file's arrays, for messages (default: an
     ``.npz``'s members)."""
-    listed = ", ".join(npz_names(path) if names is None else names) or "none"
+
+    def listed() -> str:  # for messages only (an .npz's members are listed by opening it again)
+        return ", ".join(npz_names(path) if names is None else names) or "none"
     meta = {k: data.pop(k) for k in METADATA_KEYS if k in data}
 
     def floats(key: str) -> np.ndarray:  # NaN/inf are checked below, with the frame they are at
@@ -163,7 +165,7 @@ def sequence_from_arrays(data: dict, path: Path, fps: float | None = None, body:
                                   f"got {root.shape} and {pb.shape}")
         layout, body_pose = layout or _split_layout(path, meta), np.concatenate([root, pb], axis=1)
     if layout is None:
-        raise PoseSourceError(f"{path}: missing 'poses' (or 'root_orient' + 'pose_body'); arrays: {listed}")
+        raise PoseSourceError(f"{path}: missing 'poses' (or 'root_orient' + 'pose_body'); arrays: {listed()}")
     if "poses_smpl" in data:  # ours (ngif motion convert): the SMPL pose whole, SMPL's hand joints too
         exact = floats("poses_smpl")
         if exact.shape != (body_pose.shape[0], POSE_DIM):
@@ -175,7 +177,7 @@ def sequence_from_arrays(data: dict, path: Path, fps: float | None = None, body:
 
     trans_key = next((k for k in TRANS_KEYS if k in data), None)
     if trans_key is None:
-        raise PoseSourceError(f"{path}: missing 'trans' (the root's translation, (N, 3) metres); arrays: {listed}")
+        raise PoseSourceError(f"{path}: missing 'trans' (the root's translation, (N, 3) metres); arrays: {listed()}")
     trans = floats(trans_key)
     check_pose_arrays(full, trans, f"{path}")
 
