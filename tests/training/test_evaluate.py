@@ -254,3 +254,16 @@ def test_eval_refuses_bad_body_bands(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["eval", "--data", str(tmp_path), "--body-bands", "25,10"])
     assert e.value.code == 2 and "--body-bands" in capsys.readouterr().err
+
+
+def test_a_ground_truth_far_from_its_body_is_refused(tmp_path, default_body, rng, capsys):
+    """A gt/ mesh 100 km from where its scan's parameters put the body (one triangle there scored
+    IoU 1.0 and F-score 0): refused before the evaluation, naming the file."""
+    from training.data.meshio import load_mesh, save_mesh
+    prof = sphere_profile(tmp_path / "sphere.ngif", default_body)
+    sphere_dataset(tmp_path / "data", default_body, rng.normal(scale=0.2, size=(2, 72)))
+    v, f = load_mesh(tmp_path / "data" / "gt" / "000001.ply")
+    save_mesh(tmp_path / "data" / "gt" / "000001.ply", v + [1e5, 0.0, 0.0], f)
+    assert main(["eval", "--profile", str(prof), "--data", str(tmp_path / "data"), "--resolution", "48",
+                 "--samples", "2000", "--json"]) == 2
+    assert "gt/000001.ply: the ground truth's centre is 1e+05 m from its SMPL body's" in capsys.readouterr().err

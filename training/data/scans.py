@@ -512,6 +512,16 @@ def check_scan_scale(record: ScanRecord, vertices: np.ndarray, body: BodyModel) 
     return ratio
 
 
+def check_truth_placement(record: ScanRecord, path: Path, vertices: np.ndarray, body: BodyModel) -> None:
+    """A ground-truth mesh (``gt/``) must lie where its scan's SMPL body is: its centre within 0.3 of
+    the body's height of the body's (one triangle 100 km away scored IoU 1.0 and F-score 0)."""
+    bv = pose_body(body, record.pose, record.betas, record.trans, with_vertices=True).vertices[0]
+    off = float(np.linalg.norm(np.asarray(vertices, float).mean(0) - bv.mean(0))) if len(vertices) else np.inf
+    if not off <= 0.3 * np.ptp(bv, axis=0).max():
+        raise ScanScaleError(f"{path}: the ground truth's centre is {off:.3g} m from its SMPL body's (expected the "
+                             f"subject's surface about the body{_guessed(record)}); not using it")
+
+
 def check_scan_alignment(record: ScanRecord, vertices: np.ndarray, body: BodyModel, faces: np.ndarray | None = None,
                          body_sdf: np.ndarray | None = None, body_index: np.ndarray | None = None) -> float:
     """Compare the scan with the SMPL body its parameters pose; raise on a unit or placement mistake.

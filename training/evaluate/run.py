@@ -20,7 +20,8 @@ from runtime.mesh import Mesh
 from runtime.profile import Profile, load_profile
 from runtime.surface import SurfaceConfig, frame_surface
 from training.data.meshio import load_mesh, save_mesh
-from training.data.scans import DatasetError, ScanRecord, check_scan_alignment, dataset_names, open_dataset, warn_guessed
+from training.data.scans import (DatasetError, ScanRecord, check_scan_alignment, check_truth_placement, dataset_names,
+                                 open_dataset, warn_guessed)
 from training.evaluate.metrics import MetricsConfig, frame_metrics, point_to_mesh
 from training.export.profile import pose_identity
 
@@ -128,6 +129,8 @@ def evaluate(profile: Profile | str | Path, data: list[Path], cfg: EvalConfig = 
     for _, rec in tqdm(todo, desc="checking scans", unit="scan", disable=not progress):
         v, f = rec.load(body)
         check_scan_alignment(rec, v, body, f)
+        if rec.gt is not None:  # the truth too: one triangle 100 km away scored IoU 1.0
+            check_truth_placement(rec, rec.gt, load_mesh(rec.gt)[0], body)
     warn_guessed([r for _, r in todo])
     keep_mesh = set(np.linspace(0, len(todo) - 1, min(cfg.preview_frames, len(todo))).round().astype(int).tolist()) \
         if cfg.preview_frames else set()
