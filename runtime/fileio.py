@@ -261,10 +261,10 @@ def float_array(value: Any, where: str, error: type[Exception], ndim: int | None
     try:
         if np.iscomplexobj(value):
             raise TypeError("complex values")
-        kind = getattr(value, "dtype", np.dtype(float)).kind
-        if kind in "mMVO" and not (kind == "O" and not isinstance(value, np.ndarray)):
-            # dates and durations (a frame rate of 2020-01-01 read as 18262), records, objects
-            raise TypeError(f"{getattr(value, 'dtype')} values")
+        dtype = getattr(value, "dtype", None)  # arrays and numpy scalars
+        if dtype is not None and (dtype.kind in "mMV" or (dtype.kind == "O" and isinstance(value, np.ndarray))):
+            # dates and durations (a frame rate of 2020-01-01 read as 18262), records, object arrays
+            raise TypeError(f"{dtype} values")
         a = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError, OverflowError, RecursionError) as e:
         raise error(f"{where}: not numeric ({why(e)})") from None

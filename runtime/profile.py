@@ -348,6 +348,13 @@ BODY_BOUNDS = {"rest_joints": 10.0, "joint_template": 10.0, "betas": 10.0, "join
 the grid's cell counts overflow, a traceback), betas within +-10 as --betas takes them."""
 
 
+def _check_bound(path: Path, k: str, a: np.ndarray) -> None:
+    """Refuse body array ``k`` where it holds a value past :data:`BODY_BOUNDS` (no bound: nothing to check)."""
+    if k in BODY_BOUNDS and a.size and np.abs(a).max() > BODY_BOUNDS[k]:
+        raise _fail(path, f"body.npz: {k}: values up to {np.abs(a).max():.3g}, expected within "
+                          f"+-{BODY_BOUNDS[k]:g}{' m' if k in ('rest_joints', 'joint_template') else ''}")
+
+
 def _read_body(path: Path, raw: bytes) -> dict[str, np.ndarray]:
     arrays = read_npz(raw, ProfileError, name=f"{path}: body.npz")
     need = {"rest_joints": (NUM_JOINTS, 3), "parents": (NUM_JOINTS,), "betas": None,
@@ -363,9 +370,7 @@ def _read_body(path: Path, raw: bytes) -> dict[str, np.ndarray]:
             raise _fail(path, f"body.npz: {k}: not numeric ({a.dtype})")
         if not np.all(np.isfinite(a)):
             raise _fail(path, f"body.npz: {k}: NaN/inf")
-        if k in BODY_BOUNDS and a.size and np.abs(a).max() > BODY_BOUNDS[k]:
-            raise _fail(path, f"body.npz: {k}: values up to {np.abs(a).max():.3g}, expected within "
-                              f"+-{BODY_BOUNDS[k]:g}{' m' if k in ('rest_joints', 'joint_template') else ''}")
+        _check_bound(path, k, a)
         out[k] = a.astype(np.int64 if k == "parents" else np.float64)
     if out["betas"].ndim != 1:
         raise _fail(path, f"body.npz: betas: expected (B,), got {out['betas'].shape}")
@@ -409,8 +414,7 @@ def _read_skin(path: Path, arrays: dict[str, np.ndarray], nb: int) -> dict[str, 
         b = np.ascontiguousarray(a, dtype=np.float32)
         if not np.all(np.isfinite(b)):  # after the cast: 1e300 in float64 is inf in float32
             raise _fail(path, f"body.npz: {k}: NaN/inf (as float32)")
-        if k in BODY_BOUNDS and np.abs(b).max() > BODY_BOUNDS[k]:
-            raise _fail(path, f"body.npz: {k}: values up to {np.abs(b).max():.3g}, expected within +-{BODY_BOUNDS[k]:g}")
+        _check_bound(path, k, b)
         out[k] = b
     w = out["skin_weights"]
     if w.min() < 0 or np.abs(w.sum(1) - 1).max() > 1e-3:

@@ -579,11 +579,7 @@ def tree_contradictions(names: list[str], parents: list[int] | np.ndarray, joint
             continue
         if p < 0 or not any(JOINT_NAMES[smpl_of[p]].endswith("_" + part) for part in _LIMB_PARTS):
             continue
-        above, k = set(), j
-        while PARENTS[k] >= 0:
-            k = PARENTS[k]
-            above.add(k)
-        if smpl_of[p] not in above:
+        if smpl_of[p] not in _ancestors(PARENTS, j):
             out.append((names[b], names[p]))
     return out
 

@@ -512,12 +512,18 @@ def check_scan_scale(record: ScanRecord, vertices: np.ndarray, body: BodyModel) 
     return ratio
 
 
+def _centre_offset(vertices: np.ndarray, body_vertices: np.ndarray) -> tuple[float, float]:
+    """(metres between a mesh's centre and its posed body's, the most allowed: 0.3 of the body's height)."""
+    off = float(np.linalg.norm(np.asarray(vertices, float).mean(0) - body_vertices.mean(0)))
+    return off, 0.3 * float(np.ptp(body_vertices, axis=0).max())
+
+
 def check_truth_placement(record: ScanRecord, path: Path, vertices: np.ndarray, body: BodyModel) -> None:
     """A ground-truth mesh (``gt/``) must lie where its scan's SMPL body is: its centre within 0.3 of
     the body's height of the body's (one triangle 100 km away scored IoU 1.0 and F-score 0)."""
     bv = pose_body(body, record.pose, record.betas, record.trans, with_vertices=True).vertices[0]
-    off = float(np.linalg.norm(np.asarray(vertices, float).mean(0) - bv.mean(0))) if len(vertices) else np.inf
-    if not off <= 0.3 * np.ptp(bv, axis=0).max():
+    off, limit = _centre_offset(vertices, bv) if len(vertices) else (np.inf, 0.0)
+    if not off <= limit:
         raise ScanScaleError(f"{path}: the ground truth's centre is {off:.3g} m from its SMPL body's (expected the "
                              f"subject's surface about the body{_guessed(record)}); not using it")
 
@@ -540,8 +546,8 @@ def check_scan_alignment(record: ScanRecord, vertices: np.ndarray, body: BodyMod
         from training.data.sampling import signed_distance
         body_sdf = signed_distance(bv, vertices, faces)[0]
     if body_sdf is None:
-        off = float(np.linalg.norm(vertices.mean(0) - bv.mean(0)))
-        if off > 0.3 * np.ptp(bv, axis=0).max():
+        off, limit = _centre_offset(vertices, bv)
+        if off > limit:
             raise ScanScaleError(f"{record.scan}: the scan's centre is {off:.2f} m from its SMPL body's; "
                                  f"check trans (or a Z-up scan?){guessed}")
         return ratio
