@@ -26,7 +26,8 @@ from runtime.body.model import BodyModel
 from runtime.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle, rotation_between
 from runtime.poses.bvh import BvhMotion
 from runtime.poses.frame import TO_Y_UP, PoseSequence, PoseSourceError, PoseSourceWarning, check_up, up_label
-from runtime.poses.retarget_maps import detect_convention, patched_joint_map, tree_contradictions
+from runtime.poses.retarget_maps import patched_joint_map, tree_contradictions
+from runtime.poses.retarget_tree import detect_joint_map
 from runtime.skeleton import JOINT_INDEX, JOINT_NAMES, NUM_JOINTS, PARENTS, children_of
 
 RETARGET_CHUNK = 4096
@@ -139,7 +140,7 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
     names = motion.names
     map_given = joint_map is not None
     if joint_map is None:
-        convention, joint_map = detect_convention(names, motion.source, motion.parents)
+        convention, joint_map = detect_joint_map(motion)
     else:
         convention = convention or "joint-map file"
     bvh_of = {JOINT_INDEX[s]: names.index(b) for b, s in joint_map.items()}

@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 
 from runtime.poses import PoseSourceError, open_motion
+from runtime.poses.frame import PoseSourceWarning
 from runtime.poses.bvh import load_bvh
 from runtime.poses.retarget import direction_errors, retarget_bvh
 from runtime.poses.retarget_maps import load_joint_map
@@ -126,11 +127,13 @@ def test_a_user_joint_map_patches_the_detected_one(tmp_path, rng, default_body):
     with pytest.raises(PoseSourceError, match="no entry maps to 'pelvis'"):
         open_motion(tmp_path / "bones.bvh", body=default_body, joint_map=part)
     # detection that finds all but the pelvis keeps what it found under a file naming only the root
-    # (a root named so no table and no tree rule knows it, and a spine no table names either)
+    # (a root named so no table and no name rule knows it, and a spine no table names either); without
+    # the file the skeleton's shape maps it (refused before 2026-12-25)
     odd = [("Base" if k == 0 else "Torso" if n == "mixamorig:Spine" else n, p, o) for k, (n, p, o) in enumerate(joints)]
     write_bvh(tmp_path / "odd.bvh", odd, channels, frames)
-    with pytest.raises(PoseSourceError, match="pelvis"):
-        open_motion(tmp_path / "odd.bvh", body=default_body)
+    with pytest.warns(PoseSourceWarning, match="read from the skeleton's shape"):
+        by_tree = open_motion(tmp_path / "odd.bvh", body=default_body)
+    assert by_tree.meta["convention"] == "tree" and by_tree.meta["joint_map"]["Base"] == "pelvis"
     root = tmp_path / "root.json"
     root.write_text(json.dumps({"Base": "pelvis"}))
     seq = open_motion(tmp_path / "odd.bvh", body=default_body, joint_map=root)
@@ -335,8 +338,10 @@ def test_the_bundled_walk_keeps_its_feet_on_the_floor(walk_seq, default_body):
 
 def test_joint_names_that_contradict_the_tree_are_said(tmp_path, rng, default_body):
     """A converter that wrote SMPL's joint names in the wrong order (R_Hip below L_Knee, Spine1 below
-    R_Knee) was retargeted by its names in silence: limbs 34 degrees off. It is said, naming the
-    joints; a 3ds Max Biped's thighs below its spine are no contradiction."""
+    R_Knee) was retargeted by its names in silence: limbs 34 degrees off. It is said, and since
+    2026-12-25 the skeleton's shape maps it (the names' map before the swap); a joint map file that
+    contradicts the tree is said, naming the joints; a 3ds Max Biped's thighs below its spine are no
+    contradiction."""
     import warnings
 
     from runtime.poses.frame import PoseSourceWarning
@@ -345,10 +350,12 @@ def test_joint_names_that_contradict_the_tree_are_said(tmp_path, rng, default_bo
     names = [n for n, _, _ in joints]
     swap = {"R_Hip": "L_Knee", "L_Knee": "R_Hip"}
     joints = [(swap.get(n, n), p, o) for n, p, o in joints]
-    channels, frames = random_motion(joints, rng, frames=6)
+    channels, frames = random_motion(joints, rng, frames=40, amp_deg=20.0)
     write_bvh(tmp_path / "scrambled.bvh", joints, channels, frames)
-    with pytest.warns(PoseSourceWarning, match=r"contradicts the skeleton's tree: .*hangs below"):
-        retarget_bvh(load_bvh(tmp_path / "scrambled.bvh"), default_body)
+    with pytest.warns(PoseSourceWarning, match="contradict the skeleton's tree; the joints were read from the skeleton's shape"):
+        seq = retarget_bvh(load_bvh(tmp_path / "scrambled.bvh"), default_body)
+    assert seq.meta["convention"] == "tree"
+    assert seq.meta["joint_map"]["L_Knee"] == "right_hip" and seq.meta["joint_map"]["R_Hip"] == "left_knee"
     # a joint map that names the head the pelvis: SMPL's root below another joint
     right = load_bvh(tmp_path / "scrambled.bvh")
     with pytest.warns(PoseSourceWarning, match=r"Head \(pelvis\) hangs below Neck \(neck\)"):

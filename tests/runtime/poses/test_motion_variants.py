@@ -50,12 +50,20 @@ def test_a_namespace_with_an_underscore_is_cut_like_one_with_a_colon(walk_text, 
 
 
 def test_a_rig_without_legs_or_head_names_what_it_mapped(walk_text, tmp_path):
+    """The walk with its legs and head renamed so no rule knows them: refused before 2026-12-25
+    ("cannot scale the motion", the legs unmapped); the skeleton's shape maps them now. A joint map
+    file that maps no legs either is still refused, naming what it mapped."""
     bad = tmp_path / "odd.bvh"
     legless = {"LeftUpLeg": "Qa", "LeftLeg": "Qb", "RightUpLeg": "Qc", "RightLeg": "Qd", "Head": "Qe", "Neck1": "Qf",
                "LeftFoot": "Qg", "RightFoot": "Qh"}
     bad.write_text(_rename(walk_text, lambda n: legless.get(n, n)))
-    with pytest.raises(PoseSourceError, match=r"odd.bvh: cannot scale the motion: .*Hips->pelvis.*--joint-map"):
-        open_motion(bad)
+    with pytest.warns(PoseSourceWarning, match=r"odd.bvh: the joint names map only \d+ of SMPL's joints; the joints "
+                                               r"were read from the skeleton's shape"):
+        seq = open_motion(bad)
+    jm = seq.meta["joint_map"]
+    assert seq.meta["convention"] == "tree"
+    assert [jm[q] for q in ("Qa", "Qb", "Qg", "Qc", "Qd", "Qh", "Qe")] == [
+        "left_hip", "left_knee", "left_ankle", "right_hip", "right_knee", "right_ankle", "head"]
     # a joint map that maps no legs either: the hint is to add them to it, not to write one
     jm = tmp_path / "map.json"
     jm.write_text('{"Hips": "pelvis", "Spine": "spine2"}')

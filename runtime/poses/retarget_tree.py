@@ -1,0 +1,479 @@
+"""Joint maps from the skeleton's shape, for rigs whose joint names say nothing (``bone07``), are in
+a language no table knows (``Cadera``, ``IzqUpLeg``), or contradict the tree.
+
+A humanoid's tree has two hubs: the pelvis, where two legs hang, and the chest, where two arms hang
+and the neck goes on. Joints at one place (bones of no length, CMU's LHipJoint at the hips) count
+as one hub. Each hub has a pair of child branches about as long as each other and long against the
+whole skeleton; the pelvis is the hub above the other. Along a limb the joints are told apart by
+bone lengths, which no rest pose changes, and by the motion: the thigh and the shin (the upper
+arm and the forearm) are the two straight runs that span the most of the limb at about the ratio
+people have; the knee and the elbow move against the hub where the hip and the shoulder stay put;
+the foot turns off the shin; the fingers branch off the wrist. Left is told from right by the
+motion too: the toes point forward (else the bent knees do), and the left leg lies on the side of
+up x forward. What does not fit a humanoid (a hand on its own, a quadruped, a set of trackers,
+limbs of different lengths left and right) gives no map (None), and the names decide.
+"""
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from runtime.poses.bvh import BvhMotion
+from runtime.poses.frame import PoseSourceError, PoseSourceWarning
+from runtime.poses.retarget_maps import detect_convention, tree_contradictions
+
+SAMPLE_FRAMES = 200
+"""Frames of the motion looked at (spread over it)."""
+STRONG_NAMES = 20
+"""A map from the names with at least this many SMPL joints, none of them against the tree, is
+kept without reading the tree."""
+MAX_LIMB = 64
+"""Joints a limb's chain may have (a longer one is no humanoid's limb: a tail, a chain of hair)."""
+_BRANCHES = 6
+"""A hub's longest branches that may be its limbs..."""
+_PAIRS = 48
+"""...and the longest pairs of them over the whole tree."""
+
+_THIGH_SHIN = 0.95
+"""Thigh length over shin length a leg is matched to (SMPL's 0.93, CMU's 0.74-0.96, Mixamo's 1.0)."""
+_UPPER_FORE = 1.3
+"""Upper arm over forearm an arm is matched to (SMPL's 1.05, CMU's 1.4-1.9, people about 1.27)."""
+_STRAIGHT = np.radians(25.0)
+"""A joint inside a thigh, shin, upper arm or forearm (a twist joint) bends less than this in the motion..."""
+_ALIGNED = np.radians(5.0)
+"""...and less than this in the rest pose."""
+_INSIDE_COST = {False: 0.3, True: 0.2, None: 0.2}
+"""What a joint inside a long bone costs a limb's reading: one that bends in the motion (a real
+joint taken for a twist joint), one that stays straight in it (a twist joint, rarer than a collar
+or a hand bone beside the arm), one in a motion too short to tell."""
+
+
+@dataclass(frozen=True)
+class TreeMap:
+    """What :func:`tree_map` found."""
+
+    joint_map: dict[str, str]
+    """{BVH joint: SMPL joint}."""
+    sides_from: str
+    """What told left from right over the motion's frames: "toes" or "knees"."""
+    sides_margin: float
+    """How clearly, 0-1: the agreement of the frames' votes (the weaker of the legs' and the arms')."""
+
+
+class _Tree:
+    """The joints, their bone lengths, End Sites and reaches."""
+
+    def __init__(self, motion: BvhMotion) -> None:
+        self.n = n = len(motion.joints)
+        self.parents = [j.parent for j in motion.joints]
+        self.length = np.array([0.0 if j.parent < 0 else float(np.linalg.norm(j.offset)) for j in motion.joints])
+        self.end = np.array([0.0 if j.end_site is None else float(np.linalg.norm(j.end_site)) for j in motion.joints])
+        self.children: list[list[int]] = [[] for _ in range(n)]
+        for i, p in enumerate(self.parents):
+            if p >= 0:
+                self.children[p].append(i)
+        self.tiny = 1e-4 * max(float(self.length.sum() + self.end.sum()), 1e-12)
+        # bones of no length join their parent's hub (CMU's LHipJoint, LeftShoulder at the hips, the chest)
+        self.hub = list(range(n))
+        for i, p in enumerate(self.parents):  # parents come first in a BVH
+            if p >= 0 and self.length[i] <= self.tiny:
+                self.hub[i] = self.hub[p]
+        self.members: dict[int, list[int]] = {}
+        for i, h in enumerate(self.hub):
+            self.members.setdefault(h, []).append(i)
+        # down[i]: the farthest tip (End Site or leaf) below i, from i
+        self.down = self.end.copy()
+        for i in range(n - 1, -1, -1):
+            for c in self.children[i]:
+                self.down[i] = max(self.down[i], self.length[c] + self.down[c])
+
+    def branches(self, h: int) -> list[tuple[int, float]]:
+        """The child branches of hub ``h`` (its joints' children off the hub): (child, reach from the hub)."""
+        return [(c, self.length[c] + self.down[c]) for m in self.members[h]
+                for c in self.children[m] if self.hub[c] != h]
+
+    def tip(self, i: int) -> int:
+        """The joint at the end of the farthest path down from ``i``."""
+        while self.children[i]:
+            i = max(self.children[i], key=lambda c: self.length[c] + self.down[c])
+        return i
+
+    def ancestry(self, i: int) -> list[int]:
+        out = [i]
+        while self.parents[out[-1]] >= 0:
+            out.append(self.parents[out[-1]])
+        return out
+
+    def lca(self, *joints: int) -> int:
+        """The deepest joint all of ``joints`` hang below (or are)."""
+        chains = [self.ancestry(j) for j in joints]
+        return next(i for i in chains[0] if all(i in c for c in chains[1:]))
+
+    def chain(self, top: int, bottom: int) -> list[int]:
+        """The joints below ``top`` down to ``bottom`` (a descendant), top first."""
+        up = self.ancestry(bottom)
+        return up[:up.index(top)][::-1]
+
+    def run(self, chain: list[int], a: int, b: int) -> float:
+        """Bone length along ``chain`` from its a-th joint to its b-th (a = -1: from its top)."""
+        return float(sum(self.length[chain[k]] for k in range(a + 1, b + 1)))
+
+
+@dataclass
+class _Sample:
+    """Joint positions over the rest pose (index 0) and the sampled frames, and what they show."""
+
+    pos: np.ndarray
+    """(F, J, 3): the rest pose, then the frames."""
+    rot: np.ndarray
+    """(F, J, 3, 3) world rotations (identity in the rest pose)."""
+    tips: dict[int, np.ndarray]
+    """Leaves' End Sites, (F, 3)."""
+
+    def bend(self, prev: np.ndarray, at: int, nxt: np.ndarray) -> np.ndarray:
+        """(F,) angle at joint ``at`` between the way in from ``prev`` and the way out to ``nxt`` (F, 3)."""
+        a, b = self.pos[:, at] - prev, nxt - self.pos[:, at]
+        cos = (a * b).sum(-1) / np.maximum(np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1), 1e-12)
+        return np.arccos(np.clip(cos, -1.0, 1.0))
+
+    def mobility(self, hub: int, j: int) -> float:
+        """How far joint ``j`` moves about in the hub's frame over the motion (the rest pose left out)."""
+        if self.pos.shape[0] < 3:
+            return 0.0
+        local = np.einsum("nji,nj->ni", self.rot[1:, hub], self.pos[1:, j] - self.pos[1:, hub])
+        return float(np.sqrt(local.var(0).sum()))
+
+
+def _points(s: _Sample, top: int, chain: list[int]) -> list[np.ndarray]:
+    """(F, 3) positions of the hub ``top``, the chain's joints and the last one's End Site tip."""
+    pts = [s.pos[:, top]] + [s.pos[:, j] for j in chain]
+    if chain[-1] in s.tips:
+        pts.append(s.tips[chain[-1]])
+    return pts
+
+
+def _bends(s: _Sample, top: int, chain: list[int]) -> list[np.ndarray | None]:
+    """Per chain joint, (F,) its bend between the nearest distinct points before and after it
+    (None at the chain's end or where there is none)."""
+    pts = _points(s, top, chain)
+    size = max(float(np.linalg.norm(pts[-1][0] - pts[0][0])), 1e-12)
+    gap = [float(np.linalg.norm(pts[k + 1][0] - pts[k][0])) > 1e-4 * size for k in range(len(pts) - 1)]
+    out: list[np.ndarray | None] = []
+    for k in range(1, len(chain) + 1):
+        before = next((q for q in range(k - 1, -1, -1) if gap[q]), None)
+        after = next((q for q in range(k, len(pts) - 1) if gap[q]), None)
+        out.append(None if before is None or after is None else s.bend(pts[before], chain[k - 1], pts[after + 1]))
+    return out
+
+
+def _limb(tree: _Tree, s: _Sample, top: int, chain: list[int], ratio: float, names: tuple[str, str, str],
+          before: str, after: str) -> dict[str, int] | None:
+    """The three joints of a limb on ``chain`` (from below hub ``top`` to a tip): (hip, knee, ankle)
+    or (shoulder, elbow, wrist), and the joints before and after them (collar; foot, hand)."""
+    if len(chain) > MAX_LIMB:
+        return None
+    bends = _bends(s, top, chain)
+    cum = np.concatenate([[0.0], np.cumsum(tree.length[chain])])  # cum[k + 1]: from the top to chain[k]
+    run = lambda a, b: float(cum[b + 1] - cum[a + 1])  # noqa: E731
+    total = float(cum[-1]) + tree.end[chain[-1]]
+    moving = s.pos.shape[0] > 10
+    mob = [s.mobility(top, j) for j in chain]
+    # a joint inside a long bone (a twist joint) lies on it in the rest pose and bends little after
+    straight = [b is None or (b[0] < _ALIGNED and float(np.percentile(b, 90)) < _STRAIGHT) for b in bends]
+    twisty = [None if b is None or not moving else bool(np.percentile(b, 90) < np.radians(3)) for b in bends]
+    best, pick = -np.inf, None
+    n = len(chain)
+    for a in range(n):
+        for b in range(a + 1, n):
+            one = run(a, b)
+            if one <= 0.1 * total or not all(straight[a + 1:b]):
+                continue
+            for c in range(b + 1, n):
+                two = run(b, c)
+                if two <= 0.1 * total or not all(straight[b + 1:c]):
+                    continue
+                r = one / two
+                if not 0.5 < r < 2.5:
+                    continue
+                rest = total - run(-1, c)  # beyond the third joint: the foot, the hand
+                if rest > 1.2 * two or run(-1, a) > 1.5 * one:
+                    continue
+                score = (one + two) / total - 0.5 * abs(np.log(r / ratio))
+                # a joint inside a long bone is a twist joint, rarer than a collar or a hand bone
+                # beside it; one that bends in the motion is no twist joint
+                score -= sum(_INSIDE_COST[twisty[k]] for k in (*range(a + 1, b), *range(b + 1, c))
+                             if tree.length[chain[k]] > tree.tiny)
+                if moving and mob[b] > 0.02 * total:
+                    # the knee (elbow) moves about the hub; the hip (shoulder) stays where it is
+                    score += 0.3 if mob[b] > 2.0 * mob[a] else 0.0
+                if bends[b] is not None and float(np.percentile(bends[b], 90)) > np.radians(10):
+                    score += 0.1  # the middle joint bends in the motion
+                if after == "foot" and rest > tree.tiny and bends[c] is not None:
+                    score += 0.2 if float(np.median(bends[c])) > np.radians(35) else -0.2  # the foot turns off the shin
+                if after == "hand" and sum(1 for k in tree.children[chain[c]]
+                                           if tree.length[k] + tree.down[k] > 0.15 * one) >= 2:
+                    score += 0.3  # the fingers branch off the wrist
+                if score > best:
+                    best, pick = score, (a, b, c)
+    if pick is None or best < 0.3:
+        return None
+    a, b, c = pick
+    out = dict(zip(names, (chain[a], chain[b], chain[c])))
+    if before and a > 0:
+        out[before] = chain[a - 1]
+    if c + 1 < n:
+        beyond = chain[c + 1:]
+        if after == "hand":
+            beyond = _middle_finger(tree, s, chain[c]) or beyond
+        # the ball of the foot (the knuckles of the hand): the joint beyond the ankle (wrist) nearest
+        # the place SMPL's is along the way to the toes' (fingers') tip; Meta's subtalar joint lies
+        # between the ankle and the ball, CMU's finger base at the wrist
+        out[after] = _along(s, chain[c], beyond, 0.72 if after == "foot" else 0.45)
+    return out
+
+
+def _middle_finger(tree: _Tree, s: _Sample, wrist: int) -> list[int] | None:
+    """The joints from below ``wrist`` to the tip of the middle finger: the finger whose knuckle
+    lies nearest the knuckles' mean (None without two fingers)."""
+    kids = [k for k in tree.children[wrist] if tree.length[k] + tree.down[k] > tree.tiny]
+    if len(kids) < 2:
+        return None
+    chains = [tree.chain(wrist, tree.tip(k)) for k in kids]
+    if len(kids) == 2:  # a thumb and the fingers (CMU's): the longer
+        return max(chains, key=lambda ch: tree.length[ch[0]] + tree.down[ch[0]])
+    knuckles = [s.pos[:, _along(s, wrist, ch, 0.45)] for ch in chains]
+    mean = np.mean(knuckles, axis=0)
+    return min(zip(chains, knuckles), key=lambda t: float(np.median(np.linalg.norm(t[1] - mean, axis=-1))))[0]
+
+
+def _along(s: _Sample, start: int, chain: list[int], share: float) -> int:
+    """The joint of ``chain`` nearest ``share`` of the way from joint ``start`` to the chain's tip
+    (straight-line distances, median over the motion)."""
+    d = lambda x: float(np.median(np.linalg.norm(x - s.pos[:, start], axis=-1)))  # noqa: E731
+    tip = d(_tip(s, chain))
+    return min(chain, key=lambda j: abs(d(s.pos[:, j]) - share * tip))
+
+
+def _tip(s: _Sample, chain: list[int]) -> np.ndarray:
+    """(F, 3) where ``chain`` ends: its last joint's End Site, else the joint."""
+    return s.tips.get(chain[-1], s.pos[:, chain[-1]])
+
+
+def _head(tree: _Tree, chain: list[int]) -> dict[str, int]:
+    """neck and head on ``chain``, the joints from above the chest hub to the top of the head: the
+    neck first; the head where the chain fans out (eyes, jaw, face), else at its end, or below it
+    where the end is a joint at the top of the head (Mixamo's HeadTop_End: a leaf whose bone is
+    more than a third of the chain, with little or nothing beyond it)."""
+    if len(chain) == 1:
+        return {"head": chain[0]}
+    head = next((j for j in chain[1:] if len(tree.children[j]) >= 2), None)
+    if head is None:
+        last = chain[-1]
+        total = tree.run(chain, -1, len(chain) - 1) + tree.end[last]
+        top = tree.length[last] > total / 3 and tree.end[last] < 0.3 * tree.length[last]
+        head = chain[-2] if top and len(chain) > 2 else last
+    return {"neck": chain[0], "head": head}
+
+
+def _pairs(tree: _Tree) -> list[tuple[int, tuple[int, int], float, float]]:
+    """(hub, (two of its child branches), the shorter one's reach, shorter over longer) for two
+    child branches of a hub that reach within a fifth of each other and at least a fifth of the
+    longest path down from the root: the :data:`_PAIRS` longest."""
+    scale = tree.down[0]
+    out = []
+    for h in sorted(set(tree.hub)):
+        br = sorted(((c, r) for c, r in tree.branches(h) if r >= 0.2 * scale), key=lambda t: -t[1])[:_BRANCHES]
+        for i in range(len(br)):
+            for j in range(i + 1, len(br)):
+                (c1, r1), (c2, r2) = br[i], br[j]
+                if min(r1, r2) >= 0.8 * max(r1, r2):
+                    out.append((h, (c1, c2), min(r1, r2), min(r1, r2) / max(r1, r2)))
+    return sorted(out, key=lambda t: -t[2])[:_PAIRS]
+
+
+def _sample(motion: BvhMotion, joints: list[int]) -> _Sample:
+    N = motion.num_frames
+    idx = np.unique(np.linspace(0, N - 1, min(SAMPLE_FRAMES, N)).astype(int))
+    rot, pos = motion.global_transforms(motion.frames[idx], joints=joints)
+    J = len(motion.joints)
+    P = np.zeros((len(idx) + 1, J, 3))
+    R = np.broadcast_to(np.eye(3), (len(idx) + 1, J, 3, 3)).copy()
+    P[0] = motion.rest_positions()
+    P[1:, joints] = pos
+    R[1:, joints] = rot
+    tips = {j: P[:, j] + np.einsum("nij,j->ni", R[:, j], motion.joints[j].end_site)
+            for j in joints if motion.joints[j].end_site is not None}
+    return _Sample(P, R, tips)
+
+
+def tree_map(motion: BvhMotion, why: list[str] | None = None) -> TreeMap | None:
+    """The SMPL joint map of a humanoid ``motion`` read from its tree, bone lengths and motion
+    (the module's docstring); None where the skeleton is not a humanoid's or left and right
+    cannot be told, and then ``why`` (a list) gets the reason."""
+    why = [] if why is None else why
+    if not 9 <= len(motion.joints) <= 2000 or motion.num_frames < 1:
+        why.append(f"{len(motion.joints)} joints")
+        return None
+    tree = _Tree(motion)
+    pairs = _pairs(tree)
+    # two hubs, the chest in neither leg and the legs not below the chest: the longest such pairs
+    best = None
+    for hp, bp, rp, sp in pairs:
+        for hc, bc, rc, sc in pairs:
+            above = tree.ancestry(hc)
+            if hc == hp or any(b in above for b in bp) or hc in tree.ancestry(hp):
+                continue  # the chest in a leg, or the legs below the chest
+            score = min(rp, rc) + 0.05 * tree.down[0] * (sp + sc)  # the longest, then the most alike
+            if best is None or score > best[0]:
+                best = (score, hp, bp, hc, bc)
+    if best is None:
+        why.append("no two hubs with a pair of limbs each, one above the other")
+        return None
+    _, pelvis, legs_at, chest, arms_at = best
+    # the joints of each hub that all its limbs hang below (Hips under a Root of no length)
+    chest = tree.lca(*arms_at)
+    pelvis = tree.lca(*legs_at, chest)
+    feet = [tree.tip(c) for c in legs_at]
+    hands = [tree.tip(c) for c in arms_at]
+    spine = tree.chain(pelvis, chest)
+    head_at = [(c, r) for c, r in tree.branches(chest) if c not in arms_at]
+    head_chain = tree.chain(chest, tree.tip(max(head_at, key=lambda t: t[1])[0])) if head_at else []
+    leg_chains = [tree.chain(pelvis, f) for f in feet]
+    arm_chains = [tree.chain(chest, h) for h in hands]
+    s = _sample(motion, list(range(tree.n)))
+    legs = [_limb(tree, s, pelvis, ch, _THIGH_SHIN, ("hip", "knee", "ankle"), "", "foot") for ch in leg_chains]
+    arms = [_limb(tree, s, chest, ch, _UPPER_FORE, ("shoulder", "elbow", "wrist"), "collar", "hand")
+            for ch in arm_chains]
+    if None in legs or None in arms:
+        why.append(f"no {'leg' if None in legs else 'arm'} of two long bones")
+        return None
+    if not _alike(tree, legs, ("hip", "knee", "ankle")) or not _alike(tree, arms, ("shoulder", "elbow", "wrist")):
+        why.append("the limbs differ left and right")
+        return None
+    out: dict[int, str] = {pelvis: "pelvis"}
+    head = _head(tree, head_chain) if head_chain else {}
+    if head and "neck" not in head and spine and \
+            tree.length[head["head"]] < 0.5 * tree.run(spine, -1, len(spine) - 1):
+        # only a head, close above the hub: the hub is the neck (3ds Max Biped's clavicles hang from it)
+        head["neck"] = spine.pop()
+    out.update({j: smpl for smpl, j in _spread(spine).items()})
+    out.update({j: smpl for smpl, j in head.items()})
+    sides = _sides(s, legs, arms, pelvis, chest, leg_chains)
+    if sides is None:
+        why.append("left and right not told (no toes or bent knees pointing forward)")
+        return None
+    (left_leg, left_arm), told, margin = sides
+    for k in range(2):
+        out.update({j: f"{'left' if (k == 0) == left_leg else 'right'}_{part}" for part, j in legs[k].items()})
+        out.update({j: f"{'left' if (k == 0) == left_arm else 'right'}_{part}" for part, j in arms[k].items()})
+    names = motion.names
+    order = sorted(out, key=lambda j: len(tree.ancestry(j)))
+    return TreeMap({names[j]: out[j] for j in order}, told, margin)
+
+
+def _spread(spine: list[int]) -> dict[str, int]:
+    """SMPL's three spine joints over the rig's (the chest hub last): first, middle and last."""
+    if not spine:
+        return {}
+    if len(spine) == 1:
+        return {"spine3": spine[0]}
+    out = {"spine1": spine[0], "spine3": spine[-1]}
+    if len(spine) >= 3:
+        out["spine2"] = spine[len(spine) // 2]
+    return out
+
+
+def _alike(tree: _Tree, limbs: list[dict[str, int]], parts: tuple[str, str, str]) -> bool:
+    """Both limbs' two long bones within a quarter of each other's length."""
+    for p, q in ((parts[0], parts[1]), (parts[1], parts[2])):
+        one, two = (float(tree.length[tree.chain(limb[p], limb[q])].sum()) for limb in limbs)
+        if min(one, two) <= 0 or max(one, two) / min(one, two) > 1.25:
+            return False
+    return True
+
+
+def _sides(s: _Sample, legs: list[dict[str, int]], arms: list[dict[str, int]], pelvis: int, chest: int,
+           leg_chains: list[list[int]]) -> tuple[tuple[bool, bool], str, float] | None:
+    """((the first leg is the left one, the first arm is), what told, how clearly) over the rest
+    pose and the sampled frames: forward is where the toes point (from the ankle to the tip of the
+    leg's chain, its End Site or last joint), else where the bent knees point; up x forward is the
+    left."""
+    P = s.pos
+    up = P[:, chest] - P[:, pelvis]
+    up /= np.maximum(np.linalg.norm(up, axis=-1, keepdims=True), 1e-12)
+
+    def across_up(v: np.ndarray) -> np.ndarray:
+        return v - (v * up).sum(-1, keepdims=True) * up
+
+    told, fwd = "toes", np.zeros_like(up)
+    for leg, chain in zip(legs, leg_chains):
+        ank = leg["ankle"]
+        toe = _tip(s, chain) if chain[-1] != ank or ank in s.tips else None
+        if toe is None:
+            fwd = None
+            break
+        fwd += across_up(toe - P[:, ank])
+    scale = np.linalg.norm(P[:, legs[0]["hip"]] - P[:, legs[0]["ankle"]], axis=-1)
+    if fwd is None or np.median(np.linalg.norm(fwd, axis=-1) / np.maximum(scale, 1e-12)) < 0.05:
+        told, fwd = "knees", np.zeros_like(up)
+        for leg in legs:
+            fwd += across_up(P[:, leg["knee"]] - (P[:, leg["hip"]] + P[:, leg["ankle"]]) / 2)
+    strong = np.linalg.norm(fwd, axis=-1) > 0.05 * scale  # a foot seen end-on, straight knees: no vote
+    if strong.sum() < max(1, 0.1 * len(up)):
+        return None
+    left = np.cross(up, fwd)
+    left /= np.maximum(np.linalg.norm(left, axis=-1, keepdims=True), 1e-12)
+    votes = []
+    for limbs, part in ((legs, "hip"), (arms, "shoulder")):
+        across = P[:, limbs[0][part]] - P[:, limbs[1][part]]
+        across /= np.maximum(np.linalg.norm(across, axis=-1, keepdims=True), 1e-12)
+        votes.append(float(np.mean(np.sign((across * left).sum(-1))[strong])))
+    if min(abs(v) for v in votes) < 0.5:
+        return None
+    return (votes[0] > 0, votes[1] > 0), told, min(abs(v) for v in votes)
+
+
+
+def detect_joint_map(motion: BvhMotion) -> tuple[str, dict[str, str]]:
+    """(convention, {BVH joint: SMPL joint}) for ``motion``: from the joint names
+    (:func:`runtime.poses.retarget_maps.detect_convention`), or from the skeleton's shape
+    (:func:`tree_map`, convention "tree") where the names match no known rig, contradict the tree
+    (a converter's permuted names) or map a few joints fewer than the tree does; a warning names
+    what the tree read. Where neither gives a pelvis, the error says why."""
+    names, source = motion.names, motion.source
+    failed, convention, by_names = None, "", {}
+    try:
+        convention, by_names = detect_convention(names, source, motion.parents)
+    except PoseSourceError as e:
+        failed = e
+    wrong = tree_contradictions(names, motion.parents, by_names) if by_names else []
+    if failed is None and not wrong and len(by_names) >= STRONG_NAMES:
+        return convention, by_names
+    why: list[str] = []
+    tree = tree_map(motion, why)
+    if tree is None:
+        if failed is not None:
+            raise PoseSourceError(f"{failed}; nor could the joints be read from the skeleton's shape "
+                                  f"({why[0] if why else 'not a humanoid'})") from None
+        return convention, by_names
+    if failed is None and not wrong:
+        if len(tree.joint_map) < len(by_names) + 3:
+            return convention, by_names
+        # the names' few joints and the tree's must agree, else the names (which a file can correct) win
+        inverse = {v: k for k, v in tree.joint_map.items()}
+        if any(inverse.get(smpl, b) != b for b, smpl in by_names.items() if smpl in _LIMB_JOINTS):
+            return convention, by_names
+    reason = ("the joint names match no rig this program knows" if failed is not None else
+              "the joint names contradict the skeleton's tree" if wrong else
+              f"the joint names map only {len(by_names)} of SMPL's joints")
+    shown = ", ".join(f"{b} = {s}" for b, s in tree.joint_map.items() if s in _SHOWN)
+    warnings.warn(f"{source}: {reason}; the joints were read from the skeleton's shape instead (left and right "
+                  f"from the {tree.sides_from}): {shown}. If a limb moves wrongly, write a joint map file "
+                  "(--joint-map)", PoseSourceWarning, stacklevel=3)
+    return "tree", tree.joint_map
+
+
+_LIMB_JOINTS = {f"{s}_{p}" for s in ("left", "right") for p in ("hip", "knee", "ankle", "shoulder", "elbow", "wrist")}
+_SHOWN = ("pelvis", "left_hip", "right_hip", "left_shoulder", "right_shoulder", "head")

@@ -1,0 +1,167 @@
+"""Joint maps read from the skeleton's shape (runtime.poses.retarget_tree): rigs whose names say
+nothing, are in another language or contradict the tree."""
+from __future__ import annotations
+
+import re
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from runtime.poses.bvh import load_bvh
+from runtime.poses.frame import PoseSourceError, PoseSourceWarning
+from runtime.poses.retarget import retarget_bvh
+from runtime.poses.retarget_maps import detect_convention
+from runtime.poses.retarget_tree import detect_joint_map, tree_map
+from runtime.skeleton import JOINT_NAMES
+from tests.runtime.poses.bvh_writer import build_skeleton, random_motion, write_bvh
+
+WALK = Path(__file__).resolve().parents[3] / "runtime" / "assets" / "cmu_12_01_walk.bvh"
+LIMBS = [f"{s}_{p}" for s in ("left", "right") for p in ("hip", "knee", "ankle", "foot", "collar", "shoulder",
+                                                         "elbow", "wrist", "hand")]
+
+
+def _renamed(tmp_path: Path, rename, name: str = "renamed.bvh") -> tuple[Path, list[str], list[str]]:
+    """The bundled walk with joint k's name replaced by ``rename(k, names)``; (file, old names, new)."""
+    text = WALK.read_text()
+    old = re.findall(r"(?:ROOT|JOINT)\s+(\S+)", text)
+    new = [rename(k, old) for k in range(len(old))]
+    it = iter(new)
+    path = tmp_path / name
+    path.write_text(re.sub(r"((?:ROOT|JOINT)\s+)(\S+)", lambda m: m.group(1) + next(it), text))
+    return path, old, new
+
+
+def _by_index(joint_map: dict[str, str], names: list[str]) -> dict[str, int]:
+    return {smpl: names.index(b) for b, smpl in joint_map.items()}
+
+
+def test_the_walks_tree_reads_as_its_names_do():
+    m = load_bvh(WALK)
+    _, by_names = detect_convention(m.names, str(WALK), m.parents)
+    t = tree_map(m)
+    assert t is not None and t.sides_from == "toes" and t.sides_margin == 1.0
+    assert t.joint_map == by_names
+
+
+def test_a_rig_of_meaningless_names_moves_as_the_named_one(tmp_path, default_body):
+    """The walk with every joint renamed ``bone07``: refused before (no joint maps to the pelvis);
+    read from its shape, SMPL moves exactly as with the names."""
+    path, old, new = _renamed(tmp_path, lambda k, names: f"bone{k:02d}")
+    with pytest.warns(PoseSourceWarning, match="match no rig .* read from the skeleton's shape"):
+        anon = retarget_bvh(load_bvh(path), default_body)
+    named = retarget_bvh(load_bvh(WALK), default_body)
+    assert anon.meta["convention"] == "tree"
+    assert np.allclose(anon.poses, named.poses, atol=1e-9) and np.allclose(anon.trans, named.trans, atol=1e-9)
+
+
+def test_names_a_converter_permuted_are_overruled_by_the_tree(tmp_path, default_body):
+    """Each leg's and arm's names moved one joint down the chain (hip on the knee, knee on the
+    ankle ...): the names say the knee hangs below the ankle, the tree what it is."""
+    walk = load_bvh(WALK)
+    shift = {}
+    for side in ("Left", "Right"):
+        for chain in ((f"{side}UpLeg", f"{side}Leg", f"{side}Foot", f"{side}ToeBase"),
+                      (f"{side}Arm", f"{side}ForeArm", f"{side}Hand")):
+            for a, b in zip(chain, chain[1:] + chain[:1]):
+                shift[a] = b
+    path, old, new = _renamed(tmp_path, lambda k, names: shift.get(names[k], names[k]))
+    motion = load_bvh(path)
+    with pytest.warns(PoseSourceWarning, match="contradict the skeleton's tree"):
+        convention, jm = detect_joint_map(motion)
+    assert convention == "tree"
+    _, truth = detect_convention(walk.names, str(WALK), walk.parents)
+    assert _by_index(jm, new) == _by_index(truth, old)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        got, want = retarget_bvh(motion, default_body), retarget_bvh(walk, default_body)
+    assert np.allclose(got.poses, want.poses, atol=1e-9)
+
+
+@pytest.mark.parametrize("heading", [0.0, 90.0, 180.0, -135.0])
+def test_smpl_shaped_rigs_of_unknown_names_map_joint_for_joint(tmp_path, rng, default_body, heading):
+    """An SMPL-shaped rig in another language's names (Spanish), in random motion and any heading:
+    every limb joint lands on its own SMPL joint, left on left."""
+    spanish = {"pelvis": "Cadera", "spine1": "Columna1", "spine2": "Columna2", "spine3": "Pecho",
+               "neck": "Cuello", "head": "Cabeza"}
+    for side, s in (("left", "Izq"), ("right", "Der")):
+        spanish.update({f"{side}_{p}": f"{s}{w}" for p, w in (
+            ("hip", "Muslo"), ("knee", "Rodilla"), ("ankle", "Tobillo"), ("foot", "Pie"), ("collar", "Clavicula"),
+            ("shoulder", "Hombro"), ("elbow", "Codo"), ("wrist", "Muneca"), ("hand", "Mano"))})
+    joints, _ = build_skeleton(default_body, spanish)
+    channels, frames = random_motion(joints, rng, frames=60, amp_deg=20.0)
+    root_y = channels[0].index("Yrotation")
+    frames[:, root_y] = heading
+    path = tmp_path / "es.bvh"
+    joints = write_bvh(path, joints, channels, frames)
+    motion = load_bvh(path)
+    with pytest.raises(PoseSourceError):
+        detect_convention(motion.names, str(path), motion.parents)  # no table knows these names
+    t = tree_map(motion)
+    assert t is not None
+    got = {smpl: b for b, smpl in t.joint_map.items()}
+    assert {s: got.get(s) for s in LIMBS} == {s: spanish[s] for s in LIMBS}
+    assert got["pelvis"] == "Cadera" and got["head"] == "Cabeza" and got["neck"] == "Cuello"
+
+
+def _write_tree(path: Path, joints: list[tuple[str, int, tuple[float, float, float]]], frames: int = 20) -> Path:
+    """A BVH of ``joints`` (name, parent, offset), every joint still but the root swaying."""
+    lines = ["HIERARCHY"]
+    kids: dict[int, list[int]] = {}
+    for k, (_, p, _) in enumerate(joints):
+        kids.setdefault(p, []).append(k)
+
+    def emit(k: int, depth: int) -> None:
+        name, parent, off = joints[k]
+        pad = "  " * depth
+        lines.append(f"{pad}{'ROOT' if parent < 0 else 'JOINT'} {name}")
+        lines.append(pad + "{")
+        lines.append(f"{pad}  OFFSET {off[0]} {off[1]} {off[2]}")
+        lines.append(f"{pad}  CHANNELS {6 if parent < 0 else 3} "
+                     + ("Xposition Yposition Zposition " if parent < 0 else "") + "Zrotation Xrotation Yrotation")
+        for c in kids.get(k, []):
+            emit(c, depth + 1)
+        if not kids.get(k):
+            lines.extend([f"{pad}  End Site", pad + "  {", f"{pad}    OFFSET 0 0 2", pad + "  }"])
+        lines.append(pad + "}")
+    emit(0, 0)
+    channels = 6 + 3 * (len(joints) - 1)
+    lines += ["MOTION", f"Frames: {frames}", "Frame Time: 0.0333333"]
+    for f in range(frames):
+        row = np.zeros(channels)
+        row[1] = 50.0
+        row[3] = 10 * np.sin(f / 3)
+        lines.append(" ".join(f"{v:.4f}" for v in row))
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_a_skeleton_that_is_no_humanoid_gets_no_map_and_says_why(tmp_path):
+    """A spider (eight alike legs from one body) and a hand on its own: no map from the tree, and
+    the error says the names found no pelvis and why the shape gave none."""
+    spider = [("body", -1, (0, 0, 0))]
+    for k in range(8):
+        a = 2 * np.pi * k / 8
+        spider.append((f"coxa{k}", 0, (10 * np.cos(a), 0, 10 * np.sin(a))))
+        spider.append((f"femur{k}", len(spider) - 1, (10 * np.cos(a), 5, 10 * np.sin(a))))
+        spider.append((f"tibia{k}", len(spider) - 1, (5 * np.cos(a), -20, 5 * np.sin(a))))
+    hand = [("wrist", -1, (0, 0, 0))]
+    for k in range(5):
+        hand.append((f"meta{k}", 0, (k - 2, 0, 3)))
+        for p in range(3):
+            hand.append((f"phal{k}{p}", len(hand) - 1, (0, 0, 2)))
+    for name, joints in (("spider", spider), ("hand", hand)):
+        motion = load_bvh(_write_tree(tmp_path / f"{name}.bvh", joints))
+        why: list[str] = []
+        assert tree_map(motion, why) is None and why
+        with pytest.raises(PoseSourceError, match="nor could the joints be read from the skeleton's shape"):
+            detect_joint_map(motion)
+
+
+def test_a_rig_the_names_map_in_full_is_not_read_from_its_tree(tmp_path, monkeypatch):
+    """Names that map the whole body and agree with the tree are kept as they are, without the tree."""
+    import runtime.poses.retarget_tree as rt
+    monkeypatch.setattr(rt, "tree_map", lambda *a, **k: pytest.fail("the tree was read"))
+    convention, jm = detect_joint_map(load_bvh(WALK))
+    assert convention == "cmu_mb" and len(jm) >= rt.STRONG_NAMES
