@@ -338,8 +338,11 @@ def tree_map(motion: BvhMotion, why: list[str] | None = None) -> TreeMap | None:
     feet = [tree.tip(c) for c in legs_at]
     hands = [tree.tip(c) for c in arms_at]
     spine = tree.chain(pelvis, chest)
-    head_at = [(c, r) for c, r in tree.branches(chest) if c not in arms_at]
-    head_chain = tree.chain(chest, tree.tip(max(head_at, key=lambda t: t[1])[0])) if head_at else []
+    # the neck: the longest other branch off the chest's hub (which may hang from another of its joints)
+    head_at = [(c, r) for c, r in tree.branches(tree.hub[chest]) if c not in arms_at]
+    neck = max(head_at, key=lambda t: t[1])[0] if head_at else None
+    top = chest if neck is None or chest in tree.ancestry(neck) else tree.parents[neck]
+    head_chain = [] if neck is None else tree.chain(top, tree.tip(neck))
     leg_chains = [tree.chain(pelvis, f) for f in feet]
     arm_chains = [tree.chain(chest, h) for h in hands]
     s = _sample(motion, list(range(tree.n)))

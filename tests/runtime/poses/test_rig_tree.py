@@ -165,3 +165,24 @@ def test_a_rig_the_names_map_in_full_is_not_read_from_its_tree(tmp_path, monkeyp
     monkeypatch.setattr(rt, "tree_map", lambda *a, **k: pytest.fail("the tree was read"))
     convention, jm = detect_joint_map(load_bvh(WALK))
     assert convention == "cmu_mb" and len(jm) >= rt.STRONG_NAMES
+
+
+def test_arms_that_hang_from_a_joint_of_no_length_below_the_chest(tmp_path):
+    """The arms hang from a helper joint on the chest's own point, the neck from the chest: the
+    helper is the hub's joint the arms hang from, the neck's branch is still found (a KeyError
+    before: the arms' joint was taken for the hub)."""
+    joints = [("p", -1, (0, 100, 0)), ("s", 0, (0, 15, 0)), ("c", 1, (0, 15, 0)), ("x", 2, (0, 0, 0)),
+              ("n", 2, (0, 12, 0)), ("h", 4, (0, 10, 0))]
+    for side, sx in (("L", 1), ("R", -1)):
+        at = len(joints)
+        joints += [(f"{side}a", 3, (5 * sx, 5, 0)), (f"{side}b", at, (12 * sx, 0, 0)), (f"{side}c", at + 1, (28 * sx, 0, 0)),
+                   (f"{side}d", at + 2, (25 * sx, 0, 0))]
+        at = len(joints)
+        joints += [(f"{side}h", 0, (10 * sx, -5, 0)), (f"{side}k", at, (0, -45, 0)), (f"{side}f", at + 1, (0, -45, 0)),
+                   (f"{side}t", at + 2, (0, -5, 12))]
+    t = tree_map(load_bvh(_write_tree(tmp_path / "x.bvh", joints)))
+    assert t is not None
+    got = {smpl: b for b, smpl in t.joint_map.items()}
+    assert [got[k] for k in ("pelvis", "left_hip", "left_knee", "left_ankle", "right_hip", "left_collar",
+                             "left_shoulder", "left_elbow", "left_wrist", "right_wrist", "neck", "head")] == \
+        ["p", "Lh", "Lk", "Lf", "Rh", "La", "Lb", "Lc", "Ld", "Rd", "n", "h"]
