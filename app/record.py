@@ -288,14 +288,19 @@ def ground_under(floor: float | None, lowest: float) -> float | None:
     return floor + h * max(0.0, 1.0 - h / CONTACT)
 
 
-def framing(field, seq, indices: np.ndarray, follow: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def framing(field, seq, indices: np.ndarray, follow: bool = True, betas=None
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One framing for the whole recording, from the posed bounds (joints plus the garment margin) of
     every motion frame in ``indices``: the box relative to the camera's vertical axis, and that axis
     per motion frame (``follow``: through the pelvis, so a walk stays in the middle of the picture;
-    else fixed at the centre of all the bounds). -> (lo_rel (3,), hi_rel (3,), centre_xz {index: (2,)})."""
+    else fixed at the centre of all the bounds), in the body shape shown (``betas``, a multi-subject
+    profile's; else the motion's). -> (lo_rel (3,), hi_rel (3,), centre_xz {index: (2,)})."""
     uniq = np.unique(indices)
     los, his, pelvis = [], [], []
-    betas = seq.betas if field.profile.takes_betas else None
+    if not field.profile.takes_betas:
+        betas = None
+    elif betas is None:
+        betas = seq.betas
     for i in uniq:
         fr = seq.frame(int(i))
         consts = field.set_frame(fr.pose, fr.trans, betas)
@@ -469,7 +474,7 @@ def record(*, profile: str | Path = "default", motion: str | Path | None = "defa
     scene_options = {**STAGE, **(scene_options or {})}  # the app's look unless told otherwise
     field = SubjectField(prof, FieldConfig(threads=threads))
     extractor = SurfaceExtractor(field, SurfaceConfig(resolution=int(resolution)))
-    lo_rel, hi_rel, axis = framing(field, seq, mot, follow=follow)
+    lo_rel, hi_rel, axis = framing(field, seq, mot, follow=follow, betas=shown)
     aspect = w / h
     make_camera = orbit_camera if turntable else fixed_camera
     # consecutive video frames showing the same motion frame share its mesh

@@ -507,3 +507,33 @@ def test_the_ground_under_a_mesh_is_continuous_and_lets_a_jump_go():
     assert np.all(g <= h + 1e-12) and np.abs(np.diff(g)).max() < 0.002  # never above the mesh, no step
     assert np.all(g[h >= CONTACT] == 0.0) and g[h < CONTACT / 10].max() > 0.0
     assert (h - g)[h <= 0.03].max() < 0.007  # a few centimetres high: the gap hardly shows
+
+
+def test_the_framing_poses_the_body_shape_shown(walk_seq):
+    """A multi-subject profile recorded with --betas is framed in that shape (the motion's was used
+    before, so a tall shape could leave the picture), a single-subject profile in its own."""
+    from types import SimpleNamespace
+
+    from app.record import framing
+    seen = []
+
+    class Field:
+        def __init__(self, takes):
+            self.profile = SimpleNamespace(takes_betas=takes)
+
+        def set_frame(self, pose, trans, betas):
+            seen.append(None if betas is None else tuple(np.round(betas, 6)))
+            return SimpleNamespace(joints=np.zeros((24, 3)))
+
+        def posed_bounds(self):
+            return np.zeros(3), np.ones(3)
+
+    asked = np.array([2.0, -1.0])
+    framing(Field(True), walk_seq, np.arange(3), betas=asked)
+    assert seen == [(2.0, -1.0)] * 3
+    seen.clear()
+    framing(Field(True), walk_seq, np.arange(3))
+    assert seen == [None if walk_seq.betas is None else tuple(np.round(walk_seq.betas, 6))] * 3
+    seen.clear()
+    framing(Field(False), walk_seq, np.arange(3), betas=asked)
+    assert seen == [None] * 3
