@@ -1,17 +1,20 @@
 """Joint maps from the skeleton's shape, for rigs whose joint names say nothing (``bone07``), are in
-a language no table knows (``Cadera``, ``IzqUpLeg``), or contradict the tree.
+a language no table knows (``Cadera``, ``IzqUpLeg``), contradict the tree, or name the sides the
+other way round from the skeleton.
 
 A humanoid's tree has two hubs: the pelvis, where two legs hang, and the chest, where two arms hang
 and the neck goes on. Joints at one place (bones of no length, CMU's LHipJoint at the hips) count
 as one hub. Each hub has a pair of child branches about as long as each other and long against the
-whole skeleton; the pelvis is the hub above the other. Along a limb the joints are told apart by
-bone lengths, which no rest pose changes, and by the motion: the thigh and the shin (the upper
-arm and the forearm) are the two straight runs that span the most of the limb at about the ratio
-people have; the knee and the elbow move against the hub where the hip and the shoulder stay put;
-the foot turns off the shin; the fingers branch off the wrist. Left is told from right by the
-motion too: the toes point forward (else the bent knees do), and the left leg lies on the side of
-up x forward. What does not fit a humanoid (a hand on its own, a quadruped, a set of trackers,
-limbs of different lengths left and right) gives no map (None), and the names decide.
+whole skeleton; the pelvis is the hub above the other, and its limbs point away from the chest (a
+quadruped's hang across its spine). Along a limb the joints are told apart by bone lengths, which
+no rest pose changes, and by the motion: the thigh and the shin (the upper arm and the forearm)
+are the two straight runs that span the most of the limb at about the ratio people have; the knee
+and the elbow move against the hub where the hip and the shoulder stay put; the foot turns off the
+shin; the fingers branch off the wrist. The neck is the chest's other branch that rises highest.
+Left is told from right by the motion too: the toes point forward (else the bent knees do), and
+the left leg lies on the side of up x forward. What does not fit a humanoid (a hand on its own, a
+quadruped, a set of trackers, limbs of different lengths left and right) gives no map (None), and
+the names decide.
 """
 from __future__ import annotations
 
@@ -29,8 +32,9 @@ SAMPLE_FRAMES = 200
 STRONG_NAMES = 20
 """A map from the names with at least this many SMPL joints, none of them against the tree, is
 kept without reading the tree."""
-MAX_LIMB = 64
-"""Joints a limb's chain may have (a longer one is no humanoid's limb: a tail, a chain of hair)."""
+MAX_LIMB = 24
+"""Joints a limb's chain may have: a longer one is no humanoid's limb (a tail, a chain of hair; the longest arm
+seen, collar to fingertip with twist joints and metacarpals, has 14)."""
 _BRANCHES = 6
 """A hub's longest branches that may be its limbs..."""
 _PAIRS = 48
@@ -42,7 +46,7 @@ _UPPER_FORE = 1.3
 """Upper arm over forearm an arm is matched to (SMPL's 1.05, CMU's 1.4-1.9, people about 1.27)."""
 _STRAIGHT = np.radians(25.0)
 """A joint inside a thigh, shin, upper arm or forearm (a twist joint) bends less than this in the motion..."""
-_ALIGNED = np.radians(5.0)
+_ALIGNED = np.radians(10.0)
 """...and less than this in the rest pose."""
 _INSIDE_COST = {False: 0.3, True: 0.2, None: 0.2}
 """What a joint inside a long bone costs a limb's reading: one that bends in the motion (a real
@@ -181,18 +185,32 @@ def _limb(tree: _Tree, s: _Sample, top: int, chain: list[int], ratio: float, nam
     moving = s.pos.shape[0] > 10
     mob = [s.mobility(top, j) for j in chain]
     # a joint inside a long bone (a twist joint) lies on it in the rest pose and bends little after
-    straight = [b is None or (b[0] < _ALIGNED and float(np.percentile(b, 90)) < _STRAIGHT) for b in bends]
+    # (a joint of no length, a helper on the knee's point, is no bend of its own)
+    straight = [b is None or tree.length[j] <= tree.tiny or (b[0] < _ALIGNED and float(np.percentile(b, 90)) < _STRAIGHT)
+                for j, b in zip(chain, bends)]
     twisty = [None if b is None or not moving else bool(np.percentile(b, 90) < np.radians(3)) for b in bends]
     best, pick = -np.inf, None
     n = len(chain)
+    # of joints on one point, the one below when it turns all the other does (Mixamo's LeftArm on a
+    # LeftShoulder of no length), not CMU's LeftFingerBase under the LeftHand that the thumb hangs from
+    deeper = [k + 1 < n and tree.length[chain[k + 1]] <= tree.tiny and len(tree.children[chain[k]]) == 1
+              for k in range(n)]
+    # a joint on the point of the run's end (the knee above a helper of no length) is not inside it
+    until = list(range(n))
+    for k in range(n - 2, -1, -1):
+        if tree.length[chain[k + 1]] <= tree.tiny:
+            until[k] = until[k + 1]
+    inside = lambda lo, hi: [k for k in range(lo + 1, hi) if until[k] < hi]  # noqa: E731
     for a in range(n):
+        if deeper[a]:
+            continue
         for b in range(a + 1, n):
             one = run(a, b)
-            if one <= 0.1 * total or not all(straight[a + 1:b]):
+            if deeper[b] or one <= 0.1 * total or not all(straight[k] for k in inside(a, b)):
                 continue
             for c in range(b + 1, n):
                 two = run(b, c)
-                if two <= 0.1 * total or not all(straight[b + 1:c]):
+                if deeper[c] or two <= 0.1 * total or not all(straight[k] for k in inside(b, c)):
                     continue
                 r = one / two
                 if not 0.5 < r < 2.5:
@@ -203,7 +221,7 @@ def _limb(tree: _Tree, s: _Sample, top: int, chain: list[int], ratio: float, nam
                 score = (one + two) / total - 0.5 * abs(np.log(r / ratio))
                 # a joint inside a long bone is a twist joint, rarer than a collar or a hand bone
                 # beside it; one that bends in the motion is no twist joint
-                score -= sum(_INSIDE_COST[twisty[k]] for k in (*range(a + 1, b), *range(b + 1, c))
+                score -= sum(_INSIDE_COST[twisty[k]] for k in (*inside(a, b), *inside(b, c))
                              if tree.length[chain[k]] > tree.tiny)
                 if moving and mob[b] > 0.02 * total:
                     # the knee (elbow) moves about the hub; the hip (shoulder) stays where it is
@@ -293,6 +311,19 @@ def _pairs(tree: _Tree) -> list[tuple[int, tuple[int, int], float, float]]:
     return sorted(out, key=lambda t: -t[2])[:_PAIRS]
 
 
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+
+
+def _away(s: _Sample, hub: int, tips: list[int], other: int) -> float:
+    """How the limbs from ``hub`` to ``tips`` point against the way to the ``other`` hub: the mean
+    cosine (-1: straight away from it), the rest pose's or the motion's median, whichever is lower
+    (a rest pose may be nonsense, as LAFAN1's; a clip may crawl or sit the whole time)."""
+    toward = _unit(s.pos[:, other] - s.pos[:, hub])
+    cos = np.mean([(_unit(_tip(s, [t]) - s.pos[:, hub]) * toward).sum(-1) for t in tips], axis=0)
+    return float(min(cos[0], np.median(cos[1:]) if len(cos) > 1 else cos[0]))
+
+
 def _sample(motion: BvhMotion, joints: list[int]) -> _Sample:
     N = motion.num_frames
     idx = np.unique(np.linspace(0, N - 1, min(SAMPLE_FRAMES, N)).astype(int))
@@ -317,8 +348,11 @@ def tree_map(motion: BvhMotion, why: list[str] | None = None) -> TreeMap | None:
         why.append(f"{len(motion.joints)} joints")
         return None
     tree = _Tree(motion)
+    s = _sample(motion, list(range(tree.n)))
     pairs = _pairs(tree)
-    # two hubs, the chest in neither leg and the legs not below the chest: the longest such pairs
+    # two hubs, the chest in neither leg and the legs not below the chest, the legs pointing away
+    # from the chest (a quadruped's hang across its spine; a rig rooted at its chest would otherwise
+    # be read upside down, its arms for legs): the longest such pairs
     best = None
     for hp, bp, rp, sp in pairs:
         for hc, bc, rc, sc in pairs:
@@ -326,10 +360,10 @@ def tree_map(motion: BvhMotion, why: list[str] | None = None) -> TreeMap | None:
             if hc == hp or any(b in above for b in bp) or hc in tree.ancestry(hp):
                 continue  # the chest in a leg, or the legs below the chest
             score = min(rp, rc) + 0.05 * tree.down[0] * (sp + sc)  # the longest, then the most alike
-            if best is None or score > best[0]:
+            if (best is None or score > best[0]) and _away(s, hp, [tree.tip(c) for c in bp], hc) < -0.5:
                 best = (score, hp, bp, hc, bc)
     if best is None:
-        why.append("no two hubs with a pair of limbs each, one above the other")
+        why.append("no two hubs with a pair of limbs each, the legs below the arms and pointing away from them")
         return None
     _, pelvis, legs_at, chest, arms_at = best
     # the joints of each hub that all its limbs hang below (Hips under a Root of no length)
@@ -338,14 +372,16 @@ def tree_map(motion: BvhMotion, why: list[str] | None = None) -> TreeMap | None:
     feet = [tree.tip(c) for c in legs_at]
     hands = [tree.tip(c) for c in arms_at]
     spine = tree.chain(pelvis, chest)
-    # the neck: the longest other branch off the chest's hub (which may hang from another of its joints)
-    head_at = [(c, r) for c, r in tree.branches(tree.hub[chest]) if c not in arms_at]
-    neck = max(head_at, key=lambda t: t[1])[0] if head_at else None
+    # the neck: of the chest hub's other branches (which may hang from another of its joints), the
+    # one that reaches highest above the chest (a cape or a strap hangs down, a third arm aside)
+    up = _unit(s.pos[:, chest] - s.pos[:, pelvis])
+    rise = {c: float(np.median(((_tip(s, tree.chain(tree.parents[c], tree.tip(c))) - s.pos[:, chest]) * up).sum(-1)))
+            for c, _ in tree.branches(tree.hub[chest]) if c not in arms_at}
+    neck = max((c for c in rise if rise[c] > 0), key=lambda c: rise[c], default=None)
     top = chest if neck is None or chest in tree.ancestry(neck) else tree.parents[neck]
     head_chain = [] if neck is None else tree.chain(top, tree.tip(neck))
     leg_chains = [tree.chain(pelvis, f) for f in feet]
     arm_chains = [tree.chain(chest, h) for h in hands]
-    s = _sample(motion, list(range(tree.n)))
     legs = [_limb(tree, s, pelvis, ch, _THIGH_SHIN, ("hip", "knee", "ankle"), "", "foot") for ch in leg_chains]
     arms = [_limb(tree, s, chest, ch, _UPPER_FORE, ("shoulder", "elbow", "wrist"), "collar", "hand")
             for ch in arm_chains]
@@ -363,9 +399,10 @@ def tree_map(motion: BvhMotion, why: list[str] | None = None) -> TreeMap | None:
         head["neck"] = spine.pop()
     out.update({j: smpl for smpl, j in _spread(spine).items()})
     out.update({j: smpl for smpl, j in head.items()})
-    sides = _sides(s, legs, arms, pelvis, chest, leg_chains)
+    toes = [_tip(s, ch) if ch[-1] != leg["ankle"] or leg["ankle"] in s.tips else None
+            for leg, ch in zip(legs, leg_chains)]
+    sides = _sides(s, legs, arms, pelvis, chest, toes, why)
     if sides is None:
-        why.append("left and right not told (no toes or bent knees pointing forward)")
         return None
     (left_leg, left_arm), told, margin = sides
     for k in range(2):
@@ -398,45 +435,48 @@ def _alike(tree: _Tree, limbs: list[dict[str, int]], parts: tuple[str, str, str]
 
 
 def _sides(s: _Sample, legs: list[dict[str, int]], arms: list[dict[str, int]], pelvis: int, chest: int,
-           leg_chains: list[list[int]]) -> tuple[tuple[bool, bool], str, float] | None:
-    """((the first leg is the left one, the first arm is), what told, how clearly) over the rest
-    pose and the sampled frames: forward is where the toes point (from the ankle to the tip of the
-    leg's chain, its End Site or last joint), else where the bent knees point; up x forward is the
-    left."""
+           toes: list[np.ndarray | None], why: list[str]) -> tuple[tuple[bool, bool], str, float] | None:
+    """((the first leg is the left one, the first arm is), what told, how clearly): forward is where
+    the toes point (``toes``: each leg's (F, 3) toe tip, None without one), else where the bent knees
+    point; up x forward is the left. The rest pose and the motion's frames vote (the rest pose only
+    where its legs hang below the pelvis: LAFAN1's lays every bone along its parent's X axis). None
+    (``why`` says why) where nothing points forward or the votes disagree."""
     P = s.pos
-    up = P[:, chest] - P[:, pelvis]
-    up /= np.maximum(np.linalg.norm(up, axis=-1, keepdims=True), 1e-12)
+    up = _unit(P[:, chest] - P[:, pelvis])
 
     def across_up(v: np.ndarray) -> np.ndarray:
         return v - (v * up).sum(-1, keepdims=True) * up
 
-    told, fwd = "toes", np.zeros_like(up)
-    for leg, chain in zip(legs, leg_chains):
-        ank = leg["ankle"]
-        toe = _tip(s, chain) if chain[-1] != ank or ank in s.tips else None
-        if toe is None:
-            fwd = None
-            break
-        fwd += across_up(toe - P[:, ank])
     scale = np.linalg.norm(P[:, legs[0]["hip"]] - P[:, legs[0]["ankle"]], axis=-1)
+    told, fwd = "toes", None
+    if all(t is not None for t in toes):
+        feet = [t - P[:, leg["ankle"]] for leg, t in zip(legs, toes)]
+        flat = [across_up(f) for f in feet]
+        # each pose's feet, not nubs or End Sites that point down the shin: a tenth of the leg at
+        # least, and less than 60 degrees off across the body's up
+        fwd = sum(a * ((np.linalg.norm(f, axis=-1) > 0.1 * scale)
+                       & (np.linalg.norm(a, axis=-1) > 0.5 * np.linalg.norm(f, axis=-1)))[:, None]
+                  for f, a in zip(feet, flat))
     if fwd is None or np.median(np.linalg.norm(fwd, axis=-1) / np.maximum(scale, 1e-12)) < 0.05:
-        told, fwd = "knees", np.zeros_like(up)
-        for leg in legs:
-            fwd += across_up(P[:, leg["knee"]] - (P[:, leg["hip"]] + P[:, leg["ankle"]]) / 2)
+        told = "knees"
+        fwd = sum(across_up(P[:, leg["knee"]] - (P[:, leg["hip"]] + P[:, leg["ankle"]]) / 2) for leg in legs)
     strong = np.linalg.norm(fwd, axis=-1) > 0.05 * scale  # a foot seen end-on, straight knees: no vote
+    # a rest pose whose legs do not hang from the pelvis away from the chest (LAFAN1's, every bone
+    # along its parent's X axis) has no vote
+    hang = np.mean([(_unit(P[0, leg["ankle"]] - P[0, pelvis]) * up[0]).sum() for leg in legs])
+    strong[0] &= bool(hang < -0.5)
     if strong.sum() < max(1, 0.1 * len(up)):
+        why.append("left and right not told (no toes or bent knees pointing forward)")
         return None
-    left = np.cross(up, fwd)
-    left /= np.maximum(np.linalg.norm(left, axis=-1, keepdims=True), 1e-12)
+    left = _unit(np.cross(up, fwd))
     votes = []
     for limbs, part in ((legs, "hip"), (arms, "shoulder")):
-        across = P[:, limbs[0][part]] - P[:, limbs[1][part]]
-        across /= np.maximum(np.linalg.norm(across, axis=-1, keepdims=True), 1e-12)
+        across = _unit(P[:, limbs[0][part]] - P[:, limbs[1][part]])
         votes.append(float(np.mean(np.sign((across * left).sum(-1))[strong])))
     if min(abs(v) for v in votes) < 0.5:
+        why.append(f"left and right not told (the poses disagree on which side the {told} point)")
         return None
     return (votes[0] > 0, votes[1] > 0), told, min(abs(v) for v in votes)
-
 
 
 def detect_joint_map(motion: BvhMotion) -> tuple[str, dict[str, str]]:
@@ -451,6 +491,10 @@ def detect_joint_map(motion: BvhMotion) -> tuple[str, dict[str, str]]:
         convention, by_names = detect_convention(names, source, motion.parents)
     except PoseSourceError as e:
         failed = e
+    if by_names and names_mirrored(motion, by_names):
+        by_names = {b: _other_side(smpl) for b, smpl in by_names.items()}
+        convention += " mirrored"
+        warnings.warn(_MIRRORED.format(source=source), PoseSourceWarning, stacklevel=3)
     wrong = tree_contradictions(names, motion.parents, by_names) if by_names else []
     if failed is None and not wrong and len(by_names) >= STRONG_NAMES:
         return convention, by_names
@@ -461,13 +505,20 @@ def detect_joint_map(motion: BvhMotion) -> tuple[str, dict[str, str]]:
             raise PoseSourceError(f"{failed}; nor could the joints be read from the skeleton's shape "
                                   f"({why[0] if why else 'not a humanoid'})") from None
         return convention, by_names
+    mirrored = False
     if failed is None and not wrong:
         if len(tree.joint_map) < len(by_names) + 3:
             return convention, by_names
-        # the names' few joints and the tree's must agree, else the names (which a file can correct) win
+        # the names' few joints and the tree's must agree (or be its mirror: the names' sides the
+        # other way round), else the names (which a file can correct) win
         inverse = {v: k for k, v in tree.joint_map.items()}
-        if any(inverse.get(smpl, b) != b for b, smpl in by_names.items() if smpl in _LIMB_JOINTS):
-            return convention, by_names
+        limbs = [(b, smpl) for b, smpl in by_names.items() if smpl in _LIMB_JOINTS]
+        if any(inverse.get(smpl, b) != b for b, smpl in limbs):
+            mirrored = bool(limbs) and all(inverse.get(_other_side(smpl)) == b for b, smpl in limbs)
+            if not mirrored:
+                return convention, by_names
+    if mirrored:
+        warnings.warn(_MIRRORED.format(source=source), PoseSourceWarning, stacklevel=3)
     reason = ("the joint names match no rig this program knows" if failed is not None else
               "the joint names contradict the skeleton's tree" if wrong else
               f"the joint names map only {len(by_names)} of SMPL's joints")
@@ -476,6 +527,36 @@ def detect_joint_map(motion: BvhMotion) -> tuple[str, dict[str, str]]:
                   f"from the {tree.sides_from}): {shown}. If a limb moves wrongly, write a joint map file "
                   "(--joint-map)", PoseSourceWarning, stacklevel=3)
     return "tree", tree.joint_map
+
+
+_MIRRORED = ("{source}: the joints named left are on the skeleton's right (its toes point the other way from what "
+             "the names say: a file written in left-handed coordinates, or its sides named the other way round); "
+             "read by the skeleton, so the motion plays as the skeleton moves, which may be the mirror of the "
+             "performance. A joint map file (--joint-map) says otherwise")
+
+
+def _other_side(smpl: str) -> str:
+    return ("right_" + smpl[5:] if smpl.startswith("left_") else "left_" + smpl[6:] if smpl.startswith("right_")
+            else smpl)
+
+
+def names_mirrored(motion: BvhMotion, joint_map: dict[str, str]) -> bool:
+    """Whether ``joint_map``'s left and right are clearly the mirror of the skeleton's: by the toes
+    (:func:`_sides`, the rest pose and up to :data:`SAMPLE_FRAMES` frames), both the hips and the
+    shoulders nine poses in ten on the other side. False where the map lacks the joints to tell."""
+    at = {smpl: motion.names.index(b) for b, smpl in joint_map.items()}
+    chest = next((at[k] for k in ("spine3", "spine2", "neck", "spine1") if k in at), None)
+    need = [f"{sd}_{p}" for sd in ("left", "right") for p in ("hip", "knee", "ankle", "shoulder")]
+    if chest is None or "pelvis" not in at or not all(k in at for k in need):
+        return False
+    feet = [at.get(f"{sd}_foot") for sd in ("left", "right")]
+    joints = sorted({at["pelvis"], chest, *(at[k] for k in need), *(f for f in feet if f is not None)})
+    s = _sample(motion, joints)
+    legs = [{p: at[f"{sd}_{p}"] for p in ("hip", "knee", "ankle")} for sd in ("left", "right")]
+    arms = [{"shoulder": at[f"{sd}_shoulder"]} for sd in ("left", "right")]
+    toes = [s.pos[:, f] if f is not None else s.tips.get(leg["ankle"]) for f, leg in zip(feet, legs)]
+    sides = _sides(s, legs, arms, at["pelvis"], chest, toes, [])
+    return sides is not None and sides[1] == "toes" and sides[2] >= 0.8 and not any(sides[0])
 
 
 _LIMB_JOINTS = {f"{s}_{p}" for s in ("left", "right") for p in ("hip", "knee", "ankle", "shoulder", "elbow", "wrist")}

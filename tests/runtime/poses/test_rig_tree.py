@@ -186,3 +186,106 @@ def test_arms_that_hang_from_a_joint_of_no_length_below_the_chest(tmp_path):
     assert [got[k] for k in ("pelvis", "left_hip", "left_knee", "left_ankle", "right_hip", "left_collar",
                              "left_shoulder", "left_elbow", "left_wrist", "right_wrist", "neck", "head")] == \
         ["p", "Lh", "Lk", "Lf", "Rh", "La", "Lb", "Lc", "Ld", "Rd", "n", "h"]
+
+
+def _below(joints, name: str, new: str):
+    """``joints`` (name, parent, offset) with a joint ``new`` of no length inserted below ``name``
+    (its children hang from ``new``)."""
+    k = next(i for i, j in enumerate(joints) if j[0] == name)
+    out = []
+    for i, (n, p, o) in enumerate(joints):
+        p = p + (p > k) if p >= 0 else p
+        out.append((n, k + 1 if p == k and i != k else p, o))
+    out.insert(k + 1, (new, k, np.zeros(3)))
+    return out
+
+
+def _spanish_rig(default_body):
+    names = {s: f"hueso{k:02d}" for k, s in enumerate(JOINT_NAMES)}
+    joints, _ = build_skeleton(default_body, names)
+    return names, joints
+
+
+def test_a_helper_of_no_length_on_the_knees_and_elbows_is_no_bend(tmp_path, rng, default_body):
+    """A helper joint of no length below each knee and elbow (at its point): the limbs are still read
+    (refused before: the helper bent as much as the knee it sits on, so no straight shin spanned it)."""
+    names, joints = _spanish_rig(default_body)
+    for side in ("left", "right"):
+        for part in ("knee", "elbow"):
+            joints = _below(joints, names[f"{side}_{part}"], f"ayuda_{side}_{part}")
+    channels, frames = random_motion(joints, rng, frames=60, amp_deg=20.0)
+    write_bvh(tmp_path / "h.bvh", joints, channels, frames)
+    why: list[str] = []
+    t = tree_map(load_bvh(tmp_path / "h.bvh"), why)
+    assert t is not None, why
+    got = {smpl: b for b, smpl in t.joint_map.items()}
+    for side in ("left", "right"):
+        for part in ("hip", "ankle", "shoulder", "wrist"):
+            assert got[f"{side}_{part}"] == names[f"{side}_{part}"]
+        for part in ("knee", "elbow"):  # the joint or its helper: one point, one turn
+            assert got[f"{side}_{part}"] in (names[f"{side}_{part}"], f"ayuda_{side}_{part}")
+
+
+def test_a_cape_from_the_chest_is_not_taken_for_the_head(tmp_path, rng, default_body):
+    """A chain hanging down the back from the chest, longer than the neck and head: the head is the
+    branch that rises above the chest (the cape was taken for the neck and head before)."""
+    names, joints = _spanish_rig(default_body)
+    chest = next(i for i, j in enumerate(joints) if j[0] == names["spine3"])
+    for k in range(3):
+        joints = joints + [(f"capa{k}", chest if k == 0 else len(joints) - 1, np.array([0.0, -25.0, -8.0]))]
+    channels, frames = random_motion(joints, rng, frames=60, amp_deg=15.0)
+    write_bvh(tmp_path / "c.bvh", joints, channels, frames)
+    t = tree_map(load_bvh(tmp_path / "c.bvh"))
+    got = {smpl: b for b, smpl in t.joint_map.items()}
+    assert got["neck"] == names["neck"] and got["head"] == names["head"]
+    assert not any(b.startswith("capa") for b in t.joint_map)
+
+
+def test_a_quadruped_and_a_rig_rooted_at_its_chest_get_no_map(tmp_path):
+    """Four legs (hind legs at the pelvis, front legs at the chest, all hanging across the spine) are
+    no humanoid's; a humanoid rooted at its chest was read upside down, its arms for legs."""
+    dog = [("pelvis", -1, (0, 60, 0)), ("spine", 0, (0, 0, 20)), ("chest", 1, (0, 0, 20)), ("neck", 2, (0, 8, 10)),
+           ("head", 3, (0, 5, 10)), ("tail", 0, (0, 0, -15))]
+    for side, sx in (("L", 1), ("R", -1)):
+        for hub, name in ((0, "hind"), (2, "front")):
+            at = len(dog)
+            dog += [(f"{side}{name}1", hub, (8 * sx, -5, 0)), (f"{side}{name}2", at, (0, -25, 3)),
+                    (f"{side}{name}3", at + 1, (0, -25, -3)), (f"{side}{name}4", at + 2, (0, -4, 6))]
+    why: list[str] = []
+    assert tree_map(load_bvh(_write_tree(tmp_path / "dog.bvh", dog)), why) is None and why
+    walk = load_bvh(WALK)
+    # the walk's tree re-rooted at Spine1: its spine runs down to the hips, which carry the legs
+    names, parents = walk.names, list(walk.parents)
+    rest = walk.rest_positions()
+    order, seen = [], set()
+
+    def visit(i):
+        order.append(i)
+        seen.add(i)
+        for j in [c for c, p in enumerate(parents) if p == i] + ([parents[i]] if parents[i] >= 0 else []):
+            if j not in seen:
+                visit(j)
+    visit(names.index("Spine1"))
+    new_parent = {}
+    for i in order:
+        for j in [c for c, p in enumerate(parents) if p == i] + ([parents[i]] if parents[i] >= 0 else []):
+            new_parent.setdefault(j, i)
+    flipped = [(names[i], -1 if i == order[0] else order.index(new_parent[i]),
+                tuple(rest[i] - rest[new_parent[i]]) if i != order[0] else (0.0, 100.0, 0.0)) for i in order]
+    why = []
+    assert tree_map(load_bvh(_write_tree(tmp_path / "up.bvh", [(f"b{k}", p, o) for k, (_, p, o) in enumerate(flipped)])),
+                    why) is None and why
+
+
+def test_names_whose_sides_are_the_mirror_of_the_skeleton_are_read_by_the_skeleton(tmp_path, default_body):
+    """The walk with Left and Right swapped in every name (a file written in left-handed coordinates
+    reads so): the names' map walked backwards with its knees bent back; their sides are taken from
+    the skeleton, with a warning, and SMPL moves as with the true names."""
+    path, old, new = _renamed(tmp_path, lambda k, names: names[k].replace("Left", "Tmp").replace("Right", "Left")
+                              .replace("Tmp", "Right").replace("LHip", "Tmp").replace("RHip", "LHip").replace("Tmp", "RHip")
+                              .replace("LThumb", "Tmp").replace("RThumb", "LThumb").replace("Tmp", "RThumb"))
+    with pytest.warns(PoseSourceWarning, match="named left are on the skeleton's right"):
+        got = retarget_bvh(load_bvh(path), default_body)
+    assert got.meta["convention"] == "cmu_mb mirrored"
+    assert _by_index(got.meta["joint_map"], new) == _by_index(retarget_bvh(load_bvh(WALK), default_body).meta["joint_map"], old)
+    assert np.allclose(got.poses, retarget_bvh(load_bvh(WALK), default_body).poses, atol=1e-9)
