@@ -294,16 +294,24 @@ def without_copy_suffix(names: list[str]) -> list[str]:
 
 
 def without_namespace(names: list[str]) -> list[str]:
-    """The names with a namespace every one of them shares cut off: ``Character1_Hips``,
-    ``Character1_LeftUpLeg``, ... (Maya's HumanIK) -> ``Hips``, ``LeftUpLeg``, ...; a prefix up
-    to its last ``_``, ``-`` or ``.``, on rigs of four joints or more; others as they are."""
+    """The names with a namespace they share cut off: ``Character1_Hips``, ``Character1_LeftUpLeg``,
+    ... (Maya's HumanIK) -> ``Hips``, ``LeftUpLeg``, ...; a prefix up to its last ``_``, ``-`` or
+    ``.``, on rigs of four joints or more, shared by every joint, or by half of them where the
+    others are helpers of their own (MASS's HumanIK rig with ``L_Radius_RIGMESH`` mesh joints);
+    others as they are."""
     if len(names) < 4:
         return list(names)
-    common = os.path.commonprefix([n.strip() for n in names])
+    clean = [n.strip() for n in names]
+    firsts = [m.group(0) for n in clean if (m := re.match(r"[^_.-]{3,}[_.-]", n))]
+    top = max(set(firsts), key=firsts.count) if firsts else ""
+    share = [n for n in clean if top and n.startswith(top)]
+    if len(share) < len(clean) and (len(share) * 2 < len(clean) or _side_and_part(top)[0] is not None):
+        share = clean  # a prefix most joints do not share, or a side ("Left_"): only one they all share
+    common = os.path.commonprefix(share)
     cut = max(common.rfind(c) for c in "_-.") + 1
-    if cut <= 1 or any(len(n.strip()) <= cut for n in names):
+    if cut <= 1 or any(len(n) <= cut for n in share):
         return list(names)
-    return [n.strip()[cut:] for n in names]
+    return [n[cut:] if n.startswith(common[:cut]) else n for n in clean]
 
 
 _NO_SUFFIX = {"l", "r", "left", "right", "end", "nub", "site", "twist", "roll"}

@@ -468,3 +468,32 @@ def test_a_face_root_beside_the_head_is_no_head():
     names = ["Hips", "Spine", "Neck", "Face", "Head", "LeftUpLeg", "LeftLeg", "RightUpLeg", "RightLeg"]
     got = fuzzy_map(names, [-1, 0, 1, 2, 2, 0, 5, 0, 7])
     assert got.get("Head") == "head" and "Face" not in got
+
+
+def test_a_humanik_prefix_most_joints_share_is_cut_beside_helpers_of_their_own():
+    """MASS's HumanIK rig (cart.bvh): 21 of its 37 joints are Character1_..., the rest mesh helpers
+    (L_Radius_RIGMESH, Pelvis_RIGMESH): the prefix was cut only where every joint shared it, so
+    the name fallback mapped 13 joints (no knees, shoulders, wrists or head)."""
+    from runtime.poses.retarget_maps import without_namespace
+    names, parents = ["Character1_Hips", "Character1_Spine", "Character1_Spine1", "Character1_Neck", "Character1_Head"], \
+        [-1, 0, 1, 2, 3]
+    for side, s in (("Left", "L"), ("Right", "R")):
+        base = len(names)
+        names += [f"Character1_{side}Shoulder", f"Character1_{side}Arm", f"Character1_{side}ForeArm",
+                  f"Character1_{side}Hand", f"{s}_Radius_RIGMESH", f"{s}_Humerus_RIGMESH", f"{s}_Shoulder_RIGMESH"]
+        parents += [2, base, base + 1, base + 2, base + 3, base + 4, base + 5]
+        base = len(names)
+        names += [f"Character1_{side}UpLeg", f"Character1_{side}Leg", f"Character1_{side}Foot",
+                  f"Character1_{side}ToeBase", f"{s}_Talus_RIGMESH", f"{s}_Tibia_RIGMESH", f"{s}_Femur_RIGMESH"]
+        parents += [0, base, base + 1, base + 2, base + 3, base + 4, base + 5]
+    names += ["Neck_RIGMESH", "Torso_RIGMESH", "Spine_RIGMESH", "Pelvis_RIGMESH"]
+    parents += [4, 4, 4, 4]
+    conv, jm = detect_convention(names, "cart.bvh", parents)
+    got = {smpl: bvh for bvh, smpl in jm.items()}
+    assert len(jm) >= 21 and not any("RIGMESH" in b for b in jm)
+    assert (got["left_knee"], got["right_wrist"], got["head"]) == ("Character1_LeftLeg", "Character1_RightHand",
+                                                                   "Character1_Head")
+    # a side most joints share is no namespace, nor a prefix fewer than half share
+    assert without_namespace(["Left_Arm", "Left_Leg", "Left_Hand", "Right_Arm", "Hips", "Left_Foot"])[0] == "Left_Arm"
+    assert without_namespace(["Rig_Hips", "Rig_Spine", "Leg_L", "Leg_R", "Arm_L"]) == \
+        ["Rig_Hips", "Rig_Spine", "Leg_L", "Leg_R", "Arm_L"]
