@@ -158,7 +158,11 @@ def run_inspect(args: argparse.Namespace) -> int:
         lines.append(f"  calibration pose: {'frame 0' if k == 1 else f'frames 0-{k - 1}'} (the players start at "
                      f"frame {k}; --keep-calibration plays it)")
     if "convention" in info:
-        how = "read from the skeleton's shape" if info["convention"] == "tree" else "detected from joint names"
+        conv = info["convention"]
+        how = ("read from the skeleton's shape" if conv == "tree" else
+               "joint names, the rest read from the skeleton's shape" if conv.endswith(" + tree") else
+               "joint names, left and right from the skeleton" if conv.endswith(" mirrored") else
+               "detected from joint names")
         lines.append(f"  convention: {info['convention']} ({how})"
                      if args.joint_map is None else f"  joint map: {args.joint_map} ({info['convention']})")
         lines.append("  joint map: " + ", ".join(f"{k}->{v}" for k, v in info["joint_map"].items()))

@@ -307,9 +307,15 @@ def retarget_bvh(motion: BvhMotion, body: BodyModel, joint_map: dict[str, str] |
 def retarget_with_map_file(motion: BvhMotion, body: BodyModel, joint_map_file=None, up: str = "auto",
                            torso: str = "rest") -> PoseSequence:
     """:func:`retarget_bvh` with a user's JSON joint map (a path, or None) laid over the detected
-    map (:func:`runtime.poses.retarget_maps.patched_joint_map`): what ``--joint-map`` does."""
-    convention, joint_map = (patched_joint_map(joint_map_file, motion.names, motion.source, motion.parents)
-                             if joint_map_file else (None, None))
+    map, the one ``ngif motion inspect`` shows (:func:`runtime.poses.retarget_maps.patched_joint_map`
+    over :func:`runtime.poses.retarget_tree.detect_joint_map`): what ``--joint-map`` does."""
+    def detected() -> tuple[str, dict[str, str]] | None:
+        try:
+            return detect_joint_map(motion)
+        except PoseSourceError:  # no pelvis: the names' partial map, which the file completes
+            return None
+    convention, joint_map = (patched_joint_map(joint_map_file, motion.names, motion.source, motion.parents,
+                                               detect=detected) if joint_map_file else (None, None))
     return retarget_bvh(motion, body, joint_map=joint_map, up=up, convention=convention, torso=torso)
 
 

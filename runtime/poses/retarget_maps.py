@@ -296,16 +296,18 @@ def without_copy_suffix(names: list[str]) -> list[str]:
 def without_namespace(names: list[str]) -> list[str]:
     """The names with a namespace they share cut off: ``Character1_Hips``, ``Character1_LeftUpLeg``,
     ... (Maya's HumanIK) -> ``Hips``, ``LeftUpLeg``, ...; a prefix up to its last ``_``, ``-`` or
-    ``.``, on rigs of four joints or more, shared by every joint, or by half of them where the
-    others are helpers of their own (MASS's HumanIK rig with ``L_Radius_RIGMESH`` mesh joints);
-    others as they are."""
+    ``.``, on rigs of four joints or more, shared by every joint, or by half of them where no other
+    prefix is as common (MASS's HumanIK rig beside its ``L_Radius_RIGMESH`` mesh joints); others as
+    they are."""
     if len(names) < 4:
         return list(names)
     clean = [n.strip() for n in names]
     firsts = [m.group(0) for n in clean if (m := re.match(r"[^_.-]{3,}[_.-]", n))]
-    top = max(set(firsts), key=firsts.count) if firsts else ""
+    counts = sorted(((firsts.count(t), t) for t in set(firsts)), reverse=True)
+    top = counts[0][1] if counts else ""
+    tie = len(counts) > 1 and counts[1][0] == counts[0][0]
     share = [n for n in clean if top and n.startswith(top)]
-    if len(share) < len(clean) and (len(share) * 2 < len(clean) or _side_and_part(top)[0] is not None):
+    if len(share) < len(clean) and (tie or len(share) * 2 < len(clean) or _side_and_part(top)[0] is not None):
         share = clean  # a prefix most joints do not share, or a side ("Left_"): only one they all share
     common = os.path.commonprefix(share)
     cut = max(common.rfind(c) for c in "_-.") + 1
@@ -593,15 +595,18 @@ def tree_contradictions(names: list[str], parents: list[int] | np.ndarray, joint
 
 
 def patched_joint_map(path: str | Path, names: list[str], source: str = "<memory>",
-                      parents: np.ndarray | None = None) -> tuple[str, dict[str, str]]:
-    """(convention, map): the map detected from the joint names (:func:`detect_convention`) with a
-    user's JSON file laid over it (:func:`load_joint_map`): the file's entries win, a detected entry
-    whose BVH joint the file names, or whose SMPL joint the file maps from another BVH joint, goes,
-    and a BVH joint the file maps to null is dropped. So a file needs only what detection got wrong
-    or missed; one that maps every joint replaces detection."""
+                      parents: np.ndarray | None = None, detect=None) -> tuple[str, dict[str, str]]:
+    """(convention, map): the detected map with a user's JSON file laid over it
+    (:func:`load_joint_map`): the file's entries win, a detected entry whose BVH joint the file
+    names, or whose SMPL joint the file maps from another BVH joint, goes, and a BVH joint the file
+    maps to null is dropped. So a file needs only what detection got wrong or missed; one that maps
+    every joint replaces detection. The detected map is ``detect()`` (called once the file is read;
+    the BVH reader's :func:`runtime.poses.retarget_tree.detect_joint_map`, what ``ngif motion
+    inspect`` shows), or where it gives None the names' (:func:`detect_convention`'s, even without
+    a pelvis: a file naming only the root keeps the rest of it)."""
     user = load_joint_map(path, names, require_pelvis=False)
-    # detection's map even without a pelvis: a file naming only the root keeps the rest of it
-    convention, detected = _best_map(names, parents)
+    found = detect() if detect is not None else None
+    convention, detected = found if found is not None else _best_map(names, parents)
     taken = {v for v in user.values() if v is not None}
     merged = {b: v for b, v in detected.items() if b not in user and v not in taken}
     kept = bool(merged)

@@ -25,7 +25,8 @@ import numpy as np
 
 from runtime.poses.bvh import BvhMotion
 from runtime.poses.frame import PoseSourceError, PoseSourceWarning
-from runtime.poses.retarget_maps import detect_convention, tree_contradictions
+from runtime.poses.retarget_maps import _ancestors, detect_convention, tree_contradictions
+from runtime.skeleton import mirror_name
 
 SAMPLE_FRAMES = 200
 """Frames of the motion looked at (spread over it)."""
@@ -105,10 +106,8 @@ class _Tree:
         return i
 
     def ancestry(self, i: int) -> list[int]:
-        out = [i]
-        while self.parents[out[-1]] >= 0:
-            out.append(self.parents[out[-1]])
-        return out
+        """``i`` and the joints above it, up to the root."""
+        return [i, *_ancestors(self.parents, i)]
 
     def lca(self, *joints: int) -> int:
         """The deepest joint all of ``joints`` hang below (or are)."""
@@ -279,19 +278,21 @@ def _tip(s: _Sample, chain: list[int]) -> np.ndarray:
     return s.tips.get(chain[-1], s.pos[:, chain[-1]])
 
 
-def _head(tree: _Tree, chain: list[int]) -> dict[str, int]:
-    """neck and head on ``chain``, the joints from above the chest hub to the top of the head: the
-    neck first; the head where the chain fans out (eyes, jaw, face), else at its end, or below it
-    where the end is a joint at the top of the head (Mixamo's HeadTop_End: a leaf whose bone is
-    more than a third of the chain, with little or nothing beyond it)."""
+def _head(tree: _Tree, s: _Sample, chain: list[int], chest: int, up: np.ndarray) -> dict[str, int]:
+    """neck and head on ``chain``, the joints from above the chest hub to a tip of the head: the
+    neck first; the head where the chain fans out (eyes, jaw, face), else its highest joint above
+    the chest over the motion (a ponytail or a jaw below it is no head), or the one below that where
+    it is a joint at the top of the head (Mixamo's HeadTop_End, Rokoko's HeadTip: a leaf whose bone
+    is half as long again as the one before)."""
     if len(chain) == 1:
         return {"head": chain[0]}
     head = next((j for j in chain[1:] if len(tree.children[j]) >= 2), None)
     if head is None:
-        last = chain[-1]
-        total = tree.run(chain, -1, len(chain) - 1) + tree.end[last]
-        top = tree.length[last] > total / 3 and tree.end[last] < 0.3 * tree.length[last]
-        head = chain[-2] if top and len(chain) > 2 else last
+        rise = [float(np.median(((s.pos[:, j] - s.pos[:, chest]) * up).sum(-1))) for j in chain]
+        k = 1 + int(np.argmax(rise[1:]))
+        j = chain[k]
+        top = not tree.children[j] and tree.length[j] >= 1.5 * tree.length[chain[k - 1]]
+        head = chain[k - 1] if top and k > 1 else j
     return {"neck": chain[0], "head": head}
 
 
@@ -344,7 +345,7 @@ def tree_map(motion: BvhMotion, why: list[str] | None = None) -> TreeMap | None:
     (the module's docstring); None where the skeleton is not a humanoid's or left and right
     cannot be told, and then ``why`` (a list) gets the reason."""
     why = [] if why is None else why
-    if not 9 <= len(motion.joints) <= 2000 or motion.num_frames < 1:
+    if len(motion.joints) < 9 or motion.num_frames < 1:  # (the parser allows 1,024 joints at most)
         why.append(f"{len(motion.joints)} joints")
         return None
     tree = _Tree(motion)
@@ -392,7 +393,7 @@ def tree_map(motion: BvhMotion, why: list[str] | None = None) -> TreeMap | None:
         why.append("the limbs differ left and right")
         return None
     out: dict[int, str] = {pelvis: "pelvis"}
-    head = _head(tree, head_chain) if head_chain else {}
+    head = _head(tree, s, head_chain, chest, up) if head_chain else {}
     if head and "neck" not in head and spine and \
             tree.length[head["head"]] < 0.5 * tree.run(spine, -1, len(spine) - 1):
         # only a head, close above the hub: the hub is the neck (3ds Max Biped's clavicles hang from it)
@@ -492,9 +493,9 @@ def detect_joint_map(motion: BvhMotion) -> tuple[str, dict[str, str]]:
     except PoseSourceError as e:
         failed = e
     if by_names and names_mirrored(motion, by_names):
-        by_names = {b: _other_side(smpl) for b, smpl in by_names.items()}
+        by_names = {b: mirror_name(smpl) for b, smpl in by_names.items()}
         convention += " mirrored"
-        warnings.warn(_MIRRORED.format(source=source), PoseSourceWarning, stacklevel=3)
+        warnings.warn(_MIRRORED.format(source=source, told="toes"), PoseSourceWarning, stacklevel=3)
     wrong = tree_contradictions(names, motion.parents, by_names) if by_names else []
     if failed is None and not wrong and len(by_names) >= STRONG_NAMES:
         return convention, by_names
@@ -505,39 +506,44 @@ def detect_joint_map(motion: BvhMotion) -> tuple[str, dict[str, str]]:
             raise PoseSourceError(f"{failed}; nor could the joints be read from the skeleton's shape "
                                   f"({why[0] if why else 'not a humanoid'})") from None
         return convention, by_names
-    mirrored = False
+    mirrored, merged = False, tree.joint_map
     if failed is None and not wrong:
         if len(tree.joint_map) < len(by_names) + 3:
             return convention, by_names
-        # the names' few joints and the tree's must agree (or be its mirror: the names' sides the
-        # other way round), else the names (which a file can correct) win
+        # the names' few joints and the tree's must agree (or be its mirror, clearly: the names' sides
+        # the other way round), else the names (which a file can correct) win
         inverse = {v: k for k, v in tree.joint_map.items()}
         limbs = [(b, smpl) for b, smpl in by_names.items() if smpl in _LIMB_JOINTS]
         if any(inverse.get(smpl, b) != b for b, smpl in limbs):
-            mirrored = bool(limbs) and all(inverse.get(_other_side(smpl)) == b for b, smpl in limbs)
+            mirrored = bool(limbs) and tree.sides_margin >= _MIRROR_MARGIN and \
+                all(inverse.get(mirror_name(smpl)) == b for b, smpl in limbs)
             if not mirrored:
                 return convention, by_names
+            by_names = {b: mirror_name(smpl) for b, smpl in by_names.items()}
+        # where the names map a joint they stand (a ponytail is no head); the tree fills in the rest
+        merged = {b: smpl for b, smpl in tree.joint_map.items() if b not in by_names and smpl not in by_names.values()}
+        merged.update(by_names)
     if mirrored:
-        warnings.warn(_MIRRORED.format(source=source), PoseSourceWarning, stacklevel=3)
+        warnings.warn(_MIRRORED.format(source=source, told=tree.sides_from), PoseSourceWarning, stacklevel=3)
     reason = ("the joint names match no rig this program knows" if failed is not None else
               "the joint names contradict the skeleton's tree" if wrong else
               f"the joint names map only {len(by_names)} of SMPL's joints")
-    shown = ", ".join(f"{b} = {s}" for b, s in tree.joint_map.items() if s in _SHOWN)
-    warnings.warn(f"{source}: {reason}; the joints were read from the skeleton's shape instead (left and right "
-                  f"from the {tree.sides_from}): {shown}. If a limb moves wrongly, write a joint map file "
-                  "(--joint-map)", PoseSourceWarning, stacklevel=3)
-    return "tree", tree.joint_map
+    shown = ", ".join(f"{b} = {s}" for b, s in merged.items() if s in _SHOWN)
+    rest = "the joints" if merged is tree.joint_map else "the rest"
+    warnings.warn(f"{source}: {reason}; {rest} were read from the skeleton's shape (left and right from the "
+                  f"{tree.sides_from}, {tree.sides_margin:.0%} of the poses agreeing): {shown}. If a limb moves "
+                  "wrongly, write a joint map file (--joint-map)", PoseSourceWarning, stacklevel=3)
+    if merged is tree.joint_map:
+        return "tree", merged
+    return f"{convention} + tree", merged
 
 
-_MIRRORED = ("{source}: the joints named left are on the skeleton's right (its toes point the other way from what "
+_MIRRORED = ("{source}: the joints named left are on the skeleton's right (its {told} point the other way from what "
              "the names say: a file written in left-handed coordinates, or its sides named the other way round); "
              "read by the skeleton, so the motion plays as the skeleton moves, which may be the mirror of the "
              "performance. A joint map file (--joint-map) says otherwise")
-
-
-def _other_side(smpl: str) -> str:
-    return ("right_" + smpl[5:] if smpl.startswith("left_") else "left_" + smpl[6:] if smpl.startswith("right_")
-            else smpl)
+_MIRROR_MARGIN = 0.8
+"""How clearly the poses must agree that the names' sides are the skeleton's mirror to overrule them."""
 
 
 def names_mirrored(motion: BvhMotion, joint_map: dict[str, str]) -> bool:
@@ -556,7 +562,7 @@ def names_mirrored(motion: BvhMotion, joint_map: dict[str, str]) -> bool:
     arms = [{"shoulder": at[f"{sd}_shoulder"]} for sd in ("left", "right")]
     toes = [s.pos[:, f] if f is not None else s.tips.get(leg["ankle"]) for f, leg in zip(feet, legs)]
     sides = _sides(s, legs, arms, at["pelvis"], chest, toes, [])
-    return sides is not None and sides[1] == "toes" and sides[2] >= 0.8 and not any(sides[0])
+    return sides is not None and sides[1] == "toes" and sides[2] >= _MIRROR_MARGIN and not any(sides[0])
 
 
 _LIMB_JOINTS = {f"{s}_{p}" for s in ("left", "right") for p in ("hip", "knee", "ankle", "shoulder", "elbow", "wrist")}

@@ -57,11 +57,11 @@ def test_a_rig_without_legs_or_head_names_what_it_mapped(walk_text, tmp_path):
     legless = {"LeftUpLeg": "Qa", "LeftLeg": "Qb", "RightUpLeg": "Qc", "RightLeg": "Qd", "Head": "Qe", "Neck1": "Qf",
                "LeftFoot": "Qg", "RightFoot": "Qh"}
     bad.write_text(_rename(walk_text, lambda n: legless.get(n, n)))
-    with pytest.warns(PoseSourceWarning, match=r"odd.bvh: the joint names map only \d+ of SMPL's joints; the joints "
+    with pytest.warns(PoseSourceWarning, match=r"odd.bvh: the joint names map only \d+ of SMPL's joints; the rest "
                                                r"were read from the skeleton's shape"):
         seq = open_motion(bad)
     jm = seq.meta["joint_map"]
-    assert seq.meta["convention"] == "tree"
+    assert seq.meta["convention"] == "cmu_mb + tree"
     assert [jm[q] for q in ("Qa", "Qb", "Qg", "Qc", "Qd", "Qh", "Qe")] == [
         "left_hip", "left_knee", "left_ankle", "right_hip", "right_knee", "right_ankle", "head"]
     # a joint map that maps no legs either: the hint is to add them to it, not to write one

@@ -497,3 +497,16 @@ def test_a_humanik_prefix_most_joints_share_is_cut_beside_helpers_of_their_own()
     assert without_namespace(["Left_Arm", "Left_Leg", "Left_Hand", "Right_Arm", "Hips", "Left_Foot"])[0] == "Left_Arm"
     assert without_namespace(["Rig_Hips", "Rig_Spine", "Leg_L", "Leg_R", "Arm_L"]) == \
         ["Rig_Hips", "Rig_Spine", "Leg_L", "Leg_R", "Arm_L"]
+
+
+def test_a_namespace_two_prefixes_share_alike_is_not_cut_whatever_the_hash():
+    """Half the joints Character1_..., half Helper_...: no namespace (the cut depended on the string
+    hash's order of the two before)."""
+    import subprocess
+    import sys
+    code = ("from runtime.poses.retarget_maps import without_namespace; "
+            "n = [f'Character1_J{k}' for k in range(6)] + [f'Helper_H{k}' for k in range(6)]; "
+            "print(without_namespace(n)[0], without_namespace(n)[-1])")
+    got = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                          env={**__import__("os").environ, "PYTHONHASHSEED": str(seed)}).stdout for seed in (0, 1, 3, 7)}
+    assert got == {"Character1_J0 Helper_H5\n"}

@@ -289,3 +289,51 @@ def test_names_whose_sides_are_the_mirror_of_the_skeleton_are_read_by_the_skelet
     assert got.meta["convention"] == "cmu_mb mirrored"
     assert _by_index(got.meta["joint_map"], new) == _by_index(retarget_bvh(load_bvh(WALK), default_body).meta["joint_map"], old)
     assert np.allclose(got.poses, retarget_bvh(load_bvh(WALK), default_body).poses, atol=1e-9)
+
+
+def test_names_that_map_a_few_joints_keep_them_and_the_tree_fills_in(tmp_path, rng, default_body):
+    """Mixamo names on the torso and arms, unknown ones on the legs, and a ponytail below the head:
+    the tree reads the legs, the names keep the head (the tree alone took the ponytail's first
+    joint, the whole map replaced the names' before)."""
+    from tests.runtime.poses.bvh_writer import names_for
+    mixamo = names_for("mixamo")
+    names = {s: (mixamo[s] if not s.endswith(("hip", "knee", "ankle", "foot")) else f"pierna{k:02d}")
+             for k, s in enumerate(JOINT_NAMES) if s in mixamo}
+    joints, _ = build_skeleton(default_body, names)
+    head = next(i for i, j in enumerate(joints) if j[0] == names["head"])
+    for k in range(4):
+        joints = joints + [(f"pelo{k}", head if k == 0 else len(joints) - 1,
+                            np.array([0.0, 6.0, -4.0]) if k == 0 else np.array([0.0, -6.0, -1.0]))]
+    channels, frames = random_motion(joints, rng, frames=60, amp_deg=15.0)
+    write_bvh(tmp_path / "p.bvh", joints, channels, frames)
+    motion = load_bvh(tmp_path / "p.bvh")
+    with pytest.warns(PoseSourceWarning, match="the rest were read from the skeleton's shape"):
+        convention, jm = detect_joint_map(motion)
+    got = {smpl: b for b, smpl in jm.items()}
+    assert convention.endswith(" + tree") and got["head"] == names["head"] and got["neck"] == names["neck"]
+    assert [got[f"{s}_{p}"] for s in ("left", "right") for p in ("hip", "knee", "ankle")] == \
+        [names[f"{s}_{p}"] for s in ("left", "right") for p in ("hip", "knee", "ankle")]
+
+
+def test_a_joint_map_file_is_laid_over_the_map_inspect_shows(tmp_path, default_body):
+    """``--joint-map`` patches the map detection chose: over the skeleton's shape (a file naming only
+    the root of an unnamed rig failed: the names' map under it was empty) and over mirrored names
+    (a file naming only the pelvis brought the mirrored sides back)."""
+    import json
+
+    from runtime.poses.retarget import retarget_with_map_file
+    anon, old, new = _renamed(tmp_path, lambda k, names: f"bone{k:02d}", name="anon.bvh")
+    root = tmp_path / "root.json"
+    root.write_text(json.dumps({"bone00": "pelvis"}))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        seq = retarget_with_map_file(load_bvh(anon), default_body, root)
+        walk = retarget_bvh(load_bvh(WALK), default_body)
+    assert seq.meta["convention"] == "tree + joint-map file" and np.allclose(seq.poses, walk.poses, atol=1e-9)
+    swap = {"Left": "Right", "Right": "Left", "LHip": "RHip", "RHip": "LHip", "LThumb": "RThumb", "RThumb": "LThumb"}
+    mirror, _, _ = _renamed(tmp_path, lambda k, names: re.sub("|".join(swap), lambda m: swap[m.group(0)], names[k]),
+                            name="mirror.bvh")
+    root.write_text(json.dumps({"Hips": "pelvis"}))
+    with pytest.warns(PoseSourceWarning, match="named left are on the skeleton's right"):
+        seq = retarget_with_map_file(load_bvh(mirror), default_body, root)
+    assert seq.meta["joint_map"]["RightUpLeg"] == "left_hip" and np.allclose(seq.poses, walk.poses, atol=1e-9)
