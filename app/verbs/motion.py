@@ -159,10 +159,10 @@ def run_inspect(args: argparse.Namespace) -> int:
                      f"frame {k}; --keep-calibration plays it)")
     if "convention" in info:
         conv = info["convention"]
+        extra = [said for w, said in ((" mirrored", "left and right from the skeleton"),
+                                      (" + tree", "the rest read from the skeleton's shape")) if w in conv]
         how = ("read from the skeleton's shape" if conv == "tree" else
-               "joint names, the rest read from the skeleton's shape" if conv.endswith(" + tree") else
-               "joint names, left and right from the skeleton" if conv.endswith(" mirrored") else
-               "detected from joint names")
+               ", ".join(["joint names", *extra]) if extra else "detected from joint names")
         lines.append(f"  convention: {info['convention']} ({how})"
                      if args.joint_map is None else f"  joint map: {args.joint_map} ({info['convention']})")
         lines.append("  joint map: " + ", ".join(f"{k}->{v}" for k, v in info["joint_map"].items()))

@@ -25,7 +25,7 @@ import numpy as np
 
 from runtime.poses.bvh import BvhMotion
 from runtime.poses.frame import PoseSourceError, PoseSourceWarning
-from runtime.poses.retarget_maps import _ancestors, detect_convention, tree_contradictions
+from runtime.poses.retarget_maps import _ancestors, _best_map, detect_convention, tree_contradictions
 from runtime.skeleton import mirror_name
 
 SAMPLE_FRAMES = 200
@@ -482,16 +482,20 @@ def _sides(s: _Sample, legs: list[dict[str, int]], arms: list[dict[str, int]], p
 
 def detect_joint_map(motion: BvhMotion) -> tuple[str, dict[str, str]]:
     """(convention, {BVH joint: SMPL joint}) for ``motion``: from the joint names
-    (:func:`runtime.poses.retarget_maps.detect_convention`), or from the skeleton's shape
-    (:func:`tree_map`, convention "tree") where the names match no known rig, contradict the tree
-    (a converter's permuted names) or map a few joints fewer than the tree does; a warning names
-    what the tree read. Where neither gives a pelvis, the error says why."""
+    (:func:`runtime.poses.retarget_maps.detect_convention`), their sides swapped where they are
+    clearly the skeleton's mirror (:func:`names_mirrored`, convention "... mirrored"); from the
+    skeleton's shape (:func:`tree_map`, convention "tree") where the names match no known rig or
+    contradict the tree (a converter's permuted names); the names' joints and the tree's for the
+    rest ("... + tree") where the names map a few joints fewer than the tree does, or all but the
+    pelvis, and agree with it (or are its mirror). A warning says what was read from the skeleton.
+    Where neither gives a pelvis, the error says why."""
     names, source = motion.names, motion.source
-    failed, convention, by_names = None, "", {}
+    failed, convention, by_names, partial = None, "", {}, {}
     try:
         convention, by_names = detect_convention(names, source, motion.parents)
     except PoseSourceError as e:
         failed = e
+        convention, partial = _best_map(names, motion.parents)  # what the names found but the pelvis
     if by_names and names_mirrored(motion, by_names):
         by_names = {b: mirror_name(smpl) for b, smpl in by_names.items()}
         convention += " mirrored"
@@ -507,8 +511,10 @@ def detect_joint_map(motion: BvhMotion) -> tuple[str, dict[str, str]]:
                                   f"({why[0] if why else 'not a humanoid'})") from None
         return convention, by_names
     mirrored, merged = False, tree.joint_map
-    if failed is None and not wrong:
-        if len(tree.joint_map) < len(by_names) + 3:
+    if failed is not None and partial and not tree_contradictions(names, motion.parents, partial):
+        by_names = partial  # the names' joints stand beside the tree's pelvis (below), as where they map a few
+    if by_names and not wrong:
+        if failed is None and len(tree.joint_map) < len(by_names) + 3:
             return convention, by_names
         # the names' few joints and the tree's must agree (or be its mirror, clearly: the names' sides
         # the other way round), else the names (which a file can correct) win
@@ -517,15 +523,21 @@ def detect_joint_map(motion: BvhMotion) -> tuple[str, dict[str, str]]:
         if any(inverse.get(smpl, b) != b for b, smpl in limbs):
             mirrored = bool(limbs) and tree.sides_margin >= _MIRROR_MARGIN and \
                 all(inverse.get(mirror_name(smpl)) == b for b, smpl in limbs)
-            if not mirrored:
+            if mirrored:
+                by_names = {b: mirror_name(smpl) for b, smpl in by_names.items()}
+                convention += " mirrored"
+            elif failed is None:
                 return convention, by_names
-            by_names = {b: mirror_name(smpl) for b, smpl in by_names.items()}
-        # where the names map a joint they stand (a ponytail is no head); the tree fills in the rest
-        merged = {b: smpl for b, smpl in tree.joint_map.items() if b not in by_names and smpl not in by_names.values()}
-        merged.update(by_names)
+            else:
+                by_names = {}  # a partial map of names with no pelvis against the tree: the tree alone
+        if by_names:  # where the names map a joint they stand (a ponytail is no head); the tree fills in the rest
+            merged = {b: smpl for b, smpl in tree.joint_map.items()
+                      if b not in by_names and smpl not in by_names.values()}
+            merged.update(by_names)
     if mirrored:
         warnings.warn(_MIRRORED.format(source=source, told=tree.sides_from), PoseSourceWarning, stacklevel=3)
-    reason = ("the joint names match no rig this program knows" if failed is not None else
+    reason = ("the joint names give no pelvis" if failed is not None and merged is not tree.joint_map else
+              "the joint names match no rig this program knows" if failed is not None else
               "the joint names contradict the skeleton's tree" if wrong else
               f"the joint names map only {len(by_names)} of SMPL's joints")
     shown = ", ".join(f"{b} = {s}" for b, s in merged.items() if s in _SHOWN)

@@ -119,28 +119,38 @@ def test_a_user_joint_map_patches_the_detected_one(tmp_path, rng, default_body):
     assert {"left_wrist", "spine3"} <= set(seq.meta["missing_smpl_joints"])
     untouched = {b: v for b, v in detected.items() if b not in ("mixamorig:LeftHand", "mixamorig:Spine1", "mixamorig:Spine2")}
     assert {b: jm[b] for b in untouched} == untouched  # the rest as detected
-    # where detection finds nothing, the file must stand alone
+    # where the names find nothing, the file is laid over what the skeleton's shape gives (since
+    # 2026-12-25; it had to stand alone before), and where neither gives a pelvis it must name one
     renamed = [(f"bone_{k}", p, o) for k, (n, p, o) in enumerate(joints)]
     write_bvh(tmp_path / "bones.bvh", renamed, channels, frames)
     part = tmp_path / "part.json"
     part.write_text(json.dumps({"bone_1": "spine1"}))
+    with pytest.warns(PoseSourceWarning, match="read from the skeleton's shape"):
+        seq = open_motion(tmp_path / "bones.bvh", body=default_body, joint_map=part)
+    assert seq.meta["convention"] == "tree + joint-map file" and seq.meta["joint_map"]["bone_1"] == "spine1"
+    assert seq.meta["joint_map"]["bone_0"] == "pelvis"
+    stick = [("n0", -1, np.zeros(3))] + [(f"n{k + 1}", k, np.array([10.0, 0.0, 0.0])) for k in range(9)]
+    ch = [["Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation"]] + \
+        [["Zrotation", "Xrotation", "Yrotation"]] * 9
+    write_bvh(tmp_path / "stick.bvh", stick, ch, np.zeros((4, 33)))
+    part.write_text(json.dumps({"n1": "spine1"}))
     with pytest.raises(PoseSourceError, match="no entry maps to 'pelvis'"):
-        open_motion(tmp_path / "bones.bvh", body=default_body, joint_map=part)
-    # detection that finds all but the pelvis keeps what it found under a file naming only the root
-    # (a root named so no table and no name rule knows it, and a spine no table names either); without
-    # the file the skeleton's shape maps it (refused before 2026-12-25)
+        open_motion(tmp_path / "stick.bvh", body=default_body, joint_map=part)
+    # names that find all but the pelvis (a root named so no table and no name rule knows it, and a
+    # spine no table names either) keep what they found, and the skeleton's shape gives the pelvis
+    # (refused before 2026-12-25); a file naming only the root keeps the same
     odd = [("Base" if k == 0 else "Torso" if n == "mixamorig:Spine" else n, p, o) for k, (n, p, o) in enumerate(joints)]
     write_bvh(tmp_path / "odd.bvh", odd, channels, frames)
-    with pytest.warns(PoseSourceWarning, match="read from the skeleton's shape"):
+    with pytest.warns(PoseSourceWarning, match="the joint names give no pelvis; the rest were read from the skeleton"):
         by_tree = open_motion(tmp_path / "odd.bvh", body=default_body)
-    assert by_tree.meta["convention"] == "tree" and by_tree.meta["joint_map"]["Base"] == "pelvis"
+    jm = by_tree.meta["joint_map"]
+    assert by_tree.meta["convention"] == "mixamo + tree" and jm["Base"] == "pelvis" and jm["Torso"] == "spine1"
+    assert {b: v for b, v in jm.items() if b not in ("Base", "Torso")} == \
+        {b: v for b, v in detected.items() if v not in ("pelvis", "spine1")}
     root = tmp_path / "root.json"
     root.write_text(json.dumps({"Base": "pelvis"}))
     seq = open_motion(tmp_path / "odd.bvh", body=default_body, joint_map=root)
-    jm = seq.meta["joint_map"]
-    assert jm["Base"] == "pelvis" and seq.meta["convention"] == "mixamo + joint-map file"
-    assert {b: v for b, v in jm.items() if b != "Base"} == {b: v for b, v in detected.items()
-                                                           if v not in ("pelvis", "spine1")}
+    assert seq.meta["convention"] == "mixamo + tree + joint-map file" and seq.meta["joint_map"] == jm
 
 
 def test_bvh_to_npz_to_frames_equals_bvh_to_frames(tmp_path, walk_seq, default_body):

@@ -64,9 +64,9 @@ def test_a_rig_without_legs_or_head_names_what_it_mapped(walk_text, tmp_path):
     assert seq.meta["convention"] == "cmu_mb + tree"
     assert [jm[q] for q in ("Qa", "Qb", "Qg", "Qc", "Qd", "Qh", "Qe")] == [
         "left_hip", "left_knee", "left_ankle", "right_hip", "right_knee", "right_ankle", "head"]
-    # a joint map that maps no legs either: the hint is to add them to it, not to write one
+    # a joint map that leaves the legs unmapped: the hint is to add them to it, not to write one
     jm = tmp_path / "map.json"
-    jm.write_text('{"Hips": "pelvis", "Spine": "spine2"}')
+    jm.write_text('{"Hips": "pelvis", "Spine": "spine2", "Qa": null, "Qb": null, "Qc": null, "Qd": null, "Qe": null}')
     with pytest.raises(PoseSourceError, match=r"cannot scale the motion: .*add entries to the joint map file") as e:
         open_motion(bad, joint_map=jm)
     assert "write a joint map" not in str(e.value)

@@ -337,3 +337,20 @@ def test_a_joint_map_file_is_laid_over_the_map_inspect_shows(tmp_path, default_b
     with pytest.warns(PoseSourceWarning, match="named left are on the skeleton's right"):
         seq = retarget_with_map_file(load_bvh(mirror), default_body, root)
     assert seq.meta["joint_map"]["RightUpLeg"] == "left_hip" and np.allclose(seq.poses, walk.poses, atol=1e-9)
+
+
+def test_motion_inspect_says_where_the_map_came_from(tmp_path, capsys):
+    from app.cli import main
+    anon, _, _ = _renamed(tmp_path, lambda k, names: f"bone{k:02d}", name="anon.bvh")
+    swap = {"Left": "Right", "Right": "Left", "LHip": "RHip", "RHip": "LHip", "LThumb": "RThumb", "RThumb": "LThumb"}
+    mirror, _, _ = _renamed(tmp_path, lambda k, names: re.sub("|".join(swap), lambda m: swap[m.group(0)], names[k]),
+                            name="mirror.bvh")
+    said = {}
+    for name, path in (("anon", anon), ("mirror", mirror), ("walk", WALK)):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            assert main(["motion", "inspect", str(path)]) == 0
+        said[name] = next(line for line in capsys.readouterr().out.splitlines() if "convention:" in line).strip()
+    assert said == {"anon": "convention: tree (read from the skeleton's shape)",
+                    "mirror": "convention: cmu_mb mirrored (joint names, left and right from the skeleton)",
+                    "walk": "convention: cmu_mb (detected from joint names)"}
