@@ -64,7 +64,8 @@ class TreeMap:
     sides_from: str
     """What told left from right over the motion's frames: "toes" or "knees"."""
     sides_margin: float
-    """How clearly, 0-1: the agreement of the frames' votes (the weaker of the legs' and the arms')."""
+    """How clearly, 0-1: the mean of the poses' votes (+1 or -1 each; the weaker of the legs' and the
+    arms'), so (1 + margin) / 2 of the poses agree."""
 
 
 class _Tree:
@@ -543,7 +544,7 @@ def detect_joint_map(motion: BvhMotion) -> tuple[str, dict[str, str]]:
     shown = ", ".join(f"{b} = {s}" for b, s in merged.items() if s in _SHOWN)
     rest = "the joints" if merged is tree.joint_map else "the rest"
     warnings.warn(f"{source}: {reason}; {rest} were read from the skeleton's shape (left and right from the "
-                  f"{tree.sides_from}, {tree.sides_margin:.0%} of the poses agreeing): {shown}. If a limb moves "
+                  f"{tree.sides_from}, {(1 + tree.sides_margin) / 2:.0%} of the poses agreeing): {shown}. If a limb moves "
                   "wrongly, write a joint map file (--joint-map)", PoseSourceWarning, stacklevel=3)
     if merged is tree.joint_map:
         return "tree", merged
