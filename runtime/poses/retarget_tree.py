@@ -120,10 +120,6 @@ class _Tree:
         up = self.ancestry(bottom)
         return up[:up.index(top)][::-1]
 
-    def run(self, chain: list[int], a: int, b: int) -> float:
-        """Bone length along ``chain`` from its a-th joint to its b-th (a = -1: from its top)."""
-        return float(sum(self.length[chain[k]] for k in range(a + 1, b + 1)))
-
 
 @dataclass
 class _Sample:
@@ -377,7 +373,7 @@ def tree_map(motion: BvhMotion, why: list[str] | None = None) -> TreeMap | None:
     # the neck: of the chest hub's other branches (which may hang from another of its joints), the
     # one that reaches highest above the chest (a cape or a strap hangs down, a third arm aside)
     up = _unit(s.pos[:, chest] - s.pos[:, pelvis])
-    rise = {c: float(np.median(((_tip(s, tree.chain(tree.parents[c], tree.tip(c))) - s.pos[:, chest]) * up).sum(-1)))
+    rise = {c: float(np.median(((_tip(s, [tree.tip(c)]) - s.pos[:, chest]) * up).sum(-1)))
             for c, _ in tree.branches(tree.hub[chest]) if c not in arms_at}
     neck = max((c for c in rise if rise[c] > 0), key=lambda c: rise[c], default=None)
     top = chest if neck is None or chest in tree.ancestry(neck) else tree.parents[neck]
@@ -396,7 +392,7 @@ def tree_map(motion: BvhMotion, why: list[str] | None = None) -> TreeMap | None:
     out: dict[int, str] = {pelvis: "pelvis"}
     head = _head(tree, s, head_chain, chest, up) if head_chain else {}
     if head and "neck" not in head and spine and \
-            tree.length[head["head"]] < 0.5 * tree.run(spine, -1, len(spine) - 1):
+            tree.length[head["head"]] < 0.5 * float(tree.length[spine].sum()):
         # only a head, close above the hub: the hub is the neck (3ds Max Biped's clavicles hang from it)
         head["neck"] = spine.pop()
     out.update({j: smpl for smpl, j in _spread(spine).items()})

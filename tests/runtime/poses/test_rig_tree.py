@@ -33,6 +33,14 @@ def _renamed(tmp_path: Path, rename, name: str = "renamed.bvh") -> tuple[Path, l
     return path, old, new
 
 
+_SWAP = {"Left": "Right", "Right": "Left", "LHip": "RHip", "RHip": "LHip", "LThumb": "RThumb", "RThumb": "LThumb"}
+
+
+def _mirrored(k: int, names: list[str]) -> str:
+    """The walk's joint ``k`` named for the other side (``LeftArm`` -> ``RightArm``, ``LHipJoint`` -> ``RHipJoint``)."""
+    return re.sub("|".join(_SWAP), lambda m: _SWAP[m.group(0)], names[k])
+
+
 def _by_index(joint_map: dict[str, str], names: list[str]) -> dict[str, int]:
     return {smpl: names.index(b) for b, smpl in joint_map.items()}
 
@@ -281,9 +289,7 @@ def test_names_whose_sides_are_the_mirror_of_the_skeleton_are_read_by_the_skelet
     """The walk with Left and Right swapped in every name (a file written in left-handed coordinates
     reads so): the names' map walked backwards with its knees bent back; their sides are taken from
     the skeleton, with a warning, and SMPL moves as with the true names."""
-    path, old, new = _renamed(tmp_path, lambda k, names: names[k].replace("Left", "Tmp").replace("Right", "Left")
-                              .replace("Tmp", "Right").replace("LHip", "Tmp").replace("RHip", "LHip").replace("Tmp", "RHip")
-                              .replace("LThumb", "Tmp").replace("RThumb", "LThumb").replace("Tmp", "RThumb"))
+    path, old, new = _renamed(tmp_path, _mirrored)
     with pytest.warns(PoseSourceWarning, match="named left are on the skeleton's right"):
         got = retarget_bvh(load_bvh(path), default_body)
     assert got.meta["convention"] == "cmu_mb mirrored"
@@ -330,9 +336,7 @@ def test_a_joint_map_file_is_laid_over_the_map_inspect_shows(tmp_path, default_b
         seq = retarget_with_map_file(load_bvh(anon), default_body, root)
         walk = retarget_bvh(load_bvh(WALK), default_body)
     assert seq.meta["convention"] == "tree + joint-map file" and np.allclose(seq.poses, walk.poses, atol=1e-9)
-    swap = {"Left": "Right", "Right": "Left", "LHip": "RHip", "RHip": "LHip", "LThumb": "RThumb", "RThumb": "LThumb"}
-    mirror, _, _ = _renamed(tmp_path, lambda k, names: re.sub("|".join(swap), lambda m: swap[m.group(0)], names[k]),
-                            name="mirror.bvh")
+    mirror, _, _ = _renamed(tmp_path, _mirrored, name="mirror.bvh")
     root.write_text(json.dumps({"Hips": "pelvis"}))
     with pytest.warns(PoseSourceWarning, match="named left are on the skeleton's right"):
         seq = retarget_with_map_file(load_bvh(mirror), default_body, root)
@@ -342,9 +346,7 @@ def test_a_joint_map_file_is_laid_over_the_map_inspect_shows(tmp_path, default_b
 def test_motion_inspect_says_where_the_map_came_from(tmp_path, capsys):
     from app.cli import main
     anon, _, _ = _renamed(tmp_path, lambda k, names: f"bone{k:02d}", name="anon.bvh")
-    swap = {"Left": "Right", "Right": "Left", "LHip": "RHip", "RHip": "LHip", "LThumb": "RThumb", "RThumb": "LThumb"}
-    mirror, _, _ = _renamed(tmp_path, lambda k, names: re.sub("|".join(swap), lambda m: swap[m.group(0)], names[k]),
-                            name="mirror.bvh")
+    mirror, _, _ = _renamed(tmp_path, _mirrored, name="mirror.bvh")
     said = {}
     for name, path in (("anon", anon), ("mirror", mirror), ("walk", WALK)):
         with warnings.catch_warnings():
