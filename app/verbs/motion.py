@@ -152,7 +152,7 @@ def run_inspect(args: argparse.Namespace) -> int:
             info[f"retarget_{key}_direction_error_deg"] = round(float(np.mean(got)), 3) if got else None
     from runtime.poses.frame import calibration_frames
     info["calibration_frames"] = calibration_frames(seq)
-    lines = [f"{info['file']}: {info['frames']} frames at {info['fps']:g} fps ({info['duration_s']:.2f} s)"]
+    lines = [f"{info['file']}: {info['frames']} frame{'' if info['frames'] == 1 else 's'} at {info['fps']:g} fps ({info['duration_s']:.2f} s)"]
     if info["calibration_frames"]:
         k = info["calibration_frames"]
         lines.append(f"  calibration pose: {'frame 0' if k == 1 else f'frames 0-{k - 1}'} (the players start at "
@@ -202,7 +202,7 @@ def run_convert(args: argparse.Namespace) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     save_amass(seq, args.out, body=body, joints=joints)
     info = {**_summary(seq), "out": str(args.out), "with_joints": bool(args.with_joints)}
-    emit(info, args.json, f"wrote {args.out}: {seq.num_frames} frames at {seq.fps:g} fps"
+    emit(info, args.json, f"wrote {args.out}: {seq.num_frames} frame{'' if seq.num_frames == 1 else 's'} at {seq.fps:g} fps"
                           + (" with joints" if args.with_joints else ""))
     return 0
 
@@ -247,7 +247,9 @@ def run_listen(args: argparse.Namespace) -> int:
                 pose = "none yet" if f is None else f"t={f.t:.3f} trans=({f.trans[0]:.2f}, {f.trans[1]:.2f}, {f.trans[2]:.2f})"
                 print(f"{count / (now - last):6.1f} poses/s  newest {pose}  dropped {st['dropped']} "
                       f"(malformed {st['malformed']}, NaN {st['non_finite']}, oversized {st['oversized']}, "
-                      f"stale {st['stale']}, overflow {st['overflow']}, over the rate {st['over_rate']})", flush=True)
+                      f"stale {st['stale']}, overflow {st['overflow']}, over the rate {st['over_rate']})"
+                      + (f"  {st['senders']} senders at once: send from one (the newest pose of any wins)"
+                         if st.get("senders", 0) > 1 else ""), flush=True)
                 count, last = 0, now
     except KeyboardInterrupt:
         pass

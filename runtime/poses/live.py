@@ -51,6 +51,10 @@ class LiveStats:
     """Connections turned away (too many at once)."""
     internal_errors: int = 0
     """Messages whose handling hit a bug of ours (the first traceback is printed); the source goes on."""
+    senders: int = 0
+    """VMC: senders whose poses came within the last 2 s, when a pose last came (0: not counted, as on
+    the native protocol). Over 1, the newest pose of any wins: they alternate, or the one whose clock
+    runs ahead wins (each pose one sender's avatar, whole)."""
     last_error: str = ""
     """The latest reason a message was dropped, with the peer that sent it."""
 
@@ -158,6 +162,11 @@ class PoseMailbox:
             self.stats.received += n if kind != "refused_peers" else 0
             setattr(self.stats, kind, getattr(self.stats, kind) + n)
             self.stats.last_error = why
+
+    def set_senders(self, n: int) -> None:
+        """``stats.senders``: how many senders' poses came lately (a source that tells them apart)."""
+        with self._lock:
+            self.stats.senders = n
 
     def internal_error(self, where: str) -> None:
         """A bug of ours while handling a message: print its traceback the first time, count it, go on."""

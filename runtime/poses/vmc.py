@@ -160,8 +160,38 @@ def rest_corrections(rest_joints: np.ndarray) -> np.ndarray:
     return C
 
 
+MAX_SENDERS = 16
+"""Senders whose avatars a receiver keeps apart at once; a new one beyond them takes the place of the
+one heard from longest ago (which starts afresh if it comes back)."""
+SENDER_WINDOW = 2.0
+"""Seconds within which a sender's last pose counts it in ``LiveStats.senders``."""
+
+
+class _Sender:
+    """One sender's avatar as its datagrams left it, and how its frames are framed."""
+
+    def __init__(self) -> None:
+        self.bone_len = np.zeros(NUM_JOINTS)  # each bone's local position's length, as last sent
+        self.local = np.tile([1.0, 0, 0, 0], (NUM_JOINTS, 1))  # (24, 4) local quats, ours
+        self.root_q = np.array([1.0, 0, 0, 0])
+        self.root_p = np.zeros(3)
+        self.hips_p = np.zeros(3)
+        self.pending: set[str] = set()  # what moved since the last pose: "root" and SMPL joint names
+        self.frame: set[str] = set()  # what moved in the frame being gathered
+        self.expected: set[str] | None = None  # what a whole frame of this sender moves (None: not learnt yet)
+        self.frame_t: float | None = None  # the /VMC/Ext/T of the frame being gathered
+        self.last_t: tuple[float, float] | None = None  # the last T and when it came (monotonic)
+        self.posed = -math.inf  # when its last pose was published (monotonic)
+
+
 class VmcReceiver:
     """VMC datagrams in, poses out (into ``box``): the protocol without the socket.
+
+    Each sender (address and port) has an avatar of its own: two tools sending to one port, or a
+    sender restarted on a new port while the old one still sends, each give whole poses of their
+    own avatar (one receiver's bones and frames, shared, tore every pose between them), counted in
+    ``LiveStats.senders``; the newest pose wins as ever (they alternate, or the sender whose clock
+    runs ahead wins). Send from one.
 
     ``pelvis_rest`` (3,) is the body's rest pelvis joint, used to turn the hips' world position
     into SMPL's root translation; ``rest_joints`` (24, 3) the body's rest joints, whose limbs'
@@ -177,17 +207,20 @@ class VmcReceiver:
         # the body's thigh + shin (VmcConfig.scale_translation; None: the sender's metres as they are)
         self._body_leg = leg_length(np.asarray(rest_joints, dtype=np.float64).reshape(NUM_JOINTS, 3)) \
             if rest_joints is not None and scale_translation else None
-        self._bone_len = np.zeros(NUM_JOINTS)  # each bone's local position's length, as last sent
         self._lock = threading.Lock()
-        self._local = np.tile([1.0, 0, 0, 0], (NUM_JOINTS, 1))  # (24, 4) local quats, ours
-        self._root_q = np.array([1.0, 0, 0, 0])
-        self._root_p = np.zeros(3)
-        self._hips_p = np.zeros(3)
-        self._pending: set[str] = set()  # what moved since the last pose: "root" and SMPL joint names
-        self._frame: set[str] = set()  # what moved in the sender's frame being gathered
-        self._expected: set[str] | None = None  # what a whole frame of this sender moves (None: not learnt yet)
-        self._frame_t: float | None = None  # the /VMC/Ext/T of the frame being gathered
-        self._last_t: tuple[float, float] | None = None  # the last T and when it came (monotonic)
+        self._senders: dict[str, _Sender] = {}  # by peer, the one heard from longest ago first
+        self._last: _Sender | None = None  # the sender of the last datagram
+
+    def _sender(self, peer: str) -> _Sender:
+        """``peer``'s avatar (new for a new peer), as the one heard from last (under the lock)."""
+        s = self._senders.pop(peer, None)
+        if s is None:
+            s = _Sender()
+            while len(self._senders) >= MAX_SENDERS:
+                del self._senders[next(iter(self._senders))]
+        self._senders[peer] = s
+        self._last = s
+        return s
 
     def handle_datagram(self, data: bytes, peer: str) -> None:
         """One UDP datagram: an OSC message or bundle. Anything else is counted as malformed.
@@ -226,30 +259,34 @@ class VmcReceiver:
                     updates.append(u)
         with self._lock:
             now = monotonic()
+            s = self._sender(peer)
             keys = {k for k, _, _ in updates}
             poses = []
-            if keys & self._frame:  # a new frame begins: the one gathered was all there was of it
-                self._expected, self._frame = set(self._frame), set()
-                if self._pending:
-                    poses.append(self._take(now))
+            if keys & s.frame:  # a new frame begins: the one gathered was all there was of it
+                s.expected, s.frame = set(s.frame), set()
+                if s.pending:
+                    poses.append(self._take(s, now))
             if t is not None:
-                self._last_t = (t, now)
+                s.last_t = (t, now)
             for key, pos, q in updates:
                 if key == "root":
-                    self._root_p, self._root_q = pos, q
+                    s.root_p, s.root_q = pos, q
                 else:
-                    self._local[JOINT_INDEX[key]] = q
-                    self._bone_len[JOINT_INDEX[key]] = np.linalg.norm(pos)
+                    s.local[JOINT_INDEX[key]] = q
+                    s.bone_len[JOINT_INDEX[key]] = np.linalg.norm(pos)
                     if key == "pelvis":
-                        self._hips_p = pos
-            self._pending |= keys
-            self._frame |= keys
-            if t is not None and self._pending:
-                self._frame_t = t
-            if self._pending and (self._expected is None or self._frame >= self._expected):
-                if self._expected is not None:  # the frame is whole: the next datagram begins another
-                    self._frame = set()
-                poses.append(self._take(now))
+                        s.hips_p = pos
+            s.pending |= keys
+            s.frame |= keys
+            if t is not None and s.pending:
+                s.frame_t = t
+            if s.pending and (s.expected is None or s.frame >= s.expected):
+                if s.expected is not None:  # the frame is whole: the next datagram begins another
+                    s.frame = set()
+                poses.append(self._take(s, now))
+            senders = sum(now - o.posed <= SENDER_WINDOW for o in self._senders.values()) if poses else None
+        if senders is not None:
+            self.box.set_senders(senders)
         for pose in poses:
             self.box.offer(pose, peer)
 
@@ -284,36 +321,38 @@ class VmcReceiver:
             return None
         return a
 
-    def _take(self, now: float) -> PoseFrame:
-        """The pose as it stands (under the lock), and the pending moves cleared. Stamped with the
+    def _take(self, s: _Sender, now: float) -> PoseFrame:
+        """Sender ``s``'s pose as it stands (under the lock), and its pending moves cleared. Stamped with the
         frame's /VMC/Ext/T; a frame without one (T on a status period) with the sender's clock
         carried on from its last T, so one stream keeps one clock; a stream that never sent T with
         the time it came."""
-        if self._frame_t is not None:
-            t = self._frame_t
-        elif self._last_t is not None:
-            t = self._last_t[0] + (now - self._last_t[1])
+        if s.frame_t is not None:
+            t = s.frame_t
+        elif s.last_t is not None:
+            t = s.last_t[0] + (now - s.last_t[1])
         else:
             t = now
-        self._pending, self._frame_t = set(), None
-        local = self._local.copy()
-        local[0] = quaternion_multiply(self._root_q, local[0])
-        pelvis_world = self._root_p + quaternion_to_matrix(self._root_q) @ self._hips_p
+        s.pending, s.frame_t, s.posed = set(), None, now
+        local = s.local.copy()
+        local[0] = quaternion_multiply(s.root_q, local[0])
+        pelvis_world = s.root_p + quaternion_to_matrix(s.root_q) @ s.hips_p
         if self._correct is None:
             pose = quaternion_to_axis_angle(local).reshape(-1)
         else:
             pose = self._corrected(quaternion_to_matrix(local))
-        return PoseFrame(pose=pose, trans=self.translation_scale() * pelvis_world - self.pelvis_rest, t=t)
+        return PoseFrame(pose=pose, trans=self.translation_scale(s) * pelvis_world - self.pelvis_rest, t=t)
 
-    def translation_scale(self) -> float:
+    def translation_scale(self, sender: _Sender | None = None) -> float:
         """The body's leg length over the sender's avatar's (thigh + shin: the LowerLeg and Foot
         bones' local positions, each leg that has both, averaged), by which the hips' position is
         scaled; 1 where off, where those bones have not come with positions, or where the ratio is
-        beyond 4 either way (positions that are not an avatar's bones)."""
-        if self._body_leg is None:
+        beyond 4 either way (positions that are not an avatar's bones). ``sender``: the sender of
+        the last datagram when None."""
+        sender = sender or self._last
+        if self._body_leg is None or sender is None:
             return 1.0
         # a bone's local position is the segment from its parent: the knee's the thigh, the ankle's the shin
-        segments = [self._bone_len[list(chain[1:])] for chain in LEG_CHAINS]
+        segments = [sender.bone_len[list(chain[1:])] for chain in LEG_CHAINS]
         sides = [float(s.sum()) for s in segments if s.min() > 0.01]
         if not sides:
             return 1.0

@@ -720,6 +720,35 @@ def test_a_vmc_frame_in_several_datagrams_is_one_whole_pose(framing):
     assert r.box.snapshot()["restarts"] <= 1  # from our clock to the sender's, at its first T
 
 
+def test_two_vmc_senders_on_one_port_each_give_whole_poses_of_their_own():
+    """Two tools sending to one port (or a sender restarted on a new port while the old one still
+    sends), their datagrams interleaved: one receiver's bones and frame boundaries, shared, tore
+    every pose between the two avatars. Each sender has its own avatar now; each pose is one
+    sender's whole frame, and the stats say two senders are sending."""
+    pytest.importorskip("pythonosc")
+    from runtime.poses.vmc import VmcReceiver
+    from runtime.skeleton import JOINT_INDEX
+    r = VmcReceiver(np.zeros(3))
+    got = []
+    for k in range(30):
+        a, b = _vmc_frame(k, "vmcapp"), _vmc_frame(k + 60, "vmcapp")  # b: 2 s ahead on its clock, 120 deg on
+        for da, db in zip(a, b):
+            r.handle_datagram(da, "10.0.0.1:5000")
+            r.handle_datagram(db, "10.0.0.2:5000")
+        if k > 0:  # frame 0: datagram by datagram, before each stream's frames are known
+            got += r.box.drain()
+        else:
+            r.box.drain()
+    assert len(got) == 2 * 29
+    for f in got:
+        hip = np.linalg.norm(f.pose[3 * JOINT_INDEX["left_hip"]:][:3])
+        arm = np.linalg.norm(f.pose[3 * JOINT_INDEX["right_shoulder"]:][:3])
+        assert hip == pytest.approx(arm, abs=1e-6), (f.t, hip, arm)  # one sender's bones, never both
+        k = round(np.degrees(hip) / 2)
+        assert f.trans[2] == pytest.approx(0.01 * k, abs=1e-6)  # with that sender's root
+    assert r.box.snapshot()["senders"] == 2
+
+
 def test_the_budget_reads_the_newest_of_each_peer_when_over_its_rate():
     """Within the budget every message of a read is read, in order; over it the newest of each peer
     (the peer that sent last first), then the newest of the rest, in their order."""
