@@ -235,7 +235,9 @@ def read_npz(path: str | Path | bytes, error: type[Exception], keys: Iterable[st
         budget = max(EXPANSION_FLOOR, MAX_EXPANSION * size)
         if total > budget:
             raise error(f"{path}: its arrays would expand to {total} bytes from a {size}-byte file "
-                        f"(over {budget}); not inflating a zip bomb")
+                        f"(over {budget}); not inflating a zip bomb (a genuine file that compresses this "
+                        "well, such as a long motion that barely moves, reads when saved uncompressed: "
+                        "numpy's savez instead of savez_compressed)")
         out = {}
         for key, info in members.items():
             where = f"{path}: {key}"
