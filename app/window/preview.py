@@ -527,11 +527,13 @@ class PreviewApp:
         age = time.monotonic() - latest.at
         if age > self.cfg.lost_after:
             return f"{label}LOST (no pose for {age:.0f} s)" + (f" {dropped} dropped" if short else f"   dropped {dropped}")
+        senders = src.get("senders", 0)
         if short:
-            return f"live: {src.get('received', 0)} in, {dropped} dropped"
+            return f"live: {src.get('received', 0)} in, {dropped} dropped" + (f", {senders} senders!" if senders > 1 else "")
         err = src.get("last_error") or ""
         return f"{self.source_label}: live, {src.get('received', 0)} received, dropped {dropped}" + \
-            (f" ({err[:60]})" if dropped and err else "")
+            (f" ({err[:60]})" if dropped and err else "") + \
+            (f"   {senders} senders at once: send from one" if senders > 1 else "")
 
     def _render_fps(self) -> float:
         t = self._draw_times

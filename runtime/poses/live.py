@@ -52,9 +52,9 @@ class LiveStats:
     internal_errors: int = 0
     """Messages whose handling hit a bug of ours (the first traceback is printed); the source goes on."""
     senders: int = 0
-    """VMC: senders whose poses came within the last 2 s, when a pose last came (0: not counted, as on
-    the native protocol). Over 1, the newest pose of any wins: they alternate, or the one whose clock
-    runs ahead wins (each pose one sender's avatar, whole)."""
+    """Senders (peers: address and port) whose poses came within the ``SENDER_WINDOW`` seconds before
+    the last pose came (0 before any). Over 1, the newest pose of any wins: their poses alternate,
+    or the one whose clock runs ahead wins."""
     last_error: str = ""
     """The latest reason a message was dropped, with the peer that sent it."""
 
@@ -134,6 +134,12 @@ class Arrival:
     """:func:`monotonic` when it was offered, seconds (the start of pose-to-mesh latency)."""
 
 
+SENDER_WINDOW = 2.0
+"""Seconds within which a sender's last pose counts it in ``LiveStats.senders``."""
+MAX_SENDERS_COUNTED = 64
+"""Senders a mailbox remembers for ``LiveStats.senders`` (the ones heard from longest ago are forgotten)."""
+
+
 @dataclass
 class PoseMailbox:
     """Thread-safe hand-over from the I/O thread to the frame loop."""
@@ -151,6 +157,7 @@ class PoseMailbox:
         self._arrival: Arrival | None = None
         self._accepted = 0
         self._event = threading.Event()
+        self._peers: dict[str, float] = {}  # when each sender's last pose came, the longest ago first
 
     def reject(self, kind: str, why: str) -> None:
         self.reject_many(kind, 1, why)
@@ -162,11 +169,6 @@ class PoseMailbox:
             self.stats.received += n if kind != "refused_peers" else 0
             setattr(self.stats, kind, getattr(self.stats, kind) + n)
             self.stats.last_error = why
-
-    def set_senders(self, n: int) -> None:
-        """``stats.senders``: how many senders' poses came lately (a source that tells them apart)."""
-        with self._lock:
-            self.stats.senders = n
 
     def internal_error(self, where: str) -> None:
         """A bug of ours while handling a message: print its traceback the first time, count it, go on."""
@@ -183,6 +185,7 @@ class PoseMailbox:
         ``restart_after`` seconds. ``peer`` names the sender in ``last_error``."""
         with self._lock:
             self.stats.received += 1
+            self._count_sender(peer)
             if frame.t < self._latest_t and frame.t >= self._latest_t - self.restart_after:
                 self.stats.stale += 1
                 self.stats.last_error = f"{peer}: t={frame.t:g} is older than the newest pose ({self._latest_t:g})"
@@ -199,6 +202,15 @@ class PoseMailbox:
             self.stats.delivered += 1
         self._event.set()
         return True
+
+    def _count_sender(self, peer: str) -> None:
+        """``peer``'s pose came now: ``stats.senders`` counted again (under the lock)."""
+        now = monotonic()
+        self._peers.pop(peer, None)
+        self._peers[peer] = now
+        while len(self._peers) > MAX_SENDERS_COUNTED:
+            del self._peers[next(iter(self._peers))]
+        self.stats.senders = sum(now - t <= SENDER_WINDOW for t in self._peers.values())
 
     def latest(self) -> PoseFrame | None:
         with self._lock:

@@ -163,8 +163,6 @@ def rest_corrections(rest_joints: np.ndarray) -> np.ndarray:
 MAX_SENDERS = 16
 """Senders whose avatars a receiver keeps apart at once; a new one beyond them takes the place of the
 one heard from longest ago (which starts afresh if it comes back)."""
-SENDER_WINDOW = 2.0
-"""Seconds within which a sender's last pose counts it in ``LiveStats.senders``."""
 
 
 class _Sender:
@@ -181,7 +179,6 @@ class _Sender:
         self.expected: set[str] | None = None  # what a whole frame of this sender moves (None: not learnt yet)
         self.frame_t: float | None = None  # the /VMC/Ext/T of the frame being gathered
         self.last_t: tuple[float, float] | None = None  # the last T and when it came (monotonic)
-        self.posed = -math.inf  # when its last pose was published (monotonic)
 
 
 class VmcReceiver:
@@ -284,9 +281,6 @@ class VmcReceiver:
                 if s.expected is not None:  # the frame is whole: the next datagram begins another
                     s.frame = set()
                 poses.append(self._take(s, now))
-            senders = sum(now - o.posed <= SENDER_WINDOW for o in self._senders.values()) if poses else None
-        if senders is not None:
-            self.box.set_senders(senders)
         for pose in poses:
             self.box.offer(pose, peer)
 
@@ -332,7 +326,7 @@ class VmcReceiver:
             t = s.last_t[0] + (now - s.last_t[1])
         else:
             t = now
-        s.pending, s.frame_t, s.posed = set(), None, now
+        s.pending, s.frame_t = set(), None
         local = s.local.copy()
         local[0] = quaternion_multiply(s.root_q, local[0])
         pelvis_world = s.root_p + quaternion_to_matrix(s.root_q) @ s.hips_p

@@ -230,6 +230,14 @@ def test_keys_beyond_their_range_and_a_minimised_screenshot_and_a_closing_record
     app2 = _status_only_app(live, "vmc://192.168.100.200:39540")
     assert app2._source_status({"source": {"dropped": 3}}, short=True) == "waiting for poses"
     assert app2._source_status({"source": {"dropped": 3}}).startswith("vmc://192.168.100.200:39540: waiting")
+    import time
+    from runtime.poses.frame import PoseFrame
+    from runtime.poses.live import Arrival
+    live.latest_arrival.return_value = Arrival(PoseFrame(pose=np.zeros(72), trans=np.zeros(3), t=0.0), 1, time.monotonic())
+    two = {"source": {"received": 9, "dropped": 0, "senders": 2}}
+    assert app2._source_status(two, short=True) == "live: 9 in, 0 dropped, 2 senders!"
+    assert app2._source_status(two).endswith("2 senders at once: send from one")
+    assert "senders" not in app2._source_status({"source": {"received": 9, "dropped": 0, "senders": 1}})
 
 
 def _status_only_app(source, label):

@@ -749,6 +749,28 @@ def test_two_vmc_senders_on_one_port_each_give_whole_poses_of_their_own():
     assert r.box.snapshot()["senders"] == 2
 
 
+def test_the_mailbox_counts_the_senders_of_the_last_two_seconds(monkeypatch):
+    """``senders``: the peers whose poses came within 2 s of the last pose, on any live source (the
+    native protocol's peers too), so a listener can say that two senders are mixing their poses."""
+    import runtime.poses.live as live
+    from runtime.poses.frame import PoseFrame
+    now = [100.0]
+    monkeypatch.setattr(live, "monotonic", lambda: now[0])
+    box = live.PoseMailbox()
+    pose = lambda t: PoseFrame(pose=np.zeros(72), trans=np.zeros(3), t=t)  # noqa: E731
+    assert box.snapshot()["senders"] == 0
+    box.offer(pose(1.0), "127.0.0.1:5000")
+    box.offer(pose(1.1), "127.0.0.1:5001")
+    box.offer(pose(1.2), "127.0.0.1:5000")
+    assert box.snapshot()["senders"] == 2
+    now[0] += 2.5  # the second sender has gone quiet
+    box.offer(pose(3.7), "127.0.0.1:5000")
+    assert box.snapshot()["senders"] == 1
+    for k in range(200):  # many peers: a bounded memory of them
+        box.offer(pose(4.0 + k / 1000), f"10.0.0.{k % 250}:9")
+    assert len(box._peers) == live.MAX_SENDERS_COUNTED and box.snapshot()["senders"] == live.MAX_SENDERS_COUNTED
+
+
 def test_the_budget_reads_the_newest_of_each_peer_when_over_its_rate():
     """Within the budget every message of a read is read, in order; over it the newest of each peer
     (the peer that sent last first), then the newest of the rest, in their order."""
