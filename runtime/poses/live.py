@@ -95,8 +95,53 @@ def _numbers(value: Any, name: str, n: int | None, max_n: int | None = None, max
     return a
 
 
+BODY_POSE_DIM = 66
+"""A pose of the 22 body joints SMPL, SMPL-H and SMPL-X share (SMPL's two hand joints, 22 and 23, left
+at rest): what SMPL-X and SMPL-H tools send, and the first values of their longer poses."""
+LONGER_POSES = {156: "SMPL-H", 165: "SMPL-X"}
+"""Whole SMPL-H and SMPL-X poses, whose first 66 values are the body's."""
+
+
+def _flat(value: Any, name: str) -> Any:
+    """A list of lists (numpy's ``tolist()`` of (24, 3), (1, 72), (23, 3)...) as one flat list; anything
+    else as it is. One level of nesting: rows of numbers, all of one length."""
+    if not (isinstance(value, (list, tuple)) and value and all(isinstance(r, (list, tuple)) for r in value)):
+        return value
+    if len(value) > 64 or len({len(r) for r in value}) > 1 or \
+            any(len(r) > POSE_DIM or any(isinstance(x, (list, tuple)) for x in r) for r in value):
+        raise MessageError("malformed", f"{name}: expected numbers, or rows of numbers of one length (axis-angle: "
+                                        "24 rows of 3; rotation matrices are not taken)")
+    return [x for r in value for x in r]
+
+
+def _pose(msg: dict) -> np.ndarray:
+    """The message's (72,) SMPL pose: ``pose`` (72 numbers, 24 rows of 3, or an SMPL-X/SMPL-H body of
+    22 joints, 66 numbers, whose hands stay at rest; a whole SMPL-H or SMPL-X pose gives its body), or
+    ``global_orient`` (3) + ``body_pose`` (69 or 63), as SMPL's and SMPL-X's own code name them."""
+    if "pose" in msg:
+        name, value = "pose", _flat(msg["pose"], "pose")
+    else:
+        go, bp = _flat(msg["global_orient"], "global_orient"), _flat(msg["body_pose"], "body_pose")
+        if not isinstance(go, (list, tuple)) or len(go) != 3:
+            raise MessageError("malformed", "global_orient: expected 3 numbers (the root's axis-angle)")
+        if not isinstance(bp, (list, tuple)) or len(bp) not in (POSE_DIM - 3, BODY_POSE_DIM - 3):
+            got = f"got {len(bp)}" if isinstance(bp, (list, tuple)) else "got no list"
+            raise MessageError("malformed", f"body_pose: expected {POSE_DIM - 3} numbers (SMPL's 23 joints) or "
+                                            f"{BODY_POSE_DIM - 3} (SMPL-X's 21), {got}")
+        name, value = "global_orient + body_pose", [*go, *bp]
+    if isinstance(value, (list, tuple)) and len(value) in LONGER_POSES:
+        value = value[:BODY_POSE_DIM]
+    if isinstance(value, (list, tuple)) and len(value) == BODY_POSE_DIM:
+        return np.concatenate([_numbers(value, name, BODY_POSE_DIM, max_abs=MAX_ANGLE), np.zeros(POSE_DIM - BODY_POSE_DIM)])
+    if isinstance(value, (list, tuple)) and len(value) != POSE_DIM:
+        raise MessageError("malformed", f"{name}: expected {POSE_DIM} numbers (24 joints' axis-angle) or "
+                                        f"{BODY_POSE_DIM} (22 body joints), got {len(value)}")
+    return _numbers(value, name, POSE_DIM, max_abs=MAX_ANGLE)
+
+
 def frame_from_message(msg: Any, now: float) -> PoseFrame:
-    """Validate one native-protocol message {"pose": [72], "trans": [3], "betas": [...], "t": s}.
+    """Validate one native-protocol message {"pose": [72], "trans": [3], "betas": [...], "t": s}
+    (``pose`` also in the shapes :func:`_pose` takes; ``transl``, SMPL's own name, for ``trans``).
 
     Whatever ``msg`` is (any JSON or msgpack value), the result is a PoseFrame or a MessageError.
     """
@@ -104,11 +149,13 @@ def frame_from_message(msg: Any, now: float) -> PoseFrame:
         raise MessageError("malformed", f"expected an object, got {type(msg).__name__}")
     if any(isinstance(k, bytes) for k in msg):  # msgpack keys packed as binary (Python bytes with use_bin_type)
         msg = {k.decode("utf-8", "replace") if isinstance(k, bytes) else k: v for k, v in msg.items()}
-    if "pose" not in msg:
+    if "pose" not in msg and not ("global_orient" in msg and "body_pose" in msg):
         keys = ", ".join(repr(k)[:20] for k in list(msg)[:5]) + (", ..." if len(msg) > 5 else "")
-        raise MessageError("malformed", "missing 'pose'" + (f" (keys: {keys})" if msg else " (an empty object)"))
-    pose = _numbers(msg["pose"], "pose", POSE_DIM, max_abs=MAX_ANGLE)
-    trans = _numbers(msg.get("trans", [0.0, 0.0, 0.0]), "trans", 3, max_abs=MAX_DISTANCE)
+        raise MessageError("malformed", "missing 'pose' (or 'global_orient' + 'body_pose')"
+                           + (f" (keys: {keys})" if msg else " (an empty object)"))
+    pose = _pose(msg)
+    key = "trans" if "trans" in msg or "transl" not in msg else "transl"
+    trans = _numbers(_flat(msg.get(key, [0.0, 0.0, 0.0]), key), key, 3, max_abs=MAX_DISTANCE)
     betas = _numbers(msg["betas"], "betas", None, MAX_BETAS, max_abs=MAX_BETA) if msg.get("betas") is not None else None
     t = msg.get("t", now)
     if not is_number(t):

@@ -91,10 +91,48 @@ def test_msgpack_maps_with_binary_keys_are_read():
         assert _wait_for(src, 5)
         got = src.drain()
     assert [round(f.pose[5] * 1e3) for f in got] == list(range(5)) and [f.t for f in got] == [0.0, 1.0, 2.0, 3.0, 4.0]
-    with pytest.raises(MessageError, match=r"missing 'pose' \(keys: 'poses', 'trans'\)"):
+    with pytest.raises(MessageError, match=r"missing 'pose' \(or 'global_orient' \+ 'body_pose'\) \(keys: 'poses', 'trans'\)"):
         frame_from_message({"poses": [0.0] * 72, "trans": [0, 0, 0]}, 0.0)
     with pytest.raises(MessageError, match="an empty object"):
         frame_from_message({}, 0.0)
+
+
+_P = np.random.default_rng(5).normal(scale=0.3, size=72)
+_BODY = np.r_[_P[:66], np.zeros(6)]  # the 22 body joints, SMPL's hands at rest
+
+
+@pytest.mark.parametrize("msg, want", [
+    ({"pose": _P.tolist()}, _P),
+    ({"pose": _P.reshape(24, 3).tolist()}, _P),  # numpy's tolist() of (24, 3)
+    ({"pose": [_P.tolist()]}, _P),  # (1, 72)
+    ({"global_orient": _P[:3].tolist(), "body_pose": _P[3:].tolist()}, _P),  # SMPL's names
+    ({"global_orient": [_P[:3].tolist()], "body_pose": _P[3:66].reshape(21, 3).tolist()}, _BODY),  # SMPL-X's
+    ({"pose": _P[:66].tolist()}, _BODY),  # SMPL-X / SMPL-H body
+    ({"pose": _P[:66].tolist() + [0.5] * 90}, _BODY),  # a whole SMPL-H pose: its body
+    ({"pose": _P[:66].tolist() + [0.5] * 99}, _BODY),  # a whole SMPL-X pose
+])
+def test_a_pose_message_takes_the_shapes_smpl_tools_send(msg, want):
+    """Senders built on SMPL or SMPL-X code send (24, 3) rows, global_orient + body_pose, or the 22
+    body joints SMPL-X and SMPL-H share; each was refused as "expected 72 numbers" before, and
+    ``transl`` (SMPL's own name) was ignored, so the body stood still."""
+    from runtime.poses.live import frame_from_message
+    f = frame_from_message({**msg, "transl": [[0.5, 1.0, 2.0]]}, 0.0)
+    assert np.array_equal(f.pose, want) and f.trans.tolist() == [0.5, 1.0, 2.0]
+
+
+@pytest.mark.parametrize("msg, match", [
+    ({"pose": np.tile(np.eye(3), (24, 1, 1)).tolist()}, "rotation matrices are not taken"),
+    ({"pose": [[0.0, 0.0, 0.0]] * 23 + [[0.0, 0.0]]}, "rows of numbers of one length"),
+    ({"pose": [0.0] * 71}, r"expected 72 numbers \(24 joints' axis-angle\) or 66 \(22 body joints\), got 71"),
+    ({"global_orient": [0.0, 0.0], "body_pose": [0.0] * 69}, "global_orient: expected 3 numbers"),
+    ({"global_orient": [0.0] * 3, "body_pose": [0.0] * 60}, "body_pose: expected 69 numbers .* or 63 .*, got 60"),
+    ({"pose": [["a", "b", "c"]] * 24}, "pose: non-numeric entry"),
+    ({"pose": [0.0] * 72, "trans": [[0.0, 0.0], [0.0]]}, "trans: expected numbers, or rows"),
+])
+def test_a_pose_message_of_another_shape_is_refused_naming_it(msg, match):
+    from runtime.poses.live import MessageError, frame_from_message
+    with pytest.raises(MessageError, match=match):
+        frame_from_message(msg, 0.0)
 
 
 def test_udp_datagrams_and_stale_order():
