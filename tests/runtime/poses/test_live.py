@@ -135,6 +135,33 @@ def test_a_pose_message_of_another_shape_is_refused_naming_it(msg, match):
         frame_from_message(msg, 0.0)
 
 
+def test_the_readmes_sender_example_streams_poses_that_move_the_right_arm(default_body):
+    """The README's example of a sender in the user's own code, run as written (fewer poses, faster,
+    to this test's port): every pose arrives, and joint 17 lowers the right arm as it says."""
+    import re
+    from pathlib import Path
+
+    from runtime.body import pose_body
+    from runtime.skeleton import JOINT_INDEX
+    readme = (Path(__file__).resolve().parents[3] / "README.md").read_text()
+    code = readme.split("<!-- the sender example:", 1)[1].split("```python\n", 1)[1].split("```", 1)[0]
+    code = "\n".join(line[2:] for line in code.splitlines())  # the list item's indent
+    with SocketPoseSource(SocketConfig("udp://127.0.0.1:0")) as src:
+        port = src.address[1]
+        fast = re.sub(r"range\(300\)", "range(12)", code).replace("time.sleep(1 / 30)", "time.sleep(0.02)")
+        fast = fast.replace('("127.0.0.1", 9750)', f'("127.0.0.1", {port})')
+        assert fast.count(str(port)) == 1 and "range(12)" in fast and "sleep(0.02)" in fast
+        exec(compile(fast, "README.md sender example", "exec"), {})
+        assert _wait_for(src, 12)
+        got = src.drain()
+    assert len(got) == 12 and all(a.t < b.t for a, b in zip(got, got[1:]))
+    wrist, shoulder = JOINT_INDEX["right_wrist"], JOINT_INDEX["right_shoulder"]
+    for f in got:
+        J = pose_body(default_body, f.pose[None]).joints[0]
+        down = J[shoulder, 1] - J[wrist, 1]  # how far the wrist hangs below the shoulder
+        assert down == pytest.approx(np.sin(f.pose[3 * shoulder + 2]) * np.linalg.norm(J[wrist] - J[shoulder]), abs=0.03)
+
+
 def test_udp_datagrams_and_stale_order():
     with SocketPoseSource(SocketConfig("udp://127.0.0.1:0", max_message=4096)) as src:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
