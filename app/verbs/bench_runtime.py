@@ -21,7 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from app.verbs.common import FIELD_THREADS_HELP, FIELD_WORKERS_HELP, UsageError, add_json_flag, bounded, emit, int_list
+from app.verbs.common import (FIELD_THREADS_HELP, FIELD_WORKERS_HELP, PLOT_SUFFIXES, UsageError, add_json_flag, bounded,
+                              emit, image_path, int_list)
 
 
 def add_arguments(p: argparse.ArgumentParser, dest_prefix: str = "") -> None:
@@ -86,7 +87,7 @@ def add_arguments(p: argparse.ArgumentParser, dest_prefix: str = "") -> None:
     p.add_argument("--live-seconds", dest=d + "live_seconds", metavar="S", type=bounded(float, 0, 86400), default=4.0,
                    help="also stream the motion at its own rate through the frame loop for this long at the "
                         "first resolution: latency and skipped poses (0: skip; default: %(default)s)")
-    p.add_argument("--plot", dest=d + "plot", metavar="PNG", type=Path, default=None,
+    p.add_argument("--plot", dest=d + "plot", metavar="PNG", type=image_path(PLOT_SUFFIXES), default=None,
                    help="write a PNG of per-frame time by stage")
 
 

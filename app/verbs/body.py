@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.verbs.common import UsageError, add_json_flag, emit
+from app.verbs.common import UsageError, add_json_flag, emit, image_path
 from runtime import bundled
 from runtime.body.model import DEFAULT_BODY_PATH
 
@@ -21,7 +21,7 @@ def add_parser(sub) -> None:
     ip.add_argument("file", nargs="?", default=None, metavar="FILE|NAME",
                     help="SMPL-format .pkl or .npz, or a bundled body by name: "
                          f"{bundled.names(bundled.BODIES)} (default: default, {DEFAULT_BODY_PATH.name})")
-    ip.add_argument("--preview", type=Path, metavar="PNG",
+    ip.add_argument("--preview", type=image_path(), metavar="PNG",
                     help="render front and side views, rest pose and a pose from the bundled walk, with the skeleton")
     ip.add_argument("--motion", type=Path, default=None,
                     help="motion file for the posed views of --preview (default: the bundled CMU walk)")

@@ -5,6 +5,7 @@ import argparse
 import json
 import math
 import sys
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -67,6 +68,27 @@ def bounded(kind: type = float, low: float | None = None, high: float | None = N
             raise argparse.ArgumentTypeError(f"expected {what}{rng}, got {text!r}")
         return v
     parse.__name__ = kind.__name__  # argparse names the type in some messages
+    return parse
+
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp")
+"""What a preview (``--preview``) may be named: the image formats it is written in (``app.render.sheet.save_png``)."""
+PLOT_SUFFIXES = (".png", ".jpg", ".jpeg", ".svg", ".pdf")
+"""What a plot (``--plot``) may be named: formats matplotlib writes."""
+
+
+def image_path(suffixes: tuple[str, ...] = IMAGE_SUFFIXES):
+    """An argparse ``type`` for a preview or plot file: refused before any work (exit 2) unless its
+    name ends in one of ``suffixes``. An image replaces whatever file has its name, so a motion or a
+    profile named by mistake (``--preview walk.bvh``) was overwritten with a PNG."""
+    def parse(text: str) -> Path:
+        path = Path(text)
+        if path.suffix.lower() not in suffixes:
+            raise argparse.ArgumentTypeError(
+                f"{text}: expected an image file name ending in {', '.join(suffixes)} (it is written there, "
+                "replacing any file of that name)")
+        return path
+    parse.__name__ = "image"
     return parse
 
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.verbs.common import add_json_flag, bounded, emit
+from app.verbs.common import add_json_flag, bounded, emit, image_path
 
 
 def add_parser(sub) -> None:
@@ -28,7 +28,7 @@ def add_parser(sub) -> None:
     p.add_argument("--force", action="store_true",
                    help="replace the meshes of an earlier evaluation in --mesh-dir (removed when the first new one "
                         "is written)")
-    p.add_argument("--preview", type=Path, default=None, metavar="PNG",
+    p.add_argument("--preview", type=image_path(), default=None, metavar="PNG",
                    help="predicted meshes coloured by distance to the truth, beside the truth, front and side")
     p.add_argument("--include-trained", action="store_true",
                    help="also evaluate frames the profile trained on (not for reporting)")

@@ -5,7 +5,7 @@ import argparse
 import os
 from pathlib import Path
 
-from app.verbs.common import UsageError, add_json_flag, bounded, emit
+from app.verbs.common import UsageError, add_json_flag, bounded, emit, image_path
 
 
 def add_parser(sub) -> None:
@@ -42,7 +42,7 @@ def add_parser(sub) -> None:
                    help="make the folder's scans again, replacing those that exist (default: resume)")
     p.add_argument("--workers", type=bounded(int, 1, 1024), default=min(2, os.cpu_count() or 1),
                    help="processes (default: %(default)s)")
-    p.add_argument("--preview", type=Path, metavar="SHEET.png", help="render a contact sheet of the scans")
+    p.add_argument("--preview", type=image_path(), metavar="SHEET.png", help="render a contact sheet of the scans")
     add_json_flag(p)
     p.set_defaults(func=run)
 

@@ -129,7 +129,7 @@ def test_every_verb_reports_a_broken_input_in_one_line(tmp_path, capsys):
     (["synth", "--spread", "0.9", "--out", "{tmp}/s"], "ngif synth: error: --spread: only random poses have a spread"),
     (["synth", "--random", "2", "--spread", "1.5", "--out", "{tmp}/s"], "argument --spread"),
     # before the scans were made (then refused, the scans left behind)
-    (["synth", "--random", "1", "--frames", "1", "--out", "{tmp}/s", "--preview", "{tmp}"], "is a folder, not a file"),
+    (["synth", "--random", "1", "--frames", "1", "--out", "{tmp}/s", "--preview", "{tmp}/d.png"], "is a folder, not a file"),
     (["eval", "--data", "{tmp}", "--out", "/proc/e.json"], "ngif eval: error: /proc/e.json: cannot write in /proc"),
     (["eval", "--data", "{tmp}", "--preview", "{tmp}/f/e.png", "--mesh-dir", "/proc/m"], "/proc/m/mesh.ply: cannot make the folder /proc/m"),
     (["bench", "--plot", "/proc/p.png"], "ngif bench: error: /proc/p.png: cannot write in /proc"),
@@ -148,6 +148,7 @@ def test_refusals_exit_2_and_name_the_verb(argv, says, tmp_path, capsys):
     argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
     import numpy as np
     (tmp_path / "f.txt").write_text("not a folder")
+    (tmp_path / "d.png").mkdir()
     (tmp_path / "j.json").write_text("{}")
     np.savez(tmp_path / "m.npz", poses=np.zeros((2, 72)), trans=np.zeros((2, 3)), mocap_framerate=30.0)
     try:
@@ -192,6 +193,23 @@ def test_numbers_out_of_range_are_refused_before_any_work(argv, flag, capsys):
         main(argv)
     err = capsys.readouterr().err
     assert e.value.code == 2 and f"argument {flag}: expected" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("argv", [
+    ["body", "inspect", "--preview", "{victim}"], ["eval", "--data", "{tmp}", "--preview", "{victim}"],
+    ["synth", "--subject", "default", "--out", "{tmp}/s", "--preview", "{victim}"],
+    ["bench", "--frames", "1", "--plot", "{victim}"], ["bench", "runtime", "--plot", "{tmp}/plot.txt"],
+])
+def test_a_preview_or_plot_not_named_as_an_image_is_refused_and_touches_nothing(argv, tmp_path, capsys):
+    """A new user's ``--preview walk.bvh`` replaced the motion file with a PNG (and ``--plot x.txt``
+    raised matplotlib's traceback after the whole benchmark): refused by argparse before any work."""
+    victim = tmp_path / "walk.bvh"
+    victim.write_text("HIERARCHY")
+    with pytest.raises(SystemExit) as e:
+        main([a.format(tmp=tmp_path, victim=victim) for a in argv])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "expected an image file name ending in .png" in err and "Traceback" not in err
+    assert victim.read_text() == "HIERARCHY" and not (tmp_path / "s").exists()
 
 
 def test_an_output_under_a_file_or_on_a_device_is_refused_by_name(tmp_path, capsys):
