@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from app.verbs.common import UsageError, add_json_flag, bounded, emit
@@ -28,7 +29,9 @@ def add_parser(sub) -> None:
                         "multi-subject")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE",
                    help="one setting over the file, e.g. --set model.sdf_net.width=256 --set stages.2.steps=8000")
-    p.add_argument("--resume", action="store_true", help="continue from the last checkpoint in the work folder")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from the last checkpoint in the work folder, with the settings it was trained with "
+                        "(without --config and --set; with them, they must be the run's own)")
     p.add_argument("--force", action="store_true",
                    help="train afresh over an existing profile (its work folder's checkpoint and log are set aside "
                         "as previous_*)")
@@ -47,6 +50,23 @@ def add_parser(sub) -> None:
     p.add_argument("--list-options", action="store_true", help="print every setting with its default and meaning")
     add_json_flag(p)
     p.set_defaults(func=run)
+
+
+def _said_interrupted(args: argparse.Namespace, work: Path) -> None:
+    """A stopped run's note: the checkpoint it keeps and the command that continues it."""
+    from training.train.loop import CHECKPOINT, read_checkpoint_meta
+    try:
+        step = read_checkpoint_meta(work / CHECKPOINT).get("step", "?")
+    except Exception:  # noqa: BLE001  (none yet, or one being written when the run was stopped)
+        step = None
+    again = getattr(args, "command_line", "") or f"ngif train --data {args.data[0]} --out {args.out}"
+    again = " ".join(t for t in again.split(" ") if t != "--force") + ("" if args.resume else " --resume")
+    if step is None:
+        print(f"ngif train: interrupted before its first checkpoint (the samples made are kept in the cache); "
+              f"`{again}` starts it again", file=sys.stderr)
+    else:
+        print(f"ngif train: interrupted; its checkpoint at step {step} is kept in {work}: `{again}` continues "
+              "from there", file=sys.stderr)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -83,9 +103,21 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--resume: {args.out} exists and {work} holds no checkpoint to continue the run that made "
                          "it (--work names that run's work folder if it was elsewhere; --force trains afresh over "
                          "the profile)")
-    s = train_profile(args.data, args.out, cfg, work=work, resume=args.resume, cache=args.cache,
-                      body_path=args.body, layout=args.layout, scale=args.scale, progress=not args.json,
-                      command=args.command_line)
+    if args.resume and args.config is None and not args.overrides and (work / CHECKPOINT).exists():
+        # --resume alone continues the run with its own settings, as its checkpoint records them
+        # (a run made with several --set had to be given every one again, or was refused)
+        from training.train.loop import checkpoint_train_config
+        own = checkpoint_train_config(work / CHECKPOINT)
+        if own is not None:
+            cfg = own  # said with --json too (stderr), as the other notes of a resume
+            print(f"ngif train: --resume: the run's own settings, from {work / CHECKPOINT}", file=sys.stderr)
+    try:
+        s = train_profile(args.data, args.out, cfg, work=work, resume=args.resume, cache=args.cache,
+                          body_path=args.body, layout=args.layout, scale=args.scale, progress=not args.json,
+                          command=args.command_line)
+    except KeyboardInterrupt:  # Ctrl-C, SIGTERM: say what is kept and how to go on (exit status 130)
+        _said_interrupted(args, work)
+        raise
     val = ", ".join(f"{k[4:]} {v:.2f}" for k, v in s.items() if k.startswith("val_"))
     if "profile" not in s:  # a process other than rank 0 under torchrun: rank 0 reports
         return 0

@@ -106,6 +106,31 @@ def test_a_fresh_run_sets_the_previous_runs_checkpoint_and_log_aside(tiny_data, 
     assert t["seconds"] == s["seconds"] and abs(t["seconds"] - (before + s["seconds_this_run"])) <= 0.11
 
 
+def test_resume_alone_continues_the_run_with_its_own_settings(tiny_data, tmp_path, capsys, monkeypatch):
+    """A run made with --config and several --set, stopped: ``--resume`` without them was refused,
+    listing six of the --set it needed and "1 more fields differ" (a new user's finding). It takes
+    the checkpoint's settings now and continues the same run."""
+    from training.train import loop
+    out = tmp_path / "p.ngif"
+    args = _tiny_args(tiny_data, tmp_path, out)
+    real_run = loop.Trainer.run
+    monkeypatch.setattr(loop.Trainer, "run", lambda self, progress=True, resume=False, stop_after=None:
+                        real_run(self, progress, resume, 3))
+    assert main(args) in (0, 2)  # stopped after 3 steps (its checkpoint at step 2)
+    monkeypatch.setattr(loop.Trainer, "run", real_run)
+    capsys.readouterr()
+    assert main(["train", "--data", str(tiny_data), "--out", str(out), "--json", "--resume"]) == 0
+    cap = capsys.readouterr()
+    s = json.loads(cap.out)
+    assert "the run's own settings" in cap.err and s["steps"] == 8 and s["steps_this_run"] == 6
+    train = load_profile(out).meta["train"]
+    assert train["model"]["sdf_net"]["width"] == 16 and [st["steps"] for st in train["stages"]] == [2, 2, 2, 2]
+    assert train["validation"]["sequences"] == ["b"]
+    # given settings are still the run's own or refused, and the refusal says --resume alone takes them
+    assert main(["train", "--data", str(tiny_data), "--out", str(out), "--resume", "--set", "seed=4"]) == 2
+    assert "--resume alone, without --config and --set, takes it from the checkpoint" in capsys.readouterr().err
+
+
 def test_resume_without_the_runs_checkpoint_keeps_the_profile_and_refusals_leave_no_work_folder(
         tiny_data, tmp_path, capsys):
     """``--resume`` over a profile whose work folder was elsewhere (a forgotten --work) or removed
@@ -484,3 +509,25 @@ def test_setting_errors_name_the_setting_as_set_writes_it(tmp_path):
     f.write_text(json.dumps({"model": {"sdf_net": {"width": "wide"}}}))
     with pytest.raises(ConfigError, match=r"cfg.json: model.sdf_net.width: expected an integer, got 'wide'$"):
         load_config(TrainConfig, f)
+
+
+def test_an_interrupted_run_says_what_it_keeps_and_how_to_go_on(tiny_data, tmp_path, capsys, monkeypatch):
+    """Ctrl-C during training exited 130 saying nothing (a new user's finding): it names the checkpoint
+    kept and the command that continues it, which does."""
+    from training.train import loop
+    out = tmp_path / "p.ngif"
+    args = _tiny_args(tiny_data, tmp_path, out)
+    real_step = loop.Trainer.train_step
+
+    def step(self):
+        if self.step == 3:
+            raise KeyboardInterrupt
+        return real_step(self)
+    monkeypatch.setattr(loop.Trainer, "train_step", step)
+    assert main(args) == 130
+    err = capsys.readouterr().err
+    assert f"interrupted; its checkpoint at step 2 is kept in {tmp_path / 'p.train'}" in err, err
+    again = err.split("`")[1]
+    assert again.startswith("ngif train --data") and again.endswith(" --resume")
+    monkeypatch.setattr(loop.Trainer, "train_step", real_step)
+    assert main(again.split(" ")[1:]) == 0 and json.loads(capsys.readouterr().out)["steps_this_run"] == 6

@@ -360,6 +360,23 @@ def checkpoint_config(meta: dict[str, str]) -> dict:
     return saved if isinstance(saved, dict) else {}
 
 
+def checkpoint_train_config(path: Path) -> TrainConfig | None:
+    """The whole training configuration checkpoint ``path`` was trained with, as ``--resume`` takes it
+    when given no ``--config`` or ``--set`` (the fields it predates as it was trained, where known,
+    else today's defaults); None when it records none or cannot be read as one (a checkpoint from
+    another version: the run's own settings are then compared with it as given)."""
+    from training.config import ConfigError, from_dict
+    saved = dict(checkpoint_config(read_checkpoint_meta(path)))
+    if not saved:
+        return None
+    if isinstance(saved.get("model"), dict):
+        saved["model"] = saved_model_dict(saved["model"])
+    try:
+        return from_dict(TrainConfig, saved, f"{path}: config")
+    except (ConfigError, TypeError, ValueError):
+        return None
+
+
 def checkpoint_model_config(meta: dict[str, str]) -> dict | None:
     """The model configuration a checkpoint was trained with (its metadata), with the fields it
     predates filled as it was trained; None if it records none."""
@@ -381,9 +398,11 @@ def check_resumable(path: Path, cfg: TrainConfig, meta: dict[str, str] | None = 
     if diff:
         said = "; ".join(f"model.{k}: checkpoint {json.dumps(a.get(k))}, this run {json.dumps(b.get(k))}"
                          for k in diff[:6])
-        sets = " ".join(f"--set model.{k}={json.dumps(a[k])}" for k in diff[:6] if k in a)
-        raise TrainError(f"{path}: the checkpoint's model configuration differs from this run's ({said}); "
-                         f"resume with the configuration it was trained with ({sets})")
+        more = f"; {len(diff) - 6} more fields differ" if len(diff) > 6 else ""
+        sets = " ".join(f"--set model.{k}={json.dumps(a[k], separators=(',', ':'))}" for k in diff if k in a)
+        raise TrainError(f"{path}: the checkpoint's model configuration differs from this run's ({said}{more}); "
+                         f"resume with the configuration it was trained with: --resume alone, without --config "
+                         f"and --set, takes it from the checkpoint (or {sets})")
     check_schedule_resumable(path, cfg, meta)
 
 
@@ -430,11 +449,13 @@ def check_schedule_resumable(path: Path, cfg: TrainConfig, meta: dict[str, str])
         said = "; ".join(f"{k}: checkpoint {json.dumps(a[k])}, this run {json.dumps(b[k])}" for k in diff[:6])
         if "stages" in diff:
             raise TrainError(f"{path}: the checkpoint was trained with {a['stages']} stages, this run has "
-                             f"{b['stages']}; resume with the configuration it was trained with (--config)")
-        sets = " ".join(f"--set {k}={json.dumps(a[k], separators=(',', ':'))}" for k in diff[:6])
+                             f"{b['stages']}; resume with the configuration it was trained with: --resume alone, "
+                             "without --config and --set, takes it from the checkpoint")
+        sets = " ".join(f"--set {k}={json.dumps(a[k], separators=(',', ':'))}" for k in diff)
         more = f"; {len(diff) - 6} more fields differ" if len(diff) > 6 else ""
         raise TrainError(f"{path}: the checkpoint's schedule differs from this run's ({said}{more}); a resumed "
-                         f"run continues the same loss curve only on the schedule it was trained with ({sets})")
+                         f"run continues the same loss curve only on the schedule it was trained with: --resume "
+                         f"alone, without --config and --set, takes it from the checkpoint (or {sets})")
 
 
 class Trainer:
