@@ -527,6 +527,13 @@ def detect_joint_map(motion: BvhMotion) -> tuple[str, dict[str, str]]:
                 return convention, by_names
             else:
                 by_names = {}  # a partial map of names with no pelvis against the tree: the tree alone
+        spine = {b: smpl for b, smpl in by_names.items() if smpl in _SPINE_JOINTS}
+        if spine and len(spine) < len(_SPINE_JOINTS) and _SPINE_JOINTS <= set(tree.joint_map.values()) and \
+                any(inverse.get(smpl) != b for b, smpl in spine.items()):
+            # a few spine joints the names guess (Torso1, Torso2 read as spine1 and spine3) against the
+            # whole spine the tree reads: the tree's, or the joint the names skipped went missing and
+            # the next was folded into its parent
+            by_names = {b: smpl for b, smpl in by_names.items() if b not in spine}
         if by_names:  # where the names map a joint they stand (a ponytail is no head); the tree fills in the rest
             merged = {b: smpl for b, smpl in tree.joint_map.items()
                       if b not in by_names and smpl not in by_names.values()}
@@ -575,4 +582,5 @@ def names_mirrored(motion: BvhMotion, joint_map: dict[str, str]) -> bool:
 
 
 _LIMB_JOINTS = {f"{s}_{p}" for s in ("left", "right") for p in ("hip", "knee", "ankle", "shoulder", "elbow", "wrist")}
+_SPINE_JOINTS = {"spine1", "spine2", "spine3"}
 _SHOWN = ("pelvis", "left_hip", "right_hip", "left_shoulder", "right_shoulder", "head")

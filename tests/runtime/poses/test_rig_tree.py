@@ -356,3 +356,31 @@ def test_motion_inspect_says_where_the_map_came_from(tmp_path, capsys):
     assert said == {"anon": "convention: tree (read from the skeleton's shape)",
                     "mirror": "convention: cmu_mb mirrored (joint names, left and right from the skeleton)",
                     "walk": "convention: cmu_mb (detected from joint names)"}
+
+
+_ES = {"pelvis": "Cadera", "spine1": "Torso1", "spine2": "Torso2", "spine3": "Pecho", "neck": "Cuello",
+       "head": "Cabeza", **{f"{s}_{p}": f"{n}{side}" for s, side in (("left", "Izq"), ("right", "Der"))
+                           for p, n in (("collar", "Clav"), ("shoulder", "Brazo"), ("elbow", "Antebrazo"),
+                                        ("wrist", "Mano"), ("hand", "Palma"), ("hip", "Muslo"),
+                                        ("knee", "Pierna"), ("ankle", "Pie"), ("foot", "Dedo"))}}
+
+
+def test_spine_joints_the_names_half_guess_are_read_from_the_tree(tmp_path, rng, default_body):
+    """A new user's rig named in Spanish: the names read Torso1 and Torso2 as spine1 and spine3, and
+    the tree's reading of the rest kept them, so spine2 went missing and Pecho (the chest) was folded
+    into its parent. The same rig with names no rule knows was read right from its tree alone; so is
+    this one now, and it moves as that one does."""
+    joints, _ = build_skeleton(default_body, dict(_ES))
+    channels, frames = random_motion(joints, rng, frames=30, amp_deg=20.0)
+    write_bvh(tmp_path / "es.bvh", joints, channels, frames)
+    anon = {v: f"hueso{k:02d}" for k, v in enumerate(_ES.values())}
+    write_bvh(tmp_path / "anon.bvh", [(anon[n], p, o) for n, p, o in joints], channels, frames)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PoseSourceWarning)
+        convention, jmap = detect_joint_map(load_bvh(tmp_path / "es.bvh"))
+        es = retarget_bvh(load_bvh(tmp_path / "es.bvh"), default_body)
+        plain = retarget_bvh(load_bvh(tmp_path / "anon.bvh"), default_body)
+    assert "tree" in convention
+    assert {jmap[b]: b for b in ("Torso1", "Torso2", "Pecho")} == {"spine1": "Torso1", "spine2": "Torso2",
+                                                                     "spine3": "Pecho"}, jmap
+    assert np.allclose(es.poses, plain.poses, atol=1e-9) and np.allclose(es.trans, plain.trans, atol=1e-9)
