@@ -440,7 +440,7 @@ def record(*, profile: str | Path = "default", motion: str | Path | None = "defa
         if out_path.is_dir():
             raise RecordError(f"{out_path}: a folder, not a video file")
         if out_path.exists() and not force:
-            raise RecordError(f"{out_path} exists (--force to overwrite)")
+            raise RecordError(f"{out_path} exists (--force to overwrite, or --out elsewhere)")
     for folder, suffix, flag in ((png_dir, ".png", "--png-dir"), (mesh_dir, ".ply", "--mesh-dir")):
         if folder is not None:
             _check_dir(folder, suffix, force, flag)

@@ -70,7 +70,7 @@ class VideoWriter:
         if codec == "libx264" and preset not in X264_PRESETS:
             raise RecordError(f"preset {preset!r}: expected one of {', '.join(X264_PRESETS)}")
         if self.final_path.exists() and not force:
-            raise RecordError(f"{self.final_path} exists (--force to overwrite)")
+            raise RecordError(f"{self.final_path} exists (--force to overwrite, or --out elsewhere)")
         # now, not after the rendering; a symbolic link is written through (its target gets the video)
         self.final_path = Path(check_writable(self.final_path, make_folder=True) or self.final_path)
         self.fps, self.crf, self.preset, self.codec, self.pixelformat = float(fps), int(crf), preset, codec, pixelformat

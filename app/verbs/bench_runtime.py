@@ -663,6 +663,14 @@ def _summary(r: dict) -> str:
                      + (f" ({100 * x['missing_visible_area_fraction']:.3f}% outside the sparse surface)"
                         if "missing_visible_area_fraction" in x else "")
                      + f", {100 * x['extra_area_fraction']:.3f}% extra")
+        for prec in ("int8",):  # --compare-precision: the same frames through the other graphs
+            q = x.get(prec)
+            if isinstance(q, dict):
+                off = q.get("p2s_mm_vs_fp32") or []
+                line += f"\n    {prec}: {q['fps']} fps" + (
+                    f", its mesh {min(off):.2f}-{max(off):.2f} mm from fp32's (Point2Surface, {len(off)} "
+                    "frames)" if off else
+                    " (no dense frames: no distance to fp32's mesh measured)")
         lines.append(line)
     if "live" in r:
         lv = r["live"]

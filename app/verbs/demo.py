@@ -16,7 +16,9 @@ def add_parser(sub) -> None:
                                    "(DISPLAY or WAYLAND_DISPLAY set and a window can be opened) this is `ngif "
                                    "preview`; without one, `ngif record` writes a short turntable to --out and says "
                                    "where it is. Nothing to download or train.")
-    p.add_argument("--out", type=Path, default=Path("demo.mp4"), help="the video without a display (default: %(default)s)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="the video (default: demo.mp4 without a display); given, the video is recorded even with a "
+                        "display, as with --headless")
     p.add_argument("--seconds", type=bounded(float, 0, 86400, above=True), default=None,
                    help="length of the video (default: 4); in the live window, close it after this long")
     p.add_argument("--resolution", type=bounded(int, 16, 1024), default=128, help="grid resolution (default: %(default)s)")
@@ -34,7 +36,10 @@ def has_display() -> bool:
 
 
 def run(args: argparse.Namespace) -> int:
-    if not args.headless and has_display():
+    # an --out given asks for the video: the window opened instead and left it unwritten, saying nothing
+    window = not args.headless and args.out is None and has_display()
+    args.out = Path("demo.mp4") if args.out is None else args.out
+    if window:
         try:
             return _window(args)
         except RuntimeError as e:  # glfw could not open a window here: fall back to the video
@@ -68,9 +73,7 @@ def _window(args: argparse.Namespace) -> int:
     from app.verbs.motion import playable
     player = SequencePlayer(playable(open_motion(DEFAULT_MOTION_PATH), quiet=True), loop=True).start()
     app = open_preview(load_profile("default"), player, "CMU walk", PreviewConfig(resolution=args.resolution))
-    print("ngif demo: the live preview (H: keys, Esc: quit)"
-          + (f"; --out {args.out} is for the video without a display (--headless records it here)"
-             if args.out != Path("demo.mp4") else ""), file=sys.stderr)
+    print("ngif demo: the live preview (H: keys, Esc: quit; --out FILE records the video instead)", file=sys.stderr)
     st = app.run(args.seconds)
     emit(st, args.json, f"demo: {st['draws_per_s']} redraws/s, {st['meshes_per_s']} meshes/s at grid {st['resolution']}")
     return 0

@@ -66,7 +66,7 @@ def _bands(text: str) -> tuple[float, ...]:
 def run(args: argparse.Namespace) -> int:
     from runtime.surface import SurfaceConfig
     from training.evaluate.metrics import MetricsConfig, body_band_keys
-    from training.evaluate.run import HEADLINE, EvalConfig, evaluate
+    from training.evaluate.run import HEADLINE, MESH_INDEX, EvalConfig, evaluate
     from runtime.fileio import check_writable, save_json
     for path in (args.out, args.preview):  # before the evaluation, so a bad path loses none of it
         if path is not None:
@@ -112,6 +112,10 @@ def run(args: argparse.Namespace) -> int:
                      + "; ".join(f"{label} {v:.2f} mm ({100 * sh:.0f} %)" for label, v, sh in bands))
     if "preview_png" in res:
         lines.append(f"  preview: {res['preview_png']}")
+    if args.mesh_dir is not None:
+        lines.append(f"  meshes: {args.mesh_dir} ({res['frames']} PLY, listed in {args.mesh_dir / MESH_INDEX})")
+    if args.out:
+        lines.append(f"  report: {args.out}")
     emit(res, args.json, "\n".join(lines))
     return 0
 

@@ -27,7 +27,7 @@ def add_parser(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.out.exists() and not args.force:
-        raise UsageError(f"{args.out} exists (use --force to overwrite)")
+        raise UsageError(f"{args.out} exists (--force to overwrite, or --out elsewhere)")
     from training.export.profile import ExportError, reexport_profile
     try:
         r = reexport_profile(args.run, args.like, args.out, command=args.command_line, body_path=args.body)

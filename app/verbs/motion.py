@@ -193,7 +193,7 @@ def run_convert(args: argparse.Namespace) -> int:
     if args.out.suffix.lower() != ".npz":
         raise UsageError(f"--out {args.out}: expected a .npz file (an AMASS-style archive)")
     if args.out.is_file() and not args.force:  # what is not a file is refused by name when written
-        raise UsageError(f"{args.out} exists (use --force to overwrite)")
+        raise UsageError(f"{args.out} exists (--force to overwrite, or --out elsewhere)")
     body, seq = _open(args, fps=args.fps)
     joints = None
     if args.with_joints:  # a few thousand frames at a time: the memory is that of the joints

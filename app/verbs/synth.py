@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 from pathlib import Path
 
 from app.verbs.common import UsageError, add_json_flag, bounded, emit, image_path
@@ -82,10 +83,17 @@ def run(args: argparse.Namespace) -> int:
                                  spread=DEFAULT_SPREAD if args.spread is None else args.spread)
         sequences.update(col.sequences)
     from training.data.synth.run import plan_frames
-    if not plan_frames(sequences, args.frames, args.every, args.start):
+    planned = plan_frames(sequences, args.frames, args.every, args.start)
+    if not planned:
         longest = max(q.num_frames for q in sequences.values())
         raise UsageError(f"--start {args.start}: past the end of every motion (the longest has {longest} frames); "
                          "nothing to make")
+    if not args.json:  # a plain --out DIR makes every frame of the walk: say so before the minutes it takes
+        which = "every frame" if args.every == 1 else f"one frame in {args.every}"
+        cap = f", at most {args.frames} a sequence" if args.frames else ""
+        fewer = "; --every K and --frames N make fewer" if len(planned) > 200 else ""
+        print(f"ngif synth: {len(planned)} scans planned ({len(sequences)} sequence{'s' * (len(sequences) != 1)}, "
+              f"{which}{cap}; a few seconds each{fewer})", file=sys.stderr)
     scanner = ScannerConfig(resolution=args.resolution / 1000, noise=args.noise / 1000, holes=not args.no_holes,
                             uneven=args.uneven, seed=args.seed)
     summary = synthesize(subject, body, sequences, args.out, frames=args.frames, every=args.every,

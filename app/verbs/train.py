@@ -19,7 +19,9 @@ def add_parser(sub) -> None:
     p.add_argument("--data", type=Path, action="append", metavar="DIR", help="dataset folder; repeat for several")
     p.add_argument("--out", type=Path, metavar="PROFILE.ngif", help="the profile to write")
     p.add_argument("--config", default=None, metavar="FILE|PRESET",
-                   help="JSON settings over the defaults, or a preset: ablation-nearest-weights, "
+                   help="JSON settings over the defaults, or a preset: default (the settings in code: the paper's "
+                        "f_w, the bundled default profile's recipe), quick (a few minutes: to try the whole "
+                        "pipeline, not for use), ablation-nearest-weights, "
                         "ablation-no-displacement (the paper's Table 2 ablations, same step budget), "
                         "residual-skinning (f_w refines the nearest body vertex's weights: more accurate on the "
                         "default subject, above all on wide poses, slower at run time; the bundled residual "

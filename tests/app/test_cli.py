@@ -229,7 +229,7 @@ def test_motion_convert_keeps_an_existing_file_without_force(tmp_path, capsys):
     out = tmp_path / "c.npz"
     out.write_bytes(b"mine")
     assert main(["motion", "convert", "default", "--out", str(out)]) == 2
-    assert f"{out} exists (use --force to overwrite)" in capsys.readouterr().err and out.read_bytes() == b"mine"
+    assert f"{out} exists (--force to overwrite, or --out elsewhere)" in capsys.readouterr().err and out.read_bytes() == b"mine"
     assert main(["motion", "convert", "default", "--out", str(out), "--force"]) == 0 and out.stat().st_size > 1000
     assert main(["motion", "convert", "default", "--out", str(tmp_path / "c.txt")]) == 2
     assert "expected a .npz file" in capsys.readouterr().err and not (tmp_path / "c.txt").exists()

@@ -531,3 +531,26 @@ def test_an_interrupted_run_says_what_it_keeps_and_how_to_go_on(tiny_data, tmp_p
     assert again.startswith("ngif train --data") and again.endswith(" --resume")
     monkeypatch.setattr(loop.Trainer, "train_step", real_step)
     assert main(again.split(" ")[1:]) == 0 and json.loads(capsys.readouterr().out)["steps_this_run"] == 6
+
+
+def test_a_seeded_hold_out_leaves_every_data_folder_something_to_train_on():
+    """A new user's walk, its own --data folder of one sequence, was drawn for validation beside two
+    random sequences, so the profile never saw a walk. The draw gives a folder it empties one of its
+    sequences back (another folder's in its place); a draw that empties none is as it was, so the
+    bundled profiles' held-out sequences are the same."""
+    import numpy as np
+
+    from training.train.data import split_sequences
+    names = ["walk/cmu_12_01_walk", "rand/random_000", "rand/random_001"]
+    for seed in range(30):
+        train, val = split_sequences(names, (), 0.34, seed)
+        assert "walk/cmu_12_01_walk" in train and len(val) == 1 and val[0].startswith("rand/"), (seed, val)
+    many = ["walk/w"] + [f"a/r{i:02d}" for i in range(40)] + [f"b/r{i:02d}" for i in range(40)]
+    for seed in range(30):
+        plain = sorted(np.random.default_rng(seed).choice(sorted(many), size=8, replace=False).tolist())
+        val = split_sequences(many, (), 0.1, seed)[1]
+        assert val == plain if "walk/w" not in plain else ("walk/w" not in val and len(val) == 8)
+    # a single folder (no prefixes), or every folder of one sequence: as drawn
+    assert split_sequences(["x", "y"], (), 0.5, 0)[1] in (["x"], ["y"])
+    assert len(split_sequences(["a/x", "b/y"], (), 0.5, 0)[1]) == 1
+    assert split_sequences(names, ("walk/cmu_12_01_walk",), 0.1, 0)[1] == ["walk/cmu_12_01_walk"]  # asked for

@@ -282,11 +282,26 @@ def multi_subject(base: TrainConfig | None = None, num_betas: int = 10) -> Train
     return replace(base, model=replace(base.model, num_betas=num_betas), stages=stages)
 
 
-PRESETS = {"default": TrainConfig, "ablation-nearest-weights": ablation_nearest_weights,
+def quick(base: TrainConfig | None = None) -> TrainConfig:
+    """A few minutes on two cores, to try the whole pipeline (``ngif synth`` -> ``ngif train`` ->
+    ``ngif eval`` / ``ngif preview``) on a small dataset: a tenth of ``base``'s steps in every stage
+    and a quarter of its samples per scan, the same networks (so the profile runs at the runtime's
+    usual speed). Its surface is rough (about a centimetre off on held-out poses, where the default
+    recipe is a millimetre off): not for use."""
+    from dataclasses import replace
+    base = base or TrainConfig()
+    stages = tuple(replace(s, steps=max(100, s.steps // 10), hold_steps=s.hold_steps // 10) for s in base.stages)
+    sampling = replace(base.sampling, surface=base.sampling.surface // 4, per_sigma=base.sampling.per_sigma // 4,
+                       uniform=base.sampling.uniform // 4)
+    return replace(base, stages=stages, sampling=sampling)
+
+
+PRESETS = {"default": TrainConfig, "quick": quick, "ablation-nearest-weights": ablation_nearest_weights,
            "ablation-no-displacement": ablation_no_displacement, "residual-skinning": residual_skinning,
            "residual-no-displacement": residual_no_displacement, "residual-contact": residual_contact,
            "multi-subject": multi_subject}
-"""Named configurations ``--config NAME`` takes: the default (the paper's f_w), the paper's Table 2
+"""Named configurations ``--config NAME`` takes: the default (the paper's f_w), ``quick`` (a few
+minutes, to try the pipeline), the paper's Table 2
 ablations and the residual f_w derived from it (so their step budgets follow the default's); the
 bundled residual profile is ``residual-skinning``, its ablation (b) ``residual-no-displacement``
 (its (a) is ``ablation-nearest-weights``, which has no f_w to differ in)."""

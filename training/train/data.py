@@ -406,9 +406,35 @@ class SampleBank:
                      **self._contact_fields(contact))
 
 
+def _keep_every_folder(names: list[str], val: list[str], rng: np.random.Generator) -> list[str]:
+    """A seeded draw of validation sequences that held out every sequence of one ``--data`` folder
+    (``folder/sequence`` names; a walk given as its own folder, a single sequence), with one of that
+    folder's sequences given back to training and, in its place, one of another folder that keeps
+    some for training; the draw as it was when no folder was emptied (so splits made before stay)."""
+    def folder(n: str) -> str:
+        return n.split("/", 1)[0] if "/" in n else ""
+    groups: dict[str, list[str]] = {}
+    for n in names:
+        groups.setdefault(folder(n), []).append(n)
+    if len(groups) < 2:
+        return val
+    val = list(val)
+    for g in sorted(groups):
+        if all(n in val for n in groups[g]):
+            spare = [n for h, ns in sorted(groups.items()) if h != g and sum(x not in val for x in ns) >= 2
+                     for n in ns if n not in val]
+            if not spare:
+                break
+            val.remove(sorted(groups[g])[-1])
+            val.append(str(rng.choice(spare)))
+    return sorted(val)
+
+
 def split_sequences(sequences: list[str], held_out: tuple[str, ...], fraction: float, seed: int
                     ) -> tuple[list[str], list[str]]:
-    """(training, validation) sequence names: whole sequences, ``held_out`` if given, else a seeded draw."""
+    """(training, validation) sequence names: whole sequences, ``held_out`` if given, else a seeded
+    draw that leaves each ``--data`` folder some sequence to train on where it can (a folder of one
+    sequence, drawn, went untrained: a new user's walk)."""
     names = sorted(set(sequences))
     if held_out:
         unknown = sorted(set(held_out) - set(names))
@@ -417,7 +443,9 @@ def split_sequences(sequences: list[str], held_out: tuple[str, ...], fraction: f
         val = sorted(held_out)
     elif len(names) >= 2 and fraction > 0:
         k = min(len(names) - 1, max(1, int(round(fraction * len(names)))))
-        val = sorted(np.random.default_rng(seed).choice(names, size=k, replace=False).tolist())
+        rng = np.random.default_rng(seed)
+        val = sorted(rng.choice(names, size=k, replace=False).tolist())
+        val = _keep_every_folder(names, val, rng)
     else:
         val = []
     train = [n for n in names if n not in val]
