@@ -181,7 +181,7 @@ class Arrival:
     """:func:`monotonic` when it was offered, seconds (the start of pose-to-mesh latency)."""
 
 
-SENDER_WINDOW = 2.0
+SENDER_WINDOW = 0.5
 """Seconds within which a sender's last pose counts it in ``LiveStats.senders``."""
 MAX_SENDERS_COUNTED = 64
 """Senders a mailbox remembers for ``LiveStats.senders`` (the ones heard from longest ago are forgotten)."""
@@ -258,6 +258,13 @@ class PoseMailbox:
         while len(self._peers) > MAX_SENDERS_COUNTED:
             del self._peers[next(iter(self._peers))]
         self.stats.senders = sum(now - t <= SENDER_WINDOW for t in self._peers.values())
+
+    def forget_sender(self, peer: str) -> None:
+        """``peer`` has gone (a TCP peer closed): not counted in ``stats.senders`` any longer."""
+        with self._lock:
+            if self._peers.pop(peer, None) is not None:
+                now = monotonic()
+                self.stats.senders = sum(now - t <= SENDER_WINDOW for t in self._peers.values())
 
     def latest(self) -> PoseFrame | None:
         with self._lock:

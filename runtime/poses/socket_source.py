@@ -514,6 +514,7 @@ class SocketPoseSource(LiveSource):
             sel.unregister(conn)
             self._peers.pop(conn, None)
             conn.close()
+            self.box.forget_sender(stream.peer)  # gone: a sender that reconnects is one sender, not two
 
 
 def _peer_name(addr) -> str:

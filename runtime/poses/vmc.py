@@ -161,19 +161,16 @@ def rest_corrections(rest_joints: np.ndarray) -> np.ndarray:
 
 
 MAX_SENDERS = 16
-"""Senders whose avatars a receiver keeps apart at once; a new one beyond them takes the place of the
-one heard from longest ago (which starts afresh if it comes back)."""
+"""Senders whose framing a receiver learns apart at once; a new one beyond them takes the place of the
+one heard from longest ago (which learns its framing afresh if it comes back). Only a datagram that
+moves a bone or the root makes a sender known: markers alone (OK, T) or bones SMPL has no joint for
+push no sender out."""
 
 
 class _Sender:
-    """One sender's avatar as its datagrams left it, and how its frames are framed."""
+    """How one sender's frames are framed, and its clock."""
 
     def __init__(self) -> None:
-        self.bone_len = np.zeros(NUM_JOINTS)  # each bone's local position's length, as last sent
-        self.local = np.tile([1.0, 0, 0, 0], (NUM_JOINTS, 1))  # (24, 4) local quats, ours
-        self.root_q = np.array([1.0, 0, 0, 0])
-        self.root_p = np.zeros(3)
-        self.hips_p = np.zeros(3)
         self.pending: set[str] = set()  # what moved since the last pose: "root" and SMPL joint names
         self.frame: set[str] = set()  # what moved in the frame being gathered
         self.expected: set[str] | None = None  # what a whole frame of this sender moves (None: not learnt yet)
@@ -184,11 +181,11 @@ class _Sender:
 class VmcReceiver:
     """VMC datagrams in, poses out (into ``box``): the protocol without the socket.
 
-    Each sender (address and port) has an avatar of its own: two tools sending to one port, or a
-    sender restarted on a new port while the old one still sends, each give whole poses of their
-    own avatar (one receiver's bones and frames, shared, tore every pose between them), counted in
-    ``LiveStats.senders``; the newest pose wins as ever (they alternate, or the sender whose clock
-    runs ahead wins). Send from one.
+    The bones of every sender drive one avatar, as VMC receivers apply them (a tool sending the
+    hands beside one sending the body), but each sender's frames are learnt apart (address and
+    port): the frames of one, learnt from a stream that interleaved another's datagrams, came out
+    torn, and the hands' sender's datagrams a pose each. Two tools sending a whole body each still
+    mix their bones (``LiveStats.senders`` counts the senders: send from one).
 
     ``pelvis_rest`` (3,) is the body's rest pelvis joint, used to turn the hips' world position
     into SMPL's root translation; ``rest_joints`` (24, 3) the body's rest joints, whose limbs'
@@ -204,19 +201,25 @@ class VmcReceiver:
         # the body's thigh + shin (VmcConfig.scale_translation; None: the sender's metres as they are)
         self._body_leg = leg_length(np.asarray(rest_joints, dtype=np.float64).reshape(NUM_JOINTS, 3)) \
             if rest_joints is not None and scale_translation else None
+        self._bone_len = np.zeros(NUM_JOINTS)  # each bone's local position's length, as last sent
         self._lock = threading.Lock()
-        self._senders: dict[str, _Sender] = {}  # by peer, the one heard from longest ago first
-        self._last: _Sender | None = None  # the sender of the last datagram
+        self._local = np.tile([1.0, 0, 0, 0], (NUM_JOINTS, 1))  # (24, 4) local quats, ours
+        self._root_q = np.array([1.0, 0, 0, 0])
+        self._root_p = np.zeros(3)
+        self._hips_p = np.zeros(3)
+        self._senders: dict[str, _Sender] = {}  # each sender's framing, the one heard from longest ago first
 
-    def _sender(self, peer: str) -> _Sender:
-        """``peer``'s avatar (new for a new peer), as the one heard from last (under the lock)."""
+    def _sender(self, peer: str, moves: bool) -> _Sender | None:
+        """``peer``'s framing, as the one heard from last (under the lock); a new one only for a
+        datagram that ``moves`` something (else None)."""
         s = self._senders.pop(peer, None)
         if s is None:
+            if not moves:
+                return None
             s = _Sender()
             while len(self._senders) >= MAX_SENDERS:
                 del self._senders[next(iter(self._senders))]
         self._senders[peer] = s
-        self._last = s
         return s
 
     def handle_datagram(self, data: bytes, peer: str) -> None:
@@ -256,23 +259,25 @@ class VmcReceiver:
                     updates.append(u)
         with self._lock:
             now = monotonic()
-            s = self._sender(peer)
+            s = self._sender(peer, bool(updates))
+            if s is None:  # markers (or bones SMPL has none of) from a sender that never moved a bone
+                return
             keys = {k for k, _, _ in updates}
             poses = []
             if keys & s.frame:  # a new frame begins: the one gathered was all there was of it
                 s.expected, s.frame = set(s.frame), set()
                 if s.pending:
-                    poses.append(self._take(s, now))
+                    self._publish(s, now, poses)
             if t is not None:
                 s.last_t = (t, now)
             for key, pos, q in updates:
                 if key == "root":
-                    s.root_p, s.root_q = pos, q
+                    self._root_p, self._root_q = pos, q
                 else:
-                    s.local[JOINT_INDEX[key]] = q
-                    s.bone_len[JOINT_INDEX[key]] = np.linalg.norm(pos)
+                    self._local[JOINT_INDEX[key]] = q
+                    self._bone_len[JOINT_INDEX[key]] = np.linalg.norm(pos)
                     if key == "pelvis":
-                        s.hips_p = pos
+                        self._hips_p = pos
             s.pending |= keys
             s.frame |= keys
             if t is not None and s.pending:
@@ -280,9 +285,16 @@ class VmcReceiver:
             if s.pending and (s.expected is None or s.frame >= s.expected):
                 if s.expected is not None:  # the frame is whole: the next datagram begins another
                     s.frame = set()
-                poses.append(self._take(s, now))
+                self._publish(s, now, poses)
         for pose in poses:
             self.box.offer(pose, peer)
+
+    def _publish(self, s: _Sender, now: float, poses: list[PoseFrame]) -> None:
+        """Sender ``s``'s frame is whole: the avatar's pose into ``poses`` (under the lock). Another
+        sender halfway through a frame of its own then has its bones half new in it, until its own
+        end publishes the avatar whole, a millisecond or two later; holding the pose back instead let
+        a peer that never ends a frame hold back every other sender's poses."""
+        poses.append(self._take(s, now))
 
     def _parse(self, peer: str, address: str, args: list) -> tuple[str, np.ndarray, np.ndarray] | None:
         """A Root or Bone message -> (key, position, unit quaternion), ours; None for a bone SMPL has
@@ -316,7 +328,8 @@ class VmcReceiver:
         return a
 
     def _take(self, s: _Sender, now: float) -> PoseFrame:
-        """Sender ``s``'s pose as it stands (under the lock), and its pending moves cleared. Stamped with the
+        """The pose as it stands (under the lock), at the end of sender ``s``'s frame, and its pending
+        moves cleared. Stamped with the
         frame's /VMC/Ext/T; a frame without one (T on a status period) with the sender's clock
         carried on from its last T, so one stream keeps one clock; a stream that never sent T with
         the time it came."""
@@ -327,26 +340,24 @@ class VmcReceiver:
         else:
             t = now
         s.pending, s.frame_t = set(), None
-        local = s.local.copy()
-        local[0] = quaternion_multiply(s.root_q, local[0])
-        pelvis_world = s.root_p + quaternion_to_matrix(s.root_q) @ s.hips_p
+        local = self._local.copy()
+        local[0] = quaternion_multiply(self._root_q, local[0])
+        pelvis_world = self._root_p + quaternion_to_matrix(self._root_q) @ self._hips_p
         if self._correct is None:
             pose = quaternion_to_axis_angle(local).reshape(-1)
         else:
             pose = self._corrected(quaternion_to_matrix(local))
-        return PoseFrame(pose=pose, trans=self.translation_scale(s) * pelvis_world - self.pelvis_rest, t=t)
+        return PoseFrame(pose=pose, trans=self.translation_scale() * pelvis_world - self.pelvis_rest, t=t)
 
-    def translation_scale(self, sender: _Sender | None = None) -> float:
+    def translation_scale(self) -> float:
         """The body's leg length over the sender's avatar's (thigh + shin: the LowerLeg and Foot
         bones' local positions, each leg that has both, averaged), by which the hips' position is
         scaled; 1 where off, where those bones have not come with positions, or where the ratio is
-        beyond 4 either way (positions that are not an avatar's bones). ``sender``: the sender of
-        the last datagram when None."""
-        sender = sender or self._last
-        if self._body_leg is None or sender is None:
+        beyond 4 either way (positions that are not an avatar's bones)."""
+        if self._body_leg is None:
             return 1.0
         # a bone's local position is the segment from its parent: the knee's the thigh, the ankle's the shin
-        segments = [sender.bone_len[list(chain[1:])] for chain in LEG_CHAINS]
+        segments = [self._bone_len[list(chain[1:])] for chain in LEG_CHAINS]
         sides = [float(s.sum()) for s in segments if s.min() > 0.01]
         if not sides:
             return 1.0

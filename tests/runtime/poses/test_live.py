@@ -785,38 +785,76 @@ def test_a_vmc_frame_in_several_datagrams_is_one_whole_pose(framing):
     assert r.box.snapshot()["restarts"] <= 1  # from our clock to the sender's, at its first T
 
 
-def test_two_vmc_senders_on_one_port_each_give_whole_poses_of_their_own():
-    """Two tools sending to one port (or a sender restarted on a new port while the old one still
-    sends), their datagrams interleaved: one receiver's bones and frame boundaries, shared, tore
-    every pose between the two avatars. Each sender has its own avatar now; each pose is one
-    sender's whole frame, and the stats say two senders are sending."""
+def _hands_bundle(j: int) -> bytes:
+    """A second tool's datagram: both hands (MiddleProximal, SMPL's hand joints) turned 3 degrees a step."""
+    from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
+    from pythonosc.osc_message_builder import build_msg
+    a = np.radians(3.0 * j) / 2
+    b = OscBundleBuilder(IMMEDIATELY)
+    for name in ("LeftMiddleProximal", "RightMiddleProximal"):
+        b.add_content(build_msg("/VMC/Ext/Bone/Pos", [name, 0.0, 0.05, 0.0, 0.0, float(np.sin(a)), 0.0, float(np.cos(a))]))
+    b.add_content(build_msg("/VMC/Ext/OK", [1]))
+    return b.build().dgram
+
+
+def _with_hands(bundle: bytes) -> bytes:
+    """A VMC bundle with both MiddleProximal bones at rest added (the body's sender moves the hands too)."""
+    from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
+    from pythonosc.osc_message_builder import build_msg
+    from pythonosc.osc_packet import OscPacket
+    b = OscBundleBuilder(IMMEDIATELY)
+    for timed in OscPacket(bundle).messages:
+        b.add_content(timed.message)
+    for name in ("LeftMiddleProximal", "RightMiddleProximal"):
+        b.add_content(build_msg("/VMC/Ext/Bone/Pos", [name, 0.0, 0.05, 0.0, 0.0, 0.0, 0.0, 1.0]))
+    return b.build().dgram
+
+
+@pytest.mark.parametrize("markers_only, body_hands", [(0, False), (16, False), (0, True)])
+def test_a_body_sender_and_a_hands_sender_give_whole_poses_of_one_avatar(markers_only, body_hands):
+    """Two tools on one port, one sending the body (three bundles a frame), one the hands between
+    them or between frames: the bones of both drive one avatar, as VMC receivers apply them, but one
+    stream's framing, learnt from both, tore the poses. Each sender's frames are learnt apart now:
+    after each frame of the body the newest pose (the one the frame loop takes) holds that whole
+    frame, with the hands as last sent, and the stats say two senders send. Peers sending markers
+    alone (OK) push no sender's framing out (16 of them did). ``body_hands``: the body's sender moves
+    the hands too (VMC tools send every bone), which the hands' sender then overrides."""
     pytest.importorskip("pythonosc")
+    from pythonosc.osc_message_builder import build_msg
     from runtime.poses.vmc import VmcReceiver
     from runtime.skeleton import JOINT_INDEX
     r = VmcReceiver(np.zeros(3))
-    got = []
+    ok = build_msg("/VMC/Ext/OK", [1]).dgram
+    got, hands_sent = [], 0
     for k in range(30):
-        a, b = _vmc_frame(k, "vmcapp"), _vmc_frame(k + 60, "vmcapp")  # b: 2 s ahead on its clock, 120 deg on
-        for da, db in zip(a, b):
-            r.handle_datagram(da, "10.0.0.1:5000")
-            r.handle_datagram(db, "10.0.0.2:5000")
-        if k > 0:  # frame 0: datagram by datagram, before each stream's frames are known
-            got += r.box.drain()
-        else:
-            r.box.drain()
-    assert len(got) == 2 * 29
-    for f in got:
+        frame = _vmc_frame(k, "vmcapp")
+        if body_hands:  # the body's own hands at rest, in its first bundle
+            frame[0] = _with_hands(frame[0])
+        for i, d in enumerate(frame):
+            r.handle_datagram(d, "10.0.0.1:5000")
+            for m in range(markers_only):
+                r.handle_datagram(ok, f"10.0.0.9:{6000 + m}")
+            if i == k % 3:  # the hands mid-frame (after the first or second bundle) or after the frame
+                hands_sent += 1
+                r.handle_datagram(_hands_bundle(hands_sent), "10.0.0.2:5001")
+        poses = r.box.drain()
+        if k > 0:  # frame 0: datagram by datagram, before the body's frames are known
+            assert poses, k
+            got.append((k, poses[-1]))
+    for k, f in got:
         hip = np.linalg.norm(f.pose[3 * JOINT_INDEX["left_hip"]:][:3])
         arm = np.linalg.norm(f.pose[3 * JOINT_INDEX["right_shoulder"]:][:3])
-        assert hip == pytest.approx(arm, abs=1e-6), (f.t, hip, arm)  # one sender's bones, never both
-        k = round(np.degrees(hip) / 2)
-        assert f.trans[2] == pytest.approx(0.01 * k, abs=1e-6)  # with that sender's root
-    assert r.box.snapshot()["senders"] == 2
+        assert hip == pytest.approx(arm, abs=1e-6), (f.t, hip, arm)  # one whole frame of the body
+        assert round(np.degrees(hip) / 2) == k and f.trans[2] == pytest.approx(0.01 * k, abs=1e-6)  # this frame
+        hand = np.degrees(np.linalg.norm(f.pose[3 * JOINT_INDEX["left_hand"]:][:3]))
+        assert hand == pytest.approx(3.0 * (k + 1), abs=1e-3)  # the hands as last sent (once a frame)
+    assert len(got) == 29 and r.box.snapshot()["senders"] == 2
 
 
-def test_the_mailbox_counts_the_senders_of_the_last_two_seconds(monkeypatch):
-    """``senders``: the peers whose poses came within 2 s of the last pose, on any live source (the
-    native protocol's peers too), so a listener can say that two senders are mixing their poses."""
+def test_the_mailbox_counts_the_senders_of_the_last_half_second(monkeypatch):
+    """``senders``: the peers whose poses came within 0.5 s of the last pose, on any live source (the
+    native protocol's peers too), so a listener can say that two senders are mixing their poses; a
+    TCP peer that closed is forgotten at once (a sender reconnecting is not two)."""
     import runtime.poses.live as live
     from runtime.poses.frame import PoseFrame
     now = [100.0]
@@ -828,7 +866,18 @@ def test_the_mailbox_counts_the_senders_of_the_last_two_seconds(monkeypatch):
     box.offer(pose(1.1), "127.0.0.1:5001")
     box.offer(pose(1.2), "127.0.0.1:5000")
     assert box.snapshot()["senders"] == 2
-    now[0] += 2.5  # the second sender has gone quiet
+    now[0] += 0.3
+    box.offer(pose(1.5), "127.0.0.1:5000")
+    assert box.snapshot()["senders"] == 2
+    now[0] += 0.3  # the second sender has gone quiet
+    box.offer(pose(1.8), "127.0.0.1:5000")
+    assert box.snapshot()["senders"] == 1
+    box.offer(pose(1.9), "127.0.0.1:5002")
+    assert box.snapshot()["senders"] == 2
+    box.forget_sender("127.0.0.1:5002")  # it closed
+    assert box.snapshot()["senders"] == 1
+    box.forget_sender("127.0.0.1:7777")  # one never seen: nothing
+    now[0] += 2.0
     box.offer(pose(3.7), "127.0.0.1:5000")
     assert box.snapshot()["senders"] == 1
     for k in range(200):  # many peers: a bounded memory of them
