@@ -103,14 +103,23 @@ LONGER_POSES = {156: "SMPL-H", 165: "SMPL-X"}
 
 
 def _flat(value: Any, name: str) -> Any:
-    """A list of lists (numpy's ``tolist()`` of (24, 3), (1, 72), (23, 3)...) as one flat list; anything
-    else as it is. One level of nesting: rows of numbers, all of one length."""
+    """A list of lists (numpy's ``tolist()`` of (24, 3), (23, 3), and of a batch of one, (1, 72),
+    (1, 156), (1, 24, 3), (1, 10)...) as one flat list; anything else as it is. Rows of numbers, all
+    of one length, after a batch of one is unwrapped."""
+    for _ in range(2):  # a batch of one: [[...]], [[[x, y, z], ...]]
+        if isinstance(value, (list, tuple)) and len(value) == 1 and isinstance(value[0], (list, tuple)) \
+                and value[0] and isinstance(value[0][0], (list, tuple, int, float)):
+            value = value[0]
     if not (isinstance(value, (list, tuple)) and value and all(isinstance(r, (list, tuple)) for r in value)):
         return value
-    if len(value) > 64 or len({len(r) for r in value}) > 1 or \
-            any(len(r) > POSE_DIM or any(isinstance(x, (list, tuple)) for x in r) for r in value):
+    if any(isinstance(x, (list, tuple)) for r in value for x in r):
+        nested = all(isinstance(x, (list, tuple)) and len(x) == 3 for r in value for x in r) and \
+            all(len(r) == 3 for r in value)
+        raise MessageError("malformed", f"{name}: " + ("rotation matrices are not taken (axis-angle: 3 numbers a "
+                                                        "joint)" if nested else "nested deeper than rows of numbers"))
+    if len(value) > 64 or len({len(r) for r in value}) > 1:
         raise MessageError("malformed", f"{name}: expected numbers, or rows of numbers of one length (axis-angle: "
-                                        "24 rows of 3; rotation matrices are not taken)")
+                                        "24 rows of 3)")
     return [x for r in value for x in r]
 
 
@@ -118,7 +127,7 @@ def _pose(msg: dict) -> np.ndarray:
     """The message's (72,) SMPL pose: ``pose`` (72 numbers, 24 rows of 3, or an SMPL-X/SMPL-H body of
     22 joints, 66 numbers, whose hands stay at rest; a whole SMPL-H or SMPL-X pose gives its body), or
     ``global_orient`` (3) + ``body_pose`` (69 or 63), as SMPL's and SMPL-X's own code name them."""
-    if "pose" in msg:
+    if msg.get("pose") is not None:
         name, value = "pose", _flat(msg["pose"], "pose")
     else:
         go, bp = _flat(msg["global_orient"], "global_orient"), _flat(msg["body_pose"], "body_pose")
@@ -149,14 +158,16 @@ def frame_from_message(msg: Any, now: float) -> PoseFrame:
         raise MessageError("malformed", f"expected an object, got {type(msg).__name__}")
     if any(isinstance(k, bytes) for k in msg):  # msgpack keys packed as binary (Python bytes with use_bin_type)
         msg = {k.decode("utf-8", "replace") if isinstance(k, bytes) else k: v for k, v in msg.items()}
-    if "pose" not in msg and not ("global_orient" in msg and "body_pose" in msg):
+    if msg.get("pose") is None and not ("global_orient" in msg and "body_pose" in msg):
         keys = ", ".join(repr(k)[:20] for k in list(msg)[:5]) + (", ..." if len(msg) > 5 else "")
         raise MessageError("malformed", "missing 'pose' (or 'global_orient' + 'body_pose')"
                            + (f" (keys: {keys})" if msg else " (an empty object)"))
     pose = _pose(msg)
-    key = "trans" if "trans" in msg or "transl" not in msg else "transl"
-    trans = _numbers(_flat(msg.get(key, [0.0, 0.0, 0.0]), key), key, 3, max_abs=MAX_DISTANCE)
-    betas = _numbers(msg["betas"], "betas", None, MAX_BETAS, max_abs=MAX_BETA) if msg.get("betas") is not None else None
+    key = "trans" if msg.get("trans") is not None or msg.get("transl") is None else "transl"
+    trans = _numbers(_flat(msg.get(key) if msg.get(key) is not None else [0.0, 0.0, 0.0], key), key, 3,
+                     max_abs=MAX_DISTANCE)
+    betas = _numbers(_flat(msg["betas"], "betas"), "betas", None, MAX_BETAS, max_abs=MAX_BETA) \
+        if msg.get("betas") is not None else None
     t = msg.get("t", now)
     if not is_number(t):
         raise MessageError("malformed", "t: expected a number (seconds)")

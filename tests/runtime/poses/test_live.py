@@ -110,18 +110,23 @@ _BODY = np.r_[_P[:66], np.zeros(6)]  # the 22 body joints, SMPL's hands at rest
     ({"pose": _P[:66].tolist()}, _BODY),  # SMPL-X / SMPL-H body
     ({"pose": _P[:66].tolist() + [0.5] * 90}, _BODY),  # a whole SMPL-H pose: its body
     ({"pose": _P[:66].tolist() + [0.5] * 99}, _BODY),  # a whole SMPL-X pose
+    ({"pose": [_P[:66].tolist() + [0.5] * 90]}, _BODY),  # a batch of one: (1, 156)
+    ({"pose": [_P.reshape(24, 3).tolist()]}, _P),  # (1, 24, 3)
+    ({"pose": None, "global_orient": _P[:3].tolist(), "body_pose": _P[3:].tolist()}, _P),  # a null pose beside them
 ])
 def test_a_pose_message_takes_the_shapes_smpl_tools_send(msg, want):
     """Senders built on SMPL or SMPL-X code send (24, 3) rows, global_orient + body_pose, or the 22
     body joints SMPL-X and SMPL-H share; each was refused as "expected 72 numbers" before, and
     ``transl`` (SMPL's own name) was ignored, so the body stood still."""
     from runtime.poses.live import frame_from_message
-    f = frame_from_message({**msg, "transl": [[0.5, 1.0, 2.0]]}, 0.0)
-    assert np.array_equal(f.pose, want) and f.trans.tolist() == [0.5, 1.0, 2.0]
+    f = frame_from_message({**msg, "trans": None, "transl": [[0.5, 1.0, 2.0]], "betas": [[0.25] * 10]}, 0.0)
+    assert np.array_equal(f.pose, want) and f.trans.tolist() == [0.5, 1.0, 2.0] and f.betas.tolist() == [0.25] * 10
 
 
 @pytest.mark.parametrize("msg, match", [
     ({"pose": np.tile(np.eye(3), (24, 1, 1)).tolist()}, "rotation matrices are not taken"),
+    ({"pose": [np.tile(np.eye(3), (24, 1, 1)).tolist()]}, "rotation matrices are not taken"),  # a batch of one
+    ({"pose": [_P.tolist(), _P.tolist()]}, "got 144"),  # a batch of two: which pose?
     ({"pose": [[0.0, 0.0, 0.0]] * 23 + [[0.0, 0.0]]}, "rows of numbers of one length"),
     ({"pose": [0.0] * 71}, r"expected 72 numbers \(24 joints' axis-angle\) or 66 \(22 body joints\), got 71"),
     ({"global_orient": [0.0, 0.0], "body_pose": [0.0] * 69}, "global_orient: expected 3 numbers"),
