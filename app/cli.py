@@ -119,6 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         return 130
     args.command_line = "ngif " + " ".join(argv)  # recorded in what the verbs write
+    args.argv = list(argv)  # the words as given (a command to print for a shell: shlex.join)
     verb = _verb_name(args)
     _plain_warnings(verb)
     handlers = _stop_on_terminate()

@@ -33,7 +33,8 @@ def add_parser(sub) -> None:
                    help="one setting over the file, e.g. --set model.sdf_net.width=256 --set stages.2.steps=8000")
     p.add_argument("--resume", action="store_true",
                    help="continue from the last checkpoint in the work folder, with the settings it was trained with "
-                        "(without --config and --set; with them, they must be the run's own)")
+                        "(--set over them: the machine's, such as device or threads; the model and schedule must "
+                        "stay the run's)")
     p.add_argument("--force", action="store_true",
                    help="train afresh over an existing profile (its work folder's checkpoint and log are set aside "
                         "as previous_*)")
@@ -55,20 +56,23 @@ def add_parser(sub) -> None:
 
 
 def _said_interrupted(args: argparse.Namespace, work: Path) -> None:
-    """A stopped run's note: the checkpoint it keeps and the command that continues it."""
+    """A stopped run's note: the checkpoint it keeps and the command, quoted for a shell, that
+    continues it (or, before its first checkpoint, the command that starts it again)."""
+    import shlex
+
     from training.train.loop import CHECKPOINT, read_checkpoint_meta
     try:
         step = read_checkpoint_meta(work / CHECKPOINT).get("step", "?")
     except Exception:  # noqa: BLE001  (none yet, or one being written when the run was stopped)
         step = None
-    again = getattr(args, "command_line", "") or f"ngif train --data {args.data[0]} --out {args.out}"
-    again = " ".join(t for t in again.split(" ") if t != "--force") + ("" if args.resume else " --resume")
-    if step is None:
+    words = ["ngif", *(getattr(args, "argv", None) or ["train", "--data", str(args.data[0]), "--out", str(args.out)])]
+    if step is None:  # as it was typed: a --force run has no checkpoint of its own to resume yet
         print(f"ngif train: interrupted before its first checkpoint (the samples made are kept in the cache); "
-              f"`{again}` starts it again", file=sys.stderr)
-    else:
-        print(f"ngif train: interrupted; its checkpoint at step {step} is kept in {work}: `{again}` continues "
-              "from there", file=sys.stderr)
+              f"`{shlex.join(words)}` starts it again", file=sys.stderr)
+    else:  # its own checkpoint now: resumed, not trained afresh over it
+        again = [w for w in words if w != "--force"] + ([] if args.resume else ["--resume"])
+        print(f"ngif train: interrupted; its checkpoint at step {step} is kept in {work}: `{shlex.join(again)}` "
+              "continues from there", file=sys.stderr)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -105,14 +109,20 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--resume: {args.out} exists and {work} holds no checkpoint to continue the run that made "
                          "it (--work names that run's work folder if it was elsewhere; --force trains afresh over "
                          "the profile)")
-    if args.resume and args.config is None and not args.overrides and (work / CHECKPOINT).exists():
-        # --resume alone continues the run with its own settings, as its checkpoint records them
-        # (a run made with several --set had to be given every one again, or was refused)
+    if args.resume and args.config is None and (work / CHECKPOINT).exists():
+        # --resume continues the run with its own settings, as its checkpoint records them, any --set
+        # over them (a run made with several --set had to be given every one again, or was refused)
+        from training.config import apply_overrides, from_dict, to_dict
         from training.train.loop import checkpoint_train_config
-        own = checkpoint_train_config(work / CHECKPOINT)
-        if own is not None:
-            cfg = own  # said with --json too (stderr), as the other notes of a resume
-            print(f"ngif train: --resume: the run's own settings, from {work / CHECKPOINT}", file=sys.stderr)
+        own, note = checkpoint_train_config(work / CHECKPOINT)
+        if own is not None:  # said with --json too (stderr), as the other notes of a resume
+            cfg = from_dict(TrainConfig, apply_overrides(to_dict(own), args.overrides, own), "--set") \
+                if args.overrides else own
+            print(f"ngif train: --resume: the run's own settings, from {work / CHECKPOINT}"
+                  + (", with the --set given" if args.overrides else "") + note, file=sys.stderr)
+        else:
+            print(f"ngif train: --resume: {work / CHECKPOINT}: its settings cannot be read ({note}); the settings "
+                  "given are compared with it", file=sys.stderr)
     try:
         s = train_profile(args.data, args.out, cfg, work=work, resume=args.resume, cache=args.cache,
                           body_path=args.body, layout=args.layout, scale=args.scale, progress=not args.json,

@@ -126,9 +126,41 @@ def test_resume_alone_continues_the_run_with_its_own_settings(tiny_data, tmp_pat
     train = load_profile(out).meta["train"]
     assert train["model"]["sdf_net"]["width"] == 16 and [st["steps"] for st in train["stages"]] == [2, 2, 2, 2]
     assert train["validation"]["sequences"] == ["b"]
-    # given settings are still the run's own or refused, and the refusal says --resume alone takes them
+    # a --set over them must keep the run's schedule (another seed is another loss curve), and says so
     assert main(["train", "--data", str(tiny_data), "--out", str(out), "--resume", "--set", "seed=4"]) == 2
-    assert "--resume alone, without --config and --set, takes it from the checkpoint" in capsys.readouterr().err
+    assert "--resume without --config and these --set takes it from the checkpoint (or --set seed=0)" in \
+        capsys.readouterr().err
+
+
+def test_resume_takes_this_machines_settings_and_leaves_out_fields_it_does_not_know(tiny_data, tmp_path, capsys,
+                                                                                     monkeypatch):
+    """A checkpoint of a GPU run (device "cuda", 32 threads), or of a version with a setting this one
+    has not: --resume alone took the device and refused on a CPU, and an unknown field made it fall
+    back to today's defaults, then refused them. The machine's settings are this run's, an unknown
+    field is left out and named, and a --set (device, threads) goes over the run's own settings."""
+    from safetensors.torch import load_file, save_file
+    from training.train import loop
+    from training.train.loop import read_checkpoint_meta
+    out = tmp_path / "p.ngif"
+    args = _tiny_args(tiny_data, tmp_path, out)
+    real_run = loop.Trainer.run
+    monkeypatch.setattr(loop.Trainer, "run", lambda self, progress=True, resume=False, stop_after=None:
+                        real_run(self, progress, resume, 3))
+    assert main(args) in (0, 2)
+    monkeypatch.setattr(loop.Trainer, "run", real_run)
+    ckpt = tmp_path / "p.train" / "checkpoint.safetensors"
+    meta = read_checkpoint_meta(ckpt)
+    config = json.loads(meta["config"])
+    config.update(device="cuda", threads=32, cache_workers=16, old_field=1)
+    save_file(load_file(ckpt), ckpt, metadata={**meta, "config": json.dumps(config)})
+    capsys.readouterr()
+    base = ["train", "--data", str(tiny_data), "--out", str(out), "--json", "--resume"]
+    assert main(base + ["--set", "threads=1"]) == 0
+    cap = capsys.readouterr()
+    assert "left out, unknown to this version: old_field" in cap.err and "with the --set given" in cap.err, cap.err
+    s = json.loads(cap.out)
+    assert s["device"] == "cpu" and s["steps"] == 8 and s["steps_this_run"] == 6
+    assert load_profile(out).meta["train"]["threads"] == 1
 
 
 def test_resume_without_the_runs_checkpoint_keeps_the_profile_and_refusals_leave_no_work_folder(
@@ -527,30 +559,53 @@ def test_an_interrupted_run_says_what_it_keeps_and_how_to_go_on(tiny_data, tmp_p
     assert main(args) == 130
     err = capsys.readouterr().err
     assert f"interrupted; its checkpoint at step 2 is kept in {tmp_path / 'p.train'}" in err, err
-    again = err.split("`")[1]
-    assert again.startswith("ngif train --data") and again.endswith(" --resume")
+    import shlex
+    again = shlex.split(err.split("`")[1])  # as a shell reads it: validation.sequences=["b"] keeps its quotes
+    assert again[:3] == ["ngif", "train", "--data"] and again[-1] == "--resume" and 'validation.sequences=["b"]' in again
     monkeypatch.setattr(loop.Trainer, "train_step", real_step)
-    assert main(again.split(" ")[1:]) == 0 and json.loads(capsys.readouterr().out)["steps_this_run"] == 6
+    assert main(again[1:]) == 0 and json.loads(capsys.readouterr().out)["steps_this_run"] == 6
+    # a --force run over that profile, stopped before its first checkpoint (the old one set aside):
+    # the command that starts it again keeps --force (a --resume was refused: no checkpoint of its own)
+    def stop_at_once(self):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(loop.Trainer, "train_step", stop_at_once)
+    assert main(args + ["--force"]) == 130
+    err = capsys.readouterr().err
+    assert "interrupted before its first checkpoint" in err, err
+    again = shlex.split(err.split("`")[1])
+    assert "--force" in again and "--resume" not in again
+    monkeypatch.setattr(loop.Trainer, "train_step", real_step)
+    assert main(again[1:]) == 0
 
 
 def test_a_seeded_hold_out_leaves_every_data_folder_something_to_train_on():
     """A new user's walk, its own --data folder of one sequence, was drawn for validation beside two
-    random sequences, so the profile never saw a walk. The draw gives a folder it empties one of its
-    sequences back (another folder's in its place); a draw that empties none is as it was, so the
+    random sequences, so the profile never saw a walk. Over several folders the draw gives a folder
+    it empties one of its sequences back (another folder's in its place); a draw that empties none,
+    and one folder's own names with "/" in them (AMASS's CMU/01_01), are as they were, so the
     bundled profiles' held-out sequences are the same."""
     import numpy as np
 
     from training.train.data import split_sequences
     names = ["walk/cmu_12_01_walk", "rand/random_000", "rand/random_001"]
+    changed = 0
     for seed in range(30):
-        train, val = split_sequences(names, (), 0.34, seed)
+        plain = split_sequences(names, (), 0.34, seed)
+        train, val = split_sequences(names, (), 0.34, seed, folders=True)
         assert "walk/cmu_12_01_walk" in train and len(val) == 1 and val[0].startswith("rand/"), (seed, val)
+        changed += plain[1] != val
+    assert changed > 0  # the plain draw took the walk for some seeds
     many = ["walk/w"] + [f"a/r{i:02d}" for i in range(40)] + [f"b/r{i:02d}" for i in range(40)]
     for seed in range(30):
         plain = sorted(np.random.default_rng(seed).choice(sorted(many), size=8, replace=False).tolist())
-        val = split_sequences(many, (), 0.1, seed)[1]
-        assert val == plain if "walk/w" not in plain else ("walk/w" not in val and len(val) == 8)
-    # a single folder (no prefixes), or every folder of one sequence: as drawn
-    assert split_sequences(["x", "y"], (), 0.5, 0)[1] in (["x"], ["y"])
-    assert len(split_sequences(["a/x", "b/y"], (), 0.5, 0)[1]) == 1
-    assert split_sequences(names, ("walk/cmu_12_01_walk",), 0.1, 0)[1] == ["walk/cmu_12_01_walk"]  # asked for
+        val = split_sequences(many, (), 0.1, seed, folders=True)[1]
+        assert val == plain if "walk/w" not in plain else ("walk/w" not in val and len(val) == 8 and
+                                                          set(val) - set(plain) <= {n for n in many if n != "walk/w"})
+    # one folder whose sequence names hold "/": the plain draw, whatever "folders" the names suggest
+    amass = ["CMU/01_01", "CMU/01_02", "CMU/01_03", "ACCAD/walk"]
+    for seed in range(40):
+        assert split_sequences(amass, (), 0.25, seed)[1] == \
+            sorted(np.random.default_rng(seed).choice(sorted(amass), size=1, replace=False).tolist())
+    # every folder of one sequence: nothing to swap with, as drawn; asked-for sequences as asked
+    assert split_sequences(["a/x", "b/y"], (), 0.5, 0, folders=True)[1] == split_sequences(["a/x", "b/y"], (), 0.5, 0)[1]
+    assert split_sequences(names, ("walk/cmu_12_01_walk",), 0.1, 0, folders=True)[1] == ["walk/cmu_12_01_walk"]

@@ -430,11 +430,13 @@ def _keep_every_folder(names: list[str], val: list[str], rng: np.random.Generato
     return sorted(val)
 
 
-def split_sequences(sequences: list[str], held_out: tuple[str, ...], fraction: float, seed: int
-                    ) -> tuple[list[str], list[str]]:
+def split_sequences(sequences: list[str], held_out: tuple[str, ...], fraction: float, seed: int,
+                    folders: bool = False) -> tuple[list[str], list[str]]:
     """(training, validation) sequence names: whole sequences, ``held_out`` if given, else a seeded
-    draw that leaves each ``--data`` folder some sequence to train on where it can (a folder of one
-    sequence, drawn, went untrained: a new user's walk)."""
+    draw; with ``folders`` (names ``folder/sequence``, of several ``--data`` folders) one that leaves
+    each folder some sequence to train on where it can (a folder of one sequence, drawn, went
+    untrained: a new user's walk). One folder's own names may hold "/" (AMASS's ``CMU/01_01``): they
+    are not folders, and the draw is as it was."""
     names = sorted(set(sequences))
     if held_out:
         unknown = sorted(set(held_out) - set(names))
@@ -445,7 +447,7 @@ def split_sequences(sequences: list[str], held_out: tuple[str, ...], fraction: f
         k = min(len(names) - 1, max(1, int(round(fraction * len(names)))))
         rng = np.random.default_rng(seed)
         val = sorted(rng.choice(names, size=k, replace=False).tolist())
-        val = _keep_every_folder(names, val, rng)
+        val = _keep_every_folder(names, val, rng) if folders else val
     else:
         val = []
     train = [n for n in names if n not in val]

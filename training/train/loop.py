@@ -17,6 +17,7 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -360,21 +361,53 @@ def checkpoint_config(meta: dict[str, str]) -> dict:
     return saved if isinstance(saved, dict) else {}
 
 
-def checkpoint_train_config(path: Path) -> TrainConfig | None:
-    """The whole training configuration checkpoint ``path`` was trained with, as ``--resume`` takes it
-    when given no ``--config`` or ``--set`` (the fields it predates as it was trained, where known,
-    else today's defaults); None when it records none or cannot be read as one (a checkpoint from
-    another version: the run's own settings are then compared with it as given)."""
+MACHINE_FIELDS = ("device", "threads", "cache_workers")
+"""Settings of the machine a run is on, not of the run: ``--resume`` takes them from this invocation."""
+
+
+def _known_fields(data: Any, schema: Any, where: str, dropped: list[str]) -> Any:
+    """``data`` (a saved configuration) with the fields ``schema`` (today's, as ``to_dict`` gives
+    it) does not have left out, their paths appended to ``dropped``; lists of objects (stages) by the
+    schema's first object."""
+    if isinstance(data, dict) and isinstance(schema, dict):
+        out = {}
+        for k, v in data.items():
+            if k in schema:
+                out[k] = _known_fields(v, schema[k], f"{where}{k}.", dropped)
+            else:
+                dropped.append(where + k)
+        return out
+    if isinstance(data, list) and isinstance(schema, list) and schema and isinstance(schema[0], dict):
+        return [_known_fields(v, schema[0], f"{where}{i}.", dropped) for i, v in enumerate(data)]
+    return data
+
+
+def checkpoint_train_config(path: Path) -> tuple[TrainConfig | None, str]:
+    """The training configuration checkpoint ``path`` was trained with, as ``--resume`` takes it when
+    given no ``--config``: the fields it predates as it was trained where known, else today's
+    defaults; fields today's version has not, left out; the machine's settings (``MACHINE_FIELDS``)
+    today's defaults, not the checkpoint's (a GPU run resumed on a CPU). With a note for the user
+    (what was left out), or None and why it could not be read as one (the settings given are then
+    compared with the checkpoint, as before). A checkpoint that cannot be read at all raises
+    :class:`TrainError`, as resuming from it would."""
+    from dataclasses import replace
+
     from training.config import ConfigError, from_dict
     saved = dict(checkpoint_config(read_checkpoint_meta(path)))
     if not saved:
-        return None
+        return None, "it records no settings"
     if isinstance(saved.get("model"), dict):
         saved["model"] = saved_model_dict(saved["model"])
+    dropped: list[str] = []
+    saved = _known_fields(saved, to_dict(TrainConfig()), "", dropped)
     try:
-        return from_dict(TrainConfig, saved, f"{path}: config")
-    except (ConfigError, TypeError, ValueError):
-        return None
+        cfg = from_dict(TrainConfig, saved, f"{path}: config")
+    except (ConfigError, TypeError, ValueError) as e:
+        return None, str(e)
+    today = TrainConfig()
+    cfg = replace(cfg, **{k: getattr(today, k) for k in MACHINE_FIELDS})
+    note = f"; left out, unknown to this version: {', '.join(dropped)}" if dropped else ""
+    return cfg, note
 
 
 def checkpoint_model_config(meta: dict[str, str]) -> dict | None:
@@ -401,8 +434,8 @@ def check_resumable(path: Path, cfg: TrainConfig, meta: dict[str, str] | None = 
         more = f"; {len(diff) - 6} more fields differ" if len(diff) > 6 else ""
         sets = " ".join(f"--set model.{k}={json.dumps(a[k], separators=(',', ':'))}" for k in diff if k in a)
         raise TrainError(f"{path}: the checkpoint's model configuration differs from this run's ({said}{more}); "
-                         f"resume with the configuration it was trained with: --resume alone, without --config "
-                         f"and --set, takes it from the checkpoint (or {sets})")
+                         f"resume with the configuration it was trained with: --resume without --config and these "
+                         f"--set takes it from the checkpoint (or {sets})")
     check_schedule_resumable(path, cfg, meta)
 
 
@@ -449,13 +482,13 @@ def check_schedule_resumable(path: Path, cfg: TrainConfig, meta: dict[str, str])
         said = "; ".join(f"{k}: checkpoint {json.dumps(a[k])}, this run {json.dumps(b[k])}" for k in diff[:6])
         if "stages" in diff:
             raise TrainError(f"{path}: the checkpoint was trained with {a['stages']} stages, this run has "
-                             f"{b['stages']}; resume with the configuration it was trained with: --resume alone, "
-                             "without --config and --set, takes it from the checkpoint")
+                             f"{b['stages']}; resume with the configuration it was trained with: --resume without "
+                             "--config takes it from the checkpoint")
         sets = " ".join(f"--set {k}={json.dumps(a[k], separators=(',', ':'))}" for k in diff)
         more = f"; {len(diff) - 6} more fields differ" if len(diff) > 6 else ""
         raise TrainError(f"{path}: the checkpoint's schedule differs from this run's ({said}{more}); a resumed "
                          f"run continues the same loss curve only on the schedule it was trained with: --resume "
-                         f"alone, without --config and --set, takes it from the checkpoint (or {sets})")
+                         f"without --config and these --set takes it from the checkpoint (or {sets})")
 
 
 class Trainer:

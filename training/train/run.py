@@ -293,7 +293,8 @@ def train_profile(data: list[Path], out: Path, cfg: TrainConfig, work: Path | No
     # one subject: its betas; several (a multi-subject model): their mean is the profile's default shape
     betas = common_betas(records, body) if not cfg.model.num_betas else mean_betas(records)
     seqs = [q for s in sets for q in s.sequences]
-    train_seqs, val_seqs = split_sequences(seqs, cfg.validation.sequences, cfg.validation.fraction, cfg.seed)
+    train_seqs, val_seqs = split_sequences(seqs, cfg.validation.sequences, cfg.validation.fraction, cfg.seed,
+                                           folders=len(sets) > 1)  # names folder/sequence (open_datasets)
     if not val_seqs and len(train_seqs) == 1 and cfg.validation.fraction > 0:
         import warnings
         warnings.warn(f"all {len(records)} scans are in one sequence ({train_seqs[0]}): nothing is held out for "
