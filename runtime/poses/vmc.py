@@ -183,9 +183,10 @@ class VmcReceiver:
 
     The bones of every sender drive one avatar, as VMC receivers apply them (a tool sending the
     hands beside one sending the body), but each sender's frames are learnt apart (address and
-    port): the frames of one, learnt from a stream that interleaved another's datagrams, came out
-    torn, and the hands' sender's datagrams a pose each. Two tools sending a whole body each still
-    mix their bones (``LiveStats.senders`` counts the senders: send from one).
+    port): learnt from one stream of both, with the body's sender moving the hands too, the hands'
+    datagrams broke the framing, and poses came out with one frame's root and another's bones. Two
+    tools sending a whole body each still mix their bones (``LiveStats.senders`` counts the
+    senders: send from one).
 
     ``pelvis_rest`` (3,) is the body's rest pelvis joint, used to turn the hips' world position
     into SMPL's root translation; ``rest_joints`` (24, 3) the body's rest joints, whose limbs'
@@ -229,12 +230,12 @@ class VmcReceiver:
         Capture sends each frame as several bundles of 13 bones and the rest with the root and T
         last, the protocol's own sample the root, the bones, OK and T each on its own, other tools
         one message per bone, and a pose per datagram mixed two frames (new legs, old arms) four
-        times a frame. A datagram that moves again what the frame being gathered already moved
-        begins a new frame: what moved since the last such boundary is what this sender's frames
-        move, and once that is learnt a frame is published as soon as all of it has moved (no wait
-        for the next frame). Until the first boundary (the stream's first frame) every datagram
-        gives a pose, as a single message does. Markers (T, OK) frame nothing: some tools send T on
-        a status period, mid-frame."""
+        times a frame. A datagram that moves again what the frame its sender is gathering already
+        moved begins a new frame: what moved since the last such boundary is what this sender's
+        frames move, and once that is learnt a frame is published as soon as all of it has moved (no
+        wait for the next frame). Until a sender's first boundary (its stream's first frame) each of
+        its datagrams gives a pose, as a single message does. Markers (T, OK) frame nothing: some
+        tools send T on a status period, mid-frame."""
         from pythonosc.osc_packet import OscPacket
         problem = osc_shape_problem(data)
         if problem:
@@ -329,10 +330,9 @@ class VmcReceiver:
 
     def _take(self, s: _Sender, now: float) -> PoseFrame:
         """The pose as it stands (under the lock), at the end of sender ``s``'s frame, and its pending
-        moves cleared. Stamped with the
-        frame's /VMC/Ext/T; a frame without one (T on a status period) with the sender's clock
-        carried on from its last T, so one stream keeps one clock; a stream that never sent T with
-        the time it came."""
+        moves cleared. Stamped with the frame's /VMC/Ext/T; a frame without one (T on a status
+        period) with the sender's clock carried on from its last T, so one stream keeps one clock; a
+        stream that never sent T with the time it came."""
         if s.frame_t is not None:
             t = s.frame_t
         elif s.last_t is not None:
