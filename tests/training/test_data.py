@@ -367,3 +367,26 @@ def test_cache_survives_a_killed_run(tmp_path, default_body, rng):
                     workers=1, progress=False)
     assert r["computed"] == n - len(done_before) and r["up_to_date"] == len(done_before)
     assert all(stored_key(p) for p in r["files"]) and not list(cache.glob(".*.part"))
+
+
+def test_pool_workers_take_the_systems_default_signals():
+    """``ngif`` handles SIGTERM in Python (a recording keeps what it made); a forked pool worker
+    inherited that handler, which runs only when the interpreter gets control, so a worker held in C
+    code ignored the pool's terminate() and ``ngif synth``'s pool exit hung to the test's timeout
+    (CI, twice in a day). The synthesis and sampling pools' workers start with the default."""
+    import signal
+    from multiprocessing import get_context
+
+    from training.data.cache import _worker_start
+    from training.workers import default_signals
+    previous = signal.signal(signal.SIGTERM, lambda *a: None)
+    try:
+        for start in (default_signals, _worker_start):
+            with get_context("fork").Pool(1, initializer=start) as pool:
+                assert pool.apply(signal.getsignal, (signal.SIGTERM,)) == signal.SIG_DFL
+                assert pool.apply(signal.getsignal, (signal.SIGHUP,)) == signal.SIG_DFL
+        with get_context("fork").Pool(1) as pool:  # without it: the parent's handler (not picklable back)
+            with pytest.raises(Exception):
+                pool.apply(signal.getsignal, (signal.SIGTERM,))
+    finally:
+        signal.signal(signal.SIGTERM, previous)

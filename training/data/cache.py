@@ -124,6 +124,13 @@ def _said(path: str, status: str, scan: str, flipped: float) -> int:
     return 1
 
 
+def _worker_start() -> None:
+    """A sampling worker's start: the system's default signals (``training.workers``), one thread."""
+    from training.workers import default_signals
+    default_signals()
+    one_thread()
+
+
 def build_cache(records: list[ScanRecord], root: Path, cfg: SamplingConfig = SamplingConfig(),
                 body: BodyModel | None = None, workers: int = 2, progress: bool = True,
                 shared: bool = False) -> dict:
@@ -153,7 +160,7 @@ def build_cache(records: list[ScanRecord], root: Path, cfg: SamplingConfig = Sam
     bar = tqdm(total=len(jobs), desc="sampling", unit="scan", disable=not progress)
     if workers > 1 and len(jobs) > 1:
         # one process per core, each on one thread (sampling.one_thread)
-        with get_context("fork").Pool(min(workers, len(jobs)), initializer=one_thread) as pool:
+        with get_context("fork").Pool(min(workers, len(jobs)), initializer=_worker_start) as pool:
             for res in pool.imap_unordered(_work, jobs):
                 done += 1
                 rewinds += _said(*res)

@@ -139,7 +139,8 @@ def synthesize(subject: Subject, body: BodyModel, sequences: dict[str, PoseSeque
     bar = tqdm(total=len(todo), desc=f"synth {subject.name}", unit="scan", disable=not progress)
     try:
         if workers > 1 and len(todo) > 1:
-            with get_context("fork").Pool(min(workers, len(todo))) as pool:
+            from training.workers import default_signals
+            with get_context("fork").Pool(min(workers, len(todo)), initializer=default_signals) as pool:
                 results = pool.imap_unordered(_scan_one, todo)
                 for q, nf in results:
                     written, queries, faces = written + 1, queries + q, faces + nf
