@@ -93,9 +93,10 @@ class ModelConfig:
     says) beside w o theta (the paper gives w o theta alone: False). A skirt's shape depends on both
     legs, and a skirt point weighted to one thigh sees only that hip's angles in w o theta. On the
     default subject's held-out poses it took Point2Surface from 2.71 to 1.88 mm and IoU from 0.941
-    to 0.961 (README, "The model"). The same for every point of a frame, so the runtime folds it into
-    the first layers' biases: it costs nothing a point. With few training poses (a handful of real
-    scans) it may learn correlations that do not hold; compare on held-out poses."""
+    to 0.961 (docs/model.md, "The whole pose, not only the weighted pose"). The same for every
+    point of a frame, so the runtime folds it into the first layers' biases: it costs nothing a
+    point. With few training poses (a handful of real scans) it may learn correlations that do not
+    hold; compare on held-out poses."""
     theta_encoding: str = "axis_angle"
     """How ``full_pose`` gives the whole pose: ``axis_angle``, its 72 values as the pose holds them, or
     ``rotation_matrix``, each joint's R - I (216 values, the features SMPL's own pose blend shapes are
@@ -104,7 +105,8 @@ class ModelConfig:
     The same for every point of a frame either way, so the runtime folds it into the first layers'
     biases and training computes its share once per frame (a step costs the same). On the default
     subject's held-out poses it was level with ``axis_angle`` (1.74 against 1.76 mm, IoU 0.9651
-    against 0.9645) and its normals 1 degree worse (README, "The model"), so it is off."""
+    against 0.9645) and its normals 1 degree worse (docs/model.md, "Rotation matrices for the whole
+    pose"), so it is off."""
     pose_modulation: bool = False
     """FiLM conditioning: a small network of the frame's pose (theta, the root as ``pose_root`` says,
     and the betas) gives every hidden layer of f_def, f_CSDF and f_norm a gain and a shift, so the
@@ -112,7 +114,7 @@ class ModelConfig:
     same for every point of a frame: the runtime folds the shifts into the layers' biases and the
     gains into the next layers' weights once per call, so it adds no multiply-add a point (but the
     modulated layers take per-frame weights, which onnxruntime cannot pre-pack and ``precision=int8``
-    leaves float32). Measured once on the default subject (README, "Pose modulation"): worse on every
+    leaves float32). Measured once on the default subject (docs/model.md, "Pose modulation"): worse on every
     figure, with an f_w that ran away in stage ii, so it is off until a stabilised run says otherwise."""
     modulation_net: MLPConfig = field(default_factory=lambda: MLPConfig(width=128, depth=1))
     """The modulation network (``pose_modulation``): pose -> 2 x depth x width values per network."""

@@ -50,7 +50,7 @@ class StageConfig:
     """Networks of ``train`` held frozen for the stage's first ``hold_steps`` steps, while the
     others settle: in stage ii a freshly initialised f_CSDF sends large, noisy gradients through
     the un-posing into the pre-trained f_w, which on poses over the joints' whole ranges wrecked its
-    weights within a dozen steps (README, "Holding f_w while f_CSDF starts")."""
+    weights within a dozen steps (docs/model.md, "Holding f_w while f_CSDF starts")."""
     hold_steps: int = 0
     """Steps at the stage's start during which ``hold`` stays frozen (0: none)."""
     hold_lr: float = 1.0
@@ -62,7 +62,7 @@ def default_stages() -> tuple[StageConfig, ...]:
 
     The step counts go with ``BatchConfig.frames`` = 8: twice the steps of half the batch that the
     schedule had until 2026-12-19 (16 scans, 1000 / 4000 / 17000 / 1500 steps), the same points
-    seen for about 5 % more time, and better on every held-out figure (README, "Half the batch,
+    seen for about 5 % more time, and better on every held-out figure (docs/model.md, "Half the batch,
     twice the steps")."""
     return (
         StageConfig("skinning", 2000, ("weights",), displacement=False, lr=2e-3, lr_end=2e-4,
@@ -102,7 +102,7 @@ class BatchConfig:
     proportion to the SDF error the model last made at each cached point (at least ``focus_floor``),
     the rest uniformly; only in stages with an SDF loss. 0: every draw uniform (the paper's). On the
     default subject's held-out poses 0.5 took Chamfer from 2.01 to 1.80 mm, IoU 0.961 to 0.965 and
-    F-score 97.4 to 97.9 % for 3.5 % more training time (README, "Hard-example draws"). The errors
+    F-score 97.4 to 97.9 % for 3.5 % more training time (docs/model.md, "Hard-example draws"). The errors
     are kept per process and only a single process's run checkpoints and restores them; a run on
     several processes (or resumed from one) starts them afresh. A checkpoint resumes only with the
     focus it was trained with."""
@@ -111,7 +111,7 @@ class BatchConfig:
     mean SDF error the model made at the scan's uniformly drawn surface and near-surface points the
     last time it was drawn (scaled as for ``focus``), the rest uniformly; only in stages with an SDF
     loss. 0 (the default): every scan equally often. Hard poses (a hand against the skirt) then get
-    more of the budget than easy ones. On the default subject 0.5 came out level (README, "Hard-example
+    more of the budget than easy ones. On the default subject 0.5 came out level (docs/model.md, "Hard-example
     draws"): its scans' errors differ little (0.9-1.8 mm), so the draws change little. A checkpoint
     resumes only with the scan_focus it was trained with."""
     focus_floor: float = 0.001
@@ -231,7 +231,7 @@ def residual_skinning(base: TrainConfig | None = None) -> TrainConfig:
     """The full model with f_w refining the nearest posed body vertex's weights
     (``model.skinning=residual``): stage ii twice as long (taken from stage iii, so the budget equals
     ``base``'s) and without the point-weight term, which would pull f_w back to the very weights it
-    corrects. On the default subject's held-out poses (README, "The paper's Table 2 ablations") it
+    corrects. On the default subject's held-out poses (docs/model.md, "The paper's Table 2 ablations") it
     scored 1.29 mm and IoU 0.9731 against the default's 1.56 mm and 0.9691, for a slower runtime
     (each query also looks up its nearest body vertex)."""
     from dataclasses import replace
@@ -256,7 +256,7 @@ def residual_contact(base: TrainConfig | None = None, radius: float = 0.10, marg
     clothes (``model.contact_radius``, 10 cm): such a point keeps the smaller signed distance of the
     arm's skinning and that of its nearest vertex off the arms, so the model need not bend one
     canonical SDF around a hand held against the skirt. On the default subject's held-out poses
-    (README, "Contact skinning") 1.18 mm and IoU 0.9763 against the residual f_w's 1.28 mm and
+    (docs/model.md, "Contact skinning") 1.18 mm and IoU 0.9763 against the residual f_w's 1.28 mm and
     0.9736 on the same data, and with twice the random poses and the margin below (the bundled
     ``--profile contact``) 1.10 mm, IoU 0.9778, F-score 99.11 %; a step of the stages with the SDF
     term takes about a third longer, and a frame of the runtime a third to a half more than the
@@ -265,7 +265,7 @@ def residual_contact(base: TrainConfig | None = None, radius: float = 0.10, marg
     (``model.contact_margin``, 5 cm since 2026-12-24) also puts in contact a point nearest an arm
     whose vertex off the arms is at most that much farther, however deep: with the radius alone the
     field had seams inside the chest where the radius ran out, and the sparse mesh missed 0.36 % of
-    the dense one's area at 256 cells; trained with it 0.0065 %, the held-out figures level (README,
+    the dense one's area at 256 cells; trained with it 0.0065 %, the held-out figures level (docs/model.md,
     "The contact seams inside the chest")."""
     from dataclasses import replace
     cfg = residual_skinning(base)
