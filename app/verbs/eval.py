@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.verbs.common import add_json_flag, bounded, emit, image_path
+from app.verbs.common import UsageError, add_json_flag, bounded, emit, image_path
 
 
 def add_parser(sub) -> None:
@@ -26,8 +26,8 @@ def add_parser(sub) -> None:
                    help="also write each predicted mesh (PLY with normals) as SEQUENCE_FRAME.ply; a folder holding "
                         "an earlier evaluation's meshes is refused without --force")
     p.add_argument("--force", action="store_true",
-                   help="replace the meshes of an earlier evaluation in --mesh-dir (removed when the first new one "
-                        "is written)")
+                   help="replace an existing --out report and --preview image, and the meshes of an earlier "
+                        "evaluation in --mesh-dir (removed when the first new one is written)")
     p.add_argument("--preview", type=image_path(), default=None, metavar="PNG",
                    help="predicted meshes coloured by distance to the truth, beside the truth, front and side")
     p.add_argument("--include-trained", action="store_true",
@@ -43,7 +43,8 @@ def add_parser(sub) -> None:
                         "follow the body and where they leave it); none: no split")
     p.add_argument("--write-profile", action="store_true",
                    help="store the mean figures in the profile's metadata (evaluation)")
-    p.add_argument("--out", type=Path, default=None, metavar="JSON", help="write the full report (every frame) here")
+    p.add_argument("--out", type=Path, default=None, metavar="JSON",
+                   help="write the full report (every frame) here; an existing file is refused without --force")
     add_json_flag(p)
     p.set_defaults(func=run)
 
@@ -68,9 +69,13 @@ def run(args: argparse.Namespace) -> int:
     from training.evaluate.metrics import MetricsConfig, body_band_keys
     from training.evaluate.run import HEADLINE, MESH_INDEX, EvalConfig, evaluate
     from runtime.fileio import check_writable, save_json
-    for path in (args.out, args.preview):  # before the evaluation, so a bad path loses none of it
-        if path is not None:
-            check_writable(path, make_folder=True)
+    # before the evaluation, so a bad path loses none of it
+    for flag, path in (("--out", args.out), ("--preview", args.preview)):
+        if path is None:
+            continue
+        if path.exists() and not args.force:  # an earlier evaluation's report took minutes to make
+            raise UsageError(f"{flag} {path} exists (--force to overwrite, or {flag} elsewhere)")
+        check_writable(path, make_folder=True)
     if args.mesh_dir is not None:
         check_writable(args.mesh_dir / "mesh.ply", make_folder=True)
     cfg = EvalConfig(surface=SurfaceConfig(resolution=args.resolution),

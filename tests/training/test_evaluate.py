@@ -101,6 +101,15 @@ def test_eval_mesh_dir_refuses_an_earlier_runs_meshes_without_force(tmp_path, de
     capsys.readouterr()
     assert not (meshes / "s_000099.ply").exists() and all(p.exists() for p in mine)
     assert sorted(p.name for p in meshes.glob("s_*.ply")) == ["s_000000.ply", "s_000001.ply"]
+    # an earlier report or preview is not replaced without --force either, and nothing is evaluated
+    for flag, name in (("--out", "report.json"), ("--preview", "p.png")):
+        earlier = tmp_path / name
+        earlier.write_text("an earlier evaluation's")
+        assert main(base[:-3] + [flag, str(earlier)]) == 2
+        assert f"{flag} {earlier} exists (--force to overwrite, or {flag} elsewhere)" in capsys.readouterr().err
+        assert earlier.read_text() == "an earlier evaluation's"
+    assert main(base[:-3] + ["--out", str(tmp_path / "report.json"), "--force"]) == 0
+    assert json.loads((tmp_path / "report.json").read_text())["frames"] == 2
 
 
 def test_eval_refuses_frames_the_profile_trained_on(tmp_path, default_body, rng, capsys):
