@@ -67,6 +67,20 @@ class BodyModel:
     def has_posedirs(self) -> bool:
         return self.posedirs is not None
 
+    @property
+    def shape_space(self) -> str:
+        """Whose shape directions ``shapedirs`` are, so betas from elsewhere are applied only where
+        they mean the same shape: ``"smpl"`` for an SMPL-format model file (SMPL, SMPL+H: AMASS's
+        betas), else the body's own name (the default body's 10 directions are a PCA of MakeHuman
+        phenotypes, its own: an AMASS file's betas made it 11 cm taller or shorter a unit)."""
+        if str(self.meta.get("generator", "")).startswith("ngif body"):
+            return str(self.meta.get("name") or "ngif body")
+        return SMPL_SHAPE_SPACE
+
+
+SMPL_SHAPE_SPACE = "smpl"
+"""The shape space of SMPL's own model files (and SMPL+H's, whose betas AMASS holds)."""
+
 
 def load_body_model(path: str | Path | None = None) -> BodyModel:
     """Load an SMPL-format model (``.pkl`` or ``.npz``) or a bundled body by name (``"default"``);

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.body.lbs import shape_body
-from runtime.body.model import BodyModel, load_body_model
+from runtime.body.model import DEFAULT_BODY_PATH, SMPL_SHAPE_SPACE, BodyModel, load_body_model
 from runtime.fileio import float_array, is_number, one_value, read_npz, save_npz
 from runtime.poses.frame import (PoseSourceWarning, MAX_BETA, TO_Y_UP, PoseSequence, PoseSourceError, check_pose_arrays, check_up,
                                  rotate_world)
@@ -29,7 +29,7 @@ SURFACE_MODELS = {"smpl": "smpl", "smplh": "smplh", "smpl+h": "smplh", "smplx": 
 TRANS_KEYS = ("trans", "transl")
 """The root translation: AMASS's name, and SMPL-X's (``transl``, as its tools and many fitters save it)."""
 MOTION_KEYS = ("poses", "poses_smpl", "root_orient", "pose_body", *TRANS_KEYS, "betas", "num_betas", "up", *FPS_KEYS,
-               "betas_smplx")
+               "betas_smplx", "betas_body", "betas_body_space")
 """The members ``load_amass`` reads (and checks); any others are never opened."""
 METADATA_KEYS = ("gender", "surface_model_type", "pose_jaw", "pose_eye")
 """Members read as metadata (left out when pickled): the subject's gender, and what tells an SMPL-X
@@ -59,6 +59,11 @@ def _betas(value: np.ndarray, frames: int, path: Path) -> np.ndarray:
     if b.ndim != 1:
         raise PoseSourceError(f"{path}: betas: expected one body shape (n,), got shape {b.shape}")
     return b
+
+
+def _which_body(body: BodyModel | None) -> str:
+    """The body a motion is read for, as messages name it."""
+    return "the default body" if body is None or body.source == str(DEFAULT_BODY_PATH) else f"the body {body.source}"
 
 
 def _pelvis(body: BodyModel | None, betas: np.ndarray | None) -> np.ndarray:
@@ -213,15 +218,37 @@ def sequence_from_arrays(data: dict, path: Path, fps: float | None = None, body:
     if "betas_smplx" in data:  # ours (ngif motion convert of an SMPL-X source): kept for the next convert
         kept["betas_smplx"] = float_array(data["betas_smplx"], f"{path}: betas_smplx", PoseSourceError,
                                           ndim=1, max_abs=MAX_BETA)
+    import warnings
     if layout == "smplx" and betas is not None:
         # SMPL-X's shape space is not SMPL's: posing the SMPL-format body with them makes another shape
         # (a profile that takes betas) and moves the pivot of the turn to Y up
         if np.any(betas != 0):
-            import warnings
             warnings.warn(f"{path}: its betas are SMPL-X's, which the SMPL-format body does not share: not "
                           "applied (the body's own shape is used; ngif motion convert keeps them as betas_smplx)",
                           PoseSourceWarning, stacklevel=3)
         kept["betas_smplx"], betas = betas, None
+    space = (body if body is not None else load_body_model()).shape_space
+    if betas is not None and space != SMPL_SHAPE_SPACE:
+        # SMPL's and SMPL+H's betas (AMASS's) on a body whose shape directions are its own (the default
+        # body's): another shape, and the turn to Y up about that shape's pelvis put the drawn body up
+        # to 24 cm above or below the floor. Kept for ngif motion convert, which writes them back.
+        if np.any(betas != 0):
+            warnings.warn(f"{path}: its betas are {'SMPL' if layout == 'smpl' else 'SMPL+H'}'s shape space, which "
+                          f"{_which_body(body)} does not share: not applied (the body's own shape is used; "
+                          "with an SMPL-format body they are; ngif motion convert keeps them)",
+                          PoseSourceWarning, stacklevel=3)
+        kept["betas_smplh"], betas = betas, None
+    if "betas_body" in data:  # ours: the shape of a body whose shape space is not SMPL's (see save_amass)
+        own = float_array(data["betas_body"], f"{path}: betas_body", PoseSourceError, ndim=1, max_abs=MAX_BETA)
+        of = str(one_value(data["betas_body_space"], f"{path}: betas_body_space", PoseSourceError)) \
+            if "betas_body_space" in data else "?"
+        if of == space:
+            betas = own
+        else:
+            if np.any(own != 0):
+                warnings.warn(f"{path}: its betas_body are the shape space of {of!r}, which "
+                              f"{_which_body(body)} does not share: not applied", PoseSourceWarning, stacklevel=3)
+            kept["betas_body"], kept["betas_body_space"] = own, of
     up_from = "given"
     if up == "auto" and "up" in data:
         up, up_from = str(one_value(data["up"], f"{path}: up", PoseSourceError)).lower(), "file"
@@ -319,9 +346,20 @@ def save_amass(seq: PoseSequence, path: str | Path, body: BodyModel | None = Non
     smplh = np.zeros((N, 156))
     smplh[:, :3 * NUM_BODY_JOINTS] = poses[:, :3 * NUM_BODY_JOINTS]
     betas, extra = seq.betas, {}
-    smplx = (seq.meta or {}).get("betas_smplx")
-    if betas is not None and (seq.meta or {}).get("layout") == "smplx":
+    meta = seq.meta or {}
+    smplx = meta.get("betas_smplx")
+    if betas is not None and meta.get("layout") == "smplx":
         smplx, betas = betas, None
+    space = (body if body is not None else load_body_model()).shape_space
+    if betas is not None and space != SMPL_SHAPE_SPACE:
+        # the body's own shape directions (the default body's): AMASS's tools would take them for SMPL+H's,
+        # so they go apart, the mean shape in betas
+        extra["betas_body"], extra["betas_body_space"], betas = np.asarray(betas, dtype=np.float64), np.str_(space), None
+    elif meta.get("betas_body") is not None:  # kept from a file of another body's: passed on as they came
+        extra["betas_body"] = np.asarray(meta["betas_body"], dtype=np.float64)
+        extra["betas_body_space"] = np.str_(meta.get("betas_body_space", "?"))
+    if betas is None and meta.get("betas_smplh") is not None:  # the source's own SMPL+H betas, written back
+        betas = np.asarray(meta["betas_smplh"], dtype=np.float64)
     if smplx is not None:
         # SMPL-X's shape space is not SMPL+H's: AMASS's tools would pose an SMPL+H body with them
         import warnings

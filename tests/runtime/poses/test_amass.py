@@ -26,22 +26,81 @@ def motion(rng):
                 trans=rng.normal(size=(N, 3)), betas=rng.normal(size=16))
 
 
+def _smpl_family(body):
+    """``body`` as if it were an SMPL-format model file (SMPL+H's shape space, AMASS's betas apply)."""
+    from dataclasses import replace
+    return replace(body, meta={}, source="smplh_model.npz")
+
+
 def test_smplh_layout(tmp_path, motion, default_body):
     m = motion
     poses = np.concatenate([m["body"], m["fingers"]], axis=1)  # (N, 156)
     path = tmp_path / "smplh.npz"
     np.savez(path, poses=poses, trans=m["trans"], betas=m["betas"], gender=np.bytes_(b"female"),
              mocap_framerate=np.array(120.0), dmpls=np.zeros((m["N"], 8)))
-    seq = load_amass(path, body=default_body)
-    pose, trans = _expected_y_up(m["body"], m["trans"], default_body, m["betas"])
+    smplh = _smpl_family(default_body)
+    seq = load_amass(path, body=smplh)
+    pose, trans = _expected_y_up(m["body"], m["trans"], smplh, m["betas"])
     np.testing.assert_allclose(seq.poses, pose, atol=1e-10)
     np.testing.assert_allclose(seq.trans, trans, atol=1e-10)
     assert np.all(seq.poses[:, 66:] == 0)  # SMPL's hands zero, never finger joints
     assert seq.meta["layout"] == "smplh" and seq.meta["gender"] == "female" and seq.fps == 120.0
     np.testing.assert_array_equal(seq.betas, m["betas"])
     # written out again (ngif motion convert), the gender goes with the betas it belongs to
-    save_amass(seq, tmp_path / "again.npz", body=default_body)
-    assert load_amass(tmp_path / "again.npz", body=default_body).meta["gender"] == "female"
+    save_amass(seq, tmp_path / "again.npz", body=smplh)
+    again = load_amass(tmp_path / "again.npz", body=smplh)
+    assert again.meta["gender"] == "female"
+    np.testing.assert_array_equal(again.betas, m["betas"])
+
+
+def test_smplh_betas_are_not_applied_to_a_body_whose_shape_space_is_its_own(tmp_path, motion, default_body):
+    """AMASS's betas are SMPL+H's: on the default body (its shape directions a PCA of MakeHuman's
+    phenotypes) betas[0] = +2 stood the played body 22 cm below the floor and -2 24 cm above it (the
+    turn to Y up pivoted about that shape's pelvis), and a profile that takes betas drew a 2.1 m
+    person. Not applied, said, and written back as they came by ngif motion convert."""
+    from runtime.poses.frame import PoseSourceWarning
+    m = motion
+    N = m["N"]
+    poses = np.concatenate([m["body"], m["fingers"]], axis=1)
+    lowest = {}
+    for b0 in (-2.0, 0.0, 2.0):
+        betas = np.zeros(16)
+        betas[0] = b0
+        path = tmp_path / f"b{b0}.npz"
+        np.savez(path, poses=poses, trans=m["trans"], betas=betas, mocap_framerate=np.array(60.0),
+                 gender=np.str_("male"), dmpls=np.zeros((N, 8)))
+        if b0:
+            with pytest.warns(PoseSourceWarning, match="its betas are SMPL\\+H's shape space, which the default body"):
+                seq = load_amass(path, body=default_body)
+        else:
+            seq = load_amass(path, body=default_body)
+        assert seq.betas is None
+        np.testing.assert_array_equal(seq.meta["betas_smplh"], betas)
+        lowest[b0] = pose_body(default_body, seq.poses[:1], trans=seq.trans[:1]).vertices[0, :, 1].min()
+        if b0 == 2.0:
+            save_amass(seq, tmp_path / "out.npz", body=default_body)
+            out = np.load(tmp_path / "out.npz")
+            np.testing.assert_array_equal(out["betas"], betas)  # the source's shape, for AMASS's tools
+            assert int(out["num_betas"]) == 16 and "betas_body" not in out
+            np.testing.assert_allclose(out["trans"], m["trans"], atol=1e-10)
+    # the same pose and trans stand the drawn body in the same place whatever the file's shape
+    assert lowest[-2.0] == pytest.approx(lowest[0.0], abs=1e-9) and lowest[2.0] == pytest.approx(lowest[0.0], abs=1e-9)
+
+
+def test_the_default_bodys_own_betas_go_apart_from_amass_betas(tmp_path, walk_seq, default_body):
+    """A motion with the default body's own shape (a recorded stream's) is written with the mean
+    shape in AMASS's betas and its own in betas_body: read back on the default body it has them, on
+    an SMPL-format body they are not applied."""
+    from dataclasses import replace
+    from runtime.poses.frame import PoseSourceWarning
+    betas = np.linspace(-1, 1, 10)
+    save_amass(replace(walk_seq, betas=betas), tmp_path / "own.npz", body=default_body)
+    z = np.load(tmp_path / "own.npz")
+    assert not z["betas"].any() and int(z["num_betas"]) == 0 and str(z["betas_body_space"]) == "ngif-default-body"
+    np.testing.assert_array_equal(load_amass(tmp_path / "own.npz", body=default_body).betas, betas)
+    with pytest.warns(PoseSourceWarning, match="betas_body are the shape space of 'ngif-default-body'"):
+        other = load_amass(tmp_path / "own.npz", body=_smpl_family(default_body))
+    assert other.betas is None
 
 
 def test_smplx_layout_with_split_arrays(tmp_path, motion, default_body):
@@ -78,7 +137,7 @@ def test_split_arrays_without_poses_are_smplh_unless_the_file_says_smplx(tmp_pat
              betas=m["betas"], fps=30.0, **extra)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        seq = load_amass(tmp_path / "split.npz", body=default_body)
+        seq = load_amass(tmp_path / "split.npz", body=_smpl_family(default_body))  # SMPL+H's betas apply to it
     assert seq.meta["layout"] == layout
     assert (seq.betas is None) == (layout == "smplx")
     np.savez(tmp_path / "bad.npz", root_orient=m["body"][:, :3], pose_body=m["body"][:, 3:], trans=m["trans"],
@@ -236,8 +295,8 @@ def test_a_written_file_is_read_by_amass_tools_as_amass(tmp_path, walk_seq, defa
     np.testing.assert_allclose(theirs[:, :22], ours[:, :22], atol=1e-9)
     np.testing.assert_allclose(load_amass(path, body=default_body).poses, walk_seq.poses, atol=1e-10)
     betas = np.linspace(-1, 1, 10)
-    save_amass(replace(walk_seq, betas=betas), path, body=default_body)
-    np.testing.assert_allclose(load_amass(path, body=default_body).betas, betas)
+    save_amass(replace(walk_seq, betas=betas), path, body=_smpl_family(default_body))
+    np.testing.assert_allclose(load_amass(path, body=_smpl_family(default_body)).betas, betas)
 
 
 def test_a_plain_smpl_file_of_another_tool_is_read_as_amass_with_a_warning(tmp_path, rng, default_body):
