@@ -449,12 +449,16 @@ def _sides(s: _Sample, legs: list[dict[str, int]], arms: list[dict[str, int]], p
     told, fwd = "toes", None
     if all(t is not None for t in toes):
         feet = [t - P[:, leg["ankle"]] for leg, t in zip(legs, toes)]
+        shins = [P[:, leg["ankle"]] - P[:, leg["knee"]] for leg in legs]
         flat = [across_up(f) for f in feet]
         # each pose's feet, not nubs or End Sites that point down the shin: a tenth of the leg at
-        # least, and less than 60 degrees off across the body's up
+        # least, less than 60 degrees off across the body's up, and more than 45 degrees off the shin
+        # (a toeless rig's foot End Site along its shin lay across the body's up once the knee bent,
+        # pointing back, and the names' sides were overruled as mirrored)
         fwd = sum(a * ((np.linalg.norm(f, axis=-1) > 0.1 * scale)
-                       & (np.linalg.norm(a, axis=-1) > 0.5 * np.linalg.norm(f, axis=-1)))[:, None]
-                  for f, a in zip(feet, flat))
+                       & (np.linalg.norm(a, axis=-1) > 0.5 * np.linalg.norm(f, axis=-1))
+                       & (np.abs((_unit(f) * _unit(sh)).sum(-1)) < 0.7))[:, None]
+                  for f, a, sh in zip(feet, flat, shins))
     if fwd is None or np.median(np.linalg.norm(fwd, axis=-1) / np.maximum(scale, 1e-12)) < 0.05:
         told = "knees"
         fwd = sum(across_up(P[:, leg["knee"]] - (P[:, leg["hip"]] + P[:, leg["ankle"]]) / 2) for leg in legs)

@@ -94,7 +94,8 @@ def random_motion(joints, rng, frames: int = 40, amp_deg: float = 35.0, root_hei
 
 
 def write_bvh(path, joints, channels, frames, frame_time: float = 1 / 30, crlf: bool = False,
-              tabs: bool = False, end_sites: bool = True) -> None:
+              tabs: bool = False, end_sites: bool = True, end_offsets: dict[str, tuple] | None = None) -> None:
+    """``end_offsets`` {joint name: (x, y, z)}: that leaf's End Site offset (default 0 3 0)."""
     ind = "\t" if tabs else "  "
     children: dict[int, list[int]] = {}
     for k, (_, p, _) in enumerate(joints):
@@ -112,7 +113,9 @@ def write_bvh(path, joints, channels, frames, frame_time: float = 1 / 30, crlf: 
         for c in kids:
             emit(c, depth + 1)
         if not kids and end_sites:
-            lines.extend([f"{pad}{ind}End Site", pad + ind + "{", f"{pad}{ind}{ind}OFFSET 0 3.0 0", pad + ind + "}"])
+            e = (end_offsets or {}).get(name, (0, 3.0, 0))
+            lines.extend([f"{pad}{ind}End Site", pad + ind + "{", f"{pad}{ind}{ind}OFFSET {e[0]} {e[1]} {e[2]}",
+                          pad + ind + "}"])
         lines.append(pad + "}")
 
     order: list[int] = []

@@ -15,7 +15,7 @@ from runtime.poses.retarget import retarget_bvh
 from runtime.poses.retarget_maps import detect_convention
 from runtime.poses.retarget_tree import detect_joint_map, tree_map
 from runtime.skeleton import JOINT_NAMES
-from tests.runtime.poses.bvh_writer import build_skeleton, random_motion, write_bvh
+from tests.runtime.poses.bvh_writer import build_skeleton, names_for, random_motion, write_bvh
 
 WALK = Path(__file__).resolve().parents[3] / "runtime" / "assets" / "cmu_12_01_walk.bvh"
 LIMBS = [f"{s}_{p}" for s in ("left", "right") for p in ("hip", "knee", "ankle", "foot", "collar", "shoulder",
@@ -295,6 +295,40 @@ def test_names_whose_sides_are_the_mirror_of_the_skeleton_are_read_by_the_skelet
     assert got.meta["convention"] == "cmu_mb mirrored"
     assert _by_index(got.meta["joint_map"], new) == _by_index(retarget_bvh(load_bvh(WALK), default_body).meta["joint_map"], old)
     assert np.allclose(got.poses, retarget_bvh(load_bvh(WALK), default_body).poses, atol=1e-9)
+
+
+@pytest.mark.parametrize("end", [(0, -21, -1.5), (0, -8, -5), (0, -8, 0), (0, -8, 14)])
+def test_a_toeless_rigs_foot_end_site_down_its_shin_does_not_overrule_the_names(tmp_path, default_body, end):
+    """A rig whose feet are leaves (Perception Neuron, Kinect, video2bvh): a foot End Site pointing down
+    the shin and a little back (a nub, or a heel) lay across the body's up once the knees bent, and
+    read as toes pointing backwards: the names' sides were overruled as mirrored and the whole motion
+    played as its mirror, turned 180 degrees. Only a foot that leaves the shin by 45 degrees or more
+    is a foot; a forward one still is."""
+    from runtime.skeleton import JOINT_INDEX
+    names = {k: v for k, v in names_for("mixamo").items() if k not in ("left_foot", "right_foot")}
+    joints, _ = build_skeleton(default_body, names)
+    channels = [["Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation"] if k == 0 else
+                ["Zrotation", "Xrotation", "Yrotation"] for k in range(len(joints))]
+    N = 40
+    frames = np.zeros((N, sum(len(c) for c in channels)))
+    start = np.cumsum([0] + [len(c) for c in channels])
+    frames[:, 1] = 95.0
+    frames[:, 2] = np.linspace(0, 100, N)  # walking forward along +Z, the way the rig faces
+    at = {b: k for k, (b, _, _) in enumerate(joints)}
+    bend = 90 * np.sin(np.linspace(0, np.pi, N)) ** 2  # knees from straight to 90 degrees and back
+    for side, phase in (("Left", 0.0), ("Right", 0.5)):
+        frames[:, start[at[f"{side}Leg"]] + 1] = np.roll(bend, int(phase * N))  # about X: the shin swings back
+        frames[:, start[at[f"{side}UpLeg"]] + 1] = -0.4 * np.roll(bend, int(phase * N))  # the thigh forward
+    path = tmp_path / "toeless.bvh"
+    write_bvh(path, joints, channels, frames, end_offsets={"LeftFoot": end, "RightFoot": end})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", PoseSourceWarning)  # no "mirrored" warning
+        convention, jmap = detect_joint_map(load_bvh(path))
+    assert convention == "mixamo" and jmap["LeftUpLeg"] == "left_hip" and jmap["LeftArm"] == "left_shoulder"
+    seq = retarget_bvh(load_bvh(path), default_body)
+    # the knees bend back (the left one first), as the file's knees do
+    lk = seq.poses[:, 3 * JOINT_INDEX["left_knee"]]
+    assert lk.max() > 1.2 and np.argmax(lk) < N // 2 + 2
 
 
 def test_names_that_map_a_few_joints_keep_them_and_the_tree_fills_in(tmp_path, rng, default_body):
