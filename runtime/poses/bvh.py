@@ -291,14 +291,14 @@ class _Lines:
         self.i += 1
         return line
 
-    def next_tokens(self) -> list[str]:
+    def next_tokens(self, at_end: str = "unexpected end of file (truncated hierarchy?)") -> list[str]:
         while (line := self.next_line()) is not None:
             toks = line.split()
             if toks:
                 return toks
         if not self.text.strip():
             raise PoseSourceError(f"{self.source}: empty file (expected a BVH hierarchy)")
-        raise PoseSourceError(f"{self.source}:{self.i}: unexpected end of file (truncated hierarchy?)")
+        raise PoseSourceError(f"{self.source}:{self.i}: {at_end}")
 
     def expect(self, word: str) -> list[str]:
         toks = self.next_tokens()
@@ -386,7 +386,8 @@ def parse_bvh_text(text: str, source: str = "<memory>") -> BvhMotion:
     if t[0].upper() != "ROOT":
         raise L.error(f"expected ROOT, found {t[0][:40]!r}")
     parse_joint(t, -1, 0)
-    t = L.next_tokens()
+    t = L.next_tokens("the file ends after its hierarchy: no MOTION section (a file cut short, or a skeleton "
+                      "alone)")
     if t[0].upper() == "ROOT":
         raise L.error("several ROOT skeletons in one file are not supported")
     if t[0].upper() != "MOTION":
@@ -495,12 +496,20 @@ def load_bvh(path: str | Path) -> BvhMotion:
 
 
 def decode_bvh_bytes(raw: bytes) -> str:
-    """A BVH file's text: UTF-16 with its byte-order mark (Windows tools), else UTF-8 (its
+    """A BVH file's text: UTF-16 with its byte-order mark (Windows tools) or without it (its first
+    characters ASCII, every other byte NUL), else UTF-8 (its
     byte-order mark dropped), else Windows-1252 / Latin-1, which older exporters write joint names
     such as ``Genou_Gauche`` with accents in (every byte decodes, so a name keeps its letters
     instead of turning into U+FFFD). Binary junk still fails in the parser, naming the line."""
     if raw[:2] in (b"\xff\xfe", b"\xfe\xff"):
         return raw.decode("utf-16", errors="replace")
+    head = raw[:256]
+    if len(head) >= 8:  # UTF-16 without its mark: ASCII with every other byte NUL
+        odd, even = head[1::2], head[0::2]
+        if not any(odd) and all(even):
+            return raw.decode("utf-16-le", errors="replace")
+        if not any(even) and all(odd):
+            return raw.decode("utf-16-be", errors="replace")
     try:
         return raw.decode("utf-8-sig")
     except UnicodeDecodeError:

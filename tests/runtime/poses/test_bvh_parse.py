@@ -58,7 +58,8 @@ def test_the_bundled_walk():
 
 
 @pytest.mark.parametrize("mutate,msg", [
-    (lambda t: t[:t.index("MOTION")], "unexpected end of file"),
+    (lambda t: t[:t.index("MOTION")], "small.bvh:15: the file ends after its hierarchy: no MOTION section"),
+    (lambda t: t[:t.index("\t\t\tOFFSET 0 5 0")], "small.bvh:11: unexpected end of file"),
     (lambda t: t.rsplit("\n", 2)[0] + "\n", "truncated: 'Frames: 2' but the file ends after 1 frames"),
     (lambda t: t.replace("1 90 0 0 0 0 20 0 0", "1 90 0 0 0 0 20 0"), "small.bvh:20: frame 1: 8 values, the hierarchy has 9"),
     (lambda t: t.replace("1 90 0 0 0 0 20 0 0", "1 90 0 0 zero 0 20 0 0"), "small.bvh:20: frame 1: not a number: 'zero'"),

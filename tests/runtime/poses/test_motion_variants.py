@@ -94,10 +94,12 @@ def test_finger_joints_do_not_outvote_the_spine(walk_text, tmp_path, default_bod
     assert seq.meta["joint_map"]["Spine2"] == "spine3" and "spine1" not in seq.meta["missing_smpl_joints"]
 
 
-@pytest.mark.parametrize("encoding", ["utf-8-sig", "utf-16"])
+@pytest.mark.parametrize("encoding", ["utf-8-sig", "utf-16", "utf-16-le", "utf-16-be"])
 def test_byte_order_marks(walk_text, tmp_path, default_body, encoding, walk_seq):
+    """With a byte-order mark (the first two) or UTF-16 without one (refused before, as 'expected
+    HIERARCHY, found H\\x00I\\x00...')."""
     path = tmp_path / "bom.bvh"
-    path.write_bytes(walk_text.encode(encoding))  # both write a byte-order mark first
+    path.write_bytes(walk_text.encode(encoding))
     _same_motion(open_motion(path), walk_seq, default_body)
 
 
