@@ -73,6 +73,32 @@ def test_texture_seams_are_welded(tmp_path):
     np.testing.assert_allclose(np.sort(tv[tf].reshape(-1, 9), axis=0), np.sort(v[f].reshape(-1, 9), axis=0), atol=1e-6)
 
 
+@pytest.mark.parametrize("suffix", [".stl", ".obj"])
+def test_a_soup_of_triangles_is_welded_so_faces_wound_the_other_way_are_seen(tmp_path, suffix):
+    """An STL holds each triangle's own three vertices, and an OBJ of several objects repeats the
+    vertices where they meet: the winding check saw no neighbours, and a patch of faces wound the other
+    way trained with wrong signs and inward normal targets, where the same mesh as a PLY was re-wound."""
+    import trimesh
+    from training.data.sampling import rewound
+    v, f = _sphere()
+    f = f.copy()
+    f[: len(f) // 12] = f[: len(f) // 12, ::-1]  # a patch wound the other way
+    path = tmp_path / f"soup{suffix}"
+    if suffix == ".stl":
+        trimesh.Trimesh(v[f].reshape(-1, 3), np.arange(3 * len(f)).reshape(-1, 3), process=False).export(path)
+    else:  # two objects, each with its own copy of the vertices
+        half = len(f) // 2
+        lines = []
+        for k, part in enumerate((f[:half], f[half:])):
+            lines += [f"o part{k}"] + [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in v]
+            lines += [f"f {a + 1 + k * len(v)} {b + 1 + k * len(v)} {c + 1 + k * len(v)}" for a, b, c in part]
+        path.write_text("\n".join(lines) + "\n")
+    sv, sf = load_mesh(path)
+    assert len(sv) == len(v) and len(sf) == len(f)
+    fixed = rewound(sv, sf)
+    assert fixed is not None and trimesh.Trimesh(sv, fixed, process=False).is_winding_consistent
+
+
 def test_a_ply_naming_a_texture_is_read_without_looking_for_it(tmp_path, caplog):
     """A PLY as MeshLab and scanners save it (``comment TextureFile scan.jpg``, a texcoord list per
     face) logged trimesh's traceback ("unable to load image!") for each scan read."""

@@ -224,6 +224,12 @@ def _is_binary_stl(raw: bytes) -> bool:
     return len(raw) >= 84 and len(raw) == 84 + 50 * struct.unpack("<I", raw[80:84])[0]
 
 
+def _repeats_a_vertex(vertices) -> bool:
+    """Whether two vertices lie at exactly the same point."""
+    v = np.asarray(vertices)
+    return len(v) > 1 and len(np.unique(v, axis=0)) < len(v)
+
+
 def load_mesh(path: str | Path, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """(V, 3) float64 vertices (times ``scale``; those no face uses dropped) and (F, 3) int64
     triangles of an .obj/.ply/.off/.stl."""
@@ -259,10 +265,13 @@ def load_mesh(path: str | Path, scale: float = 1.0) -> tuple[np.ndarray, np.ndar
         raise MeshFileError(f"{path}: no triangles")
     if f.min() < 0 or f.max() >= len(m.vertices):
         raise MeshFileError(f"{path}: face indices outside the {len(m.vertices)} vertices")
-    if (kind == "obj" and _OBJ_CORNERS.search(raw)) or (kind == "ply" and b"texcoord" in raw[:MAX_PLY_HEADER]):
+    if kind == "stl" or (kind == "obj" and _OBJ_CORNERS.search(raw)) or \
+            (kind == "ply" and b"texcoord" in raw[:MAX_PLY_HEADER]) or _repeats_a_vertex(m.vertices):
         # texture coordinates (or normals) per face corner: the reader splits each vertex where its
         # corners differ (every texture seam), which one-sided vertex normals along each seam would
-        # show (the normal targets, and ngif eval's truth normals). Welded again, by position.
+        # show (the normal targets, and ngif eval's truth normals); an STL is a soup of triangles, each
+        # its own three vertices, and an OBJ of several objects repeats the vertices where they meet:
+        # the winding check (faces wound both ways) saw no neighbours there. Welded, by position.
         m.merge_vertices(merge_tex=True, merge_norm=True)
         f = np.asarray(m.faces, dtype=np.int64)
     used = np.zeros(len(m.vertices), dtype=bool)
