@@ -120,7 +120,8 @@ def test_clothseq_pairs_scans_by_their_frames(tmp_path, default_body, rng):
     order = [2, 0, 3, 1]  # the registrations in another order than the scans
     np.savez(tmp_path / "smpl_registrations.npz", betas=np.zeros(10), thetas=thetas[order], trans=trans[order],
              frames=np.array(ids)[order], vh=np.zeros((4, 5, 3)))
-    with pytest.warns(UserWarning, match="1 of 5 scans have no registration.*12.obj"):
+    from training.data.scans import DatasetWarning
+    with pytest.warns(DatasetWarning, match="1 of 5 scans have no registration.*12.obj"):
         recs = open_dataset(tmp_path)
     assert [r.scan.name for r in recs] == ["8.obj", "9.obj", "10.obj", "11.obj"] and [r.frame for r in recs] == ids
     for k, r in enumerate(recs):
@@ -134,11 +135,28 @@ def test_clothseq_pairs_scans_by_their_frames(tmp_path, default_body, rng):
     np.savez(tmp_path / "smpl_registrations.npz", thetas=thetas, trans=trans, frames=np.array([1, 2, 3, 4]))
     with pytest.raises(DatasetError, match="no scan in .* is named by its frames"):
         open_dataset(tmp_path)
-    # frames as names or as whole floats pair alike; frames pickled as objects are left out (natural order)
+    # frames as names or as whole floats pair alike; frames pickled as objects are never loaded: the
+    # natural order pairs them, and a warning says so (silent before)
+    import warnings
     for frames in (np.array(["8", "9", "10", "11"]), np.array([8.0, 9.0, 10.0, 11.0]),
                    np.array(["8", "9", "10", "11"], dtype=object)):
         np.savez(tmp_path / "smpl_registrations.npz", thetas=thetas, trans=trans, frames=frames)
-        np.testing.assert_allclose([r.pose for r in open_dataset(tmp_path)], thetas)
+        with warnings.catch_warnings(record=True) as said:
+            warnings.simplefilter("always")
+            np.testing.assert_allclose([r.pose for r in open_dataset(tmp_path)], thetas)
+        assert any("frames is a pickled object array, which is never loaded: the registrations are paired with the "
+                   "scans in their natural order" in str(w.message) for w in said) == (frames.dtype == object)
+    # frames counted from 0 beside scans named from 1 (8..11 here, frames 7..10): each scan would take
+    # the next frame's registration, and a smooth take passes every alignment check: refused
+    np.savez(tmp_path / "smpl_registrations.npz", thetas=thetas, trans=trans, frames=np.array([7, 8, 9, 10]))
+    with pytest.raises(DatasetError, match=r"frames run 7..10 and the scans 8..11: frame k would pair with scan k, "
+                                           r"yet every scan has a frame at k \+1"):
+        open_dataset(tmp_path)
+    # registrations that name no scan beside scans that all have one: said
+    np.savez(tmp_path / "smpl_registrations.npz", thetas=np.concatenate([thetas, thetas[:1]]),
+             trans=np.concatenate([trans, trans[:1]]), frames=np.array(ids + [40]))
+    with pytest.warns(DatasetWarning, match=r"1 of its 5 registrations name no scan \(frames 40\)"):
+        assert len(open_dataset(tmp_path)) == 4
     # one registration named by two scans is refused, not given to both
     (tmp_path / "scans" / "8.obj").rename(tmp_path / "scans" / "a_8.obj")
     (tmp_path / "scans" / "9.obj").rename(tmp_path / "scans" / "b_8.obj")

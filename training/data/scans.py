@@ -239,6 +239,30 @@ def _frame_ids(frames: np.ndarray, where: str) -> list[str | int]:
     return out
 
 
+def _has_member(archive: Path, name: str) -> bool:
+    import zipfile
+    with zipfile.ZipFile(archive) as z:  # read_npz has opened it: a readable zip
+        return name in z.namelist()
+
+
+def _off_by_one(reg: Path, ids: list[str | int], scans: list[Path], unnamed: list[int]) -> None:
+    """Refuse frame numbers that count one off from the scans' (0..N-1 beside scans 1..N): each scan
+    would take the registration of the frame after its own (or before), and every one passes the
+    alignment check in a smooth take, so nothing else would say it."""
+    nums = [i for i in ids if isinstance(i, int)]
+    stems = [_trailing_number(p.stem) for p in scans]
+    if len(nums) != len(ids) or not unnamed or any(x is None for x in stems):
+        return
+    have, named = set(stems), set(nums)
+    for shift in (1, -1):
+        if len(have & {i + shift for i in nums}) > len(have & named) and {i + shift for i in nums} >= have:
+            raise DatasetError(f"{reg}: frames run {min(nums)}..{max(nums)} and the scans {min(stems)}..{max(stems)}: "
+                               f"frame k would pair with scan k, yet every scan has a frame at k {shift:+d} and "
+                               f"{len(unnamed)} frame(s) name no scan, as frames counted from "
+                               f"{'0' if shift == 1 else '2'} would; write frames as the scans' names (their file "
+                               "stems) so the pairing is the file's own")
+
+
 def read_clothseq(root: Path, scale: float = 1.0) -> list[ScanRecord]:
     """A ClothSeq style folder: ``scans/*.obj`` (``.OBJ`` too; dot-files left out) and
     ``smpl_registrations.npz``. Each scan takes the
@@ -253,8 +277,15 @@ def read_clothseq(root: Path, scale: float = 1.0) -> list[ScanRecord]:
                     and p.is_file()) if folder.is_dir() else (), key=_natural_key)
     if not scans:
         raise DatasetError(f"{root}/scans: no .obj scans")
-    # not vh (~0.5 GB); frames pickled as objects are left out (the scans' order then pairs them)
+    # not vh (~0.5 GB); frames pickled as objects are never loaded: the scans' order pairs them, said
+    # (silent before: every scan another's pose where the registrations were in another order)
     data = read_npz(reg, DatasetError, keys=["thetas", "trans", "betas", "frames"], skip_objects=["frames"])
+    if "frames" not in data and _has_member(reg, "frames.npy"):
+        import warnings
+        warnings.warn(f"{reg}: frames is a pickled object array, which is never loaded: the registrations are "
+                      "paired with the scans in their natural order. If they are in another order, save frames as "
+                      "text (np.savez(..., frames=np.array(frames, dtype=str)), the other arrays as they are)",
+                      DatasetWarning, stacklevel=2)
     for key in ("thetas", "trans"):
         if key not in data:
             raise DatasetError(f"{reg}: missing {key!r}")
@@ -291,11 +322,19 @@ def read_clothseq(root: Path, scale: float = 1.0) -> list[ScanRecord]:
         if not pairs:
             raise DatasetError(f"{reg}: no scan in {root / 'scans'} is named by its frames "
                                f"({', '.join(map(str, ids[:4]))}, ...; scans {', '.join(p.stem for p in scans[:4])}, ...)")
-        if len(pairs) < len(scans):
+        unnamed = [k for k in range(n) if k not in claimed]
+        _off_by_one(reg, ids, scans, unnamed)
+        if len(pairs) < len(scans) or unnamed:
             import warnings
             missing = [s.name for s in scans if s not in {p for p, _ in pairs}]
-            warnings.warn(f"{root}: {len(missing)} of {len(scans)} scans have no registration in {reg.name} and are "
-                          f"left out ({', '.join(missing[:5])}{', ...' if len(missing) > 5 else ''})", stacklevel=2)
+            said = []
+            if missing:
+                said.append(f"{len(missing)} of {len(scans)} scans have no registration in {reg.name} and are left "
+                            f"out ({', '.join(missing[:5])}{', ...' if len(missing) > 5 else ''})")
+            if unnamed:
+                said.append(f"{len(unnamed)} of its {n} registrations name no scan (frames "
+                            f"{', '.join(repr(ids[k]) for k in unnamed[:5])}{', ...' if len(unnamed) > 5 else ''})")
+            warnings.warn(f"{root}: {'; '.join(said)}", DatasetWarning, stacklevel=2)
     else:
         if n != len(scans):
             raise DatasetError(f"{reg}: thetas {thetas.shape} / trans {trans.shape} do not match {len(scans)} scans "
