@@ -92,6 +92,18 @@ def test_loose_clothing_covers_its_body(tmp_path, default_body, posed):
     check_scan_alignment(rec, loose, default_body, default_body.faces)
 
 
+@pytest.mark.parametrize("k", [1.12, 1.25])
+def test_a_scan_of_another_size_than_its_body_is_refused(tmp_path, default_body, posed, k):
+    """The coverage test asks only that the body lie inside the scan or near it: a scan 1.5 times its
+    body's size (the body 60 cm from it in places; a scale its parameters hold, THuman's, that no
+    reader applies) trained without a word. Its extremities must lie on the body as they are."""
+    pose, v = posed
+    rec = read_scan_folder(_dataset(tmp_path, default_body, pose))[0]
+    c = pose_body(default_body, pose).vertices[0].mean(0)
+    with pytest.raises(ScanScaleError, match=r"s.ply: the scan looks about 1.[1-4]. times the size of its SMPL body"):
+        check_scan_alignment(rec, (v - c) * k + c, default_body, default_body.faces)
+
+
 def test_a_z_up_dataset_is_refused_by_the_cache_before_training(tmp_path, default_body, posed):
     from training.data.cache import build_cache
     from training.data.sampling import SamplingConfig

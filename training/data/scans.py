@@ -582,11 +582,46 @@ def check_truth_placement(record: ScanRecord, path: Path, vertices: np.ndarray, 
                              f"subject's surface about the body{_guessed(record)}); not using it")
 
 
+SIZE_CHECK_SCALES = (1 / 1.35, 1 / 1.2, 1 / 1.1, 1.1, 1.2, 1.35)
+"""The sizes :func:`check_scan_size` tries the scan at, against its body."""
+SIZE_CHECK_NEAR = 0.01
+"""Metres: where a scan's extremities lie nearer their body than this as they are, its size is right."""
+
+
+def check_scan_size(record: ScanRecord, vertices: np.ndarray, body_vertices: np.ndarray) -> None:
+    """Refuse a scan of another size than its posed body (a scale its parameters hold and no reader
+    applies, THuman's; a wrong --scale): the coverage test asks only that the body lie inside the
+    scan or near it, which a scan 1.5 times the body's size passes (its body 60 cm from it in places).
+    Its extremities (the scan's points past 0.6 of its farthest from the body's centre: hands, feet,
+    head, where the skin shows and scaling moves a point the most) must lie on the body as they are:
+    a refusal where their nearest tenth lies farther than :data:`SIZE_CHECK_NEAR` from the body's
+    vertices and three times nearer once the scan is scaled about the body's centre by one of
+    :data:`SIZE_CHECK_SCALES`. Clothes, hair and shoes leave the skin of the hands or the face: on the
+    default subject's scans that tenth lies 2-3 mm from the body, 6 mm or more at any other size."""
+    from scipy.spatial import cKDTree
+    v = np.asarray(vertices, dtype=np.float64)
+    c = body_vertices.mean(0)
+    r = np.linalg.norm(v - c, axis=1)
+    far = v[r > 0.6 * r.max()]
+    far = far[np.random.default_rng(0).permutation(len(far))[:2000]]
+    tree = cKDTree(body_vertices)
+    near = [float(np.percentile(tree.query((far - c) / k + c)[0], 10)) for k in (1.0, *SIZE_CHECK_SCALES)]
+    best = int(np.argmin(near[1:])) + 1
+    if near[0] > SIZE_CHECK_NEAR and near[best] < near[0] / 3:
+        k = (1.0, *SIZE_CHECK_SCALES)[best]
+        raise ScanScaleError(f"{record.scan}: the scan looks about {k:.2f} times the size of its SMPL body: its "
+                             f"extremities (hands, feet, head) lie {near[0] * 100:.1f} cm from the body as they are "
+                             f"and {near[best] * 100:.1f} cm with the scan scaled by 1/{k:.2f} about the body's "
+                             "centre. A scale its parameters hold that is not applied (THuman's 'scale'), the "
+                             f"wrong units (--scale) or another body's betas?{_guessed(record)}; not using it")
+
+
 def check_scan_alignment(record: ScanRecord, vertices: np.ndarray, body: BodyModel, faces: np.ndarray | None = None,
                          body_sdf: np.ndarray | None = None, body_index: np.ndarray | None = None) -> float:
     """Compare the scan with the SMPL body its parameters pose; raise on a unit or placement mistake.
 
-    The scan's height against the body's catches units (:func:`check_scan_scale`). With the scan's
+    The scan's height against the body's catches units (:func:`check_scan_scale`), its extremities
+    against the body's a scan of another size (:func:`check_scan_size`). With the scan's
     ``faces`` (or ``body_sdf``, the body vertices' (Vb,) signed distances to the scan, or those of
     the vertices ``body_index`` when given, which :func:`training.data.sampling.sample_scan` finds in
     its own query), the scan must also cover
@@ -604,6 +639,7 @@ def check_scan_alignment(record: ScanRecord, vertices: np.ndarray, body: BodyMod
         if off > limit:
             raise ScanScaleError(f"{record.scan}: the scan's centre is {off:.2f} m from its SMPL body's; "
                                  f"check trans (or a Z-up scan?){guessed}")
+        check_scan_size(record, vertices, bv)
         return ratio
     share = body_coverage(bv, body.faces, body_sdf, index=body_index)
     if share < MIN_COVERAGE:
@@ -621,4 +657,5 @@ def check_scan_alignment(record: ScanRecord, vertices: np.ndarray, body: BodyMod
                                  f"within {COVERAGE_NEAR * 100:g} cm of it (expected {MIN_LIMB_COVERAGE:.0%} or more; "
                                  f"{share:.0%} of the whole body): is the pose this scan's (an A-pose scan fitted "
                                  f"in a T-pose?){guessed}; not using it")
+    check_scan_size(record, vertices, bv)  # last: a scan out of place or turned is said as such
     return ratio
