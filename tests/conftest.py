@@ -14,6 +14,14 @@ def default_body():
 
 
 @pytest.fixture(scope="session")
+def smpl_body(default_body):
+    """The default body as if it were an SMPL-format model file: SMPL's shape space, so the betas of
+    SMPL fits and AMASS files apply to it (they do not to the default body's own)."""
+    from dataclasses import replace
+    return replace(default_body, meta={}, source="smpl_model.npz")
+
+
+@pytest.fixture(scope="session")
 def walk_motion():
     from runtime.poses.bvh import load_bvh
     return load_bvh(DEFAULT_MOTION_PATH)

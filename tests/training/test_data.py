@@ -79,7 +79,7 @@ def test_folder_layout_with_json_params(tmp_path, default_body, rng):
         assert len(open_dataset(tmp_path)) == 1  # scans/ alone: nothing to say
 
 
-def test_clothseq_layout(tmp_path, default_body, rng):
+def test_clothseq_layout(tmp_path, default_body, smpl_body, rng):
     (tmp_path / "scans").mkdir()
     thetas = rng.normal(scale=0.2, size=(3, 72))
     trans = rng.normal(scale=0.1, size=(3, 3))
@@ -97,7 +97,13 @@ def test_clothseq_layout(tmp_path, default_body, rng):
     betas = np.random.default_rng(0).normal(scale=0.3, size=(3, 10))
     for saved, want in ((betas[:, None], betas), (betas[:1], np.repeat(betas[:1], 3, 0))):  # (N, 1, 10); (1, 10)
         np.savez(tmp_path / "smpl_registrations.npz", betas=saved, thetas=thetas, trans=trans)
-        np.testing.assert_allclose([r.betas for r in open_dataset(tmp_path)], want)  # (N, 1, 10) was flattened
+        np.testing.assert_allclose([r.betas for r in open_dataset(tmp_path, smpl_body)], want)  # (N, 1, 10) was flattened
+    # an SMPL fit's betas are SMPL's shape space: on the default body, whose shape directions are its
+    # own, they are another person's shape (not applied, said)
+    from training.data.scans import DatasetWarning
+    with pytest.warns(DatasetWarning, match=r"the betas of 3 of its 3 scans are SMPL's shape space, which the default "
+                                            r"body does not share: not applied"):
+        assert all(r.betas is None for r in open_dataset(tmp_path))
     np.savez(tmp_path / "smpl_registrations.npz", betas=betas[None], thetas=thetas, trans=trans)
     with pytest.raises(DatasetError, match=r"betas \(1, 3, 10\): expected one row per registration"):
         open_dataset(tmp_path)
@@ -182,7 +188,7 @@ def test_clothseq_reads_any_case_of_obj_and_leaves_dot_files_out(tmp_path, defau
         np.testing.assert_allclose([r.pose for r in recs], thetas)
 
 
-def test_per_frame_betas_of_one_subject_train_one_model_with_their_mean(tmp_path, default_body, rng):
+def test_per_frame_betas_of_one_subject_train_one_model_with_their_mean(tmp_path, default_body, smpl_body, rng):
     """ClothSeq fits SMPL to each frame on its own, so its betas differ a little frame to frame: a
     single-subject run refused every published style ("betas differ ... --config multi-subject").
     Shapes whose rest joints lie within 1 cm of their mean's are one subject (the mean, with a
@@ -198,7 +204,7 @@ def test_per_frame_betas_of_one_subject_train_one_model_with_their_mean(tmp_path
     for jitter, one in ((0.02, True), (1.5, False)):
         betas = base + rng.normal(scale=jitter, size=(3, 10))
         np.savez(tmp_path / "smpl_registrations.npz", betas=betas, thetas=thetas, trans=trans)
-        recs = open_dataset(tmp_path)
+        recs = open_dataset(tmp_path, smpl_body)
         if one:
             with pytest.warns(DatasetWarning, match=r"per-frame fits of one subject: 3 shapes .* within [\d.]+ mm"):
                 got = common_betas(recs, default_body)
@@ -209,11 +215,11 @@ def test_per_frame_betas_of_one_subject_train_one_model_with_their_mean(tmp_path
                     warnings.simplefilter("error", DatasetWarning)
                     common_betas(recs, default_body)
     np.savez(tmp_path / "smpl_registrations.npz", betas=np.tile(base, (3, 1)), thetas=thetas, trans=trans)
-    np.testing.assert_allclose(common_betas(open_dataset(tmp_path), default_body), base)  # one shape: no warning
+    np.testing.assert_allclose(common_betas(open_dataset(tmp_path, smpl_body), default_body), base)  # one shape: no warning
     # the same shape stored with 16 betas, zero past the tenth, is the same shape (it was warned of
     # as "1 shapes whose rest joints lie within 0.0 mm of their mean's")
     from dataclasses import replace
-    recs = open_dataset(tmp_path)
+    recs = open_dataset(tmp_path, smpl_body)
     recs[1] = replace(recs[1], betas=np.pad(base, (0, 6)))
     with warnings.catch_warnings():
         warnings.simplefilter("error", DatasetWarning)

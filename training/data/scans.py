@@ -441,7 +441,43 @@ def open_dataset(root: Path, body: BodyModel | None = None, layout: str | None =
         recs = read_cape(root, body, scale)
     else:
         raise DatasetError(f"unknown layout {layout!r} (folder, clothseq, cape)")
-    return recs
+    return _in_the_bodys_shape_space(root, recs, body)
+
+
+def dataset_shape_space(root: Path) -> str:
+    """Whose shape space a dataset's betas are in: the body ``ngif synth`` made it with (its
+    ``subject.json`` names it: the default body's own), else SMPL's (real scans' SMPL fits)."""
+    from runtime.body import load_body_model
+    from runtime.body.model import DEFAULT_BODY_PATH, SMPL_SHAPE_SPACE
+    try:
+        made_with = json.loads((Path(root) / "subject.json").read_text()).get("body")
+    except (OSError, ValueError, AttributeError):
+        return SMPL_SHAPE_SPACE
+    if not isinstance(made_with, str):
+        return SMPL_SHAPE_SPACE
+    if made_with in ("default", str(DEFAULT_BODY_PATH)) or Path(made_with).name == DEFAULT_BODY_PATH.name:
+        return load_body_model().shape_space
+    return SMPL_SHAPE_SPACE
+
+
+def _in_the_bodys_shape_space(root: Path, records: list[ScanRecord], body: BodyModel | None) -> list[ScanRecord]:
+    """The records with their betas where they mean a shape of ``body`` (the default body when None),
+    without them where they are another body's (an SMPL fit's betas on the default body, whose shape
+    directions are its own: another person's shape, said once)."""
+    from dataclasses import replace
+    from runtime.body import load_body_model
+    space = (body if body is not None else load_body_model()).shape_space
+    theirs = dataset_shape_space(root)
+    shaped = [r for r in records if r.betas is not None and np.any(r.betas != 0)]
+    if theirs == space or not shaped:
+        return records
+    import warnings
+    warnings.warn(f"{root}: the betas of {len(shaped)} of its {len(records)} scans are "
+                  f"{'SMPL' if theirs == 'smpl' else theirs}'s shape space, which "
+                  f"{'the default body' if body is None else f'the body {body.source}'} does not share: not applied "
+                  "(the body's own shape is used; pass --body with the SMPL model the scans were fitted with)",
+                  DatasetWarning, stacklevel=3)
+    return [replace(r, betas=None) for r in records]
 
 
 def dataset_names(roots: list[Path]) -> list[str]:

@@ -26,19 +26,13 @@ def motion(rng):
                 trans=rng.normal(size=(N, 3)), betas=rng.normal(size=16))
 
 
-def _smpl_family(body):
-    """``body`` as if it were an SMPL-format model file (SMPL+H's shape space, AMASS's betas apply)."""
-    from dataclasses import replace
-    return replace(body, meta={}, source="smplh_model.npz")
-
-
-def test_smplh_layout(tmp_path, motion, default_body):
+def test_smplh_layout(tmp_path, motion, smpl_body):
     m = motion
     poses = np.concatenate([m["body"], m["fingers"]], axis=1)  # (N, 156)
     path = tmp_path / "smplh.npz"
     np.savez(path, poses=poses, trans=m["trans"], betas=m["betas"], gender=np.bytes_(b"female"),
              mocap_framerate=np.array(120.0), dmpls=np.zeros((m["N"], 8)))
-    smplh = _smpl_family(default_body)
+    smplh = smpl_body
     seq = load_amass(path, body=smplh)
     pose, trans = _expected_y_up(m["body"], m["trans"], smplh, m["betas"])
     np.testing.assert_allclose(seq.poses, pose, atol=1e-10)
@@ -87,7 +81,7 @@ def test_smplh_betas_are_not_applied_to_a_body_whose_shape_space_is_its_own(tmp_
     assert lowest[-2.0] == pytest.approx(lowest[0.0], abs=1e-9) and lowest[2.0] == pytest.approx(lowest[0.0], abs=1e-9)
 
 
-def test_the_default_bodys_own_betas_go_apart_from_amass_betas(tmp_path, walk_seq, default_body):
+def test_the_default_bodys_own_betas_go_apart_from_amass_betas(tmp_path, walk_seq, default_body, smpl_body):
     """A motion with the default body's own shape (a recorded stream's) is written with the mean
     shape in AMASS's betas and its own in betas_body: read back on the default body it has them, on
     an SMPL-format body they are not applied."""
@@ -99,7 +93,7 @@ def test_the_default_bodys_own_betas_go_apart_from_amass_betas(tmp_path, walk_se
     assert not z["betas"].any() and int(z["num_betas"]) == 0 and str(z["betas_body_space"]) == "ngif-default-body"
     np.testing.assert_array_equal(load_amass(tmp_path / "own.npz", body=default_body).betas, betas)
     with pytest.warns(PoseSourceWarning, match="betas_body are the shape space of 'ngif-default-body'"):
-        other = load_amass(tmp_path / "own.npz", body=_smpl_family(default_body))
+        other = load_amass(tmp_path / "own.npz", body=smpl_body)
     assert other.betas is None
 
 
@@ -126,7 +120,7 @@ def test_smplx_layout_with_split_arrays(tmp_path, motion, default_body):
 @pytest.mark.parametrize("extra, layout", [({}, "smplh"), ({"surface_model_type": np.str_("smplh")}, "smplh"),
                                            ({"pose_jaw": np.zeros((25, 3))}, "smplx"),
                                            ({"surface_model_type": np.str_("smplx")}, "smplx")])
-def test_split_arrays_without_poses_are_smplh_unless_the_file_says_smplx(tmp_path, motion, default_body, extra,
+def test_split_arrays_without_poses_are_smplh_unless_the_file_says_smplx(tmp_path, motion, default_body, smpl_body, extra,
                                                                         layout):
     """AMASS's SMPL+H data split into root_orient + pose_body (HuMoR's processing writes it so, with
     fps and no poses) was labelled SMPL-X, and ngif motion convert then moved its SMPL+H shape out of
@@ -137,7 +131,7 @@ def test_split_arrays_without_poses_are_smplh_unless_the_file_says_smplx(tmp_pat
              betas=m["betas"], fps=30.0, **extra)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        seq = load_amass(tmp_path / "split.npz", body=_smpl_family(default_body))  # SMPL+H's betas apply to it
+        seq = load_amass(tmp_path / "split.npz", body=smpl_body)  # SMPL+H's betas apply to it
     assert seq.meta["layout"] == layout
     assert (seq.betas is None) == (layout == "smplx")
     np.savez(tmp_path / "bad.npz", root_orient=m["body"][:, :3], pose_body=m["body"][:, 3:], trans=m["trans"],
@@ -278,7 +272,7 @@ def test_a_head_down_file_stands_up(tmp_path, rng, default_body, axis):
         np.testing.assert_allclose(seq.trans, trans, atol=1e-9)
 
 
-def test_a_written_file_is_read_by_amass_tools_as_amass(tmp_path, walk_seq, default_body):
+def test_a_written_file_is_read_by_amass_tools_as_amass(tmp_path, walk_seq, default_body, smpl_body):
     """AMASS's readers take poses (N, 156) SMPL+H, betas[:16] and dmpls: they failed on the (N, 72)
     file with no betas written before. Read as they do (poses[:, :66], Z up), the body's joints are
     the source's but for SMPL's two hand joints, which SMPL+H has fingers in place of; our reader
@@ -295,8 +289,8 @@ def test_a_written_file_is_read_by_amass_tools_as_amass(tmp_path, walk_seq, defa
     np.testing.assert_allclose(theirs[:, :22], ours[:, :22], atol=1e-9)
     np.testing.assert_allclose(load_amass(path, body=default_body).poses, walk_seq.poses, atol=1e-10)
     betas = np.linspace(-1, 1, 10)
-    save_amass(replace(walk_seq, betas=betas), path, body=_smpl_family(default_body))
-    np.testing.assert_allclose(load_amass(path, body=_smpl_family(default_body)).betas, betas)
+    save_amass(replace(walk_seq, betas=betas), path, body=smpl_body)
+    np.testing.assert_allclose(load_amass(path, body=smpl_body).betas, betas)
 
 
 def test_a_plain_smpl_file_of_another_tool_is_read_as_amass_with_a_warning(tmp_path, rng, default_body):

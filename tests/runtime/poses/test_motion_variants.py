@@ -225,9 +225,7 @@ def test_amass_archives_refused_by_name(tmp_path, extra, message):
     assert "bad.npz" in str(e.value) and len(str(e.value)) < 300
 
 
-def test_one_shape_repeated_per_frame_is_one_shape(tmp_path, default_body):
-    from dataclasses import replace
-    smplh = replace(default_body, meta={}, source="smplh_model.npz")  # an SMPL-format body: AMASS's betas apply
+def test_one_shape_repeated_per_frame_is_one_shape(tmp_path, smpl_body):
     seq = open_motion(_amass(tmp_path / "b.npz", betas=np.tile(np.arange(10.0) / 10, (10, 1)),
-                             poses=np.zeros((10, 156)), surface_model_type=np.array("smplh")), body=smplh)
+                             poses=np.zeros((10, 156)), surface_model_type=np.array("smplh")), body=smpl_body)
     np.testing.assert_allclose(seq.betas, np.arange(10.0) / 10)
