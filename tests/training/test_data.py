@@ -145,7 +145,7 @@ def test_clothseq_pairs_scans_by_their_frames(tmp_path, default_body, rng):
     # natural order pairs them, and a warning says so (silent before)
     import warnings
     for frames in (np.array(["8", "9", "10", "11"]), np.array([8.0, 9.0, 10.0, 11.0]),
-                   np.array(["8", "9", "10", "11"], dtype=object)):
+                   np.array(["8.obj", "9.obj", "10.OBJ", "11.obj"]), np.array(["8", "9", "10", "11"], dtype=object)):
         np.savez(tmp_path / "smpl_registrations.npz", thetas=thetas, trans=trans, frames=frames)
         with warnings.catch_warnings(record=True) as said:
             warnings.simplefilter("always")
@@ -163,6 +163,10 @@ def test_clothseq_pairs_scans_by_their_frames(tmp_path, default_body, rng):
              trans=np.concatenate([trans, trans[:1]]), frames=np.array(ids + [40]))
     with pytest.warns(DatasetWarning, match=r"1 of its 5 registrations name no scan \(frames 40\)"):
         assert len(open_dataset(tmp_path)) == 4
+    # the registrations' file by the name a published ClothSeq loader reads (smpl_registration.npz)
+    (tmp_path / "smpl_registrations.npz").rename(tmp_path / "smpl_registration.npz")
+    np.testing.assert_allclose([r.pose for r in open_dataset(tmp_path)], thetas)
+    (tmp_path / "smpl_registration.npz").rename(tmp_path / "smpl_registrations.npz")
     # one registration named by two scans is refused, not given to both
     (tmp_path / "scans" / "8.obj").rename(tmp_path / "scans" / "a_8.obj")
     (tmp_path / "scans" / "9.obj").rename(tmp_path / "scans" / "b_8.obj")
@@ -313,6 +317,10 @@ def test_cache_is_resumable_and_invalidated_by_inputs(tmp_path, default_body, rn
     assert build_cache(open_dataset(tmp_path), cache, cfg, workers=1, progress=False)["computed"] == 2
     assert build_cache(open_dataset(tmp_path), cache, SamplingConfig(surface=400, per_sigma=400),
                        workers=1, progress=False)["computed"] == 3
+    # where the cache cannot be made (a read-only dataset; here a file in its place): said with --cache
+    (tmp_path / "blocked").write_text("")
+    with pytest.raises(DatasetError, match=r"blocked/c: the samples cannot be cached there \(.*\); pass --cache DIR"):
+        build_cache(recs, tmp_path / "blocked" / "c", cfg, workers=1, progress=False)
 
 
 def test_a_scans_samples_do_not_depend_on_what_else_is_cached_with_it(tmp_path, default_body, rng):

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.body import BodyModel, load_body_model
-from runtime.fileio import read_npz, remove_partials, save_json, save_npz
+from runtime.fileio import read_npz, remove_partials, save_json, save_npz, why
 from training.data.meshio import MeshFileError
 from training.data.sampling import (SamplingConfig, SurfaceError, WindingError, one_thread, rewound, sample_scan,
                                     winding_consistent)
@@ -139,7 +139,11 @@ def build_cache(records: list[ScanRecord], root: Path, cfg: SamplingConfig = Sam
     temporaries older than an hour count as a killed run's leftovers."""
     from tqdm import tqdm
     root = Path(root)
-    root.mkdir(parents=True, exist_ok=True)
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+    except OSError as e:  # a read-only dataset (a mounted release, a shared folder)
+        raise DatasetError(f"{root}: the samples cannot be cached there ({e.strerror or why(e)}); pass "
+                           "--cache DIR to keep them elsewhere") from None
     body_path = Path(body.source) if body is not None and Path(body.source).exists() else None
     body_hash = _file_hash(body_path) if body_path else "default"
     jobs, files, fresh, rewound_before = [], [], 0, []

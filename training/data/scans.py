@@ -5,7 +5,7 @@ Layouts read (``open_dataset`` tells them apart):
 - ``folder``: ``*.obj``/``*.ply`` scans, each with a same-stem ``.npz``/``.json``/``.pkl`` holding
   ``pose`` (72; or ``poses``/``thetas``, or ``global_orient`` + ``body_pose``), ``betas``,
   ``trans`` (or ``transl``). ``ngif synth`` writes this layout (in ``scans/``, with ``gt/``).
-- ``clothseq``: ``scans/*.obj`` + ``smpl_registrations.npz`` (``betas``, ``thetas`` (N, 72),
+- ``clothseq``: ``scans/*.obj`` + ``smpl_registrations.npz`` (or ``smpl_registration.npz``; ``betas``, ``thetas`` (N, 72),
   ``trans`` (N, 3), ``frames`` naming each registration's scan; without ``frames`` the
   registrations follow the scans in natural order).
 - ``cape``: per-frame ``*.npz`` with ``v_posed`` (the clothed mesh, SMPL topology), ``pose``,
@@ -270,7 +270,7 @@ def read_clothseq(root: Path, scale: float = 1.0) -> list[ScanRecord]:
     the file has no ``frames``, the registrations follow the scans in natural order (8, 9, 10, not
     10, 8, 9). Scans without a registration are left out, and said so."""
     root = Path(root)
-    reg = root / "smpl_registrations.npz"
+    reg = clothseq_registrations(root) or root / CLOTHSEQ_REGISTRATIONS[0]
     folder = root / "scans"
     # any case of .obj, never a dot-file (macOS's ._000100.obj beside 000100.obj, unzipped)
     scans = sorted((p for p in folder.iterdir() if p.suffix.lower() == ".obj" and not p.name.startswith(".")
@@ -306,6 +306,8 @@ def read_clothseq(root: Path, scale: float = 1.0) -> list[ScanRecord]:
             raise DatasetError(f"{reg}: frames has {len(ids)} entries for {n} registrations")
         row: dict[str | int, int] = {}
         for k, i in enumerate(ids):
+            if isinstance(i, str) and Path(i).suffix.lower() in MESH_SUFFIXES:  # the scan's file name
+                i = Path(i).stem
             row.setdefault(i, k)
             if isinstance(i, str) and (num := _trailing_number(i)) is not None:
                 row.setdefault(num, k)
@@ -402,13 +404,22 @@ def read_cape(root: Path, body: BodyModel, scale: float = 1.0) -> list[ScanRecor
     return out
 
 
+CLOTHSEQ_REGISTRATIONS = ("smpl_registrations.npz", "smpl_registration.npz")
+"""ClothSeq's registrations file, by the names it goes by (the second as a published loader reads it)."""
+
+
+def clothseq_registrations(root: Path) -> Path | None:
+    """A ClothSeq folder's registrations file, or None."""
+    return next((root / n for n in CLOTHSEQ_REGISTRATIONS if (root / n).is_file()), None)
+
+
 def _clothseq_styles(root: Path) -> list[str]:
-    return sorted(p.name for p in root.iterdir() if p.is_dir() and (p / "smpl_registrations.npz").exists())
+    return sorted(p.name for p in root.iterdir() if p.is_dir() and clothseq_registrations(p) is not None)
 
 
 def detect_layout(root: Path) -> str:
     root = Path(root)
-    if (root / "smpl_registrations.npz").exists():
+    if clothseq_registrations(root) is not None:
         return "clothseq"
     if not any(root.glob("*.ply")) and not any(root.glob("*.obj")) and not (root / "scans").is_dir():
         if styles := _clothseq_styles(root):
