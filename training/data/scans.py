@@ -157,6 +157,11 @@ def _pose72(params: dict, where: str) -> np.ndarray:
     else:
         raise DatasetError(f"{where}: missing 'pose' (or 'poses'/'thetas', or 'global_orient' + 'body_pose')")
     n = 24 if len(j) == 24 else 22  # SMPL-H/X: the body's joints; SMPL's hands stay zero
+    turn = np.linalg.norm(j, axis=1)
+    if turn.max() > 3 * np.pi:  # no fit turns a joint one and a half times round: degrees
+        k = int(turn.argmax())
+        raise DatasetError(f"{where}: {key or 'body_pose'}: joint {k} turns {turn[k]:.1f} radians ({np.degrees(turn[k]):.0f} "
+                           "degrees): SMPL's pose is axis-angle in radians; is it in degrees? (np.radians of it)")
     full = np.zeros((24, 3))
     full[:n] = j[:n]
     return full.reshape(72)
