@@ -64,8 +64,19 @@ def test_folder_layout_with_json_params(tmp_path, default_body, rng):
     (tmp_path / "b.obj").write_text((tmp_path / "a.obj").read_text())
     with pytest.raises(DatasetError, match="b.obj: no SMPL parameters"):
         open_dataset(tmp_path)
-    # scans beside a scans/ folder were left out without a word (a review's finding): said
+    # a scan or parameters linked to nothing: said so (it read as "no SMPL parameters beside it")
     (tmp_path / "b.obj").unlink()
+    (tmp_path / "b.obj").symlink_to(tmp_path / "gone.obj")
+    with pytest.raises(DatasetError, match=r"b.obj: a symbolic link to .*gone.obj, which does not exist"):
+        open_dataset(tmp_path)
+    (tmp_path / "b.obj").unlink()
+    # parameters with no scan beside them: said, the rest read
+    from training.data.scans import DatasetWarning
+    (tmp_path / "c.json").write_text((tmp_path / "a.json").read_text())
+    with pytest.warns(DatasetWarning, match=r"1 parameter file\(s\) with no scan beside them are not read \(c.json"):
+        assert len(open_dataset(tmp_path)) == 1
+    (tmp_path / "c.json").unlink()
+    # scans beside a scans/ folder were left out without a word (a review's finding): said
     (tmp_path / "scans").mkdir()
     for name in ("a.obj", "a.json"):
         (tmp_path / "scans" / name).write_text((tmp_path / name).read_text())
@@ -163,6 +174,11 @@ def test_clothseq_pairs_scans_by_their_frames(tmp_path, default_body, rng):
              trans=np.concatenate([trans, trans[:1]]), frames=np.array(ids + [40]))
     with pytest.warns(DatasetWarning, match=r"1 of its 5 registrations name no scan \(frames 40\)"):
         assert len(open_dataset(tmp_path)) == 4
+    # a scan of another format among the .obj ones: said, not read
+    (tmp_path / "scans" / "13.ply").write_text("ply")
+    with pytest.warns(DatasetWarning, match=r"1 scan\(s\) not .obj are not read \(13.ply\): ClothSeq's scans are .obj"):
+        open_dataset(tmp_path)
+    (tmp_path / "scans" / "13.ply").unlink()
     # the registrations' file by the name a published ClothSeq loader reads (smpl_registration.npz)
     (tmp_path / "smpl_registrations.npz").rename(tmp_path / "smpl_registration.npz")
     np.testing.assert_allclose([r.pose for r in open_dataset(tmp_path)], thetas)

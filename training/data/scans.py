@@ -18,6 +18,7 @@ Scale mistakes (a scan in millimetres, a "1000x" ShrugsPants-style file) are cau
 from __future__ import annotations
 
 import json
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +31,10 @@ from runtime.poses.frame import MAX_ANGLE, MAX_BETA, MAX_DISTANCE, PoseSourceWar
 from training.data.meshio import load_mesh
 
 MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl")
+PARAM_SUFFIXES = (".npz", ".json", ".pkl")
+"""A scan's SMPL parameters, beside it under the same name (the first found)."""
+NOT_PARAMETERS = ("subject.json", "summary.json", "smpl_registrations.npz", "smpl_registration.npz")
+"""Files of a dataset folder that are no scan's parameters (ngif synth's records, ClothSeq's)."""
 
 
 class DatasetError(ValueError):
@@ -204,9 +209,19 @@ def read_scan_folder(root: Path, scale: float = 1.0) -> list[ScanRecord]:
             raise DatasetError(f"{base}: {stems[m.stem].name} and {m.name} are two scans with the same parameters "
                                f"({m.stem}.*): keep one of them")
         stems[m.stem] = m
+    for link in [m for m in meshes if not m.exists()] + [m.with_suffix(x) for m in meshes for x in PARAM_SUFFIXES
+                                                         if m.with_suffix(x).is_symlink() and not m.with_suffix(x).exists()]:
+        raise DatasetError(f"{link}: a symbolic link to {os.readlink(link)}, which does not exist")
+    lone = sorted(q.name for q in base.iterdir() if q.suffix.lower() in PARAM_SUFFIXES and q.stem not in stems
+                  and not q.name.startswith(".") and q.name not in NOT_PARAMETERS)
+    if lone:
+        import warnings
+        warnings.warn(f"{base}: {len(lone)} parameter file(s) with no scan beside them are not read "
+                      f"({', '.join(lone[:3])}{', ...' if len(lone) > 3 else ''}; a scan is "
+                      f"{' / '.join(MESH_SUFFIXES)} of the same name)", DatasetWarning, stacklevel=2)
     out = []
     for m, num in zip(meshes, _frame_numbers(meshes)):
-        params = next((m.with_suffix(s) for s in (".npz", ".json", ".pkl") if m.with_suffix(s).exists()), None)
+        params = next((m.with_suffix(s) for s in PARAM_SUFFIXES if m.with_suffix(s).exists()), None)
         if params is None:
             raise DatasetError(f"{m}: no SMPL parameters beside it (expected {m.stem}.npz, .json or .pkl)")
         rec = _record_from_params(m, _read_params(params), str(params), num, scale)
@@ -282,6 +297,12 @@ def read_clothseq(root: Path, scale: float = 1.0) -> list[ScanRecord]:
                     and p.is_file()) if folder.is_dir() else (), key=_natural_key)
     if not scans:
         raise DatasetError(f"{root}/scans: no .obj scans")
+    other = sorted(q.name for q in folder.iterdir() if q.suffix.lower() in MESH_SUFFIXES and q.suffix.lower() != ".obj"
+                   and not q.name.startswith("."))
+    if other:
+        import warnings
+        warnings.warn(f"{folder}: {len(other)} scan(s) not .obj are not read ({', '.join(other[:3])}"
+                      f"{', ...' if len(other) > 3 else ''}): ClothSeq's scans are .obj", DatasetWarning, stacklevel=2)
     # not vh (~0.5 GB); frames pickled as objects are never loaded: the scans' order pairs them, said
     # (silent before: every scan another's pose where the registrations were in another order)
     data = read_npz(reg, DatasetError, keys=["thetas", "trans", "betas", "frames"], skip_objects=["frames"])
