@@ -429,12 +429,11 @@ def test_pool_workers_take_the_systems_default_signals():
     from training.workers import default_signals
     previous = signal.signal(signal.SIGTERM, lambda *a: None)
     try:
+        # (without the initializer a worker has the parent's handler, which is not picklable back, and
+        # ignores the pool's terminate(): such a pool left a worker that hung this process's exit)
         for start in (default_signals, _worker_start):
             with get_context("fork").Pool(1, initializer=start) as pool:
                 assert pool.apply(signal.getsignal, (signal.SIGTERM,)) == signal.SIG_DFL
                 assert pool.apply(signal.getsignal, (signal.SIGHUP,)) == signal.SIG_DFL
-        with get_context("fork").Pool(1) as pool:  # without it: the parent's handler (not picklable back)
-            with pytest.raises(Exception):
-                pool.apply(signal.getsignal, (signal.SIGTERM,))
     finally:
         signal.signal(signal.SIGTERM, previous)
