@@ -99,6 +99,23 @@ def test_a_soup_of_triangles_is_welded_so_faces_wound_the_other_way_are_seen(tmp
     assert fixed is not None and trimesh.Trimesh(sv, fixed, process=False).is_winding_consistent
 
 
+def test_a_pinch_of_two_vertices_at_one_point_is_left_as_it_is(tmp_path):
+    """Marching cubes leaves a pinch or two (two vertices at one point, as ngif synth's ground truth
+    has): welding every repeated vertex left two triangles of no area there and the winding check
+    called a well wound mesh "wound both ways". A mesh with under 1 % of its vertices repeated is read
+    as it is; a soup's triangles of no area after welding are dropped."""
+    import trimesh
+    v, f = _sphere()
+    touch = np.vstack([v, 2 * v[0] - v])  # two spheres touching at one point, each its own vertex there
+    save_mesh(tmp_path / "pinch.ply", touch, np.vstack([f, f[:, ::-1] + len(v)]))
+    pv, pf = load_mesh(tmp_path / "pinch.ply")
+    assert len(pv) == 2 * len(v) and len(pf) == 2 * len(f)
+    tri = np.vstack([v[f], [[v[1], v[1], v[2]]]])  # a soup, one of its triangles with two corners at one point
+    trimesh.Trimesh(tri.reshape(-1, 3), np.arange(len(tri) * 3).reshape(-1, 3), process=False).export(tmp_path / "s.stl")
+    sv, sf = load_mesh(tmp_path / "s.stl")
+    assert len(sv) == len(v) and len(sf) == len(f)
+
+
 def test_a_ply_naming_a_texture_is_read_without_looking_for_it(tmp_path, caplog):
     """A PLY as MeshLab and scanners save it (``comment TextureFile scan.jpg``, a texcoord list per
     face) logged trimesh's traceback ("unable to load image!") for each scan read."""

@@ -224,10 +224,16 @@ def _is_binary_stl(raw: bytes) -> bool:
     return len(raw) >= 84 and len(raw) == 84 + 50 * struct.unpack("<I", raw[80:84])[0]
 
 
-def _repeats_a_vertex(vertices) -> bool:
-    """Whether two vertices lie at exactly the same point."""
+WELD_SHARE = 0.01
+"""The share of a mesh's vertices repeated at the same point past which it is welded (a soup; an OBJ of
+several objects): marching cubes leaves a pinch or two of two vertices at one point, which welding
+would make non-manifold."""
+
+
+def _repeated_share(vertices) -> float:
+    """The share of ``vertices`` that repeat an earlier one exactly."""
     v = np.asarray(vertices)
-    return len(v) > 1 and len(np.unique(v, axis=0)) < len(v)
+    return 0.0 if len(v) < 2 else 1.0 - len(np.unique(v, axis=0)) / len(v)
 
 
 def load_mesh(path: str | Path, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
@@ -266,7 +272,7 @@ def load_mesh(path: str | Path, scale: float = 1.0) -> tuple[np.ndarray, np.ndar
     if f.min() < 0 or f.max() >= len(m.vertices):
         raise MeshFileError(f"{path}: face indices outside the {len(m.vertices)} vertices")
     if kind == "stl" or (kind == "obj" and _OBJ_CORNERS.search(raw)) or \
-            (kind == "ply" and b"texcoord" in raw[:MAX_PLY_HEADER]) or _repeats_a_vertex(m.vertices):
+            (kind == "ply" and b"texcoord" in raw[:MAX_PLY_HEADER]) or _repeated_share(m.vertices) > WELD_SHARE:
         # texture coordinates (or normals) per face corner: the reader splits each vertex where its
         # corners differ (every texture seam), which one-sided vertex normals along each seam would
         # show (the normal targets, and ngif eval's truth normals); an STL is a soup of triangles, each
@@ -274,6 +280,10 @@ def load_mesh(path: str | Path, scale: float = 1.0) -> tuple[np.ndarray, np.ndar
         # the winding check (faces wound both ways) saw no neighbours there. Welded, by position.
         m.merge_vertices(merge_tex=True, merge_norm=True)
         f = np.asarray(m.faces, dtype=np.int64)
+        keep = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
+        if not keep.all():  # a triangle with two corners at one point: no area, and no neighbour on that edge
+            m.update_faces(keep)
+            f = np.asarray(m.faces, dtype=np.int64)
     used = np.zeros(len(m.vertices), dtype=bool)
     used[f] = True
     if not used.all():  # left by deleting faces: they would widen the sampling box and the scale check
