@@ -109,12 +109,7 @@ def test_clothseq_layout(tmp_path, default_body, smpl_body, rng):
     for saved, want in ((betas[:, None], betas), (betas[:1], np.repeat(betas[:1], 3, 0))):  # (N, 1, 10); (1, 10)
         np.savez(tmp_path / "smpl_registrations.npz", betas=saved, thetas=thetas, trans=trans)
         np.testing.assert_allclose([r.betas for r in open_dataset(tmp_path, smpl_body)], want)  # (N, 1, 10) was flattened
-    # an SMPL fit's betas are SMPL's shape space: on the default body, whose shape directions are its
-    # own, they are another person's shape (not applied, said)
-    from training.data.scans import DatasetWarning
-    with pytest.warns(DatasetWarning, match=r"the betas of 3 of its 3 scans are SMPL's shape space, which the default "
-                                            r"body does not share: not applied"):
-        assert all(r.betas is None for r in open_dataset(tmp_path))
+
     np.savez(tmp_path / "smpl_registrations.npz", betas=betas[None], thetas=thetas, trans=trans)
     with pytest.raises(DatasetError, match=r"betas \(1, 3, 10\): expected one row per registration"):
         open_dataset(tmp_path)

@@ -92,16 +92,42 @@ def test_loose_clothing_covers_its_body(tmp_path, default_body, posed):
     check_scan_alignment(rec, loose, default_body, default_body.faces)
 
 
-@pytest.mark.parametrize("k", [1.12, 1.25])
-def test_a_scan_of_another_size_than_its_body_is_refused(tmp_path, default_body, posed, k):
-    """The coverage test asks only that the body lie inside the scan or near it: a scan 1.5 times its
-    body's size (the body 60 cm from it in places; a scale its parameters hold, THuman's, that no
-    reader applies) trained without a word. Its extremities must lie on the body as they are."""
-    pose, v = posed
-    rec = read_scan_folder(_dataset(tmp_path, default_body, pose))[0]
-    c = pose_body(default_body, pose).vertices[0].mean(0)
-    with pytest.raises(ScanScaleError, match=r"s.ply: the scan looks about 1.[1-4]. times the size of its SMPL body"):
-        check_scan_alignment(rec, (v - c) * k + c, default_body, default_body.faces)
+def test_a_fit_with_a_scale_of_its_own_is_refused(tmp_path, default_body, posed):
+    """THuman's fits scale their SMPL body, and the scan is the scaled body's size: the key was not read,
+    and a scan 1.12 times its body trained without a word (the coverage test asks only that the body lie
+    inside the scan or near it). A scale of 1 is no scale."""
+    pose, _ = posed
+    for k, refused in ((1.12, True), (1.0, False)):
+        (tmp_path / str(k)).mkdir()
+        _scan(tmp_path / str(k), "s", default_body, pose, scale=np.array([k]))
+        if refused:
+            with pytest.raises(DatasetError, match=r"s.npz: scale 1.12: the fit scales its SMPL body \(THuman's"):
+                read_scan_folder(tmp_path / str(k))
+        else:
+            assert len(read_scan_folder(tmp_path / str(k))) == 1
+
+
+def test_fits_of_another_gender_than_the_smpl_model_are_said(tmp_path, default_body, smpl_body, posed):
+    """A gender in the parameters (CAPE's and ClothSeq's fits are gendered SMPL) was never read: a female
+    fit's betas on SMPL's male model pose another shape, centimetres off. Said where the model's file name
+    tells its gender; the default body (no SMPL model) and a matching gender say nothing."""
+    import warnings
+    from dataclasses import replace
+    from training.data.scans import DatasetWarning, body_gender
+    pose, _ = posed
+    for k, g in enumerate((np.str_("female"), np.bytes_(b"f"))):
+        _scan(tmp_path, f"s{k}", default_body, pose, gender=g)
+    male = replace(smpl_body, source="models/SMPL_MALE.pkl")
+    assert body_gender(male) == "male" and body_gender(replace(smpl_body, source="basicModel_f_lbs_10_207_0_v1.0.0.pkl")) \
+        == "female" and body_gender(default_body) is None
+    with pytest.warns(DatasetWarning, match=r"2 of its 2 scans' SMPL fits are female \(s0.ply, ...\), the body "
+                                            r"models/SMPL_MALE.pkl is SMPL's male model"):
+        recs = open_dataset(tmp_path, male)
+    assert [r.gender for r in recs] == ["female", "female"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DatasetWarning)
+        open_dataset(tmp_path, replace(smpl_body, source="SMPL_FEMALE.pkl"))
+        open_dataset(tmp_path, default_body)
 
 
 def test_a_z_up_dataset_is_refused_by_the_cache_before_training(tmp_path, default_body, posed):

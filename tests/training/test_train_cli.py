@@ -438,13 +438,10 @@ def test_ngif_train_under_torchrun_two_processes(tiny_data, tmp_path):
 
 @pytest.fixture(scope="module")
 def two_shapes(tmp_path_factory, default_body):
-    """Two subjects (bare bodies of different shapes), two short sequences each; their betas the
-    default body's, as the folder's subject.json says (ngif synth names its body so): without it they
-    would be taken for an SMPL fit's and not applied to the default body."""
+    """Two subjects (bare bodies of different shapes), two short sequences each."""
     from training.data.meshio import save_mesh
     root = tmp_path_factory.mktemp("shapes")
     (root / "scans").mkdir()
-    (root / "subject.json").write_text(json.dumps({"body": "default"}))
     rng = np.random.default_rng(9)
     shapes = {"tall": np.r_[2.0, np.zeros(9)], "broad": np.r_[0.0, -2.0, np.zeros(8)]}
     k = 0

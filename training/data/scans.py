@@ -18,6 +18,7 @@ Scale mistakes (a scan in millimetres, a "1000x" ShrugsPants-style file) are cau
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 from dataclasses import dataclass
@@ -62,6 +63,8 @@ class ScanRecord:
     """Multiplies the scan's vertices on load (fix for scans not in metres)."""
     missing: tuple[str, ...] = ()
     """Parameters the file lacked and were guessed: ``trans`` (taken as zero), ``betas`` (the mean shape)."""
+    gender: str | None = None
+    """``male``, ``female`` or ``neutral``: the SMPL model the parameters were fitted with, where they say."""
 
     def load(self, body: BodyModel | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(V, 3) vertices in metres and (F, 3) faces."""
@@ -90,8 +93,8 @@ def _vec(d: dict, keys: tuple[str, ...], n: int | None, where: str, max_abs: flo
 
 
 def _read_params(path: Path) -> dict:
-    if path.suffix == ".npz":
-        return read_npz(path, DatasetError)
+    if path.suffix == ".npz":  # a gender some writers pickle is left out, as AMASS's is
+        return read_npz(path, DatasetError, skip_objects=("gender",))
     if path.suffix == ".json":
         try:
             params = json.loads(path.read_bytes())
@@ -177,6 +180,13 @@ def _record_from_params(scan: Path, params: dict, where: str, k: int, scale: flo
         raise DatasetError(f"{where}: EasyMocap parameters (Rh/Th): convert them to SMPL's global_orient, "
                            "body_pose, transl and betas")
     full = _pose72(params, where)
+    if params.get("scale") is not None:  # THuman's fits scale their SMPL body; a body here has no such factor
+        k = one_value(params["scale"], f"{where}: scale", DatasetError)
+        if not is_number(k) or not math.isfinite(k) or abs(k - 1) > 1e-6:
+            raise DatasetError(f"{where}: scale {str(k)[:20]}: the fit scales its SMPL body (THuman's fits do), "
+                               "which no body here does, and the scan is the scaled body's size: scale the scan "
+                               "and trans into the fit's unscaled frame first (a scan 1.12 times its body trained "
+                               "without a word before)")
     trans = _vec(params, ("trans", "transl"), 3, where, MAX_DISTANCE)
     betas = _vec(params, ("betas",), None, where, MAX_BETA)
     seq = str(one_value(params["sequence"], f"{where}: sequence", DatasetError)) if "sequence" in params \
@@ -184,7 +194,33 @@ def _record_from_params(scan: Path, params: dict, where: str, k: int, scale: flo
     frame = _frame_number(params, k, where)
     missing = tuple(n for n, x in (("trans", trans), ("betas", betas)) if x is None)
     return ScanRecord(scan=scan, pose=full, trans=np.zeros(3) if trans is None else trans, betas=betas,
-                      sequence=seq, frame=frame, scale=scale, missing=missing)
+                      sequence=seq, frame=frame, scale=scale, missing=missing, gender=_gender(params.get("gender")))
+
+
+def _gender(value) -> str | None:
+    """A parameter file's ``gender`` (``'female'``, ``b'm'``, a one-element array) as ``male``,
+    ``female`` or ``neutral``; None where it gives none or none of these."""
+    if value is None:
+        return None
+    try:
+        v = value.item() if hasattr(value, "item") and getattr(value, "size", 1) == 1 else value
+    except (ValueError, TypeError):
+        return None
+    v = (v.decode("utf-8", "replace") if isinstance(v, bytes) else str(v)).strip().lower()
+    return {"m": "male", "male": "male", "f": "female", "female": "female", "n": "neutral", "neutral": "neutral"}.get(v)
+
+
+def body_gender(body: BodyModel) -> str | None:
+    """The gender of an SMPL model file, by its name as SMPL's releases name them (``SMPL_FEMALE.pkl``,
+    ``basicModel_f_lbs_10_207_0_v1.0.0.pkl``, ``smplh/male/model.npz``), or None (the default body)."""
+    if body.shape_space != "smpl":
+        return None
+    name = str(body.source).replace("\\", "/").lower()
+    for g, marks in (("female", ("female", "basicmodel_f", "_f_lbs")), ("male", ("male", "basicmodel_m", "_m_lbs")),
+                     ("neutral", ("neutral", "basicmodel_neutral"))):
+        if any(m in name for m in marks):
+            return g
+    return None
 
 
 def read_scan_folder(root: Path, scale: float = 1.0) -> list[ScanRecord]:
@@ -478,44 +514,22 @@ def open_dataset(root: Path, body: BodyModel | None = None, layout: str | None =
         recs = read_cape(root, body, scale)
     else:
         raise DatasetError(f"unknown layout {layout!r} (folder, clothseq, cape)")
-    return _in_the_bodys_shape_space(root, recs, body)
+    _warn_gender(root, recs, body)
+    return recs
 
 
-def dataset_shape_space(root: Path) -> str:
-    """Whose shape space a dataset's betas are in: the body ``ngif synth`` made it with (its
-    ``subject.json`` names it: the default body's own), else SMPL's (real scans' SMPL fits)."""
-    from runtime.body import load_body_model
-    from runtime.body.model import DEFAULT_BODY_PATH, SMPL_SHAPE_SPACE
-    try:
-        made_with = json.loads((Path(root) / "subject.json").read_text()).get("body")
-    except (OSError, ValueError, AttributeError):
-        return SMPL_SHAPE_SPACE
-    if not isinstance(made_with, str):
-        return SMPL_SHAPE_SPACE
-    if made_with in ("default", str(DEFAULT_BODY_PATH)) or Path(made_with).name == DEFAULT_BODY_PATH.name:
-        return load_body_model().shape_space
-    return SMPL_SHAPE_SPACE
-
-
-def _in_the_bodys_shape_space(root: Path, records: list[ScanRecord], body: BodyModel | None) -> list[ScanRecord]:
-    """The records with their betas where they mean a shape of ``body`` (the default body when None),
-    without them where they are another body's (an SMPL fit's betas on the default body, whose shape
-    directions are its own: another person's shape, said once)."""
-    from dataclasses import replace
-    from runtime.body import load_body_model
-    space = (body if body is not None else load_body_model()).shape_space
-    theirs = dataset_shape_space(root)
-    shaped = [r for r in records if r.betas is not None and np.any(r.betas != 0)]
-    if theirs == space or not shaped:
-        return records
+def _warn_gender(root: Path, records: list[ScanRecord], body: BodyModel | None) -> None:
+    """Say where the scans' SMPL fits name a gender other than the SMPL model's (by its file name):
+    the betas of a female fit pose another shape on the male model, centimetres off."""
+    mine = body_gender(body) if body is not None else None
+    theirs = sorted({r.gender for r in records if r.gender is not None})
+    if mine is None or not theirs or theirs == [mine]:
+        return
     import warnings
-    warnings.warn(f"{root}: the betas of {len(shaped)} of its {len(records)} scans are "
-                  f"{'SMPL' if theirs == 'smpl' else theirs}'s shape space, which "
-                  f"{'the default body' if body is None else f'the body {body.source}'} does not share: not applied "
-                  "(the body's own shape is used; pass --body with the SMPL model the scans were fitted with)",
-                  DatasetWarning, stacklevel=3)
-    return [replace(r, betas=None) for r in records]
-
+    other = [r for r in records if r.gender is not None and r.gender != mine]
+    warnings.warn(f"{root}: {len(other)} of its {len(records)} scans' SMPL fits are {'/'.join(theirs)} "
+                  f"({other[0].scan.name}, ...), the body {body.source} is SMPL's {mine} model (by its file name): "
+                  "pass --body with the model the scans were fitted with", DatasetWarning, stacklevel=3)
 
 def dataset_names(roots: list[Path]) -> list[str]:
     """A name per dataset folder for cache folders and sequence names: the folder's own, with a short
@@ -655,46 +669,11 @@ def check_truth_placement(record: ScanRecord, path: Path, vertices: np.ndarray, 
                              f"subject's surface about the body{_guessed(record)}); not using it")
 
 
-SIZE_CHECK_SCALES = (1 / 1.35, 1 / 1.2, 1 / 1.1, 1.1, 1.2, 1.35)
-"""The sizes :func:`check_scan_size` tries the scan at, against its body."""
-SIZE_CHECK_NEAR = 0.01
-"""Metres: where a scan's extremities lie nearer their body than this as they are, its size is right."""
-
-
-def check_scan_size(record: ScanRecord, vertices: np.ndarray, body_vertices: np.ndarray) -> None:
-    """Refuse a scan of another size than its posed body (a scale its parameters hold and no reader
-    applies, THuman's; a wrong --scale): the coverage test asks only that the body lie inside the
-    scan or near it, which a scan 1.5 times the body's size passes (its body 60 cm from it in places).
-    Its extremities (the scan's points past 0.6 of its farthest from the body's centre: hands, feet,
-    head, where the skin shows and scaling moves a point the most) must lie on the body as they are:
-    a refusal where their nearest tenth lies farther than :data:`SIZE_CHECK_NEAR` from the body's
-    vertices and three times nearer once the scan is scaled about the body's centre by one of
-    :data:`SIZE_CHECK_SCALES`. Clothes, hair and shoes leave the skin of the hands or the face: on the
-    default subject's scans that tenth lies 2-3 mm from the body, 6 mm or more at any other size."""
-    from scipy.spatial import cKDTree
-    v = np.asarray(vertices, dtype=np.float64)
-    c = body_vertices.mean(0)
-    r = np.linalg.norm(v - c, axis=1)
-    far = v[r > 0.6 * r.max()]
-    far = far[np.random.default_rng(0).permutation(len(far))[:2000]]
-    tree = cKDTree(body_vertices)
-    near = [float(np.percentile(tree.query((far - c) / k + c)[0], 10)) for k in (1.0, *SIZE_CHECK_SCALES)]
-    best = int(np.argmin(near[1:])) + 1
-    if near[0] > SIZE_CHECK_NEAR and near[best] < near[0] / 3:
-        k = (1.0, *SIZE_CHECK_SCALES)[best]
-        raise ScanScaleError(f"{record.scan}: the scan looks about {k:.2f} times the size of its SMPL body: its "
-                             f"extremities (hands, feet, head) lie {near[0] * 100:.1f} cm from the body as they are "
-                             f"and {near[best] * 100:.1f} cm with the scan scaled by 1/{k:.2f} about the body's "
-                             "centre. A scale its parameters hold that is not applied (THuman's 'scale'), the "
-                             f"wrong units (--scale) or another body's betas?{_guessed(record)}; not using it")
-
-
 def check_scan_alignment(record: ScanRecord, vertices: np.ndarray, body: BodyModel, faces: np.ndarray | None = None,
                          body_sdf: np.ndarray | None = None, body_index: np.ndarray | None = None) -> float:
     """Compare the scan with the SMPL body its parameters pose; raise on a unit or placement mistake.
 
-    The scan's height against the body's catches units (:func:`check_scan_scale`), its extremities
-    against the body's a scan of another size (:func:`check_scan_size`). With the scan's
+    The scan's height against the body's catches units (:func:`check_scan_scale`). With the scan's
     ``faces`` (or ``body_sdf``, the body vertices' (Vb,) signed distances to the scan, or those of
     the vertices ``body_index`` when given, which :func:`training.data.sampling.sample_scan` finds in
     its own query), the scan must also cover
@@ -712,7 +691,6 @@ def check_scan_alignment(record: ScanRecord, vertices: np.ndarray, body: BodyMod
         if off > limit:
             raise ScanScaleError(f"{record.scan}: the scan's centre is {off:.2f} m from its SMPL body's; "
                                  f"check trans (or a Z-up scan?){guessed}")
-        check_scan_size(record, vertices, bv)
         return ratio
     share = body_coverage(bv, body.faces, body_sdf, index=body_index)
     if share < MIN_COVERAGE:
@@ -730,5 +708,4 @@ def check_scan_alignment(record: ScanRecord, vertices: np.ndarray, body: BodyMod
                                  f"within {COVERAGE_NEAR * 100:g} cm of it (expected {MIN_LIMB_COVERAGE:.0%} or more; "
                                  f"{share:.0%} of the whole body): is the pose this scan's (an A-pose scan fitted "
                                  f"in a T-pose?){guessed}; not using it")
-    check_scan_size(record, vertices, bv)  # last: a scan out of place or turned is said as such
     return ratio
