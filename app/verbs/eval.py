@@ -73,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
     for flag, path in (("--out", args.out), ("--preview", args.preview)):
         if path is None:
             continue
-        if path.exists() and not args.force:  # an earlier evaluation's report took minutes to make
+        if path.exists() and not path.is_dir() and not args.force:  # an earlier report took minutes to make
             raise UsageError(f"{flag} {path} exists (--force to overwrite, or {flag} elsewhere)")
         check_writable(path, make_folder=True)
     if args.mesh_dir is not None:

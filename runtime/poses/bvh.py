@@ -504,11 +504,12 @@ def decode_bvh_bytes(raw: bytes) -> str:
     if raw[:2] in (b"\xff\xfe", b"\xfe\xff"):
         return raw.decode("utf-16", errors="replace")
     head = raw[:256]
-    if len(head) >= 8:  # UTF-16 without its mark: ASCII with every other byte NUL
+    if len(head) >= 8:  # UTF-16 without its mark: mostly ASCII, every other byte NUL
         odd, even = head[1::2], head[0::2]
-        if not any(odd) and all(even):
+        nul = lambda b: b.count(0) / len(b)  # noqa: E731
+        if nul(odd) > 0.9 and nul(even) < 0.1:
             return raw.decode("utf-16-le", errors="replace")
-        if not any(even) and all(odd):
+        if nul(even) > 0.9 and nul(odd) < 0.1:
             return raw.decode("utf-16-be", errors="replace")
     try:
         return raw.decode("utf-8-sig")

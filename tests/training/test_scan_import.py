@@ -217,8 +217,9 @@ def test_pose_arrays_of_every_shape_tools_write(tmp_path, rng):
     ({"pose": np.zeros(100)}, r"pose: shape \(100,\): expected 72"),
     ({"pose": np.full((24, 3, 3), 0.5)}, r"pose: shape \(24, 3, 3\): expected \(J, 3, 3\) rotation matrices"),
     ({"global_orient": np.zeros(3), "body_pose": np.zeros(60)}, r"body_pose: shape \(60,\): expected 69"),
+    ({"global_orient": np.array([0, 0, 90.0]), "body_pose": np.zeros(69)}, r"global_orient: joint 0 \(pelvis\) turns 90.0"),
     # in degrees: the body posed in a tangle, then refused as "check its units: --scale"
-    ({"pose": np.r_[np.zeros(48), 0, 0, -60, np.zeros(21)]}, r"pose: joint 16 turns 60.0 radians \(3438 degrees\): "
+    ({"pose": np.r_[np.zeros(48), 0, 0, -60, np.zeros(21)]}, r"pose: joint 16 \(left_shoulder\) turns 60.0 radians \(3438 degrees\): "
                                                               r"SMPL's pose is axis-angle in radians; is it in degrees"),
 ])
 def test_other_pose_shapes_are_refused_naming_the_field_and_shape(tmp_path, params, message):

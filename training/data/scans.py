@@ -29,6 +29,7 @@ import numpy as np
 from runtime.body import BodyModel, pose_body
 from runtime.fileio import float_array, is_number, one_value, read_npz, why
 from runtime.poses.frame import MAX_ANGLE, MAX_BETA, MAX_DISTANCE, PoseSourceWarning
+from runtime.skeleton import JOINT_NAMES
 from training.data.meshio import load_mesh
 
 MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl")
@@ -168,8 +169,10 @@ def _pose72(params: dict, where: str) -> np.ndarray:
     turn = np.linalg.norm(j, axis=1)
     if turn.max() > 3 * np.pi:  # no fit turns a joint one and a half times round: degrees
         k = int(turn.argmax())
-        raise DatasetError(f"{where}: {key or 'body_pose'}: joint {k} turns {turn[k]:.1f} radians ({np.degrees(turn[k]):.0f} "
-                           "degrees): SMPL's pose is axis-angle in radians; is it in degrees? (np.radians of it)")
+        field = key or ("global_orient" if k == 0 else "body_pose")
+        raise DatasetError(f"{where}: {field}: joint {k} ({JOINT_NAMES[k] if k < len(JOINT_NAMES) else k}) turns "
+                           f"{turn[k]:.1f} radians ({np.degrees(turn[k]):.0f} degrees): SMPL's pose is axis-angle in "
+                           "radians; is it in degrees? (np.radians of it)")
     full = np.zeros((24, 3))
     full[:n] = j[:n]
     return full.reshape(72)

@@ -155,9 +155,10 @@ class PointWeightsConfig:
     point's distance to the body), so such a point blends both thighs and moves with both; on
     the body it is the nearest vertex's weights still."""
     kind: str = "nearest"
-    """``nearest`` or ``diffused``. Measured on the default subject (README, "Training"): diffused
-    fits the held-out random poses' skirt a little better and tears the hand that hangs beside the
-    skirt in the walk (it blends hand and hip weights there), so nearest stays the default."""
+    """``nearest`` or ``diffused``. Measured on the default subject (docs/model.md, "Diffused skinning
+    targets"): diffused fits the held-out random poses' skirt a little better and tears the hand that
+    hangs beside the skirt in the walk (it blends hand and hip weights there), so nearest stays the
+    default."""
     spread: float = 1.0
     """Kernel width as a fraction of the point's distance to the body (diffused)."""
     blend: float = 0.02
@@ -261,7 +262,7 @@ def residual_contact(base: TrainConfig | None = None, radius: float = 0.10, marg
     ``--profile contact``) 1.10 mm, IoU 0.9778, F-score 99.11 %; a step of the stages with the SDF
     term takes about a third longer, and a frame of the runtime a third to a half more than the
     default profile's (each point looks up its nearest body vertex, and the points in contact run
-    the graphs twice; README, "The model"). ``margin``
+    the graphs twice; docs/model.md, "Contact skinning"). ``margin``
     (``model.contact_margin``, 5 cm since 2026-12-24) also puts in contact a point nearest an arm
     whose vertex off the arms is at most that much farther, however deep: with the radius alone the
     field had seams inside the chest where the radius ran out, and the sparse mesh missed 0.36 % of

@@ -88,6 +88,15 @@ def test_malformed_files_name_file_and_line(mutate, msg):
         parse_bvh_text(mutate(SMALL), "small.bvh")
 
 
+@pytest.mark.parametrize("encoding", ["utf-16-le", "utf-16-be"])
+def test_utf16_without_a_byte_order_mark_reads_with_names_beyond_latin(encoding):
+    """UTF-16 with no byte-order mark was refused ("expected 'HIERARCHY', found 'H\\x00I\\x00...'"); its
+    test of every other byte being NUL then missed a file whose root is named in Japanese."""
+    from runtime.poses.bvh import decode_bvh_bytes
+    m = parse_bvh_text(decode_bvh_bytes(SMALL.replace("ROOT Hips", "ROOT 腰").encode(encoding)), "small.bvh")
+    assert m.names == ["腰", "Chest"]
+
+
 def test_truncated_real_file(tmp_path):
     text = DEFAULT_MOTION_PATH.read_text()
     p = tmp_path / "cut.bvh"
