@@ -454,8 +454,7 @@ def record(*, profile: str | Path = "default", motion: str | Path | None = "defa
     if betas is not None and not prof.takes_betas:
         raise RecordError(f"--betas: {prof.path} is a single-subject profile (its body shape is fixed)")
     prof.require_skin()  # before any frame is made
-    seq = open_motion(bundled.resolve(bundled.MOTIONS, motion), **(motion_options or {}),
-                      shape_space=prof.shape_space if prof.takes_betas else None)
+    seq = open_motion(bundled.resolve(bundled.MOTIONS, motion), **(motion_options or {}))
     if frame is not None and not 0 <= int(frame) < seq.num_frames:
         raise RecordError(f"frame {frame}: {seq.source} has frames 0 to {seq.num_frames - 1}")
     skipped = 0 if frame is not None or keep_calibration else calibration_frames(seq)

@@ -176,13 +176,6 @@ class Profile:
         return self.skin_vertices + self.skin_shapedirs @ (self.full_betas(betas) - self.betas).astype(np.float32)
 
     @property
-    def shape_space(self) -> str:
-        """Whose shape space the profile's betas are in: ``"smpl"`` where it was trained on an SMPL-format
-        body file, else the default body's (whose shape directions are its own)."""
-        src = str((self.meta.get("body") or {}).get("source", "default"))
-        return "ngif-default-body" if src == "default" or Path(src).name == "default_body.npz" else "smpl"
-
-    @property
     def has_normal_head(self) -> bool:
         """The sdf graph gives each point's blend weights and offset, and the normal head takes them."""
         return HEAD_GRAPH in self.graphs

@@ -38,8 +38,7 @@ def add_parser(sub) -> None:
     p.add_argument("--skeleton", action="store_true", help="draw the skeleton at start (key K)")
     p.add_argument("--betas", default=None, metavar="B0,B1,...",
                    help="body shape of a multi-subject profile (keys B, Z, X change it live); default: the "
-                        "source's betas when it has them in the profile's shape space (an AMASS file's SMPL+H "
-                        "betas for a profile of an SMPL-format body), else the profile's")
+                        "source's betas when it has them, else the profile's")
     p.add_argument("--seconds", type=bounded(float, 0, 1e7), default=None, help="close by itself after this long (scripts, tests)")
     p.add_argument("--out-dir", type=Path, default=Path("."), help="where screenshots and recordings go")
     p.add_argument("--hud", choices=("auto", "full", "compact", "off"), default="auto",
@@ -54,9 +53,8 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
-def open_source(args: argparse.Namespace, speed: float = 1.0, shape_space: str | None = None):
-    """(source, label) for --motion/--listen/--vmc (the walk by default); ``shape_space``: whose betas
-    a motion file's are taken as (a multi-subject profile's, :attr:`runtime.profile.Profile.shape_space`)."""
+def open_source(args: argparse.Namespace, speed: float = 1.0):
+    """(source, label, parents of the retargeted body) for --motion/--listen/--vmc (the walk by default)."""
     if args.listen:
         from app.verbs.motion import listening_at, open_live
         src = open_live(args.listen)
@@ -71,8 +69,7 @@ def open_source(args: argparse.Namespace, speed: float = 1.0, shape_space: str |
     from runtime.stream import SequencePlayer
     path = bundled.resolve(bundled.MOTIONS, args.motion or "default")
     from app.verbs.motion import bvh_options, playable
-    seq = playable(open_motion(path, **bvh_options(args), shape_space=shape_space), getattr(args, "keep_calibration", False),
-                   "ngif preview")
+    seq = playable(open_motion(path, **bvh_options(args)), getattr(args, "keep_calibration", False), "ngif preview")
     return SequencePlayer(seq, speed=speed, loop=True).start(), Path(path).name
 
 
@@ -156,7 +153,7 @@ def run(args: argparse.Namespace) -> int:
         check_writable(args.out_dir / "ngif-preview.png", make_folder=True)
     except OSError as e:
         raise UsageError(f"--out-dir: {e.filename}: {e.strerror}") from None
-    source, label = open_source(args, args.speed, prof.shape_space if prof.takes_betas else None)
+    source, label = open_source(args, args.speed)
     cfg = PreviewConfig(size=size, resolution=args.resolution, skeleton=args.skeleton, screenshot_dir=args.out_dir,
                         hud=args.hud,
                         max_fps=args.max_fps)

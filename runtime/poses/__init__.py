@@ -14,8 +14,7 @@ from runtime.poses.frame import PoseFrame, PoseSequence, PoseSourceError
 
 
 def _read_bvh(path: Path, body: BodyModel | None, fps: float | None = None,
-              joint_map: str | Path | None = None, up: str = "auto", torso: str = "rest",
-              shape_space: str | None = None) -> PoseSequence:  # (a BVH has no betas)
+              joint_map: str | Path | None = None, up: str = "auto", torso: str = "rest") -> PoseSequence:
     from runtime.poses.bvh import load_bvh
     from runtime.poses.retarget import retarget_with_map_file
     seq = retarget_with_map_file(load_bvh(path), body if body is not None else load_body_model(), joint_map, up=up,
@@ -24,23 +23,21 @@ def _read_bvh(path: Path, body: BodyModel | None, fps: float | None = None,
 
 
 def _read_amass(path: Path, body: BodyModel | None, fps: float | None = None,
-                joint_map: str | Path | None = None, up: str = "auto", shape_space: str | None = None,
-                **_: object) -> PoseSequence:
+                joint_map: str | Path | None = None, up: str = "auto", **_: object) -> PoseSequence:
     from runtime.poses.amass import load_amass
     if joint_map is not None:  # it was ignored: the user would think it applied
         raise PoseSourceError(f"{path}: a joint map ({joint_map}) applies to BVH files only; an AMASS-style "
                               ".npz holds SMPL's own joints")
-    return load_amass(path, fps=fps, body=body, up=up, shape_space=shape_space)
+    return load_amass(path, fps=fps, body=body, up=up)
 
 
 def _read_pickle(path: Path, body: BodyModel | None, fps: float | None = None,
-                 joint_map: str | Path | None = None, up: str = "auto", shape_space: str | None = None,
-                 **_: object) -> PoseSequence:
+                 joint_map: str | Path | None = None, up: str = "auto", **_: object) -> PoseSequence:
     from runtime.poses.amass import load_motion_pickle
     if joint_map is not None:
         raise PoseSourceError(f"{path}: a joint map ({joint_map}) applies to BVH files only; a motion pickle "
                               "holds SMPL's own joints")
-    return load_motion_pickle(path, fps=fps, body=body, up=up, shape_space=shape_space)
+    return load_motion_pickle(path, fps=fps, body=body, up=up)
 
 
 FILE_READERS: dict[str, Callable[..., PoseSequence]] = {".bvh": _read_bvh, ".npz": _read_amass, ".pkl": _read_pickle}
@@ -50,9 +47,7 @@ FILE_READERS: dict[str, Callable[..., PoseSequence]] = {".bvh": _read_bvh, ".npz
 def open_motion(path: str | Path, body: BodyModel | None = None, fps: float | None = None,
                 **options: object) -> PoseSequence:
     """Read any supported motion file (or a bundled motion by name, ``"default"``) into a
-    PoseSequence on ``body`` (default body if None). ``options``: a BVH's ``joint_map``, ``up``,
-    ``torso``; ``shape_space``, whose betas a file's are applied as (``"smpl"``: a profile of an
-    SMPL-format body that takes betas; default: ``body``'s own, :attr:`BodyModel.shape_space`)."""
+    PoseSequence on ``body`` (default body if None)."""
     path = bundled.resolve(bundled.MOTIONS, path)
     if path.is_dir():
         raise PoseSourceError(f"{path}: a folder, not a motion file (.bvh, .npz or .pkl)")

@@ -72,7 +72,7 @@ def _pelvis(body: BodyModel | None, betas: np.ndarray | None) -> np.ndarray:
 
 
 def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | None = None,
-               up: str = "auto", shape_space: str | None = None) -> PoseSequence:
+               up: str = "auto") -> PoseSequence:
     """Read an AMASS-layout ``.npz`` into a Y-up PoseSequence, resampled to ``fps`` if given.
 
     ``body`` gives the rest pelvis the world turn pivots about (default body when None). ``up``:
@@ -85,7 +85,7 @@ def load_amass(path: str | Path, fps: float | None = None, body: BodyModel | Non
     # markers_latent_vids, a pickled dict, which is never read (let alone unpickled)
     # a pickled gender (an object array) is never loaded: metadata only, left out
     data = read_npz(path, PoseSourceError, keys=(*MOTION_KEYS, *METADATA_KEYS), skip_objects=METADATA_KEYS)
-    return sequence_from_arrays(data, path, fps=fps, body=body, up=up, shape_space=shape_space)
+    return sequence_from_arrays(data, path, fps=fps, body=body, up=up)
 
 
 AIST_FPS = 60.0
@@ -93,7 +93,7 @@ AIST_FPS = 60.0
 
 
 def load_motion_pickle(path: str | Path, fps: float | None = None, body: BodyModel | None = None,
-                       up: str = "auto", shape_space: str | None = None) -> PoseSequence:
+                       up: str = "auto") -> PoseSequence:
     """Read a ``.pkl`` of SMPL motion into a Y-up PoseSequence: AIST++'s (``smpl_poses`` (N, 72),
     ``smpl_trans`` (N, 3) in its units and ``smpl_scaling``, which divides them to metres; 60 fps),
     or a dict with AMASS's names (``poses``, ``trans``, a frame rate). Unpickled by the restricted
@@ -134,8 +134,7 @@ def load_motion_pickle(path: str | Path, fps: float | None = None, body: BodyMod
         except (ValueError, TypeError) as e:  # a ragged list (two actors of different lengths)
             raise PoseSourceError(f"{path}: {k}: not an array ({str(e)[:80]})") from None
     try:
-        return sequence_from_arrays(arrays, path, fps=fps, body=body, up=up, default_up="body", names=sorted(raw),
-                                    shape_space=shape_space)
+        return sequence_from_arrays(arrays, path, fps=fps, body=body, up=up, default_up="body", names=sorted(raw))
     except PoseSourceError as e:
         if "smpl_poses" not in raw:
             raise
@@ -145,8 +144,7 @@ def load_motion_pickle(path: str | Path, fps: float | None = None, body: BodyMod
 
 
 def sequence_from_arrays(data: dict, path: Path, fps: float | None = None, body: BodyModel | None = None,
-                         up: str = "auto", default_up: str = "z", names: list[str] | None = None,
-                         shape_space: str | None = None) -> PoseSequence:
+                         up: str = "auto", default_up: str = "z", names: list[str] | None = None) -> PoseSequence:
     """The PoseSequence of a motion's arrays under AMASS's names (``data``, as read from the file),
     turned to Y up. ``default_up``: the up axis of a file without an ``up`` key when ``up`` is
     ``auto``: ``z`` (AMASS's, with a warning where the body stands otherwise) or ``body`` (the axis
@@ -229,7 +227,7 @@ def sequence_from_arrays(data: dict, path: Path, fps: float | None = None, body:
                           "applied (the body's own shape is used; ngif motion convert keeps them as betas_smplx)",
                           PoseSourceWarning, stacklevel=3)
         kept["betas_smplx"], betas = betas, None
-    space = shape_space or (body if body is not None else load_body_model()).shape_space
+    space = (body if body is not None else load_body_model()).shape_space
     if betas is not None and space != SMPL_SHAPE_SPACE:
         # SMPL's and SMPL+H's betas (AMASS's) on a body whose shape directions are its own (the default
         # body's): another shape, and the turn to Y up about that shape's pelvis put the drawn body up

@@ -79,12 +79,6 @@ def test_smplh_betas_are_not_applied_to_a_body_whose_shape_space_is_its_own(tmp_
             np.testing.assert_allclose(out["trans"], m["trans"], atol=1e-10)
     # the same pose and trans stand the drawn body in the same place whatever the file's shape
     assert lowest[-2.0] == pytest.approx(lowest[0.0], abs=1e-9) and lowest[2.0] == pytest.approx(lowest[0.0], abs=1e-9)
-    # for a profile of an SMPL-format body that takes betas (ngif preview and record say so), they apply
-    from runtime.poses import open_motion
-    from runtime.profile import load_profile
-    assert load_profile("default").shape_space == default_body.shape_space
-    np.testing.assert_array_equal(open_motion(tmp_path / "b2.0.npz", shape_space="smpl").betas, betas)
-    assert open_motion("default", shape_space="smpl").num_frames > 0  # a BVH takes the option and has no betas
 
 
 def test_the_default_bodys_own_betas_go_apart_from_amass_betas(tmp_path, walk_seq, default_body, smpl_body):
