@@ -38,7 +38,8 @@ def add_parser(sub) -> None:
     p.add_argument("--skeleton", action="store_true", help="draw the skeleton at start (key K)")
     p.add_argument("--betas", default=None, metavar="B0,B1,...",
                    help="body shape of a multi-subject profile (keys B, Z, X change it live); default: the "
-                        "source's betas when it has them, else the profile's")
+                        "source's betas when it has them (a stream's, or a file's of the default body's own shape; "
+                        "an AMASS file's SMPL+H betas are not the default body's), else the profile's")
     p.add_argument("--seconds", type=bounded(float, 0, 1e7), default=None, help="close by itself after this long (scripts, tests)")
     p.add_argument("--out-dir", type=Path, default=Path("."), help="where screenshots and recordings go")
     p.add_argument("--hud", choices=("auto", "full", "compact", "off"), default="auto",

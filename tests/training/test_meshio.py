@@ -99,6 +99,35 @@ def test_a_soup_of_triangles_is_welded_so_faces_wound_the_other_way_are_seen(tmp
     assert fixed is not None and trimesh.Trimesh(sv, fixed, process=False).is_winding_consistent
 
 
+def test_an_obj_of_two_objects_with_a_short_seam_is_welded_and_its_cache_key_is_new(tmp_path):
+    """Two objects meeting along a seam of 0.5 % of the vertices (a body and its head): under the 1 %
+    that welds any mesh, but an OBJ of several parts is welded whatever its seam; the sample cache's key
+    of an STL or OBJ changed with it (their samples made before are made again), a PLY's did not."""
+    import trimesh
+    from training.data.cache import record_key
+    from training.data.sampling import SamplingConfig
+    from training.data.scans import ScanRecord
+    m = trimesh.creation.icosphere(subdivisions=6)
+    v, f = np.asarray(m.vertices), np.asarray(m.faces)
+    top = v[f].mean(1)[:, 1] > 0.95  # a cap of the sphere as its own object
+    cap = np.unique(f[top])
+    index = {int(i): len(v) + k for k, i in enumerate(cap)}
+    lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in v] + ["o body"] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in f[~top]]
+    lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in v[cap]] + ["o head"]
+    lines += [f"f {index[a] + 1} {index[b] + 1} {index[c] + 1}" for a, b, c in f[top]]
+    (tmp_path / "two.obj").write_text("\n".join(lines) + "\n")
+    tv, tf = load_mesh(tmp_path / "two.obj")
+    assert len(tv) == len(v) and len(tf) == len(f)
+    assert trimesh.Trimesh(tv, tf, process=False).is_watertight
+    keys = {}
+    for suffix in (".obj", ".stl", ".ply"):
+        rec = ScanRecord(scan=tmp_path / f"k{suffix}", pose=np.zeros(72), trans=np.zeros(3))
+        rec.scan.write_bytes(b"same bytes")
+        keys[suffix] = record_key(rec, SamplingConfig(), "default")
+    from training.data.meshio import READER_VERSIONS
+    assert keys[".obj"] == keys[".stl"] != keys[".ply"] and ".ply" not in READER_VERSIONS  # (the same bytes each)
+
+
 def test_a_pinch_of_two_vertices_at_one_point_is_left_as_it_is(tmp_path):
     """Marching cubes leaves a pinch or two (two vertices at one point, as ngif synth's ground truth
     has): welding every repeated vertex left two triangles of no area there and the winding check

@@ -99,12 +99,13 @@ def test_a_fit_with_a_scale_of_its_own_is_refused(tmp_path, default_body, posed)
     pose, _ = posed
     for k, refused in ((1.12, True), (1.0, False)):
         (tmp_path / str(k)).mkdir()
-        _scan(tmp_path / str(k), "s", default_body, pose, scale=np.array([k]))
+        for name in ("s_3", "s_7"):
+            _scan(tmp_path / str(k), name, default_body, pose, scale=np.array([k]))
         if refused:
-            with pytest.raises(DatasetError, match=r"s.npz: scale 1.12: the fit scales its SMPL body \(THuman's"):
+            with pytest.raises(DatasetError, match=r"s_3.npz: scale 1.12: the fit scales its SMPL body \(THuman's"):
                 read_scan_folder(tmp_path / str(k))
-        else:
-            assert len(read_scan_folder(tmp_path / str(k))) == 1
+        else:  # and the frames are still the names' (the check's variable took the frame's place once: 1.0 each)
+            assert [r.frame for r in read_scan_folder(tmp_path / str(k))] == [3, 7]
 
 
 def test_fits_of_another_gender_than_the_smpl_model_are_said(tmp_path, default_body, smpl_body, posed):
@@ -118,8 +119,11 @@ def test_fits_of_another_gender_than_the_smpl_model_are_said(tmp_path, default_b
     for k, g in enumerate((np.str_("female"), np.bytes_(b"f"))):
         _scan(tmp_path, f"s{k}", default_body, pose, gender=g)
     male = replace(smpl_body, source="models/SMPL_MALE.pkl")
-    assert body_gender(male) == "male" and body_gender(replace(smpl_body, source="basicModel_f_lbs_10_207_0_v1.0.0.pkl")) \
-        == "female" and body_gender(default_body) is None
+    assert body_gender(default_body) is None
+    for source, gender in (("basicModel_f_lbs_10_207_0_v1.0.0.pkl", "female"), ("smplh/male/model.npz", "male"),
+                           ("/home/kamalesh/smpl/SMPL_NEUTRAL.pkl", "neutral"),  # a folder further up says nothing
+                           ("/data/female_scans/SMPL_MALE.pkl", "male"), ("C:\\smpl\\SMPL_FEMALE.pkl", "female")):
+        assert body_gender(replace(smpl_body, source=source)) == gender, source
     with pytest.warns(DatasetWarning, match=r"2 of its 2 scans' SMPL fits are female \(s0.ply, ...\), the body "
                                             r"models/SMPL_MALE.pkl is SMPL's male model"):
         recs = open_dataset(tmp_path, male)

@@ -18,7 +18,7 @@ import numpy as np
 
 from runtime.body import BodyModel, load_body_model
 from runtime.fileio import read_npz, remove_partials, save_json, save_npz, why
-from training.data.meshio import MeshFileError
+from training.data.meshio import READER_VERSIONS, MeshFileError
 from training.data.sampling import (SamplingConfig, SurfaceError, WindingError, one_thread, rewound, sample_scan,
                                     winding_consistent)
 from training.data.scans import DatasetError, DatasetWarning, ScanRecord, check_scan_alignment, check_scan_scale, warn_guessed
@@ -50,8 +50,11 @@ def record_key(rec: ScanRecord, cfg: SamplingConfig, body_hash: str) -> str:
     h.update(_file_hash(rec.scan).encode())
     for a in (rec.pose, rec.trans, rec.betas if rec.betas is not None else np.zeros(0)):
         h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
-    h.update(json.dumps({"cfg": asdict(cfg), "scale": rec.scale, "v": SAMPLER_VERSION, "body": body_hash},
-                        sort_keys=True).encode())
+    stamp = {"cfg": asdict(cfg), "scale": rec.scale, "v": SAMPLER_VERSION, "body": body_hash}
+    reader = READER_VERSIONS.get(rec.scan.suffix.lower())
+    if reader is not None:  # a format whose reading changed: its samples made before are made again
+        stamp["reader"] = reader
+    h.update(json.dumps(stamp, sort_keys=True).encode())
     return h.hexdigest()
 
 

@@ -192,6 +192,8 @@ def _valid_utf8(raw: bytes) -> bytes:
 
 _OBJ_NEGATIVE = re.compile(rb"^[ ]*f[ ].*?[ ]-\d", re.M)
 _OBJ_CORNERS = re.compile(rb"^[ ]*f[ ][^\n]*/", re.M)
+_OBJ_PARTS = re.compile(rb"^[ ]*[og][ ]", re.M)
+"""An OBJ's object and group statements: several repeat the vertices where the parts meet."""
 
 
 def _absolute_obj_indices(raw: bytes) -> bytes:
@@ -224,6 +226,9 @@ def _is_binary_stl(raw: bytes) -> bool:
     return len(raw) >= 84 and len(raw) == 84 + 50 * struct.unpack("<I", raw[80:84])[0]
 
 
+READER_VERSIONS = {".stl": 2, ".obj": 2}
+"""Formats whose reading changed (2026-12-25: STL soups and OBJs of several objects welded), in the
+sample cache's keys so their samples are made again; PLY's keys are as before."""
 WELD_SHARE = 0.01
 """The share of a mesh's vertices repeated at the same point past which it is welded (a soup; an OBJ of
 several objects): marching cubes leaves a pinch or two of two vertices at one point, which welding
@@ -271,7 +276,7 @@ def load_mesh(path: str | Path, scale: float = 1.0) -> tuple[np.ndarray, np.ndar
         raise MeshFileError(f"{path}: no triangles")
     if f.min() < 0 or f.max() >= len(m.vertices):
         raise MeshFileError(f"{path}: face indices outside the {len(m.vertices)} vertices")
-    if kind == "stl" or (kind == "obj" and _OBJ_CORNERS.search(raw)) or \
+    if kind == "stl" or (kind == "obj" and (_OBJ_CORNERS.search(raw) or len(_OBJ_PARTS.findall(raw)) > 1)) or \
             (kind == "ply" and b"texcoord" in raw[:MAX_PLY_HEADER]) or _repeated_share(m.vertices) > WELD_SHARE:
         # texture coordinates (or normals) per face corner: the reader splits each vertex where its
         # corners differ (every texture seam), which one-sided vertex normals along each seam would

@@ -184,9 +184,11 @@ def _record_from_params(scan: Path, params: dict, where: str, k: int, scale: flo
                            "body_pose, transl and betas")
     full = _pose72(params, where)
     if params.get("scale") is not None:  # THuman's fits scale their SMPL body; a body here has no such factor
-        k = one_value(params["scale"], f"{where}: scale", DatasetError)
-        if not is_number(k) or not math.isfinite(k) or abs(k - 1) > 1e-6:
-            raise DatasetError(f"{where}: scale {str(k)[:20]}: the fit scales its SMPL body (THuman's fits do), "
+        fit_scale = one_value(params["scale"], f"{where}: scale", DatasetError)
+        if not is_number(fit_scale) or not math.isfinite(fit_scale):
+            raise DatasetError(f"{where}: scale: expected a number, got {str(fit_scale)[:20]!r}")
+        if abs(fit_scale - 1) > 1e-6:
+            raise DatasetError(f"{where}: scale {str(fit_scale)[:20]}: the fit scales its SMPL body (THuman's fits do), "
                                "which no body here does, and the scan is the scaled body's size: scale the scan "
                                "and trans into the fit's unscaled frame first (a scan 1.12 times its body trained "
                                "without a word before)")
@@ -218,11 +220,13 @@ def body_gender(body: BodyModel) -> str | None:
     ``basicModel_f_lbs_10_207_0_v1.0.0.pkl``, ``smplh/male/model.npz``), or None (the default body)."""
     if body.shape_space != "smpl":
         return None
-    name = str(body.source).replace("\\", "/").lower()
-    for g, marks in (("female", ("female", "basicmodel_f", "_f_lbs")), ("male", ("male", "basicmodel_m", "_m_lbs")),
-                     ("neutral", ("neutral", "basicmodel_neutral"))):
-        if any(m in name for m in marks):
-            return g
+    parts = str(body.source).replace("\\", "/").lower().split("/")
+    # the file's own name, else (SMPL+H's smplh/<gender>/model.npz) its folder's, never a folder further up
+    for name in (parts[-1], parts[-2] if len(parts) > 1 and parts[-1].startswith("model.") else ""):
+        for g, marks in (("female", ("female", "basicmodel_f_", "_f_lbs")), ("male", ("male", "basicmodel_m_", "_m_lbs")),
+                         ("neutral", ("neutral",))):
+            if any(m in name for m in marks):
+                return g
     return None
 
 
