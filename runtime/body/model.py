@@ -71,11 +71,14 @@ class BodyModel:
     def shape_space(self) -> str:
         """Whose shape directions ``shapedirs`` are, so betas from elsewhere are applied only where
         they mean the same shape: ``"smpl"`` for an SMPL-format model file (SMPL, SMPL+H: AMASS's
-        betas), else the body's own name (the default body's 10 directions are a PCA of MakeHuman
-        phenotypes, its own: an AMASS file's betas made it 11 cm taller or shorter a unit)."""
-        if str(self.meta.get("generator", "")).startswith("ngif body"):
-            return str(self.meta.get("name") or "ngif body")
-        return SMPL_SHAPE_SPACE
+        betas), else the body's own name and a hash of its directions (``ngif-default-body@...``: the
+        default body's 10 directions are a PCA of MakeHuman phenotypes, its own, and each bake's are
+        another's: an AMASS file's betas made it 11 cm taller or shorter a unit)."""
+        if not str(self.meta.get("generator", "")).startswith("ngif body"):
+            return SMPL_SHAPE_SPACE
+        import hashlib  # each bake's directions are its own: named by their hash (a few ms)
+        digest = hashlib.sha256(np.ascontiguousarray(self.shapedirs, dtype=np.float64).tobytes()).hexdigest()[:12]
+        return f"{self.meta.get('name') or 'ngif body'}@{digest}"
 
 
 SMPL_SHAPE_SPACE = "smpl"

@@ -132,6 +132,13 @@ def test_fits_of_another_gender_than_the_smpl_model_are_said(tmp_path, default_b
         warnings.simplefilter("error", DatasetWarning)
         open_dataset(tmp_path, replace(smpl_body, source="SMPL_FEMALE.pkl"))
         open_dataset(tmp_path, default_body)
+    # ClothSeq's registrations say it once for the take
+    cs = tmp_path / "cs"
+    (cs / "scans").mkdir(parents=True)
+    (cs / "scans" / "000001.obj").write_bytes(b"")  # (not read: the parameters are)
+    np.savez(cs / "smpl_registrations.npz", thetas=pose[None], trans=np.zeros((1, 3)), gender=np.str_("female"))
+    with pytest.warns(DatasetWarning, match=r"1 of its 1 scans' SMPL fits are female"):
+        assert open_dataset(cs, male)[0].gender == "female"
 
 
 def test_a_z_up_dataset_is_refused_by_the_cache_before_training(tmp_path, default_body, posed):

@@ -348,7 +348,8 @@ def read_clothseq(root: Path, scale: float = 1.0) -> list[ScanRecord]:
                       f"{', ...' if len(other) > 3 else ''}): ClothSeq's scans are .obj", DatasetWarning, stacklevel=2)
     # not vh (~0.5 GB); frames pickled as objects are never loaded: the scans' order pairs them, said
     # (silent before: every scan another's pose where the registrations were in another order)
-    data = read_npz(reg, DatasetError, keys=["thetas", "trans", "betas", "frames"], skip_objects=["frames"])
+    data = read_npz(reg, DatasetError, keys=["thetas", "trans", "betas", "frames", "gender"],
+                    skip_objects=["frames", "gender"])
     if "frames" not in data and _has_member(reg, "frames.npy"):
         import warnings
         warnings.warn(f"{reg}: frames is a pickled object array, which is never loaded: the registrations are "
@@ -416,7 +417,7 @@ def read_clothseq(root: Path, scale: float = 1.0) -> list[ScanRecord]:
     for j, ((s, k), num) in enumerate(zip(pairs, nums)):
         b = None if betas is None else (betas[k] if betas.ndim == 2 else betas)
         out.append(_record_from_params(s, {"pose": thetas[k], "trans": trans[k], "betas": b, "sequence": root.name,
-                                           "frame": num}, f"{reg}[{k}]", j, scale))
+                                           "frame": num, "gender": data.get("gender")}, f"{reg}[{k}]", j, scale))
     return out
 
 

@@ -90,11 +90,16 @@ def test_the_default_bodys_own_betas_go_apart_from_amass_betas(tmp_path, walk_se
     betas = np.linspace(-1, 1, 10)
     save_amass(replace(walk_seq, betas=betas), tmp_path / "own.npz", body=default_body)
     z = np.load(tmp_path / "own.npz")
-    assert not z["betas"].any() and int(z["num_betas"]) == 0 and str(z["betas_body_space"]) == "ngif-default-body"
+    assert not z["betas"].any() and int(z["num_betas"]) == 0 and str(z["betas_body_space"]) == default_body.shape_space
+    assert default_body.shape_space.startswith("ngif-default-body@")  # each bake's directions its own
     np.testing.assert_array_equal(load_amass(tmp_path / "own.npz", body=default_body).betas, betas)
-    with pytest.warns(PoseSourceWarning, match="betas_body are the shape space of 'ngif-default-body'"):
+    with pytest.warns(PoseSourceWarning, match="betas_body are the shape space of 'ngif-default-body@"):
         other = load_amass(tmp_path / "own.npz", body=smpl_body)
     assert other.betas is None
+    # another bake of the default body (its own directions) does not take them either
+    rebake = replace(default_body, shapedirs=default_body.shapedirs[:, :, ::-1].copy())
+    with pytest.warns(PoseSourceWarning, match="betas_body are the shape space of"):
+        assert load_amass(tmp_path / "own.npz", body=rebake).betas is None
 
 
 def test_smplx_layout_with_split_arrays(tmp_path, motion, default_body):
