@@ -250,6 +250,14 @@ def test_a_folder_of_clothseq_styles_or_a_cape_release_says_what_to_pass(tmp_pat
     (tmp_path / "cape" / "sequences" / "00032").mkdir(parents=True)
     with pytest.raises(DatasetError, match=r"a CAPE release.*sequences/SUBJECT \(00032\)"):
         open_dataset(tmp_path / "cape", body=default_body)
+    # CAPE's sequences/ itself (it said only "no scans")
+    seq = tmp_path / "cape" / "sequences" / "00032" / "longshort_hips"
+    seq.mkdir()
+    np.savez(seq / "longshort_hips.000001.npz", v_posed=np.zeros((default_body.num_vertices, 3)), pose=np.zeros(72),
+             transl=np.zeros(3))
+    with pytest.raises(DatasetError, match=r"sequences: CAPE's sequences folder \(00032\); a profile learns one subject "
+                                           r"in one outfit: pass --data .*sequences/00032"):
+        open_dataset(tmp_path / "cape" / "sequences", body=default_body)
 
 
 def test_cape_subject_folder_of_one_outfit(tmp_path, default_body, rng):

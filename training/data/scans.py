@@ -503,6 +503,14 @@ def detect_layout(root: Path) -> str:
                 p.is_dir() and (q := _cape_frames(p)) and "v_posed" in read_npz(q[0], DatasetError, keys=["v_posed"])
                 for p in root.iterdir()):
             return "cape"
+        else:  # CAPE's sequences/ itself: subjects, each a folder of sequences
+            subjects = sorted(p.name for p in root.iterdir() if p.is_dir() and any(
+                q.is_dir() and (f := _cape_frames(q)) and "v_posed" in read_npz(f[0], DatasetError, keys=["v_posed"])
+                for q in p.iterdir()))
+            if subjects:
+                raise DatasetError(f"{root}: CAPE's sequences folder ({', '.join(subjects[:6])}); a profile learns one "
+                                   f"subject in one outfit: pass --data {root / subjects[0]} (a subject) or its "
+                                   "sequence folders of one outfit")
     return "folder"
 
 
