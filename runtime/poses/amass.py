@@ -227,7 +227,9 @@ def sequence_from_arrays(data: dict, path: Path, fps: float | None = None, body:
                           "applied (the body's own shape is used; ngif motion convert keeps them as betas_smplx)",
                           PoseSourceWarning, stacklevel=3)
         kept["betas_smplx"], betas = betas, None
-    space = (body if body is not None else load_body_model()).shape_space
+    # (the body's shape space only where there are betas to weigh: it hashes the body's directions)
+    space = (body if body is not None else load_body_model()).shape_space \
+        if betas is not None or "betas_body" in data else None
     if betas is not None and space != SMPL_SHAPE_SPACE:
         # SMPL's and SMPL+H's betas (AMASS's) on a body whose shape directions are its own (the default
         # body's): another shape, and the turn to Y up about that shape's pelvis put the drawn body up
@@ -350,8 +352,8 @@ def save_amass(seq: PoseSequence, path: str | Path, body: BodyModel | None = Non
     smplx = meta.get("betas_smplx")
     if betas is not None and meta.get("layout") == "smplx":
         smplx, betas = betas, None
-    space = (body if body is not None else load_body_model()).shape_space
-    if betas is not None and space != SMPL_SHAPE_SPACE:
+    space = (body if body is not None else load_body_model()).shape_space if betas is not None else None
+    if space is not None and space != SMPL_SHAPE_SPACE:
         # the body's own shape directions (the default body's): AMASS's tools would take them for SMPL+H's,
         # so they go apart, the mean shape in betas
         extra["betas_body"], extra["betas_body_space"], betas = np.asarray(betas, dtype=np.float64), np.str_(space), None

@@ -236,9 +236,14 @@ would make non-manifold."""
 
 
 def _repeated_share(vertices) -> float:
-    """The share of ``vertices`` that repeat an earlier one exactly."""
-    v = np.asarray(vertices)
-    return 0.0 if len(v) < 2 else 1.0 - len(np.unique(v, axis=0)) / len(v)
+    """The share of ``vertices`` that repeat an earlier one exactly. Each row is compared as its bytes
+    (+0.0 first, so -0.0 is 0.0 as np.unique's rows take it): a quarter of a scan's reading went to
+    np.unique(axis=0)'s row sort."""
+    v = np.ascontiguousarray(np.asarray(vertices, dtype=np.float64) + 0.0)
+    if len(v) < 2:
+        return 0.0
+    rows = v.view(np.dtype((np.void, v.dtype.itemsize * v.shape[1]))).ravel()
+    return 1.0 - len(np.unique(rows)) / len(v)
 
 
 def load_mesh(path: str | Path, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
