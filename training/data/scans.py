@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.body import BodyModel, pose_body
+from runtime.body.model import SMPL_SHAPE_SPACE
 from runtime.fileio import float_array, is_number, one_value, read_npz, why
 from runtime.poses.frame import MAX_ANGLE, MAX_BETA, MAX_DISTANCE, PoseSourceWarning
 from runtime.skeleton import JOINT_NAMES
@@ -35,7 +36,9 @@ from training.data.meshio import load_mesh
 MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl")
 PARAM_SUFFIXES = (".npz", ".json", ".pkl")
 """A scan's SMPL parameters, beside it under the same name (the first found)."""
-NOT_PARAMETERS = ("subject.json", "summary.json", "smpl_registrations.npz", "smpl_registration.npz")
+CLOTHSEQ_REGISTRATIONS = ("smpl_registrations.npz", "smpl_registration.npz")
+"""ClothSeq's registrations file, by the names it goes by (the second as a published loader reads it)."""
+NOT_PARAMETERS = ("subject.json", "summary.json", *CLOTHSEQ_REGISTRATIONS)
 """Files of a dataset folder that are no scan's parameters (ngif synth's records, ClothSeq's)."""
 
 
@@ -218,7 +221,7 @@ def _gender(value) -> str | None:
 def body_gender(body: BodyModel) -> str | None:
     """The gender of an SMPL model file, by its name as SMPL's releases name them (``SMPL_FEMALE.pkl``,
     ``basicModel_f_lbs_10_207_0_v1.0.0.pkl``, ``smplh/male/model.npz``), or None (the default body)."""
-    if body.shape_space != "smpl":
+    if body.shape_space != SMPL_SHAPE_SPACE:
         return None
     parts = str(body.source).replace("\\", "/").lower().split("/")
     # the file's own name, else (SMPL+H's smplh/<gender>/model.npz) its folder's, never a folder further up
@@ -474,10 +477,6 @@ def read_cape(root: Path, body: BodyModel, scale: float = 1.0) -> list[ScanRecor
     return out
 
 
-CLOTHSEQ_REGISTRATIONS = ("smpl_registrations.npz", "smpl_registration.npz")
-"""ClothSeq's registrations file, by the names it goes by (the second as a published loader reads it)."""
-
-
 def clothseq_registrations(root: Path) -> Path | None:
     """A ClothSeq folder's registrations file, or None."""
     return next((root / n for n in CLOTHSEQ_REGISTRATIONS if (root / n).is_file()), None)
@@ -546,6 +545,7 @@ def _warn_gender(root: Path, records: list[ScanRecord], body: BodyModel | None) 
     warnings.warn(f"{root}: {len(other)} of its {len(records)} scans' SMPL fits are {'/'.join(theirs)} "
                   f"({other[0].scan.name}, ...), the body {body.source} is SMPL's {mine} model (by its file name): "
                   "pass --body with the model the scans were fitted with", DatasetWarning, stacklevel=3)
+
 
 def dataset_names(roots: list[Path]) -> list[str]:
     """A name per dataset folder for cache folders and sequence names: the folder's own, with a short
