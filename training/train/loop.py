@@ -390,8 +390,6 @@ def checkpoint_train_config(path: Path) -> tuple[TrainConfig | None, str]:
     (what was left out), or None and why it could not be read as one (the settings given are then
     compared with the checkpoint, as before). A checkpoint that cannot be read at all raises
     :class:`TrainError`, as resuming from it would."""
-    from dataclasses import replace
-
     from training.config import ConfigError, from_dict
     saved = dict(checkpoint_config(read_checkpoint_meta(path)))
     if not saved:
